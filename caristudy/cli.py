@@ -1,0 +1,89 @@
+"""The ``caristudy`` command.
+
+Each area owns its subcommands in its own package (``generators.cli``,
+``stimuli.cli``, ``study_app.cli``, ``analysis.cli``); this module only lists
+them and loads each one when it is used, so ``caristudy --help`` stays fast and
+a missing optional dependency only affects its own command.
+"""
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import sys
+
+import click
+
+from caristudy.errors import BadInput
+
+# name -> "module:attribute" of a click command or group.
+SUBCOMMANDS: dict[str, str] = {
+    "faces": "generators.faces.cli:faces",
+    "generate": "generators.cli:generate",
+    "deep": "generators.deep.cli:deep",
+    "stimuli": "stimuli.cli:stimuli",
+    "serve": "study_app.cli:serve",
+    "admin": "study_app.cli:admin",
+    "export": "study_app.cli:export",
+    "simulate": "analysis.cli:simulate",
+    "analyze": "analysis.cli:analyze",
+    "power": "analysis.cli:power",
+    "studio": "stimuli.studio.cli:studio",
+    "demo": "caristudy.demo:demo",
+}
+
+
+def _available(target: str) -> bool:
+    module = target.split(":")[0]
+    try:
+        return importlib.util.find_spec(module) is not None
+    except ModuleNotFoundError:
+        return False
+
+
+class LazyGroup(click.Group):
+    """A group whose subcommands are imported on first use."""
+
+    def list_commands(self, ctx):
+        return sorted(name for name, target in SUBCOMMANDS.items() if _available(target))
+
+    def get_command(self, ctx, name):
+        target = SUBCOMMANDS.get(name)
+        if target is None or not _available(target):
+            return None
+        module_name, attr = target.split(":")
+        return getattr(importlib.import_module(module_name), attr)
+
+
+@click.group(cls=LazyGroup, context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_name="caricature-study")
+def cli():
+    """Generate 3D facial caricatures, render them as study stimuli, run the
+    ranking + Likert study in the browser and analyse the answers.
+
+    Start with `caristudy demo`; every subcommand explains itself with --help.
+    """
+
+
+def main(argv=None):
+    """Entry point: exit 2 with a one-line message on bad input, 1 on failure."""
+    try:
+        cli.main(args=argv, standalone_mode=False)
+    except BadInput as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+    except click.exceptions.Abort:
+        click.echo("aborted", err=True)
+        sys.exit(1)
+    except click.exceptions.Exit as exc:
+        sys.exit(exc.exit_code)
+    except click.ClickException as exc:
+        # usage errors (unknown option, missing argument) are bad input too
+        exc.show()
+        sys.exit(2)
+    except KeyboardInterrupt:
+        sys.exit(130)
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,31 @@
+"""Where data and outputs go.
+
+Derived data (the built-in face set, population statistics, factorizations,
+trained models' caches, rendered images) lives in one cache directory:
+``$CARISTUDY_CACHE`` if set, else ``$XDG_CACHE_HOME/caricature-study``, else
+``~/.cache/caricature-study``.  Deleting it is always safe.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+CACHE_ENV = "CARISTUDY_CACHE"
+
+
+def cache_dir(*parts: str) -> Path:
+    """Return (and create) a folder inside the cache directory."""
+    root = os.environ.get(CACHE_ENV)
+    if root:
+        base = Path(root)
+    else:
+        xdg = os.environ.get("XDG_CACHE_HOME")
+        base = (Path(xdg) if xdg else Path.home() / ".cache") / "caricature-study"
+    path = base.joinpath(*parts)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def repo_root() -> Path:
+    """The source checkout (where examples/ and docs/ live)."""
+    return Path(__file__).resolve().parent.parent
