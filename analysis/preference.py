@@ -14,11 +14,10 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from analysis.constants import LIKERT_MAX, LIKERT_MIN, METHODS, STATEMENTS
 from caristudy.errors import BadInput
 
-METHODS = ("edfm", "sela", "geo1", "geo2", "deep")
-STATEMENTS = ("identity", "expected", "like")
-LIKERT_MIN, LIKERT_MAX = 1, 5
+__all__ = ["PreferenceModel", "METHODS", "STATEMENTS", "LIKERT_MIN", "LIKERT_MAX"]
 
 
 @dataclass(frozen=True)
@@ -68,6 +67,101 @@ class PreferenceModel:
         worth = {m: (strength if m == preferred else 1.0) for m in methods}
         likert = {s: {preferred: 3.8} for s in STATEMENTS}
         return cls(worth=worth, likert_mean=likert)
+
+    @classmethod
+    def from_mapping(cls, mapping: Mapping, where: str = "model") -> "PreferenceModel":
+        """A model from a dict such as a parsed TOML file.
+
+        Keys: ``worth`` (method -> worth), ``likert_mean`` (statement -> method
+        -> mean), ``participant_sd``, ``likert_sd``; unknown keys, methods or
+        statements are errors naming them.
+        """
+        known = {"worth", "likert_mean", "participant_sd", "likert_sd"}
+        unknown = sorted(set(mapping) - known)
+        if unknown:
+            raise BadInput(f"{where}: unknown key(s) {unknown} (known: {sorted(known)})")
+        worth = dict(mapping.get("worth", {}))
+        for m in worth:
+            if m not in METHODS:
+                raise BadInput(f"{where}: unknown method {m!r} in worth (methods: {list(METHODS)})")
+        likert = {}
+        for s, means in dict(mapping.get("likert_mean", {})).items():
+            if s not in STATEMENTS:
+                raise BadInput(f"{where}: unknown statement {s!r} in likert_mean "
+                               f"(statements: {list(STATEMENTS)})")
+            if not isinstance(means, Mapping):
+                raise BadInput(f"{where}: likert_mean.{s} must be a table method -> mean")
+            for m in means:
+                if m not in METHODS:
+                    raise BadInput(f"{where}: unknown method {m!r} in likert_mean.{s}")
+            likert[s] = {m: float(v) for m, v in means.items()}
+        kw = {}
+        for key in ("participant_sd", "likert_sd"):
+            if key in mapping:
+                v = mapping[key]
+                if isinstance(v, bool) or not isinstance(v, (int, float)):
+                    raise BadInput(f"{where}: {key} must be a number, got {v!r}")
+                kw[key] = float(v)
+        try:
+            full = {m: float(worth.get(m, 1.0)) for m in METHODS}
+        except (TypeError, ValueError):
+            raise BadInput(f"{where}: worths must be numbers, got {worth!r}") from None
+        return cls(worth=full, likert_mean=likert, **kw)
+
+    @classmethod
+    def from_toml(cls, path) -> "PreferenceModel":
+        """A model from a TOML file (see :meth:`from_mapping`); a ``[model]`` table is used if present."""
+        import tomllib
+        from pathlib import Path
+        path = Path(path)
+        try:
+            doc = tomllib.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise BadInput(f"{path}: model file not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise BadInput(f"{path}: not valid TOML ({exc})") from None
+        return cls.from_mapping(doc.get("model", doc), where=str(path))
+
+    def to_mapping(self) -> dict:
+        """The model as plain data (inverse of :meth:`from_mapping`)."""
+        return {"worth": {m: float(w) for m, w in self.worth.items()},
+                "likert_mean": {s: {m: float(v) for m, v in d.items()}
+                                for s, d in self.likert_mean.items()},
+                "participant_sd": float(self.participant_sd), "likert_sd": float(self.likert_sd)}
+
+    def sample_ranks(self, n_participants: int, n_trials: int, methods: Sequence[str],
+                     rng: np.random.Generator) -> np.ndarray:
+        """Rankings of many participants at once (vectorised :meth:`rank`).
+
+        Each participant draws individual worths (as :meth:`participant_worths`)
+        and ranks ``n_trials`` times by the Gumbel trick.
+
+        Returns
+        -------
+        ndarray of int, shape (n_participants, n_trials, len(methods))
+            Rank of each method (1 = best).
+        """
+        k = len(methods)
+        base = np.log(np.array([self.worth.get(m, 1.0) for m in methods], dtype=float))
+        logw = base + rng.normal(0.0, self.participant_sd, size=(n_participants, 1, k))
+        keys = logw + rng.gumbel(size=(n_participants, n_trials, k))
+        order = np.argsort(-keys, axis=-1)
+        ranks = np.empty_like(order)
+        np.put_along_axis(ranks, order, np.arange(1, k + 1), axis=-1)
+        return ranks
+
+    def sample_likert(self, n_participants: int, methods: Sequence[str],
+                      statements: Sequence[str], rng: np.random.Generator) -> np.ndarray:
+        """Likert scores of many participants at once (vectorised :meth:`likert`).
+
+        Returns
+        -------
+        ndarray of int, shape (n_participants, len(methods), len(statements))
+        """
+        mu = np.array([[self.likert_mean.get(s, {}).get(m, 3.0) for s in statements]
+                       for m in methods], dtype=float)
+        scores = np.rint(rng.normal(mu, self.likert_sd, size=(n_participants,) + mu.shape))
+        return np.clip(scores, LIKERT_MIN, LIKERT_MAX).astype(int)
 
     def participant_worths(self, methods: Sequence[str], rng: np.random.Generator) -> dict:
         """One participant's own worths (the model's, with individual noise)."""

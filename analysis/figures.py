@@ -1,0 +1,210 @@
+"""The report's figures as PNG files (matplotlib, headless).
+
+One function per figure, each taking the result tables and a path; the paper's
+figure each one corresponds to is named in its docstring.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # no display: figures are files
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from analysis.constants import METHOD_LABELS, STATEMENT_TEXT  # noqa: E402
+
+DPI = 110
+# Rank 1 (best) .. 5 (worst): a sequential palette, dark = good.
+RANK_COLORS = ["#1a9850", "#91cf60", "#d9ef8b", "#fc8d59", "#d73027"]
+METHOD_COLOR = "#4c72b0"
+FIGURE_FILES = {
+    "average_rank_box": "average_rank_box.png",
+    "rank_distribution": "rank_distribution.png",
+    "identity_heatmap": "identity_heatmap.png",
+    "plackett_luce": "plackett_luce.png",
+    "position_bias": "position_bias.png",
+}
+
+
+def _labels(methods):
+    return [METHOD_LABELS.get(m, m) for m in methods]
+
+
+def _save(fig, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=DPI)
+    plt.close(fig)
+    return path
+
+
+def average_rank_box(avg: pd.DataFrame, means: dict, path: Path) -> Path:
+    """Box plot of participants' average ranks per method (paper Fig. 10)."""
+    methods = list(avg.columns)
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    data = [avg[m].to_numpy() for m in methods]
+    ax.boxplot(data, tick_labels=_labels(methods), widths=0.55, patch_artist=True,
+               boxprops={"facecolor": "#dbe5f1", "edgecolor": "#333"},
+               medianprops={"color": "#c44e52", "linewidth": 2},
+               flierprops={"marker": ".", "markersize": 3, "alpha": 0.4})
+    ax.plot(range(1, len(methods) + 1), [means[m] for m in methods], "D", color="#222",
+            markersize=5, label="mean", zorder=3)
+    k = len(methods)
+    ax.set_ylim(0.8, k + 0.2)
+    ax.set_yticks(range(1, k + 1))
+    ax.set_ylabel("average rank over identities (1 = best)")
+    ax.set_title(f"Average rank per method (n = {len(avg)} participants)")
+    ax.invert_yaxis()  # best at the top
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(loc="lower right", frameon=False)
+    return _save(fig, path)
+
+
+def rank_distribution(dist: pd.DataFrame, path: Path) -> Path:
+    """Stacked share of each rank per method (paper Fig. 11)."""
+    methods = list(dist.index)
+    ranks = list(dist.columns)
+    fig, ax = plt.subplots(figsize=(7.2, 3.8))
+    left = np.zeros(len(methods))
+    y = np.arange(len(methods))
+    for j, r in enumerate(ranks):
+        v = dist[r].to_numpy()
+        ax.barh(y, v, left=left, color=RANK_COLORS[j % len(RANK_COLORS)], edgecolor="white",
+                label=f"rank {r}")
+        for yi, (l, w) in enumerate(zip(left, v)):
+            if w >= 0.06:
+                ax.text(l + w / 2, yi, f"{100 * w:.0f}%", ha="center", va="center", fontsize=8)
+        left += v
+    ax.set_yticks(y, _labels(methods))
+    ax.invert_yaxis()
+    ax.set_xlim(0, 1)
+    ax.xaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
+    ax.set_xlabel("share of trials")
+    ax.set_title("Distribution of ranks per method (Top-1 ... Top-5)")
+    ax.legend(ncol=len(ranks), loc="upper center", bbox_to_anchor=(0.5, -0.2), frameon=False)
+    return _save(fig, path)
+
+
+def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame | None,
+                      path: Path) -> Path:
+    """Mean Likert score with 95% CI per method for one statement (paper Figs. 12-14)."""
+    sub = means[means["statement"] == statement]
+    methods = list(sub["method"])
+    m = sub["mean"].to_numpy()
+    err = np.vstack([m - sub["ci_low"].to_numpy(), sub["ci_high"].to_numpy() - m])
+    err = np.nan_to_num(err)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    x = np.arange(len(methods))
+    ax.bar(x, m - 1, bottom=1, color=METHOD_COLOR, alpha=0.8, width=0.6)
+    ax.errorbar(x, m, yerr=err, fmt="none", ecolor="#222", capsize=5, linewidth=1.3)
+    for xi, v in zip(x, m):
+        ax.text(xi, 1.08, f"{v:.2f}", ha="center", va="bottom", color="white", fontsize=9,
+                fontweight="bold")
+    ax.set_xticks(x, _labels(methods))
+    ax.set_ylim(1, 5.6 if posthoc is not None and len(posthoc) else 5)
+    ax.set_yticks(range(1, 6), ["1\nstrongly\ndisagree", "2", "3", "4", "5\nstrongly\nagree"],
+                  fontsize=8)
+    ax.set_title(f"\u201c{STATEMENT_TEXT.get(statement, statement)}\u201d", fontsize=10)
+    ax.set_ylabel("mean score (95% CI)")
+    ax.grid(axis="y", alpha=0.3)
+    # Significant pairs (Holm) as brackets above the bars, the shortest first.
+    if posthoc is not None and len(posthoc):
+        sig = posthoc[posthoc["p_holm"] < 0.05].copy()
+        if len(sig):
+            pos = {mm: i for i, mm in enumerate(methods)}
+            sig["span"] = [abs(pos[a] - pos[b]) for a, b in zip(sig["a"], sig["b"])]
+            sig = sig.sort_values("span")
+            top = max(np.nanmax(sub["ci_high"].to_numpy()), np.nanmax(m)) + 0.12
+            step = (5.55 - top) / max(len(sig), 1)
+            step = min(step, 0.2)
+            for i, r in enumerate(sig.itertuples()):
+                x0, x1 = sorted((pos[r.a], pos[r.b]))
+                yb = top + i * step
+                ax.plot([x0, x0, x1, x1], [yb - 0.04, yb, yb, yb - 0.04], color="#444", lw=0.8)
+                stars = "***" if r.p_holm < 0.001 else "**" if r.p_holm < 0.01 else "*"
+                ax.text((x0 + x1) / 2, yb - 0.01, stars, ha="center", va="bottom", fontsize=7)
+            ax.set_ylim(1, max(5.05, top + len(sig) * step + 0.05))
+    return _save(fig, path)
+
+
+def identity_heatmap(table: pd.DataFrame, significant: pd.Series, path: Path) -> Path:
+    """Mean rank per identity x method; identities whose Friedman p < .05 are starred."""
+    methods = list(table.columns)
+    ids = list(table.index)
+    fig, ax = plt.subplots(figsize=(6.4, 0.38 * len(ids) + 1.6))
+    v = table.to_numpy()
+    k = len(methods)
+    im = ax.imshow(v, cmap="RdYlGn_r", vmin=1, vmax=k, aspect="auto")
+    for i in range(len(ids)):
+        for j in range(k):
+            ax.text(j, i, f"{v[i, j]:.2f}", ha="center", va="center", fontsize=8)
+    ax.set_xticks(range(k), _labels(methods))
+    ax.set_yticks(range(len(ids)), [f"{s} *" if significant.get(s, False) else str(s) for s in ids])
+    ax.set_title("Mean rank per identity (* Friedman p < .05)", fontsize=10)
+    cb = fig.colorbar(im, ax=ax, fraction=0.05)
+    cb.set_label("mean rank (1 = best)")
+    return _save(fig, path)
+
+
+def plackett_luce_plot(table: pd.DataFrame, path: Path) -> Path:
+    """Plackett-Luce worths (probability of being ranked first) with 95% CIs."""
+    methods = list(table["method"])
+    w = table["worth"].to_numpy()
+    err = np.vstack([w - table["ci_low"].to_numpy(), table["ci_high"].to_numpy() - w])
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    x = np.arange(len(methods))
+    ax.errorbar(x, w, yerr=err, fmt="o", color=METHOD_COLOR, ecolor="#333", capsize=5,
+                markersize=7)
+    ax.axhline(1 / len(methods), color="#999", ls="--", lw=1, label="no preference")
+    ax.set_xticks(x, _labels(methods))
+    ax.set_ylabel("worth = P(ranked first)")
+    ax.set_title("Plackett-Luce worths (95% CI)")
+    lo = min(np.nanmin(table["ci_low"]), 1 / len(methods))
+    hi = max(np.nanmax(table["ci_high"]), 1 / len(methods))
+    pad = 0.15 * (hi - lo) + 1e-3
+    ax.set_ylim(max(lo - pad, 0), hi + pad)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(frameon=False, loc="best")
+    return _save(fig, path)
+
+
+def position_bias_plot(table: pd.DataFrame, path: Path) -> Path:
+    """Mean rank by screen position (a check of the randomization)."""
+    fig, ax = plt.subplots(figsize=(5.2, 3.4))
+    ax.bar(table["position"].astype(str), table["mean_rank"], color="#8172b2", width=0.6)
+    k = len(table)
+    ax.axhline((k + 1) / 2, color="#999", ls="--", lw=1, label="no bias")
+    ax.set_ylim(1, max(k, 2))
+    ax.set_xlabel("screen position")
+    ax.set_ylabel("mean rank")
+    ax.set_title("Mean rank by screen position")
+    ax.legend(frameon=False, loc="upper right")
+    return _save(fig, path)
+
+
+def make_figures(result, folder) -> dict:
+    """All figures of a result; returns name -> path."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    tb, st = result.tables, result.stats
+    out = {}
+    out["average_rank_box"] = average_rank_box(tb["average_ranks"], st["average_rank"]["mean"],
+                                               folder / FIGURE_FILES["average_rank_box"])
+    out["rank_distribution"] = rank_distribution(tb["rank_distribution"],
+                                                 folder / FIGURE_FILES["rank_distribution"])
+    for s in st["likert"]:
+        post = tb["likert_posthoc"]
+        out[f"likert_{s}"] = likert_means_plot(tb["likert_means"], s,
+                                               post[post["statement"] == s],
+                                               folder / f"likert_{s}.png")
+    sig = tb["by_identity"].set_index("identity")["significant"]
+    out["identity_heatmap"] = identity_heatmap(tb["identity_method_mean_rank"], sig,
+                                               folder / FIGURE_FILES["identity_heatmap"])
+    out["plackett_luce"] = plackett_luce_plot(tb["plackett_luce"],
+                                              folder / FIGURE_FILES["plackett_luce"])
+    if len(tb["position_bias"]):
+        out["position_bias"] = position_bias_plot(tb["position_bias"],
+                                                  folder / FIGURE_FILES["position_bias"])
+    return out

@@ -1,0 +1,221 @@
+"""The self-contained HTML report (figures embedded as base64 PNG).
+
+Results are written as a results section states them, e.g.
+"Friedman χ²(4) = 12.21, p = .016, Kendall's W = 0.06".  The page is rendered
+by Jinja2 from ``templates/report.html``.
+"""
+from __future__ import annotations
+
+import base64
+import math
+from datetime import datetime, timezone
+from importlib import resources
+
+import jinja2
+import numpy as np
+import pandas as pd
+
+from analysis.constants import METHOD_LABELS, STATEMENT_TEXT
+
+# Significance markers of the tables.
+_STARS = ((0.001, "***"), (0.01, "**"), (0.05, "*"))
+
+
+# --------------------------------------------------------------------------- formatting
+
+def _ok(x) -> bool:
+    return x is not None and not (isinstance(x, float) and not math.isfinite(x))
+
+
+def fmt_p(p, name: str = "p") -> str:
+    """APA style: "p = .016", "p < .001", no leading zero."""
+    if not _ok(p):
+        return f"{name} undefined"
+    if p < 0.001:
+        return f"{name} < .001"
+    if p > 0.999:
+        return f"{name} > .999"
+    return f"{name} = {p:.3f}".replace("0.", ".", 1)
+
+
+def fmt_num(x, digits: int = 2) -> str:
+    if not _ok(x):
+        return "n/a"
+    return f"{x:.{digits}f}"
+
+
+def fmt_small(x, digits: int = 2) -> str:
+    """Statistics bounded by 1 (W, epsilon, eta squared): no leading zero."""
+    s = fmt_num(x, digits)
+    return s.replace("0.", ".", 1) if s.startswith("0.") else s
+
+
+def stars(p) -> str:
+    if not _ok(p):
+        return ""
+    for level, mark in _STARS:
+        if p < level:
+            return mark
+    return ""
+
+
+def label(m) -> str:
+    return METHOD_LABELS.get(m, str(m))
+
+
+def friedman_text(f: dict, with_w: bool = True) -> str:
+    """ "Friedman χ²(4) = 12.21, p = .016, Kendall's W = .06" """
+    if f is None or not _ok(f.get("chi2")):
+        return "Friedman test undefined (all values tied)"
+    s = f"Friedman \u03c7\u00b2({f['df']}) = {fmt_num(f['chi2'])}, {fmt_p(f['p'])}"
+    if with_w and _ok(f.get("kendall_w")):
+        s += f", Kendall\u2019s W = {fmt_small(f['kendall_w'])}"
+    return s
+
+
+def anova_text(a: dict, extra: dict) -> str:
+    """ "F(4, 192) = 7.47, p < .001, ε = .81, p_GG < .001, η²G = .05" """
+    if not _ok(a.get("F")):
+        return "repeated-measures ANOVA undefined (no variance in the scores)"
+    s = (f"F({a['df1']:g}, {a['df2']:g}) = {fmt_num(a['F'])}, {fmt_p(a['p'])}; "
+         f"Greenhouse-Geisser \u03b5 = {fmt_small(a['eps_gg'])}, "
+         f"corrected F({a['df1'] * a['eps_gg']:.2f}, {a['df2'] * a['eps_gg']:.2f}), "
+         f"{fmt_p(a['p_gg'], 'p')}; generalized \u03b7\u00b2 = {fmt_small(a['eta2_g'], 3)}")
+    return s
+
+
+def sphericity_text(extra: dict) -> str:
+    if not _ok(extra.get("mauchly_W")):
+        return "Mauchly's test not applicable"
+    verdict = ("sphericity violated: read the Greenhouse-Geisser corrected p"
+               if _ok(extra.get("p_sphericity")) and extra["p_sphericity"] < 0.05
+               else "no evidence against sphericity")
+    return (f"Mauchly\u2019s W = {fmt_small(extra['mauchly_W'], 3)}, "
+            f"{fmt_p(extra['p_sphericity'])} ({verdict})")
+
+
+def posthoc_rows(posthoc: list) -> list:
+    return [{"pair": f"{label(r['a'])} \u2013 {label(r['b'])}",
+             "W": fmt_num(r["W"], 1), "p": fmt_p(r["p"]).replace("p ", "", 1),
+             "p_holm": fmt_p(r["p_holm"]).replace("p ", "", 1), "stars": stars(r["p_holm"])}
+            for r in posthoc]
+
+
+def significant_pairs(posthoc: list, means: dict | None = None, lower_better: bool = True) -> str:
+    """ "EDFM better than Deep (p_Holm = .012), ..." or "none" """
+    out = []
+    for r in posthoc:
+        if _ok(r["p_holm"]) and r["p_holm"] < 0.05:
+            a, b = r["a"], r["b"]
+            if means is not None and _ok(means.get(a)) and _ok(means.get(b)):
+                a_first = (means[a] < means[b]) == lower_better
+                win, lose = (a, b) if a_first else (b, a)
+                out.append(f"{label(win)} over {label(lose)} ({fmt_p(r['p_holm'], 'p_Holm')})")
+            else:
+                out.append(f"{label(a)} vs {label(b)} ({fmt_p(r['p_holm'], 'p_Holm')})")
+    return "; ".join(out) if out else "none"
+
+
+def _embed(path) -> str:
+    data = base64.b64encode(open(path, "rb").read()).decode("ascii")
+    return f"data:image/png;base64,{data}"
+
+
+# --------------------------------------------------------------------------- report
+
+def render_report(result, figures: dict) -> str:
+    """The report's HTML (one string, no external resources)."""
+    st = result.stats
+    tb = result.tables
+    methods = st["methods"]
+    ar = st["average_rank"]
+    ex = st["extras"]
+
+    avg = tb["average_ranks"]
+    mean_table = [{"method": label(m), "mean": fmt_num(ar["mean"][m]),
+                   "sd": fmt_num(float(avg[m].std(ddof=1))),
+                   "median": fmt_num(float(avg[m].median()))} for m in methods]
+    lo = min(methods, key=lambda m: ar["mean"][m] if _ok(ar["mean"][m]) else np.inf)
+    hi = max(methods, key=lambda m: ar["mean"][m] if _ok(ar["mean"][m]) else -np.inf)
+
+    ident = tb["by_identity"]
+    ident_rows = [{"identity": r.identity, "chi2": fmt_num(r.chi2), "df": r.df,
+                   "p": fmt_p(r.p).replace("p ", "", 1), "w": fmt_small(r.kendall_w),
+                   "p_holm": fmt_p(r.p_holm).replace("p ", "", 1), "stars": stars(r.p),
+                   "worst": label(tb["identity_method_mean_rank"].loc[r.identity].idxmax()),
+                   "best": label(tb["identity_method_mean_rank"].loc[r.identity].idxmin())}
+                  for r in ident.itertuples()]
+    sig_ids = [r.identity for r in ident.itertuples() if r.significant]
+
+    top = []
+    for x, d in st["top_k"].items():
+        counts = tb[f"top{x}_counts"]
+        top.append({"x": x, "friedman": friedman_text(d["friedman"], with_w=False),
+                    "mean": ", ".join(f"{label(m)} {counts[m].mean():.2f}" for m in methods),
+                    "pairs": significant_pairs(d["posthoc"],
+                                               {m: counts[m].mean() for m in methods},
+                                               lower_better=False),
+                    "posthoc": posthoc_rows(d["posthoc"])})
+
+    pp = tb["per_participant"]
+    sig_pp = pp[pp["significant"]]
+    pref_counts = sig_pp["preferred"].value_counts()
+    pref_text = ", ".join(f"{label(m)} {int(c)}" for m, c in pref_counts.items()) or "none"
+
+    likert = []
+    for s, d in st["likert"].items():
+        extra = ex["likert"][s]
+        means = tb["likert_means"]
+        mrows = means[means["statement"] == s]
+        likert.append({
+            "id": s, "text": STATEMENT_TEXT.get(s, s),
+            "anova": anova_text(d["anova"], extra), "sphericity": sphericity_text(extra),
+            "means": [{"method": label(r.method), "mean": fmt_num(r.mean),
+                       "ci": f"[{fmt_num(r.ci_low)}, {fmt_num(r.ci_high)}]",
+                       "sd": fmt_num(r.sd), "n": r.n} for r in mrows.itertuples()],
+            "pairs": significant_pairs(d["posthoc"], d["mean"], lower_better=False),
+            "posthoc": posthoc_rows(d["posthoc"]),
+            "figure": figures.get(f"likert_{s}")})
+
+    pl = ex["plackett_luce"]
+    pl_rows = [{"method": label(m), "worth": fmt_num(pl["worth"][m], 3),
+                "ci": f"[{fmt_num(pl['ci95'][m][0], 3)}, {fmt_num(pl['ci95'][m][1], 3)}]",
+                "log": fmt_num(pl["log_worth"][m], 3), "se": fmt_num(pl["se"][m], 3)}
+               for m in methods]
+    lr = pl["lr_test"]
+    pos = ex["position_bias"]
+
+    excl = st["exclusions"]
+
+    env = jinja2.Environment(autoescape=jinja2.select_autoescape(default=True),
+                             undefined=jinja2.StrictUndefined, trim_blocks=True,
+                             lstrip_blocks=True)
+    template = env.from_string(resources.files("analysis").joinpath("templates/report.html")
+                               .read_text(encoding="utf-8"))
+    img = {name: _embed(path) for name, path in figures.items()}
+    for row in likert:
+        row["figure"] = img.get(f"likert_{row['id']}")
+    return template.render(
+        generated=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        source=result.source, n=st["n_participants"], k=len(methods),
+        n_identities=len(ident), methods=[label(m) for m in methods],
+        demographics=st.get("demographics", {}),
+        excl=excl, excluded=excl["excluded"],
+        avg_friedman=friedman_text(ar["friedman"]), mean_table=mean_table,
+        avg_lo=label(lo), avg_hi=label(hi), avg_lo_v=fmt_num(ar["mean"][lo]),
+        avg_hi_v=fmt_num(ar["mean"][hi]),
+        avg_pairs=significant_pairs(ar["posthoc"], ar["mean"]),
+        avg_posthoc=posthoc_rows(ar["posthoc"]),
+        ident_rows=ident_rows, sig_ids=sig_ids,
+        n_sig_holm=int((ident["p_holm"] < 0.05).sum()),
+        top=top,
+        pp_alpha=st["per_participant"]["alpha"], pp_sig=st["per_participant"]["n_significant"],
+        pp_pref=pref_text, pp_median_w=fmt_small(float(pp["kendall_w"].median())),
+        likert=likert,
+        pl_rows=pl_rows, pl_lr=f"\u03c7\u00b2({lr['df']}) = {fmt_num(lr['chi2'])}, {fmt_p(lr['p'])}",
+        pl_n=pl["n_rankings"],
+        pos_means=", ".join(f"position {k_}: {fmt_num(v)}" for k_, v in pos["mean_rank"].items()),
+        pos_friedman=friedman_text(pos["friedman"]) if pos["friedman"] else
+        "not testable (fewer than 3 screen positions)",
+        agree_w=fmt_small(ex["agreement"]["overall_kendall_w"]),
+        notes=st["notes"], img=img, timings=result.timings)

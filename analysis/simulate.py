@@ -1,0 +1,118 @@
+"""Synthetic study answers from a :class:`~analysis.preference.PreferenceModel`.
+
+The tables follow the export contract exactly (as ``caristudy export`` writes
+them), so the analysis can be tried, tested and benchmarked without a study.
+Trial order, screen positions and Likert page order are randomized per
+participant as in the protocol; response times are log-normal.
+"""
+from __future__ import annotations
+
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from analysis.constants import (COMPLETED, IDENTITY_NAMES, LIKERT_COLUMNS, METHODS,
+                                PARTICIPANTS_COLUMNS, RANKINGS_COLUMNS, STATEMENTS, TABLE_FILES)
+from analysis.preference import PreferenceModel
+from caristudy.errors import BadInput
+
+# Typical times (ms): a ranking trial ~ 15 s, a Likert answer ~ 4 s.
+_RT_RANK_MS = 15000
+_RT_LIKERT_MS = 4000
+_START = datetime(2025, 3, 3, 9, 0, tzinfo=timezone.utc)
+
+
+def simulate_tables(model: PreferenceModel | None = None, participants: int = 49,
+                    seed: int = 0, identities=IDENTITY_NAMES, methods=METHODS,
+                    statements=STATEMENTS) -> dict:
+    """Simulate a complete study.
+
+    Parameters
+    ----------
+    model : PreferenceModel, optional
+        Default: no preference (:meth:`PreferenceModel.uniform`).
+    participants : int
+        Number of (completed) participants.
+    seed : int
+        Seed of every random draw.
+    identities, methods, statements : sequence of str
+        The design (default: the study's 12 identities, 5 methods, 3 statements).
+
+    Returns
+    -------
+    dict
+        ``{"rankings", "likert", "participants"}`` DataFrames with the export
+        contract's columns.
+    """
+    if participants < 1:
+        raise BadInput(f"participants must be at least 1, got {participants}")
+    model = model or PreferenceModel.uniform(methods)
+    rng = np.random.default_rng(seed)
+    n, t, k = int(participants), len(identities), len(methods)
+    pids = np.array([f"P{i:05d}" for i in range(1, n + 1)], dtype=object)
+
+    ranks = model.sample_ranks(n, t, methods, rng)                       # n x t x k
+    trial_of = rng.permuted(np.tile(np.arange(t), (n, 1)), axis=1)     # identity j shown as trial
+    positions = rng.permuted(np.tile(np.arange(1, k + 1), (n, t, 1)), axis=2)
+    rt_trial = np.rint(rng.lognormal(np.log(_RT_RANK_MS), 0.5, size=(n, t)))
+    order = np.argsort(trial_of, axis=1)                                 # rows in trial order
+    idx_p = np.repeat(np.arange(n), t * k)
+    idx_i = np.repeat(order.reshape(-1), k)
+    idx_m = np.tile(np.arange(k), n * t)
+    rankings = pd.DataFrame({
+        "participant": pids[idx_p],
+        "trial": trial_of[idx_p, idx_i] + 1,
+        "identity": np.asarray(identities, dtype=object)[idx_i],
+        "method": np.asarray(methods, dtype=object)[idx_m],
+        "position": positions[idx_p, idx_i, idx_m],
+        "rank": ranks[idx_p, idx_i, idx_m],
+        "rt_ms": rt_trial[idx_p, idx_i].astype(np.int64),
+    }, columns=list(RANKINGS_COLUMNS))
+
+    scores = model.sample_likert(n, methods, statements, rng)           # n x k x s
+    s = len(statements)
+    page = rng.permuted(np.tile(np.arange(k), (n, 1)), axis=1)          # Likert page order
+    jp = np.repeat(np.arange(n), k * s)
+    jm = np.repeat(page.reshape(-1), s)
+    js = np.tile(np.arange(s), n * k)
+    likert = pd.DataFrame({
+        "participant": pids[jp],
+        "method": np.asarray(methods, dtype=object)[jm],
+        "statement": np.asarray(statements, dtype=object)[js],
+        "score": scores[jp, jm, js],
+        "rt_ms": np.rint(rng.lognormal(np.log(_RT_LIKERT_MS), 0.5, size=n * k * s)).astype(np.int64),
+    }, columns=list(LIKERT_COLUMNS))
+
+    start = pd.Timestamp(_START) + pd.to_timedelta(
+        np.sort(rng.uniform(0, 14 * 24 * 3600, size=n)), unit="s")
+    total_ms = rt_trial.sum(axis=1) + likert["rt_ms"].to_numpy().reshape(n, -1).sum(axis=1) \
+        + rng.uniform(60_000, 180_000, size=n)
+    end = start + pd.to_timedelta(total_ms, unit="ms")
+    iso = "%Y-%m-%dT%H:%M:%SZ"
+    people = pd.DataFrame({
+        "participant": pids,
+        "status": COMPLETED,
+        "started_at": start.strftime(iso),
+        "completed_at": end.strftime(iso),
+        "age": rng.integers(18, 64, size=n),
+        "gender": rng.choice(np.array(["female", "male", "other"], dtype=object), size=n,
+                             p=[0.4, 0.55, 0.05]),
+    }, columns=list(PARTICIPANTS_COLUMNS))
+    return {"rankings": rankings, "likert": likert, "participants": people}
+
+
+def write_tables(tables: dict, out) -> list:
+    """Write the tables as the export CSVs into ``out``; returns the paths."""
+    out = Path(out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BadInput(f"cannot create output folder {str(out)!r}: {exc.strerror}") from None
+    paths = []
+    for key, name in TABLE_FILES.items():
+        path = out / name
+        tables[key].to_csv(path, index=False)
+        paths.append(path)
+    return paths
