@@ -1,0 +1,261 @@
+"""``caristudy analyze``, ``caristudy power`` and ``caristudy simulate``.
+
+Every user error raises :class:`caristudy.errors.BadInput` (exit code 2 with a
+one-line message); see docs/analysis.md for examples.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from analysis.constants import ALPHA, METHODS, N_IDENTITIES
+from caristudy.errors import BadInput
+
+
+def _rules(exclusions, keep_status, min_trial_ms, min_duration_s):
+    from analysis.exclusions import ExclusionRules
+    base = ExclusionRules.from_toml(exclusions) if exclusions else ExclusionRules()
+    kw = {}
+    if keep_status:
+        kw["statuses"] = tuple(keep_status)
+    if min_trial_ms is not None:
+        kw["min_median_trial_ms"] = min_trial_ms
+    if min_duration_s is not None:
+        kw["min_duration_s"] = min_duration_s
+    if not kw:
+        return base
+    import dataclasses
+    return dataclasses.replace(base, **kw)
+
+
+@click.command()
+@click.option("--data", "data_dir", type=click.Path(file_okay=False, path_type=Path),
+              help="Folder with rankings.csv, likert.csv, participants.csv (caristudy export).")
+@click.option("--db", help="Study database: SQLAlchemy URL or SQLite file (completed participants).")
+@click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
+              help="Output folder: stats.json, report.html, figures/, tables/.")
+@click.option("--exclusions", type=click.Path(dir_okay=False, path_type=Path),
+              help="TOML file with an [exclusions] table (statuses, min_median_trial_ms, "
+                   "min_duration_s, attention_columns).")
+@click.option("--keep-status", multiple=True,
+              help="Participant status to include (repeatable; default: completed).")
+@click.option("--min-trial-ms", type=float, help="Exclude speeders: median ranking time below this.")
+@click.option("--min-duration-s", type=float, help="Exclude speeders: total duration below this.")
+@click.option("--alpha", type=float, default=ALPHA, show_default=True,
+              help="Significance level for counting identities and participants.")
+@click.option("--no-figures", is_flag=True, help="Skip the PNG figures (faster).")
+def analyze(data_dir, db, out, exclusions, keep_status, min_trial_ms, min_duration_s, alpha,
+            no_figures):
+    """Reproduce the paper's section 5.4 statistics from a study's answers.
+
+    Writes OUT/stats.json, a self-contained OUT/report.html, OUT/figures/*.png
+    and OUT/tables/*.csv.
+    """
+    from analysis.data import load
+    from analysis.pipeline import run_analysis, write_outputs
+    if not 0 < alpha < 1:
+        raise BadInput(f"--alpha must be in (0, 1), got {alpha}")
+    rules = _rules(exclusions, keep_status, min_trial_ms, min_duration_s)
+    data = load(data_dir=data_dir, db=db)
+    result = run_analysis(data, rules, alpha=alpha)
+    paths = write_outputs(result, out, figures=not no_figures)
+    st = result.stats
+    f = st["average_rank"]["friedman"]
+    from analysis.report import fmt_p
+    click.echo(f"{st['n_participants']} participants analysed "
+               f"({st['exclusions']['n_excluded']} excluded); average ranks: "
+               f"Friedman chi2({f['df']}) = {f['chi2']:.2f}, {fmt_p(f['p'])}"
+               if f["chi2"] is not None else
+               f"{st['n_participants']} participants analysed; average-rank Friedman undefined")
+    click.echo(f"wrote {paths['stats']} and {paths['report']}")
+
+
+def _parse_sizes(text: str) -> list:
+    try:
+        sizes = [int(s) for s in text.replace(" ", "").split(",") if s]
+    except ValueError:
+        raise BadInput(f"--participants must be a comma-separated list of integers, got {text!r}") from None
+    if not sizes or min(sizes) < 2:
+        raise BadInput(f"--participants needs sizes of at least 2, got {text!r}")
+    return sizes
+
+
+def _parse_effect(text: str) -> dict:
+    """ "edfm=1.5,sela=0.8" -> worths (others 1); "none" -> no preference."""
+    if text.strip().lower() in ("none", "null", "0"):
+        return {}
+    worth = {}
+    for part in text.split(","):
+        if "=" not in part:
+            raise BadInput(f"--effect must look like METHOD=WORTH[,METHOD=WORTH...] (worths "
+                           f"relative to 1), got {text!r}")
+        m, v = (s.strip() for s in part.split("=", 1))
+        if m not in METHODS:
+            raise BadInput(f"--effect: unknown method {m!r} (methods: {', '.join(METHODS)})")
+        try:
+            worth[m] = float(v)
+        except ValueError:
+            raise BadInput(f"--effect: worth of {m} must be a number, got {v!r}") from None
+    return worth
+
+
+def _model(prefer, strength, model_file, participant_sd):
+    from analysis.preference import PreferenceModel
+    if prefer and model_file:
+        raise BadInput("give either --prefer or --model, not both")
+    if model_file:
+        model = PreferenceModel.from_toml(model_file)
+    elif prefer:
+        if prefer not in METHODS:
+            raise BadInput(f"--prefer: unknown method {prefer!r} (methods: {', '.join(METHODS)})")
+        model = PreferenceModel.planted(prefer, strength)
+    else:
+        model = PreferenceModel.uniform()
+    if participant_sd is not None:
+        import dataclasses
+        model = dataclasses.replace(model, participant_sd=participant_sd)
+    return model
+
+
+@click.command()
+@click.option("--from-data", "from_data", type=click.Path(file_okay=False, path_type=Path),
+              help="Fit the ranking model to a study's export CSVs (pilot data).")
+@click.option("--from-db", "from_db", help="Fit the ranking model to a study database.")
+@click.option("--effect", help="Worths relative to 1, e.g. 'edfm=1.5' or 'edfm=1.3,sela=0.8' "
+                               "('none': no preference, gives the false-positive rate).")
+@click.option("--model", "model_file", type=click.Path(dir_okay=False, path_type=Path),
+              help="Preference model TOML file ([worth], participant_sd, ...).")
+@click.option("--participants", "sizes", default="20,50,100,200", show_default=True,
+              help="Study sizes, comma-separated.")
+@click.option("--sims", type=int, default=1000, show_default=True,
+              help="Simulated studies per size.")
+@click.option("--alpha", type=float, default=ALPHA, show_default=True)
+@click.option("--target", type=float, default=0.8, show_default=True,
+              help="Power to reach; the smallest size reaching it is reported.")
+@click.option("--participant-sd", type=float,
+              help="Spread of individual tastes (log-worth SD) for --effect (default 0.3).")
+@click.option("--identities", type=int, default=N_IDENTITIES, show_default=True,
+              help="Ranking trials per participant.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
+              help="Also write the power table (.csv or .json).")
+@click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, participant_sd,
+          identities, seed, out, as_json):
+    """Power of the average-rank Friedman test, by simulating studies.
+
+    The ranking model is fitted to pilot data (--from-data / --from-db) or
+    specified (--effect or --model).  Prints, per study size, the probability
+    that the test is significant, and the smallest size reaching --target.
+    """
+    from analysis.power import fit_model, power_curve, smallest_sufficient
+    from analysis.preference import PreferenceModel
+    chosen = [x for x in (from_data, from_db, effect, model_file) if x is not None]
+    if len(chosen) != 1:
+        raise BadInput("give exactly one of --from-data DIR, --from-db DB, --effect SPEC, --model FILE")
+    if sims < 1 or identities < 1:
+        raise BadInput("--sims and --identities must be positive")
+    if not 0 < target <= 1:
+        raise BadInput(f"--target must be in (0, 1], got {target}")
+    n_sizes = _parse_sizes(sizes)
+    if from_data is not None or from_db is not None:
+        from analysis.data import load
+        from analysis.exclusions import apply_exclusions
+        data, _, _ = apply_exclusions(load(data_dir=from_data, db=from_db))
+        if data.rankings["participant"].nunique() < 2:
+            raise BadInput("the pilot data need at least 2 participants with complete answers")
+        model = fit_model(data, seed=seed)
+        methods = list(data.methods)
+        source = f"fitted to {from_data or from_db}"
+    elif effect is not None:
+        worth = {m: 1.0 for m in METHODS}
+        worth.update(_parse_effect(effect))
+        model = PreferenceModel(worth=worth, participant_sd=0.3 if participant_sd is None
+                                else participant_sd)
+        methods = list(METHODS)
+        source = f"effect {effect}"
+    else:
+        model = PreferenceModel.from_toml(model_file)
+        methods = list(METHODS)
+        source = f"model {model_file}"
+    if participant_sd is not None and effect is None:
+        import dataclasses
+        model = dataclasses.replace(model, participant_sd=participant_sd)
+    curve = power_curve(model, n_sizes, n_sims=sims, alpha=alpha, seed=seed,
+                        n_identities=identities, methods=methods, progress=not as_json)
+    need = smallest_sufficient(curve, target)
+    summary = {"model": model.to_mapping(), "source": source, "alpha": alpha, "target": target,
+               "identities": identities, "power": curve.to_dict(orient="records"),
+               "smallest_sufficient": need}
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if out.suffix.lower() == ".json":
+            out.write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
+        else:
+            curve.to_csv(out, index=False)
+    if as_json:
+        click.echo(json.dumps(summary, indent=1))
+        return
+    w = ", ".join(f"{m} {v:.3g}" for m, v in model.worth.items())
+    click.echo(f"ranking model ({source}): worths {w}; participant_sd {model.participant_sd:.2f}")
+    click.echo(f"power of the Friedman test on average ranks (alpha = {alpha}, {sims} studies per size):")
+    click.echo(f"{'participants':>12}  {'power':>6}  95% CI")
+    for r in curve.itertuples():
+        click.echo(f"{r.participants:>12}  {r.power:6.3f}  [{r.ci_low:.3f}, {r.ci_high:.3f}]")
+    if need is None:
+        click.echo(f"none of these sizes reaches power {target}: try larger ones")
+    else:
+        click.echo(f"smallest size with power >= {target}: {need} participants")
+
+
+@click.command()
+@click.option("--url", help="Drive the live study server at URL with simulated participants.")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path),
+              help="Write synthetic export CSVs into this folder instead.")
+@click.option("--participants", type=int, required=True, help="Number of simulated participants.")
+@click.option("--concurrency", type=int, default=8, show_default=True,
+              help="Participants in flight at once (--url only).")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--prefer", help="Planted preference: this method is preferred ...")
+@click.option("--strength", type=float, default=2.0, show_default=True,
+              help="... with this worth ratio over the others (Plackett-Luce).")
+@click.option("--model", "model_file", type=click.Path(dir_okay=False, path_type=Path),
+              help="Preference model TOML file (worth, likert_mean, participant_sd, likert_sd).")
+@click.option("--participant-sd", type=float, help="Spread of individual tastes (log-worth SD).")
+def simulate(url, out, participants, concurrency, seed, prefer, strength, model_file,
+             participant_sd):
+    """Simulated participants answering from a preference model.
+
+    With --out, writes rankings.csv, likert.csv and participants.csv exactly as
+    `caristudy export` does (12 identities, 5 methods, randomized positions);
+    with --url, drives the real study server over HTTP.
+    """
+    if (url is None) == (out is None):
+        raise BadInput("give exactly one of --url URL or --out DIR")
+    if participants < 1:
+        raise BadInput(f"--participants must be at least 1, got {participants}")
+    if concurrency < 1:
+        raise BadInput(f"--concurrency must be at least 1, got {concurrency}")
+    if strength <= 0:
+        raise BadInput(f"--strength must be positive, got {strength}")
+    if participant_sd is not None and participant_sd < 0:
+        raise BadInput(f"--participant-sd must be non-negative, got {participant_sd}")
+    model = _model(prefer, strength, model_file, participant_sd)
+    if url is not None:
+        try:
+            from study_app.simulator import run
+        except ImportError as exc:
+            raise BadInput(f"--url needs the study app's simulator (study_app.simulator.run), "
+                           f"which cannot be imported: {exc}") from None
+        summary = run(url, participants=participants, concurrency=concurrency, seed=seed,
+                      model=model)
+        click.echo(json.dumps(summary, indent=1, default=str))
+        return
+    from analysis.simulate import simulate_tables, write_tables
+    tables = simulate_tables(model, participants=participants, seed=seed)
+    paths = write_tables(tables, out)
+    click.echo(json.dumps({"out": str(out), "participants": participants, "seed": seed,
+                           "model": model.to_mapping(), "files": [str(p) for p in paths]},
+                          indent=1))
