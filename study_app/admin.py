@@ -1,0 +1,261 @@
+"""Admin pages: progress, participants, stimulus preview, downloads.
+
+Behind one password (a werkzeug scrypt hash, set with ``caristudy admin
+set-password`` or ``CARISTUDY_ADMIN_PASSWORD[_HASH]``; there is no default).
+Failed logins are rate-limited per client address in the database (shared by
+all server processes); every form carries a CSRF token; the session cookie is
+HttpOnly, SameSite=Strict and Secure (unless the server runs on loopback
+without TLS).
+"""
+from __future__ import annotations
+
+import hmac
+import io
+import secrets
+from datetime import timedelta
+from functools import wraps
+from statistics import median
+
+from flask import (Blueprint, Response, abort, current_app, flash, redirect, render_template,
+                   request, session, url_for)
+from sqlalchemy import delete, func, insert, select, update
+from werkzeug.security import check_password_hash
+
+from .constants import (COMPLETED, DROPPED_AFTER_S, EXCLUDED, IN_PROGRESS, LIKERT,
+                        LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, METHODS, RANKING, REFERENCE,
+                        REPEAT, STATUSES, WITHDRAWN)
+from .db import read_transaction, write_transaction
+from .export import TABLES, load_tables
+from .models import (answers, likert_values, login_failures, participants, rank_values,
+                     trial_items, trials)
+from .service import utcnow
+
+bp = Blueprint("admin", __name__, url_prefix="/admin")
+SESSION_HOURS = 8
+
+
+def _state():
+    return current_app.extensions["caristudy"]
+
+
+def csrf_token() -> str:
+    if "csrf" not in session:
+        session["csrf"] = secrets.token_urlsafe(32)
+    return session["csrf"]
+
+
+@bp.app_context_processor
+def _inject():
+    return {"csrf_token": csrf_token}
+
+
+@bp.before_request
+def _check_csrf():
+    if request.method == "POST":
+        sent = request.form.get("csrf", "")
+        if not sent or not hmac.compare_digest(sent, session.get("csrf", "")):
+            abort(400, "The form has expired or did not come from this site (CSRF check). "
+                       "Reload the page and try again.")
+
+
+def login_required(view):
+    @wraps(view)
+    def wrapper(*args, **kwargs):
+        at = session.get("admin_at")
+        if not session.get("admin") or at is None or (
+                utcnow().timestamp() - at > SESSION_HOURS * 3600):
+            return redirect(url_for("admin.login", next=request.path))
+        return view(*args, **kwargs)
+    return wrapper
+
+
+def _study_or_404(slug):
+    study = _state().study(slug)
+    if study is None:
+        abort(404, f"no study with slug {slug!r}")
+    return study
+
+
+@bp.route("/login", methods=["GET", "POST"])
+def login():
+    hashed = _state().admin_hash()
+    error = None
+    status = 200
+    if request.method == "POST":
+        engine = _state().engine
+        address = (request.remote_addr or "?")[:64]
+        since = utcnow() - timedelta(seconds=LOGIN_WINDOW_S)
+        with read_transaction(engine) as conn:
+            failures = conn.execute(select(func.count()).select_from(login_failures).where(
+                login_failures.c.address == address, login_failures.c.at >= since)).scalar_one()
+        if failures >= LOGIN_MAX_FAILURES:
+            error = (f"Too many failed logins from this address; try again in "
+                     f"{LOGIN_WINDOW_S // 60} minutes.")
+            status = 429
+        elif hashed and check_password_hash(hashed, request.form.get("password", "")):
+            nxt = request.args.get("next") or ""
+            session.clear()
+            session["admin"] = True
+            session["admin_at"] = utcnow().timestamp()
+            csrf_token()
+            with write_transaction(engine) as conn:
+                conn.execute(delete(login_failures).where(login_failures.c.address == address))
+            # only local paths, never an open redirect
+            return redirect(nxt if nxt.startswith("/admin") else url_for("admin.dashboard"))
+        else:
+            with write_transaction(engine) as conn:
+                conn.execute(insert(login_failures).values(address=address, at=utcnow()))
+            error = "Wrong password." if hashed else "No admin password is set."
+            status = 401
+    return render_template("admin/login.html", error=error, no_password=not hashed), status
+
+
+@bp.post("/logout")
+def logout():
+    session.clear()
+    return redirect(url_for("admin.login"))
+
+
+def study_summary(engine, study) -> dict:
+    """Counts by status, dropped, median duration and per-page median times."""
+    p = participants.c
+    now = utcnow()
+    with read_transaction(engine) as conn:
+        rows = conn.execute(select(p.status, p.started_at, p.completed_at, p.last_seen_at,
+                                   p.flags).where(p.study == study.slug)).all()
+        timing = conn.execute(
+            select(trials.c.kind, trials.c.number, answers.c.rt_ms)
+            .join(answers, answers.c.trial_id == trials.c.id)
+            .join(participants, participants.c.id == trials.c.participant_id)
+            .where(p.study == study.slug, trials.c.kind.in_((RANKING, LIKERT)))).all()
+    counts = {s: 0 for s in STATUSES}
+    dropped, durations, flags = 0, [], {}
+    for r in rows:
+        counts[r.status] = counts.get(r.status, 0) + 1
+        if r.status == IN_PROGRESS and (now - r.last_seen_at).total_seconds() > DROPPED_AFTER_S:
+            dropped += 1
+        if r.completed_at is not None:
+            durations.append((r.completed_at - r.started_at).total_seconds())
+        for f in filter(None, (r.flags or "").split(",")):
+            flags[f] = flags.get(f, 0) + 1
+    per_page: dict = {}
+    for kind, number, rt in timing:
+        per_page.setdefault((kind, number), []).append(rt)
+    pages = [{"part": 1 if kind == RANKING else 2, "number": number, "n": len(v),
+              "median_s": median(v) / 1000} for (kind, number), v in sorted(
+                  per_page.items(), key=lambda kv: (kv[0][0] != RANKING, kv[0][1]))]
+    return {"study": study, "started": len(rows), "counts": counts, "dropped": dropped,
+            "median_duration_min": median(durations) / 60 if durations else None,
+            "flags": flags, "pages": pages}
+
+
+@bp.get("/")
+@login_required
+def dashboard():
+    engine = _state().engine
+    summaries = [study_summary(engine, s) for s in _state().studies.values()]
+    return render_template("admin/dashboard.html", summaries=summaries, tables=TABLES)
+
+
+@bp.get("/<slug>/participants")
+@login_required
+def participant_list(slug):
+    study = _study_or_404(slug)
+    with read_transaction(_state().engine) as conn:
+        rows = conn.execute(select(participants).where(participants.c.study == slug)
+                            .order_by(participants.c.seq)).all()
+    return render_template("admin/participants.html", study=study, rows=rows, now=utcnow(),
+                           dropped_after=DROPPED_AFTER_S)
+
+
+@bp.get("/<slug>/participants/<public_id>")
+@login_required
+def participant_detail(slug, public_id):
+    study = _study_or_404(slug)
+    with read_transaction(_state().engine) as conn:
+        p = conn.execute(select(participants).where(participants.c.study == slug,
+                                                    participants.c.public_id == public_id)).first()
+        if p is None:
+            abort(404, f"no participant {public_id!r} in {slug!r}")
+        trows = conn.execute(select(trials).where(trials.c.participant_id == p.id)
+                             .order_by(trials.c.idx)).all()
+        items = conn.execute(select(trial_items).join(trials, trials.c.id == trial_items.c.trial_id)
+                             .where(trials.c.participant_id == p.id)
+                             .order_by(trial_items.c.position)).all()
+        arows = conn.execute(select(answers).where(answers.c.participant_id == p.id)).all()
+        ranks = conn.execute(select(rank_values).join(answers, answers.c.id == rank_values.c.answer_id)
+                             .where(answers.c.participant_id == p.id)).all()
+        scores = conn.execute(select(likert_values)
+                              .join(answers, answers.c.id == likert_values.c.answer_id)
+                              .where(answers.c.participant_id == p.id)).all()
+    by_trial = {}
+    for it in items:
+        by_trial.setdefault(it.trial_id, []).append(it)
+    answer_of = {a.trial_id: a for a in arows}
+    rank_of = {}
+    for r in ranks:
+        rank_of.setdefault(r.answer_id, {})[r.position] = r.rank
+    score_of = {}
+    for s in scores:
+        score_of.setdefault(s.answer_id, {})[s.statement] = s.score
+    pages = []
+    for t in trows:
+        a = answer_of.get(t.id)
+        its = by_trial.get(t.id, [])
+        pages.append({"trial": t, "items": its, "answer": a,
+                      "ranks": rank_of.get(a.id, {}) if a else {},
+                      "scores": score_of.get(a.id, {}) if a else {}})
+    return render_template("admin/participant.html", study=study, p=p, pages=pages,
+                           reference=REFERENCE)
+
+
+@bp.post("/<slug>/participants/<public_id>/status")
+@login_required
+def set_status(slug, public_id):
+    _study_or_404(slug)
+    new = request.form.get("status")
+    if new not in (COMPLETED, EXCLUDED):
+        abort(400, f"status must be {COMPLETED} or {EXCLUDED}, got {new!r}")
+    reason = (request.form.get("reason") or "").strip()[:200]
+    with write_transaction(_state().engine) as conn:
+        p = conn.execute(select(participants).where(participants.c.study == slug,
+                                                    participants.c.public_id == public_id)).first()
+        if p is None:
+            abort(404, f"no participant {public_id!r}")
+        if p.status not in (COMPLETED, EXCLUDED):
+            abort(409, f"only finished participants can be excluded or reinstated "
+                       f"(status is {p.status})")
+        values = {"status": new}
+        if new == EXCLUDED:
+            values["excluded_reason"] = reason or "excluded by the experimenter"
+        else:
+            values["excluded_reason"] = ""
+        conn.execute(update(participants).where(participants.c.id == p.id).values(**values))
+    flash(f"{public_id} is now {new}.")
+    return redirect(url_for("admin.participant_detail", slug=slug, public_id=public_id))
+
+
+@bp.get("/<slug>/stimuli")
+@login_required
+def stimuli(slug):
+    study = _study_or_404(slug)
+    methods = (REFERENCE,) + tuple(m for m in METHODS if m in study.methods)
+    grid = [(ident, [study.stimuli.by_cell.get((ident, m)) for m in methods])
+            for ident in study.stimuli.identities]
+    return render_template("admin/stimuli.html", study=study, methods=methods, grid=grid)
+
+
+@bp.get("/export/<name>.csv")
+@login_required
+def download(name):
+    if name not in TABLES:
+        abort(404, f"no table {name!r}")
+    slug = request.args.get("study") or None
+    if slug is not None:
+        _study_or_404(slug)
+    table = load_tables(_state().engine, include_all=request.args.get("all") == "1",
+                        study=slug)[name]
+    buf = io.StringIO()
+    table.to_csv(buf, index=False)
+    return Response(buf.getvalue(), mimetype="text/csv", headers={
+        "Content-Disposition": f"attachment; filename={name}.csv"})

@@ -1,0 +1,169 @@
+"""The application factory.
+
+``create_app(config)`` builds a Flask app serving one or more studies (each
+under ``/s/<slug>/``) and the admin pages (``/admin/``) on one database.
+Without ``config`` it reads the environment, so that a WSGI server can run
+it directly::
+
+    DATABASE_URL=study.db CARISTUDY_STUDY=examples/study.toml \\
+        gunicorn -w 2 'study_app:create_app()'
+"""
+from __future__ import annotations
+
+import os
+import secrets
+from dataclasses import dataclass
+
+from flask import Flask, jsonify, render_template, request
+from sqlalchemy import insert, select
+from sqlalchemy.exc import IntegrityError
+from werkzeug.exceptions import HTTPException
+
+from caristudy.errors import BadInput
+
+from .constants import (ADMIN_PASSWORD_ENV, ADMIN_PASSWORD_HASH_ENV, DATABASE_URL_ENV,
+                        MAX_BODY_BYTES, STUDY_ENV)
+from .db import check_schema, make_engine, read_transaction, upgrade, write_transaction
+from .models import settings
+from .service import ProtocolError
+from .study import Study, load_study
+
+SECRET_SETTING = "secret_key"
+PASSWORD_SETTING = "admin_password_hash"
+
+
+@dataclass
+class AppState:
+    """What the blueprints need, kept in ``app.extensions["caristudy"]``."""
+
+    engine: object
+    studies: dict
+    admin_hash_override: str | None = None
+
+    def study(self, slug: str) -> Study | None:
+        return self.studies.get(slug)
+
+    def admin_hash(self) -> str | None:
+        if self.admin_hash_override:
+            return self.admin_hash_override
+        return get_setting(self.engine, PASSWORD_SETTING)
+
+
+def get_setting(engine, key: str) -> str | None:
+    with read_transaction(engine) as conn:
+        return conn.execute(select(settings.c.value).where(settings.c.key == key)).scalar()
+
+
+def set_setting(engine, key: str, value: str) -> None:
+    with write_transaction(engine) as conn:
+        if conn.execute(select(settings.c.key).where(settings.c.key == key)).first():
+            conn.execute(settings.update().where(settings.c.key == key).values(value=value))
+        else:
+            conn.execute(insert(settings).values(key=key, value=value))
+
+
+def _shared_secret(engine) -> str:
+    """One secret key for all server processes, kept in the database."""
+    value = get_setting(engine, SECRET_SETTING)
+    if value:
+        return value
+    try:
+        with write_transaction(engine) as conn:
+            conn.execute(insert(settings).values(key=SECRET_SETTING, value=secrets.token_hex(32)))
+    except IntegrityError:
+        pass  # another worker created it first
+    return get_setting(engine, SECRET_SETTING)
+
+
+def _config_from_env() -> dict:
+    studies = [s for s in os.environ.get(STUDY_ENV, "").split(os.pathsep) if s]
+    return {"DATABASE_URL": os.environ.get(DATABASE_URL_ENV, "study.db"), "STUDIES": studies,
+            "STIMULI": os.environ.get("CARISTUDY_STIMULI") or None}
+
+
+def load_studies(entries, stimuli=None) -> dict:
+    """``{slug: Study}`` from Study objects or TOML paths; slugs must be unique."""
+    entries = list(entries or [])
+    if not entries:
+        raise BadInput("no study given: pass --study study.toml (or set CARISTUDY_STUDY)")
+    if stimuli is not None and len(entries) > 1:
+        raise BadInput("--stimuli replaces the stimulus folder of one study only; "
+                       f"{len(entries)} studies were given")
+    out = {}
+    for entry in entries:
+        study = entry if isinstance(entry, Study) else load_study(entry, stimuli=stimuli)
+        if study.slug in out:
+            raise BadInput(f"two studies use the slug {study.slug!r}: give each its own")
+        out[study.slug] = study
+    return out
+
+
+def create_app(config: dict | None = None) -> Flask:
+    """Build the app.
+
+    Parameters
+    ----------
+    config : dict, optional
+        ``DATABASE_URL`` (URL or SQLite path), ``STUDIES`` (Study objects or
+        TOML paths), ``STIMULI`` (stimulus folder replacing the study's),
+        ``MIGRATE`` (upgrade the schema at start, default True),
+        ``ADMIN_PASSWORD_HASH``, ``SESSION_COOKIE_SECURE`` (default True),
+        ``SQLITE_SYNCHRONOUS`` and any Flask setting.  Read from the
+        environment when omitted.
+    """
+    config = dict(_config_from_env() if config is None else config)
+    app = Flask(__name__)
+    app.config.update(
+        MAX_CONTENT_LENGTH=MAX_BODY_BYTES, SESSION_COOKIE_HTTPONLY=True,
+        SESSION_COOKIE_SAMESITE="Strict", SESSION_COOKIE_SECURE=True,
+        SESSION_COOKIE_NAME="caristudy_admin")
+    app.json.sort_keys = False
+    app.config.update({k: v for k, v in config.items()
+                       if k not in ("STUDIES", "DATABASE_URL", "STIMULI")})
+    engine = make_engine(config.get("DATABASE_URL") or "study.db",
+                         sqlite_synchronous=config.get("SQLITE_SYNCHRONOUS", "NORMAL"))
+    if config.get("MIGRATE", True):
+        upgrade(engine)
+    else:
+        check_schema(engine)
+    studies = load_studies(config.get("STUDIES"), config.get("STIMULI"))
+    if not app.config.get("SECRET_KEY"):
+        app.config["SECRET_KEY"] = _shared_secret(engine)
+    override = config.get("ADMIN_PASSWORD_HASH") or os.environ.get(ADMIN_PASSWORD_HASH_ENV)
+    if not override and os.environ.get(ADMIN_PASSWORD_ENV):
+        from werkzeug.security import generate_password_hash
+
+        override = generate_password_hash(os.environ[ADMIN_PASSWORD_ENV])
+    app.extensions["caristudy"] = AppState(engine=engine, studies=studies,
+                                           admin_hash_override=override or None)
+
+    from . import admin, participant
+
+    app.register_blueprint(participant.bp)
+    app.register_blueprint(participant.api)
+    app.register_blueprint(admin.bp)
+
+    @app.get("/")
+    def index():
+        return render_template("index.html", studies=list(studies.values()))
+
+    @app.errorhandler(ProtocolError)
+    def _protocol_error(exc: ProtocolError):
+        return jsonify(error=exc.message, **exc.extra), exc.status
+
+    @app.errorhandler(HTTPException)
+    def _http_error(exc: HTTPException):
+        if "/api/" in request.path:
+            message = exc.description if exc.code != 413 else (
+                f"request body is larger than {MAX_BODY_BYTES} bytes")
+            return jsonify(error=message), exc.code
+        return render_template("error.html", code=exc.code, message=exc.description), exc.code
+
+    @app.after_request
+    def _headers(response):
+        response.headers.setdefault("X-Content-Type-Options", "nosniff")
+        response.headers.setdefault("Referrer-Policy", "same-origin")
+        response.headers.setdefault("X-Frame-Options", "DENY")
+        return response
+
+    return app

@@ -1,0 +1,79 @@
+"""Named constants of the study app, in one place.
+
+The method, statement and status ids are contracts of ../shared/DESIGN.md:
+the export and the analysis rely on them.
+"""
+from __future__ import annotations
+
+#: Caricature methods (contract ids) and the unmodified face.
+METHODS = ("edfm", "sela", "geo1", "geo2", "deep")
+REFERENCE = "original"
+ALL_METHODS = (REFERENCE,) + METHODS
+
+#: Likert statements of Part 2 (contract ids) and their default wording (paper 5.3).
+STATEMENTS = {
+    "identity": "They preserve the identity of the person",
+    "expected": "They correspond to what would be expected of a caricature",
+    "like": "I like the results",
+}
+LIKERT_MIN, LIKERT_MAX = 1, 5
+LIKERT_LABELS = ("Strongly disagree", "Disagree", "Neither agree nor disagree",
+                 "Agree", "Strongly agree")
+#: Statement id of the instructed-response item (never exported to likert.csv).
+ATTENTION_STATEMENT = "attention"
+
+#: Participant status values (contract).
+IN_PROGRESS, COMPLETED, WITHDRAWN, EXCLUDED = "in_progress", "completed", "withdrawn", "excluded"
+STATUSES = (IN_PROGRESS, COMPLETED, WITHDRAWN, EXCLUDED)
+
+#: Trial kinds, in protocol order.  Only ``ranking`` and ``likert`` are exported.
+PRACTICE, RANKING, REPEAT, LIKERT = "practice", "ranking", "repeat", "likert"
+TRIAL_KINDS = (PRACTICE, RANKING, REPEAT, LIKERT)
+
+#: Query parameters recorded from recruiters (Prolific, MTurk) -> participant column.
+RECRUITER_PARAMS = {
+    "PROLIFIC_PID": "prolific_pid",
+    "STUDY_ID": "prolific_study_id",
+    "SESSION_ID": "prolific_session_id",
+    "workerId": "worker_id",
+    "assignmentId": "assignment_id",
+    "hitId": "hit_id",
+}
+#: Which of them identify a person (one participation per id).
+EXTERNAL_ID_PARAMS = ("PROLIFIC_PID", "workerId")
+MAX_PARAM_LENGTH = 128
+
+#: Gender options of the optional demographics form.
+GENDERS = ("female", "male", "non-binary", "other", "prefer not to say")
+AGE_MIN, AGE_MAX = 18, 120
+
+#: Image files a stimulus set may use.
+IMAGE_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg",
+               ".webp": "image/webp"}
+MANIFEST = "manifest.csv"
+MANIFEST_COLUMNS = ("image_id", "identity", "method", "file")
+
+#: Request limits.
+MAX_BODY_BYTES = 16 * 1024
+MAX_RT_MS = 24 * 3600 * 1000
+SUBMISSION_ID_MAX = 64
+
+#: Participant tokens and completion codes.
+TOKEN_BYTES = 24
+CODE_ALPHABET = "ABCDEFGHJKLMNPQRSTUVWXYZ23456789"  # no 0/O, 1/I
+CODE_LENGTH = 8
+
+#: A participant in progress without activity for this long counts as dropped.
+DROPPED_AFTER_S = 30 * 60
+
+#: Admin login rate limit: at most this many failures per address per window.
+LOGIN_MAX_FAILURES = 5
+LOGIN_WINDOW_S = 5 * 60
+ADMIN_PASSWORD_ENV = "CARISTUDY_ADMIN_PASSWORD"
+ADMIN_PASSWORD_HASH_ENV = "CARISTUDY_ADMIN_PASSWORD_HASH"
+DATABASE_URL_ENV = "DATABASE_URL"
+STUDY_ENV = "CARISTUDY_STUDY"
+MIN_PASSWORD_LENGTH = 8
+
+#: SQLite: how long a writer waits for the lock before failing.
+SQLITE_BUSY_TIMEOUT_S = 10.0

@@ -1,0 +1,135 @@
+"""Database connection and schema migrations.
+
+SQLite (the default) runs in WAL mode with ``synchronous=NORMAL``: a
+committed transaction survives a crash of the server process (SIGKILL);
+only a power loss can drop the last ones (``sqlite_synchronous="FULL"``
+closes that gap at some cost).  Writes open their transaction with
+``BEGIN IMMEDIATE`` so that two writers queue on the lock (``busy_timeout``)
+instead of failing when a read transaction tries to become a write one.
+PostgreSQL is selected by a ``postgresql://`` URL and uses psycopg 3.
+"""
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+
+from sqlalchemy import create_engine, event, inspect
+from sqlalchemy.engine import Engine, make_url
+from sqlalchemy.exc import ArgumentError
+
+from caristudy.errors import BadInput
+
+from .constants import SQLITE_BUSY_TIMEOUT_S
+
+MIGRATIONS = Path(__file__).resolve().parent / "migrations"
+_IMMEDIATE = "caristudy_immediate"
+
+
+def database_url(db) -> str:
+    """Turn ``--db`` (a SQLAlchemy URL or a SQLite file path) into a URL."""
+    text = str(db).strip()
+    if not text:
+        raise BadInput("database is empty: give a SQLAlchemy URL or a SQLite file path")
+    if "://" not in text:
+        path = Path(text).expanduser().resolve()
+        if not path.parent.is_dir():
+            raise BadInput(f"database folder {str(path.parent)!r} does not exist")
+        return f"sqlite:///{path}"
+    try:
+        url = make_url(text)
+    except ArgumentError:
+        raise BadInput(f"database URL {text!r} is not a valid SQLAlchemy URL") from None
+    if url.drivername in ("postgresql", "postgres"):
+        # psycopg 3 is what the project installs (SQLAlchemy's default is psycopg2)
+        url = url.set(drivername="postgresql+psycopg")
+    return url.render_as_string(hide_password=False)
+
+
+def make_engine(db, *, sqlite_synchronous: str = "NORMAL") -> Engine:
+    """An engine for ``db`` with the pragmas and transaction mode described above."""
+    url = database_url(db)
+    if url.startswith("sqlite"):
+        if ":memory:" in url or url in ("sqlite://", "sqlite:///"):
+            raise BadInput("an in-memory SQLite database cannot be shared: give a file path")
+        engine = create_engine(url, connect_args={"timeout": SQLITE_BUSY_TIMEOUT_S,
+                                                  "check_same_thread": False},
+                               pool_size=16, max_overflow=32)
+        _sqlite_events(engine, sqlite_synchronous)
+        return engine
+    try:
+        return create_engine(url, pool_pre_ping=True, pool_size=10, max_overflow=20)
+    except ModuleNotFoundError as exc:
+        raise BadInput(f"database driver for {url.split(':')[0]!r} is not installed ({exc.name})") from None
+
+
+def _sqlite_events(engine: Engine, synchronous: str) -> None:
+    if synchronous.upper() not in ("OFF", "NORMAL", "FULL", "EXTRA"):
+        raise BadInput(f"sqlite_synchronous {synchronous!r} must be NORMAL, FULL, EXTRA or OFF")
+
+    @event.listens_for(engine, "connect")
+    def _connect(dbapi_conn, _record):
+        # take over transaction control from the sqlite3 module (see "begin" below)
+        dbapi_conn.isolation_level = None
+        cur = dbapi_conn.cursor()
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute(f"PRAGMA synchronous={synchronous.upper()}")
+        cur.execute("PRAGMA foreign_keys=ON")
+        cur.execute(f"PRAGMA busy_timeout={int(SQLITE_BUSY_TIMEOUT_S * 1000)}")
+        cur.close()
+
+    @event.listens_for(engine, "begin")
+    def _begin(conn):
+        immediate = conn.get_execution_options().get(_IMMEDIATE, False)
+        conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+
+
+@contextlib.contextmanager
+def write_transaction(engine: Engine):
+    """A connection in a write transaction (``BEGIN IMMEDIATE`` on SQLite), committed
+    on success and rolled back on any exception."""
+    with engine.connect() as conn:
+        conn = conn.execution_options(**{_IMMEDIATE: True})
+        with conn.begin():
+            yield conn
+
+
+@contextlib.contextmanager
+def read_transaction(engine: Engine):
+    with engine.connect() as conn:
+        with conn.begin():
+            yield conn
+
+
+def alembic_config(engine: Engine):
+    from alembic.config import Config
+
+    cfg = Config()
+    cfg.set_main_option("script_location", str(MIGRATIONS))
+    cfg.set_main_option("sqlalchemy.url", engine.url.render_as_string(hide_password=False)
+                        .replace("%", "%%"))
+    cfg.attributes["engine"] = engine
+    return cfg
+
+
+def upgrade(engine: Engine, revision: str = "head") -> None:
+    """Bring the schema up to ``revision`` with Alembic (idempotent)."""
+    from alembic import command
+
+    command.upgrade(alembic_config(engine), revision)
+
+
+def current_revision(engine: Engine) -> str | None:
+    from alembic.runtime.migration import MigrationContext
+
+    with engine.connect() as conn:
+        return MigrationContext.configure(conn).get_current_revision()
+
+
+def check_schema(engine: Engine) -> None:
+    """Raise ``BadInput`` if the database has not been migrated to the current head."""
+    from alembic.script import ScriptDirectory
+
+    head = ScriptDirectory.from_config(alembic_config(engine)).get_current_head()
+    if not inspect(engine).has_table("alembic_version") or current_revision(engine) != head:
+        raise BadInput(f"database {engine.url.render_as_string()} is not at schema revision "
+                       f"{head}: run `caristudy admin migrate --db ...` or start `caristudy serve`")

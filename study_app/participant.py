@@ -1,0 +1,178 @@
+"""Participant pages and the JSON API they (and the simulator) use.
+
+Pages: ``/s/<slug>/`` (description and consent), ``/run`` (the study itself,
+driven by static/study.js over the API), ``/done`` (debrief).  API under
+``/s/<slug>/api/``: ``participants`` (consent), ``state``, ``demographics``,
+``answers``, ``withdraw``, ``completion``.  The participant's token travels in
+a cookie (browsers) or the ``X-Participant-Token`` header (scripts).
+"""
+from __future__ import annotations
+
+from flask import (Blueprint, abort, current_app, g, jsonify, make_response, redirect,
+                   render_template, request, send_file, url_for)
+
+from . import service
+from .constants import GENDERS, LIKERT_LABELS, RECRUITER_PARAMS
+from .service import ProtocolError
+
+bp = Blueprint("participant", __name__, url_prefix="/s/<slug>")
+api = Blueprint("api", __name__, url_prefix="/s/<slug>/api")
+TOKEN_HEADER = "X-Participant-Token"
+COOKIE_MAX_AGE = 60 * 24 * 3600
+
+
+def _state():
+    return current_app.extensions["caristudy"]
+
+
+@bp.url_value_preprocessor
+@api.url_value_preprocessor
+def _pull_study(endpoint, values):
+    slug = values.pop("slug", None)
+    study = _state().study(slug)
+    if study is None:
+        if request.path.startswith(f"/s/{slug}/api/"):
+            raise ProtocolError(404, f"no study with slug {slug!r}")
+        abort(404, f"There is no study called {slug!r} here.")
+    g.study = study
+
+
+@bp.url_defaults
+@api.url_defaults
+def _add_slug(endpoint, values):
+    if "slug" not in values and "study" in g:
+        values["slug"] = g.study.slug
+
+
+def _cookie_name():
+    return f"caristudy_{g.study.slug}"
+
+
+def _token():
+    return request.headers.get(TOKEN_HEADER) or request.cookies.get(_cookie_name())
+
+
+def _set_token(response, token):
+    response.set_cookie(_cookie_name(), token, max_age=COOKIE_MAX_AGE, path=f"/s/{g.study.slug}",
+                        httponly=True, samesite="Lax",
+                        secure=current_app.config["SESSION_COOKIE_SECURE"])
+    return response
+
+
+def _image_url(image_id):
+    return f"/s/{g.study.slug}/img/{image_id}"
+
+
+def _body():
+    data = request.get_json(silent=True, cache=False)
+    if data is None:
+        raise ProtocolError(400, "the body is not valid JSON (Content-Type: application/json)")
+    return data
+
+
+# -------------------------------------------------------------------- pages
+@bp.get("/")
+def landing():
+    token = request.cookies.get(_cookie_name())
+    if token:
+        try:
+            service.state(_state().engine, g.study, token)
+            return redirect(url_for(".run"))
+        except ProtocolError:
+            pass  # stale cookie: start afresh
+    params = {k: request.args[k] for k in RECRUITER_PARAMS if request.args.get(k)}
+    return render_template("consent.html", study=g.study, params=params)
+
+
+@bp.post("/consent")
+def consent():
+    params = {k: request.form[k] for k in RECRUITER_PARAMS if request.form.get(k)}
+    if request.form.get("choice") != "agree":
+        # nothing is stored for a participant who declines
+        return render_template("declined.html", study=g.study)
+    try:
+        result = service.enrol(_state().engine, g.study, params,
+                               request.headers.get("User-Agent", ""))
+    except ProtocolError as exc:
+        return render_template("error.html", code=exc.status, message=exc.message), exc.status
+    return _set_token(redirect(url_for(".run")), result["token"])
+
+
+@bp.get("/run")
+def run():
+    if not request.cookies.get(_cookie_name()):
+        return redirect(url_for(".landing"))
+    return render_template("run.html", study=g.study, genders=GENDERS,
+                           likert_labels=LIKERT_LABELS)
+
+
+@bp.get("/done")
+def done():
+    token = request.cookies.get(_cookie_name())
+    try:
+        st = service.state(_state().engine, g.study, token)
+    except ProtocolError:
+        return redirect(url_for(".landing"))
+    if st["phase"] == "withdrawn":
+        return render_template("withdrawn.html", study=g.study)
+    if st["phase"] != "done":
+        return redirect(url_for(".run"))
+    info = service.completion(_state().engine, g.study, token)
+    return render_template("debrief.html", study=g.study, info=info)
+
+
+@bp.get("/img/<image_id>")
+def image(image_id):
+    img = g.study.stimuli.images.get(image_id)
+    if img is None:
+        abort(404, "no such image")
+    # the file name is never sent: only the blinded id is visible
+    response = send_file(img.path, mimetype=img.mimetype, max_age=3600, conditional=True,
+                         etag=True)
+    response.headers.pop("Content-Disposition", None)
+    return response
+
+
+# ---------------------------------------------------------------------- API
+@api.post("/participants")
+def api_enrol():
+    data = _body()
+    if not isinstance(data, dict) or data.get("consent") is not True:
+        raise ProtocolError(400, "send {\"consent\": true} once the participant has agreed; "
+                                 "nothing is stored otherwise")
+    params = data.get("params") or {}
+    if not isinstance(params, dict):
+        raise ProtocolError(400, "'params' must be an object of recruiter query parameters")
+    result = service.enrol(_state().engine, g.study, params,
+                           request.headers.get("User-Agent", ""))
+    return _set_token(make_response(jsonify(result), 201), result["token"])
+
+
+@api.get("/state")
+def api_state():
+    return jsonify(service.state(_state().engine, g.study, _token(), _image_url))
+
+
+@api.post("/demographics")
+def api_demographics():
+    result = service.demographics(_state().engine, g.study, _token(), _body())
+    result["next"] = service.state(_state().engine, g.study, _token(), _image_url)
+    return jsonify(result), 201 if result["status"] == "stored" else 200
+
+
+@api.post("/answers")
+def api_answer():
+    token = _token()
+    result = service.submit(_state().engine, g.study, token, _body())
+    result["next"] = service.state(_state().engine, g.study, token, _image_url)
+    return jsonify(result), 201 if result["status"] == "stored" else 200
+
+
+@api.post("/withdraw")
+def api_withdraw():
+    return jsonify(service.withdraw(_state().engine, g.study, _token()))
+
+
+@api.get("/completion")
+def api_completion():
+    return jsonify(service.completion(_state().engine, g.study, _token()))

@@ -1,0 +1,106 @@
+"""A stimulus set: a folder with ``manifest.csv`` and the images it names.
+
+The manifest has at least the columns ``image_id, identity, method, file``
+(``file`` relative to the folder); other columns (parameters, seeds, quality
+flags, hashes) are kept but not used here.  Images are served by ``image_id``,
+which says nothing about the method.
+"""
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping, Sequence
+
+from caristudy.errors import BadInput
+
+from .constants import ALL_METHODS, IMAGE_TYPES, MANIFEST, MANIFEST_COLUMNS
+
+
+@dataclass(frozen=True)
+class Image:
+    """One stimulus image."""
+
+    image_id: str
+    identity: str
+    method: str
+    path: Path
+
+    @property
+    def mimetype(self) -> str:
+        return IMAGE_TYPES[self.path.suffix.lower()]
+
+
+@dataclass(frozen=True)
+class StimulusSet:
+    """Images indexed by id and by (identity, method)."""
+
+    root: Path
+    images: Mapping[str, Image]
+    by_cell: Mapping[tuple, Image]
+
+    @property
+    def identities(self) -> list[str]:
+        return sorted({img.identity for img in self.images.values()})
+
+    def image(self, identity: str, method: str) -> Image:
+        return self.by_cell[(identity, method)]
+
+    def complete_identities(self, methods: Sequence[str]) -> list[str]:
+        """Identities that have an image for every one of ``methods``."""
+        return [i for i in self.identities if all((i, m) in self.by_cell for m in methods)]
+
+
+def load_stimulus_set(folder) -> StimulusSet:
+    """Read and validate a stimulus set folder.
+
+    Raises
+    ------
+    BadInput
+        naming the missing folder, manifest, column, file, duplicate id or
+        unknown method.
+    """
+    root = Path(folder).expanduser().resolve()
+    if not root.is_dir():
+        raise BadInput(f"stimulus folder {str(root)!r} does not exist")
+    manifest = root / MANIFEST
+    if not manifest.is_file():
+        raise BadInput(f"stimulus folder {str(root)!r} has no {MANIFEST}")
+    with manifest.open(newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        columns = reader.fieldnames or []
+        missing = [c for c in MANIFEST_COLUMNS if c not in columns]
+        if missing:
+            raise BadInput(f"{manifest} lacks the column(s) {', '.join(missing)} "
+                           f"(needs {', '.join(MANIFEST_COLUMNS)})")
+        rows = list(reader)
+    if not rows:
+        raise BadInput(f"{manifest} lists no images")
+    images: dict[str, Image] = {}
+    by_cell: dict[tuple, Image] = {}
+    for line, row in enumerate(rows, start=2):
+        where = f"{manifest} line {line}"
+        image_id, identity, method, file = (
+            (row.get(c) or "").strip() for c in MANIFEST_COLUMNS)
+        if not image_id or not identity or not method or not file:
+            raise BadInput(f"{where}: empty image_id, identity, method or file")
+        if not image_id.replace("-", "").replace("_", "").isalnum():
+            raise BadInput(f"{where}: image_id {image_id!r} must be letters, digits, - or _")
+        if method not in ALL_METHODS:
+            raise BadInput(f"{where}: unknown method {method!r} (expected one of "
+                           f"{', '.join(ALL_METHODS)})")
+        path = (root / file).resolve()
+        if root not in path.parents:
+            raise BadInput(f"{where}: file {file!r} lies outside the stimulus folder")
+        if path.suffix.lower() not in IMAGE_TYPES:
+            raise BadInput(f"{where}: file {file!r} is not one of {', '.join(IMAGE_TYPES)}")
+        if not path.is_file():
+            raise BadInput(f"{where}: image file {file!r} does not exist")
+        if image_id in images:
+            raise BadInput(f"{where}: duplicate image_id {image_id!r}")
+        if (identity, method) in by_cell:
+            raise BadInput(f"{where}: second image for identity {identity!r}, method {method!r}")
+        img = Image(image_id, identity, method, path)
+        images[image_id] = img
+        by_cell[(identity, method)] = img
+    return StimulusSet(root=root, images=images, by_cell=by_cell)

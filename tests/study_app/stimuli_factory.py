@@ -1,0 +1,60 @@
+"""Small real stimulus sets for the tests: cartoon faces drawn with Pillow."""
+from __future__ import annotations
+
+import csv
+import hashlib
+from pathlib import Path
+
+from PIL import Image, ImageDraw
+
+METHODS = ("original", "edfm", "sela", "geo1", "geo2", "deep")
+# per method: (nose scale, eye scale, mouth scale, face width scale)
+EXAGGERATION = {"original": (1, 1, 1, 1), "edfm": (1.3, 1.2, 1.2, 1.05),
+                "sela": (1.8, 1, 1.4, 1), "geo1": (1.2, 1.6, 1.3, 0.95),
+                "geo2": (1.1, 1, 1.9, 1.1), "deep": (1.5, 1.3, 1.1, 0.9)}
+
+
+def face(identity: int, method: str, size: int = 160) -> Image.Image:
+    nose, eye, mouth, width = EXAGGERATION[method]
+    img = Image.new("RGB", (size, size), (236, 238, 242))
+    d = ImageDraw.Draw(img)
+    skin = (200 + identity * 4 % 50, 160 + identity * 7 % 60, 130 + identity * 11 % 70)
+    cx, cy = size / 2, size / 2
+    w, h = size * (0.28 + 0.01 * (identity % 4)) * width, size * 0.38
+    d.ellipse([cx - w, cy - h, cx + w, cy + h], fill=skin, outline=(90, 70, 60), width=2)
+    er = size * 0.04 * eye
+    for sx in (-1, 1):
+        ex = cx + sx * w * 0.42
+        d.ellipse([ex - er, cy - h * 0.25 - er, ex + er, cy - h * 0.25 + er], fill=(40, 40, 50))
+    nl = size * 0.09 * nose
+    d.polygon([(cx, cy - nl), (cx - nl * 0.4, cy + nl * 0.5), (cx + nl * 0.4, cy + nl * 0.5)],
+              fill=(170, 110, 95))
+    mw = w * 0.45 * mouth
+    d.arc([cx - mw, cy + h * 0.3, cx + mw, cy + h * 0.6], 10, 170, fill=(150, 40, 50), width=3)
+    return img
+
+
+def build_set(folder, n_identities: int = 12, methods=METHODS, size: int = 160) -> Path:
+    """Write ``n_identities`` x ``methods`` PNGs and a manifest.csv with blinded names."""
+    folder = Path(folder)
+    (folder / "images").mkdir(parents=True, exist_ok=True)
+    rows = []
+    for i in range(1, n_identities + 1):
+        ident = f"id{i:02d}"
+        for m in methods:
+            image_id = hashlib.sha1(f"{ident}/{m}".encode()).hexdigest()[:8]
+            rel = f"images/{image_id}.png"
+            face(i, m, size).save(folder / rel)
+            rows.append({"image_id": image_id, "identity": ident, "method": m, "file": rel,
+                         "seed": i, "quality": "ok"})
+    with (folder / "manifest.csv").open("w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    return folder
+
+
+def manifest_methods(folder) -> dict:
+    """image_id -> (identity, method), read back from the manifest."""
+    with (Path(folder) / "manifest.csv").open(newline="") as fh:
+        return {r["image_id"]: (r["identity"], r["method"]) for r in csv.DictReader(fh)}
