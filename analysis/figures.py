@@ -104,10 +104,9 @@ def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame
                 fontweight="bold")
     ax.set_xticks(x, _labels(methods))
     ax.set_ylim(1, 5.6 if posthoc is not None and len(posthoc) else 5)
-    ax.set_yticks(range(1, 6), ["1\nstrongly\ndisagree", "2", "3", "4", "5\nstrongly\nagree"],
-                  fontsize=8)
+    ax.set_yticks(range(1, 6))
     ax.set_title(f"\u201c{STATEMENT_TEXT.get(statement, statement)}\u201d", fontsize=10)
-    ax.set_ylabel("mean score (95% CI)")
+    ax.set_ylabel("mean score, 95% CI\n(1 = strongly disagree, 5 = strongly agree)", fontsize=9)
     ax.grid(axis="y", alpha=0.3)
     # Significant pairs (Holm) as brackets above the bars, the shortest first.
     if posthoc is not None and len(posthoc):
@@ -136,7 +135,10 @@ def identity_heatmap(table: pd.DataFrame, significant: pd.Series, path: Path) ->
     fig, ax = plt.subplots(figsize=(6.4, 0.38 * len(ids) + 1.6))
     v = table.to_numpy()
     k = len(methods)
-    im = ax.imshow(v, cmap="RdYlGn_r", vmin=1, vmax=k, aspect="auto")
+    # Centre the colours on the no-preference rank so that small differences show.
+    mid = (k + 1) / 2
+    span = max(float(np.nanmax(np.abs(v - mid))) if np.isfinite(v).any() else 0.0, 0.25)
+    im = ax.imshow(v, cmap="RdYlGn_r", vmin=mid - span, vmax=mid + span, aspect="auto")
     for i in range(len(ids)):
         for j in range(k):
             ax.text(j, i, f"{v[i, j]:.2f}", ha="center", va="center", fontsize=8)

@@ -94,10 +94,15 @@ def sphericity_text(extra: dict) -> str:
             f"{fmt_p(extra['p_sphericity'])} ({verdict})")
 
 
+def fmt_p_cell(p) -> str:
+    """A p-value for a table cell: ".016", "< .001"."""
+    return fmt_p(p).replace("p = ", "", 1).replace("p ", "", 1)
+
+
 def posthoc_rows(posthoc: list) -> list:
     return [{"pair": f"{label(r['a'])} \u2013 {label(r['b'])}",
-             "W": fmt_num(r["W"], 1), "p": fmt_p(r["p"]).replace("p ", "", 1),
-             "p_holm": fmt_p(r["p_holm"]).replace("p ", "", 1), "stars": stars(r["p_holm"])}
+             "W": fmt_num(r["W"], 1), "p": fmt_p_cell(r["p"]),
+             "p_holm": fmt_p_cell(r["p_holm"]), "stars": stars(r["p_holm"])}
             for r in posthoc]
 
 
@@ -140,8 +145,8 @@ def render_report(result, figures: dict) -> str:
 
     ident = tb["by_identity"]
     ident_rows = [{"identity": r.identity, "chi2": fmt_num(r.chi2), "df": r.df,
-                   "p": fmt_p(r.p).replace("p ", "", 1), "w": fmt_small(r.kendall_w),
-                   "p_holm": fmt_p(r.p_holm).replace("p ", "", 1), "stars": stars(r.p),
+                   "p": fmt_p_cell(r.p), "w": fmt_small(r.kendall_w),
+                   "p_holm": fmt_p_cell(r.p_holm), "stars": stars(r.p),
                    "worst": label(tb["identity_method_mean_rank"].loc[r.identity].idxmax()),
                    "best": label(tb["identity_method_mean_rank"].loc[r.identity].idxmin())}
                   for r in ident.itertuples()]
@@ -209,7 +214,7 @@ def render_report(result, figures: dict) -> str:
         ident_rows=ident_rows, sig_ids=sig_ids,
         n_sig_holm=int((ident["p_holm"] < 0.05).sum()),
         top=top,
-        pp_alpha=st["per_participant"]["alpha"], pp_sig=st["per_participant"]["n_significant"],
+        pp_alpha=fmt_small(st["per_participant"]["alpha"], 3).rstrip("0"), pp_sig=st["per_participant"]["n_significant"],
         pp_pref=pref_text, pp_median_w=fmt_small(float(pp["kendall_w"].median())),
         likert=likert,
         pl_rows=pl_rows, pl_lr=f"\u03c7\u00b2({lr['df']}) = {fmt_num(lr['chi2'])}, {fmt_p(lr['p'])}",
