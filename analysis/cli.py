@@ -36,9 +36,10 @@ def _rules(exclusions, keep_status, min_trial_ms, min_duration_s):
 @click.option("--db", help="Study database: SQLAlchemy URL or SQLite file (completed participants).")
 @click.option("--out", required=True, type=click.Path(file_okay=False, path_type=Path),
               help="Output folder: stats.json, report.html, figures/, tables/.")
+@click.option("--study", help="Study slug, when the data hold several studies.")
 @click.option("--exclusions", type=click.Path(dir_okay=False, path_type=Path),
               help="TOML file with an [exclusions] table (statuses, min_median_trial_ms, "
-                   "min_duration_s, attention_columns).")
+                   "min_duration_s, attention_columns, min_retest_tau).")
 @click.option("--keep-status", multiple=True,
               help="Participant status to include (repeatable; default: completed).")
 @click.option("--min-trial-ms", type=float, help="Exclude speeders: median ranking time below this.")
@@ -46,7 +47,7 @@ def _rules(exclusions, keep_status, min_trial_ms, min_duration_s):
 @click.option("--alpha", type=float, default=ALPHA, show_default=True,
               help="Significance level for counting identities and participants.")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures (faster).")
-def analyze(data_dir, db, out, exclusions, keep_status, min_trial_ms, min_duration_s, alpha,
+def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min_duration_s, alpha,
             no_figures):
     """Reproduce the paper's section 5.4 statistics from a study's answers.
 
@@ -58,7 +59,7 @@ def analyze(data_dir, db, out, exclusions, keep_status, min_trial_ms, min_durati
     if not 0 < alpha < 1:
         raise BadInput(f"--alpha must be in (0, 1), got {alpha}")
     rules = _rules(exclusions, keep_status, min_trial_ms, min_duration_s)
-    data = load(data_dir=data_dir, db=db)
+    data = load(data_dir=data_dir, db=db, study=study)
     result = run_analysis(data, rules, alpha=alpha)
     paths = write_outputs(result, out, figures=not no_figures)
     st = result.stats

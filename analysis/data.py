@@ -88,11 +88,11 @@ def read_csv_dir(folder) -> dict:
     return tables
 
 
-def load_db(db: str) -> dict:
+def load_db(db: str, study: str | None = None) -> dict:
     """The export tables of a study database (SQLAlchemy URL or SQLite path).
 
     Delegates to ``study_app.export.load_tables(db, include_all=False)``
-    (completed participants only).
+    (completed participants only), for one study slug if given.
     """
     try:
         from study_app.export import load_tables
@@ -100,7 +100,9 @@ def load_db(db: str) -> dict:
         raise BadInput(f"--db needs the study app's exporter (study_app.export.load_tables), "
                        f"which cannot be imported: {exc}; export the CSVs with "
                        f"`caristudy export --db DB --out DIR` and use --data DIR") from None
-    return load_tables(db, include_all=False)
+    if study is None:
+        return load_tables(db, include_all=False)
+    return load_tables(db, include_all=False, study=study)
 
 
 # --------------------------------------------------------------------------- validation
@@ -299,11 +301,37 @@ def _check_trials(rk: pd.DataFrame, k: int, where: str):
                                   f"trial by participant {row['participant']!r} (duplicated answer)")
 
 
-def load(data_dir=None, db=None) -> StudyData:
+STUDY_COLUMN = "study"
+
+
+def select_study(tables: dict, study: str | None, source: str = "") -> dict:
+    """Keep one study's rows when the tables carry a ``study`` column.
+
+    Several studies mixed in one analysis would be meaningless: without
+    ``study`` that is an error listing them.
+    """
+    slugs = set()
+    for df in tables.values():
+        if STUDY_COLUMN in df.columns:
+            slugs |= set(df[STUDY_COLUMN].dropna().astype(str))
+    if study is None:
+        if len(slugs) > 1:
+            raise BadInput(f"{source or 'the data'} hold several studies ({', '.join(sorted(slugs))}): "
+                           f"choose one with --study")
+        return tables
+    if slugs and study not in slugs:
+        raise BadInput(f"study {study!r} is not in {source or 'the data'} "
+                       f"(studies: {', '.join(sorted(slugs))})")
+    return {k: (df[df[STUDY_COLUMN].astype(str) == study] if STUDY_COLUMN in df.columns else df)
+            for k, df in tables.items()}
+
+
+def load(data_dir=None, db=None, study: str | None = None) -> StudyData:
     """Read and validate a study's answers from a CSV folder or a database."""
     if (data_dir is None) == (db is None):
         raise BadInput("give exactly one of --data DIR or --db DB")
     if data_dir is not None:
-        return validate(read_csv_dir(data_dir), source=str(data_dir))
-    tables = load_db(db)
+        tables = select_study(read_csv_dir(data_dir), study, str(data_dir))
+        return validate(tables, source=str(data_dir))
+    tables = select_study(load_db(db, study), study, str(db))
     return validate(tables, source=str(db))

@@ -27,6 +27,7 @@ from analysis.data import StudyData
 from caristudy.errors import BadInput
 
 ATTENTION_PREFIX = "attention"
+RETEST_COLUMN = "retest_tau"
 _PASS = {"1", "true", "t", "yes", "y", "pass", "passed", "ok"}
 _FAIL = {"0", "false", "f", "no", "n", "fail", "failed"}
 EXCLUSION_COLUMNS = ["participant", "reason"]
@@ -47,12 +48,16 @@ class ExclusionRules:
     attention_columns : tuple of str or None
         participants.csv columns with pass/fail values; None = every column
         whose name starts with ``attention``.
+    min_retest_tau : float or None
+        Exclude a participant whose repeated ranking trial agrees less than
+        this (Kendall's tau, participants.csv column ``retest_tau``).
     """
 
     statuses: tuple = (COMPLETED,)
     min_median_trial_ms: float | None = None
     min_duration_s: float | None = None
     attention_columns: tuple | None = None
+    min_retest_tau: float | None = None
 
     def __post_init__(self):
         bad = [s for s in self.statuses if s not in STATUSES]
@@ -63,6 +68,8 @@ class ExclusionRules:
             v = getattr(self, name)
             if v is not None and (not np.isfinite(v) or v < 0):
                 raise BadInput(f"exclusions: {name} must be a non-negative number, got {v!r}")
+        if self.min_retest_tau is not None and not -1 <= self.min_retest_tau <= 1:
+            raise BadInput(f"exclusions: min_retest_tau must be in [-1, 1], got {self.min_retest_tau!r}")
 
     @classmethod
     def from_mapping(cls, mapping: dict, where: str = "exclusions") -> "ExclusionRules":
@@ -77,7 +84,7 @@ class ExclusionRules:
                 if isinstance(kw[key], str) or not all(isinstance(s, str) for s in kw[key]):
                     raise BadInput(f"{where}: {key} must be a list of strings, got {kw[key]!r}")
                 kw[key] = tuple(kw[key])
-        for key in ("min_median_trial_ms", "min_duration_s"):
+        for key in ("min_median_trial_ms", "min_duration_s", "min_retest_tau"):
             if key in kw and kw[key] is not None and (
                     isinstance(kw[key], bool) or not isinstance(kw[key], (int, float))):
                 raise BadInput(f"{where}: {key} must be a number, got {kw[key]!r}")
@@ -110,6 +117,8 @@ class ExclusionRules:
         cols = ("every participants.csv column named attention*" if self.attention_columns is None
                 else ", ".join(self.attention_columns) or "none")
         out.append(f"attention checks passed ({cols})")
+        if self.min_retest_tau is not None:
+            out.append(f"repeated-trial agreement (retest_tau) at least {self.min_retest_tau:g}")
         return out
 
 
@@ -205,6 +214,15 @@ def apply_exclusions(data: StudyData, rules: ExclusionRules | None = None):
             continue
         failed = pd.Series((passed == False).to_numpy(), index=pp["participant"].to_numpy())  # noqa: E712
         mark(failed, f"failed attention check {col}")
+
+    if rules.min_retest_tau is not None:
+        if RETEST_COLUMN not in pp.columns:
+            raise BadInput(f"exclusions: min_retest_tau is set but participants.csv has no "
+                           f"{RETEST_COLUMN!r} column")
+        tau = pd.Series(pd.to_numeric(pp[RETEST_COLUMN], errors="coerce").to_numpy(),
+                        index=pp["participant"].to_numpy())
+        mark(tau < rules.min_retest_tau, "failed retest: retest_tau " + tau.round(2).astype(str)
+             + f" < {rules.min_retest_tau:g}")
 
     excluded = reason.dropna()
     excluded_df = pd.DataFrame({"participant": excluded.index.astype(str),

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import warnings
 from typing import Sequence
 
 import numpy as np
@@ -236,11 +237,19 @@ def rm_anova(data: pd.DataFrame, dv: str, within: str, subject: str) -> pd.DataF
     nan_row.update(df1=k - 1, df2=(k - 1) * (n - 1), n=n, sphericity=None)
     if n < 2 or k < 2:
         return pd.DataFrame([nan_row], columns=ANOVA_COLUMNS)
+    values = wide.to_numpy(dtype=float)
+    # No variance within subjects: F is 0/0 (pingouin then drops the column).
+    if np.allclose(values - values.mean(axis=1, keepdims=True), 0):
+        return pd.DataFrame([nan_row], columns=ANOVA_COLUMNS)
     long = wide.reset_index().melt(id_vars=subject, var_name=within, value_name=dv)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"), warnings.catch_warnings():
+        # pingouin 0.7 calls pandas APIs that pandas 3 deprecates; not our concern here.
+        warnings.simplefilter("ignore", category=FutureWarning)
+        warnings.simplefilter("ignore", category=DeprecationWarning)
+        warnings.filterwarnings("ignore", message=".*inplace.*")
         aov = pg.rm_anova(data=long, dv=dv, within=within, subject=subject,
                           correction=True, detailed=False, effsize="ng2").iloc[0]
-    row = {"F": float(aov["F"]), "df1": int(aov["ddof1"]), "df2": int(aov["ddof2"]),
+    row = {"F": float(aov.get("F", math.nan)), "df1": int(aov["ddof1"]), "df2": int(aov["ddof2"]),
            "p": float(aov["p_unc"]), "eps_gg": float(aov["eps"]),
            # pingouin omits the corrected p when the factor has two levels (eps = 1).
            "p_gg": float(aov.get("p_GG_corr", aov["p_unc"])),
