@@ -27,9 +27,8 @@ def write_study(folder, stimuli, *, slug="pilot", extra="", attention=True):
         title = "Caricature pilot"
         description = "Rank and rate caricatures."
         stimuli = "{stimuli}"
-        trials = 12
-        seed = 7
-        redirect_url = ""
+        {"" if "trials =" in extra else "trials = 12"}
+        {"" if "seed =" in extra else "seed = 7"}
         {extra}
 
         [consent]

@@ -1,0 +1,99 @@
+"""Counterbalancing and stored randomization."""
+from __future__ import annotations
+
+import itertools
+import sqlite3
+from collections import Counter
+
+import pytest
+
+from study_app import load_study, plan_participant, williams_square
+from study_app.constants import LIKERT, METHODS, RANKING, REFERENCE, REPEAT
+
+from .helpers import Participant
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6])
+def test_williams_square_is_balanced(n):
+    rows = williams_square(n)
+    assert len(rows) == (n if n % 2 == 0 else 2 * n)
+    for row in rows:
+        assert sorted(row) == list(range(n))
+    for col in range(n):
+        counts = Counter(row[col] for row in rows)
+        assert len(set(counts.values())) == 1 and len(counts) == n
+    pairs = Counter((row[i], row[i + 1]) for row in rows for i in range(n - 1))
+    assert set(pairs) == {(a, b) for a, b in itertools.permutations(range(n), 2)}
+    assert len(set(pairs.values())) == 1
+
+
+def test_positions_are_counterbalanced_within_each_participant(study_file):
+    study = load_study(study_file)
+    for seq in range(4):
+        plan = plan_participant(study, seq)
+        ranking = [t for t in plan.trials if t.kind == RANKING]
+        assert len(ranking) == 12
+        assert sorted(t.identity for t in ranking) == sorted(study.identities)
+        # over the first 10 trials (one full square), each method sits twice at each position
+        counts = Counter((pos, img.method) for t in ranking[:10] for pos, img in t.items if pos)
+        assert set(counts.values()) == {2} and len(counts) == 25
+        for t in plan.trials:
+            if t.kind in (RANKING, REPEAT):
+                assert t.items[0][1].method == REFERENCE
+                assert sorted(img.method for pos, img in t.items[1:]) == sorted(METHODS)
+                assert {img.identity for _, img in t.items} == {t.identity}
+
+
+def test_part2_orders_are_balanced_across_participants(study_file):
+    study = load_study(study_file)
+    first = Counter()
+    orders = set()
+    for seq in range(10):
+        plan = plan_participant(study, seq)
+        order = tuple(t.method for t in plan.trials if t.kind == LIKERT)
+        assert sorted(order) == sorted(METHODS)
+        orders.add(order)
+        first[order[0]] += 1
+    assert len(orders) == 10 and set(first.values()) == {2}
+
+
+def test_randomization_is_seeded_and_differs_between_participants(study_file):
+    study = load_study(study_file)
+    a, b = plan_participant(study, 0), plan_participant(study, 0)
+    assert [(t.kind, t.identity, [i.image_id for _, i in t.items]) for t in a.trials] == \
+           [(t.kind, t.identity, [i.image_id for _, i in t.items]) for t in b.trials]
+    c = plan_participant(study, 1)
+    assert [t.identity for t in a.trials] != [t.identity for t in c.trials]
+
+
+def test_repeat_trial_repeats_an_earlier_identity_later(study_file):
+    study = load_study(study_file)
+    for seq in range(20):
+        plan = plan_participant(study, seq)
+        kinds = [t.kind for t in plan.trials]
+        r = kinds.index(REPEAT)
+        rep = plan.trials[r]
+        src = plan.trials[rep.repeat_of]
+        assert src.kind == RANKING and src.identity == rep.identity
+        assert r - rep.repeat_of >= 3  # at least two trials in between
+        assert max(i for i, k in enumerate(kinds) if k in (RANKING, REPEAT)) < kinds.index(LIKERT)
+        assert sum(t.attention for t in plan.trials) == 1
+
+
+def test_stored_layout_is_the_plan(client, db_path, study_file):
+    study = load_study(study_file)
+    people = [Participant(client) for _ in range(3)]
+    con = sqlite3.connect(db_path)
+    for seq, p in enumerate(people):
+        plan = plan_participant(study, seq)
+        rows = con.execute(
+            "select t.idx, t.kind, i.position, i.image_id from trials t join trial_items i "
+            "on i.trial_id = t.id join participants p on p.id = t.participant_id "
+            "where p.public_id = ? order by t.idx, i.position", (p.public_id,)).fetchall()
+        want = [(idx, t.kind, pos, img.image_id) for idx, t in enumerate(plan.trials)
+                for pos, img in t.items]
+        assert rows == want
+        seed, = con.execute("select seed from participants where public_id = ?",
+                            (p.public_id,)).fetchone()
+        assert seed == plan.seed
+    con.close()
