@@ -1,0 +1,158 @@
+"""Bad input: every problem names the file, the line and what is wrong."""
+import pandas as pd
+import pytest
+
+from analysis.data import read_csv_dir, validate
+from analysis.pipeline import run_analysis
+from analysis.simulate import write_tables
+from caristudy.errors import BadInput
+from tests.analysis.conftest import run_cli, run_process
+
+
+def write(tables, folder):
+    write_tables(tables, folder)
+    return folder
+
+
+def error_of(tables, tmp_path) -> str:
+    folder = write(tables, tmp_path / "bad")
+    with pytest.raises(BadInput) as exc:
+        run_analysis(validate(read_csv_dir(folder), source=str(folder)))
+    return str(exc.value)
+
+
+def test_valid_tables_pass(tables):
+    data = validate(tables)
+    assert data.methods == ("edfm", "sela", "geo1", "geo2", "deep")
+    assert len(data.identities) == 12
+
+
+def test_missing_column_names_file_and_column(tables, tmp_path):
+    tables["rankings"] = tables["rankings"].drop(columns=["rank"])
+    msg = error_of(tables, tmp_path)
+    assert "rankings.csv" in msg and "missing column(s) ['rank']" in msg
+
+
+def test_misnamed_column_is_reported(tables, tmp_path):
+    tables["likert"] = tables["likert"].rename(columns={"score": "rating"})
+    msg = error_of(tables, tmp_path)
+    assert "likert.csv" in msg and "'score'" in msg and "rating" in msg
+
+
+def test_columns_out_of_order(tables, tmp_path):
+    cols = list(tables["participants"].columns)
+    cols[1], cols[2] = cols[2], cols[1]
+    tables["participants"] = tables["participants"][cols]
+    assert "in this order" in error_of(tables, tmp_path)
+
+
+def test_ranks_not_a_permutation_names_the_line(tables, tmp_path):
+    rk = tables["rankings"]
+    rk.loc[3, "rank"] = rk.loc[4, "rank"]  # rows 0-4 are trial 1 of P00001
+    msg = error_of(tables, tmp_path)
+    assert "rankings.csv line" in msg and "not a permutation of 1..5" in msg
+    line = int(msg.split(" line ")[1].split(":")[0])
+    assert line in (5, 6)  # header is line 1: rows 3 and 4 are lines 5 and 6
+
+
+def test_rank_out_of_range(tables, tmp_path):
+    tables["rankings"].loc[7, "rank"] = 6
+    msg = error_of(tables, tmp_path)
+    assert "rankings.csv line 9" in msg and "outside 1..5" in msg
+
+
+def test_non_integer_rank(tables, tmp_path):
+    tables["rankings"]["rank"] = tables["rankings"]["rank"].astype(object)
+    tables["rankings"].loc[2, "rank"] = "best"
+    msg = error_of(tables, tmp_path)
+    assert "rankings.csv line 4" in msg and "'best'" in msg
+
+
+def test_duplicated_answer(tables, tmp_path):
+    rk = tables["rankings"]
+    tables["rankings"] = pd.concat([rk, rk.iloc[[10]]], ignore_index=True)
+    msg = error_of(tables, tmp_path)
+    assert "duplicated answer" in msg and f"line {len(rk) + 2}" in msg and "line 12" in msg
+
+
+def test_identity_ranked_twice(tables, tmp_path):
+    rk = tables["rankings"]
+    first = rk[(rk["participant"] == "P00001") & (rk["trial"] == 1)]["identity"].iloc[0]
+    rk.loc[(rk["participant"] == "P00001") & (rk["trial"] == 2), "identity"] = first
+    msg = error_of(tables, tmp_path)
+    assert f"identity '{first}'" in msg and "more than one trial" in msg
+
+
+def test_unknown_method(tables, tmp_path):
+    tables["rankings"].loc[5, "method"] = "picasso"
+    msg = error_of(tables, tmp_path)
+    assert "rankings.csv line 7" in msg and "unknown method 'picasso'" in msg
+
+
+def test_unknown_statement_and_score_range(tables, tmp_path):
+    t2 = {k: v.copy() for k, v in tables.items()}
+    tables["likert"].loc[0, "statement"] = "beauty"
+    assert "unknown statement 'beauty'" in error_of(tables, tmp_path)
+    t2["likert"].loc[4, "score"] = 7
+    msg = error_of(t2, tmp_path)
+    assert "likert.csv line 6" in msg and "outside 1..5" in msg
+
+
+def test_participant_missing_from_participants_csv(tables, tmp_path):
+    tables["participants"] = tables["participants"].iloc[1:]
+    msg = error_of(tables, tmp_path)
+    assert "'P00001' is not in participants.csv" in msg
+
+
+def test_bad_status_and_time(tables, tmp_path):
+    t2 = {k: v.copy() for k, v in tables.items()}
+    tables["participants"].loc[2, "status"] = "done"
+    assert "participants.csv line 4" in error_of(tables, tmp_path)
+    t2["participants"].loc[0, "started_at"] = "yesterday"
+    assert "not an ISO 8601 time" in error_of(t2, tmp_path)
+
+
+def test_single_participant_is_a_clear_error(tables, tmp_path):
+    keep = "P00001"
+    tables = {k: v[v["participant"] == keep] for k, v in tables.items()}
+    msg = error_of(tables, tmp_path)
+    assert "1 participant(s)" in msg and "at least 2" in msg
+
+
+def test_missing_file_and_empty_file(tables, tmp_path):
+    folder = write(tables, tmp_path / "d")
+    (folder / "likert.csv").unlink()
+    with pytest.raises(BadInput, match="likert.csv: file not found"):
+        read_csv_dir(folder)
+    (folder / "likert.csv").write_text("")
+    with pytest.raises(BadInput, match="likert.csv: the file is empty"):
+        read_csv_dir(folder)
+
+
+def test_cli_bad_input_exits_2_with_one_line(tables, tmp_path):
+    tables["rankings"].loc[5, "method"] = "picasso"
+    folder = write(tables, tmp_path / "bad")
+    res = run_process("analyze", "--data", folder, "--out", tmp_path / "out")
+    assert res.returncode == 2, res.stderr
+    assert "Traceback" not in res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "picasso" in lines[0]
+    res = run_cli("analyze", "--data", tmp_path / "nowhere", "--out", tmp_path / "out")
+    assert res.returncode == 2 and "does not exist" in res.stderr
+    res = run_cli("analyze", "--out", tmp_path / "out")
+    assert res.returncode == 2 and "exactly one of --data DIR or --db DB" in res.stderr
+
+
+def test_several_studies_need_a_choice(tables, tmp_path):
+    for df in tables.values():
+        df["study"] = "a"
+    for key in ("rankings", "likert"):
+        tables[key].loc[tables[key]["participant"] == "P00002", "study"] = "b"
+    tables["participants"].loc[tables["participants"]["participant"] == "P00002", "study"] = "b"
+    folder = write(tables, tmp_path / "two")
+    res = run_cli("analyze", "--data", folder, "--out", tmp_path / "o", "--no-figures")
+    assert res.returncode == 2 and "several studies (a, b)" in res.stderr
+    res = run_cli("analyze", "--data", folder, "--out", tmp_path / "o", "--no-figures",
+                  "--study", "a")
+    assert res.returncode == 0, res.stderr
+    assert "7 participants analysed" in res.stdout
