@@ -202,7 +202,7 @@ def participant_detail(slug, public_id):
     for t in trows:
         a = answer_of.get(t.id)
         its = by_trial.get(t.id, [])
-        pages.append({"trial": t, "items": its, "answer": a,
+        pages.append({"trial": t, "layout": its, "answer": a,
                       "ranks": rank_of.get(a.id, {}) if a else {},
                       "scores": score_of.get(a.id, {}) if a else {}})
     return render_template("admin/participant.html", study=study, p=p, pages=pages,

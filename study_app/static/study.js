@@ -305,7 +305,7 @@
       li.appendChild(drop);
       slots.appendChild(li);
     }
-    var options = { group: "ranking", animation: 120, ghostClass: "ghost",
+    var options = { group: "ranking", animation: 0, ghostClass: "ghost",
                     filter: "button", preventOnFilter: false, onEnd: updateRanking };
     sortables.push(Sortable.create(pool, Object.assign({}, options, { sort: false })));
     Array.prototype.forEach.call(slots.querySelectorAll(".slot-drop"), function (drop) {
