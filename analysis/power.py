@@ -91,7 +91,9 @@ def power_curve(model: PreferenceModel, participants: Sequence[int] = (20, 50, 1
         half = z * math.sqrt(power * (1 - power) / n_sims + z * z / (4 * n_sims ** 2)) / (1 + z * z / n_sims)
         rows.append({"participants": n, "power": power,
                      "se": math.sqrt(power * (1 - power) / n_sims),
-                     "ci_low": max(centre - half, 0.0), "ci_high": min(centre + half, 1.0),
+                     # (guard the rounding of the exact endpoints at 0 and 1)
+                     "ci_low": min(max(centre - half, 0.0), power),
+                     "ci_high": max(min(centre + half, 1.0), power),
                      "n_sims": n_sims})
     return pd.DataFrame(rows, columns=POWER_COLUMNS)
 

@@ -1,0 +1,63 @@
+"""`caristudy analyze --db`: a real SQLite study database filled through the study app.
+
+Participants go through the study app's HTTP API (Flask test client) and
+their answers land in a real SQLite file; `analyze --db` must give the same
+statistics as exporting that database to CSV and analysing the folder.
+Skipped, with the reason, when the study app's pieces are not importable.
+"""
+import json
+
+import numpy as np
+import pytest
+
+from tests.analysis.conftest import run_cli
+
+export = pytest.importorskip("study_app.export", reason="study_app.export is not available")
+try:
+    from study_app import create_app
+    from tests.study_app.conftest import write_study
+    from tests.study_app.helpers import Participant
+    from tests.study_app.stimuli_factory import build_set
+except ImportError as exc:  # the study app's test helpers moved
+    pytest.skip(f"study app test helpers not importable: {exc}", allow_module_level=True)
+
+
+@pytest.fixture(scope="module")
+def study_db(tmp_path_factory):
+    root = tmp_path_factory.mktemp("db")
+    stimuli = build_set(root / "stimuli")
+    study = write_study(root, stimuli, attention=False)
+    db = root / "study.db"
+    app = create_app({"DATABASE_URL": str(db), "STUDIES": [study], "TESTING": True,
+                      "SECRET_KEY": "test"})
+    client = app.test_client()
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        Participant(client).complete(ranker=lambda t: [int(v) for v in rng.permutation(len(t["items"])) + 1],
+                                     scorer=lambda t: {s["id"]: int(rng.integers(1, 6))
+                                                       for s in t["statements"]})
+    Participant(client)  # one who consented and stopped: not completed
+    app.extensions["caristudy"].engine.dispose()
+    return db
+
+
+def test_analyze_db_equals_analyze_of_the_export(study_db, tmp_path):
+    res = run_cli("analyze", "--db", study_db, "--out", tmp_path / "from_db", "--no-figures")
+    assert res.returncode == 0, res.stderr
+    from_db = json.loads((tmp_path / "from_db" / "stats.json").read_text())
+    assert from_db["n_participants"] == 5  # only the completed ones
+
+    export.export(str(study_db), tmp_path / "csv")
+    res = run_cli("analyze", "--data", tmp_path / "csv", "--out", tmp_path / "from_csv",
+                  "--no-figures")
+    assert res.returncode == 0, res.stderr
+    from_csv = json.loads((tmp_path / "from_csv" / "stats.json").read_text())
+    for key in ("n_participants", "methods", "average_rank", "by_identity", "top_k",
+                "per_participant", "likert"):
+        assert from_db[key] == from_csv[key], key
+    assert len(from_db["by_identity"]) == 12
+
+
+def test_missing_database_is_bad_input(tmp_path):
+    res = run_cli("analyze", "--db", tmp_path / "none.db", "--out", tmp_path / "o")
+    assert res.returncode == 2 and "does not exist" in res.stderr
