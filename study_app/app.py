@@ -147,6 +147,10 @@ def create_app(config: dict | None = None) -> Flask:
     def index():
         return render_template("index.html", studies=list(studies.values()))
 
+    @app.get("/api/studies")
+    def study_list():
+        return jsonify(studies=list(studies))
+
     @app.errorhandler(ProtocolError)
     def _protocol_error(exc: ProtocolError):
         return jsonify(error=exc.message, **exc.extra), exc.status
