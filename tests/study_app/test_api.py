@@ -303,3 +303,24 @@ def test_export_all_and_participant_columns(client, db_path, tmp_path):
     assert set(everyone["participants"].status) == {"completed", "in_progress"}
     row = everyone["participants"].set_index("participant").loc[b.public_id]
     assert row.completed_at == "" and pd.isna(row.age)
+
+
+def test_concurrent_copies_of_one_answer_store_one_row(app, db_path):
+    import threading
+
+    p = Participant(app.test_client())
+    p.demographics()
+    body = p.answer_body(p.state())
+    codes = []
+
+    def send():
+        codes.append(app.test_client().post("/s/pilot/api/answers", json=body,
+                                            headers=p.headers).status_code)
+
+    threads = [threading.Thread(target=send) for _ in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(codes) == [200] * 7 + [201]
+    assert table_counts(db_path)["answers"] == 1
