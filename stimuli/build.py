@@ -1,0 +1,545 @@
+"""Building a blinded stimulus set: caricatures of N identities x methods, rendered.
+
+Steps (``build_set``):
+
+1. the identities (built-in study faces or a user folder) and, per identity
+   and method, a *generation key* (input mesh, method, parameters, seed, face
+   set, generator code);
+2. meshes whose key matches the previous build's manifest are reused, the
+   others are generated in the worker pool;
+3. once every mesh of an identity is there, its framing is fitted over all of
+   them (an original and its caricatures share scale and centre, a grown
+   caricature is never cropped) and each image gets a *render key* (mesh,
+   framing, render settings, render code); images whose key matches are
+   reused, the others are rendered by the workers under blinded names;
+4. ``manifest.csv``, the meshes (PLY), ``contact_sheet.png`` (rows
+   identities, columns methods, for the experimenter) and ``build.json``.
+
+A cell that fails, or whose result trips the quality flags, is kept in the
+manifest (``status`` failed / flagged) and listed in the report.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import multiprocessing
+import os
+import secrets
+import time
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from caristudy.errors import BadInput
+from stimuli import manifest as mf
+from stimuli import worker
+from stimuli.config import BuildConfig
+from stimuli.methods import ORIGINAL, generators_api, resolve_params, takes_seed
+from stimuli.render import Framing
+
+BUILD_INFO = "build.json"
+CONTACT_SHEET = "contact_sheet.png"
+CONTACT_CELL = 256
+DEFAULT_MAX_WORKERS = 4
+_PACKAGE_ROOT = Path(__file__).resolve().parent.parent
+
+
+@dataclass(eq=False)
+class Cell:
+    """One (identity, method) of the set and what the build learnt about it."""
+
+    identity: str
+    method: str
+    index: int
+    source: str
+    params: dict = field(default_factory=dict)
+    seed: int | None = None
+    generation_key: str = ""
+    vertices: np.ndarray | None = None
+    quality: dict = field(default_factory=dict)
+    status: str = mf.OK
+    error: str = ""
+    error_kind: str = ""
+    mesh_file: str = ""
+    mesh_sha256: str = ""
+    framing: Framing | None = None
+    render_key: str = ""
+    image_id: str = ""
+    file: str = ""
+    image_sha256: str = ""
+    generated: bool = False
+    rendered: bool = False
+
+    def row(self, code_version: str, render_settings: dict) -> dict:
+        return {"image_id": self.image_id, "identity": self.identity, "method": self.method,
+                "file": self.file, "params": self.params, "seed": "" if self.seed is None else self.seed,
+                "status": self.status, "quality": self.quality, "mesh_file": self.mesh_file,
+                "mesh_sha256": self.mesh_sha256, "image_sha256": self.image_sha256,
+                "code_version": code_version, "render_settings": render_settings,
+                "framing": self.framing.as_dict() if self.framing else "", "source": self.source,
+                "error": self.error, "generation_key": self.generation_key,
+                "render_key": self.render_key}
+
+
+@dataclass
+class BuildReport:
+    """What a build did (``summary()`` is what the command prints)."""
+
+    out: Path
+    cells: list
+    seconds: float
+    code_version: str
+    workers: int
+
+    @property
+    def failures(self) -> list:
+        return [c for c in self.cells if c.status == mf.FAILED]
+
+    @property
+    def flagged(self) -> list:
+        return [c for c in self.cells if c.status == mf.FLAGGED]
+
+    @property
+    def generated(self) -> int:
+        return sum(c.generated for c in self.cells)
+
+    @property
+    def rendered(self) -> int:
+        return sum(c.rendered for c in self.cells)
+
+    def summary(self) -> list:
+        """Lines for the end of the build: counts, then every failure and flag, grouped by method."""
+        n_ident = len({c.identity for c in self.cells})
+        n_meth = len({c.method for c in self.cells})
+        images = sum(1 for c in self.cells if c.file)
+        lines = [f"stimulus set {self.out}: {images} images ({n_ident} identities x {n_meth} "
+                 f"methods incl. original); generated {self.generated}, rendered {self.rendered}, "
+                 f"reused {images - self.rendered}; {self.seconds:.1f} s with {self.workers} worker(s)"]
+        for title, cells, what in (("NOT PRODUCED", self.failures, "error"),
+                                   ("FLAGGED (quality flags tripped)", self.flagged, "quality")):
+            by_method: dict = {}
+            for c in cells:
+                detail = c.error if what == "error" else _flag_summary(c.quality)
+                by_method.setdefault(c.method, {}).setdefault(detail, []).append(c.identity)
+            for method, details in by_method.items():
+                for detail, idents in details.items():
+                    lines.append(f"{title}: {method} for {len(idents)} identit"
+                                 f"{'y' if len(idents) == 1 else 'ies'} ({_id_range(idents)}): {detail}")
+        return lines
+
+
+def build_set(config: BuildConfig, out, *, workers: int | None = None, progress: bool = True) -> BuildReport:
+    """Build (or update) the stimulus set of ``config`` in folder ``out``.
+
+    Parameters
+    ----------
+    config : BuildConfig
+    out : output folder (created; must be writable)
+    workers : worker processes (default: the CPU count, at most 4); 1 runs in this process
+    progress : show a tqdm progress bar
+
+    Returns
+    -------
+    BuildReport; failures and flags are in it, never raised (see ``--strict``).
+
+    Raises
+    ------
+    BadInput for an unwritable folder or unreadable face meshes.
+    """
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    out = _writable_folder(out)
+    workers = workers or min(os.cpu_count() or 1, DEFAULT_MAX_WORKERS)
+    if workers < 1:
+        raise BadInput(f"--workers must be at least 1, got {workers}")
+    faces_data = _identities(config)
+    names, inputs, triangles, sources, face_set_spec, face_set_key = faces_data
+    versions = code_versions()
+    settings = config.render
+    render_dict = settings.as_dict()
+    previous = _previous_rows(out)
+    salt = _salt(out)
+    for sub in (mf.IMAGES_DIR, mf.MESHES_DIR):
+        (out / sub).mkdir(exist_ok=True)
+
+    api, api_reason = generators_api()
+    cells = _plan(config, names, inputs, sources, versions, face_set_key, api_reason)
+    by_identity: dict = {}
+    for c in cells:
+        by_identity.setdefault(c.identity, []).append(c)
+
+    to_generate = []
+    for c in cells:
+        if c.status == mf.FAILED:
+            continue
+        if c.method == ORIGINAL:
+            c.vertices = inputs[c.index]
+            _store_mesh(out, c, salt, triangles, previous)
+            continue
+        if not _reuse_mesh(out, c, previous.get((c.identity, c.method))):
+            to_generate.append(c)
+
+    pool = _Pool(workers, worker.init, (triangles, settings, face_set_spec, salt, str(out / mf.IMAGES_DIR)))
+    bar = tqdm(total=len(to_generate) + len(cells), desc="stimuli", unit="task", disable=not progress,
+               leave=False)
+    pending: dict = {}
+    try:
+        for c in to_generate:
+            pending[pool.submit(worker.generate, c.method, inputs[c.index], dict(c.params))] = ("gen", c)
+        waiting = set(by_identity)
+
+        def schedule_ready():
+            for ident in sorted(waiting):
+                group = by_identity[ident]
+                if any(c in to_generate and not c.generated and c.status != mf.FAILED for c in group):
+                    continue
+                waiting.discard(ident)
+                usable = [c for c in group if c.status != mf.FAILED and c.vertices is not None]
+                if not usable:
+                    continue
+                framing = Framing.of(*(c.vertices for c in usable), yaw=settings.yaw)
+                for c in group:
+                    if c.status == mf.FAILED:
+                        bar.update(1)
+                        continue
+                    c.framing = framing
+                    c.render_key = _key({"mesh": c.mesh_sha256, "framing": framing.as_dict(),
+                                         "render": render_dict, "code": versions["render"]})
+                    if _reuse_image(out, c, previous.get((c.identity, c.method))):
+                        bar.update(1)
+                    else:
+                        pending[pool.submit(worker.render, c.identity, c.method, c.vertices,
+                                            framing)] = ("render", c)
+
+        schedule_ready()
+        while pending:
+            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+            for fut in done:
+                kind, c = pending.pop(fut)
+                result = fut.result()
+                bar.update(1)
+                if kind == "gen":
+                    c.generated = True
+                    if result["error"]:
+                        c.status, c.error, c.error_kind = mf.FAILED, result["error"], result["error_kind"]
+                    else:
+                        c.vertices, c.quality = result["vertices"], result["quality"]
+                        c.status = mf.OK if c.quality.get("ok", True) else mf.FLAGGED
+                        _store_mesh(out, c, salt, triangles, previous)
+                else:
+                    c.rendered = True
+                    c.image_id, c.file, c.image_sha256 = (result["image_id"], result["file"],
+                                                          result["image_sha256"])
+            schedule_ready()
+    except BrokenProcessPool as exc:
+        raise RuntimeError(f"a build worker died ({exc}); rerun the build, finished images are kept") from None
+    finally:
+        bar.close()
+        pool.shutdown()
+
+    rows = [c.row(versions["code_version"], render_dict) for c in cells]
+    mf.write_manifest(out, rows)
+    _remove_stale(out, cells)
+    if any(c.rendered for c in cells) or not (out / CONTACT_SHEET).is_file() \
+            or _contact_sheet_stale(out, previous, cells):
+        write_contact_sheet(out, cells, config.all_methods)
+    report = BuildReport(out=out, cells=cells, seconds=time.perf_counter() - start,
+                         code_version=versions["code_version"], workers=pool.size)
+    _write_info(out, config, report, salt)
+    return report
+
+
+# -- planning -----------------------------------------------------------------
+
+def _identities(config: BuildConfig):
+    """names, input vertices (n, v, 3), triangles, sources, face set spec for workers, face set key."""
+    if config.faces is None:
+        from generators.faces import load_face_model, study_faces
+
+        names, vertices, _ = study_faces(n=config.identities, seed=config.seed)
+        triangles = load_face_model().faces
+        sources = [f"built-in study identity {i + 1} (seed {config.seed})" for i in range(len(names))]
+        spec, key = _population_spec(config, triangles, len(vertices[0]))
+        return names, np.asarray(vertices, float), np.asarray(triangles), sources, spec, key
+    from generators.faces import FaceSet
+
+    fs = FaceSet.from_folder(config.faces)
+    n = len(fs) if config.identities is None else config.identities
+    if n > len(fs):
+        raise BadInput(f"{config.source}: identities = {n} but {config.faces} holds {len(fs)} meshes")
+    names = [f"id{i + 1:02d}" for i in range(n)]
+    sources = [f"{config.faces / fs.names[i]}" for i in range(n)]
+    spec, key = _population_spec(config, fs.faces, fs.n_vertices)
+    return names, fs.vertices[:n], np.asarray(fs.faces), sources, spec, key
+
+
+def _population_spec(config: BuildConfig, triangles, n_vertices):
+    """Which face set the generators use, as (spec for the workers, key for the cache)."""
+    population = config.population
+    if population is None and config.faces is not None and not _builtin_topology(triangles, n_vertices):
+        population = config.faces  # the generators need a population in the faces' own topology
+    if population is None and config.caricatures is None:
+        return None, "built-in"
+    if population is None:
+        raise BadInput(f"{config.source}: caricatures needs population too (the face set it belongs to)")
+    spec = {"population": str(population),
+            "caricatures": None if config.caricatures is None else str(config.caricatures)}
+    return spec, _key({"population": _folder_digest(population),
+                       "caricatures": _folder_digest(config.caricatures) if config.caricatures else None})
+
+
+def _builtin_topology(triangles, n_vertices) -> bool:
+    from generators.faces import load_face_model
+
+    builtin = load_face_model().faces
+    return n_vertices == len(load_face_model().template) and np.array_equal(builtin, triangles)
+
+
+def _folder_digest(folder) -> str:
+    h = hashlib.sha256()
+    for p in sorted(Path(folder).iterdir()):
+        if p.is_file():
+            h.update(p.name.encode())
+            h.update(mf.sha256_file(p).encode())
+    return h.hexdigest()
+
+
+def _plan(config, names, inputs, sources, versions, face_set_key, api_reason) -> list:
+    cells = []
+    for i, ident in enumerate(names):
+        input_sha = hashlib.sha256(np.ascontiguousarray(inputs[i], dtype=np.float64).tobytes()).hexdigest()
+        for method in config.all_methods:
+            c = Cell(identity=ident, method=method, index=i, source=sources[i])
+            if method == ORIGINAL:
+                c.generation_key = _key({"input": input_sha, "method": ORIGINAL})
+            elif api_reason:
+                c.status, c.error, c.error_kind = mf.FAILED, api_reason, "error"
+            else:
+                c.params = resolve_params(method, config.params.get(method, {}))
+                if takes_seed(method) and "seed" not in config.params.get(method, {}):
+                    c.seed = config.seed + i
+                    c.params["seed"] = c.seed
+                c.generation_key = _key({"input": input_sha, "method": method, "params": c.params,
+                                         "face_set": face_set_key, "code": versions["generators"]})
+            cells.append(c)
+    return cells
+
+
+# -- reuse ----------------------------------------------------------------------
+
+def _previous_rows(out: Path) -> dict:
+    try:
+        rows = mf.read_manifest(out)
+    except BadInput:
+        return {}
+    return {(r["identity"], r["method"]): r for r in rows}
+
+
+def _file_matches(out: Path, rel: str, sha: str) -> bool:
+    return bool(rel and sha) and (out / rel).is_file() and mf.sha256_file(out / rel) == sha
+
+
+def _reuse_mesh(out: Path, c: Cell, prev) -> bool:
+    """Take the previous build's mesh when its generation inputs are unchanged."""
+    from generators.faces import read_mesh
+
+    if not prev or prev.get("status") == mf.FAILED or prev.get("generation_key") != c.generation_key:
+        return False
+    if not _file_matches(out, prev.get("mesh_file", ""), prev.get("mesh_sha256", "")):
+        return False
+    c.vertices, _ = read_mesh(out / prev["mesh_file"])
+    c.mesh_file, c.mesh_sha256 = prev["mesh_file"], prev["mesh_sha256"]
+    c.quality = json.loads(prev.get("quality") or "{}")
+    c.status = prev["status"]
+    return True
+
+
+def _reuse_image(out: Path, c: Cell, prev) -> bool:
+    if not prev or prev.get("render_key") != c.render_key or prev.get("mesh_sha256") != c.mesh_sha256:
+        return False
+    if not _file_matches(out, prev.get("file", ""), prev.get("image_sha256", "")):
+        return False
+    c.image_id, c.file, c.image_sha256 = prev["image_id"], prev["file"], prev["image_sha256"]
+    return True
+
+
+def _store_mesh(out: Path, c: Cell, salt: str, triangles, previous) -> None:
+    """Write the cell's mesh as PLY under a blinded name (kept when unchanged)."""
+    from generators.faces import write_mesh
+
+    digest = hashlib.sha256(np.ascontiguousarray(c.vertices, dtype=np.float64).tobytes()).hexdigest()
+    name = worker.blinded_id(salt, c.identity, c.method, digest)
+    prev = previous.get((c.identity, c.method))
+    if prev and prev.get("mesh_file") and prev.get("generation_key") == c.generation_key \
+            and _file_matches(out, prev["mesh_file"], prev.get("mesh_sha256", "")):
+        c.mesh_file, c.mesh_sha256 = prev["mesh_file"], prev["mesh_sha256"]
+        return
+    rel = f"{mf.MESHES_DIR}/{name}.ply"
+    tmp = out / mf.MESHES_DIR / f".{name}.tmp.ply"
+    write_mesh(tmp, c.vertices, triangles)
+    os.replace(tmp, out / rel)
+    c.mesh_file, c.mesh_sha256 = rel, mf.sha256_file(out / rel)
+
+
+def _remove_stale(out: Path, cells) -> None:
+    """Delete images and meshes of earlier builds that the new manifest no longer lists."""
+    keep = {c.file for c in cells} | {c.mesh_file for c in cells}
+    for sub, suffix in ((mf.IMAGES_DIR, ".png"), (mf.MESHES_DIR, ".ply")):
+        for p in (out / sub).iterdir():
+            stale_tmp = p.name.startswith(".") and p.name.endswith((".tmp", ".tmp.ply"))
+            ours = p.suffix == suffix and mf.BLINDED_ID.match(p.stem)
+            if stale_tmp or (ours and f"{sub}/{p.name}" not in keep):
+                p.unlink()
+
+
+# -- outputs ---------------------------------------------------------------------
+
+def write_contact_sheet(out: Path, cells, methods) -> Path:
+    """Rows identities, columns methods (original first); a missing cell is a red-framed gap."""
+    from PIL import Image
+
+    from stimuli.render import contact_sheet
+
+    identities = list(dict.fromkeys(c.identity for c in cells))
+    by_cell = {(c.identity, c.method): c for c in cells}
+    images = []
+    for ident in identities:
+        for m in methods:
+            c = by_cell.get((ident, m))
+            if c is None or not c.file:
+                images.append(None)
+                continue
+            with Image.open(out / c.file) as im:
+                images.append(np.asarray(im.convert("RGB").resize((CONTACT_CELL, CONTACT_CELL),
+                                                                  Image.LANCZOS)))
+    labels = [f"{ident} {m}{' (flagged)' if by_cell.get((ident, m)) and by_cell[(ident, m)].status == mf.FLAGGED else ''}"
+              f"{' NOT PRODUCED' if by_cell.get((ident, m)) is None or not by_cell[(ident, m)].file else ''}"
+              for ident in identities for m in methods]
+    sheet = contact_sheet(images, labels, columns=len(methods), cell=CONTACT_CELL)
+    path = out / CONTACT_SHEET
+    sheet.save(path)
+    return path
+
+
+def _contact_sheet_stale(out: Path, previous: dict, cells) -> bool:
+    before = {k: r.get("image_sha256", "") for k, r in previous.items()}
+    now = {(c.identity, c.method): c.image_sha256 for c in cells}
+    return before != now
+
+
+def _write_info(out: Path, config: BuildConfig, report: BuildReport, salt: str) -> None:
+    info = {
+        "code_version": report.code_version,
+        "config": {"source": config.source, "identities": config.identities, "seed": config.seed,
+                   "faces": str(config.faces) if config.faces else None,
+                   "population": str(config.population) if config.population else None,
+                   "caricatures": str(config.caricatures) if config.caricatures else None,
+                   "methods": list(config.all_methods), "params": config.params,
+                   "render": config.render.as_dict()},
+        "seconds": round(report.seconds, 3), "workers": report.workers,
+        "generated": report.generated, "rendered": report.rendered,
+        "failures": [{"identity": c.identity, "method": c.method, "error": c.error,
+                      "kind": c.error_kind} for c in report.failures],
+        "flagged": [{"identity": c.identity, "method": c.method, "quality": c.quality}
+                    for c in report.flagged],
+        # the secret behind the blinded file names: keep this file away from participants
+        "blinding_salt": salt,
+    }
+    tmp = out / f".{BUILD_INFO}.tmp"
+    tmp.write_text(json.dumps(info, indent=1, sort_keys=True))
+    os.replace(tmp, out / BUILD_INFO)
+
+
+def _salt(out: Path) -> str:
+    try:
+        return json.loads((out / BUILD_INFO).read_text())["blinding_salt"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return secrets.token_hex(16)
+
+
+def _writable_folder(out) -> Path:
+    out = Path(out).expanduser()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise BadInput(f"output folder {str(out)!r} is not writable ({exc.strerror or exc})") from None
+    return out
+
+
+# -- versions and keys ----------------------------------------------------------------
+
+@lru_cache(maxsize=1)
+def code_versions() -> dict:
+    """Content hashes of the code that decides a mesh (generators/) and an image (render + cartoon)."""
+    from caristudy import __version__
+
+    def digest(paths):
+        h = hashlib.sha256()
+        for p in sorted(paths):
+            h.update(str(p.relative_to(_PACKAGE_ROOT)).encode())
+            h.update(p.read_bytes())
+        return h.hexdigest()
+
+    gen_files = [p for p in (_PACKAGE_ROOT / "generators").rglob("*")
+                 if p.is_file() and "__pycache__" not in p.parts and p.suffix in (".py", ".json", ".npz", ".gz")]
+    render_files = [_PACKAGE_ROOT / "stimuli" / name for name in ("render.py", "cartoon.py")]
+    gen, ren = digest(gen_files), digest(render_files)
+    return {"generators": gen, "render": ren, "code_version": f"{__version__}+g{gen[:8]}.r{ren[:8]}"}
+
+
+def _key(payload: dict) -> str:
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:32]
+
+
+def _flag_summary(quality: dict) -> str:
+    shown = {k: v for k, v in quality.items() if k != "ok"}
+    text = json.dumps(shown, sort_keys=True, default=str)
+    return text if len(text) <= 200 else text[:197] + "..."
+
+
+def _id_range(idents) -> str:
+    return ", ".join(idents) if len(idents) <= 4 else f"{idents[0]} ... {idents[-1]}"
+
+
+# -- a pool that starts only when needed ------------------------------------------------
+
+class _Pool:
+    """Process pool (spawn) created on the first task; one worker runs tasks in this process."""
+
+    def __init__(self, workers: int, initializer, initargs):
+        self.workers, self._init, self._args = workers, initializer, initargs
+        self._executor = None
+        self._inline = False
+        self.size = 0
+
+    def submit(self, fn, *args) -> Future:
+        if self.workers == 1:
+            if not self._inline:
+                self._init(*self._args)
+                self._inline, self.size = True, 1
+            fut: Future = Future()
+            try:
+                fut.set_result(fn(*args))
+            except BaseException as exc:  # delivered through the future like a worker's error
+                fut.set_exception(exc)
+            return fut
+        if self._executor is None:
+            ctx = multiprocessing.get_context("spawn")
+            self._executor = ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=self._init,
+                                                 initargs=self._args)
+            self.size = self.workers
+        return self._executor.submit(fn, *args)
+
+    def shutdown(self):
+        if self._executor is not None:
+            self._executor.shutdown(cancel_futures=True)
+        if self._inline:
+            worker.close()

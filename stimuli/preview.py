@@ -1,0 +1,141 @@
+"""Previews for the experimenter: study and frontal views, turntables (GIF or MP4).
+
+Inputs are mesh files (OBJ/PLY) or ids of the built-in study identities
+(``id01`` ... ``id12``), optionally caricatured first with one method.
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from caristudy.errors import BadInput
+from stimuli.render import FRONTAL_YAW_DEG, Framing, Renderer, RenderSettings, contact_sheet
+
+IDENTITY_ID = re.compile(r"^id(\d{2,})$")
+VIEWS = {"study": None, "frontal": FRONTAL_YAW_DEG}
+TURNTABLE_FRAMES = 36
+TURNTABLE_SWEEP_DEG = 60.0
+TURNTABLE_FPS = 12
+
+
+def load_inputs(inputs, *, method=None, params=None, seed: int = 0):
+    """Meshes for previews: ``[(label, vertices)]`` and the shared triangles.
+
+    ``inputs`` are mesh paths or built-in identity ids; with ``method`` each is
+    caricatured first (``generators.caricaturize``).
+    """
+    if not inputs:
+        raise BadInput("give at least one mesh file or identity id (id01 ...)")
+    meshes, triangles = [], None
+    builtin = None
+    for item in inputs:
+        match = IDENTITY_ID.match(str(item))
+        if match and not Path(item).exists():
+            if builtin is None:
+                from generators.faces import load_face_model, study_faces
+
+                index = max(int(IDENTITY_ID.match(str(i)).group(1)) for i in inputs if IDENTITY_ID.match(str(i)))
+                names, vertices, _ = study_faces(n=max(index, 1), seed=seed)
+                builtin = (dict(zip(names, vertices)), load_face_model().faces)
+            if item not in builtin[0]:
+                raise BadInput(f"{item}: not a built-in identity (id01 ... id{len(builtin[0]):02d})")
+            v, f = builtin[0][item], builtin[1]
+        else:
+            from generators.faces import read_mesh
+
+            v, f = read_mesh(item)
+        if triangles is not None and not np.array_equal(f, triangles):
+            raise BadInput(f"{item}: its triangles differ from the first input's (previews share one topology)")
+        triangles = np.asarray(f)
+        meshes.append((Path(str(item)).stem, np.asarray(v, float)))
+    if method:
+        from stimuli.methods import generators_api, resolve_params
+
+        api, reason = generators_api()
+        if api is None:
+            raise BadInput(f"cannot caricature with {method}: {reason}")
+        p = resolve_params(method, dict(params or {}))
+        meshes = [(f"{label} {method}", np.asarray(api.caricaturize(method, v, **p), float))
+                  for label, v in meshes]
+    return meshes, triangles
+
+
+def render_views(meshes, triangles, *, views=("study",), settings: RenderSettings | None = None):
+    """One image per mesh and view, all meshes framed together per view.
+
+    Returns ``[(label, image)]``.
+    """
+    settings = settings or RenderSettings()
+    unknown = [v for v in views if v not in VIEWS]
+    if unknown:
+        raise BadInput(f"unknown view {unknown[0]!r} (views: {', '.join(VIEWS)})")
+    out = []
+    with Renderer(settings=settings) as renderer:
+        for view in views:
+            yaw = settings.yaw if VIEWS[view] is None else VIEWS[view]
+            framing = Framing.of(*(v for _, v in meshes), yaw=yaw)
+            for label, v in meshes:
+                out.append((f"{label} {view}", renderer.render(v, triangles, yaw=yaw, framing=framing)))
+    return out
+
+
+def save_views(images, path) -> Path:
+    """One image as is, several as a contact sheet."""
+    from PIL import Image
+
+    path = Path(path)
+    if path.suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise BadInput(f"{path}: the preview is an image, use .png or .jpg")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if len(images) == 1:
+        Image.fromarray(images[0][1]).save(path)
+    else:
+        size = images[0][1].shape[0]
+        contact_sheet([im for _, im in images], [lb for lb, _ in images],
+                      columns=min(len(images), 6), cell=min(size, 384)).save(path)
+    return path
+
+
+def turntable_frames(vertices, triangles, *, frames: int = TURNTABLE_FRAMES,
+                     sweep: float = TURNTABLE_SWEEP_DEG, settings: RenderSettings | None = None):
+    """Images of a yaw sweep from -sweep to +sweep and back (a seamless loop).
+
+    The framing is fitted over every yaw of the sweep, so the face keeps its
+    size and never leaves the frame.
+    """
+    if frames < 2:
+        raise BadInput(f"a turntable needs at least 2 frames, got {frames}")
+    if not 0 < sweep <= 180:
+        raise BadInput(f"the sweep must be in (0, 180] degrees, got {sweep}")
+    half = frames // 2
+    forward = np.linspace(-sweep, sweep, half + 1)
+    yaws = np.concatenate([forward, forward[-2:0:-1]])[:frames]
+    framing = Framing.of(vertices, yaws=yaws)
+    with Renderer(settings=settings or RenderSettings()) as renderer:
+        return [renderer.render(vertices, triangles, yaw=float(a), framing=framing) for a in yaws]
+
+
+def save_turntable(frames, path, fps: int = TURNTABLE_FPS) -> Path:
+    """GIF (Pillow) or MP4 (imageio with its ffmpeg plugin, if installed)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if suffix == ".gif":
+        from PIL import Image
+
+        images = [Image.fromarray(f) for f in frames]
+        images[0].save(path, save_all=True, append_images=images[1:], duration=int(1000 / fps),
+                       loop=0, optimize=False)
+    elif suffix == ".mp4":
+        try:
+            import imageio.v2 as imageio
+            import imageio_ffmpeg  # noqa: F401  (the plugin imageio needs for MP4)
+        except ImportError:
+            raise BadInput(f"{path}: MP4 needs the imageio-ffmpeg package "
+                           "(pip install imageio-ffmpeg); use .gif instead") from None
+        imageio.mimwrite(path, list(frames), fps=fps, macro_block_size=1)
+    else:
+        raise BadInput(f"{path}: a turntable is a .gif or an .mp4")
+    return path

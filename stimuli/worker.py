@@ -1,0 +1,125 @@
+"""What a build worker process does: generate one caricature, render one image.
+
+Each worker (``multiprocessing`` with spawn) keeps one EGL renderer and the
+face set the generators use for its whole life; :func:`init` receives what
+every task shares.  The same functions run in the main process when a build
+uses a single worker.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import traceback
+from pathlib import Path
+
+import numpy as np
+
+from caristudy.errors import BadInput
+
+_STATE: dict = {}
+PNG_COMPRESS_LEVEL = 3  # zlib level: level 6 (PIL's default) doubles the encoding time for ~5 % smaller files
+
+
+def init(faces, settings, face_set_spec, salt: str, images_dir: str):
+    """Set what every task of a build shares (the worker pool's initializer)."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    close()
+    _STATE.update(faces=np.asarray(faces), settings=settings, face_set_spec=face_set_spec,
+                  salt=salt, images_dir=Path(images_dir))
+
+
+def close():
+    renderer = _STATE.pop("renderer", None)
+    if renderer is not None:
+        renderer.close()
+    _STATE.clear()
+
+
+def _face_set():
+    """The face set the generators get: None = their built-in default."""
+    spec = _STATE["face_set_spec"]
+    if spec is None:
+        return None
+    if "face_set" not in _STATE:
+        from generators.faces import FaceSet
+
+        _STATE["face_set"] = FaceSet.from_folder(spec["population"], caricatures=spec.get("caricatures"))
+    return _STATE["face_set"]
+
+
+def generate(method: str, vertices, params: dict) -> dict:
+    """Caricature ``vertices`` with ``method``; never raises.
+
+    Returns
+    -------
+    dict with ``vertices`` (or None), ``quality`` (dict), ``error`` (str or
+    None) and ``error_kind`` (``"bad_input"`` for BadInput, else ``"error"``).
+    """
+    try:
+        import generators
+
+        face_set = _face_set()
+        result = np.asarray(generators.caricaturize(method, np.asarray(vertices), face_set=face_set,
+                                                    **params), dtype=np.float64)
+        if result.shape != np.shape(vertices) or not np.isfinite(result).all():
+            return {"vertices": None, "quality": {}, "error_kind": "error",
+                    "error": f"{method} returned an array of shape {result.shape} "
+                             f"{'with non-finite values' if result.shape == np.shape(vertices) else ''}".strip()}
+        quality = generators.quality_flags(np.asarray(vertices), result, face_set=face_set)
+        return {"vertices": result, "quality": _jsonable(quality), "error": None, "error_kind": None}
+    except BadInput as exc:
+        return {"vertices": None, "quality": {}, "error": str(exc), "error_kind": "bad_input"}
+    except Exception as exc:  # any generator failure is reported per cell, never fatal to the build
+        last = traceback.extract_tb(exc.__traceback__)[-1]
+        return {"vertices": None, "quality": {}, "error_kind": "error",
+                "error": f"{type(exc).__name__}: {exc} (at {Path(last.filename).name}:{last.lineno})"}
+
+
+def render(identity: str, method: str, vertices, framing) -> dict:
+    """Render one stimulus and write it under its blinded name.
+
+    Returns ``{"image_id", "file", "image_sha256"}``; the id is a keyed hash
+    of the image, its identity and method, so that it reveals nothing without
+    the set's secret salt and changes whenever the picture does.
+    """
+    from PIL import Image
+
+    from stimuli.render import Renderer
+
+    if "renderer" not in _STATE:
+        _STATE["renderer"] = Renderer(settings=_STATE["settings"])
+    image = _STATE["renderer"].render(vertices, _STATE["faces"], framing=framing)
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
+    data = buf.getvalue()
+    sha = hashlib.sha256(data).hexdigest()
+    image_id = blinded_id(_STATE["salt"], identity, method, sha)
+    folder = _STATE["images_dir"]
+    path = folder / f"{image_id}.png"
+    tmp = folder / f".{image_id}.{os.getpid()}.tmp"
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+    return {"image_id": image_id, "file": f"{folder.name}/{path.name}", "image_sha256": sha}
+
+
+def blinded_id(salt: str, identity: str, method: str, content_sha: str) -> str:
+    """12 hex digits: lowercase hex can never spell a method name."""
+    return hashlib.sha256(f"{salt}/{identity}/{method}/{content_sha}".encode()).hexdigest()[:12]
+
+
+def _jsonable(value):
+    """Quality flags as plain JSON types (numpy scalars and arrays converted)."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    return value
