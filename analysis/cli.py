@@ -205,7 +205,9 @@ def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, pa
     click.echo(f"{'participants':>12}  {'power':>6}  95% CI")
     for r in curve.itertuples():
         click.echo(f"{r.participants:>12}  {r.power:6.3f}  [{r.ci_low:.3f}, {r.ci_high:.3f}]")
-    if need is None:
+    if len(set(model.worth.get(m, 1.0) for m in methods)) == 1:
+        click.echo("no effect in this model: the 'power' is the false-positive rate (about alpha)")
+    elif need is None:
         click.echo(f"none of these sizes reaches power {target}: try larger ones")
     else:
         click.echo(f"smallest size with power >= {target}: {need} participants")
@@ -225,8 +227,11 @@ def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, pa
 @click.option("--model", "model_file", type=click.Path(dir_okay=False, path_type=Path),
               help="Preference model TOML file (worth, likert_mean, participant_sd, likert_sd).")
 @click.option("--participant-sd", type=float, help="Spread of individual tastes (log-worth SD).")
+@click.option("--stimuli", type=click.Path(file_okay=False, path_type=Path),
+              help="--url with a preference: the stimulus folder whose manifest.csv tells "
+                   "which method each image shows (the server never does).")
 def simulate(url, out, participants, concurrency, seed, prefer, strength, model_file,
-             participant_sd):
+             participant_sd, stimuli):
     """Simulated participants answering from a preference model.
 
     With --out, writes rankings.csv, likert.csv and participants.csv exactly as
@@ -244,14 +249,25 @@ def simulate(url, out, participants, concurrency, seed, prefer, strength, model_
     if participant_sd is not None and participant_sd < 0:
         raise BadInput(f"--participant-sd must be non-negative, got {participant_sd}")
     model = _model(prefer, strength, model_file, participant_sd)
+    if stimuli is not None and url is None:
+        raise BadInput("--stimuli goes with --url (with --out the simulator knows the methods)")
     if url is not None:
         try:
             from study_app.simulator import run
         except ImportError as exc:
             raise BadInput(f"--url needs the study app's simulator (study_app.simulator.run), "
                            f"which cannot be imported: {exc}") from None
+        import inspect
+        accepted = inspect.signature(run).parameters
+        extra = {}
+        if stimuli is not None:
+            if "stimuli" not in accepted:
+                raise BadInput("this study app's simulator does not take --stimuli")
+            extra["stimuli"] = stimuli
+        if "progress" in accepted:
+            extra["progress"] = True
         summary = run(url, participants=participants, concurrency=concurrency, seed=seed,
-                      model=model)
+                      model=model, **extra)
         click.echo(json.dumps(summary, indent=1, default=str))
         return
     from analysis.simulate import simulate_tables, write_tables

@@ -103,7 +103,7 @@ def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame
         ax.text(xi, 1.08, f"{v:.2f}", ha="center", va="bottom", color="white", fontsize=9,
                 fontweight="bold")
     ax.set_xticks(x, _labels(methods))
-    ax.set_ylim(1, 5.6 if posthoc is not None and len(posthoc) else 5)
+    ax.set_ylim(1, 5.05)
     ax.set_yticks(range(1, 6))
     ax.set_title(f"\u201c{STATEMENT_TEXT.get(statement, statement)}\u201d", fontsize=10)
     ax.set_ylabel("mean score, 95% CI\n(1 = strongly disagree, 5 = strongly agree)", fontsize=9)
@@ -204,8 +204,9 @@ def make_figures(result, folder) -> dict:
     sig = tb["by_identity"].set_index("identity")["significant"]
     out["identity_heatmap"] = identity_heatmap(tb["identity_method_mean_rank"], sig,
                                                folder / FIGURE_FILES["identity_heatmap"])
-    out["plackett_luce"] = plackett_luce_plot(tb["plackett_luce"],
-                                              folder / FIGURE_FILES["plackett_luce"])
+    if tb["plackett_luce"]["worth"].notna().all():
+        out["plackett_luce"] = plackett_luce_plot(tb["plackett_luce"],
+                                                  folder / FIGURE_FILES["plackett_luce"])
     if len(tb["position_bias"]):
         out["position_bias"] = position_bias_plot(tb["position_bias"],
                                                   folder / FIGURE_FILES["position_bias"])

@@ -230,8 +230,8 @@ def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
     t = time.perf_counter()
     pl = fit_plackett_luce(cube.ranks.reshape(-1, k), methods)
     if not pl["converged"]:
-        notes.append("Plackett-Luce: the fit did not converge (a method may always win or "
-                     "always lose); worths are unreliable")
+        notes.append("Plackett-Luce: the worths cannot be estimated (the maximum-likelihood "
+                     "estimate does not exist when a method always wins or always loses)")
     tables["plackett_luce"] = pl["table"]
     pos = position_bias(cube)
     tables["position_bias"] = pos["table"]

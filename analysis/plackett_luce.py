@@ -22,6 +22,8 @@ from caristudy.errors import BadInput
 PL_COLUMNS = ["method", "worth", "ci_low", "ci_high", "log_worth", "se", "p_first"]
 _MAX_ITER = 100
 _TOL = 1e-10
+# |log-worth| beyond this means the maximum-likelihood estimate does not exist.
+_DIVERGED = 25.0
 
 
 def _orderings(ranks: np.ndarray) -> np.ndarray:
@@ -96,10 +98,19 @@ def fit_plackett_luce(ranks, methods, level: float = 0.95) -> dict:
                 break
             s /= 2
         theta = cand
+        if np.abs(theta).max() > _DIVERGED:
+            break  # a method always wins or always loses: the MLE is infinite
         if np.abs(s * step).max() < 1e-12:
             converged = True
             break
     ll, g, h = _loglik_grad_hess(theta, order)
+    if not converged:
+        nan = np.full(k, np.nan)
+        table = pd.DataFrame({"method": list(methods), "worth": nan, "ci_low": nan,
+                              "ci_high": nan, "log_worth": nan, "se": nan, "p_first": nan},
+                             columns=PL_COLUMNS)
+        return {"table": table, "lr_test": {"chi2": np.nan, "df": k - 1, "p": np.nan},
+                "converged": False, "n_rankings": int(len(order)), "loglik": np.nan}
     cov = np.linalg.pinv(-h)
     se = np.sqrt(np.clip(np.diag(cov), 0, None))
     z = st.norm.ppf(0.5 + level / 2)

@@ -218,7 +218,7 @@ def render_report(result, figures: dict) -> str:
         pp_pref=pref_text, pp_median_w=fmt_small(float(pp["kendall_w"].median())),
         likert=likert,
         pl_rows=pl_rows, pl_lr=f"\u03c7\u00b2({lr['df']}) = {fmt_num(lr['chi2'])}, {fmt_p(lr['p'])}",
-        pl_n=pl["n_rankings"],
+        pl_n=pl["n_rankings"], pl_ok=bool(pl["converged"]),
         pos_means=", ".join(f"position {k_}: {fmt_num(v)}" for k_, v in pos["mean_rank"].items()),
         pos_friedman=friedman_text(pos["friedman"]) if pos["friedman"] else
         "not testable (fewer than 3 screen positions)",

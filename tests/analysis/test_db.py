@@ -61,3 +61,36 @@ def test_analyze_db_equals_analyze_of_the_export(study_db, tmp_path):
 def test_missing_database_is_bad_input(tmp_path):
     res = run_cli("analyze", "--db", tmp_path / "none.db", "--out", tmp_path / "o")
     assert res.returncode == 2 and "does not exist" in res.stderr
+
+
+def test_simulate_url_through_a_live_server_then_analyze_db(tmp_path):
+    """`caristudy simulate --url` against a real server, then `analyze --db` on its database."""
+    pytest.importorskip("study_app.simulator", reason="study_app.simulator is not available")
+    import threading
+
+    from werkzeug.serving import make_server
+
+    stimuli = build_set(tmp_path / "stimuli")
+    study = write_study(tmp_path, stimuli, attention=False)
+    db = tmp_path / "live.db"
+    app = create_app({"DATABASE_URL": str(db), "STUDIES": [study], "SECRET_KEY": "test"})
+    server = make_server("127.0.0.1", 0, app, threaded=True)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        url = f"http://127.0.0.1:{server.server_port}/s/pilot/"
+        res = run_cli("simulate", "--url", url, "--participants", 4, "--concurrency", 2,
+                      "--seed", 3, "--prefer", "sela", "--strength", 4, "--stimuli", stimuli)
+        assert res.returncode == 0, res.stderr
+        summary = json.loads(res.stdout)
+        assert summary["completed"] == 4
+    finally:
+        server.shutdown()
+        thread.join(5)
+        app.extensions["caristudy"].engine.dispose()
+    res = run_cli("analyze", "--db", db, "--out", tmp_path / "out", "--no-figures")
+    assert res.returncode == 0, res.stderr
+    stats = json.loads((tmp_path / "out" / "stats.json").read_text())
+    assert stats["n_participants"] == 4
+    means = stats["average_rank"]["mean"]
+    assert min(means, key=means.get) == "sela"  # worth 4 against 1: clear even with 4 people
