@@ -1,0 +1,49 @@
+"""EDFM on vertex positions (Blanz & Vetter 1999): exaggerate the difference
+from the mean face in the population's PCA space.
+
+The input, rigidly aligned onto the population mean, has PCA scores ``t``;
+the caricature scales them by ``factor``.  The part of the face outside the
+PCA subspace (the population keeps 99.999 % of its variance) is left as it
+is, so ``factor = 1`` returns the input exactly and ``factor = 0`` gives the
+mean face plus that residual.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from generators.alignment import in_frame
+from generators.params import Param
+
+DEFAULT_FACTOR = 2.0
+MAX_FACTOR = 4.0
+
+PARAMS = (
+    Param("factor", DEFAULT_FACTOR, 0.0, MAX_FACTOR,
+          help="scale of the PCA scores (1 = the input, 0 = the mean face, >1 exaggerates)"),
+)
+
+
+class EdfmModel:
+    """The population's PCA, with its components kept as float32 for speed
+    (a face is two dense products with them; float32 halves the memory read
+    and changes the result by ~1e-7 of the exaggeration)."""
+
+    def __init__(self, stats):
+        self.mean = np.asarray(stats.mean, float)
+        self.components = np.ascontiguousarray(stats.components, dtype=np.float32)
+
+
+def edfm(vertices, faces=None, *, model: EdfmModel, factor: float = DEFAULT_FACTOR) -> np.ndarray:
+    """EDFM caricature of ``vertices`` (n, 3); ``faces`` is unused (the
+    population fixes the topology) and accepted for a uniform signature."""
+    v = np.asarray(vertices, float)
+    if factor == 1.0:
+        return v.copy()
+    mean = model.mean
+    comps = model.components
+
+    def exaggerate(aligned):
+        scores = comps @ (aligned - mean).ravel().astype(np.float32)
+        return aligned + (factor - 1.0) * (scores @ comps).astype(np.float64).reshape(-1, 3)
+
+    return in_frame(v, mean, exaggerate)
