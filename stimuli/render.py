@@ -51,6 +51,7 @@ LIGHTS = (
     ((0.0, 0.8, -0.6), 0.8),
 )
 AMBIENT = 0.03
+_LIVE_RENDERERS = 0  # open renderers of this process (they share one EGL display)
 
 
 @dataclass(frozen=True)
@@ -216,7 +217,9 @@ class Renderer:
         self.size = settings.size
         self._pyrender = pyrender
         internal = settings.size * settings.supersample
+        global _LIVE_RENDERERS
         self._renderer = pyrender.OffscreenRenderer(internal, internal)
+        _LIVE_RENDERERS += 1
         self._scene = pyrender.Scene(bg_color=(0.0, 0.0, 0.0, 0.0), ambient_light=(AMBIENT,) * 3)
         fov = np.radians(FIELD_OF_VIEW_DEG)
         self._camera = self._scene.add(pyrender.PerspectiveCamera(yfov=fov, znear=0.01, zfar=100.0))
@@ -226,9 +229,25 @@ class Renderer:
             self._scene.add(pyrender.DirectionalLight(color=np.ones(3), intensity=intensity), pose=pose)
 
     def close(self):
-        if self._renderer is not None:
-            self._renderer.delete()
-            self._renderer = None
+        """Free the GL context (other renderers of this process keep working)."""
+        global _LIVE_RENDERERS
+        if self._renderer is None:
+            return
+        off, self._renderer = self._renderer, None
+        _LIVE_RENDERERS -= 1
+        platform = getattr(off, "_platform", None)
+        if _LIVE_RENDERERS > 0 and hasattr(platform, "_egl_context"):
+            # pyrender's delete() ends with eglTerminate, which kills every
+            # context on the process's one EGL display: destroy only ours.
+            from OpenGL.EGL import eglDestroyContext
+
+            platform.make_current()
+            off._renderer.delete()
+            eglDestroyContext(platform._egl_display, platform._egl_context)
+            # and keep its __del__ from running delete() (and eglTerminate) later
+            off._renderer = off._platform = None
+        else:
+            off.delete()
 
     def __enter__(self):
         return self

@@ -1,0 +1,44 @@
+"""Shared fixtures: the built-in study faces and one small offscreen renderer."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+SIZE = 128  # small images keep the suite fast; the geometry tests only need a few pixels
+
+
+@pytest.fixture(scope="session")
+def faces():
+    """(names, vertices (3, n, 3), triangles) of three built-in study identities."""
+    from generators.faces import load_face_model, study_faces
+
+    names, vertices, _ = study_faces(n=3)
+    return names, np.asarray(vertices), np.asarray(load_face_model().faces)
+
+
+@pytest.fixture(scope="session")
+def renderer():
+    from stimuli.render import Renderer
+
+    with Renderer(SIZE) as r:
+        yield r
+
+
+@pytest.fixture(scope="session")
+def generator_methods():
+    """Caricature methods importable now (the generators are written in parallel).
+
+    Only the fast, deterministic ones are built in the tests; an empty list
+    means the generators' API is missing, and method-specific assertions skip.
+    """
+    from stimuli.methods import generators_api
+
+    api, reason = generators_api()
+    if api is None:
+        return [], reason
+    listed = [m for m in ("edfm", "sela") if m in getattr(api, "METHODS", ())]
+    return listed, "" if listed else "generators lists neither edfm nor sela"
