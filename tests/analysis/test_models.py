@@ -132,7 +132,7 @@ def test_simulate_url_needs_the_study_app_simulator(tmp_path):
         res = run_cli("simulate", "--url", "http://127.0.0.1:9", "--participants", 2)
         assert res.returncode == 2 and "study_app.simulator" in res.stderr
     else:
-        pytest.skip("study_app.simulator exists: its live-server test belongs to the study app")
+        pytest.skip("study_app.simulator exists: the live-server path is tested in test_db.py")
 
 
 # --------------------------------------------------------------------------- power
