@@ -7,6 +7,7 @@ participants (600,000 ranking rows) take well under a second.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,7 +53,6 @@ class StudyData:
 
 def _natural_key(s):
     """Sort "id2" before "id10"."""
-    import re
     return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", str(s))]
 
 

@@ -16,7 +16,7 @@ Rules (all configurable, see :class:`ExclusionRules`):
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -166,7 +166,7 @@ def apply_exclusions(data: StudyData, rules: ExclusionRules | None = None):
     reason = pd.Series(pd.NA, index=pp["participant"].to_numpy(), dtype="object")
 
     def mark(mask_by_participant: pd.Series, text):
-        nonlocal reason
+        """Give the participants in the mask this reason, unless they already have one."""
         m = mask_by_participant.reindex(reason.index).fillna(False).astype(bool)
         new = m & reason.isna()
         if isinstance(text, pd.Series):

@@ -112,7 +112,6 @@ def by_identity(cube: RankCube, alpha: float = ALPHA) -> pd.DataFrame:
         (``significant``: uncorrected p < alpha, as the paper counts them;
         ``kendall_w`` is the agreement between participants on that identity).
     """
-    rows = []
     k = len(cube.methods)
     x = np.moveaxis(cube.ranks, 1, 0)  # identities x participants x methods
     if np.isfinite(x).all():

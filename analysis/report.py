@@ -10,10 +10,10 @@ import base64
 import math
 from datetime import datetime, timezone
 from importlib import resources
+from pathlib import Path
 
 import jinja2
 import numpy as np
-import pandas as pd
 
 from analysis.constants import METHOD_LABELS, STATEMENT_TEXT
 
@@ -122,7 +122,7 @@ def significant_pairs(posthoc: list, means: dict | None = None, lower_better: bo
 
 
 def _embed(path) -> str:
-    data = base64.b64encode(open(path, "rb").read()).decode("ascii")
+    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
     return f"data:image/png;base64,{data}"
 
 

@@ -7,7 +7,7 @@ participant as in the protocol; response times are log-normal.
 """
 from __future__ import annotations
 
-from datetime import datetime, timedelta, timezone
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np

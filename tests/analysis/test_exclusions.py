@@ -1,13 +1,10 @@
 """Exclusion rules: applied before the statistics, listed with their reasons."""
 import json
 
-import numpy as np
-import pandas as pd
 import pytest
 
 from analysis.data import validate
 from analysis.exclusions import ExclusionRules, apply_exclusions
-from analysis.pipeline import run_analysis
 from analysis.preference import PreferenceModel
 from analysis.simulate import simulate_tables, write_tables
 from caristudy.errors import BadInput

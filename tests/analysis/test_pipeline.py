@@ -18,7 +18,7 @@ from analysis.preference import PreferenceModel
 from analysis.rankings import average_ranks, rank_cube
 from analysis.simulate import simulate_tables
 from analysis.stats import friedman_batch, pairwise_wilcoxon, rm_anova
-from tests.analysis.conftest import run_cli, run_process
+from tests.analysis.conftest import run_process
 
 METHODS = ["edfm", "sela", "geo1", "geo2", "deep"]
 POSTHOC_KEYS = {"a", "b", "W", "p", "p_holm"}
