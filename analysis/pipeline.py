@@ -162,14 +162,14 @@ def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
     t = time.perf_counter()
     stats["top_k"] = {}
     top_rows = []
-    top_counts = {}
+    top_w = {}
     for x in TOP_K:
         if x >= k:
             continue
         cnt = top_k_counts(cube, x)
-        top_counts[x] = cnt
         f = family(cnt, "count", methods)
         row = f["friedman"].iloc[0]
+        top_w[str(x)] = _num(row["kendall_w"])
         stats["top_k"][str(x)] = {"friedman": _friedman_dict(row, w=False),
                                   "posthoc": _posthoc_list(f["posthoc"])}
         if not math.isfinite(row["chi2"]):
@@ -256,6 +256,7 @@ def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
             "identities_significant": [str(i) for i in ident.loc[ident["significant"], "identity"]],
             "by_identity_p_holm": {str(r.identity): _num(r.p_holm) for r in ident.itertuples()}},
         "likert": likert_extra,
+        "top_k_kendall_w": top_w,
     }
     timings["extras"] = time.perf_counter() - t
 

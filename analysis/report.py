@@ -99,11 +99,13 @@ def fmt_p_cell(p) -> str:
     return fmt_p(p).replace("p = ", "", 1).replace("p ", "", 1)
 
 
-def posthoc_rows(posthoc: list) -> list:
+def posthoc_rows(posthoc) -> list:
+    """Table rows of a post-hoc DataFrame (see analysis.stats.pairwise_wilcoxon)."""
     return [{"pair": f"{label(r['a'])} \u2013 {label(r['b'])}",
              "W": fmt_num(r["W"], 1), "p": fmt_p_cell(r["p"]),
-             "p_holm": fmt_p_cell(r["p_holm"]), "stars": stars(r["p_holm"])}
-            for r in posthoc]
+             "p_holm": fmt_p_cell(r["p_holm"]), "rbc": fmt_num(r.get("rbc"), 2),
+             "stars": stars(r["p_holm"])}
+            for r in posthoc.to_dict(orient="records")]
 
 
 def significant_pairs(posthoc: list, means: dict | None = None, lower_better: bool = True) -> str:
@@ -155,12 +157,14 @@ def render_report(result, figures: dict) -> str:
     top = []
     for x, d in st["top_k"].items():
         counts = tb[f"top{x}_counts"]
-        top.append({"x": x, "friedman": friedman_text(d["friedman"], with_w=False),
+        fx = dict(d["friedman"], kendall_w=ex["top_k_kendall_w"].get(x))
+        post = tb["top_k_posthoc"]
+        top.append({"x": x, "friedman": friedman_text(fx),
                     "mean": ", ".join(f"{label(m)} {counts[m].mean():.2f}" for m in methods),
                     "pairs": significant_pairs(d["posthoc"],
                                                {m: counts[m].mean() for m in methods},
                                                lower_better=False),
-                    "posthoc": posthoc_rows(d["posthoc"])})
+                    "posthoc": posthoc_rows(post[post["top"] == int(x)])})
 
     pp = tb["per_participant"]
     sig_pp = pp[pp["significant"]]
@@ -179,7 +183,7 @@ def render_report(result, figures: dict) -> str:
                        "ci": f"[{fmt_num(r.ci_low)}, {fmt_num(r.ci_high)}]",
                        "sd": fmt_num(r.sd), "n": r.n} for r in mrows.itertuples()],
             "pairs": significant_pairs(d["posthoc"], d["mean"], lower_better=False),
-            "posthoc": posthoc_rows(d["posthoc"]),
+            "posthoc": posthoc_rows(tb["likert_posthoc"][tb["likert_posthoc"]["statement"] == s]),
             "figure": figures.get(f"likert_{s}")})
 
     pl = ex["plackett_luce"]
@@ -210,7 +214,7 @@ def render_report(result, figures: dict) -> str:
         avg_lo=label(lo), avg_hi=label(hi), avg_lo_v=fmt_num(ar["mean"][lo]),
         avg_hi_v=fmt_num(ar["mean"][hi]),
         avg_pairs=significant_pairs(ar["posthoc"], ar["mean"]),
-        avg_posthoc=posthoc_rows(ar["posthoc"]),
+        avg_posthoc=posthoc_rows(tb["average_rank_posthoc"]),
         ident_rows=ident_rows, sig_ids=sig_ids,
         n_sig_holm=int((ident["p_holm"] < 0.05).sum()),
         top=top,

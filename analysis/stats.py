@@ -29,7 +29,7 @@ from analysis.constants import WILCOXON_DECIMALS, WILCOXON_EXACT_BELOW
 from caristudy.errors import BadInput
 
 FRIEDMAN_COLUMNS = ["chi2", "df", "p", "kendall_w", "n", "k"]
-POSTHOC_COLUMNS = ["a", "b", "n", "W", "p", "p_holm", "method", "median_diff"]
+POSTHOC_COLUMNS = ["a", "b", "n", "W", "p", "p_holm", "rbc", "method", "median_diff"]
 ANOVA_COLUMNS = ["F", "df1", "df2", "p", "eps_gg", "p_gg", "eta2_g",
                  "mauchly_W", "p_sphericity", "sphericity", "n"]
 
@@ -139,9 +139,10 @@ def wilcoxon_r(d) -> dict:
     -------
     dict
         ``W`` (R's V: the sum of the ranks of the positive differences), ``p``
-        (two-sided), ``n`` (non-zero differences), ``method`` ("exact" or
-        "normal"), ``median_diff``.  With no non-zero difference the test is
-        undefined: ``p`` is NaN.
+        (two-sided), ``n`` (non-zero differences), ``rbc`` (matched-pairs
+        rank-biserial correlation, the effect size: 2 V / (n (n + 1) / 2) - 1),
+        ``method`` ("exact" or "normal"), ``median_diff``.  With no non-zero
+        difference the test is undefined: ``p`` is NaN.
     """
     d = np.round(np.asarray(d, dtype=float), WILCOXON_DECIMALS)
     if not np.isfinite(d).all():
@@ -151,7 +152,8 @@ def wilcoxon_r(d) -> dict:
     nz = d[d != 0]
     n = int(nz.size)
     if n == 0:
-        return {"W": 0.0, "p": math.nan, "n": 0, "method": "undefined", "median_diff": median}
+        return {"W": 0.0, "p": math.nan, "n": 0, "rbc": math.nan, "method": "undefined",
+                "median_diff": median}
     ranks = st.rankdata(np.abs(nz))
     v = float(ranks[nz > 0].sum())
     ties = np.unique(ranks).size != n
@@ -171,8 +173,8 @@ def wilcoxon_r(d) -> dict:
             z = (z - math.copysign(0.5, z) * (z != 0)) / sigma
             p = float(2 * min(st.norm.cdf(z), st.norm.sf(z)))
             p = min(p, 1.0)
-    return {"W": v, "p": p, "n": n, "method": "exact" if exact else "normal",
-            "median_diff": median}
+    return {"W": v, "p": p, "n": n, "rbc": 2 * v / (n * (n + 1) / 2) - 1,
+            "method": "exact" if exact else "normal", "median_diff": median}
 
 
 def holm(p) -> np.ndarray:
@@ -203,8 +205,8 @@ def pairwise_wilcoxon(data: pd.DataFrame, dv: str, within: str, subject: str,
     Returns
     -------
     DataFrame
-        Columns ``a, b, n, W, p, p_holm, method, median_diff`` (the test is of
-        the differences a - b; W is R's V).
+        Columns ``a, b, n, W, p, p_holm, rbc, method, median_diff`` (the test
+        is of the differences a - b; W is R's V; rbc the rank-biserial effect size).
     """
     wide = _wide(data, dv, within, subject, levels)
     cols = list(wide.columns)

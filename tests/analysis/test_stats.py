@@ -124,6 +124,9 @@ def test_wilcoxon_ties_and_a_zero_use_normal_approximation_like_r():
     assert r["n"] == 11
     assert r["p"] == pytest.approx(0.285765, abs=1e-6)
     assert r["method"] == "normal"
+    # effect size: matched-pairs rank-biserial correlation, RBC = -0.378788 in both
+    # versions of pingouin's documentation
+    assert r["rbc"] == pytest.approx(-0.378788, abs=1e-6)
 
 
 def test_wilcoxon_zeros_force_the_normal_approximation():
