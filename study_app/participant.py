@@ -163,8 +163,7 @@ def api_demographics():
 @api.post("/answers")
 def api_answer():
     token = _token()
-    result = service.submit(_state().engine, g.study, token, _body())
-    result["next"] = service.state(_state().engine, g.study, token, _image_url)
+    result = service.submit(_state().engine, g.study, token, _body(), _image_url)
     return jsonify(result), 201 if result["status"] == "stored" else 200
 
 

@@ -11,9 +11,14 @@ from __future__ import annotations
 import hashlib
 import re
 import secrets
+import threading
+import weakref
+from collections import OrderedDict
+from dataclasses import dataclass
 from datetime import datetime, timezone
+from types import SimpleNamespace
 
-from sqlalchemy import and_, func, insert, select, update
+from sqlalchemy import and_, func, insert, select, text, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 
@@ -31,6 +36,7 @@ from .study import Study
 SUBMISSION_RE = re.compile(r"^[A-Za-z0-9_-]{8,%d}$" % SUBMISSION_ID_MAX)
 RANKING_KINDS = (PRACTICE, RANKING, REPEAT)
 _SEQ_RETRIES = 20
+LAYOUT_CACHE_SIZE = 20000
 
 
 class ProtocolError(Exception):
@@ -101,8 +107,9 @@ def enrol(engine: Engine, study: Study, params=None, user_agent: str = "") -> di
                         return {"token": token, "participant": row.public_id, "resumed": True}
                 seq = conn.execute(select(func.coalesce(func.max(participants.c.seq) + 1, 0))
                                    .where(participants.c.study == study.slug)).scalar_one()
-                _insert_participant(conn, study, seq, token, fields, user_agent)
-                return {"token": token, "participant": _public_id(study, seq), "resumed": False}
+                pid, layout = _insert_participant(conn, study, seq, token, fields, user_agent)
+            _cache(engine).put(pid, layout)
+            return {"token": token, "participant": _public_id(study, seq), "resumed": False}
         except IntegrityError:
             continue  # a concurrent enrolment took this seq (PostgreSQL): take the next
     raise ProtocolError(503, "could not enrol: too many concurrent enrolments, try again")
@@ -130,26 +137,160 @@ def _insert_participant(conn, study, seq, token, fields, user_agent):
                   method=img.method)
              for tid, t in zip(ids, plan.trials) for pos, img in t.items]
     conn.execute(insert(trial_items), items)
-    return pid
+    layout = _make_layout(
+        [(tid, i, t.kind, t.attention) for i, (tid, t) in enumerate(zip(ids, plan.trials))],
+        {tid: {pos: img.image_id for pos, img in t.items} for tid, t in zip(ids, plan.trials)})
+    return pid, layout
 
 
 # --------------------------------------------------------------------- state
+@dataclass(frozen=True)
+class TrialInfo:
+    id: int
+    idx: int
+    kind: str
+    attention: bool
+    part: int
+    number: int
+    of: int
+    reference: str | None  # image id of the reference face (ranking kinds)
+    images: tuple  # image ids at positions 1..n
+
+
+@dataclass(frozen=True)
+class Layout:
+    """A participant's pages in order; immutable once enrolled, so cached per process."""
+
+    trials: tuple
+    by_id: dict
+
+
+class LayoutCache:
+    """Process-local LRU cache of :class:`Layout` by participant id."""
+
+    def __init__(self, size: int = LAYOUT_CACHE_SIZE):
+        self.size = size
+        self.data: OrderedDict = OrderedDict()
+        self.lock = threading.Lock()
+
+    def get(self, conn, participant_id: int) -> Layout:
+        with self.lock:
+            layout = self.data.get(participant_id)
+            if layout is not None:
+                self.data.move_to_end(participant_id)
+                return layout
+        layout = _load_layout(conn, participant_id)
+        self.put(participant_id, layout)
+        return layout
+
+    def put(self, participant_id: int, layout: Layout) -> None:
+        with self.lock:
+            self.data[participant_id] = layout
+            while len(self.data) > self.size:
+                self.data.popitem(last=False)
+
+
+_CACHES: "weakref.WeakKeyDictionary[Engine, LayoutCache]" = weakref.WeakKeyDictionary()
+
+
+def _cache(engine) -> LayoutCache:
+    cache = _CACHES.get(engine)
+    if cache is None:
+        cache = _CACHES.setdefault(engine, LayoutCache())
+    return cache
+
+
+def _make_layout(rows, items) -> Layout:
+    """rows: (id, idx, kind, attention) in idx order; items: trial id -> {position: image id}."""
+    kinds = [r[2] for r in rows]
+    part1 = [i for i, k in enumerate(kinds) if k in (RANKING, REPEAT)]
+    part2 = [i for i, k in enumerate(kinds) if k == LIKERT]
+    practice = [i for i, k in enumerate(kinds) if k == PRACTICE]
+    out = []
+    for i, (tid, idx, kind, attention) in enumerate(rows):
+        if kind == LIKERT:
+            part, number, of = 2, part2.index(i) + 1, len(part2)
+        elif kind == PRACTICE:
+            part, number, of = 0, practice.index(i) + 1, len(practice)
+        else:
+            part, number, of = 1, part1.index(i) + 1, len(part1)
+        its = items.get(tid, {})
+        out.append(TrialInfo(tid, idx, kind, bool(attention), part, number, of, its.get(0),
+                             tuple(its[k] for k in sorted(its) if k > 0)))
+    return Layout(trials=tuple(out), by_id={t.id: t for t in out})
+
+
+def _load_layout(conn, participant_id: int) -> Layout:
+    rows = conn.execute(_SQL_TRIALS, {"p": participant_id}).all()
+    items: dict = {}
+    for tid, pos, image_id in conn.execute(_SQL_ITEMS, {"p": participant_id}):
+        items.setdefault(tid, {})[pos] = image_id
+    return _make_layout([tuple(r) for r in rows], items)
+
+
+class _Sql:
+    """A hot-path statement run on the raw DB-API cursor, in the dialect's
+    parameter style: SQLAlchemy's per-statement overhead is most of an answer's
+    server time otherwise."""
+
+    def __init__(self, sql: str):
+        self.sqlite = sql
+        self.pyformat = re.sub(r":(\w+)", r"%(\1)s", sql)
+
+    def cursor(self, conn):
+        cur = conn.connection.dbapi_connection.cursor()
+        return cur, (self.sqlite if conn.dialect.name == "sqlite" else self.pyformat)
+
+    def execute(self, conn, params):
+        cur, sql = self.cursor(conn)
+        cur.execute(sql, params)
+        return cur
+
+    def executemany(self, conn, rows):
+        cur, sql = self.cursor(conn)
+        cur.executemany(sql, rows)
+        return cur
+
+
+def _db_time(conn, value: datetime):
+    # the text format SQLAlchemy's SQLite DateTime reads back
+    return value.strftime("%Y-%m-%d %H:%M:%S.%f") if conn.dialect.name == "sqlite" else value
+
+
+_P_COLUMNS = ("id", "study", "public_id", "status", "progress", "n_trials", "demographics_done",
+              "completed_at", "age", "gender", "completion_code")
+_SQL_PARTICIPANT = _Sql(f"SELECT {', '.join(_P_COLUMNS)} FROM participants WHERE token_hash = :h")
+_SQL_PARTICIPANT_LOCK = _Sql(_SQL_PARTICIPANT.sqlite + " FOR UPDATE")
+_SQL_TRIALS = text("SELECT id, idx, kind, attention FROM trials WHERE participant_id = :p "
+                   "ORDER BY idx")
+_SQL_ITEMS = text("SELECT i.trial_id, i.position, i.image_id FROM trial_items i "
+                  "JOIN trials t ON t.id = i.trial_id WHERE t.participant_id = :p")
+_SQL_ANSWER = _Sql("INSERT INTO answers (trial_id, participant_id, submission_id, rt_ms, "
+                   "received_at) VALUES (:t, :p, :s, :rt, :now) RETURNING id")
+_SQL_RANK = _Sql("INSERT INTO rank_values (answer_id, position, rank) VALUES (:a, :k, :v)")
+_SQL_LIKERT = _Sql("INSERT INTO likert_values (answer_id, statement, score) VALUES (:a, :k, :v)")
+_SQL_PROGRESS = _Sql("UPDATE participants SET progress = :new, last_seen_at = :now "
+                     "WHERE id = :id AND progress = :old")
+
+
 def _participant(conn, study: Study, token: str | None, *, lock=False):
     if not token:
         raise ProtocolError(401, "no participant token: start the study from its first page")
-    query = select(participants).where(participants.c.token_hash == token_hash(token))
-    if lock:
-        query = query.with_for_update()
-    row = conn.execute(query).first()
+    query = _SQL_PARTICIPANT_LOCK if lock and conn.dialect.name != "sqlite" else _SQL_PARTICIPANT
+    row = query.execute(conn, {"h": token_hash(token)}).fetchone()
     if row is None:
         raise ProtocolError(401, "unknown participant token")
-    if row.study != study.slug:
+    p = SimpleNamespace(**dict(zip(_P_COLUMNS, row)))
+    if p.study != study.slug:
         raise ProtocolError(403, f"this participant token belongs to another study, "
                                  f"not {study.slug!r}")
-    return row
+    if isinstance(p.completed_at, str):
+        p.completed_at = datetime.fromisoformat(p.completed_at)
+    p.demographics_done = bool(p.demographics_done)
+    return p
 
 
-def _phase(study: Study, p, trial=None) -> str:
+def _phase(p, trial=None) -> str:
     if p.status == WITHDRAWN:
         return "withdrawn"
     if p.status in (COMPLETED, EXCLUDED):
@@ -165,62 +306,40 @@ def state(engine: Engine, study: Study, token: str | None, image_url=None) -> di
     """Where the participant stands, and the current trial's layout (no methods)."""
     with read_transaction(engine) as conn:
         p = _participant(conn, study, token)
-        return _state(conn, study, p, image_url)
+        layout = _cache(engine).get(conn, p.id)
+    return _state(study, p, layout, image_url)
 
 
-def _state(conn, study, p, image_url=None) -> dict:
+def _state(study, p, layout: Layout, image_url=None) -> dict:
     image_url = image_url or (lambda image_id: image_id)
-    rows = conn.execute(select(trials.c.id, trials.c.idx, trials.c.kind, trials.c.attention)
-                        .where(trials.c.participant_id == p.id,
-                               trials.c.idx.between(p.progress, p.progress + 1))
-                        .order_by(trials.c.idx)).all()
-    current = rows[0] if rows and rows[0].idx == p.progress else None
-    if p.status != IN_PROGRESS:
-        current = None
-    phase = _phase(study, p, current)
+    current = None
+    if p.status == IN_PROGRESS and p.progress < len(layout.trials):
+        current = layout.trials[p.progress]
+    phase = _phase(p, current)
     out = {"participant": p.public_id, "phase": phase, "status": p.status,
            "answered": p.progress, "total": p.n_trials}
     if phase in ("practice", "ranking", "likert"):
-        ids = [current.id] + ([rows[1].id] if len(rows) > 1 else [])
-        items = conn.execute(select(trial_items.c.trial_id, trial_items.c.position,
-                                    trial_items.c.image_id)
-                             .where(trial_items.c.trial_id.in_(ids))
-                             .order_by(trial_items.c.trial_id, trial_items.c.position)).all()
-        mine = [i for i in items if i.trial_id == current.id]
-        trial = {"id": current.id, "kind": "likert" if current.kind == LIKERT else (
-                     "practice" if current.kind == PRACTICE else "ranking"),
-                 "items": [{"position": i.position, "url": image_url(i.image_id)}
-                           for i in mine if i.position > 0]}
-        counts = _part_counts(conn, p, current.idx)
-        trial.update(counts)
+        kind = "likert" if current.kind == LIKERT else (
+            "practice" if current.kind == PRACTICE else "ranking")
+        trial = {"id": current.id, "kind": kind,
+                 "items": [{"position": pos, "url": image_url(i)}
+                           for pos, i in enumerate(current.images, start=1)],
+                 "part": current.part, "number": current.number, "of": current.of}
         if current.kind == LIKERT:
-            trial["statements"] = [{"id": s, "text": text} for s, text in study.statements]
+            trial["statements"] = [{"id": s, "text": t} for s, t in study.statements]
             if current.attention:
                 trial["statements"].append({"id": ATTENTION_STATEMENT,
                                             "text": study.attention.instructed_text})
         else:
-            ref = [i for i in mine if i.position == 0]
-            trial["reference"] = {"url": image_url(ref[0].image_id)} if ref else None
+            trial["reference"] = ({"url": image_url(current.reference)}
+                                  if current.reference else None)
         out["trial"] = trial
-        out["next_images"] = [image_url(i.image_id) for i in items if i.trial_id != current.id]
+        nxt = layout.trials[p.progress + 1] if p.progress + 1 < len(layout.trials) else None
+        out["next_images"] = ([image_url(i) for i in ((nxt.reference,) if nxt.reference else ())
+                               + nxt.images] if nxt else [])
     elif phase == "done":
         out["completed_at"] = p.completed_at.isoformat() + "Z" if p.completed_at else None
     return out
-
-
-def _part_counts(conn, p, idx) -> dict:
-    """The page's number within its part (1-based) and the part's length."""
-    rows = conn.execute(select(trials.c.kind, func.count(), func.min(trials.c.idx))
-                        .where(trials.c.participant_id == p.id).group_by(trials.c.kind)).all()
-    by_kind = {r[0]: (r[1], r[2]) for r in rows}
-    part1 = [k for k in (RANKING, REPEAT) if k in by_kind]
-    n1 = sum(by_kind[k][0] for k in part1)
-    start1 = min((by_kind[k][1] for k in part1), default=0)
-    if LIKERT in by_kind and idx >= by_kind[LIKERT][1]:
-        return {"part": 2, "number": idx - by_kind[LIKERT][1] + 1, "of": by_kind[LIKERT][0]}
-    if PRACTICE in by_kind and idx < start1:
-        return {"part": 0, "number": 1, "of": by_kind[PRACTICE][0]}
-    return {"part": 1, "number": idx - start1 + 1, "of": n1}
 
 
 # ---------------------------------------------------------------- answering
@@ -296,32 +415,39 @@ def _stored_values(conn, trial, answer_id):
     return {k: v for k, v in rows}
 
 
-def submit(engine: Engine, study: Study, token: str | None, payload) -> dict:
-    """Store one answer.  Returns ``{"status": "stored"|"duplicate", "completed": bool}``.
+def submit(engine: Engine, study: Study, token: str | None, payload, image_url=None) -> dict:
+    """Store one answer.
 
-    A retry of an answer already stored (same values) is acknowledged as a
-    duplicate without a new row; a different answer to an answered trial is
-    refused with 409 and the first answer is kept.
+    Returns ``{"status": "stored"|"duplicate", "trial_id", "completed", "next"}``
+    where ``next`` is the participant's state after this answer.  A retry of
+    an answer already stored (same values) is acknowledged as a duplicate
+    without a new row; a different answer to an answered trial is refused
+    with 409 and the first answer is kept.
     """
     ans = parse_answer(payload)
+    cache = _cache(engine)
     try:
         with write_transaction(engine) as conn:
-            return _submit(conn, study, token, ans)
-    except IntegrityError:
+            result, p, layout = _submit(conn, study, token, ans, cache)
+    except (IntegrityError, engine.dialect.dbapi.IntegrityError):
         # a concurrent copy of this submission won the race: answer as for a retry
         with read_transaction(engine) as conn:
             p = _participant(conn, study, token)
-            trial = _trial_of(conn, p, ans["trial_id"])
-            return _already_answered(conn, study, p, trial, ans)
+            layout = cache.get(conn, p.id)
+            trial = _trial_of(conn, p, layout, ans["trial_id"])
+            result = _already_answered(conn, study, p, trial, ans)
+    result["next"] = _state(study, p, layout, image_url)
+    return result
 
 
-def _trial_of(conn, p, trial_id):
-    trial = conn.execute(select(trials).where(trials.c.id == trial_id)).first()
-    if trial is None:
+def _trial_of(conn, p, layout: Layout, trial_id):
+    trial = layout.by_id.get(trial_id)
+    if trial is not None:
+        return trial
+    owner = conn.execute(select(trials.c.participant_id).where(trials.c.id == trial_id)).scalar()
+    if owner is None:
         raise ProtocolError(404, f"unknown trial id {trial_id}")
-    if trial.participant_id != p.id:
-        raise ProtocolError(403, f"trial {trial_id} belongs to another participant")
-    return trial
+    raise ProtocolError(403, f"trial {trial_id} belongs to another participant")
 
 
 def _already_answered(conn, study, p, trial, ans):
@@ -330,9 +456,8 @@ def _already_answered(conn, study, p, trial, ans):
     if existing is None:
         raise ProtocolError(409, f"submission id {ans['submission_id']!r} was already used "
                                  "for another trial")
-    n_items = len(ans["ranks"]) if ans["ranks"] is not None else 0
     try:
-        values = _validate_values(study, trial, n_items, ans)
+        values = _validate_values(study, trial, len(trial.images), ans)
     except ProtocolError:
         values = None
     if values is not None and values == _stored_values(conn, trial, existing.id):
@@ -341,45 +466,42 @@ def _already_answered(conn, study, p, trial, ans):
     raise ProtocolError(409, f"trial {trial.id} was already answered; the first answer is kept")
 
 
-def _submit(conn, study, token, ans):
+def _submit(conn, study, token, ans, cache):
     p = _participant(conn, study, token, lock=True)
-    trial = _trial_of(conn, p, ans["trial_id"])
+    layout = cache.get(conn, p.id)
+    trial = _trial_of(conn, p, layout, ans["trial_id"])
     if trial.idx < p.progress:
-        return _already_answered(conn, study, p, trial, ans)
+        return _already_answered(conn, study, p, trial, ans), p, layout
     if p.status != IN_PROGRESS:
         raise ProtocolError(409, f"participant {p.public_id} has status {p.status}; "
                                  "no more answers are taken")
     if not p.demographics_done:
         raise ProtocolError(409, "the demographics page comes first")
     if trial.idx != p.progress:
-        current = conn.execute(select(trials.c.id).where(trials.c.participant_id == p.id,
-                                                         trials.c.idx == p.progress)).scalar()
+        current = layout.trials[p.progress].id
         raise ProtocolError(409, f"trial {trial.id} is not the current trial "
                                  f"(answer trial {current} first)", current_trial=current)
-    n_items = conn.execute(select(func.count()).select_from(trial_items)
-                           .where(trial_items.c.trial_id == trial.id,
-                                  trial_items.c.position > 0)).scalar_one()
-    values = _validate_values(study, trial, n_items, ans)
+    values = _validate_values(study, trial, len(trial.images), ans)
     now = utcnow()
-    answer_id = conn.execute(insert(answers).returning(answers.c.id).values(
-        trial_id=trial.id, participant_id=p.id, submission_id=ans["submission_id"],
-        rt_ms=ans["rt_ms"], received_at=now)).scalar_one()
-    if trial.kind in RANKING_KINDS:
-        conn.execute(insert(rank_values), [dict(answer_id=answer_id, position=pos, rank=r)
-                                           for pos, r in values.items()])
-    else:
-        conn.execute(insert(likert_values), [dict(answer_id=answer_id, statement=s, score=v)
-                                             for s, v in values.items()])
+    answer_id = _SQL_ANSWER.execute(conn, {"t": trial.id, "p": p.id, "s": ans["submission_id"],
+                                           "rt": ans["rt_ms"],
+                                           "now": _db_time(conn, now)}).fetchone()[0]
+    (_SQL_RANK if trial.kind in RANKING_KINDS else _SQL_LIKERT).executemany(
+        conn, [{"a": answer_id, "k": k, "v": v} for k, v in values.items()])
     done = p.progress + 1 == p.n_trials
-    changes = dict(progress=p.progress + 1, last_seen_at=now)
     if done:
-        changes.update(_finish(conn, study, p, now))
-    moved = conn.execute(update(participants).where(participants.c.id == p.id,
-                                                    participants.c.progress == p.progress)
-                         .values(**changes)).rowcount
+        changes = dict(progress=p.progress + 1, last_seen_at=now, **_finish(conn, study, p, now))
+        moved = conn.execute(update(participants).where(
+            participants.c.id == p.id, participants.c.progress == p.progress)
+            .values(**changes)).rowcount
+        p.status, p.completed_at = changes["status"], now
+    else:
+        moved = _SQL_PROGRESS.execute(conn, {"new": p.progress + 1, "now": _db_time(conn, now),
+                                             "id": p.id, "old": p.progress}).rowcount
     if moved != 1:
         raise IntegrityError("progress moved concurrently", None, None)
-    return {"status": "stored", "trial_id": trial.id, "completed": done}
+    p.progress += 1
+    return {"status": "stored", "trial_id": trial.id, "completed": done}, p, layout
 
 
 def _finish(conn, study, p, now) -> dict:

@@ -1,0 +1,265 @@
+"""Throughput, latency and crash safety of the study server.
+
+1. Starts the production server (``caristudy serve``: gunicorn, SQLite in WAL
+   mode) on loopback and runs the simulator with 50 concurrent participants
+   through complete studies: prints answers per second, p50/p99 latency of the
+   answer endpoint, and lost or duplicated answers (must be 0).
+2. Runs the simulator again and SIGKILLs the whole server mid-run, restarts
+   it, lets the participants resume: every acknowledged answer must be in the
+   database exactly once.
+3. Runs, on the same server stack and under the same load (same client, same
+   concurrency, same number of requests), a bare Flask endpoint doing one
+   SQLite insert per request, and prints our throughput as a ratio of it.
+
+Usage: python benchmarks/server.py [--participants 200] [--concurrency 50]
+       [--workers 4] [--threads 1]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+METHODS = ("original", "edfm", "sela", "geo1", "geo2", "deep")
+
+
+# --------------------------------------------------------------- bare endpoint
+def bare_app():
+    """Flask app: POST /answer inserts one row into SQLite (WAL), nothing else."""
+    from flask import Flask, jsonify, request
+
+    db = os.environ["BENCH_BARE_DB"]
+    local = threading.local()
+    app = Flask(__name__)
+
+    def conn():
+        if not hasattr(local, "c"):
+            local.c = sqlite3.connect(db, timeout=10, isolation_level=None)
+            local.c.execute("pragma journal_mode=wal")
+            local.c.execute("pragma synchronous=normal")
+        return local.c
+
+    @app.post("/answer")
+    def answer():
+        body = request.get_json()
+        c = conn()
+        c.execute("insert into answers (submission_id, payload) values (?, ?)",
+                  (body["submission_id"], json.dumps(body)))
+        return jsonify(status="stored"), 201
+
+    @app.get("/api/studies")
+    def ping():
+        return jsonify(studies=[])
+
+    return app
+
+
+# ----------------------------------------------------------------- helpers
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_up(url, proc, timeout=30):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise SystemExit(f"server exited:\n{proc.stdout.read().decode()}")
+        try:
+            with urllib.request.urlopen(url + "/api/studies", timeout=1):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise SystemExit("server did not start")
+
+
+def make_stimuli(folder: Path, n=12):
+    from PIL import Image, ImageDraw
+
+    (folder / "images").mkdir(parents=True)
+    lines = ["image_id,identity,method,file"]
+    for i in range(1, n + 1):
+        for k, m in enumerate(METHODS):
+            image_id = f"{i:02d}{k}{abs(hash((i, m))) % 10**6:06d}"
+            img = Image.new("RGB", (96, 96), (200 - 8 * i, 160 + 10 * k, 140))
+            ImageDraw.Draw(img).ellipse([20, 10, 76, 86], outline=(60, 40, 40), width=3)
+            img.save(folder / "images" / f"{image_id}.png")
+            lines.append(f"{image_id},id{i:02d},{m},images/{image_id}.png")
+    (folder / "manifest.csv").write_text("\n".join(lines) + "\n")
+
+
+def serve_cmd(study, db, port, workers, threads):
+    return [sys.executable, "-m", "caristudy.cli", "serve", "--study", str(study), "--db",
+            str(db), "--port", str(port), "--workers", str(workers), "--threads", str(threads)]
+
+
+def start(cmd, url, env=None):
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            start_new_session=True, env=dict(os.environ, **(env or {})))
+    wait_up(url, proc)
+    return proc
+
+
+def stop(proc, sig=signal.SIGTERM):
+    if proc.poll() is None:
+        os.killpg(proc.pid, sig)
+        proc.wait(15)
+
+
+def check_db(db, acknowledged):
+    con = sqlite3.connect(db)
+    rows = con.execute("select p.public_id, a.trial_id, a.submission_id from answers a "
+                       "join participants p on p.id = a.participant_id").fetchall()
+    con.close()
+    stored = {}
+    for r in rows:
+        stored[r] = stored.get(r, 0) + 1
+    lost = sum(1 for a in acknowledged if a not in stored)
+    duplicated = sum(n - 1 for n in stored.values() if n > 1)
+    per_trial = {}
+    for _, trial, _ in rows:
+        per_trial[trial] = per_trial.get(trial, 0) + 1
+    duplicated += sum(n - 1 for n in per_trial.values() if n > 1)
+    return {"stored": len(rows), "lost": lost, "duplicated": duplicated}
+
+
+def report(title, summary, check):
+    lat = summary["latency_ms"]
+    print(f"\n== {title}")
+    print(f"participants completed   {summary['completed']}/{summary['participants']}")
+    print(f"answers acknowledged     {summary['answers_acknowledged']}")
+    print(f"answers per second       {summary['answers_per_s']:.0f}")
+    print(f"answer latency p50/p99   {lat['p50']:.1f} ms / {lat['p99']:.1f} ms (max {lat['max']:.0f} ms)")
+    print(f"client retries           {summary['retries']} (acknowledged as duplicates: {summary['duplicates']})")
+    print(f"errors                   {len(summary['errors'])} {summary['errors'][:3]}")
+    print(f"lost / duplicated        {check['lost']} / {check['duplicated']}  (stored rows {check['stored']})")
+
+
+def bare_load(url, requests_total, concurrency):
+    """The simulator's HTTP client posting answer-sized bodies to the bare endpoint."""
+    import uuid
+
+    from study_app.simulator import Client
+
+    host, port = url.split("//")[1].split(":")
+    latencies, lock = [], threading.Lock()
+    per = [requests_total // concurrency + (1 if i < requests_total % concurrency else 0)
+           for i in range(concurrency)]
+
+    def worker(n):
+        c = Client(host, int(port), 30, latencies, lock)
+        for _ in range(n):
+            status, _ = c.request("POST", "/answer", {
+                "trial_id": 1, "submission_id": uuid.uuid4().hex, "rt_ms": 1234,
+                "ranks": [3, 1, 2, 5, 4]}, timed=True)
+            assert status == 201
+        c.close()
+
+    t0 = time.perf_counter()
+    threads = [threading.Thread(target=worker, args=(n,)) for n in per]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t0
+    import numpy as np
+
+    lat = np.array(latencies) * 1000
+    return {"rps": requests_total / wall, "p50": float(np.percentile(lat, 50)),
+            "p99": float(np.percentile(lat, 99))}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--participants", type=int, default=200)
+    ap.add_argument("--concurrency", type=int, default=50)
+    ap.add_argument("--workers", type=int, default=4)
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    from study_app.simulator import run
+
+    tmp = Path(tempfile.mkdtemp(prefix="caristudy-bench-"))
+    make_stimuli(tmp / "stimuli")
+    study = tmp / "study.toml"
+    study.write_text('slug = "bench"\ntitle = "Benchmark"\nstimuli = "stimuli"\n'
+                     '[attention]\ninstructed_item = true\nrepeat_trial = true\n')
+    db = tmp / "bench.db"
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    print(f"server: gunicorn, {args.workers} worker(s) x {args.threads} thread(s), SQLite WAL "
+          f"({db}); {os.cpu_count()} CPU cores; {args.concurrency} concurrent participants")
+
+    # 1. steady load
+    proc = start(serve_cmd(study, db, port, args.workers, args.threads), url)
+    try:
+        s1 = run(url + "/s/bench/", participants=args.participants, concurrency=args.concurrency,
+                 seed=args.seed, progress=False)
+    finally:
+        stop(proc)
+    c1 = check_db(db, s1["acknowledged"])
+    report("steady load", s1, c1)
+
+    # 2. SIGKILL mid-run, restart, resume
+    result = {}
+    proc = start(serve_cmd(study, db, port, args.workers, args.threads), url)
+    sim = threading.Thread(target=lambda: result.update(run(
+        url + "/s/bench/", participants=args.participants, concurrency=args.concurrency,
+        seed=args.seed + 1, retry_for=60)))
+    sim.start()
+    time.sleep(max(0.5, s1["wall_s"] / 3))
+    stop(proc, signal.SIGKILL)
+    killed_at = time.perf_counter()
+    time.sleep(1.0)
+    proc = start(serve_cmd(study, db, port, args.workers, args.threads), url)
+    print(f"\nserver SIGKILLed and restarted ({time.perf_counter() - killed_at:.1f} s down)")
+    sim.join()
+    stop(proc)
+    c2 = check_db(db, s1["acknowledged"] + result["acknowledged"])
+    report("SIGKILL mid-run + restart (both runs checked)", result, c2)
+
+    # 3. bare endpoint on the same stack
+    bare_db = tmp / "bare.db"
+    con = sqlite3.connect(bare_db)
+    con.execute("pragma journal_mode=wal")
+    con.execute("create table answers (id integer primary key, submission_id text unique, payload text)")
+    con.close()
+    bport = free_port()
+    burl = f"http://127.0.0.1:{bport}"
+    worker_class = "gthread" if args.threads > 1 else "sync"
+    bproc = start([sys.executable, "-m", "gunicorn", "--pythonpath", str(ROOT / "benchmarks"),
+                   "-w", str(args.workers), "--threads", str(args.threads), "-k", worker_class,
+                   "--keep-alive", "5", "-b", f"127.0.0.1:{bport}", "server:bare_app()"],
+                  burl, env={"BENCH_BARE_DB": str(bare_db)})
+    try:
+        bare = bare_load(burl, s1["answers_acknowledged"], args.concurrency)
+    finally:
+        stop(bproc)
+    print(f"\n== bare Flask endpoint, one SQLite insert per request (same stack, same client)")
+    print(f"requests per second      {bare['rps']:.0f}")
+    print(f"latency p50/p99          {bare['p50']:.1f} ms / {bare['p99']:.1f} ms")
+    ratio = s1["answers_per_s"] / bare["rps"]
+    print(f"\nratio study/bare         {ratio:.2f}x")
+    ok = (c1["lost"] == c1["duplicated"] == 0 and c2["lost"] == c2["duplicated"] == 0
+          and not s1["errors"] and not result["errors"])
+    print("integrity                " + ("OK: every acknowledged answer stored exactly once"
+                                         if ok else "FAILED"))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
