@@ -324,3 +324,24 @@ def test_concurrent_copies_of_one_answer_store_one_row(app, db_path):
         t.join()
     assert sorted(codes) == [200] * 7 + [201]
     assert table_counts(db_path)["answers"] == 1
+
+
+def test_two_studies_side_by_side(tmp_path, stimulus_dir):
+    a = write_study(tmp_path, stimulus_dir, slug="pilot")
+    b = write_study(tmp_path, stimulus_dir, slug="second", attention=False)
+    db = tmp_path / "two.db"
+    app = create_app({"DATABASE_URL": str(db), "STUDIES": [a, b], "SESSION_COOKIE_SECURE": False})
+    c = app.test_client()
+    assert c.get("/api/studies").get_json() == {"studies": ["pilot", "second"]}
+    p = Participant(app.test_client(), slug="pilot")
+    q = Participant(app.test_client(), slug="second")
+    assert q.state()["total"] == 18  # no repeated trial in the second study
+    r = app.test_client().get("/s/second/api/state", headers=p.headers)
+    assert r.status_code == 403 and "another study" in r.get_json()["error"]
+    p.complete()
+    q.complete()
+    both = load_tables(str(db))
+    assert set(both["participants"].study) == {"pilot", "second"}
+    only = load_tables(str(db), study="second")
+    assert only["participants"].participant.tolist() == [q.public_id]
+    assert set(only["rankings"].participant) == {q.public_id}

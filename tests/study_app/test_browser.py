@@ -68,8 +68,13 @@ SHOTS = os.environ.get("CARISTUDY_SCREENSHOTS")
 
 def shot(page, name):
     if SHOTS:
+        from PIL import Image
+
         Path(SHOTS).mkdir(parents=True, exist_ok=True)
-        page.screenshot(path=str(Path(SHOTS) / f"{name}.png"), full_page=True)
+        path = Path(SHOTS) / f"{name}.png"
+        page.screenshot(path=str(path), full_page=True)
+        # palette PNG: a fifth of the size, no visible loss for flat UI colours
+        Image.open(path).convert("RGB").quantize(colors=128).save(path, optimize=True)
 
 
 class Journey:
@@ -216,11 +221,20 @@ def rank_by_keyboard(j, ranks, layout):
             page.keyboard.press(str(rank))
 
 
+def rank_by_click(j, ranks, layout):
+    """Tap-to-assign: tap a caricature, then the rank box."""
+    page = j.page
+    for pos, rank in ranks.items():
+        page.click(f'#ranking .card[data-position="{pos}"] img')
+        page.click(f'#slots .slot-drop[data-rank="{rank}"]')
+
+
 def do_ranking(j, how, practice):
     identity, layout = j.layout()
     ranks = j.desired_ranks(identity, layout)
     assert j.page.locator("#ranking-submit").is_disabled()
-    (rank_by_drag if how == "drag" else rank_by_keyboard)(j, ranks, layout)
+    {"drag": rank_by_drag, "keyboard": rank_by_keyboard, "click": rank_by_click}[how](
+        j, ranks, layout)
     assert j.page.locator("#ranking-submit").is_enabled()
     if how == "keyboard":
         press_until(j.page, "ranking-submit")
@@ -228,6 +242,7 @@ def do_ranking(j, how, practice):
     else:
         j.page.click("#ranking-submit")
     j.record_ranking(practice, identity, layout, ranks)
+    return identity
 
 
 def do_likert(j, how):
@@ -312,10 +327,11 @@ def test_keyboard_only_participant(page, server):
     assert row.status == "completed" and row.age == 41 and row.gender == "female"
 
 
-def test_reload_resumes_at_the_right_trial(page, server):
+def test_reload_and_lost_connection_resume_at_the_right_trial(page, server):
+    """Taps instead of drags; reloads mid-trial; loses the connection while sending."""
     j = Journey(page, server)
     consent_and_demographics(j, "reload1")
-    run_pages(j, "drag", stop_after=4)  # practice + 3 trials
+    run_pages(j, "click", stop_after=4)  # practice + 3 trials
     j.page.wait_for_selector("#ranking:not([hidden])")
     assert "trial 4 of 13" in j.where()
     # half-done trial, then reload: nothing of it was sent, the same trial comes back
@@ -331,7 +347,15 @@ def test_reload_resumes_at_the_right_trial(page, server):
     page.goto(f"{server['url']}/s/pilot/")
     j.wait_trial()
     assert "trial 4 of 13" in j.where()
-    run_pages(j, "drag")
+    # offline while submitting: the participant is told, the answer goes out once back online
+    page.context.set_offline(True)
+    do_ranking(j, "click", practice=False)
+    page.wait_for_selector("#offline:not([hidden])")
+    shot(page, "9_offline_banner")
+    page.context.set_offline(False)
+    page.wait_for_function("() => document.getElementById('where').textContent.includes('trial 5 of 13')")
+    assert page.locator("#offline").is_hidden()
+    run_pages(j, "click")
     assert page.locator("#completion-code").is_visible()
     check_exported(j, participant_id(server, "PROLIFIC_PID:reload1"))
 
