@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import sys
 
 import click
 
@@ -49,7 +50,9 @@ def build(config_path, out, size, identities, methods, workers, strict, quiet):
         if report.failures and all(c.error_kind == "bad_input" for c in report.failures) and not report.flagged:
             raise BadInput(message)
         click.echo(f"error: {message}", err=True)
-        raise click.exceptions.Exit(1)
+        # SystemExit, not click's Exit: caristudy.cli.main runs click with
+        # standalone_mode=False, where an Exit's code is returned, not used
+        sys.exit(1)
 
 
 @stimuli.command("check")
