@@ -23,7 +23,7 @@ from werkzeug.security import check_password_hash
 
 from .constants import (COMPLETED, DROPPED_AFTER_S, EXCLUDED, IN_PROGRESS, LIKERT,
                         LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, METHODS, RANKING, REFERENCE,
-                        REPEAT, STATUSES, WITHDRAWN)
+                        STATUSES)
 from .db import read_transaction, write_transaction
 from .export import TABLES, load_tables
 from .models import (answers, likert_values, login_failures, participants, rank_values,
