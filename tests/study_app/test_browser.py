@@ -307,6 +307,13 @@ def test_drag_and_drop_participant(page, server):
     shot(page, "1_consent")
     consent_and_demographics(j, "drag1")
     page.wait_for_selector("#instructions:not([hidden])")
+    j.wait_trial()
+    # one card per rank box: dropping on a full box sends its card back where the new one came from
+    slot1 = page.locator('#slots .slot-drop[data-rank="1"]')
+    page.locator('#ranking .card[data-position="1"] img').drag_to(slot1)
+    page.locator('#ranking .card[data-position="2"] img').drag_to(slot1)
+    assert slot1.locator(".card").get_attribute("data-position") == "2"
+    assert page.locator('#pool .card[data-position="1"]').count() == 1
     n = run_pages(j, "drag", screenshots=True)
     assert n == 19  # practice, 12 trials, the repeated trial, 5 Likert pages
     code = page.locator("#completion-code").inner_text()
