@@ -100,3 +100,8 @@ def _contact_sheet(vertices, faces, names, size):
     with Renderer(size * 2) as renderer:
         images = [renderer.render(v, faces, framing=framing) for v in vertices]
     return contact_sheet(images, names, columns=min(len(images), 6), cell=size)
+
+
+# `caristudy faces from-photo` lives with the photo pipeline (MediaPipe is imported only when it runs)
+from generators.photo.cli import from_photo  # noqa: E402
+faces.add_command(from_photo)

@@ -1,0 +1,285 @@
+"""Which point of the face set's surface each MediaPipe landmark sits on.
+
+Found once, by running the landmark detector on renders of the population's
+mean face from several views (yaw x pitch), casting each detected landmark's
+pixel ray through the renderer's camera onto the mesh, and combining the hits
+of all views.  MediaPipe's landmarks come in left/right mirror pairs (found
+here by matching the hits to their reflections), so each pair is made exactly
+mirror-symmetric.  A landmark whose hits wander between views (the face
+contour slides along the silhouette as the head turns) gets a small weight.
+
+The result for the built-in face set is stored as data
+(``data/mediapipe_landmarks.npz``) so fitting needs neither the renderer nor
+the detector's renders; another topology gets its own, cached in the cache
+directory on first use.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from caristudy.errors import BadInput
+from caristudy.paths import cache_dir
+from generators.photo.landmarks import N_LANDMARKS
+
+DATA_FILE = Path(__file__).parent / "data" / "mediapipe_landmarks.npz"
+FORMAT_VERSION = 1
+RENDER_SIZE = 512
+VIEW_YAWS_DEG = (-30.0, -15.0, 0.0, 15.0, 30.0)
+VIEW_PITCHES_DEG = (-10.0, 0.0, 10.0)
+MIN_HITS = 3                 # landmarks seen on fewer views get no weight
+SPREAD_REF_M = 0.002         # hits wandering this much between views halve a landmark's weight
+HOLE_RGB = (60, 45, 40)      # eye openings are painted dark so the renders look like faces
+SILHOUETTE_MIN_IOU = 0.97    # the back-projection camera must reproduce the render
+# MediaPipe's inner lip contour (upper and lower, corners shared): the mask's
+# mouth is a closed slit, so on an open or smiling mouth these points are not
+# on it; they get INNER_LIP_WEIGHT.
+INNER_LIPS = (78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308,
+              95, 88, 178, 87, 14, 317, 402, 318, 324)
+INNER_LIP_WEIGHT = 0.1
+
+
+@dataclass(frozen=True)
+class Correspondence:
+    """Landmark -> surface point of one topology.
+
+    triangles : (468,) int64, triangle each landmark lies on
+    barycentric : (468, 3) float64, its barycentric coordinates
+    weights : (468,) float64 in [0, 1], reliability in fitting (0 = unused)
+    mirror : (468,) int64, the landmark's left/right partner (itself on the midline)
+    spread : (468,) float64, median distance (m) of the views' hits from their median
+    n_vertices : int; topology_key : str
+    """
+
+    triangles: np.ndarray
+    barycentric: np.ndarray
+    weights: np.ndarray
+    mirror: np.ndarray
+    spread: np.ndarray
+    n_vertices: int
+    topology_key: str
+
+    def points(self, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+        """Landmark positions (..., 468, 3) on meshes (..., n, 3) of this topology."""
+        tri = np.asarray(vertices)[..., faces[self.triangles], :]  # (..., 468, 3, 3)
+        return np.einsum("...lkd,lk->...ld", tri, self.barycentric)
+
+    def vertex_weights(self, faces: np.ndarray):
+        """Sparse (468, n) matrix: landmark = matrix @ vertices."""
+        import scipy.sparse as sp
+
+        rows = np.repeat(np.arange(N_LANDMARKS), 3)
+        cols = faces[self.triangles].ravel()
+        return sp.csr_matrix((self.barycentric.ravel(), (rows, cols)), shape=(N_LANDMARKS, self.n_vertices))
+
+    def save(self, path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        np.savez_compressed(tmp, version=FORMAT_VERSION, triangles=self.triangles,
+                            barycentric=self.barycentric, weights=self.weights, mirror=self.mirror,
+                            spread=self.spread, n_vertices=self.n_vertices,
+                            topology_key=self.topology_key)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path) -> "Correspondence":
+        d = np.load(path)
+        if int(d["version"]) != FORMAT_VERSION:
+            raise BadInput(f"{path}: landmark correspondence format {int(d['version'])}, "
+                           f"expected {FORMAT_VERSION}")
+        return cls(triangles=d["triangles"], barycentric=d["barycentric"], weights=d["weights"],
+                   mirror=d["mirror"], spread=d["spread"], n_vertices=int(d["n_vertices"]),
+                   topology_key=str(d["topology_key"]))
+
+
+def load_correspondence(face_set=None) -> Correspondence:
+    """The stored correspondence of a face set (default: the built-in one).
+
+    A face set of another topology gets one built from its mean face (needs
+    MediaPipe and the renderer) and cached in the cache directory.
+    """
+    if face_set is None:
+        from generators.faces import default_face_set
+
+        face_set = default_face_set()
+    return _load_for(face_set.topology_key, face_set)
+
+
+@lru_cache(maxsize=4)
+def _load_for(key: str, face_set) -> Correspondence:
+    for path in (DATA_FILE, cache_dir("photo") / f"landmarks_{key}.npz"):
+        if path.exists():
+            corr = Correspondence.load(path)
+            if corr.topology_key == key:
+                return corr
+    corr = build_correspondence(face_set.stats.mean, face_set.faces, topology_key=key)
+    corr.save(cache_dir("photo") / f"landmarks_{key}.npz")
+    return corr
+
+
+def _pitch_matrix(degrees: float) -> np.ndarray:
+    a = np.radians(degrees)
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def vertex_mirror(vertices: np.ndarray) -> np.ndarray:
+    """(n,) index of each vertex's mirror image (x -> -x) on a symmetric face."""
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, float)
+    centre = np.median(v[:, 0])
+    _, idx = cKDTree(v).query(np.column_stack([2 * centre - v[:, 0], v[:, 1], v[:, 2]]))
+    return idx.astype(np.int64)
+
+
+def build_correspondence(mean: np.ndarray, faces: np.ndarray, *, topology_key: str | None = None,
+                         progress: bool = False) -> Correspondence:
+    """Find the landmark correspondence from renders of ``mean`` (a face facing +z, +y up).
+
+    Raises
+    ------
+    RuntimeError if the renderer's camera does not match the back-projection
+    (its silhouettes differ), or if too few views show a face.
+    """
+    import trimesh
+    from tqdm import tqdm
+
+    from generators.faces.faceset import topology_key as topo_key
+    from generators.photo.landmarks import _detector
+    from stimuli.cartoon import Cartoon
+    from stimuli.render import Framing, Renderer, RenderSettings, yaw_matrix
+
+    mean = np.asarray(mean, float)
+    faces = np.asarray(faces, np.int64)
+    framing = Framing.of(mean)
+    settings = RenderSettings(size=RENDER_SIZE, cartoon=Cartoon.off())
+    centre = np.asarray(framing.centre)
+    detector = _detector()
+    hits = [[] for _ in range(N_LANDMARKS)]
+    views = [(y, p) for y in VIEW_YAWS_DEG for p in VIEW_PITCHES_DEG]
+    with Renderer(settings=settings) as renderer:
+        for yaw, pitch in tqdm(views, desc="landmark views", disable=not progress, leave=False):
+            pitched = (mean - centre) @ _pitch_matrix(pitch).T + centre
+            image = renderer.render(pitched, faces, yaw=yaw, framing=framing)
+            rotation = yaw_matrix(yaw) @ _pitch_matrix(pitch)
+            camera_space = (mean - centre) @ rotation.T
+            foreground = _paint_holes(image, settings.background)
+            _check_camera(camera_space, faces, framing, foreground)
+            with detector.lock:
+                result = detector.mesh.process(image)
+            if not result.multi_face_landmarks:
+                continue
+            lm = np.array([[q.x, q.y] for q in result.multi_face_landmarks[0].landmark[:N_LANDMARKS]])
+            origins, directions = _rays(lm, framing)
+            mesh = trimesh.Trimesh(camera_space, faces, process=False)
+            loc, ray_idx, _ = mesh.ray.intersects_location(origins, directions, multiple_hits=False)
+            for k, point in zip(ray_idx, loc @ rotation + centre):
+                hits[k].append(point)
+    n_hits = np.array([len(h) for h in hits])
+    if (n_hits >= MIN_HITS).sum() < N_LANDMARKS // 2:
+        raise RuntimeError(f"the landmark detector found the rendered mean face on too few views "
+                           f"({int(n_hits.max(initial=0))} of {len(views)})")
+    median = np.array([np.median(h, axis=0) if len(h) else np.full(3, np.nan) for h in hits])
+    x0 = float(np.median(mean[:, 0]))
+    mirror = _landmark_mirror_pairs(median, x0)
+    reflect = np.array([-1.0, 1.0, 1.0])
+    spread = np.zeros(N_LANDMARKS)
+    points = np.zeros((N_LANDMARKS, 3))
+    for i in range(N_LANDMARKS):
+        # a landmark's hits and its partner's reflected hits describe one point
+        own = np.asarray(hits[i]).reshape(-1, 3)
+        partner = np.asarray(hits[mirror[i]]).reshape(-1, 3)
+        pts = np.concatenate([own, (partner - [x0, 0, 0]) * reflect + [x0, 0, 0]])
+        if not len(pts):
+            continue
+        points[i] = np.median(pts, axis=0)
+        spread[i] = np.median(np.linalg.norm(pts - points[i], axis=1))
+    usable = (n_hits >= MIN_HITS) & (n_hits[mirror] >= MIN_HITS)
+    # exact symmetry: partner points are reflections of each other
+    sym = (points + ((points[mirror] - [x0, 0, 0]) * reflect + [x0, 0, 0])) / 2.0
+    sym[mirror == np.arange(N_LANDMARKS), 0] = x0
+    mesh = trimesh.Trimesh(mean, faces, process=False)
+    closest, _, tri = trimesh.proximity.closest_point(mesh, sym)
+    bary = trimesh.triangles.points_to_barycentric(mean[faces[tri]], closest)
+    bary = np.clip(bary, 0.0, None)
+    bary /= bary.sum(axis=1, keepdims=True)
+    weights = np.where(usable, 1.0 / (1.0 + (spread / SPREAD_REF_M) ** 2), 0.0)
+    weights[list(INNER_LIPS)] *= INNER_LIP_WEIGHT
+    return Correspondence(triangles=tri.astype(np.int64), barycentric=bary, weights=weights,
+                          mirror=mirror, spread=spread, n_vertices=len(mean),
+                          topology_key=topology_key or topo_key(faces, len(mean)))
+
+
+def _rays(normalised_xy: np.ndarray, framing) -> tuple:
+    """Camera rays (origins, directions) through normalised image points, in camera space."""
+    from stimuli.render import FIELD_OF_VIEW_DEG
+
+    tan_half = np.tan(np.radians(FIELD_OF_VIEW_DEG) / 2.0)
+    x_ndc = 2.0 * normalised_xy[:, 0] - 1.0
+    y_ndc = 1.0 - 2.0 * normalised_xy[:, 1]
+    directions = np.column_stack([x_ndc * tan_half, y_ndc * tan_half, -np.ones(len(x_ndc))])
+    origins = np.tile([0.0, 0.0, framing.camera_distance()], (len(x_ndc), 1))
+    return origins, directions
+
+
+def project_render_camera(camera_space: np.ndarray, framing, size: int) -> np.ndarray:
+    """Pixel coordinates (continuous, x right, y down) of camera-space points in a render."""
+    from stimuli.render import FIELD_OF_VIEW_DEG
+
+    tan_half = np.tan(np.radians(FIELD_OF_VIEW_DEG) / 2.0)
+    depth = framing.camera_distance() - camera_space[:, 2]
+    x_ndc = camera_space[:, 0] / depth / tan_half
+    y_ndc = camera_space[:, 1] / depth / tan_half
+    return np.column_stack([(x_ndc + 1.0) / 2.0 * size, (1.0 - y_ndc) / 2.0 * size])
+
+
+def _paint_holes(image: np.ndarray, background) -> np.ndarray:
+    """Paint background seen through the eye and mouth openings (in place); returns the face mask."""
+    from scipy import ndimage
+
+    bg = np.all(np.abs(image.astype(int) - np.rint(np.asarray(background) * 255)) <= 2, axis=2)
+    labels, _ = ndimage.label(bg)
+    edge = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    outside = np.isin(labels, edge[edge > 0])
+    image[bg & ~outside] = HOLE_RGB
+    return ~outside
+
+
+def _check_camera(camera_space, faces, framing, foreground) -> None:
+    """The mesh projected with our camera model must cover what the renderer drew."""
+    from PIL import Image, ImageDraw
+
+    size = foreground.shape[0]
+    px = project_render_camera(camera_space, framing, size)
+    mask = Image.new("1", (size, size), 0)
+    draw = ImageDraw.Draw(mask)
+    for tri in px[faces]:
+        draw.polygon([tuple(p) for p in tri], fill=1)
+    ours = np.asarray(mask, bool)
+    iou = (ours & foreground).sum() / max((ours | foreground).sum(), 1)
+    if iou < SILHOUETTE_MIN_IOU:
+        raise RuntimeError(f"the renderer's camera no longer matches the back-projection "
+                           f"(silhouette IoU {iou:.3f} < {SILHOUETTE_MIN_IOU})")
+
+
+def _landmark_mirror_pairs(points: np.ndarray, x0: float) -> np.ndarray:
+    """Left/right partner of each landmark: assignment of the points to their reflections."""
+    from scipy.optimize import linear_sum_assignment
+
+    ok = np.isfinite(points).all(axis=1)
+    p = np.where(ok[:, None], points, 0.0)
+    reflected = p * [-1.0, 1.0, 1.0] + [2.0 * x0, 0.0, 0.0]
+    cost = np.linalg.norm(p[:, None, :] - reflected[None, :, :], axis=2)
+    cost[~ok] = 1e3
+    cost[:, ~ok] = 1e3
+    _, partner = linear_sum_assignment(cost)
+    # keep only consistent (involutive) pairs; others are their own partner
+    partner = np.where(partner[partner] == np.arange(len(p)), partner, np.arange(len(p)))
+    partner[~ok] = np.arange(len(p))[~ok]
+    return partner.astype(np.int64)
