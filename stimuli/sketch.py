@@ -602,10 +602,36 @@ def _splat(path: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
         np.add.at(path, (yi[ok], xi[ok]), wt[ok])
 
 
-def _draw_segments(path: np.ndarray, camera: Camera, segments: np.ndarray, near: np.ndarray,
-                   tolerance: float) -> None:
-    """Rasterise 3D segments (s, 2, 3 in camera coordinates) where they are visible
-    (``near``: the z-buffer's minimum over each pixel's 3 x 3 neighbourhood)."""
+def depth_slack(zb: np.ndarray, tolerance: float) -> np.ndarray:
+    """Per-pixel depth allowance of the visibility test.
+
+    A line point on a silhouette grazes its own surface, whose depth at the
+    pixel centre can differ from the point's by the local depth slope times a
+    pixel; the slack is the fixed tolerance plus 1.5 times the largest depth
+    step to a covered neighbour, so silhouettes stay while lines well behind
+    another surface (a cheek behind the nose) are hidden.
+    """
+    finite = np.isfinite(zb)
+    z = np.where(finite, zb, 0.0)
+    slope = np.zeros_like(z)
+    h, w = z.shape
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dx == dy == 0:
+                continue
+            shifted = np.full_like(z, np.nan)
+            ys, yd = slice(max(dy, 0), h + min(dy, 0)), slice(max(-dy, 0), h + min(-dy, 0))
+            xs, xd = slice(max(dx, 0), w + min(dx, 0)), slice(max(-dx, 0), w + min(-dx, 0))
+            shifted[yd, xd] = np.where(finite[ys, xs], z[ys, xs], np.nan)
+            step = np.abs(shifted - z)
+            slope = np.fmax(slope, np.where(finite, step, np.nan))
+    return tolerance + 1.5 * np.nan_to_num(slope)
+
+
+def _draw_segments(path: np.ndarray, camera: Camera, segments: np.ndarray, zb: np.ndarray,
+                   slack: np.ndarray) -> None:
+    """Rasterise 3D segments (s, 2, 3 in camera coordinates) where they are visible:
+    no surface nearer than the point's depth minus ``slack`` at its pixel."""
     if not len(segments):
         return
     a, b = segments[:, 0], segments[:, 1]
@@ -624,10 +650,26 @@ def _draw_segments(path: np.ndarray, camera: Camera, segments: np.ndarray, near:
     x, y, depth = proj(pts)
     size = camera.size
     xi, yi = np.clip(np.rint(x).astype(int), 0, size - 1), np.clip(np.rint(y).astype(int), 0, size - 1)
-    visible = (depth <= near[yi, xi] + tolerance) | ~np.isfinite(near[yi, xi])
+    visible = ~np.isfinite(zb[yi, xi]) | (depth <= zb[yi, xi] + slack[yi, xi])
     inside = (x >= -0.5) & (x <= size - 0.5) & (y >= -0.5) & (y <= size - 0.5)
     keep = visible & inside
     _splat(path, x[keep], y[keep])
+
+
+def _loop_hull(x: np.ndarray, y: np.ndarray, size: int) -> np.ndarray:
+    """(size, size) bool: pixel centres inside the convex hull of projected loop points."""
+    from scipy.spatial import ConvexHull, QhullError
+    from skimage.draw import polygon
+
+    mask = np.zeros((size, size), dtype=bool)
+    pts = np.column_stack([x, y])
+    try:
+        hull = pts[ConvexHull(pts).vertices]
+    except QhullError:          # a loop seen edge-on projects to a line
+        return mask
+    rr, cc = polygon(hull[:, 1], hull[:, 0], shape=mask.shape)
+    mask[rr, cc] = True
+    return mask
 
 
 @dataclass(frozen=True)
@@ -691,18 +733,16 @@ def mesh_feature_lines(vertices, faces, *, yaw: float | None = None, framing=Non
     for f_idx, bary in chains:
         pts = np.einsum("mk,mkd->md", bary, cam[faces[f_idx]])
         segments.append(np.stack([pts[:-1], pts[1:]], axis=1))
-    near = ndimage.minimum_filter(zb, size=3, mode="nearest")
+    slack = depth_slack(zb, tolerance)
     for seg in segments:
-        _draw_segments(path, camera, np.asarray(seg).reshape(-1, 2, 3), near, tolerance)
+        _draw_segments(path, camera, np.asarray(seg).reshape(-1, 2, 3), zb, slack)
     path = ndimage.gaussian_filter(path, 0.45 * line_width) * (2.0 * line_width)
     coverage = np.isfinite(zb)
     holes = opening_masks(coverage)
     eyes = []
     if openings_topo is not None:
         for loop in (openings_topo.eye_left, openings_topo.eye_right):
-            cx, cy = x[loop].mean(), y[loop].mean()
-            hit = [o for o in holes if o[int(np.clip(round(cy), 0, size - 1)), int(np.clip(round(cx), 0, size - 1))]]
-            eyes.append(hit[0] if hit else np.zeros((size, size), dtype=bool))
+            eyes.append(_loop_hull(x[loop], y[loop], size) & ~coverage)
     return FeatureLines(np.clip(path, 0.0, 1.0), coverage, eyes, holes)
 
 
