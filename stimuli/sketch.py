@@ -397,13 +397,18 @@ def sketch_image(rgb: np.ndarray, *, seed: int, window: float | None = None,
     background : RGB of the background (default: the median border colour)
     """
     rgb = _check_rgb(rgb)
-    style = (style or SketchStyle()).scaled(rgb.shape[0])
+    size = rgb.shape[0]
+    # small images are sketched at the reference size and reduced (see sketch_mesh)
+    draw = max(size, REFERENCE_SIZE) if rgb.shape[0] == rgb.shape[1] else size
+    big = _resize(rgb, draw) if draw != size else rgb
+    style = (style or SketchStyle()).scaled(draw)
     if window is not None:
-        style = style.with_(window=float(window))
-    outline, edges = image_feature_lines(rgb, background=background)
-    fg = foreground_mask(rgb, background)
+        style = style.with_(window=float(window) * draw / size)
+    outline, edges = image_feature_lines(big, background=background)
+    fg = foreground_mask(big, background)
     fill = _fill_from_openings(opening_masks(fg), None, style.fill)
-    return sketch_from_paths(np.maximum(outline, edges), None, seed=seed, style=style, fill_mask=fill)
+    out = sketch_from_paths(np.maximum(outline, edges), None, seed=seed, style=style, fill_mask=fill)
+    return _resize(out, size) if draw != size else out
 
 
 def _check_rgb(rgb) -> np.ndarray:
@@ -775,21 +780,33 @@ def sketch_mesh(vertices, faces, *, seed: int, yaw: float | None = None, framing
 
     yaw = STUDY_YAW_DEG if yaw is None else float(yaw)
     framing = framing or Framing.of(np.asarray(vertices, float), yaw=yaw)
-    scaled = style.scaled(size)
-    lines = mesh_feature_lines(vertices, faces, yaw=yaw, framing=framing, size=size,
+    # small sketches are drawn at the reference size and reduced: strokes of a
+    # pixel or two would otherwise turn into rows of dots
+    draw = max(int(size), REFERENCE_SIZE)
+    scaled = style.scaled(draw)
+    lines = mesh_feature_lines(vertices, faces, yaw=yaw, framing=framing, size=draw,
                                crease_deg=style.crease_deg, reference=reference,
-                               line_width=max(1.0, size / REFERENCE_SIZE))
+                               line_width=draw / REFERENCE_SIZE)
     extra = None
     if style.image_edges:
         if shaded is None and renderer is not None:
             shaded = renderer.render(vertices, faces, yaw=yaw, framing=framing)
         if shaded is not None:
-            _, edges = image_feature_lines(_check_rgb(shaded))
+            _, edges = image_feature_lines(_resize(_check_rgb(shaded), draw))
             # edges already drawn as main lines are not repeated in grey
             edges = edges * (ndimage.maximum_filter(lines.main, size=5) < PATH_THRESHOLD)
             extra = edges * lines.coverage
     fill = _fill_from_openings(lines.openings, lines.eyes or None, style.fill)
-    return sketch_from_paths(lines.main, extra, seed=seed, style=scaled, fill_mask=fill)
+    return _resize(sketch_from_paths(lines.main, extra, seed=seed, style=scaled, fill_mask=fill), int(size))
+
+
+def _resize(rgb: np.ndarray, size: int) -> np.ndarray:
+    """Square RGB image resized to ``size`` (Lanczos), unchanged if it already has that size."""
+    if rgb.shape[0] == size and rgb.shape[1] == size:
+        return rgb
+    from PIL import Image
+
+    return np.asarray(Image.fromarray(rgb).resize((size, size), Image.LANCZOS))
 
 
 def render_sketch(renderer, vertices, faces, *, seed: int, yaw: float | None = None, framing=None,
