@@ -12,7 +12,7 @@
    SQLite insert per request, and prints our throughput as a ratio of it.
 
 Usage: python benchmarks/server.py [--participants 200] [--concurrency 50]
-       [--workers 4] [--threads 1]
+       [--workers 2] [--threads 8]
 """
 from __future__ import annotations
 
@@ -187,8 +187,8 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--participants", type=int, default=200)
     ap.add_argument("--concurrency", type=int, default=50)
-    ap.add_argument("--workers", type=int, default=4)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     from study_app.simulator import run

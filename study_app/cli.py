@@ -46,9 +46,9 @@ def _check_port(host: str, port: int) -> None:
 @click.option("--port", default=8000, show_default=True, type=click.IntRange(1, 65535))
 @click.option("--stimuli", default=None, type=click.Path(),
               help="stimulus folder replacing the study file's `stimuli` (one study only)")
-@click.option("--workers", default=4, show_default=True, type=click.IntRange(1, 64),
+@click.option("--workers", default=2, show_default=True, type=click.IntRange(1, 64),
               help="gunicorn worker processes")
-@click.option("--threads", default=1, show_default=True, type=click.IntRange(1, 64),
+@click.option("--threads", default=8, show_default=True, type=click.IntRange(1, 64),
               help="threads per worker (more than 1 selects gunicorn's gthread workers)")
 @click.option("--secure-cookies/--insecure-cookies", default=None,
               help="Secure flag on cookies (default: on, except on a loopback address, "

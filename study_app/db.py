@@ -11,7 +11,14 @@ PostgreSQL is selected by a ``postgresql://`` URL and uses psycopg 3.
 from __future__ import annotations
 
 import contextlib
+import os
+import threading
 from pathlib import Path
+
+try:
+    import fcntl
+except ImportError:  # not POSIX
+    fcntl = None
 
 from sqlalchemy import create_engine, event, inspect
 from sqlalchemy.engine import Engine, make_url
@@ -83,11 +90,60 @@ def _sqlite_events(engine: Engine, synchronous: str) -> None:
         conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
 
+class _WriteLock:
+    """Queue the writers of one SQLite file on a kernel lock (``flock``).
+
+    SQLite's own busy handler polls with sleeps of 1 to 100 ms, so under
+    contention a writer sleeps long after the lock is free; ``flock`` hands
+    the lock over at once.  One lock file next to the database serves all
+    threads and processes; where ``fcntl`` is missing the busy handler stays.
+    """
+
+    def __init__(self, path: str):
+        self.path = path + "-writelock"
+        self.thread_lock = threading.Lock()
+        self.fd = None
+        self.pid = None
+
+    def __enter__(self):
+        self.thread_lock.acquire()
+        try:
+            if fcntl is not None:
+                if self.pid != os.getpid():  # opened again after a fork
+                    self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600)
+                    self.pid = os.getpid()
+                fcntl.flock(self.fd, fcntl.LOCK_EX)
+        except BaseException:
+            self.thread_lock.release()
+            raise
+        return self
+
+    def __exit__(self, *exc):
+        try:
+            if fcntl is not None:
+                fcntl.flock(self.fd, fcntl.LOCK_UN)
+        finally:
+            self.thread_lock.release()
+
+
+_WRITE_LOCKS: dict = {}
+
+
+def _write_lock(engine: Engine):
+    if engine.dialect.name != "sqlite":
+        return contextlib.nullcontext()
+    path = engine.url.database
+    lock = _WRITE_LOCKS.get(path)
+    if lock is None:
+        lock = _WRITE_LOCKS.setdefault(path, _WriteLock(path))
+    return lock
+
+
 @contextlib.contextmanager
 def write_transaction(engine: Engine):
-    """A connection in a write transaction (``BEGIN IMMEDIATE`` on SQLite), committed
-    on success and rolled back on any exception."""
-    with engine.connect() as conn:
+    """A connection in a write transaction (``BEGIN IMMEDIATE`` on SQLite, after
+    taking the write lock), committed on success and rolled back on any exception."""
+    with _write_lock(engine), engine.connect() as conn:
         conn = conn.execution_options(**{_IMMEDIATE: True})
         with conn.begin():
             yield conn
