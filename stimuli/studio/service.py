@@ -1,0 +1,485 @@
+"""What the studio computes, without Flask: identities, caricatures, quality
+flags and the offending triangles behind them.
+
+The identities and the face set the generators use are chosen exactly as
+``caristudy stimuli build`` chooses them (``stimuli/build.py``), so that a
+mesh tuned here is the mesh the build makes from the saved preset:
+
+- built-in faces: identity ``i`` of ``study_faces(n=count, seed=seed)`` (the
+  sample depends on both: the 4 female / 8 male split is drawn for ``count``);
+- ``--faces DIR``: the folder's meshes in name order; the generators then use
+  the built-in face set when the folder shares its topology, else the folder
+  itself (or ``--population`` / ``--caricatures`` when given);
+- a method that takes a ``seed`` (deep) gets ``build seed + identity index``
+  unless the seed is set explicitly.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from caristudy.errors import BadInput
+
+ORIGINAL = "original"
+DEFAULT_COUNT = 12           # the study's identities (stimuli.config.DEFAULT_IDENTITIES)
+MAX_COUNT = 1000             # stimuli.config.MAX_IDENTITIES
+MAX_UPLOADS = 16
+RESULT_CACHE_SIZE = 96       # caricatures kept (about 180 kB each)
+FLAGS_CACHE_SIZE = 64
+BUILTIN = "builtin"
+FOLDER = "folder"
+UPLOAD = "upload"
+
+
+@dataclass(frozen=True)
+class IdentityRef:
+    """Which face: a built-in identity (``seed``, ``count``, ``index``), a
+    mesh of the ``--faces`` folder (``index``) or an uploaded mesh (``name``)."""
+
+    kind: str
+    index: int = 0
+    seed: int = 0
+    count: int = DEFAULT_COUNT
+    name: str = ""
+
+    @property
+    def key(self) -> str:
+        if self.kind == BUILTIN:
+            return f"builtin:s{self.seed}:n{self.count}:i{self.index}"
+        if self.kind == FOLDER:
+            return f"folder:i{self.index}"
+        return f"upload:{self.name}"
+
+    def as_dict(self) -> dict:
+        if self.kind == BUILTIN:
+            return {"kind": BUILTIN, "seed": self.seed, "count": self.count, "index": self.index}
+        if self.kind == FOLDER:
+            return {"kind": FOLDER, "index": self.index}
+        return {"kind": UPLOAD, "name": self.name}
+
+
+def _int(data: dict, key: str, default, low: int, high: int | None = None) -> int:
+    value = data.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        raise BadInput(f"identity {key} must be an integer, got {value!r}")
+    try:
+        number = int(value)
+    except ValueError:
+        raise BadInput(f"identity {key} must be an integer, got {value!r}") from None
+    if number != float(value) or number < low or (high is not None and number > high):
+        bound = f"[{low}, {high}]" if high is not None else f">= {low}"
+        raise BadInput(f"identity {key} must be an integer in {bound}, got {value!r}")
+    return number
+
+
+@dataclass
+class Result:
+    """One generated mesh and how it was made."""
+
+    vertices: np.ndarray
+    given: dict           # parameters passed to caricaturize (what a preset saves, plus auto seed)
+    values: dict          # all resolved values (defaults filled in)
+    seconds: float
+    auto_seed: bool = False
+
+
+@dataclass
+class _LRU:
+    size: int
+    items: OrderedDict = field(default_factory=OrderedDict)
+
+    def get(self, key):
+        if key in self.items:
+            self.items.move_to_end(key)
+            return self.items[key]
+        return None
+
+    def put(self, key, value):
+        self.items[key] = value
+        self.items.move_to_end(key)
+        while len(self.items) > self.size:
+            self.items.popitem(last=False)
+
+
+class Studio:
+    """The studio's state: where faces come from, and the caches.
+
+    Parameters
+    ----------
+    faces : folder of OBJ/PLY meshes in one topology (None: built-in identities)
+    population, caricatures : folders for the generators' face set (see the module docstring)
+    seed : build seed (identity sampling; stochastic methods get seed + index)
+    count : number of identities of the built-in sample
+    """
+
+    def __init__(self, faces=None, population=None, caricatures=None, seed: int = 0,
+                 count: int = DEFAULT_COUNT):
+        self.faces_dir = _folder(faces, "--faces")
+        self.population_dir = _folder(population, "--population")
+        self.caricatures_dir = _folder(caricatures, "--caricatures")
+        if self.caricatures_dir is not None and self.population_dir is None and self.faces_dir is None:
+            raise BadInput("--caricatures needs --population too (the face set it belongs to)")
+        self.seed = _int({"seed": seed}, "seed", 0, 0)
+        self.count = _int({"count": count}, "count", DEFAULT_COUNT, 1, MAX_COUNT)
+        self._lock = threading.RLock()        # generators build lazy caches: one call at a time
+        self._flags_lock = threading.Lock()   # flags are slow: never in front of a mesh
+        self._inputs: dict = {}
+        self._folder_set = None
+        self._generator_set = "unset"
+        self._uploads: dict = OrderedDict()
+        self._results = _LRU(RESULT_CACHE_SIZE)
+        self._flags = _LRU(FLAGS_CACHE_SIZE)
+        self._topologies: dict = {}
+
+    # -- faces ---------------------------------------------------------------
+
+    @property
+    def source(self) -> str:
+        return FOLDER if self.faces_dir is not None else BUILTIN
+
+    def _folder_faces(self):
+        if self._folder_set is None:
+            from generators.faces import FaceSet
+
+            self._folder_set = FaceSet.from_folder(self.faces_dir)
+        return self._folder_set
+
+    def generator_face_set(self):
+        """The face set the generators get (None = their built-in default), as the build picks it."""
+        if self._generator_set == "unset":
+            with self._lock:
+                if self._generator_set == "unset":
+                    self._generator_set = self._pick_generator_set()
+        return self._generator_set
+
+    def _pick_generator_set(self):
+        from generators.faces import FaceSet
+
+        if self.population_dir is not None:
+            return FaceSet.from_folder(self.population_dir, caricatures=self.caricatures_dir)
+        if self.faces_dir is not None and not self._builtin_topology(self._folder_faces()):
+            return FaceSet.from_folder(self.faces_dir, caricatures=self.caricatures_dir)
+        if self.caricatures_dir is not None:
+            raise BadInput("--caricatures needs --population too (the face set it belongs to)")
+        return None
+
+    @staticmethod
+    def _builtin_topology(fs) -> bool:
+        from generators.faces import load_face_model
+
+        model = load_face_model()
+        return fs.n_vertices == len(model.template) and np.array_equal(model.faces, fs.faces)
+
+    def quality_face_set(self):
+        fs = self.generator_face_set()
+        if fs is None:
+            from generators.faces import default_face_set
+            fs = default_face_set()
+        return fs
+
+    def parse_identity(self, data) -> IdentityRef:
+        """An :class:`IdentityRef` from the page's JSON (BadInput names the bad field)."""
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise BadInput(f"identity must be an object, got {data!r}")
+        kind = data.get("kind", self.source)
+        if kind == UPLOAD:
+            name = str(data.get("name", ""))
+            if name not in self._uploads:
+                raise BadInput(f"no uploaded mesh named {name!r} (upload it first)")
+            return IdentityRef(UPLOAD, name=name)
+        if kind == FOLDER:
+            if self.faces_dir is None:
+                raise BadInput("this studio has no --faces folder")
+            n = len(self._folder_faces())
+            return IdentityRef(FOLDER, index=_int(data, "index", 0, 0, n - 1))
+        if kind != BUILTIN:
+            raise BadInput(f"identity kind must be builtin, folder or upload, got {kind!r}")
+        count = _int(data, "count", self.count, 1, MAX_COUNT)
+        return IdentityRef(BUILTIN, seed=_int(data, "seed", self.seed, 0),
+                           count=count, index=_int(data, "index", 0, 0, count - 1))
+
+    def _builtin_inputs(self, seed: int, count: int):
+        key = (seed, count)
+        if key not in self._inputs:
+            from generators.faces import load_face_model, study_faces
+
+            names, vertices, _ = study_faces(n=count, seed=seed)
+            if len(self._inputs) > 8:
+                self._inputs.pop(next(iter(self._inputs)))
+            self._inputs[key] = (list(names), np.asarray(vertices, np.float64),
+                                 np.asarray(load_face_model().faces, np.int64))
+        return self._inputs[key]
+
+    def identities(self, seed: int | None = None, count: int | None = None) -> list:
+        """``[{"identity": {...}, "name", "label"}]`` of the current face source."""
+        if self.source == FOLDER:
+            fs = self._folder_faces()
+            listed = [{"identity": IdentityRef(FOLDER, index=i).as_dict(), "name": f"id{i + 1:02d}",
+                       "label": f"id{i + 1:02d} ({n})"} for i, n in enumerate(fs.names)]
+        else:
+            ref = self.parse_identity({"kind": BUILTIN, "seed": self.seed if seed is None else seed,
+                                       "count": self.count if count is None else count})
+            names, _, _ = self._builtin_inputs(ref.seed, ref.count)
+            listed = [{"identity": IdentityRef(BUILTIN, i, ref.seed, ref.count).as_dict(), "name": n,
+                       "label": f"{n} (seed {ref.seed}, {ref.count} identities)"}
+                      for i, n in enumerate(names)]
+        listed += [{"identity": IdentityRef(UPLOAD, name=n).as_dict(), "name": n,
+                    "label": f"{n} (uploaded)"} for n in self._uploads]
+        return listed
+
+    def original(self, ref: IdentityRef):
+        """``(vertices (n, 3) float64, faces (f, 3) int64)`` of an identity."""
+        if ref.kind == BUILTIN:
+            _, vertices, faces = self._builtin_inputs(ref.seed, ref.count)
+            return vertices[ref.index], faces
+        if ref.kind == FOLDER:
+            fs = self._folder_faces()
+            return np.asarray(fs.vertices[ref.index], np.float64), np.asarray(fs.faces, np.int64)
+        return self._uploads[ref.name]
+
+    def add_upload(self, filename: str, data: bytes) -> IdentityRef:
+        """Read an uploaded OBJ/PLY mesh (kept in memory); BadInput names the problem."""
+        import tempfile
+
+        from generators.faces import read_mesh
+        from generators.faces.faceset import validate_mesh
+
+        suffix = Path(filename or "").suffix.lower()
+        if suffix not in (".ply", ".obj"):
+            raise BadInput(f"{filename!r}: upload a .ply or .obj mesh")
+        stem = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in Path(filename).stem)[:40] or "mesh"
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / f"upload{suffix}"
+            path.write_bytes(data)
+            vertices, faces = read_mesh(path)
+        validate_mesh(vertices, faces, filename)
+        with self._lock:
+            name = stem
+            k = 2
+            while name in self._uploads:
+                name, k = f"{stem}-{k}", k + 1
+            self._uploads[name] = (np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
+            while len(self._uploads) > MAX_UPLOADS:
+                self._uploads.popitem(last=False)
+        return IdentityRef(UPLOAD, name=name)
+
+    # -- topology ------------------------------------------------------------
+
+    def topology_key(self, faces) -> str:
+        from generators.faces.faceset import topology_key
+
+        f = np.asarray(faces, np.int64)
+        key = topology_key(f, int(f.max()) + 1)
+        if key not in self._topologies:
+            self._topologies[key] = f
+        return key
+
+    def topology(self, key: str) -> dict:
+        """Triangles of a topology the page was told about, with fixed vertices and regions
+        when it is the generator face set's."""
+        if key not in self._topologies:
+            raise BadInput(f"unknown topology {key!r}")
+        faces = self._topologies[key]
+        fs = self.quality_face_set()
+        if np.array_equal(faces, fs.faces):
+            border, regions = np.asarray(fs.border, np.int64), np.asarray(fs.regions, np.float64)
+        else:
+            from generators import operators as op
+            border, regions = op.boundary_vertices(faces), None
+        return {"faces": faces, "border": border, "regions": regions}
+
+    # -- caricatures -----------------------------------------------------------
+
+    def methods(self) -> list:
+        """What the page needs to build its knobs, one dict per method."""
+        import generators
+        from generators.registry import describe
+
+        out = []
+        for m in generators.METHODS:
+            entry = {"id": m, "summary": describe(m), "study": m in generators.STUDY_METHODS,
+                     "presets": {}, "params": [], "error": None}
+            try:
+                entry["params"] = [_param_dict(p) for p in generators.method_params(m)]
+                entry["presets"] = {p: generators.preset_values(m, p) for p in generators.method_presets(m)}
+            except BadInput as exc:
+                entry["error"] = str(exc)
+            out.append(entry)
+        return out
+
+    def given_params(self, ref: IdentityRef, method: str, params) -> tuple:
+        """Parameters for caricaturize: the page's values (blank = default), the
+        build's automatic seed, validated; returns (given, resolved, auto_seed)."""
+        import generators
+        from stimuli.methods import takes_seed
+
+        if params is None:
+            params = {}
+        if not isinstance(params, dict):
+            raise BadInput(f"params must be an object of name: value, got {params!r}")
+        given = {str(k): v for k, v in params.items() if v is not None and v != ""}
+        auto = False
+        if "seed" not in given and takes_seed(method):
+            given["seed"] = self.seed + (ref.index if ref.kind != UPLOAD else 0)
+            auto = True
+        values = generators.resolve_params(method, given)
+        # numbers as their declared kind, so that the cache key, the page and a
+        # saved preset all see the value caricaturize gets
+        given = {k: values[k] for k in given}
+        return given, values, auto
+
+    def caricature(self, ref: IdentityRef, method: str, params=None) -> Result:
+        """The caricature of ``ref`` by ``method`` (cached); BadInput for bad parameters."""
+        import generators
+
+        if method == ORIGINAL:
+            vertices, _ = self.original(ref)
+            return Result(vertices, {}, {}, 0.0)
+        if method not in generators.METHODS:
+            raise BadInput(f"unknown method {method!r}; methods are {', '.join(generators.METHODS)}")
+        given, values, auto = self.given_params(ref, method, params)
+        key = (ref.key, method, _canonical(values))
+        hit = self._results.get(key)
+        if hit is not None:
+            return Result(hit.vertices, dict(given), dict(values), 0.0, auto)
+        vertices, faces = self.original(ref)
+        face_set = self.generator_face_set()
+        start = time.perf_counter()
+        with self._lock:
+            extra = {"faces": faces} if ref.kind == UPLOAD else {}
+            out = generators.caricaturize(method, vertices, face_set=face_set, **extra, **given)
+        out = np.asarray(out, dtype=np.float64)
+        if out.shape != vertices.shape or not np.isfinite(out).all():
+            raise RuntimeError(f"{method} returned an array of shape {out.shape}"
+                               f"{' with non-finite values' if out.shape == vertices.shape else ''}")
+        result = Result(out, given, values, time.perf_counter() - start, auto)
+        self._results.put(key, result)
+        return result
+
+    def expect_fixed(self, method: str, values: dict) -> bool:
+        from generators import keeps_fixed_vertices
+
+        return method != ORIGINAL and bool(keeps_fixed_vertices(method, values))
+
+    def fixed_vertices(self, ref: IdentityRef) -> np.ndarray:
+        _, faces = self.original(ref)
+        fs = self.quality_face_set()
+        if np.array_equal(faces, fs.faces):
+            return np.asarray(fs.border, np.int64)
+        from generators import operators as op
+        return op.boundary_vertices(faces)
+
+    def fast_flags(self, ref: IdentityRef, method: str, result: Result) -> dict:
+        """The cheap flags, sent with every mesh: flipped triangles and moved
+        fixed vertices, with their indices (a few milliseconds)."""
+        from generators import operators as op
+        from generators.quality import FIXED_TOLERANCE
+
+        original, faces = self.original(ref)
+        n0, _ = op.face_normals_areas(original, faces)
+        n1, _ = op.face_normals_areas(result.vertices, faces)
+        flipped = np.flatnonzero(np.einsum("ij,ij->i", n0, n1) < 0)
+        fixed = self.fixed_vertices(ref)
+        move = np.linalg.norm(result.vertices[fixed] - original[fixed], axis=1) if fixed.size else np.zeros(0)
+        return {"flipped": flipped, "moved_fixed": fixed[move > FIXED_TOLERANCE],
+                "fixed_vertex_movement": float(move.max()) if move.size else 0.0,
+                "expect_fixed": self.expect_fixed(method, result.values),
+                "n_triangles": int(len(faces))}
+
+    def flags(self, ref: IdentityRef, method: str, params=None) -> dict:
+        """The full quality flags (``generators.quality_flags``) of one result, with
+        the offending triangles: ``flipped``, ``self_intersecting`` (triangle
+        indices), ``moved_fixed`` (vertex indices).  Slow (self-intersection
+        search): the page asks for them after the mesh."""
+        import generators
+        from generators import quality
+
+        result = self.caricature(ref, method, params)
+        key = (ref.key, method, _canonical(result.values))
+        hit = self._flags.get(key)
+        if hit is not None:
+            return hit
+        original, faces = self.original(ref)
+        fs = self.quality_face_set()
+        extra = {} if np.array_equal(faces, fs.faces) else {"faces": faces}
+        start = time.perf_counter()
+        with self._flags_lock:
+            flags = generators.quality_flags(original, result.vertices, face_set=fs,
+                                             expect_fixed=self.expect_fixed(method, result.values), **extra)
+            pairs_of = getattr(quality, "self_intersecting_pairs", None)
+            pairs = pairs_of(result.vertices, faces) if pairs_of is not None else np.zeros((0, 2), int)
+        fast = self.fast_flags(ref, method, result)
+        out = _jsonable(flags)
+        out.update({"flipped": fast["flipped"].tolist(), "moved_fixed": fast["moved_fixed"].tolist(),
+                    "self_intersecting": np.unique(np.asarray(pairs, np.int64)).tolist(),
+                    "expect_fixed": fast["expect_fixed"], "seconds": time.perf_counter() - start})
+        self._flags.put(key, out)
+        return out
+
+    def warm_up(self, methods=None) -> dict:
+        """Load the face set and build every method's model once (first calls
+        take seconds); returns {method: error or None}."""
+        import generators
+
+        ref = self.parse_identity({"kind": self.source})
+        report = {}
+        for m in methods or generators.METHODS:
+            try:
+                self.caricature(ref, m, {})
+                report[m] = None
+            except BadInput as exc:
+                report[m] = str(exc)
+        return report
+
+
+def _folder(path, option: str):
+    if path is None:
+        return None
+    p = Path(path).expanduser().resolve()
+    if not p.is_dir():
+        raise BadInput(f"{option} {str(path)!r}: no such folder")
+    return p
+
+
+def _canonical(values: dict) -> str:
+    return json.dumps(_jsonable(values), sort_keys=True, default=str)
+
+
+def _param_dict(p) -> dict:
+    kind = p.kind.__name__ if isinstance(p.kind, type) else str(p.kind)
+    default = p.default if isinstance(p.default, (int, float, str, bool)) or p.default is None else str(p.default)
+    return {"name": p.name, "default": default, "low": p.low, "high": p.high, "kind": kind,
+            "help": p.help, "choices": list(p.choices) if p.choices is not None else None}
+
+
+def _jsonable(value):
+    """Plain JSON types (numpy scalars and arrays converted, NaN/inf as None)."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _jsonable(value.tolist())
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value) if np.isfinite(value) else None
+    if value is None or isinstance(value, str):
+        return value
+    return str(value)
+
+
+def digest(vertices) -> str:
+    """Short hash of a float64 mesh (what the page shows as the result's id)."""
+    return hashlib.sha256(np.ascontiguousarray(vertices, np.float64).tobytes()).hexdigest()[:16]
