@@ -33,7 +33,7 @@ from pathlib import Path
 
 from caristudy.errors import BadInput
 from stimuli.cartoon import Cartoon
-from stimuli.methods import ORIGINAL, known_methods
+from stimuli.methods import CONTRACT_METHODS, ORIGINAL
 from stimuli.render import RenderSettings
 
 DEFAULT_IDENTITIES = 12
@@ -128,7 +128,7 @@ def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=No
     if isinstance(methods, str) or not isinstance(methods, (list, tuple)) \
             or not all(isinstance(m, str) for m in methods):
         raise BadInput(f"{where}: methods must be a list of method ids, got {methods!r}")
-    known = known_methods()
+    known = CONTRACT_METHODS
     bad = [m for m in methods if m != ORIGINAL and m not in known]
     if bad:
         raise BadInput(f"{where}: unknown method {bad[0]!r} (methods are {', '.join(known)})")

@@ -13,7 +13,8 @@ import importlib
 from caristudy.errors import BadInput
 
 ORIGINAL = "original"
-#: The contract ids of ../shared/DESIGN.md, in the paper's order.
+#: The contract ids of ../shared/DESIGN.md, in the paper's order; a build takes
+#: no other (the study app accepts no other, e.g. not the generators' free ``geo``).
 CONTRACT_METHODS = ("edfm", "sela", "geo1", "geo2", "deep")
 ALL_METHODS = (ORIGINAL,) + CONTRACT_METHODS
 
@@ -28,13 +29,6 @@ def generators_api():
     if missing:
         return None, f"generators does not provide {', '.join(missing)} yet"
     return module, None
-
-
-def known_methods() -> tuple:
-    """Method ids a build may ask for (the generators' list when it exists)."""
-    module, _ = generators_api()
-    listed = tuple(getattr(module, "METHODS", ()) or ()) if module is not None else ()
-    return tuple(dict.fromkeys(CONTRACT_METHODS + tuple(m for m in listed if m != ORIGINAL)))
 
 
 def _spec(method: str):
@@ -59,21 +53,32 @@ def declared_params(method: str):
 
 
 def resolve_params(method: str, given: dict) -> dict:
-    """Defaults merged with ``given``, checked against the method's declared
-    parameters when it declares them (unknown names and bad values raise BadInput)."""
+    """Defaults merged with ``given`` (a ``preset`` entry applies that preset first).
+
+    Checked against the method's declared parameters when it declares them:
+    unknown names and bad values raise BadInput.  Without the generators'
+    declarations the values pass through as given.
+    """
+    module, _ = generators_api()
     spec = _spec(method)
     if spec is None:
         return dict(given)
-    if not isinstance(spec, dict) and all(hasattr(p, "coerce") for p in spec):
+    values = dict(given)
+    preset = values.pop("preset", None)
+    if hasattr(module, "resolve_params"):
+        resolved = module.resolve_params(method, values, preset)
+    elif not isinstance(spec, dict) and all(hasattr(p, "coerce") for p in spec):
         from generators.params import resolve
 
-        return resolve(method, spec, given)
-    declared = declared_params(method)
-    unknown = sorted(set(given) - set(declared))
-    if unknown:
-        raise BadInput(f"{method}: unknown parameter {unknown[0]!r}; "
-                       f"known: {', '.join(sorted(declared)) or '(none)'}")
-    return {**declared, **given}
+        resolved = resolve(method, spec, values)
+    else:
+        declared = declared_params(method)
+        unknown = sorted(set(values) - set(declared))
+        if unknown:
+            raise BadInput(f"{method}: unknown parameter {unknown[0]!r}; "
+                           f"known: {', '.join(sorted(declared)) or '(none)'}")
+        resolved = {**declared, **values}
+    return resolved if preset is None else {"preset": preset, **resolved}
 
 
 def takes_seed(method: str) -> bool:

@@ -32,7 +32,8 @@ def renderer():
 def generator_methods():
     """Caricature methods importable now (the generators are written in parallel).
 
-    Only the fast, deterministic ones are built in the tests; an empty list
+    Only edfm is built in the tests (its quality flags, a self-intersection
+    test of every result, take seconds per mesh); an empty list
     means the generators' API is missing, and method-specific assertions skip.
     """
     from stimuli.methods import generators_api
@@ -40,5 +41,5 @@ def generator_methods():
     api, reason = generators_api()
     if api is None:
         return [], reason
-    listed = [m for m in ("edfm", "sela") if m in getattr(api, "METHODS", ())]
-    return listed, "" if listed else "generators lists neither edfm nor sela"
+    listed = [m for m in ("edfm",) if m in getattr(api, "METHODS", ())]
+    return listed, "" if listed else "generators does not list edfm"

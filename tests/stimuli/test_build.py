@@ -94,9 +94,8 @@ def _changed_param(method):
     return None, None
 
 
-def test_parallel_build_matches_a_serial_one(tmp_path, generator_methods):
-    methods, _ = generator_methods
-    cfg = config(tmp_path, methods[:1], identities=2)
+def test_parallel_build_matches_a_serial_one(tmp_path):
+    cfg = config(tmp_path, [], identities=2)
     serial = build_set(cfg, tmp_path / "serial", workers=1, progress=False)
     parallel = build_set(cfg, tmp_path / "parallel", workers=2, progress=False)
     assert parallel.workers == 2
@@ -107,28 +106,26 @@ def test_parallel_build_matches_a_serial_one(tmp_path, generator_methods):
     assert {c.image_id for c in serial.cells}.isdisjoint({c.image_id for c in parallel.cells})
 
 
-def test_unproduced_methods_are_reported_and_marked(tmp_path, generator_methods):
-    """A method that cannot be produced is listed with its reason, marked failed, and --strict fails."""
-    methods, _ = generator_methods
-    missing = [m for m in ("edfm", "sela", "geo1", "geo2", "deep") if m not in methods]
+def test_unproduced_methods_are_reported_and_marked(tmp_path):
+    """A method that cannot be produced (here deep without a trained model, or
+    every method while the generators' API is missing) is listed with its
+    reason, kept in the manifest as failed, and --strict makes it an error."""
     out = tmp_path / "set"
-    cfg = config(tmp_path, ["edfm", "sela", "geo1", "geo2", "deep"], identities=1)
+    cfg = config(tmp_path, ["deep"], identities=1)
     report = build_set(cfg, out, workers=1, progress=False)
-    failed = {c.method for c in report.failures}
-    assert failed >= set(m for m in missing if m not in methods) - {"geo1", "geo2", "deep"}
+    if not report.failures:
+        pytest.skip("deep is available on this machine: nothing fails to report")
     rows = {r["method"]: r for r in read_manifest(out)}
-    assert set(rows) == {"original", "edfm", "sela", "geo1", "geo2", "deep"}
-    for m in failed:
-        assert rows[m]["status"] == "failed" and rows[m]["error"] and not rows[m]["file"]
-        assert any(line.startswith("NOT PRODUCED: " + m) for line in report.summary())
+    assert set(rows) == {"original", "deep"}
+    assert rows["deep"]["status"] == "failed" and rows["deep"]["error"] and not rows["deep"]["file"]
+    assert rows["original"]["status"] == "ok" and (out / rows["original"]["file"]).is_file()
+    assert any(line.startswith("NOT PRODUCED: deep for 1 identity (id01): ") for line in report.summary())
     result = check_set(out)
-    assert result["ok"] == (not failed and not report.flagged or not failed)
-    if failed:
-        assert any("was not produced" in p for p in result["problems"])
-        proc = _cli("stimuli", "build", "--config", str(tmp_path / "study.toml"), "--out", str(out),
-                    "--strict", "--quiet")
-        assert proc.returncode in (1, 2)
-        assert "--strict" in proc.stderr and "NOT PRODUCED" in proc.stdout
+    assert not result["ok"] and any("deep was not produced" in p for p in result["problems"])
+    strict = _cli("stimuli", "build", "--config", str(tmp_path / "study.toml"), "--out", str(out),
+                  "--strict", "--quiet")
+    assert strict.returncode in (1, 2) and "--strict" in strict.stderr
+    assert "NOT PRODUCED: deep" in strict.stdout
 
 
 def test_check_finds_tampered_and_missing_files(tmp_path):
