@@ -4,8 +4,8 @@ Found once, by running the landmark detector on renders of the population's
 mean face from several views (yaw x pitch), casting each detected landmark's
 pixel ray through the renderer's camera onto the mesh, and combining the hits
 of all views.  MediaPipe's landmarks come in left/right mirror pairs (found
-here by matching the hits to their reflections), so each pair is made exactly
-mirror-symmetric.  A landmark whose hits wander between views (the face
+here by matching the detector's landmarks on the frontal render to their
+reflections), so each pair is made exactly mirror-symmetric.  A landmark whose hits wander between views (the face
 contour slides along the silhouette as the head turns) gets a small weight.
 
 The result for the built-in face set is stored as data
@@ -151,7 +151,7 @@ def build_correspondence(mean: np.ndarray, faces: np.ndarray, *, topology_key: s
     from tqdm import tqdm
 
     from generators.faces.faceset import topology_key as topo_key
-    from generators.photo.landmarks import _detector
+    from generators.photo.landmarks import _detector, quiet_native_stderr
     from stimuli.cartoon import Cartoon
     from stimuli.render import Framing, Renderer, RenderSettings, yaw_matrix
 
@@ -162,6 +162,7 @@ def build_correspondence(mean: np.ndarray, faces: np.ndarray, *, topology_key: s
     centre = np.asarray(framing.centre)
     detector = _detector()
     hits = [[] for _ in range(N_LANDMARKS)]
+    frontal = None
     views = [(y, p) for y in VIEW_YAWS_DEG for p in VIEW_PITCHES_DEG]
     with Renderer(settings=settings) as renderer:
         for yaw, pitch in tqdm(views, desc="landmark views", disable=not progress, leave=False):
@@ -171,11 +172,14 @@ def build_correspondence(mean: np.ndarray, faces: np.ndarray, *, topology_key: s
             camera_space = (mean - centre) @ rotation.T
             foreground = _paint_holes(image, settings.background)
             _check_camera(camera_space, faces, framing, foreground)
-            with detector.lock:
+            with detector.lock, quiet_native_stderr():
                 result = detector.mesh.process(image)
             if not result.multi_face_landmarks:
                 continue
-            lm = np.array([[q.x, q.y] for q in result.multi_face_landmarks[0].landmark[:N_LANDMARKS]])
+            lm3 = np.array([[q.x, q.y, q.z] for q in result.multi_face_landmarks[0].landmark[:N_LANDMARKS]])
+            if yaw == 0 and pitch == 0:
+                frontal = lm3
+            lm = lm3[:, :2]
             origins, directions = _rays(lm, framing)
             mesh = trimesh.Trimesh(camera_space, faces, process=False)
             loc, ray_idx, _ = mesh.ray.intersects_location(origins, directions, multiple_hits=False)
@@ -185,9 +189,10 @@ def build_correspondence(mean: np.ndarray, faces: np.ndarray, *, topology_key: s
     if (n_hits >= MIN_HITS).sum() < N_LANDMARKS // 2:
         raise RuntimeError(f"the landmark detector found the rendered mean face on too few views "
                            f"({int(n_hits.max(initial=0))} of {len(views)})")
-    median = np.array([np.median(h, axis=0) if len(h) else np.full(3, np.nan) for h in hits])
+    if frontal is None:
+        raise RuntimeError("the landmark detector did not find the frontal render of the mean face")
     x0 = float(np.median(mean[:, 0]))
-    mirror = _landmark_mirror_pairs(median, x0)
+    mirror = landmark_mirror_pairs(frontal)
     reflect = np.array([-1.0, 1.0, 1.0])
     spread = np.zeros(N_LANDMARKS)
     points = np.zeros((N_LANDMARKS, 3))
@@ -268,18 +273,19 @@ def _check_camera(camera_space, faces, framing, foreground) -> None:
                            f"(silhouette IoU {iou:.3f} < {SILHOUETTE_MIN_IOU})")
 
 
-def _landmark_mirror_pairs(points: np.ndarray, x0: float) -> np.ndarray:
-    """Left/right partner of each landmark: assignment of the points to their reflections."""
+def landmark_mirror_pairs(frontal: np.ndarray) -> np.ndarray:
+    """Left/right partner of each landmark, from the detector's own output on a frontal symmetric face.
+
+    The detector's 3D landmarks (x, y, z) of a symmetric face seen head-on are
+    matched to their reflections about the face's midline (an assignment
+    problem); pairs that are not mutual are treated as midline points.
+    """
     from scipy.optimize import linear_sum_assignment
 
-    ok = np.isfinite(points).all(axis=1)
-    p = np.where(ok[:, None], points, 0.0)
+    p = np.asarray(frontal, float)
+    x0 = np.median(p[:, 0])
     reflected = p * [-1.0, 1.0, 1.0] + [2.0 * x0, 0.0, 0.0]
     cost = np.linalg.norm(p[:, None, :] - reflected[None, :, :], axis=2)
-    cost[~ok] = 1e3
-    cost[:, ~ok] = 1e3
     _, partner = linear_sum_assignment(cost)
-    # keep only consistent (involutive) pairs; others are their own partner
     partner = np.where(partner[partner] == np.arange(len(p)), partner, np.arange(len(p)))
-    partner[~ok] = np.arange(len(p))[~ok]
     return partner.astype(np.int64)

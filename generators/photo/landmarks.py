@@ -15,7 +15,9 @@ misses faces that fill less than about a fifth of the frame:
 """
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 import threading
 import warnings
 from dataclasses import dataclass
@@ -63,7 +65,10 @@ class Landmarks:
 def mediapipe_available() -> bool:
     import importlib.util
 
-    return importlib.util.find_spec("mediapipe") is not None
+    try:
+        return importlib.util.find_spec("mediapipe") is not None
+    except (ImportError, ValueError):
+        return False
 
 
 def _mediapipe():
@@ -92,7 +97,32 @@ class _Detector:
 
 @lru_cache(maxsize=1)
 def _detector() -> _Detector:
-    return _Detector()
+    with quiet_native_stderr():
+        return _Detector()
+
+
+@contextlib.contextmanager
+def quiet_native_stderr():
+    """Silence what MediaPipe's C++ side (TFLite, absl) writes straight to file descriptor 2.
+
+    Its start-up notices would otherwise precede every message of the
+    command line; Python's own ``sys.stderr`` writes are flushed first and
+    restored after.
+    """
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # pytest's capture, notebooks: nothing to silence
+        yield
+        return
+    sys.stderr.flush()
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), fd)
+            yield
+    finally:
+        os.dup2(saved, fd)
+        os.close(saved)
 
 
 def load_photo(path) -> np.ndarray:
@@ -159,7 +189,7 @@ def detect_faces(image) -> list:
     img = check_photo(image)
     det = _detector()
     h, w = img.shape[:2]
-    with det.lock, warnings.catch_warnings():
+    with det.lock, warnings.catch_warnings(), quiet_native_stderr():
         warnings.simplefilter("ignore", UserWarning)  # protobuf's GetPrototype deprecation
         found = _boxes(det.full_range.process(img), w, h) + _boxes(det.short_range.process(img), w, h)
     merged = []
@@ -193,7 +223,7 @@ def detect_landmarks(image, what: str = "photo") -> Landmarks:
                        f"at least {MIN_FACE_PX} px needed)")
     crop, origin, scale = _crop(img, box)
     det = _detector()
-    with det.lock, warnings.catch_warnings():
+    with det.lock, warnings.catch_warnings(), quiet_native_stderr():
         warnings.simplefilter("ignore", UserWarning)
         result = det.mesh.process(crop)
     if not result.multi_face_landmarks:

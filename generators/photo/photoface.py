@@ -9,7 +9,8 @@ import numpy as np
 
 from caristudy.errors import BadInput
 from generators.photo import fit as fit_mod
-from generators.photo.landmarks import Landmarks, check_photo, detect_landmarks, load_photo
+from generators.photo.landmarks import (INSTALL_HINT, Landmarks, check_photo, detect_landmarks, load_photo,
+                                        mediapipe_available)
 from generators.photo.texture import MeshTexturing, apply_style, check_style, texture_from_photo
 
 
@@ -95,6 +96,8 @@ def face_from_photo(image, *, texture_style: str = "natural", face_set=None,
     (the message names the problem), or MediaPipe not being installed.
     """
     check_style(texture_style)
+    if not mediapipe_available():
+        raise BadInput(f"photos need MediaPipe, which is not installed ({INSTALL_HINT})")
     if isinstance(image, (str, Path)):
         what = str(image)
         img = load_photo(image)

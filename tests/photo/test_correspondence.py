@@ -1,0 +1,83 @@
+"""The stored landmark-to-surface correspondence of the built-in face set."""
+import numpy as np
+import pytest
+
+from generators.photo import load_correspondence
+from generators.photo.correspondence import DATA_FILE, project_render_camera, vertex_mirror
+from tests.photo.conftest import needs_mediapipe
+
+# well-known left/right pairs and midline points of MediaPipe's face mesh
+# (eye outer corners, mouth corners, face-oval sides, temples; nose tip, chin, forehead)
+KNOWN_PAIRS = [(33, 263), (133, 362), (61, 291), (234, 454), (127, 356), (162, 389), (70, 300)]
+KNOWN_MIDLINE = [1, 4, 10, 152, 0, 17, 168]
+
+
+@pytest.fixture(scope="module")
+def corr(face_set):
+    return load_correspondence(face_set)
+
+
+def test_stored_data_belongs_to_the_builtin_topology(corr, face_set):
+    assert DATA_FILE.exists()
+    assert corr.topology_key == face_set.topology_key
+    assert corr.n_vertices == face_set.n_vertices
+    assert corr.triangles.shape == (468,) and corr.triangles.max() < len(face_set.faces)
+    assert (corr.barycentric >= 0).all()
+    np.testing.assert_allclose(corr.barycentric.sum(axis=1), 1.0, atol=1e-9)
+    assert ((corr.weights >= 0) & (corr.weights <= 1)).all()
+    # most landmarks are reliable; the face contour, which slides with the view, is not
+    assert np.median(corr.weights) > 0.3
+    assert np.median(corr.spread) < 0.003  # metres
+
+
+def test_mirror_pairs_are_mediapipes(corr, face_set):
+    m = corr.mirror
+    assert np.array_equal(m[m], np.arange(468))  # an involution
+    for a, b in KNOWN_PAIRS:
+        assert m[a] == b and m[b] == a
+    for i in KNOWN_MIDLINE:
+        assert m[i] == i
+    # partners sit at mirror-image points of the (symmetric) mean face
+    p = corr.points(face_set.stats.mean, face_set.faces)
+    reflected = p[m] * [-1.0, 1.0, 1.0]
+    assert np.abs(reflected - p).max() < 1e-3
+
+
+def test_landmarks_sit_where_their_names_say(corr, face_set):
+    p = corr.points(face_set.stats.mean, face_set.faces)
+    nose_tip, chin, forehead = p[1], p[152], p[10]
+    assert nose_tip[2] == pytest.approx(p[:, 2].max(), abs=0.005)  # the most forward point
+    assert chin[1] < nose_tip[1] < forehead[1]
+    # the person's left eye (MediaPipe 263, image right) is at +x
+    assert p[263, 0] > 0.02 and p[33, 0] < -0.02
+
+
+def test_vertex_mirror_map(face_set):
+    mirror = vertex_mirror(face_set.stats.mean)
+    v = face_set.stats.mean
+    assert np.abs(v[mirror] * [-1, 1, 1] - v).max() < 1e-3
+    assert (mirror[mirror] == np.arange(len(v))).mean() > 0.99
+
+
+@needs_mediapipe
+def test_detector_on_a_render_of_the_mean_face_agrees_with_the_stored_data(corr, face_set):
+    """Render the mean face (not one of the stored views), detect, compare with the projection."""
+    from stimuli.cartoon import Cartoon
+    from stimuli.render import Framing, Renderer, RenderSettings, yaw_matrix
+
+    from generators.photo import detect_landmarks
+    from generators.photo.correspondence import _paint_holes
+
+    mean, yaw = face_set.stats.mean, 8.0
+    settings = RenderSettings(size=512, cartoon=Cartoon.off())
+    framing = Framing.of(mean, yaw=yaw)
+    with Renderer(settings=settings) as renderer:
+        image = renderer.render(mean, face_set.faces, yaw=yaw, framing=framing)
+    _paint_holes(image, settings.background)
+    detected = detect_landmarks(image).points
+    camera_space = (corr.points(mean, face_set.faces) - framing.centre) @ yaw_matrix(yaw).T
+    expected = project_render_camera(camera_space, framing, settings.size)
+    err = np.linalg.norm(detected - expected, axis=1)
+    reliable = corr.weights > 0.3
+    face_width = np.ptp(expected[:, 0])
+    assert np.median(err[reliable]) < 0.01 * face_width  # ~3 px on a ~300 px face
