@@ -171,6 +171,7 @@ def upgrade(engine: Engine, revision: str = "head") -> None:
     """Bring the schema up to ``revision`` with Alembic (idempotent)."""
     from alembic import command
 
+    check_connection(engine)
     command.upgrade(alembic_config(engine), revision)
 
 
@@ -181,10 +182,23 @@ def current_revision(engine: Engine) -> str | None:
         return MigrationContext.configure(conn).get_current_revision()
 
 
+def check_connection(engine: Engine) -> None:
+    """Raise ``BadInput`` (one line) when the database cannot be reached."""
+    from sqlalchemy.exc import OperationalError
+
+    try:
+        with engine.connect():
+            pass
+    except OperationalError as exc:
+        reason = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
+        raise BadInput(f"cannot open database {engine.url.render_as_string()}: {reason}") from None
+
+
 def check_schema(engine: Engine) -> None:
     """Raise ``BadInput`` if the database has not been migrated to the current head."""
     from alembic.script import ScriptDirectory
 
+    check_connection(engine)
     head = ScriptDirectory.from_config(alembic_config(engine)).get_current_head()
     if not inspect(engine).has_table("alembic_version") or current_revision(engine) != head:
         raise BadInput(f"database {engine.url.render_as_string()} is not at schema revision "

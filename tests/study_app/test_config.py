@@ -133,6 +133,8 @@ def test_cli_errors_exit_2_with_one_line(tmp_path, stimulus_dir):
     f = write_study(tmp_path, stimulus_dir, extra="trials = 40")
     r = caristudy("serve", "--study", str(f), "--db", str(tmp_path / "d.db"))
     assert r.returncode == 2 and "'trials' is 40" in r.stderr
+    r = caristudy("export", "--db", "postgresql://nobody@127.0.0.1:1/none", "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "cannot open database" in r.stderr and "Traceback" not in r.stderr
     r = caristudy("admin", "set-password", "--db", str(tmp_path / "d.db"), "--password-stdin",
                   input="short\n")
     assert r.returncode == 2 and "at least 8" in r.stderr
