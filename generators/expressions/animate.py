@@ -97,8 +97,11 @@ def write_animation(path, images, *, fps: float = DEFAULT_FPS, hold: int = HOLD_
         raise BadInput(f"{path.parent}: no such folder")
     if suffix == ".gif":
         pil = [Image.fromarray(np.asarray(im)) for im in seq]
-        # one shared adaptive palette keeps the colours from flickering between frames
-        palette = pil[len(pil) // 2].convert("P", palette=Image.ADAPTIVE, colors=255)
+        # one adaptive palette shared by all frames (built from a few of them side
+        # by side) keeps the colours from flickering
+        picks = sorted({0, len(images) // 4, len(images) // 2, 3 * len(images) // 4, len(images) - 1})
+        swatch = Image.fromarray(np.concatenate([np.asarray(images[i]) for i in picks], axis=1))
+        palette = swatch.convert("P", palette=Image.ADAPTIVE, colors=255)
         quant = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in pil]
         quant[0].save(path, save_all=True, append_images=quant[1:], duration=int(round(1000 / fps)),
                       loop=0, optimize=False, disposal=1)

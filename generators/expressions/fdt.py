@@ -230,8 +230,7 @@ def displacement_field(vertices: np.ndarray, expression: str, regions: RegionMod
     frame = face_frame(v, regions.openings)
     u = frame.to_frame(v)
     d = tables.displacement[expression]                                  # (R, 3, 10)
-    q = u[:, None, :] - regions.centres[None]
-    du = np.einsum("nr,nrk,rak->na", regions.weights, monomials(q), d)
+    du = regions.design(u) @ d.transpose(0, 2, 1).reshape(-1, 3)         # (n, R * 10) @ (R * 10, 3)
     return frame.vector_to_world(du)
 
 
