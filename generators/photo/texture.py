@@ -41,12 +41,14 @@ SKIN_MIN_WEIGHT = 0.8         # well-observed "rest" vertices inside the band gi
 SKIN_REGION = 3               # index of "rest" in REGION_NAMES
 BLUR_PER_SPACING = 0.5        # photo blur sigma per projected vertex spacing (anti-aliasing)
 ZBUFFER_CELL_PER_SPACING = 0.5  # occlusion buffer cell, per projected vertex spacing
-ZBUFFER_LEVELS = 4            # barycentric subdivision of each splatted triangle (15 samples)
+ZBUFFER_LEVELS = 3            # barycentric subdivision of each splatted triangle (10 samples)
 SKIN_TEST_BAND = 0.15         # outer band of the hull (fraction of its width) checked for skin colour
 SKIN_TOLERANCE_LAB = (8.0, 16.0)  # CIELAB distances: skin-like below, not at all above
 SKIN_LIGHTNESS_WEIGHT = 0.5   # shading changes lightness more than hue
 FILL_SMOOTHNESS = 1.0         # graph-Laplacian weight of the fill (spreads colour ~ sqrt(1/pull) edges)
 FILL_SKIN_PULL = 0.05         # pull of unobserved vertices towards the skin colour
+FILL_TOLERANCE = 1e-4         # relative residual of the fill's solve
+FILL_MAX_ITERATIONS = 500
 
 
 def check_style(style: str) -> str:
@@ -99,7 +101,7 @@ def observation_weights(vertices, faces, camera, landmark_points, image_size) ->
     facing = (vertex_normals(vertices, faces) * camera.towards_camera(vertices)).sum(axis=1)
     weight = _smoothstep(facing, *FACING_RANGE)
 
-    weight = weight * ~occluded(px, depth, faces)
+    weight = weight * ~occluded(px, depth, faces, facing)
 
     inside_image = (px[:, 0] >= 0.5) & (px[:, 0] <= w - 0.5) & (px[:, 1] >= 0.5) & (px[:, 1] <= h - 0.5)
     weight = weight * inside_image
@@ -113,33 +115,37 @@ def observation_weights(vertices, faces, camera, landmark_points, image_size) ->
     # orientation: inward normals must point at the hull's centroid
     if ((hull.mean(axis=0) - a) * inward).sum(axis=1).mean() < 0:
         inward = -inward
-    signed = ((px[:, None, :] - a[None]) * inward[None]).sum(axis=2).min(axis=1)
+    signed = np.full(len(px), -np.inf)
+    seen = weight > 0
+    signed[seen] = ((px[seen, None, :] - a[None]) * inward[None]).sum(axis=2).min(axis=1)
     inset = signed / float(np.ptp(hull[:, 0]))
     weight = weight * np.clip(inset / HULL_MARGIN, 0.0, 1.0)
     return weight, inset
 
 
-def occluded(px: np.ndarray, depth: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def occluded(px: np.ndarray, depth: np.ndarray, faces: np.ndarray, facing: np.ndarray) -> np.ndarray:
     """(n,) bool: vertices behind another part of the surface (a z-buffer of the triangles).
 
-    The buffer's cells are about half a projected vertex spacing wide; each
-    triangle is splatted as ``ZBUFFER_SAMPLES`` barycentric samples, enough to
-    cover the cells it spans.
+    Only triangles with a vertex facing the camera are drawn (the mask is seen
+    from its front; its back faces lie behind it).  The buffer's cells are
+    about half a projected vertex spacing wide and each triangle is splatted
+    as barycentric samples, enough to cover the cells it spans.
     """
-    spacing = float(np.median(np.linalg.norm(px[faces[:, 1]] - px[faces[:, 0]], axis=1)))
+    drawn = faces[facing[faces].max(axis=1) > 0]
+    if not len(drawn):
+        return np.ones(len(px), dtype=bool)
+    tri_px = px[drawn]                                   # (f, 3, 2)
+    spacing = float(np.median(np.linalg.norm(tri_px[:, 1] - tri_px[:, 0], axis=1)))
     cell = max(ZBUFFER_CELL_PER_SPACING * spacing, 0.25)
-    bary = _SAMPLES
-    tri_px = px[faces]                       # (f, 3, 2)
-    tri_d = depth[faces]                     # (f, 3)
-    pts = np.einsum("sk,fkd->fsd", bary, tri_px).reshape(-1, 2)
-    dep = (tri_d @ bary.T).ravel()
     lo = px.min(axis=0)
-    ij = np.floor((pts - lo) / cell).astype(np.int64)
-    cols = int(ij[:, 0].max()) + 2
-    rows = int(ij[:, 1].max()) + 2
+    pts = np.matmul(_SAMPLES, (tri_px - lo) / cell)     # (f, s, 2) in cells
+    dep = depth[drawn] @ _SAMPLES.T                      # (f, s)
+    ij = pts.reshape(-1, 2).astype(np.int64)             # non-negative: floor
+    vij = ((px - lo) / cell).astype(np.int64)
+    cols = int(max(ij[:, 0].max(), vij[:, 0].max())) + 1
+    rows = int(max(ij[:, 1].max(), vij[:, 1].max())) + 1
     zbuf = np.full(rows * cols, np.inf)
-    np.minimum.at(zbuf, ij[:, 1] * cols + ij[:, 0], dep)
-    vij = np.floor((px - lo) / cell).astype(np.int64)
+    np.minimum.at(zbuf, ij[:, 1] * cols + ij[:, 0], dep.ravel())
     nearest = zbuf[vij[:, 1] * cols + vij[:, 0]]
     return depth > nearest + OCCLUSION_TOLERANCE_M
 
@@ -189,6 +195,36 @@ class MeshTexturing:
                    laplacian=lap.tocsc())
 
 
+def _block_cg(a, b: np.ndarray, x: np.ndarray, inverse_diagonal: np.ndarray) -> np.ndarray:
+    """Jacobi-preconditioned conjugate gradients for A X = B, all columns at once.
+
+    Works on (columns, n) arrays: row-wise reductions are an order of
+    magnitude faster than column-wise ones on (n, 3) arrays.
+    """
+    b, x = np.ascontiguousarray(b.T), np.ascontiguousarray(x.T)
+
+    def apply(v):
+        return np.stack([a @ row for row in v])
+
+    r = b - apply(x)
+    z = inverse_diagonal * r
+    p = z.copy()
+    rz = (r * z).sum(axis=1)
+    limit = (FILL_TOLERANCE * np.linalg.norm(b, axis=1)) ** 2
+    for _ in range(FILL_MAX_ITERATIONS):
+        if ((r * r).sum(axis=1) <= limit).all():
+            break
+        ap = apply(p)
+        alpha = rz / np.maximum((p * ap).sum(axis=1), 1e-300)
+        x += alpha[:, None] * p
+        r -= alpha[:, None] * ap
+        z = inverse_diagonal * r
+        rz_new = (r * z).sum(axis=1)
+        p = z + (rz_new / np.maximum(rz, 1e-300))[:, None] * p
+        rz = rz_new
+    return x.T
+
+
 def skin_likeness(colors: np.ndarray, skin: np.ndarray) -> np.ndarray:
     """(n,) in [0, 1]: closeness of colours to the skin colour in CIELAB (lightness half-weighted)."""
     import cv2
@@ -208,7 +244,6 @@ def texture_from_photo(image, vertices, camera, landmark_points, mesh: MeshTextu
     skin : (3,) the median skin colour the unobserved parts fade to
     """
     from scipy.sparse import diags
-    from scipy.sparse.linalg import splu
 
     faces = mesh.faces
     vertices = np.asarray(vertices, float)
@@ -233,8 +268,12 @@ def texture_from_photo(image, vertices, camera, landmark_points, mesh: MeshTextu
     anchor_w = weight + w_m
     anchor = (weight[:, None] * sampled + w_m[:, None] * sampled[mesh.mirror]) / np.maximum(anchor_w, 1e-12)[:, None]
     # unobserved parts: screened diffusion from the anchors, fading to the skin colour
-    system = (diags(anchor_w + FILL_SKIN_PULL) + FILL_SMOOTHNESS * mesh.laplacian).tocsc()
+    # (symmetric positive definite: conjugate gradients, from the skin colour, with a
+    # Jacobi preconditioner; a direct factorisation costs ten times more here)
+    diagonal = anchor_w + FILL_SKIN_PULL
+    system = (diags(diagonal) + FILL_SMOOTHNESS * mesh.laplacian).tocsr()
+    inverse_diagonal = 1.0 / (diagonal + FILL_SMOOTHNESS * mesh.laplacian.diagonal())
     rhs = anchor_w[:, None] * anchor + FILL_SKIN_PULL * skin[None, :]
-    filled = splu(system).solve(rhs)
+    filled = _block_cg(system, rhs, np.tile(skin, (len(rhs), 1)), inverse_diagonal)
     colors = anchor_w[:, None] * anchor + (1.0 - anchor_w[:, None]) * filled
     return np.clip(colors, 0.0, 1.0), weight, skin
