@@ -345,3 +345,34 @@ def test_two_studies_side_by_side(tmp_path, stimulus_dir):
     only = load_tables(str(db), study="second")
     assert only["participants"].participant.tolist() == [q.public_id]
     assert set(only["rankings"].participant) == {q.public_id}
+
+
+def test_random_junk_never_gives_a_500(client, db_path):
+    """Seeded junk in every field of every endpoint: always a 4xx JSON error, never a 500."""
+    rng = np.random.default_rng(11)
+    p = Participant(client)
+    p.demographics()
+    st = p.state()
+    junk = [None, True, -1, 0, 2**70, 3.5, "", "x" * 300, [], [1, 2], {}, {"a": 1},
+            [1, 2, 3, 4, 5], {"identity": 9}, "../../etc/passwd", "\u0000\u202e"]
+    fields = ["trial_id", "submission_id", "rt_ms", "ranks", "scores", "age", "gender",
+              "consent", "params", "extra"]
+    before = table_counts(db_path)
+    for _ in range(300):
+        body = {f: junk[rng.integers(len(junk))] for f in fields if rng.random() < 0.5}
+        if rng.random() < 0.5:
+            body.setdefault("trial_id", st["trial"]["id"])
+        path = ["answers", "demographics", "withdraw"][rng.integers(3)] if rng.random() < 0.9 else "participants"
+        if path in ("withdraw", "participants"):
+            body.pop("consent", None)  # a real withdrawal or enrolment is not junk
+            path = "answers"
+        r = p.post(path, body)
+        if r.status_code < 400:  # only a harmless repeat of what is stored may pass
+            assert r.get_json()["status"] == "duplicate", (path, body)
+            continue
+        assert r.status_code < 500, (path, body, r.status_code, r.get_json())
+        assert "error" in r.get_json()
+    for raw in (b"", b"[", b"\xff\xfe", b"null", b"1e999999"):
+        r = client.post("/s/pilot/api/answers", data=raw, headers=dict(p.headers, **{"Content-Type": "application/json"}))
+        assert 400 <= r.status_code < 500, (raw, r.status_code)
+    assert table_counts(db_path) == before
