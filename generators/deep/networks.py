@@ -7,7 +7,7 @@ features are (batch, vertices, channels).  Domains are integers
 - :class:`SpiralConv`: gather each vertex's spiral of neighbours, one linear layer.
 - :class:`Generator`: spiral encoder down to a coarse content code, decoder back
   up with AdaIN style injection at every level; predicts a displacement added
-  to the input, so that an untrained generator is the identity.
+  to the input, so that an untrained generator is close to the identity.
 - :class:`MappingNetwork`: latent code -> style code, one head per domain.
 - :class:`StyleEncoder`: mesh -> style code, one head per domain.
 - :class:`Discriminator`: mesh -> one real/fake logit per domain.
@@ -22,6 +22,7 @@ from torch.nn import functional as F
 
 DOMAINS = ("face", "caricature")
 LEAK = 0.2
+OUT_INIT_GAIN = 0.1   # initial displacement scale of the generator's last layer
 
 
 @dataclass(frozen=True)
@@ -147,7 +148,8 @@ class Generator(nn.Module):
         self.dec_convs = nn.ModuleList([SpiralConv(ch[l + 1], ch[l], spiral_length) for l in range(depth)])
         self.dec_norms = nn.ModuleList([AdaIN(cfg.style_dim, ch[l]) for l in range(depth)])
         self.out = SpiralConv(ch[0], 3, spiral_length)
-        nn.init.zeros_(self.out.linear.weight)  # start as the identity map
+        with torch.no_grad():  # start close to the identity map (small displacements)
+            self.out.linear.weight.mul_(OUT_INIT_GAIN)
 
     def forward(self, x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         depth = self.cfg.content_level

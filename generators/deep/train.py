@@ -53,8 +53,9 @@ class TrainConfig:
 
     iterations: int = 3000
     batch_size: int = 8
-    lr: float = 3e-4
-    lr_mapping: float = 3e-6      # StarGAN v2: the mapping network learns 100x slower
+    lr: float = 1e-3
+    lr_mapping: float = 1e-5      # StarGAN v2: the mapping network learns 100x slower
+    cross_domain: bool = True     # target = the other domain (two domains: same-domain is reconstruction)
     beta1: float = 0.0
     beta2: float = 0.99
     weight_decay: float = 1e-4
@@ -136,7 +137,8 @@ class Trainer:
         self.rng = torch.Generator().manual_seed(self.seed)
         self.iteration = 0
         self.log: list = []
-        self.elapsed = 0.0
+        self.elapsed = 0.0        # wall seconds spent in train(), summed over resumes
+        self.cpu_seconds = 0.0    # process CPU seconds, likewise
 
     # -- one iteration ------------------------------------------------------
     def _batch(self):
@@ -144,6 +146,8 @@ class Trainer:
         g = self.rng
         y_org = torch.randint(0, 2, (b,), generator=g)
         y_trg = torch.randint(0, 2, (b,), generator=g)
+        if self.config.cross_domain:
+            y_trg = 1 - y_org
 
         def pick(domains):
             out = torch.empty(b, *self.data[0].shape[1:])
@@ -220,19 +224,21 @@ class Trainer:
     def train(self, iterations: int | None = None, out_dir=None, progress: bool = True) -> None:
         """Run up to ``iterations`` (total, default the config's), checkpointing into ``out_dir``."""
         total = self.config.iterations if iterations is None else int(iterations)
-        start = time.perf_counter()
-        elapsed0 = self.elapsed
+        start, cpu_start = time.perf_counter(), time.process_time()
+        elapsed0, cpu0 = self.elapsed, self.cpu_seconds
         with tqdm(total=total, initial=self.iteration, desc="deep train", unit="it",
                   disable=not progress) as bar:
             while self.iteration < total:
                 losses = self.step()
                 self.elapsed = elapsed0 + time.perf_counter() - start
+                self.cpu_seconds = cpu0 + time.process_time() - cpu_start
                 bar.update(1)
                 if self.iteration % 10 == 0:
                     bar.set_postfix(adv=f"{losses['g_adv']:.2f}", cyc=f"{losses['g_cyc']:.3f}",
                                     d=f"{losses['d_real'] + losses['d_fake']:.2f}")
                 if out_dir is not None and self.iteration % self.config.checkpoint_every == 0:
                     self.save_checkpoint(out_dir)
+                    self.save_model(out_dir)  # a usable model at every checkpoint
         if out_dir is not None:
             self.save_checkpoint(out_dir)
             self.save_model(out_dir)
@@ -257,7 +263,7 @@ class Trainer:
         out.mkdir(parents=True, exist_ok=True)
         state = self._common()
         state.update(
-            iteration=self.iteration, elapsed=self.elapsed,
+            iteration=self.iteration, elapsed=self.elapsed, cpu_seconds=self.cpu_seconds,
             nets=self.nets.state_dict(),
             ema={k: v.state_dict() for k, v in self.ema.items()},
             opt={k: v.state_dict() for k, v in self.opt.items()},
@@ -297,6 +303,7 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
         self.iteration = int(state["iteration"])
         self.elapsed = float(state["elapsed"])
+        self.cpu_seconds = float(state["cpu_seconds"])
         self.log = [dict(zip(("iteration",) + LOSS_NAMES, row)) for row in state["log"]]
         return self
 
@@ -322,6 +329,7 @@ class Trainer:
         torch.save(state, tmp)
         tmp.replace(path)
         info = {"iterations": self.iteration, "seed": self.seed, "training_seconds": round(self.elapsed, 1),
+                "training_cpu_seconds": round(self.cpu_seconds, 1),
                 "n_faces": len(self.data[FACE]), "n_caricatures": len(self.data[CARICATURE]),
                 "n_vertices": self.n_vertices, "work_vertices": int(self.mean.shape[0]),
                 "hierarchy": list(self.hierarchy.sizes), "topology_key": self.topology_key,

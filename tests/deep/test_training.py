@@ -1,0 +1,109 @@
+"""Training on a tiny subset: the losses move, runs are reproducible, resume is exact."""
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from generators.deep.cli import deep
+from generators.deep.train import CHECKPOINT_NAME, LOSS_CSV, LOSS_PNG, MODEL_NAME, TrainConfig, Trainer
+from generators.faces import default_face_set, write_mesh
+
+TINY = 12
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)  # with other jobs on the 2 cores, more threads only spin
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def data():
+    fs = default_face_set()
+    return fs.vertices[:TINY], fs.caricatures.vertices[:TINY], fs.faces, fs.topology_key
+
+
+def _trainer(data, seed=0, iterations=6):
+    return Trainer(*data, seed=seed, config=TrainConfig(iterations=iterations, batch_size=4))
+
+
+def _reconstruction(trainer) -> float:
+    """Mean |x - G(x, E(x))| over the tiny set, both domains (normalised units)."""
+    with torch.no_grad():
+        total = 0.0
+        for d, x in enumerate(trainer.data):
+            s = trainer.nets.style_encoder(x, torch.full((len(x),), d, dtype=torch.long))
+            total += float((trainer.nets.generator(x, s) - x).abs().mean())
+    return total / 2
+
+
+def _state(trainer):
+    return {k: v.clone() for k, v in trainer.nets.state_dict().items()}
+
+
+def _same(a, b):
+    return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_few_iterations_reduce_the_reconstruction_loss(data):
+    trainer = _trainer(data, iterations=20)
+    before = _reconstruction(trainer)
+    trainer.train(progress=False)
+    after = _reconstruction(trainer)
+    assert before > 0.05          # a random generator does not reconstruct
+    assert after < 0.7 * before, (before, after)
+    assert len(trainer.log) == 20 and all(np.isfinite(list(r.values())).all() for r in trainer.log)
+
+
+def test_training_is_reproducible_by_seed(data):
+    a, b, c = _trainer(data, seed=3), _trainer(data, seed=3), _trainer(data, seed=4)
+    for t in (a, b, c):
+        t.train(3, progress=False)
+    assert _same(_state(a), _state(b))
+    assert a.log == b.log
+    assert not _same(_state(a), _state(c))
+
+
+def test_checkpoint_resumes_to_the_same_state(data, tmp_path):
+    straight = _trainer(data, seed=5, iterations=4)
+    straight.train(progress=False)
+
+    first = _trainer(data, seed=5, iterations=4)
+    first.train(2, out_dir=tmp_path, progress=False)
+    assert (tmp_path / CHECKPOINT_NAME).is_file()
+    resumed = Trainer.resume(tmp_path, *data)
+    assert resumed.iteration == 2
+    resumed.train(out_dir=tmp_path, progress=False)
+    assert resumed.iteration == 4
+    assert _same(_state(straight), _state(resumed))
+    assert straight.log == resumed.log
+    for name, avg in straight.ema.items():
+        assert _same(avg.state_dict(), resumed.ema[name].state_dict())
+    for name in (MODEL_NAME, LOSS_CSV, LOSS_PNG, "info.json"):
+        assert (tmp_path / name).is_file()
+    assert len((tmp_path / LOSS_CSV).read_text().splitlines()) == 1 + 4
+
+
+def test_cli_trains_from_folders_and_resumes(tmp_path):
+    fs = default_face_set()
+    for kind, meshes in (("faces", fs.vertices[:6]), ("caricatures", fs.caricatures.vertices[:6])):
+        for i, v in enumerate(meshes):
+            write_mesh(tmp_path / kind / f"{kind}{i}.ply", v, fs.faces)
+    out = tmp_path / "model"
+    args = ["train", "--out", str(out), "--faces", str(tmp_path / "faces"), "--caricatures",
+            str(tmp_path / "caricatures"), "--batch-size", "2", "--threads", "1"]
+    runner = CliRunner()
+    result = runner.invoke(deep, args + ["--iterations", "2"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout.strip().splitlines()[-1])["iterations"] == 2
+    # a second run without --resume refuses to overwrite
+    again = runner.invoke(deep, args + ["--iterations", "3"])
+    assert again.exit_code != 0 and "--resume" in str(again.exception)
+    result = runner.invoke(deep, args + ["--iterations", "3", "--resume"])
+    assert result.exit_code == 0, result.output
+    info = json.loads((out / "info.json").read_text())
+    assert info["iterations"] == 3 and info["n_faces"] == 6 and info["work_vertices"] == 1951
