@@ -119,16 +119,18 @@ class BuildReport:
         lines = [f"stimulus set {self.out}: {images} images ({n_ident} identities x {n_meth} "
                  f"methods incl. original); generated {self.generated}, rendered {self.rendered}, "
                  f"reused {images - self.rendered}; {self.seconds:.1f} s with {self.workers} worker(s)"]
-        for title, cells, what in (("NOT PRODUCED", self.failures, "error"),
-                                   ("FLAGGED (quality flags tripped)", self.flagged, "quality")):
-            by_method: dict = {}
-            for c in cells:
-                detail = c.error if what == "error" else _flag_summary(c.quality)
-                by_method.setdefault(c.method, {}).setdefault(detail, []).append(c.identity)
-            for method, details in by_method.items():
-                for detail, idents in details.items():
-                    lines.append(f"{title}: {method} for {len(idents)} identit"
-                                 f"{'y' if len(idents) == 1 else 'ies'} ({_id_range(idents)}): {detail}")
+        by_reason: dict = {}
+        for c in self.failures:
+            by_reason.setdefault((c.method, c.error), []).append(c.identity)
+        for (method, reason), idents in by_reason.items():
+            lines.append(f"NOT PRODUCED: {method} for {_count(idents)} ({_id_range(idents)}): {reason}")
+        by_method: dict = {}
+        for c in self.flagged:
+            by_method.setdefault(c.method, []).append(c)
+        for method, flagged in by_method.items():
+            idents = [c.identity for c in flagged]
+            lines.append(f"FLAGGED (quality flags tripped): {method} for {_count(idents)} "
+                         f"({_id_range(idents)}); {flagged[0].identity}: {_flag_summary(flagged[0].quality)}")
         return lines
 
 
@@ -500,9 +502,17 @@ def _key(payload: dict) -> str:
 
 
 def _flag_summary(quality: dict) -> str:
-    shown = {k: v for k, v in quality.items() if k != "ok"}
-    text = json.dumps(shown, sort_keys=True, default=str)
-    return text if len(text) <= 200 else text[:197] + "..."
+    """The scalar figures of a quality dict (the nested distinctiveness stays in the manifest)."""
+    parts = []
+    for key, value in quality.items():
+        if key == "ok" or isinstance(value, (dict, list)) or value is None:
+            continue
+        parts.append(f"{key} {value:.3g}" if isinstance(value, float) else f"{key} {value}")
+    return ", ".join(parts) or "no details"
+
+
+def _count(idents) -> str:
+    return f"{len(idents)} identit{'y' if len(idents) == 1 else 'ies'}"
 
 
 def _id_range(idents) -> str:

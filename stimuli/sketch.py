@@ -595,6 +595,21 @@ def _brow_curves_cached(reference_bytes: bytes, faces_bytes: bytes, n_faces: int
     return out
 
 
+def default_reference(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """The shape that places the brows: the built-in template for the built-in
+    topology (so the brows are the same skin on every identity, caricature and
+    expression), otherwise the mesh itself."""
+    from generators.expressions.fdt import builtin_reference
+
+    try:
+        template, template_faces = builtin_reference()
+    except RuntimeError:        # anny's data is not installed: nothing built in
+        return vertices
+    if len(template) == len(vertices) and np.array_equal(template_faces, faces):
+        return template
+    return vertices
+
+
 def _splat(path: np.ndarray, x: np.ndarray, y: np.ndarray) -> None:
     """Add bilinear footprints of points to a path image in place."""
     size_y, size_x = path.shape
@@ -700,8 +715,9 @@ def mesh_feature_lines(vertices, faces, *, yaw: float | None = None, framing=Non
 
     vertices, faces : the mesh; yaw, framing : as for ``Renderer.render`` (defaults: the
     study's yaw and this mesh's own framing); size : image size in pixels;
-    reference : shape that names the openings and snaps the brows (default: the mesh itself;
-    pass the neutral face so that the brows stay the same vertices under an expression).
+    reference : shape that names the openings and snaps the brows once (default: the
+    built-in template for the built-in topology, else the mesh itself; pass a user face
+    set's mean so that the brows stay on the same skin under caricatures and expressions).
     """
     from generators.expressions.frame import find_openings
     from stimuli.render import STUDY_YAW_DEG, Framing
@@ -729,7 +745,7 @@ def mesh_feature_lines(vertices, faces, *, yaw: float | None = None, framing=Non
     normals = _vertex_normals(cam, faces)
     segments = [cam[boundary], cam[creases].reshape(-1, 2, 3),
                 contour_segments(cam, faces, normals, camera.distance)]
-    ref = v if reference is None else np.asarray(reference, dtype=float)
+    ref = default_reference(v, faces) if reference is None else np.asarray(reference, dtype=float)
     try:
         openings_topo = find_openings(ref, faces)
         chains = brow_curves(ref, faces)

@@ -66,7 +66,13 @@ def generate(method: str, vertices, params: dict) -> dict:
             return {"vertices": None, "quality": {}, "error_kind": "error",
                     "error": f"{method} returned an array of shape {result.shape} "
                              f"{'with non-finite values' if result.shape == np.shape(vertices) else ''}".strip()}
-        quality = generators.quality_flags(np.asarray(vertices), result, face_set=face_set)
+        # methods that promise to keep the fixed vertices (Sela, geo without
+        # proportions) are held to it by the flags
+        keeps = getattr(generators, "keeps_fixed_vertices", None)
+        extra = {}
+        if keeps is not None:  # params are resolved already (stimuli.methods.resolve_params)
+            extra["expect_fixed"] = bool(keeps(method, {k: v for k, v in params.items() if k != "preset"}))
+        quality = generators.quality_flags(np.asarray(vertices), result, face_set=face_set, **extra)
         return {"vertices": result, "quality": _jsonable(quality), "error": None, "error_kind": None}
     except BadInput as exc:
         return {"vertices": None, "quality": {}, "error": str(exc), "error_kind": "bad_input"}
