@@ -5,8 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from statistics import median
 
-from scipy.stats import kendalltau
-
 from .study import Study
 
 #: Flags shown in the admin even when the study does not exclude on them.
@@ -23,10 +21,21 @@ class Quality:
 
 
 def retest_tau(first: dict, second: dict) -> float:
-    """Kendall's tau between two rankings given as method -> rank."""
+    """Kendall's tau between two rankings given as method -> rank.
+
+    Rankings are permutations (no ties), so tau = (concordant - discordant)
+    pairs / all pairs; computed directly, since scipy's general version costs
+    milliseconds on the request that finishes a participant.
+    """
     methods = sorted(first)
-    tau = kendalltau([first[m] for m in methods], [second[m] for m in methods]).statistic
-    return float(tau)
+    if sorted(second) != methods or len(methods) < 2:
+        raise ValueError(f"rankings of different items: {sorted(first)} vs {sorted(second)}")
+    a = [first[m] for m in methods]
+    b = [second[m] for m in methods]
+    n = len(a)
+    s = sum((1 if (a[i] - a[j]) * (b[i] - b[j]) > 0 else -1)
+            for i in range(n) for j in range(i + 1, n))
+    return s / (n * (n - 1) / 2)
 
 
 def assess(study: Study, *, ranking_rts, likert_scores, attention_answer,

@@ -97,3 +97,17 @@ def test_stored_layout_is_the_plan(client, db_path, study_file):
                             (p.public_id,)).fetchone()
         assert seed == plan.seed
     con.close()
+
+
+def test_retest_tau_matches_scipy():
+    import numpy as np
+    from scipy.stats import kendalltau
+
+    from study_app.quality import retest_tau
+
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        a, b = rng.permutation(5) + 1, rng.permutation(5) + 1
+        first = dict(zip("abcde", a.tolist()))
+        second = dict(zip("abcde", b.tolist()))
+        assert retest_tau(first, second) == pytest.approx(kendalltau(a, b).statistic)
