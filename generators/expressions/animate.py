@@ -48,7 +48,8 @@ def render_frames(frames, faces, *, style: str = "shaded", size: int = 384, yaw:
     """Render meshes with one shared framing; returns (size, size, 3) uint8 images.
 
     style : 'shaded' (the study's render) or 'sketch' (moment-based strokes)
-    reference : neutral shape for the sketch's feature curves (default: the first frame)
+    reference : neutral shape that places the sketch's brows (default: the built-in
+        template for the built-in topology, else the first frame)
     """
     from stimuli.render import STUDY_YAW_DEG, Framing, Renderer
 
@@ -57,6 +58,11 @@ def render_frames(frames, faces, *, style: str = "shaded", size: int = 384, yaw:
     frames = [np.asarray(f, dtype=float) for f in frames]
     yaw = STUDY_YAW_DEG if yaw is None else float(yaw)
     framing = Framing.of(*frames, yaw=yaw)
+    if style == "sketch" and reference is None:
+        from stimuli.sketch import default_reference
+
+        # the brows are placed once, on the neutral (or built-in) shape, so they ride the expression
+        reference = default_reference(frames[0], np.asarray(faces))
     own = renderer is None
     renderer = renderer or Renderer(size=size)
     try:
@@ -66,8 +72,7 @@ def render_frames(frames, faces, *, style: str = "shaded", size: int = 384, yaw:
                 from stimuli.sketch import render_sketch
 
                 images.append(render_sketch(renderer, f, faces, seed=seed, yaw=yaw, framing=framing,
-                                            style=sketch_style,
-                                            reference=frames[0] if reference is None else reference))
+                                            style=sketch_style, reference=reference))
             else:
                 images.append(renderer.render(f, faces, yaw=yaw, framing=framing))
         return images
@@ -123,8 +128,7 @@ def animate(vertices, faces, expression: str, path, *, t_max: float = DEFAULT_T_
             yaw: float | None = None, fps: float = DEFAULT_FPS, seed: int = 0, face_set=None) -> Path:
     """Animation of an expression sweeping t from 0 to ``t_max`` (paper Fig. 11); returns the path."""
     _, frames = expression_frames(vertices, expression, t_max=t_max, n_frames=n_frames, face_set=face_set)
-    images = render_frames(frames, faces, style=style, size=size, yaw=yaw, seed=seed,
-                           reference=np.asarray(vertices, dtype=float))
+    images = render_frames(frames, faces, style=style, size=size, yaw=yaw, seed=seed)
     return write_animation(path, images, fps=fps)
 
 
@@ -144,7 +148,6 @@ def expression_sheet(vertices, faces, *, strengths=SHEET_STRENGTHS, expressions=
     for name in names:
         meshes.append(v)
         meshes += [express(v, name, t, face_set=face_set) for t in ts]
-    images = render_frames(meshes, faces, style=style, size=size, yaw=yaw, seed=seed, reference=v,
-                           renderer=renderer)
+    images = render_frames(meshes, faces, style=style, size=size, yaw=yaw, seed=seed, renderer=renderer)
     return contact_sheet(images, columns=len(ts) + 1, cell=size, row_labels=names,
                          column_labels=["neutral"] + [f"t = {t:g}" for t in ts])

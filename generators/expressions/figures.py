@@ -7,6 +7,7 @@
 - sketch_pipeline.png       render, rendering path, large strokes, final sketch
 - sketch_expressions.png    sketches of the six expressions (paper Fig. 10)
 - sketch_sheet.png          the expression sheet in the sketch style
+- expressions_caricature.png  expressions applied to a (stand-in) caricature, shaded and sketched
 """
 from __future__ import annotations
 
@@ -145,8 +146,28 @@ def sketch_figures(pipeline_path: Path, expressions_path: Path) -> None:
 
         meshes = [v] + [express(v, e, 1.0) for e in EXPRESSIONS]
         framing = Framing.of(*meshes, yaw=30.0)
-        images = [sketch.render_sketch(r, m, faces, seed=1, framing=framing, reference=v) for m in meshes]
+        images = [sketch.render_sketch(r, m, faces, seed=1, framing=framing) for m in meshes]
     contact_sheet(images, ["neutral"] + list(EXPRESSIONS), columns=4, cell=320).save(expressions_path)
+
+
+def caricature_figure(path: Path) -> None:
+    """Expressions on a caricature (the stand-in caricature set): caricature first, then expression."""
+    from generators.expressions import express
+    from generators.faces import builtin_caricatures
+    from stimuli import sketch
+    from stimuli.render import Framing, Renderer, contact_sheet
+
+    car = builtin_caricatures()
+    v, faces = car.vertices[3], car.faces
+    steps = [("caricature", "neutral", 0.0), ("+ happy", "happy", 1.0), ("+ surprise", "surprise", 1.0),
+             ("+ anger", "anger", 1.5)]
+    meshes = [express(v, e, t) for _, e, t in steps]
+    framing = Framing.of(*meshes, yaw=30.0)
+    with Renderer(size=320) as r:
+        shaded = [r.render(m, faces, framing=framing) for m in meshes]
+        drawn = [sketch.render_sketch(r, m, faces, seed=2, framing=framing) for m in meshes]
+    labels = [f"{name} (t = {t:g})" if t else name for name, _, t in steps]
+    contact_sheet(shaded + drawn, labels + labels, columns=4, cell=320).save(path)
 
 
 def main(out: str = "docs") -> None:
@@ -157,6 +178,7 @@ def main(out: str = "docs") -> None:
     sheet_figures(folder / "expressions_sheet.png", folder / "sketch_sheet.png")
     strip_figure(folder / "expressions_strip.png")
     sketch_figures(folder / "sketch_pipeline.png", folder / "sketch_expressions.png")
+    caricature_figure(folder / "expressions_caricature.png")
 
 
 if __name__ == "__main__":

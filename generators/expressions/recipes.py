@@ -4,10 +4,12 @@ blend targets of anny's ARKit-style face units.
 Action-unit recipes follow the EMFACS prototypes (Ekman & Friesen; see also
 Friesen & Ekman 1983 and the prototypes tabulated in Ekman, Friesen & Hager
 2002): happiness 6 + 12, sadness 1 + 4 + 15 (+ 17), surprise 1 + 2 + 5 + 26,
-fear 1 + 2 + 4 + 5 + 7 + 20 + 26, anger 4 + 5 + 7 + 23/24, disgust 9 + 10 +
-15 + 16.  Intensities (0..1) scale the targets; they were chosen by looking
-at the rendered target blends so that each expression is clearly readable at
-t = 1 without closing the eyes or tearing the mouth wide open.
+fear 1 + 2 + 4 + 5 + 7 + 20 + 26, anger 4 + 5 + 7 + 17 + 23/24, disgust 9 +
+10 + 15 + 16.  Intensities (0..1) scale the targets; they were chosen by
+looking at the rendered target blends so that each expression is clearly
+readable at t = 1 without closing the eyes or tearing the mouth wide open
+(anger gets a trace of AU15: anny's lip pressor alone lifts the mouth corners
+into something like a smirk).
 
 The targets are anny's ``faceunits01/targets/faceunits/*.target`` (the 52
 ARKit blend shapes on the MakeHuman base mesh, CC0): ``Left`` is the
@@ -42,7 +44,7 @@ EXPRESSION_RECIPES: dict[str, dict[str, float]] = {
     "sad": {"AU1": 1.0, "AU4": 0.5, "AU15": 1.0, "AU17": 0.5},
     "surprise": {"AU1": 1.0, "AU2": 1.0, "AU5": 0.8, "AU26": 0.45},
     "fear": {"AU1": 1.0, "AU2": 0.7, "AU4": 0.6, "AU5": 1.0, "AU7": 0.3, "AU20": 1.0, "AU26": 0.25},
-    "anger": {"AU4": 1.0, "AU5": 0.4, "AU7": 0.8, "AU24": 1.0},
+    "anger": {"AU4": 1.0, "AU5": 0.4, "AU7": 0.8, "AU15": 0.3, "AU17": 0.5, "AU24": 0.7},
     "disgust": {"AU9": 1.0, "AU10": 1.0, "AU15": 0.6, "AU16": 0.4},
 }
 
