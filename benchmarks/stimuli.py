@@ -21,10 +21,15 @@ import argparse
 import json
 import os
 import statistics
+import sys
 import tempfile
 import time
+from pathlib import Path
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+# this file is called stimuli.py: keep its folder from shadowing the stimuli package
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 
 SET_TARGET_S = 60.0
 OVERHEAD_TARGET = 1.5

@@ -73,6 +73,7 @@ class Cell:
     image_sha256: str = ""
     generated: bool = False
     rendered: bool = False
+    awaiting: bool = False  # its mesh is still to be generated in this build
 
     def row(self, code_version: str, render_settings: dict) -> dict:
         return {"image_id": self.image_id, "identity": self.identity, "method": self.method,
@@ -190,15 +191,37 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     bar = tqdm(total=len(to_generate) + len(cells), desc="stimuli", unit="task", disable=not progress,
                leave=False)
     pending: dict = {}
+    # A method's first caricature runs alone: it fills the generators' disk
+    # caches (a cold geo model takes minutes), which every later task of the
+    # method, in any worker, then reads instead of fitting the same model again.
+    queues: dict = {}
+    for c in to_generate:
+        c.awaiting = True
+        queues.setdefault(c.method, []).append(c)
+    warming = []
+
+    def submit_generation(c):
+        pending[pool.submit(worker.generate, c.method, inputs[c.index], dict(c.params))] = ("gen", c)
+
+    def release_generation(finished=None):
+        if finished is not None and warming == [finished.method]:
+            warming.clear()
+            for c in queues.pop(finished.method):
+                submit_generation(c)
+        if not warming:
+            method = next((m for m, q in queues.items() if q), None)
+            if method is not None:
+                warming.append(method)
+                submit_generation(queues[method].pop(0))
+
     try:
-        for c in to_generate:
-            pending[pool.submit(worker.generate, c.method, inputs[c.index], dict(c.params))] = ("gen", c)
+        release_generation()
         waiting = set(by_identity)
 
         def schedule_ready():
             for ident in sorted(waiting):
                 group = by_identity[ident]
-                if any(c in to_generate and not c.generated and c.status != mf.FAILED for c in group):
+                if any(c.awaiting for c in group):
                     continue
                 waiting.discard(ident)
                 usable = [c for c in group if c.status != mf.FAILED and c.vertices is not None]
@@ -226,7 +249,8 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
                 result = fut.result()
                 bar.update(1)
                 if kind == "gen":
-                    c.generated = True
+                    c.generated, c.awaiting = True, False
+                    release_generation(c)
                     if result["error"]:
                         c.status, c.error, c.error_kind = mf.FAILED, result["error"], result["error_kind"]
                     else:

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from caristudy.errors import BadInput
+from stimuli.config import MAX_IDENTITIES
 from stimuli.render import FRONTAL_YAW_DEG, Framing, Renderer, RenderSettings, contact_sheet
 
 IDENTITY_ID = re.compile(r"^id(\d{2,})$")
@@ -37,7 +38,9 @@ def load_inputs(inputs, *, method=None, params=None, seed: int = 0):
                 from generators.faces import load_face_model, study_faces
 
                 index = max(int(IDENTITY_ID.match(str(i)).group(1)) for i in inputs if IDENTITY_ID.match(str(i)))
-                names, vertices, _ = study_faces(n=max(index, 1), seed=seed)
+                if not 1 <= index <= MAX_IDENTITIES:
+                    raise BadInput(f"{item}: built-in identities are id01 ... id{MAX_IDENTITIES}")
+                names, vertices, _ = study_faces(n=index, seed=seed)
                 builtin = (dict(zip(names, vertices)), load_face_model().faces)
             if item not in builtin[0]:
                 raise BadInput(f"{item}: not a built-in identity (id01 ... id{len(builtin[0]):02d})")

@@ -7,9 +7,10 @@ mesh tuned here is the mesh the build makes from the saved preset:
 
 - built-in faces: identity ``i`` of ``study_faces(n=count, seed=seed)`` (the
   sample depends on both: the 4 female / 8 male split is drawn for ``count``);
-- ``--faces DIR``: the folder's meshes in name order; the generators then use
-  the built-in face set when the folder shares its topology, else the folder
-  itself (or ``--population`` / ``--caricatures`` when given);
+- ``--faces DIR``: the folder's meshes in name order; the generators get the
+  face set the build's own rule picks (``stimuli.build``: the built-in one, or
+  the folder when its topology differs, or ``--population`` /
+  ``--caricatures`` when given);
 - a method that takes a ``seed`` (deep) gets ``build seed + identity index``
   unless the seed is set explicitly.
 """
@@ -160,22 +161,25 @@ class Studio:
         return self._generator_set
 
     def _pick_generator_set(self):
-        from generators.faces import FaceSet
+        """The build's own rule (``stimuli.build``), so that the two never disagree."""
+        from generators.faces import FaceSet, load_face_model
+        from stimuli import build as build_module
+        from stimuli.config import config_from_dict
 
-        if self.population_dir is not None:
-            return FaceSet.from_folder(self.population_dir, caricatures=self.caricatures_dir)
-        if self.faces_dir is not None and not self._builtin_topology(self._folder_faces()):
-            return FaceSet.from_folder(self.faces_dir, caricatures=self.caricatures_dir)
-        if self.caricatures_dir is not None:
-            raise BadInput("--caricatures needs --population too (the face set it belongs to)")
-        return None
-
-    @staticmethod
-    def _builtin_topology(fs) -> bool:
-        from generators.faces import load_face_model
-
-        model = load_face_model()
-        return fs.n_vertices == len(model.template) and np.array_equal(model.faces, fs.faces)
+        table = {key: str(folder) for key, folder in (("faces", self.faces_dir),
+                                                      ("population", self.population_dir),
+                                                      ("caricatures", self.caricatures_dir)) if folder}
+        config = config_from_dict(table, where="studio")
+        if self.faces_dir is not None:
+            fs = self._folder_faces()
+            triangles, n_vertices = fs.faces, fs.n_vertices
+        else:
+            triangles = load_face_model().faces
+            n_vertices = int(triangles.max()) + 1
+        spec, _ = build_module._population_spec(config, np.asarray(triangles), n_vertices)
+        if spec is None:
+            return None
+        return FaceSet.from_folder(spec["population"], caricatures=spec.get("caricatures"))
 
     def quality_face_set(self):
         fs = self.generator_face_set()

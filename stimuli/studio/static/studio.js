@@ -112,6 +112,8 @@ class MultiView {
     this.controls = new OrbitControls(this.camera, this.renderer.domElement);
     this.controls.enableDamping = false;
     this.controls.addEventListener('change', () => this.requestRender());
+    this.controls.addEventListener('start', () => { this.userMoved = true; });
+    this.userMoved = false;
     this.cells = [];
     this.frames = 0;
     this.pending = false;
@@ -603,6 +605,7 @@ class Studio {
     const key = JSON.stringify(body);
     this.wanted = { key, body, t0: this.wanted ? Math.min(this.wanted.t0, t0) : t0 };
     const promise = new Promise((resolve, reject) => this.waiters.push({ key, resolve, reject }));
+    promise.catch(() => {});  // the page shows the message; a caller that awaits still gets it
     this.pump();
     return promise;
   }
@@ -758,6 +761,7 @@ class Studio {
     $('#grid-count-label').hidden = mode !== 'identities';
     this.setModeCells();
     this.view.resize();
+    this.view.userMoved = false;
     this.shownKey = null;
     return this.refreshAll();
   }
@@ -782,6 +786,7 @@ class Studio {
         this.view.setMesh('original', this.original.arrays.positions, { info: this.original.header });
       }
       try { await this.requestRefresh(performance.now()); } catch (_) { /* shown on the page */ }
+      if (!this.view.userMoved) this.view.view(this.view.currentYaw ?? this.settings.study_yaw);
     } else {
       await this.refreshGrid();
     }
@@ -812,9 +817,12 @@ class Studio {
         this.view.clearMesh(cell.id);
         this.view.setLabel(cell, `<b>${name}</b><span class="err">${escapeHtml(exc.message)}</span>`);
       }
-      if (this.view.currentYaw === undefined || !this.framed) { this.view.view(this.settings.study_yaw); this.framed = true; }
     }
-    if (token === this.gridToken) { this.gridBusy = false; this.view.requestRender(); }
+    if (token === this.gridToken) {
+      this.gridBusy = false;
+      if (!this.view.userMoved) this.view.view(this.view.currentYaw ?? this.settings.study_yaw);
+      this.view.requestRender();
+    }
   }
 
   // presets ---------------------------------------------------------------------------------------------
