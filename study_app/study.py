@@ -85,7 +85,9 @@ class Study:
 _TOP_KEYS = {"slug", "title", "description", "stimuli", "methods", "trials", "identities",
              "demographics", "practice", "practice_identity", "seed", "repeat_visits",
              "completion_code", "redirect_url", "consent", "debrief", "statements", "attention",
-             "exclusion"}
+             "exclusion",
+             # owned by `caristudy stimuli build` (stimuli/config.py checks it)
+             "build"}
 
 
 def _get(table, key, kind, where, default):
