@@ -49,6 +49,7 @@ FOCAL_PRIOR = 1e-3         # weight of log(f / f0)^2 when the focal length is es
 FOCAL_RANGE = (0.3, 20.0)  # f / longest side allowed
 ROBUST_SCALE = 0.02        # soft-L1 knee, in face-size units (~2 % of the face)
 MAX_ITERATIONS = 50
+FAR_SIDE_FACING = (0.0, 0.4)   # landmark weight fades in over this cosine between its normal and the camera
 MAX_STEP_HALVINGS = 10
 
 
@@ -154,6 +155,7 @@ class LandmarkModel:
     weights: np.ndarray
     centre: np.ndarray
     correspondence: Correspondence
+    landmark_normals: np.ndarray   # (468, 3) surface normals of the mean face at the landmarks
 
     @classmethod
     def of(cls, face_set, n_components: int = N_COMPONENTS) -> "LandmarkModel":
@@ -167,8 +169,13 @@ class LandmarkModel:
         lm_basis = np.stack([w @ basis[:, j].reshape(n, 3) for j in range(k)], axis=-1)
         weights = corr.weights
         centre = (weights[:, None] * lm_mean).sum(axis=0) / weights.sum()
+        from generators.photo.texture import vertex_normals
+
+        normals = w @ vertex_normals(stats.mean, face_set.faces)
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
         return cls(mean=stats.mean, basis=basis, faces=face_set.faces, landmark_mean=lm_mean,
-                   landmark_basis=lm_basis, weights=weights, centre=centre, correspondence=corr)
+                   landmark_basis=lm_basis, weights=weights, centre=centre, correspondence=corr,
+                   landmark_normals=normals)
 
     @property
     def n_components(self) -> int:
@@ -260,7 +267,15 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
     # the systems are small: BLAS threads only add synchronisation (and spin
     # badly when the cores are shared), so the fit runs on one
     with threadpool_limits(1, user_api="blas"):
-        state, iterations = problem.solve(problem.initial_state())
+        start = problem.initial_state()
+        if FAR_SIDE_FACING is not None:
+            # landmarks on surfaces turned away from the camera are the detector's guesses
+            towards = -(x0 @ start.rot.T + start.t)
+            towards /= np.linalg.norm(towards, axis=1, keepdims=True)
+            facing = ((model.landmark_normals @ start.rot.T) * towards).sum(axis=1)
+            t = np.clip((facing - FAR_SIDE_FACING[0]) / (FAR_SIDE_FACING[1] - FAR_SIDE_FACING[0]), 0.0, 1.0)
+            problem.weights = w * (t * t * (3 - 2 * t))
+        state, iterations = problem.solve(start)
         vertices = model.vertices(state.a)
     f = float(np.exp(state.log_f) * unit)
     camera = Camera(rotation=state.rot, translation=state.t.copy(), focal_px=f, principal=principal,
