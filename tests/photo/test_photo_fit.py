@@ -28,7 +28,7 @@ def test_fit_is_a_member_of_the_face_set(astronaut_face, face_set):
 
 
 def test_landmark_reprojection_error_is_small(astronaut_face):
-    """Measured: 1.19 px (reliability-weighted mean), median 0.95 px, on a face 95 px wide."""
+    """Measured: 1.19 px (reliability-weighted mean), median 0.86 px, on a face 95 px wide."""
     f = astronaut_face
     assert f.landmarks.face_width_px == pytest.approx(95, abs=10)
     assert f.reprojection_error_px < 2.0
@@ -92,7 +92,7 @@ def test_mirrored_photo_gives_the_mirrored_face(astronaut_face, mirrored_face, f
     identity = rms(a.vertices - face_set.stats.mean)   # how far the fit moved from the mean
     assert identity > 1e-3
     assert rms(b_mirrored - a.vertices) < 0.25 * identity
-    # roll changes sign, pitch does not (measured: roll -2.9 / +1.5, pitch 5.4 / 6.0 degrees)
+    # roll changes sign, pitch does not (measured: roll -2.9 / +1.5, pitch 5.6 / 6.3, yaw 0.5 / -3.9 degrees)
     ra, rb = a.camera.angles_deg, b.camera.angles_deg
     assert ra["roll"] < 0 < rb["roll"]
     assert abs(ra["pitch"] - rb["pitch"]) < 3.0
