@@ -51,7 +51,7 @@ N_MONOMIALS = len(MONOMIALS)
 IDENTITY_TABLE = np.zeros((3, N_MONOMIALS))
 IDENTITY_TABLE[0, 1] = IDENTITY_TABLE[1, 2] = IDENTITY_TABLE[2, 3] = 1.0
 RIDGE = 1e-3            # ridge weight relative to the mean diagonal of the normal equations
-MAX_STRENGTH = 3.0      # t beyond this folds the mesh; refuse it
+MAX_STRENGTH = 2.0      # beyond this the smile and anger fold hundreds of triangles (docs/expressions.md)
 TRAIN_IDENTITIES = 16   # sampled identities added to the template when fitting
 TRAIN_SEED = 101
 HELDOUT_IDENTITIES = 8  # identities only used to report the residual

@@ -216,3 +216,15 @@ def test_recipes_use_existing_targets():
             assert targets.faceunit_path(name).exists(), name
     assert "AU6" in recipes.EXPRESSION_RECIPES["happy"] and "AU12" in recipes.EXPRESSION_RECIPES["happy"]
     assert set(recipes.EXPRESSION_RECIPES["surprise"]) == {"AU1", "AU2", "AU5", "AU26"}
+
+
+def test_exaggeration_keeps_the_surface_mostly_unfolded(model, identities):
+    def normals(v):
+        t = v[model.faces]
+        n = np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+        return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+    v = identities[0]
+    for expression in EXPRESSIONS:
+        flipped = np.einsum("ij,ij->i", normals(v), normals(express(v, expression, 1.5))) < 0
+        assert flipped.mean() < 0.01, expression
