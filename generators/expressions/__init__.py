@@ -18,7 +18,7 @@ ACTION_UNITS, EXPRESSION_RECIPES -- which FACS action units and blend targets ma
 from generators.expressions.fdt import (
     MAX_STRENGTH, DeformationTables, RegionModel, canonical_expression, check_strength, express,
     load_tables, regions_for)
-from generators.expressions.animate import animate, expression_frames, expression_sheet, write_animation
+from generators.expressions.animation import animate, expression_frames, expression_sheet, write_animation
 from generators.expressions.fit import fit_and_save, fit_tables
 from generators.expressions.recipes import ACTION_UNITS, EXPRESSION_RECIPES, EXPRESSIONS, NEUTRAL
 from generators.expressions.regions import REGION_NAMES

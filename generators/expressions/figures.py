@@ -96,7 +96,7 @@ def fit_figure(path: Path) -> None:
 
 
 def sheet_figures(shaded_path: Path, sketch_path: Path) -> None:
-    from generators.expressions.animate import expression_sheet
+    from generators.expressions.animation import expression_sheet
 
     _, v, faces = _identity(0)
     expression_sheet(v, faces, size=256).save(shaded_path)
@@ -104,7 +104,7 @@ def sheet_figures(shaded_path: Path, sketch_path: Path) -> None:
 
 
 def strip_figure(path: Path) -> None:
-    from generators.expressions.animate import expression_frames, render_frames
+    from generators.expressions.animation import expression_frames, render_frames
     from stimuli.render import contact_sheet
 
     _, v, faces = _identity(0)

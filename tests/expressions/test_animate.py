@@ -5,7 +5,8 @@ from click.testing import CliRunner
 from PIL import Image
 
 from caristudy.errors import BadInput
-from generators.expressions import animate, express
+from generators.expressions import animation
+from generators.expressions import express
 from generators.expressions.cli import animate_command, expressions, sheet_command
 from generators.faces import load_face_model, study_faces
 
@@ -17,21 +18,21 @@ def face():
 
 def test_frames_sweep_the_strength(face):
     v, _ = face
-    ts, frames = animate.expression_frames(v, "smile", t_max=1.5, n_frames=7)
+    ts, frames = animation.expression_frames(v, "smile", t_max=1.5, n_frames=7)
     np.testing.assert_allclose(ts, np.linspace(0, 1.5, 7))
     assert np.array_equal(frames[0], v)
     np.testing.assert_allclose(frames[-1], express(v, "happy", 1.5))
     step = [np.abs(b - a).max() for a, b in zip(frames, frames[1:])]
     assert np.allclose(step, step[0])          # even steps: the map is linear in t
     with pytest.raises(BadInput, match="frames"):
-        animate.strengths(1.5, 1)
+        animation.strengths(1.5, 1)
     with pytest.raises(BadInput, match="above 0"):
-        animate.strengths(0.0, 5)
+        animation.strengths(0.0, 5)
 
 
 def test_gif_holds_every_frame(tmp_path):
     images = [np.full((24, 24, 3), 20 * i, dtype=np.uint8) for i in range(5)]
-    path = animate.write_animation(tmp_path / "a.gif", images, fps=10, hold=2, bounce=True)
+    path = animation.write_animation(tmp_path / "a.gif", images, fps=10, hold=2, bounce=True)
     with Image.open(path) as gif:
         assert gif.info["loop"] == 0
         colours, total = [], 0
@@ -43,15 +44,15 @@ def test_gif_holds_every_frame(tmp_path):
     assert total == (2 + 5 + 2 + 3) * 100
     assert colours == [0, 20, 40, 60, 80, 60, 40, 20]
     with pytest.raises(BadInput, match=".gif or .mp4"):
-        animate.write_animation(tmp_path / "a.avi", images)
+        animation.write_animation(tmp_path / "a.avi", images)
     with pytest.raises(BadInput, match="no such folder"):
-        animate.write_animation(tmp_path / "missing" / "a.gif", images)
+        animation.write_animation(tmp_path / "missing" / "a.gif", images)
 
 
 def test_animate_renders_a_gif(face, tmp_path):
     pytest.importorskip("pyrender")
     v, f = face
-    path = animate.animate(v, f, "surprise", tmp_path / "s.gif", t_max=1.5, n_frames=3, size=64)
+    path = animation.animate(v, f, "surprise", tmp_path / "s.gif", t_max=1.5, n_frames=3, size=64)
     with Image.open(path) as gif:
         assert gif.size == (64, 64)
         frames = []
