@@ -22,7 +22,7 @@ gradient in triangle ``t``, columns the coordinates x, y, z).
 
 :class:`ConstrainedSolver` solves ``L x = b`` with some vertices fixed
 (``L_UU x_U = b_U - L_UB x_B``) from one sparse LU factorization of ``L_UU``
-(SuperLU), reused for every right-hand side.  :func:`cached_solver` keeps
+(SuperLU), reused for every right-hand side.  :func:`cached` keeps
 solvers keyed by the caller's key (topology, fixed set, and the reference
 geometry when the matrix depends on it), so a factorization is computed once
 per topology, not once per face.
@@ -213,20 +213,21 @@ class ConstrainedSolver:
         return out
 
 
-_SOLVERS: "OrderedDict[tuple, ConstrainedSolver]" = OrderedDict()
+_CACHE: "OrderedDict[tuple, object]" = OrderedDict()
 
 
-def cached_solver(key: tuple, build) -> ConstrainedSolver:
-    """The solver stored under ``key``, built by ``build()`` on first use (LRU)."""
-    solver = _SOLVERS.get(key)
-    if solver is None:
-        solver = build()
-        _SOLVERS[key] = solver
-        while len(_SOLVERS) > SOLVER_CACHE_SIZE:
-            _SOLVERS.popitem(last=False)
+def cached(key: tuple, build):
+    """The factorization (or bundle of operators) stored under ``key``, built
+    by ``build()`` on first use; the least recently used are dropped."""
+    value = _CACHE.get(key)
+    if value is None:
+        value = build()
+        _CACHE[key] = value
+        while len(_CACHE) > SOLVER_CACHE_SIZE:
+            _CACHE.popitem(last=False)
     else:
-        _SOLVERS.move_to_end(key)
-    return solver
+        _CACHE.move_to_end(key)
+    return value
 
 
 def array_key(*arrays) -> str:

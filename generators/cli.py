@@ -1,0 +1,66 @@
+"""`caristudy generate`: caricature one mesh and print its quality flags."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from caristudy.errors import BadInput
+
+
+def _parse_sets(items) -> dict:
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip():
+            raise BadInput(f"--set expects name=value, got {item!r}")
+        out[name.strip()] = value.strip()
+    return out
+
+
+def _method_help() -> str:
+    from generators.registry import METHODS, describe
+    return "; ".join(f"{m}: {describe(m)}" for m in METHODS)
+
+
+@click.command("generate")
+@click.option("--method", "method", required=True, metavar="M",
+              help="edfm, sela, geo1, geo2, deep, or geo (10 knobs, no preset).")
+@click.option("--input", "input_path", required=True, type=click.Path(dir_okay=False),
+              help="Input mesh (PLY or OBJ) in the face set's topology (any mesh for sela).")
+@click.option("--output", "output_path", required=True, type=click.Path(dir_okay=False),
+              help="Where to write the caricature (.ply or .obj).")
+@click.option("--preset", default=None, help="A preset of the method (geo: geo1, geo2).")
+@click.option("--set", "sets", multiple=True, metavar="NAME=VALUE",
+              help="Set a parameter (repeatable); --list-params shows them.")
+@click.option("--seed", type=int, default=None,
+              help="Seed for methods that sample (deep); the rule-based methods are deterministic.")
+@click.option("--list-params", is_flag=True, help="Print the method's parameters and exit.")
+def generate(method, input_path, output_path, preset, sets, seed, list_params):
+    """Caricature one mesh with method M; prints the quality flags as JSON."""
+    from generators.faces import default_face_set, read_mesh, write_mesh
+    from generators.quality import quality_flags
+    from generators.registry import (caricaturize, keeps_fixed_vertices, method_params,
+                                     resolve_params)
+
+    params = _parse_sets(sets)
+    declared = method_params(method)
+    if list_params:
+        for p in declared:
+            click.echo(f"{p.name}\tdefault={p.default}\trange=[{p.low}, {p.high}]\t{p.help}")
+        return
+    if seed is not None and any(p.name == "seed" for p in declared):
+        params.setdefault("seed", seed)
+    resolved = resolve_params(method, params, preset)  # fail on bad parameters before loading
+    vertices, faces = read_mesh(input_path)
+    out = Path(output_path)
+    if out.suffix.lower() not in (".ply", ".obj"):
+        raise BadInput(f"{out}: unsupported mesh format (use .ply or .obj)")
+    face_set = default_face_set()
+    result = caricaturize(method, vertices, face_set=face_set, faces=faces, **resolved)
+    write_mesh(out, result, faces)
+    flags = quality_flags(vertices, result, face_set, faces=faces,
+                          expect_fixed=keeps_fixed_vertices(method, resolved))
+    click.echo(json.dumps({"method": method, "preset": preset, "params": resolved,
+                           "output": str(out), "quality": flags}, indent=1))

@@ -1,0 +1,146 @@
+"""The paper's rule-based, user-controlled method (section 3): curvature
+exaggeration (gradient-PCA EDFM) followed by proportion exaggeration (kNN
+into the caricature set), each weighted per region: 10 knobs.
+
+``geo1`` and ``geo2`` are the two presets of Table 1 used in the study.
+
+The input is rigidly aligned onto the population mean (the statistics live in
+that frame), edited and mapped back, so the method is equivariant under
+rotations and translations.  The curvature module keeps the face set's fixed
+vertices in place; the proportion module moves the whole face, borders
+included (``c = s_hat + delta``, equation 1 of the paper).
+"""
+from __future__ import annotations
+
+import hashlib
+import weakref
+
+import numpy as np
+
+from caristudy.paths import cache_dir
+from generators import operators as op
+from generators.alignment import in_frame
+from generators.curvature_pca import (MAX_FACTOR, CurvatureModel, exaggerate_curvature,
+                                      fit_curvature_model, graph_laplacian_solver)
+from generators.faces import REGION_NAMES
+from generators.params import Param
+from generators.proportion import DEFAULT_K, ProportionModel, fit_proportion_model
+
+MODEL_VERSION = "2"           # bump when the fitted model changes
+GEO_REGIONS = (*REGION_NAMES, "full")   # eyes, nose, mouth, rest, full face
+MAX_PROPORTION = 3.0
+# Table 1's curvature factors were tuned on the paper's data (LSFM samples).
+# On the built-in population the same factors fold the surface (the full-face
+# 8 of geo2 flips 1,500-3,000 triangles at the eye, nostril and mouth
+# borders); this gain maps a knob value f to the factor f * gain used in
+# t' = t * max(f * gain * sigma, 1), so that geo2 stays a strong but clean
+# curvature caricature.  The knobs themselves keep Table 1's values.
+CURVATURE_GAIN = 0.5
+MAX_CURVATURE = MAX_FACTOR / CURVATURE_GAIN   # largest curvature knob (12)
+
+# Table 1 of the paper, exactly
+PRESETS = {
+    "geo1": {"curvature": {"eyes": 0.5, "nose": 0.0, "mouth": 0.0, "rest": 0.0, "full": 4.0},
+             "proportion": {"eyes": 1.0, "nose": 0.5, "mouth": 0.75, "rest": 0.0, "full": 0.75}},
+    "geo2": {"curvature": {"eyes": 0.0, "nose": 0.0, "mouth": 3.0, "rest": 2.0, "full": 8.0},
+             "proportion": {"eyes": 0.0, "nose": 1.75, "mouth": 0.0, "rest": 0.0, "full": 0.0}},
+}
+
+
+def knob(module: str, region: str) -> str:
+    """Parameter name of one knob, e.g. ``curvature_nose``."""
+    return f"{module}_{region}"
+
+
+def preset_values(name: str) -> dict:
+    """A preset as flat parameter values ({'curvature_eyes': 0.5, ...})."""
+    return {knob(m, r): v for m, table in PRESETS[name].items() for r, v in table.items()}
+
+
+def geo_params(defaults: dict | None = None) -> tuple:
+    """The 10 knobs and k, with ``defaults`` overriding the zero defaults."""
+    defaults = defaults or {}
+    out = []
+    for r in GEO_REGIONS:
+        where = "the full face" if r == "full" else f"the {r} region"
+        name = knob("curvature", r)
+        out.append(Param(name, defaults.get(name, 0.0), 0.0, MAX_CURVATURE,
+                         help=f"curvature (gradient-PCA EDFM) factor for {where}; <= {1 / CURVATURE_GAIN:g} has no effect"))
+    for r in GEO_REGIONS:
+        where = "the full face" if r == "full" else f"the {r} region"
+        name = knob("proportion", r)
+        out.append(Param(name, defaults.get(name, 0.0), 0.0, MAX_PROPORTION,
+                         help=f"proportion (kNN caricature deformation) amount for {where}"))
+    out.append(Param("k", defaults.get("k", DEFAULT_K), 1, None, kind=int,
+                     help="neighbours of the kNN regressor (cosine metric)"))
+    return tuple(out)
+
+
+PARAMS = geo_params()
+
+
+class GeoModel:
+    """Everything fitted once per face set: gradient PCAs, kNN data, and the
+    factorized reconstruction (shared by every face of the topology)."""
+
+    def __init__(self, face_set, curvature: CurvatureModel, proportion: ProportionModel):
+        self.mean = np.asarray(face_set.stats.mean, float)
+        self.curvature = curvature
+        self.proportion = proportion
+        fixed = np.asarray(face_set.border, np.int64)
+        self.solver = op.cached(
+            ("edge-laplacian", face_set.topology_key, op.array_key(fixed)),
+            lambda: graph_laplacian_solver(face_set.faces, face_set.n_vertices, fixed))
+
+    def caricaturize(self, vertices, params: dict) -> np.ndarray:
+        curv = {r: CURVATURE_GAIN * params[knob("curvature", r)] for r in GEO_REGIONS}
+        prop = {r: params[knob("proportion", r)] for r in GEO_REGIONS}
+
+        def edit(aligned):
+            shaped = exaggerate_curvature(aligned, self.curvature, self.solver, curv)
+            delta = self.proportion.deformation(aligned, prop, int(params["k"]))
+            return shaped if delta is None else shaped + delta
+
+        return in_frame(np.asarray(vertices, float), self.mean, edit)
+
+
+_MODELS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def geo_model(face_set, *, progress: bool = True) -> GeoModel:
+    """The fitted model of ``face_set``: from memory, the disk cache, or fitted
+    (about a minute of CPU for the default set; the cache key is the content
+    of the population, the caricature set and the regions)."""
+    model = _MODELS.get(face_set)
+    if model is not None:
+        return model
+    if face_set.caricatures is None:
+        from caristudy.errors import BadInput
+        raise BadInput("geo needs a caricature set in the face set's topology")
+    vertex_w = {r: face_set.regions[:, j] for j, r in enumerate(REGION_NAMES)}
+    vertex_w["full"] = np.ones(face_set.n_vertices)
+    face_w = {r: w[face_set.faces].mean(axis=1) for r, w in vertex_w.items()}
+    car = face_set.caricatures.vertices
+    path = cache_dir("generators") / f"geo_{_content_key(face_set)}.npz"
+    if path.exists():
+        with np.load(path) as d:
+            curvature = CurvatureModel.from_arrays(d)
+            proportion = ProportionModel.from_arrays(d, face_set.stats.mean, face_set.stats.std, car)
+    else:
+        curvature = fit_curvature_model(face_set.vertices, face_set.faces, face_w, progress=progress)
+        proportion = fit_proportion_model(face_set.vertices, car, vertex_w, face_set.stats.mean,
+                                          face_set.stats.std)
+        tmp = path.with_suffix(".tmp.npz")
+        np.savez(tmp, **curvature.arrays(), **proportion.arrays())
+        tmp.replace(path)
+    model = GeoModel(face_set, curvature, proportion)
+    _MODELS[face_set] = model
+    return model
+
+
+def _content_key(face_set) -> str:
+    h = hashlib.blake2b(digest_size=10)
+    for a in (face_set.vertices, face_set.caricatures.vertices, face_set.faces, face_set.regions):
+        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(f"{MODEL_VERSION}-{MAX_FACTOR}".encode())
+    return h.hexdigest()
