@@ -28,6 +28,7 @@ SUBCOMMANDS: dict[str, str] = {
     "analyze": "analysis.cli:analyze",
     "power": "analysis.cli:power",
     "studio": "stimuli.studio.cli:studio",
+    "expressions": "generators.expressions.cli:expressions",
     "demo": "caristudy.demo:demo",
 }
 
