@@ -38,6 +38,7 @@ from threadpoolctl import threadpool_limits
 from caristudy.errors import BadInput
 from generators.photo.correspondence import Correspondence, load_correspondence
 from generators.photo.landmarks import N_LANDMARKS, Landmarks
+from generators.photo.texture import vertex_normals
 
 N_COMPONENTS = 60          # principal components fitted (of the face set's ~200)
 SHAPE_PRIOR = 1e-2         # weight of |a|^2 against squared residuals in face-size units
@@ -145,6 +146,7 @@ class LandmarkModel:
     mean : (n, 3); basis : (3n, K) columns sqrt(lambda_k) u_k; faces : (f, 3)
     landmark_mean : (468, 3); landmark_basis : (468, 3, K)
     weights : (468,) landmark reliability; centre : (3,) weighted landmark centroid
+    landmark_normals : (468, 3) the mean face's unit normals at the landmarks
     """
 
     mean: np.ndarray
@@ -169,8 +171,6 @@ class LandmarkModel:
         lm_basis = np.stack([w @ basis[:, j].reshape(n, 3) for j in range(k)], axis=-1)
         weights = corr.weights
         centre = (weights[:, None] * lm_mean).sum(axis=0) / weights.sum()
-        from generators.photo.texture import vertex_normals
-
         normals = w @ vertex_normals(stats.mean, face_set.faces)
         normals /= np.linalg.norm(normals, axis=1, keepdims=True)
         return cls(mean=stats.mean, basis=basis, faces=face_set.faces, landmark_mean=lm_mean,
@@ -257,7 +257,7 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
     w = model.weights
     mid = (w[:, None] * obs[:, :2]).sum(axis=0) / w.sum()
     unit = float(np.sqrt((w * ((obs[:, :2] - mid) ** 2).sum(axis=1)).sum() / w.sum()))
-    if not unit > 0:
+    if not unit > 1e-6 * longest:
         raise BadInput("the landmarks are degenerate (all at one point)")
     x0 = model.landmark_mean - model.centre
     problem = _Problem(x0=x0, lb=model.landmark_basis[..., :k], obs=obs / unit, weights=w,
@@ -334,7 +334,7 @@ class _Problem:
         prior = self.shape_prior * (st.a @ st.a) + self.focal_prior * (st.log_f - self.log_f0) ** 2
         return data + prior, r, 1.0 / z
 
-    def jacobian(self, st: _State, x, p, depth):
+    def jacobian(self, st: _State, x, p, depth, pred):
         """(L, 3, P) derivatives of the predictions: rotation (3), T (3), log f, z0, a."""
         f = np.exp(st.log_f)
         dc = -st.t[2]
@@ -357,7 +357,6 @@ class _Problem:
         # the depth prediction also depends on T_z through dc and the offset P_z - T_z
         rel = p[:, 2] - st.t[2]
         jac[:, 2, 5] = f * rel / dc**2
-        _, _, _, pred = self.predict(st)
         jac[:, :, 6] = pred - np.array([0.0, 0.0, st.z0])  # all predictions scale with f
         jac[:, 2, 7] = 1.0
         jac[..., 8:] = np.matmul(dpred, dp_shape)
@@ -384,7 +383,7 @@ class _Problem:
         damping = 1e-3
         iterations = 0
         for iterations in range(1, MAX_ITERATIONS + 1):
-            jac = self.jacobian(st, x, p, depth)
+            jac = self.jacobian(st, x, p, depth, pred)
             flat = jac.reshape(-1, jac.shape[-1])
             jw = flat * ((self.weights * robust)[:, None] * coord_w[None, :]).reshape(-1, 1)
             h = jw.T @ flat
