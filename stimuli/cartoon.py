@@ -25,6 +25,7 @@ DEFAULT_BLUR = 0.012      # albedo blur sigma, fraction of the face's bounding-b
 DEFAULT_CONTRAST = 0.8    # contrast strength: slope of the tone curve at the pivot minus 1 (0 = off)
 CONTRAST_PIVOT = None     # grey level the curve turns around; None = the face's mean luminance
 LUMA = (0.2126, 0.7152, 0.0722)  # Rec. 709 weights
+LUMA_8BIT = (54, 183, 19)        # the same in 1/256 (they sum to 256)
 MAX_BLUR = 0.2
 MAX_CONTRAST = 5.0
 DIFFUSION_STEP = 0.5      # weight of the neighbours' mean in one smoothing round
@@ -85,10 +86,27 @@ def enhance_contrast(rgb: np.ndarray, strength: float, pivot: float | None = CON
     pivot = min(max(pivot, 0.05), 0.95)
     k = 1.0 + strength
     x = np.clip(lum, 0.0, 1.0)
-    curved = np.where(x <= pivot, pivot * (x / pivot) ** k,
-                      1.0 - (1.0 - pivot) * ((1.0 - x) / (1.0 - pivot)) ** k)
+    low = x <= pivot
+    curved = np.empty_like(x)
+    curved[low] = pivot * (x[low] / pivot) ** k
+    curved[~low] = 1.0 - (1.0 - pivot) * ((1.0 - x[~low]) / (1.0 - pivot)) ** k
     ratio = np.divide(curved, lum, out=np.ones_like(lum), where=lum > 1e-6)
     return np.clip(rgb * ratio[..., None], 0.0, 1.0).astype(rgb.dtype, copy=False)
+
+
+def contrast_lut(rgb8: np.ndarray, strength: float, weight: np.ndarray | None = None) -> np.ndarray:
+    """:func:`enhance_contrast` of (m, 3) uint8 colours through a 256-entry table.
+
+    Same curve, pivot (the weighted mean luminance) and hue-keeping scaling,
+    with luminance quantised to 8 bits; returns float32 values in [0, 255].
+    """
+    lum8 = (rgb8.astype(np.uint16) @ np.asarray(LUMA_8BIT, np.uint16) + 128) >> 8
+    w = np.ones(len(rgb8), np.float32) if weight is None else np.asarray(weight, np.float32).ravel()
+    pivot = float((lum8 * w).sum() / max(float(w.sum()), 1e-9)) / 255.0
+    grey = np.arange(256, dtype=np.float64) / 255.0
+    toned = enhance_contrast(np.repeat(grey[:, None], 3, axis=1), strength, pivot=pivot)[:, 0]
+    ratio = np.divide(toned, grey, out=np.ones_like(grey), where=grey > 0).astype(np.float32)
+    return rgb8 * ratio[lum8][:, None]
 
 
 def blur_vertex_colors(vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray,

@@ -325,18 +325,32 @@ def _finish(rgba: np.ndarray, settings: RenderSettings, cartoon: Cartoon) -> np.
 
     The scene is cleared to transparent black, so the resolved pixels are the
     face colour premultiplied by its (antialiased) coverage: the contrast step
-    acts on the face alone and edges blend into the background cleanly.
+    acts on the face alone and edges blend into the background cleanly.  Only
+    covered pixels are processed, in 8 bits with a lookup table for the tone
+    curve (this is the per-image hot path).
     """
-    img = rgba.astype(np.float32) / 255.0
-    k = settings.supersample
+    n, k = settings.size, settings.supersample
     if k > 1:
-        n = settings.size
-        img = img.reshape(n, k, n, k, 4).mean(axis=(1, 3))
-    alpha = img[..., 3:4]
-    face = np.divide(img[..., :3], alpha, out=np.zeros_like(img[..., :3]), where=alpha > 1e-6)
-    face = cartoon_mod.enhance_contrast(np.clip(face, 0.0, 1.0), cartoon.contrast, weight=alpha)
-    out = face * alpha + np.asarray(settings.background, np.float32) * (1.0 - alpha)
-    return np.ascontiguousarray(np.clip(np.rint(out * 255.0), 0, 255).astype(np.uint8))
+        rgba = np.rint(rgba.reshape(n, k, n, k, 4).mean(axis=(1, 3), dtype=np.float32)).astype(np.uint8)
+    background = np.asarray(settings.background, np.float32) * 255.0
+    out = np.empty((n, n, 3), np.uint8)
+    out[:] = np.rint(background).astype(np.uint8)
+    alpha8 = rgba[..., 3]
+    covered = alpha8 > 0
+    px = rgba[covered]
+    alpha = px[:, 3].astype(np.float32) / 255.0
+    face = px[:, :3]
+    edge = alpha < 1.0
+    if edge.any():  # un-premultiply the antialiased rim
+        face = face.copy()
+        face[edge] = np.clip(np.rint(face[edge] / alpha[edge, None]), 0, 255).astype(np.uint8)
+    if cartoon.contrast > 0:
+        face = cartoon_mod.contrast_lut(face, cartoon.contrast, weight=alpha)
+    else:
+        face = face.astype(np.float32)
+    face[edge] = face[edge] * alpha[edge, None] + background * (1.0 - alpha[edge, None])
+    out[covered] = np.rint(np.clip(face, 0.0, 255.0)).astype(np.uint8)
+    return out
 
 
 def _look_rotation(direction_to_light: np.ndarray) -> np.ndarray:

@@ -372,6 +372,12 @@ class Studio {
     this.errorText = '';
     this.gridToken = 0;
     this.gridBusy = false;
+    this.ops = 0;              // page operations in progress (whenIdle waits for them)
+  }
+
+  async track(promise) {
+    this.ops += 1;
+    try { return await promise; } finally { this.ops -= 1; }
   }
 
   async init() {
@@ -873,25 +879,25 @@ class Studio {
 
   // controls -------------------------------------------------------------------------------------------------
   bindControls() {
-    $('#method').addEventListener('change', (e) => this.selectMethod(e.target.value));
-    $('#identity').addEventListener('change', (e) => this.selectIdentity(Number(e.target.value)));
+    $('#method').addEventListener('change', (e) => this.track(this.selectMethod(e.target.value)));
+    $('#identity').addEventListener('change', (e) => this.track(this.selectIdentity(Number(e.target.value))));
     for (const id of ['#seed', '#count']) {
-      $(id).addEventListener('change', async () => {
+      $(id).addEventListener('change', () => this.track((async () => {
         if (await this.loadIdentities()) await this.selectIdentity(Math.min(this.identityIndex || 0, this.identities.length - 1));
-        if (this.mode === 'identities') { this.setModeCells(); this.refreshGrid(); }
-      });
+        if (this.mode === 'identities') { this.setModeCells(); await this.refreshGrid(); }
+      })()));
     }
-    $('#upload').addEventListener('change', (e) => this.upload(e.target.files[0]));
+    $('#upload').addEventListener('change', (e) => this.track(this.upload(e.target.files[0])));
     $('#preset').addEventListener('change', (e) => { this.applyPreset(e.target.value); e.target.value = ''; });
     $('#reset').addEventListener('click', () => this.resetDefaults());
     $('#study-view').addEventListener('click', () => this.view.view(this.settings.study_yaw));
     $('#front-view').addEventListener('click', () => this.view.view(0));
     $('#highlight').addEventListener('change', (e) => this.view.setHighlight(e.target.checked));
     $('#regions').addEventListener('change', (e) => this.view.setRegions(e.target.checked));
-    $('#grid-count').addEventListener('change', () => { this.setModeCells(); this.refreshGrid(); });
-    document.querySelectorAll('#modes button').forEach((b) => b.addEventListener('click', () => this.setMode(b.dataset.mode)));
-    $('#save').addEventListener('click', () => this.savePreset().catch(() => {}));
-    $('#load-preset').addEventListener('change', (e) => this.loadPreset(e.target.value));
+    $('#grid-count').addEventListener('change', () => { this.setModeCells(); this.track(this.refreshGrid()); });
+    document.querySelectorAll('#modes button').forEach((b) => b.addEventListener('click', () => this.track(this.setMode(b.dataset.mode))));
+    $('#save').addEventListener('click', () => this.track(this.savePreset()).catch(() => {}));
+    $('#load-preset').addEventListener('change', (e) => this.track(this.loadPreset(e.target.value)));
   }
 
   async upload(file) {
@@ -910,7 +916,7 @@ class Studio {
 
   whenIdle() {
     return new Promise((resolve) => {
-      const check = () => (!this.inflight && !this.wanted && !this.gridBusy ? resolve() : setTimeout(check, 10));
+      const check = () => (!this.inflight && !this.wanted && !this.gridBusy && !this.ops ? resolve() : setTimeout(check, 10));
       check();
     });
   }
