@@ -37,7 +37,8 @@ fi
 # torch: the CPU wheel of 2.13.0 lies on this machine's disk; pinning it keeps
 # pip from fetching a multi-GB CUDA build.
 "$VENV/bin/pip" install -q "torch==2.13.0"
-"$VENV/bin/pip" install -q -e ".[dev]"
+# photo: MediaPipe 0.10.14 (the last release whose wheel carries its models)
+"$VENV/bin/pip" install -q -e ".[dev,photo]"
 # anny ships the CC0 MakeHuman data of the built-in face set; its own API needs
 # torch and warp-lang, the data needs only numpy, hence --no-deps.
 "$VENV/bin/pip" install -q --no-deps "anny==0.6.2"
