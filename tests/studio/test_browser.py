@@ -1,0 +1,247 @@
+"""The studio page in Debian's chromium (Playwright, headless, software WebGL).
+
+What the page shows is read back through its own API (``window.studio``):
+the Float32 positions on the GPU buffer, the parameters they were made with,
+the flags and the offending triangles.  Screenshots go to
+``$CARISTUDY_SCREENSHOTS`` when set (``docs/studio_*.png`` come from there).
+"""
+from __future__ import annotations
+
+import io
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+import generators
+from stimuli.studio.service import digest
+
+from .conftest import shot
+
+pytestmark = [pytest.mark.browser]
+
+
+def wait_shown(page, method):
+    page.wait_for_function(f"window.studio.shown() && window.studio.shown().method === {method!r}")
+    page.evaluate("window.studio.whenIdle()")
+
+
+def choose(page, method):
+    page.select_option("#method", method)
+    wait_shown(page, method)
+
+
+def knob(page, name, kind="range"):
+    return page.locator(f'.knob[data-param="{name}"] input[type={kind}]')
+
+
+def type_value(page, name, value):
+    box = knob(page, name, "number")
+    box.fill(str(value))
+    box.press("Enter")
+    page.evaluate("window.studio.whenIdle()")
+
+
+def press(page, name, key="ArrowRight", times=1):
+    slider = knob(page, name)
+    slider.focus()
+    for _ in range(times):
+        page.keyboard.press(key)
+    page.evaluate("window.studio.whenIdle()")
+
+
+def shown_positions(page, cell="result") -> np.ndarray:
+    return np.asarray(page.evaluate(f"window.studio.positions({cell!r})"), dtype=np.float32)
+
+
+def expected(method, vertices, given) -> np.ndarray:
+    return generators.caricaturize(method, vertices, **given).astype(np.float32).ravel()
+
+
+def test_moving_a_knob_shows_what_caricaturize_returns(page, study_faces):
+    _, faces = study_faces
+    choose(page, "sela")
+    before = shown_positions(page)
+    np.testing.assert_array_equal(before, expected("sela", faces[0], {"gamma": 0.3, "beta": 0.0}))
+    press(page, "gamma", times=2)                     # the slider's step is 0.005
+    assert knob(page, "gamma", "number").input_value() == "0.31"
+    given = page.evaluate("window.studio.shown().given")
+    assert given == {"gamma": 0.31, "beta": 0}
+    after = shown_positions(page)
+    assert np.abs(after - before).max() > 1e-4
+    np.testing.assert_array_equal(after, expected("sela", faces[0], given))
+
+    choose(page, "geo1")                              # a regional knob of the 10-knob method
+    press(page, "proportion_nose")
+    given = page.evaluate("window.studio.shown().given")
+    assert given["proportion_nose"] == 0.525 and given["curvature_full"] == 4  # geo1's Table 1 values
+    np.testing.assert_array_equal(shown_positions(page), expected("geo1", faces[0], given))
+
+    choose(page, "edfm")
+    type_value(page, "factor", 3.1)
+    assert page.evaluate("window.studio.shown().given") == {"factor": 3.1}
+    np.testing.assert_array_equal(shown_positions(page), expected("edfm", faces[0], {"factor": 3.1}))
+    # the original beside it is the input itself
+    np.testing.assert_array_equal(shown_positions(page, "original"), faces[0].astype(np.float32).ravel())
+    latencies = page.evaluate("window.studio.latencies()")
+    assert latencies and all(x["ms"] > 0 for x in latencies)
+
+
+def test_out_of_range_value_is_refused_with_its_range(page):
+    choose(page, "sela")
+    before = shown_positions(page)
+    type_value(page, "gamma", 0.9)
+    message = "sela: parameter gamma=0.9 is outside its range [0.0, 0.5]"
+    assert page.evaluate("window.studio.error()") == message
+    assert page.locator("#error").is_visible() and page.locator("#error").inner_text() == message
+    # the viewer keeps the last valid mesh, marked as such; the knob is outlined
+    np.testing.assert_array_equal(shown_positions(page), before)
+    label = page.locator('.cell-label[data-cell="result"]')
+    assert "stale" in label.get_attribute("class") and message in label.inner_text()
+    assert "invalid" in page.locator('.knob[data-param="gamma"]').get_attribute("class")
+    assert page.locator(".knob .range").first.inner_text() == "[0, 0.5]"
+    shot(page, "refused")
+    type_value(page, "gamma", 0.2)
+    assert page.evaluate("window.studio.error()") == ""
+    assert not page.locator("#error").is_visible()
+    assert page.evaluate("window.studio.shown().given")["gamma"] == 0.2
+
+
+def test_saved_preset_builds_the_stimuli_that_were_tuned(page, live, tmp_path):
+    from stimuli import build_set, load_config
+
+    from .test_api import built_meshes
+
+    page.fill("#count", "1")                          # a one-identity build samples its own identity
+    page.locator("#count").press("Enter")
+    page.wait_for_function("window.studio.state().identity.count === 1")
+    page.evaluate("window.studio.whenIdle()")
+    choose(page, "sela")
+    type_value(page, "gamma", 0.2)
+    sela_shown = shown_positions(page)
+    choose(page, "geo1")
+    type_value(page, "curvature_full", 6)
+    press(page, "proportion_mouth", "ArrowLeft")
+    geo1_shown = shown_positions(page)
+    geo1_given = page.evaluate("window.studio.shown().given")
+    assert geo1_given["proportion_mouth"] == 0.725
+
+    page.fill("#preset-name", "tuned")
+    for box in page.locator("#save-methods input").all():
+        box.set_checked(box.get_attribute("value") in ("sela", "geo1"))
+    page.click("#save")
+    page.wait_for_selector("#saved:not([hidden])")
+    path = live.presets_dir / "tuned.toml"
+    assert page.locator("#saved-path").inner_text() == str(path)
+    shot(page, "preset")
+    build = tomllib.loads(path.read_text())["build"]
+    assert build["seed"] == 0 and build["identities"] == 1 and build["methods"] == ["sela", "geo1"]
+    assert build["params"]["sela"] == {"gamma": 0.2, "beta": 0.0}
+    assert build["params"]["geo1"] == geo1_given
+
+    config = load_config(path, size=32)
+    report = build_set(config, tmp_path / "set", workers=1, progress=False)
+    assert not report.failures
+    meshes = built_meshes(tmp_path / "set")
+    np.testing.assert_array_equal(meshes[("id01", "sela")].astype(np.float32).ravel(), sela_shown)
+    np.testing.assert_array_equal(meshes[("id01", "geo1")].astype(np.float32).ravel(), geo1_shown)
+    # and exactly (float64) the meshes the studio made
+    ref = live.studio.parse_identity({"seed": 0, "count": 1, "index": 0})
+    np.testing.assert_array_equal(live.studio.caricature(ref, "geo1", geo1_given).vertices,
+                                  meshes[("id01", "geo1")])
+
+    # the preset loads back into the knobs
+    page.select_option("#method", "sela")
+    type_value(page, "gamma", 0.45)
+    page.select_option("#load-preset", "tuned")
+    page.wait_for_function("window.studio.state().params.gamma === 0.2")
+    page.evaluate("window.studio.whenIdle()")
+    np.testing.assert_array_equal(shown_positions(page), sela_shown)
+
+
+def test_grids_show_every_method_and_several_identities(page, study_faces):
+    _, faces = study_faces
+    choose(page, "sela")
+    type_value(page, "gamma", 0.25)
+    page.click('#modes button[data-mode="methods"]')
+    page.evaluate("window.studio.whenIdle()")
+    cells = {c["id"]: c for c in page.evaluate("window.studio.cells()")}
+    assert list(cells) == ["original", "m:edfm", "m:sela", "m:geo1", "m:geo2", "m:deep"]
+    assert cells["m:sela"]["given"] == {"gamma": 0.25, "beta": 0}
+    for m in ("edfm", "sela", "geo1", "geo2"):
+        c = cells[f"m:{m}"]
+        assert c["method"] == m and c["error"] is None
+        assert c["digest"] == digest(generators.caricaturize(m, faces[0], **c["given"]))
+    deep = cells["m:deep"]
+    assert (deep["error"] or "").startswith("deep:") or deep["digest"], deep
+    if deep["error"]:
+        assert deep["error"] in deep["label"]      # the reason is on the page, in its cell
+    shot(page, "grid_methods")
+
+    page.click('#modes button[data-mode="identities"]')
+    page.select_option("#grid-count", "4")
+    page.evaluate("window.studio.whenIdle()")
+    cells = page.evaluate("window.studio.cells()")
+    assert [c["id"] for c in cells] == ["i:0", "i:1", "i:2", "i:3"]
+    for i, c in enumerate(cells):
+        assert c["method"] == "sela" and c["identity"]["index"] == i
+        assert c["digest"] == digest(generators.caricaturize("sela", faces[i], gamma=0.25))
+    # a knob moved in the grid updates every cell
+    type_value(page, "gamma", 0.15)
+    cells = page.evaluate("window.studio.cells()")
+    assert all(c["given"]["gamma"] == 0.15 for c in cells)
+    assert cells[3]["digest"] == digest(generators.caricaturize("sela", faces[3], gamma=0.15))
+    shot(page, "grid_identities")
+
+
+LABEL_PX = 40
+
+
+def red_pixels(page) -> int:
+    from PIL import Image
+
+    image = np.asarray(Image.open(io.BytesIO(page.locator("#viewer canvas").screenshot())).convert("RGB"),
+                       dtype=int)
+    image = image[LABEL_PX:]                          # below the cell labels (their badges are red too)
+    r, g, b = image[..., 0], image[..., 1], image[..., 2]
+    return int(np.count_nonzero((r > 180) & (g < 90) & (b < 90)))
+
+
+def test_study_view_flags_and_highlighted_triangles(page):
+    choose(page, "geo2")
+    page.wait_for_function("window.studio.flags() !== null", timeout=60000)
+    flags = page.evaluate("window.studio.flags()")
+    offending = page.evaluate("window.studio.offending()")
+    assert flags["flipped_triangles"] == len(flags["flipped"]) > 0
+    assert offending["flipped"] == flags["flipped"]
+    assert offending["crossing"] == flags["self_intersecting"]
+    table = page.locator("#flags-table").inner_text()
+    assert f"{flags['flipped_triangles']} / {flags['n_triangles']}" in table
+    assert ("flagged" if not flags["ok"] else "ok") in table
+
+    page.click("#front-view")
+    cam = page.evaluate("window.studio.camera()")
+    assert cam["position"][0] == pytest.approx(cam["target"][0], abs=1e-9)
+    page.click("#study-view")
+    cam = page.evaluate("window.studio.camera()")
+    dx, dz = (cam["position"][0] - cam["target"][0], cam["position"][2] - cam["target"][2])
+    assert math.degrees(math.atan2(-dx, dz)) == pytest.approx(30.0, abs=1e-6)
+    page.wait_for_timeout(300)
+    shot(page, "compare")
+    highlighted = red_pixels(page)
+    assert highlighted > 0                             # the flipped triangles are drawn red
+    page.uncheck("#highlight")
+    page.wait_for_timeout(300)
+    assert red_pixels(page) < highlighted / 10
+
+    # orbiting with the mouse turns the camera; the study view brings it back
+    box = page.locator("#viewer canvas").bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.down()
+    page.mouse.move(box["x"] + box["width"] / 2 + 120, box["y"] + box["height"] / 2, steps=5)
+    page.mouse.up()
+    moved = page.evaluate("window.studio.camera()")
+    assert moved["position"] != cam["position"]
+    page.click("#study-view")
+    assert page.evaluate("window.studio.camera()")["position"] == pytest.approx(cam["position"], abs=1e-9)
