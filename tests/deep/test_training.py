@@ -51,11 +51,18 @@ def _same(a, b):
 
 def test_a_few_iterations_reduce_the_reconstruction_loss(data):
     trainer = _trainer(data, iterations=20)
+    # The generator starts close to the identity, where the adversarial term
+    # first pushes the reconstruction error up; start instead from one whose
+    # output layer is scaled up (displacements of ~2 normalised units) so that
+    # there is an error for the full objective to remove.
+    with torch.no_grad():
+        trainer.nets.generator.out.linear.weight.mul_(30.0)
     before = _reconstruction(trainer)
     trainer.train(progress=False)
     after = _reconstruction(trainer)
-    assert before > 0.05          # a random generator does not reconstruct
-    assert after < 0.7 * before, (before, after)
+    assert before > 1.0
+    assert after < 0.6 * before, (before, after)   # measured: 1.85 -> 0.65
+    assert trainer.log[-1]["g_rec"] < 0.6 * trainer.log[0]["g_rec"]
     assert len(trainer.log) == 20 and all(np.isfinite(list(r.values())).all() for r in trainer.log)
 
 
