@@ -117,11 +117,14 @@ def main():
         "failed": [f"{c.identity}/{c.method}" for c in report.failures],
         "flagged": len(report.flagged),
         "build_s": round(build_s, 2), "build_target_s": SET_TARGET_S,
+        "worker_seconds": report.phase_seconds,
         "rebuild_s": round(rebuild_s, 2), "rebuild_rendered": again.rendered,
         "rebuild_generated": again.generated,
         "render_ms": round(1000 * mine, 1), "bare_pyrender_ms": round(1000 * bare, 1),
         "render_overhead_ratio": round(mine / bare, 3), "overhead_target": OVERHEAD_TARGET,
     }
+    print("worker seconds per step (summed over tasks): "
+          + ", ".join(f"{k} {v:.1f}" for k, v in report.phase_seconds.items()))
     print(f"build {build_s:.1f} s (target < {SET_TARGET_S:.0f} s), rebuild {rebuild_s:.1f} s; "
           f"render {1000 * mine:.0f} ms vs bare pyrender {1000 * bare:.0f} ms per {args.size} px image "
           f"(ratio {mine / bare:.2f}, target < {OVERHEAD_TARGET})")

@@ -95,6 +95,8 @@ class BuildReport:
     seconds: float
     code_version: str
     workers: int
+    face_set: str = "built-in"  # the face set the generators used
+    phase_seconds: dict = field(default_factory=dict)  # worker seconds per step, summed over tasks
 
     @property
     def failures(self) -> list:
@@ -160,8 +162,7 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     workers = workers or min(os.cpu_count() or 1, DEFAULT_MAX_WORKERS)
     if workers < 1:
         raise BadInput(f"--workers must be at least 1, got {workers}")
-    faces_data = _identities(config)
-    names, inputs, triangles, sources, face_set_spec, face_set_key = faces_data
+    names, inputs, triangles, sources, face_set_spec, face_set_key = _identities(config)
     versions = code_versions()
     settings = config.render
     render_dict = settings.as_dict()
@@ -170,7 +171,7 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     for sub in (mf.IMAGES_DIR, mf.MESHES_DIR):
         (out / sub).mkdir(exist_ok=True)
 
-    api, api_reason = generators_api()
+    _, api_reason = generators_api()
     cells = _plan(config, names, inputs, sources, versions, face_set_key, api_reason)
     by_identity: dict = {}
     for c in cells:
@@ -191,6 +192,7 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     bar = tqdm(total=len(to_generate) + len(cells), desc="stimuli", unit="task", disable=not progress,
                leave=False)
     pending: dict = {}
+    phase_seconds: dict = {}
     # A method's first caricature runs alone: it fills the generators' disk
     # caches (a cold geo model takes minutes), which every later task of the
     # method, in any worker, then reads instead of fitting the same model again.
@@ -248,6 +250,8 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
                 kind, c = pending.pop(fut)
                 result = fut.result()
                 bar.update(1)
+                for phase, sec in result.get("seconds", {}).items():
+                    phase_seconds[phase] = phase_seconds.get(phase, 0.0) + sec
                 if kind == "gen":
                     c.generated, c.awaiting = True, False
                     release_generation(c)
@@ -275,7 +279,9 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
             or _contact_sheet_stale(out, previous, cells):
         write_contact_sheet(out, cells, config.all_methods)
     report = BuildReport(out=out, cells=cells, seconds=time.perf_counter() - start,
-                         code_version=versions["code_version"], workers=pool.size)
+                         code_version=versions["code_version"], workers=pool.size,
+                         face_set="built-in" if face_set_spec is None else json.dumps(face_set_spec),
+                         phase_seconds={k: round(v, 2) for k, v in sorted(phase_seconds.items())})
     _write_info(out, config, report, salt)
     return report
 
@@ -322,8 +328,8 @@ def _population_spec(config: BuildConfig, triangles, n_vertices):
 def _builtin_topology(triangles, n_vertices) -> bool:
     from generators.faces import load_face_model
 
-    builtin = load_face_model().faces
-    return n_vertices == len(load_face_model().template) and np.array_equal(builtin, triangles)
+    model = load_face_model()
+    return n_vertices == len(model.regions) and np.array_equal(model.faces, triangles)
 
 
 def _folder_digest(folder) -> str:
@@ -467,6 +473,7 @@ def _write_info(out: Path, config: BuildConfig, report: BuildReport, salt: str) 
                    "caricatures": str(config.caricatures) if config.caricatures else None,
                    "methods": list(config.all_methods), "params": config.params,
                    "render": config.render.as_dict()},
+        "face_set": report.face_set, "worker_seconds": report.phase_seconds,
         "seconds": round(report.seconds, 3), "workers": report.workers,
         "generated": report.generated, "rendered": report.rendered,
         "failures": [{"identity": c.identity, "method": c.method, "error": c.error,

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import io
 import os
+import time
 import traceback
 from pathlib import Path
 
@@ -59,6 +60,7 @@ def generate(method: str, vertices, params: dict) -> dict:
     try:
         import generators
 
+        start = time.perf_counter()
         face_set = _face_set()
         result = np.asarray(generators.caricaturize(method, np.asarray(vertices), face_set=face_set,
                                                     **params), dtype=np.float64)
@@ -72,8 +74,11 @@ def generate(method: str, vertices, params: dict) -> dict:
         extra = {}
         if keeps is not None:  # params are resolved already (stimuli.methods.resolve_params)
             extra["expect_fixed"] = bool(keeps(method, {k: v for k, v in params.items() if k != "preset"}))
+        generated = time.perf_counter()
         quality = generators.quality_flags(np.asarray(vertices), result, face_set=face_set, **extra)
-        return {"vertices": result, "quality": _jsonable(quality), "error": None, "error_kind": None}
+        seconds = {"generate": generated - start, "quality": time.perf_counter() - generated}
+        return {"vertices": result, "quality": _jsonable(quality), "error": None, "error_kind": None,
+                "seconds": seconds}
     except BadInput as exc:
         return {"vertices": None, "quality": {}, "error": str(exc), "error_kind": "bad_input"}
     except Exception as exc:  # any generator failure is reported per cell, never fatal to the build
@@ -95,7 +100,9 @@ def render(identity: str, method: str, vertices, framing) -> dict:
 
     if "renderer" not in _STATE:
         _STATE["renderer"] = Renderer(settings=_STATE["settings"])
+    start = time.perf_counter()
     image = _STATE["renderer"].render(vertices, _STATE["faces"], framing=framing)
+    rendered = time.perf_counter()
     buf = io.BytesIO()
     Image.fromarray(image).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
     data = buf.getvalue()
@@ -106,7 +113,8 @@ def render(identity: str, method: str, vertices, framing) -> dict:
     tmp = folder / f".{image_id}.{os.getpid()}.tmp"
     tmp.write_bytes(data)
     os.replace(tmp, path)
-    return {"image_id": image_id, "file": f"{folder.name}/{path.name}", "image_sha256": sha}
+    return {"image_id": image_id, "file": f"{folder.name}/{path.name}", "image_sha256": sha,
+            "seconds": {"render": rendered - start, "encode": time.perf_counter() - rendered}}
 
 
 def blinded_id(salt: str, identity: str, method: str, content_sha: str) -> str:

@@ -62,7 +62,7 @@ def state():
                     "config": str(st.config_path) if st.config_path else None,
                     "presets_dir": str(st.presets_dir), "presets": presets.list_presets(st.presets_dir),
                     "study_yaw": st.study_yaw, "field_of_view": st.field_of_view,
-                    "frame_margin": st.frame_margin})
+                    "frame_margin": st.frame_margin, "warm_up": st.warm_up})
 
 
 @bp.get("/api/methods")

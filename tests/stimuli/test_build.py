@@ -107,14 +107,16 @@ def test_parallel_build_matches_a_serial_one(tmp_path):
 
 
 def test_unproduced_methods_are_reported_and_marked(tmp_path):
-    """A method that cannot be produced (here deep without a trained model, or
-    every method while the generators' API is missing) is listed with its
-    reason, kept in the manifest as failed, and --strict makes it an error."""
+    """A method that cannot be produced (here deep pointed at a folder without
+    a trained model; while the generators' API is missing, every method) is
+    listed with its reason, kept in the manifest as failed, and --strict makes
+    it an error."""
     out = tmp_path / "set"
-    cfg = config(tmp_path, ["deep"], identities=1)
+    (tmp_path / "no_model").mkdir()
+    cfg = config(tmp_path, ["deep"], identities=1,
+                 extra=f'[build.params.deep]\nmodel_dir = "{tmp_path / "no_model"}"')
     report = build_set(cfg, out, workers=1, progress=False)
-    if not report.failures:
-        pytest.skip("deep is available on this machine: nothing fails to report")
+    assert [(c.identity, c.method) for c in report.failures] == [("id01", "deep")]
     rows = {r["method"]: r for r in read_manifest(out)}
     assert set(rows) == {"original", "deep"}
     assert rows["deep"]["status"] == "failed" and rows["deep"]["error"] and not rows["deep"]["file"]
@@ -162,6 +164,9 @@ def test_user_face_folder(tmp_path, faces):
     assert [r["identity"] for r in rows] == ["id01", "id02"]  # sorted file names: adam, zoe
     assert rows[0]["source"].endswith("adam") and rows[1]["source"].endswith("zoe")
     assert not report.failures
+    # meshes in the built-in topology are caricatured against the built-in population
+    assert report.face_set == "built-in"
+    assert json.loads((tmp_path / "set" / "build.json").read_text())["face_set"] == "built-in"
 
 
 @pytest.mark.parametrize("build, message", [
