@@ -123,8 +123,6 @@ def main():
         "render_ms": round(1000 * mine, 1), "bare_pyrender_ms": round(1000 * bare, 1),
         "render_overhead_ratio": round(mine / bare, 3), "overhead_target": OVERHEAD_TARGET,
     }
-    print("worker seconds per step (summed over tasks): "
-          + ", ".join(f"{k} {v:.1f}" for k, v in report.phase_seconds.items()))
     print(f"build {build_s:.1f} s (target < {SET_TARGET_S:.0f} s), rebuild {rebuild_s:.1f} s; "
           f"render {1000 * mine:.0f} ms vs bare pyrender {1000 * bare:.0f} ms per {args.size} px image "
           f"(ratio {mine / bare:.2f}, target < {OVERHEAD_TARGET})")

@@ -122,6 +122,11 @@ class BuildReport:
         lines = [f"stimulus set {self.out}: {images} images ({n_ident} identities x {n_meth} "
                  f"methods incl. original); generated {self.generated}, rendered {self.rendered}, "
                  f"reused {images - self.rendered}; {self.seconds:.1f} s with {self.workers} worker(s)"]
+        if self.phase_seconds:
+            wall = {k: v for k, v in self.phase_seconds.items() if not k.endswith("_cpu")}
+            lines.append("worker time (summed over tasks): " + ", ".join(
+                f"{k} {v:.1f} s (CPU {self.phase_seconds.get(k + '_cpu', 0.0):.1f} s)"
+                for k, v in wall.items()))
         by_reason: dict = {}
         for c in self.failures:
             by_reason.setdefault((c.method, c.error), []).append(c.identity)

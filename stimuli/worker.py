@@ -60,7 +60,7 @@ def generate(method: str, vertices, params: dict) -> dict:
     try:
         import generators
 
-        start = time.perf_counter()
+        start = _clock()
         face_set = _face_set()
         result = np.asarray(generators.caricaturize(method, np.asarray(vertices), face_set=face_set,
                                                     **params), dtype=np.float64)
@@ -74,9 +74,9 @@ def generate(method: str, vertices, params: dict) -> dict:
         extra = {}
         if keeps is not None:  # params are resolved already (stimuli.methods.resolve_params)
             extra["expect_fixed"] = bool(keeps(method, {k: v for k, v in params.items() if k != "preset"}))
-        generated = time.perf_counter()
+        generated = _clock()
         quality = generators.quality_flags(np.asarray(vertices), result, face_set=face_set, **extra)
-        seconds = {"generate": generated - start, "quality": time.perf_counter() - generated}
+        seconds = _phases(("generate", start, generated), ("quality", generated, _clock()))
         return {"vertices": result, "quality": _jsonable(quality), "error": None, "error_kind": None,
                 "seconds": seconds}
     except BadInput as exc:
@@ -100,9 +100,9 @@ def render(identity: str, method: str, vertices, framing) -> dict:
 
     if "renderer" not in _STATE:
         _STATE["renderer"] = Renderer(settings=_STATE["settings"])
-    start = time.perf_counter()
+    start = _clock()
     image = _STATE["renderer"].render(vertices, _STATE["faces"], framing=framing)
-    rendered = time.perf_counter()
+    rendered = _clock()
     buf = io.BytesIO()
     Image.fromarray(image).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
     data = buf.getvalue()
@@ -114,7 +114,20 @@ def render(identity: str, method: str, vertices, framing) -> dict:
     tmp.write_bytes(data)
     os.replace(tmp, path)
     return {"image_id": image_id, "file": f"{folder.name}/{path.name}", "image_sha256": sha,
-            "seconds": {"render": rendered - start, "encode": time.perf_counter() - rendered}}
+            "seconds": _phases(("render", start, rendered), ("encode", rendered, _clock()))}
+
+
+def _clock():
+    """(wall, CPU) seconds: the CPU time tells the cost apart from waiting on a busy machine."""
+    return time.perf_counter(), time.process_time()
+
+
+def _phases(*spans) -> dict:
+    out = {}
+    for name, (w0, c0), (w1, c1) in spans:
+        out[name] = w1 - w0
+        out[f"{name}_cpu"] = c1 - c0
+    return out
 
 
 def blinded_id(salt: str, identity: str, method: str, content_sha: str) -> str:

@@ -137,6 +137,7 @@ class Studio:
         self._uploads: dict = OrderedDict()
         self._results = _LRU(RESULT_CACHE_SIZE)
         self._flags = _LRU(FLAGS_CACHE_SIZE)
+        self._normals = _LRU(FLAGS_CACHE_SIZE)   # face normals of the originals
         self._topologies: dict = {}
 
     # -- faces ---------------------------------------------------------------
@@ -389,7 +390,10 @@ class Studio:
         from generators.quality import FIXED_TOLERANCE
 
         original, faces = self.original(ref)
-        n0, _ = op.face_normals_areas(original, faces)
+        n0 = self._normals.get(ref.key)
+        if n0 is None:
+            n0 = op.face_normals_areas(original, faces)[0]
+            self._normals.put(ref.key, n0)
         n1, _ = op.face_normals_areas(result.vertices, faces)
         flipped = np.flatnonzero(np.einsum("ij,ij->i", n0, n1) < 0)
         fixed = self.fixed_vertices(ref)

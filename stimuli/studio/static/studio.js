@@ -626,8 +626,8 @@ class Studio {
       try {
         const msg = await this.fetchMesh(job.body);
         await this.ensureTopology(msg.header.topology);
-        const ms = performance.now() - job.t0;
         this.showResult(msg, job);
+        const ms = performance.now() - job.t0;   // the mesh is in the geometry buffer now
         this.latencies.push({ method: job.body.method, ms, server_ms: msg.header.seconds * 1000 });
         this.settle(job.key, null, msg.header);
         this.setStatus(`${job.body.method}: ${ms.toFixed(0)} ms (server ${(msg.header.seconds * 1000).toFixed(0)} ms)`);
