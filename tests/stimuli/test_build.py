@@ -55,7 +55,14 @@ def test_build_is_blinded_complete_and_incremental(tmp_path, generator_methods):
     assert len(list((out / "images").glob("*.png"))) == len(rows)
     assert all(r["status"] in ("ok", "flagged") and r["image_sha256"] and r["mesh_sha256"] for r in rows)
     assert json.loads(rows[0]["render_settings"])["size"] == SIZE
+    for ident in ("id01", "id02"):  # one framing for an original and all its caricatures
+        assert len({r["framing"] for r in rows if r["identity"] == ident}) == 1
     assert check_set(out)["ok"]
+    # the study app reads the set as it is (the manifest contract)
+    from study_app import load_stimulus_set
+
+    stimulus_set = load_stimulus_set(out)
+    assert stimulus_set.complete_identities(["original", *methods]) == ["id01", "id02"]
     sheet = (out / "contact_sheet.png")
     from PIL import Image
     with Image.open(sheet) as im:  # rows identities, columns methods
