@@ -230,3 +230,24 @@ def test_studio_command_bad_input(tmp_path):
     assert out.returncode == 2
     assert out.stderr.strip().startswith("error: --faces") and "no such folder" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_studio_command_serves_on_localhost(tmp_path):
+    import subprocess
+    import sys
+    import urllib.request
+
+    proc = subprocess.Popen([sys.executable, "-m", "caristudy.cli", "studio", "--port", "0", "--no-warm-up",
+                             "--presets", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
+                            text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("caricature studio on http://127.0.0.1:"), line
+        url = line.split()[3].rstrip("/")
+        with urllib.request.urlopen(url + "/", timeout=30) as r:
+            assert r.status == 200 and b'id="viewer"' in r.read()
+        with urllib.request.urlopen(url + "/static/studio/vendor/three.module.js", timeout=30) as r:
+            assert b"Copyright 2010-" in r.read(400)
+    finally:
+        proc.terminate()
+        proc.wait(10)

@@ -134,6 +134,7 @@ def test_saved_preset_builds_the_stimuli_that_were_tuned(page, live, tmp_path):
     page.wait_for_selector("#saved:not([hidden])")
     path = live.presets_dir / "tuned.toml"
     assert page.locator("#saved-path").inner_text() == str(path)
+    page.locator("#saved").scroll_into_view_if_needed()
     shot(page, "preset")
     build = tomllib.loads(path.read_text())["build"]
     assert build["seed"] == 0 and build["identities"] == 1 and build["methods"] == ["sela", "geo1"]
