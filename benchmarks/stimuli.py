@@ -36,44 +36,43 @@ OVERHEAD_TARGET = 1.5
 RENDER_REPEATS = 15
 
 
-def bare_pyrender(vertices, faces, size, repeats):
-    """Seconds per image of the plainest pyrender render of the mesh (scene, mesh, camera, one light)."""
+def render_times(vertices, faces, size, repeats):
+    """Median seconds per image: (ours, bare pyrender), measured alternately so
+    that both see the same load on a shared machine.
+
+    Bare = the plainest pyrender render of the same mesh at the same size:
+    scene, ``Mesh.from_trimesh``, camera, one light, ``render``.  Ours =
+    ``stimuli.Renderer.render`` with the study's settings (group framing,
+    three lights, normals, coverage-aware cartoonization, compositing).
+    """
     import numpy as np
     import pyrender
     import trimesh
 
-    renderer = pyrender.OffscreenRenderer(size, size)
+    from stimuli.render import Framing, Renderer
+
+    framing = Framing.of(vertices, yaw=30.0)
     mesh = trimesh.Trimesh(vertices - vertices.mean(axis=0), faces, process=False)
     pose = np.eye(4)
     pose[2, 3] = 0.5
-    times = []
-    try:
+    # the bare renderer is left to the end of the process: pyrender's delete()
+    # terminates the process's EGL display, which would end ours too
+    bare_renderer = pyrender.OffscreenRenderer(size, size)
+    ours, bare = [], []
+    with Renderer(size) as renderer:
         for i in range(repeats + 2):
             start = time.perf_counter()
             scene = pyrender.Scene(bg_color=(1.0, 1.0, 1.0, 1.0))
             scene.add(pyrender.Mesh.from_trimesh(mesh, smooth=True))
             scene.add(pyrender.PerspectiveCamera(yfov=np.radians(25.0)), pose=pose)
             scene.add(pyrender.DirectionalLight(intensity=3.0), pose=pose)
-            renderer.render(scene)
-            if i >= 2:  # the first renders compile shaders
-                times.append(time.perf_counter() - start)
-    finally:
-        renderer.delete()
-    return statistics.median(times)
-
-
-def ours(vertices, faces, size, repeats):
-    from stimuli.render import Framing, Renderer
-
-    framing = Framing.of(vertices, yaw=30.0)
-    times = []
-    with Renderer(size) as renderer:
-        for i in range(repeats + 2):
-            start = time.perf_counter()
+            bare_renderer.render(scene)
+            middle = time.perf_counter()
             renderer.render(vertices, faces, framing=framing)
-            if i >= 2:
-                times.append(time.perf_counter() - start)
-    return statistics.median(times)
+            if i >= 2:  # the first renders compile shaders
+                bare.append(middle - start)
+                ours.append(time.perf_counter() - middle)
+    return statistics.median(ours), statistics.median(bare)
 
 
 def main():
@@ -108,8 +107,7 @@ def main():
 
     _, vertices, _ = study_faces(n=1)
     faces = load_face_model().faces
-    bare = bare_pyrender(vertices[0], faces, args.size, RENDER_REPEATS)
-    mine = ours(vertices[0], faces, args.size, RENDER_REPEATS)
+    mine, bare = render_times(vertices[0], faces, args.size, RENDER_REPEATS)
     result = {
         "identities": args.identities, "methods": config.all_methods, "size": args.size,
         "workers": args.workers, "cold_cache": args.cold_cache,
