@@ -8,6 +8,8 @@ has not had before (so every step is a real computation, never the server's
 cache), one change at a time.  The page times each change itself: from the
 knob's change (``performance.now()``) to the mesh in its geometry buffer
 (request, caricaturize, fast flags, Float32 transfer, decoding, normals).
+The full quality flags, which the page asks for once the knob rests, are
+not part of it; the benchmark lets them finish before the next method.
 
 Target: median and p95 under 150 ms for the rule-based methods.  Prints a
 table, then one JSON object.
@@ -90,6 +92,9 @@ def main(argv=None):
                         page.evaluate("([n, v]) => window.studio.setParam(n, v)", [name, round(float(v), 6)])
                     page.evaluate("window.studio.whenIdle()")
                     lat = page.evaluate("window.studio.latencies()")[before:]
+                    # the full flags of the resting knob follow (seconds of CPU): let them
+                    # finish so that they do not compete with the next method's changes
+                    page.wait_for_function("window.studio.flags() !== null", timeout=120000)
                     ms = np.array([x["ms"] for x in lat])
                     server = np.array([x["server_ms"] for x in lat])
                     results[m] = {"knob": name, "n": len(ms), "median_ms": float(np.median(ms)),

@@ -251,3 +251,30 @@ def test_studio_command_serves_on_localhost(tmp_path):
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_started_from_a_study_file(tmp_path):
+    from stimuli.config import load_config
+    from stimuli.studio import create_app
+
+    study = tmp_path / "study.toml"
+    study.write_text('title = "mine"\n[build]\nidentities = 3\nseed = 7\nsize = 64\nyaw = 20.0\n'
+                     'cartoon = false\nmethods = ["sela", "edfm"]\n[build.params.sela]\ngamma = 0.2\n')
+    app = create_app({"CONFIG": str(study), "PRESETS_DIR": str(tmp_path / "p")})
+    c = app.test_client()
+    state = c.get("/api/state").json
+    assert (state["seed"], state["count"], state["study_yaw"]) == (7, 3, 20.0)
+    assert state["params"] == {"sela": {"gamma": 0.2}}
+    assert len(c.get("/api/identities").json) == 3
+    saved = c.post("/api/presets", json={"name": "from_study", "methods": ["sela"],
+                                         "params": {"sela": {"gamma": 0.25}}, "seed": 7, "identities": 3}).json
+    build = tomllib.loads(saved["toml"])["build"]
+    # the study's render settings are kept, what was tuned replaces the rest
+    assert {k: build[k] for k in ("size", "yaw", "cartoon")} == {"size": 64, "yaw": 20.0, "cartoon": False}
+    assert build["methods"] == ["sela"] and build["params"] == {"sela": {"gamma": 0.25}}
+    config = load_config(saved["path"])
+    assert config.render.size == 64 and config.identities == 3 and config.seed == 7
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[build]\nmethods = ['nope']\n")
+    with pytest.raises(BadInput, match="unknown method 'nope'"):
+        create_app({"CONFIG": str(bad)})

@@ -246,3 +246,14 @@ def test_study_view_flags_and_highlighted_triangles(page):
     assert moved["position"] != cam["position"]
     page.click("#study-view")
     assert page.evaluate("window.studio.camera()")["position"] == pytest.approx(cam["position"], abs=1e-9)
+
+    # the region weights the regional knobs act on, tinted (eyes blue, nose green, mouth red)
+    page.check("#regions")
+    page.wait_for_timeout(300)
+    from PIL import Image
+    image = np.asarray(Image.open(io.BytesIO(page.locator("#viewer canvas").screenshot())).convert("RGB"),
+                       dtype=int)[LABEL_PX:]
+    blue = (image[..., 2] > image[..., 0] + 60) & (image[..., 2] > image[..., 1] + 30)
+    assert np.count_nonzero(blue) > 500
+    shot(page, "regions")
+
