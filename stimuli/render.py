@@ -363,12 +363,10 @@ def _look_rotation(direction_to_light: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, z])
 
 
-def contact_sheet(images, labels=None, columns: int | None = None, cell: int = 256,
-                  row_labels=None, column_labels=None):
-    """Tile images (H, W, 3 uint8; None leaves a labelled gap) into one PIL image.
+def contact_sheet(images, labels=None, columns: int | None = None, cell: int = 256):
+    """Tile images (H, W, 3 uint8) into one PIL image, each with an optional label.
 
-    ``labels`` names each tile; ``row_labels``/``column_labels`` head a grid
-    (rows identities, columns methods for a stimulus set).
+    A ``None`` image leaves a red-framed gap (a stimulus that was not produced).
     """
     from PIL import Image, ImageDraw
 
@@ -376,18 +374,12 @@ def contact_sheet(images, labels=None, columns: int | None = None, cell: int = 2
     columns = columns or min(len(images), 6)
     rows = int(np.ceil(len(images) / columns))
     label_h = 18 if labels else 0
-    head_h = 22 if column_labels else 0
-    head_w = 56 if row_labels else 0
     background = tuple(int(round(c * 255)) for c in BACKGROUND_RGB)
-    sheet = Image.new("RGB", (head_w + columns * cell, head_h + rows * (cell + label_h)), "white")
+    sheet = Image.new("RGB", (columns * cell, rows * (cell + label_h)), "white")
     draw = ImageDraw.Draw(sheet)
-    for c, text in enumerate(column_labels or []):
-        draw.text((head_w + c * cell + cell // 2 - 3 * len(str(text)), 5), str(text), fill="black")
-    for r, text in enumerate(row_labels or []):
-        draw.text((4, head_h + r * (cell + label_h) + label_h + cell // 2 - 6), str(text), fill="black")
     for i, img in enumerate(images):
         r, c = divmod(i, columns)
-        x, y = head_w + c * cell, head_h + r * (cell + label_h)
+        x, y = c * cell, r * (cell + label_h)
         if img is None:
             draw.rectangle([x + 2, y + label_h + 2, x + cell - 3, y + label_h + cell - 3],
                            fill=background, outline=(200, 60, 60))

@@ -32,6 +32,7 @@ ORIGINAL = "original"
 DEFAULT_COUNT = 12           # the study's identities (stimuli.config.DEFAULT_IDENTITIES)
 MAX_COUNT = 1000             # stimuli.config.MAX_IDENTITIES
 MAX_UPLOADS = 16
+MAX_CACHED_IDENTITIES = 1200  # built-in identities kept in memory over all samples
 RESULT_CACHE_SIZE = 96       # caricatures kept (about 180 kB each)
 FLAGS_CACHE_SIZE = 64
 BUILTIN = "builtin"
@@ -93,20 +94,25 @@ class Result:
 
 @dataclass
 class _LRU:
+    """A small least-recently-used map, safe across the server's request threads."""
+
     size: int
     items: OrderedDict = field(default_factory=OrderedDict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
 
     def get(self, key):
-        if key in self.items:
-            self.items.move_to_end(key)
-            return self.items[key]
-        return None
+        with self.lock:
+            if key in self.items:
+                self.items.move_to_end(key)
+                return self.items[key]
+            return None
 
     def put(self, key, value):
-        self.items[key] = value
-        self.items.move_to_end(key)
-        while len(self.items) > self.size:
-            self.items.popitem(last=False)
+        with self.lock:
+            self.items[key] = value
+            self.items.move_to_end(key)
+            while len(self.items) > self.size:
+                self.items.popitem(last=False)
 
 
 class Studio:
@@ -218,7 +224,8 @@ class Studio:
             from generators.faces import load_face_model, study_faces
 
             names, vertices, _ = study_faces(n=count, seed=seed)
-            if len(self._inputs) > 8:
+            # keep a few samples, not hundreds of MB: a 1,000-identity sample is 180 MB
+            while self._inputs and sum(k[1] for k in self._inputs) + count > MAX_CACHED_IDENTITIES:
                 self._inputs.pop(next(iter(self._inputs)))
             self._inputs[key] = (list(names), np.asarray(vertices, np.float64),
                                  np.asarray(load_face_model().faces, np.int64))
