@@ -444,19 +444,18 @@ def write_contact_sheet(out: Path, cells, methods) -> Path:
 
     identities = list(dict.fromkeys(c.identity for c in cells))
     by_cell = {(c.identity, c.method): c for c in cells}
-    images = []
+    images, labels = [], []
     for ident in identities:
         for m in methods:
             c = by_cell.get((ident, m))
             if c is None or not c.file:
                 images.append(None)
+                labels.append(f"{ident} {m} NOT PRODUCED")
                 continue
             with Image.open(out / c.file) as im:
                 images.append(np.asarray(im.convert("RGB").resize((CONTACT_CELL, CONTACT_CELL),
                                                                   Image.LANCZOS)))
-    labels = [f"{ident} {m}{' (flagged)' if by_cell.get((ident, m)) and by_cell[(ident, m)].status == mf.FLAGGED else ''}"
-              f"{' NOT PRODUCED' if by_cell.get((ident, m)) is None or not by_cell[(ident, m)].file else ''}"
-              for ident in identities for m in methods]
+            labels.append(f"{ident} {m}{' (flagged)' if c.status == mf.FLAGGED else ''}")
     sheet = contact_sheet(images, labels, columns=len(methods), cell=CONTACT_CELL)
     path = out / CONTACT_SHEET
     sheet.save(path)
