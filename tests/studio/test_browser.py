@@ -257,3 +257,36 @@ def test_study_view_flags_and_highlighted_triangles(page):
     assert np.count_nonzero(blue) > 500
     shot(page, "regions")
 
+
+
+def test_user_meshes_from_disk(page, study_faces, tmp_path):
+    import trimesh
+
+    from generators.faces import load_face_model, read_mesh, write_mesh
+
+    _, faces = study_faces
+    mine = write_mesh(tmp_path / "my face.ply", faces[5], load_face_model().faces)
+    page.set_input_files("#upload", str(mine))
+    page.wait_for_function("window.studio.state().identity.kind === 'upload'")
+    page.evaluate("window.studio.whenIdle()")
+    assert page.evaluate("window.studio.state().identity") == {"kind": "upload", "name": "my_face"}
+    assert "my_face (uploaded)" in page.locator("#identity").inner_text()
+    np.testing.assert_array_equal(shown_positions(page, "original"), faces[5].astype(np.float32).ravel())
+    np.testing.assert_array_equal(shown_positions(page), expected("edfm", faces[5], {"factor": 2.0}))
+
+    # another topology: only sela runs on it; the others say why, on the page
+    ball = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
+    other = write_mesh(tmp_path / "ball.obj", np.asarray(ball.vertices) + [0, 0.7, 0], np.asarray(ball.faces))
+    page.set_input_files("#upload", str(other))
+    page.wait_for_function("window.studio.state().identity.name === 'ball'")
+    page.evaluate("window.studio.whenIdle()")
+    assert "needs the face set's topology" in page.evaluate("window.studio.error()")
+    choose(page, "sela")
+    assert page.evaluate("window.studio.error()") == ""
+    v, f = read_mesh(other)                             # as the server read it (OBJ is text)
+    np.testing.assert_array_equal(shown_positions(page), generators.caricaturize(
+        "sela", v, faces=f, gamma=0.3).astype(np.float32).ravel())
+    bad = tmp_path / "notes.txt"
+    bad.write_text("hello")
+    page.set_input_files("#upload", str(bad))
+    page.wait_for_function("window.studio.error().includes('upload a .ply or .obj mesh')")
