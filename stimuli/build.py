@@ -167,7 +167,7 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     workers = workers or min(os.cpu_count() or 1, DEFAULT_MAX_WORKERS)
     if workers < 1:
         raise BadInput(f"--workers must be at least 1, got {workers}")
-    names, inputs, triangles, sources, face_set_spec, face_set_key = _identities(config)
+    names, inputs, triangles, sources, colors, face_set_spec, face_set_key = _identities(config)
     versions = code_versions()
     settings = config.render
     render_dict = settings.as_dict()
@@ -176,6 +176,7 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     for sub in (mf.IMAGES_DIR, mf.MESHES_DIR):
         (out / sub).mkdir(exist_ok=True)
 
+    color_keys = [None if c is None else hashlib.sha256(c.tobytes()).hexdigest() for c in colors]
     _, api_reason = generators_api()
     cells = _plan(config, names, inputs, sources, versions, face_set_key, api_reason)
     by_identity: dict = {}
@@ -241,12 +242,13 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
                         continue
                     c.framing = framing
                     c.render_key = _key({"mesh": c.mesh_sha256, "framing": framing.as_dict(),
-                                         "render": render_dict, "code": versions["render"]})
+                                         "render": render_dict, "code": versions["render"],
+                                         "colors": color_keys[c.index]})
                     if _reuse_image(out, c, previous.get((c.identity, c.method))):
                         bar.update(1)
                     else:
                         pending[pool.submit(worker.render, c.identity, c.method, c.vertices,
-                                            framing)] = ("render", c)
+                                            framing, colors[c.index])] = ("render", c)
 
         schedule_ready()
         while pending:
@@ -294,7 +296,8 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
 # -- planning -----------------------------------------------------------------
 
 def _identities(config: BuildConfig):
-    """names, input vertices (n, v, 3), triangles, sources, face set spec for workers, face set key."""
+    """names, input vertices (n, v, 3), triangles, sources, per-identity vertex
+    colours (or None), face set spec for the workers, face set key."""
     if config.faces is None:
         from generators.faces import load_face_model, study_faces
 
@@ -302,17 +305,38 @@ def _identities(config: BuildConfig):
         triangles = load_face_model().faces
         sources = [f"built-in study identity {i + 1} (seed {config.seed})" for i in range(len(names))]
         spec, key = _population_spec(config, triangles, len(vertices[0]))
-        return names, np.asarray(vertices, float), np.asarray(triangles), sources, spec, key
+        colors = [None] * len(names)  # one skin material
+        return names, np.asarray(vertices, float), np.asarray(triangles), sources, colors, spec, key
     from generators.faces import FaceSet
+    from generators.faces.meshio import MESH_SUFFIXES
 
     fs = FaceSet.from_folder(config.faces)
     n = len(fs) if config.identities is None else config.identities
     if n > len(fs):
         raise BadInput(f"{config.source}: identities = {n} but {config.faces} holds {len(fs)} meshes")
+    # FaceSet.from_folder reads the same files in the same (sorted) order
+    files = sorted(p for p in config.faces.iterdir() if p.suffix.lower() in MESH_SUFFIXES)[:n]
     names = [f"id{i + 1:02d}" for i in range(n)]
-    sources = [f"{config.faces / fs.names[i]}" for i in range(n)]
+    sources = [str(f) for f in files]
+    colors = [_vertex_colors(f, fs.n_vertices) for f in files]
     spec, key = _population_spec(config, fs.faces, fs.n_vertices)
-    return names, fs.vertices[:n], np.asarray(fs.faces), sources, spec, key
+    return names, fs.vertices[:n], np.asarray(fs.faces), sources, colors, spec, key
+
+
+def _vertex_colors(path: Path, n_vertices: int):
+    """(n, 3) uint8 vertex colours of a mesh file, or None when it has none.
+
+    A caricature keeps its input's vertex order, so the input's colours
+    (blurred by the cartoonization) colour every caricature of the identity.
+    """
+    import trimesh
+
+    mesh = trimesh.load(path, process=False, maintain_order=True, force="mesh")
+    visual = getattr(mesh, "visual", None)
+    if getattr(visual, "kind", None) != "vertex":
+        return None
+    colors = np.asarray(visual.vertex_colors)[:, :3]
+    return colors.astype(np.uint8) if len(colors) == n_vertices else None
 
 
 def _population_spec(config: BuildConfig, triangles, n_vertices):

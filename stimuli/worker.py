@@ -87,7 +87,7 @@ def generate(method: str, vertices, params: dict) -> dict:
                 "error": f"{type(exc).__name__}: {exc} (at {Path(last.filename).name}:{last.lineno})"}
 
 
-def render(identity: str, method: str, vertices, framing) -> dict:
+def render(identity: str, method: str, vertices, framing, vertex_colors=None) -> dict:
     """Render one stimulus and write it under its blinded name.
 
     Returns ``{"image_id", "file", "image_sha256"}``; the id is a keyed hash
@@ -101,7 +101,8 @@ def render(identity: str, method: str, vertices, framing) -> dict:
     if "renderer" not in _STATE:
         _STATE["renderer"] = Renderer(settings=_STATE["settings"])
     start = _clock()
-    image = _STATE["renderer"].render(vertices, _STATE["faces"], framing=framing)
+    image = _STATE["renderer"].render(vertices, _STATE["faces"], framing=framing,
+                                      vertex_colors=vertex_colors)
     rendered = _clock()
     buf = io.BytesIO()
     Image.fromarray(image).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)

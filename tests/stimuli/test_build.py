@@ -169,11 +169,24 @@ def test_user_face_folder(tmp_path, faces):
     report = build_set(cfg, tmp_path / "set", workers=1, progress=False)
     rows = read_manifest(tmp_path / "set")
     assert [r["identity"] for r in rows] == ["id01", "id02"]  # sorted file names: adam, zoe
-    assert rows[0]["source"].endswith("adam") and rows[1]["source"].endswith("zoe")
+    assert rows[0]["source"].endswith("adam.ply") and rows[1]["source"].endswith("zoe.ply")
     assert not report.failures
     # meshes in the built-in topology are caricatured against the built-in population
     assert report.face_set == "built-in"
     assert json.loads((tmp_path / "set" / "build.json").read_text())["face_set"] == "built-in"
+    # vertex colours of a user mesh are its albedo: a blue face renders blue
+    from PIL import Image
+
+    write_mesh(folder / "zoe.ply", vertices[0], triangles,
+               vertex_colors=np.tile([[40, 60, 220]], (len(vertices[0]), 1)))
+    again = build_set(cfg, tmp_path / "set", workers=1, progress=False)
+    assert [c.identity for c in again.cells if c.rendered] == ["id02"]  # only zoe's input changed
+    rows = {r["identity"]: r for r in read_manifest(tmp_path / "set")}
+    with Image.open(tmp_path / "set" / rows["id02"]["file"]) as im:
+        img = np.asarray(im.convert("RGB")).astype(int)
+    face = np.abs(img - img[0, 0]).sum(axis=2) > 6
+    mean = img[face].mean(axis=0)
+    assert mean[2] > mean[0] + 40, mean
 
 
 @pytest.mark.parametrize("build, message", [
