@@ -138,7 +138,7 @@ class BuildReport:
         for method, flagged in by_method.items():
             idents = [c.identity for c in flagged]
             lines.append(f"FLAGGED (quality flags tripped): {method} for {_count(idents)} "
-                         f"({_id_range(idents)}); {flagged[0].identity}: {_flag_summary(flagged[0].quality)}")
+                         f"({_id_range(idents)}); {flagged[0].identity}: {mf.flag_summary(flagged[0].quality)}")
         return lines
 
 
@@ -558,16 +558,6 @@ def code_versions() -> dict:
 
 def _key(payload: dict) -> str:
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()[:32]
-
-
-def _flag_summary(quality: dict) -> str:
-    """The scalar figures of a quality dict (the nested distinctiveness stays in the manifest)."""
-    parts = []
-    for key, value in quality.items():
-        if key == "ok" or isinstance(value, (dict, list)) or value is None:
-            continue
-        parts.append(f"{key} {value:.3g}" if isinstance(value, float) else f"{key} {value}")
-    return ", ".join(parts) or "no details"
 
 
 def _count(idents) -> str:

@@ -37,6 +37,17 @@ def sha256_file(path) -> str:
     return h.hexdigest()
 
 
+def flag_summary(quality: dict) -> str:
+    """The scalar figures of a quality dict, for messages (the nested
+    distinctiveness figures stay in the manifest)."""
+    parts = []
+    for key, value in quality.items():
+        if key == "ok" or isinstance(value, (dict, list)) or value is None:
+            continue
+        parts.append(f"{key} {value:.3g}" if isinstance(value, float) else f"{key} {value}")
+    return ", ".join(parts) or "no details"
+
+
 def write_manifest(folder, rows) -> Path:
     """Write rows (dicts with the ``COLUMNS`` keys) atomically."""
     path = Path(folder) / MANIFEST
@@ -115,8 +126,11 @@ def check_set(folder, *, methods=None, strict: bool = False) -> dict:
         if status not in STATUSES:
             problems.append(f"{where}: status {status!r} is not one of {', '.join(STATUSES)}")
         if status == FLAGGED:
-            (problems if strict else warnings).append(
-                f"{ident} / {method}: quality flags tripped ({row.get('quality', '')[:160]})")
+            try:
+                detail = flag_summary(json.loads(row.get("quality") or "{}"))
+            except (ValueError, AttributeError):
+                detail = "unreadable quality column"
+            (problems if strict else warnings).append(f"{ident} / {method}: quality flags tripped ({detail})")
         image_id, file = row.get("image_id", ""), row.get("file", "")
         if image_id in seen_ids:
             problems.append(f"{where}: duplicate image_id {image_id!r}")
