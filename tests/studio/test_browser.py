@@ -265,12 +265,12 @@ def test_user_meshes_from_disk(page, study_faces, tmp_path):
     from generators.faces import load_face_model, read_mesh, write_mesh
 
     _, faces = study_faces
-    mine = write_mesh(tmp_path / "my face.ply", faces[5], load_face_model().faces)
+    mine = write_mesh(tmp_path / "from disk.ply", faces[5], load_face_model().faces)
     page.set_input_files("#upload", str(mine))
     page.wait_for_function("window.studio.state().identity.kind === 'upload'")
     page.evaluate("window.studio.whenIdle()")
-    assert page.evaluate("window.studio.state().identity") == {"kind": "upload", "name": "my_face"}
-    assert "my_face (uploaded)" in page.locator("#identity").inner_text()
+    assert page.evaluate("window.studio.state().identity") == {"kind": "upload", "name": "from_disk"}
+    assert "from_disk (uploaded)" in page.locator("#identity").inner_text()
     np.testing.assert_array_equal(shown_positions(page, "original"), faces[5].astype(np.float32).ravel())
     np.testing.assert_array_equal(shown_positions(page), expected("edfm", faces[5], {"factor": 2.0}))
 
