@@ -68,7 +68,8 @@ def cli():
 def main(argv=None):
     """Entry point: exit 2 with a one-line message on bad input, 1 on failure."""
     try:
-        cli.main(args=argv, standalone_mode=False)
+        # without standalone mode click returns ctx.exit()'s code instead of exiting
+        code = cli.main(args=argv, standalone_mode=False)
     except BadInput as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(2)
@@ -83,7 +84,7 @@ def main(argv=None):
         sys.exit(2)
     except KeyboardInterrupt:
         sys.exit(130)
-    sys.exit(0)
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

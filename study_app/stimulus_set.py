@@ -51,6 +51,9 @@ class StimulusSet:
         return [i for i in self.identities if all((i, m) in self.by_cell for m in methods)]
 
 
+FAILED_STATUS = "failed"  # manifest status of an image the build could not produce
+
+
 def load_stimulus_set(folder) -> StimulusSet:
     """Read and validate a stimulus set folder.
 
@@ -80,6 +83,8 @@ def load_stimulus_set(folder) -> StimulusSet:
     by_cell: dict[tuple, Image] = {}
     for line, row in enumerate(rows, start=2):
         where = f"{manifest} line {line}"
+        if (row.get("status") or "").strip() == FAILED_STATUS:
+            continue  # the build could not produce this image; it names it in its report
         image_id, identity, method, file = (
             (row.get(c) or "").strip() for c in MANIFEST_COLUMNS)
         if not image_id or not identity or not method or not file:
