@@ -26,16 +26,21 @@ from generators.faces import REGION_NAMES
 from generators.params import Param
 from generators.proportion import DEFAULT_K, ProportionModel, fit_proportion_model
 
-MODEL_VERSION = "2"           # bump when the fitted model changes
+MODEL_VERSION = "4"           # bump when the fitted model changes
 GEO_REGIONS = (*REGION_NAMES, "full")   # eyes, nose, mouth, rest, full face
 MAX_PROPORTION = 3.0
+# The regions' soft weights are smoothed (one implicit diffusion step of this
+# length, relative to sqrt(face area): ~1.5 cm) before they mask the regional
+# PCAs and kNN deformations: a regional deformation of a caricature (a big
+# nose) otherwise leaves a step where the region's weight falls off.
+REGION_SMOOTHING = 0.075
 # Table 1's curvature factors were tuned on the paper's data (LSFM samples).
 # On the built-in population the same factors fold the surface (the full-face
-# 8 of geo2 flips 1,500-3,000 triangles at the eye, nostril and mouth
-# borders); this gain maps a knob value f to the factor f * gain used in
-# t' = t * max(f * gain * sigma, 1), so that geo2 stays a strong but clean
-# curvature caricature.  The knobs themselves keep Table 1's values.
-CURVATURE_GAIN = 0.5
+# 8 of geo2 crumples the eyelids, nostrils and lips of most study faces,
+# 1-2 % of the area flipped); this gain maps a knob value f to the factor
+# f * gain used in t' = t * max(f * gain * sigma, 1), so that geo2 stays a
+# strong but clean curvature caricature.  The knobs keep Table 1's values.
+CURVATURE_GAIN = 0.35
 MAX_CURVATURE = MAX_FACTOR / CURVATURE_GAIN   # largest curvature knob (12)
 
 # Table 1 of the paper, exactly
@@ -117,7 +122,8 @@ def geo_model(face_set, *, progress: bool = True) -> GeoModel:
     if face_set.caricatures is None:
         from caristudy.errors import BadInput
         raise BadInput("geo needs a caricature set in the face set's topology")
-    vertex_w = {r: face_set.regions[:, j] for j, r in enumerate(REGION_NAMES)}
+    smooth = smoothed_regions(face_set)
+    vertex_w = {r: smooth[:, j] for j, r in enumerate(REGION_NAMES)}
     vertex_w["full"] = np.ones(face_set.n_vertices)
     face_w = {r: w[face_set.faces].mean(axis=1) for r, w in vertex_w.items()}
     car = face_set.caricatures.vertices
@@ -138,9 +144,24 @@ def geo_model(face_set, *, progress: bool = True) -> GeoModel:
     return model
 
 
+def smoothed_regions(face_set) -> np.ndarray:
+    """(n, 4) region weights after one diffusion step on the mean face (rows
+    still sum to 1: the step preserves constants)."""
+    import scipy.sparse as sp
+
+    mean = face_set.stats.mean
+    area = op.face_areas(mean, face_set.faces).sum()
+    mass = sp.diags(op.vertex_areas(mean, face_set.faces))
+    step = mass + (REGION_SMOOTHING ** 2 * area) * op.cotangent_laplacian(mean, face_set.faces)
+    solver = op.ConstrainedSolver(step, [])
+    w = solver.solve(mass @ face_set.regions, np.zeros((0, face_set.regions.shape[1])))
+    w = np.clip(w, 0.0, None)
+    return w / w.sum(axis=1, keepdims=True)
+
+
 def _content_key(face_set) -> str:
     h = hashlib.blake2b(digest_size=10)
     for a in (face_set.vertices, face_set.caricatures.vertices, face_set.faces, face_set.regions):
         h.update(np.ascontiguousarray(a).tobytes())
-    h.update(f"{MODEL_VERSION}-{MAX_FACTOR}".encode())
+    h.update(f"{MODEL_VERSION}-{MAX_FACTOR}-{REGION_SMOOTHING}".encode())
     return h.hexdigest()

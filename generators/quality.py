@@ -3,7 +3,7 @@
 ``quality_flags(original, result)`` returns a JSON-serialisable dict:
 
 - ``flipped_triangles``: triangles whose normal turned by more than 90 degrees
-  (``n' . n < 0``);
+  (``n' . n < 0``), and ``flipped_area_fraction``, their share of the input's area;
 - ``self_intersections``: pairs of triangles that share no vertex and cross
   (exact segment-triangle tests on the pairs whose bounding boxes overlap),
   in the result; ``self_intersections_original`` in the input;
@@ -15,10 +15,11 @@
   distance to the population mean after rigid alignment, metres) and
   ``mahalanobis`` (norm of the PCA scores in units of their standard
   deviations); None for a mesh outside the face set's topology;
-- ``ok``: no more than ``MAX_FLIPPED_FRACTION`` of the triangles flipped, no
-  new self-intersection, ``|scale_drift| <= MAX_SCALE_DRIFT``, spread
-  ``<= MAX_LOG_AREA_SPREAD``, and (when the method promises it,
-  ``expect_fixed=True``) fixed vertices within ``FIXED_TOLERANCE``.
+- ``ok``: at most ``MAX_FLIPPED_AREA_FRACTION`` of the area flipped, at most
+  ``MAX_NEW_SELF_INTERSECTIONS`` new crossing pairs per triangle,
+  ``|scale_drift| <= MAX_SCALE_DRIFT``, spread ``<= MAX_LOG_AREA_SPREAD``, and
+  (when the method promises it, ``expect_fixed=True``) fixed vertices within
+  ``FIXED_TOLERANCE``.
 """
 from __future__ import annotations
 
@@ -27,8 +28,13 @@ import numpy as np
 from generators import operators as op
 from generators.alignment import fit_rigid
 
-MAX_FLIPPED_FRACTION = 0.01   # of the triangles
-MAX_NEW_SELF_INTERSECTIONS = 0
+# Thresholds of "ok", set from the study faces: the closed lips, eyelids and
+# nostril pits are made of small triangles that any exaggeration folds or
+# pushes into each other a little (Sela at gamma 0.3: <= 0.1 % of the area
+# flipped, 100-400 new crossing pairs at the lips), while visible folds start
+# near 1 % of the area (Sela at gamma 0.6: thousands of flipped triangles).
+MAX_FLIPPED_AREA_FRACTION = 0.01     # of the surface, in flipped triangles
+MAX_NEW_SELF_INTERSECTIONS = 0.03    # new crossing pairs per triangle of the mesh
 MAX_SCALE_DRIFT = 0.25        # bounding-box diagonal may change by a quarter
 MAX_LOG_AREA_SPREAD = 1.0     # std of log area ratios (e: a triangle grows 2.7x)
 FIXED_TOLERANCE = 1e-9        # metres
@@ -55,7 +61,9 @@ def quality_flags(original, result, face_set=None, *, faces=None, expect_fixed: 
 
     n0, a0 = op.face_normals_areas(x0, f)
     n1, a1 = op.face_normals_areas(x1, f)
-    flipped = int(np.count_nonzero(np.einsum("ij,ij->i", n0, n1) < 0))
+    turned = np.einsum("ij,ij->i", n0, n1) < 0
+    flipped = int(np.count_nonzero(turned))
+    flipped_area = float(a0[turned].sum() / a0.sum())
     ratio = np.log(np.maximum(a1, 1e-300) / np.maximum(a0, 1e-300))
     mean_ratio = np.average(ratio, weights=a0)
     spread = float(np.sqrt(np.average((ratio - mean_ratio) ** 2, weights=a0)))
@@ -66,6 +74,7 @@ def quality_flags(original, result, face_set=None, *, faces=None, expect_fixed: 
     crossings0 = count_self_intersections(x0, f)
     flags = {
         "flipped_triangles": flipped,
+        "flipped_area_fraction": flipped_area,
         "n_triangles": int(len(f)),
         "self_intersections": crossings,
         "self_intersections_original": crossings0,
@@ -77,8 +86,8 @@ def quality_flags(original, result, face_set=None, *, faces=None, expect_fixed: 
         "distinctiveness_after": distinctiveness(x1, face_set) if own else None,
     }
     flags["ok"] = bool(
-        flipped <= MAX_FLIPPED_FRACTION * len(f)
-        and crossings <= crossings0 + MAX_NEW_SELF_INTERSECTIONS
+        flipped_area <= MAX_FLIPPED_AREA_FRACTION
+        and crossings <= crossings0 + MAX_NEW_SELF_INTERSECTIONS * len(f)
         and abs(flags["scale_drift"]) <= MAX_SCALE_DRIFT
         and spread <= MAX_LOG_AREA_SPREAD
         and (not expect_fixed or fixed_move <= FIXED_TOLERANCE)
