@@ -61,10 +61,21 @@ def test_original_and_topology(client, study_faces, live):
     assert client.get("/api/topology/nope").status_code == 400
 
 
+def declared(method, name):
+    return next(p for p in generators.method_params(method) if p.name == name)
+
+
+def out_of_range(method, name, beyond):
+    """A value outside ``name``'s declared range and the message the generators give for it."""
+    p = declared(method, name)
+    value = float(p.high + beyond if beyond > 0 else p.low + beyond)
+    return {name: value}, f"{method}: parameter {name}={value} is outside its range [{p.low}, {p.high}]"
+
+
 @pytest.mark.parametrize("method, params, message", [
-    ("sela", {"gamma": 0.9}, "sela: parameter gamma=0.9 is outside its range [0.0, 0.5]"),
-    ("edfm", {"factor": -1}, "edfm: parameter factor=-1.0 is outside its range [0.0, 4.0]"),
-    ("geo1", {"curvature_nose": 13}, "geo1: parameter curvature_nose=13.0 is outside its range [0.0, 12.0]"),
+    ("sela", *out_of_range("sela", "gamma", 0.4)),
+    ("edfm", *out_of_range("edfm", "factor", -1)),
+    ("geo1", *out_of_range("geo1", "curvature_nose", 1)),
     ("sela", {"gamma": "lots"}, "sela: parameter gamma='lots' is not a valid float"),
     ("sela", {"delta": 1}, "sela: unknown parameter 'delta'"),
     ("nope", {}, "unknown method 'nope'"),
@@ -153,8 +164,8 @@ def test_preset_files(tmp_path):
     with pytest.raises(BadInput, match="preset name"):
         write_preset(tmp_path, "../evil", table)
     # a table the build would refuse is never written
-    bad = {**table, "params": {"sela": {"gamma": 5.0}}}
-    with pytest.raises(BadInput, match=r"would not build: sela: parameter gamma=5.0 is outside its range"):
+    bad = {**table, "params": {"sela": {"gamma": 50.0}}}
+    with pytest.raises(BadInput, match=r"would not build: sela: parameter gamma=50.0 is outside its range"):
         write_preset(tmp_path, "p2", bad)
     assert presets.list_presets(tmp_path) == ["p1"] and not list(tmp_path.glob(".*tmp"))
 
@@ -170,9 +181,9 @@ def test_save_preset_through_the_api(client, live):
     assert r.json["command"].startswith("caristudy stimuli build --config ")
     again = client.post("/api/presets", json={"name": "api_preset", "methods": ["sela"], "params": {}})
     assert again.status_code == 400 and "exists" in again.json["error"]
-    refused = client.post("/api/presets", json={"name": "x", "methods": ["sela"],
-                                                "params": {"sela": {"gamma": 2}}})
-    assert refused.status_code == 400 and "outside its range [0.0, 0.5]" in refused.json["error"]
+    params, message = out_of_range("sela", "gamma", 1.5)
+    refused = client.post("/api/presets", json={"name": "x", "methods": ["sela"], "params": {"sela": params}})
+    assert refused.status_code == 400 and message in refused.json["error"]
     assert client.get("/api/presets").json["presets"] == ["api_preset"]
 
 

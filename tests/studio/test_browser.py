@@ -91,8 +91,10 @@ def test_moving_a_knob_shows_what_caricaturize_returns(page, study_faces):
 def test_out_of_range_value_is_refused_with_its_range(page):
     choose(page, "sela")
     before = shown_positions(page)
-    type_value(page, "gamma", 0.9)
-    message = "sela: parameter gamma=0.9 is outside its range [0.0, 0.5]"
+    gamma = next(p for p in generators.method_params("sela") if p.name == "gamma")
+    bad = round(gamma.high + 0.4, 6)
+    type_value(page, "gamma", bad)
+    message = f"sela: parameter gamma={bad} is outside its range [{gamma.low}, {gamma.high}]"
     assert page.evaluate("window.studio.error()") == message
     assert page.locator("#error").is_visible() and page.locator("#error").inner_text() == message
     # the viewer keeps the last valid mesh, marked as such; the knob is outlined
@@ -100,7 +102,8 @@ def test_out_of_range_value_is_refused_with_its_range(page):
     label = page.locator('.cell-label[data-cell="result"]')
     assert "stale" in label.get_attribute("class") and message in label.inner_text()
     assert "invalid" in page.locator('.knob[data-param="gamma"]').get_attribute("class")
-    assert page.locator(".knob .range").first.inner_text() == "[0, 0.5]"
+    shown_range = page.locator('.knob[data-param="gamma"] .range').inner_text()
+    assert shown_range == f"[{gamma.low:g}, {gamma.high:g}]"
     shot(page, "refused")
     type_value(page, "gamma", 0.2)
     assert page.evaluate("window.studio.error()") == ""

@@ -343,7 +343,8 @@ function niceStep(low, high) {
   return exp;
 }
 const decimals = (step) => Math.max(0, Math.ceil(-Math.log10(step) + 1e-9) + (String(step).includes('25') ? 1 : 0));
-const fmtRange = (p) => `[${p.low ?? '−∞'}, ${p.high ?? '∞'}]`;
+const short = (x) => String(Number(Number(x).toPrecision(6)));
+const fmtRange = (p) => `[${p.low === null ? '−∞' : short(p.low)}, ${p.high === null ? '∞' : short(p.high)}]`;
 
 function groupOf(name) {
   if (name.startsWith('curvature_')) return 'curvature (gradient EDFM, f_grad per region)';
