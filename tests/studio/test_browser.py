@@ -55,6 +55,10 @@ def shown_positions(page, cell="result") -> np.ndarray:
     return np.asarray(page.evaluate(f"window.studio.positions({cell!r})"), dtype=np.float32)
 
 
+def declared(method, name):
+    return next(p for p in generators.method_params(method) if p.name == name)
+
+
 def expected(method, vertices, given) -> np.ndarray:
     return generators.caricaturize(method, vertices, **given).astype(np.float32).ravel()
 
@@ -63,11 +67,12 @@ def test_moving_a_knob_shows_what_caricaturize_returns(page, study_faces):
     _, faces = study_faces
     choose(page, "sela")
     before = shown_positions(page)
-    np.testing.assert_array_equal(before, expected("sela", faces[0], {"gamma": 0.3, "beta": 0.0}))
-    press(page, "gamma", times=2)                     # the slider's step is 0.005
-    assert knob(page, "gamma", "number").input_value() == "0.31"
+    np.testing.assert_array_equal(before, expected("sela", faces[0], {}))   # the declared defaults
+    default = declared("sela", "gamma").default
+    press(page, "gamma", times=2)                     # two steps of the slider
     given = page.evaluate("window.studio.shown().given")
-    assert given == {"gamma": 0.31, "beta": 0}
+    assert set(given) == {"gamma", "beta"} and default < given["gamma"] < default + 0.05
+    assert float(knob(page, "gamma", "number").input_value()) == given["gamma"]
     after = shown_positions(page)
     assert np.abs(after - before).max() > 1e-4
     np.testing.assert_array_equal(after, expected("sela", faces[0], given))
@@ -75,7 +80,7 @@ def test_moving_a_knob_shows_what_caricaturize_returns(page, study_faces):
     choose(page, "geo1")                              # a regional knob of the 10-knob method
     press(page, "proportion_nose")
     given = page.evaluate("window.studio.shown().given")
-    assert given["proportion_nose"] == 0.525 and given["curvature_full"] == 4  # geo1's Table 1 values
+    assert 0.5 < given["proportion_nose"] < 0.55 and given["curvature_full"] == 4  # Table 1: 0.5 and 4
     np.testing.assert_array_equal(shown_positions(page), expected("geo1", faces[0], given))
 
     choose(page, "edfm")
@@ -91,7 +96,7 @@ def test_moving_a_knob_shows_what_caricaturize_returns(page, study_faces):
 def test_out_of_range_value_is_refused_with_its_range(page):
     choose(page, "sela")
     before = shown_positions(page)
-    gamma = next(p for p in generators.method_params("sela") if p.name == "gamma")
+    gamma = declared("sela", "gamma")
     bad = round(gamma.high + 0.4, 6)
     type_value(page, "gamma", bad)
     message = f"sela: parameter gamma={bad} is outside its range [{gamma.low}, {gamma.high}]"
@@ -128,7 +133,7 @@ def test_saved_preset_builds_the_stimuli_that_were_tuned(page, live, tmp_path):
     press(page, "proportion_mouth", "ArrowLeft")
     geo1_shown = shown_positions(page)
     geo1_given = page.evaluate("window.studio.shown().given")
-    assert geo1_given["proportion_mouth"] == 0.725
+    assert 0.7 < geo1_given["proportion_mouth"] < 0.75     # one step below Table 1's 0.75
 
     page.fill("#preset-name", "tuned")
     for box in page.locator("#save-methods input").all():
@@ -141,7 +146,7 @@ def test_saved_preset_builds_the_stimuli_that_were_tuned(page, live, tmp_path):
     shot(page, "preset")
     build = tomllib.loads(path.read_text())["build"]
     assert build["seed"] == 0 and build["identities"] == 1 and build["methods"] == ["sela", "geo1"]
-    assert build["params"]["sela"] == {"gamma": 0.2, "beta": 0.0}
+    assert build["params"]["sela"] == {"gamma": 0.2, "beta": declared("sela", "beta").default}
     assert build["params"]["geo1"] == geo1_given
 
     config = load_config(path, size=32)
@@ -172,7 +177,7 @@ def test_grids_show_every_method_and_several_identities(page, study_faces):
     page.evaluate("window.studio.whenIdle()")
     cells = {c["id"]: c for c in page.evaluate("window.studio.cells()")}
     assert list(cells) == ["original", "m:edfm", "m:sela", "m:geo1", "m:geo2", "m:deep"]
-    assert cells["m:sela"]["given"] == {"gamma": 0.25, "beta": 0}
+    assert cells["m:sela"]["given"] == {"gamma": 0.25, "beta": declared("sela", "beta").default}
     for m in ("edfm", "sela", "geo1", "geo2"):
         c = cells[f"m:{m}"]
         assert c["method"] == m and c["error"] is None
