@@ -349,10 +349,44 @@ class Studio:
         given = {k: values[k] for k in given}
         return given, values, auto
 
-    def caricature(self, ref: IdentityRef, method: str, params=None) -> Result:
-        """The caricature of ``ref`` by ``method`` (cached); BadInput for bad parameters."""
+    def parse_expression(self, data):
+        """``(name, strength)`` of an expression preview, or None for none / neutral / 0."""
+        if data in (None, {}, ""):
+            return None
+        if not isinstance(data, dict):
+            raise BadInput(f"expression must be an object {{name, strength}}, got {data!r}")
+        try:
+            from generators.expressions import NEUTRAL, canonical_expression, check_strength
+        except ImportError as exc:
+            raise BadInput(f"expressions are not available ({exc})") from None
+        name = canonical_expression(data.get("name", NEUTRAL))
+        strength = check_strength(data.get("strength", 1.0))
+        return None if name == NEUTRAL or strength == 0 else (name, strength)
+
+    def caricature(self, ref: IdentityRef, method: str, params=None, expression=None) -> Result:
+        """The caricature of ``ref`` by ``method`` (cached); BadInput for bad parameters.
+
+        ``expression`` = ``(name, strength)`` gives the result that expression
+        afterwards (``generators.expressions.express``, a preview: the
+        stimulus build has no expression setting).
+        """
         import generators
 
+        if expression is not None:
+            plain = self.caricature(ref, method, params)
+            key = (ref.key, method, _canonical(plain.values), expression)
+            hit = self._results.get(key)
+            if hit is None:
+                from generators.expressions import express
+
+                start = time.perf_counter()
+                with self._lock:
+                    out = express(plain.vertices, expression[0], expression[1],
+                                  face_set=self.generator_face_set())
+                hit = Result(np.asarray(out, np.float64), plain.given, plain.values,
+                             plain.seconds + time.perf_counter() - start, plain.auto_seed)
+                self._results.put(key, hit)
+            return hit
         if method == ORIGINAL:
             vertices, _ = self.original(ref)
             return Result(vertices, {}, {}, 0.0)
@@ -410,7 +444,7 @@ class Studio:
                 "expect_fixed": self.expect_fixed(method, result.values),
                 "n_triangles": int(len(faces))}
 
-    def flags(self, ref: IdentityRef, method: str, params=None) -> dict:
+    def flags(self, ref: IdentityRef, method: str, params=None, expression=None) -> dict:
         """The full quality flags (``generators.quality_flags``) of one result, with
         the offending triangles: ``flipped``, ``self_intersecting`` (triangle
         indices), ``moved_fixed`` (vertex indices).  Slow (self-intersection
@@ -418,8 +452,8 @@ class Studio:
         import generators
         from generators import quality
 
-        result = self.caricature(ref, method, params)
-        key = (ref.key, method, _canonical(result.values))
+        result = self.caricature(ref, method, params, expression)
+        key = (ref.key, method, _canonical(result.values), expression)
         hit = self._flags.get(key)
         if hit is not None:
             return hit

@@ -99,9 +99,11 @@ def mesh():
     data = _json_body()
     ref = studio.parse_identity(data.get("identity"))
     method = data.get("method", ORIGINAL)
-    result = studio.caricature(ref, method, data.get("params"))
+    expression = studio.parse_expression(data.get("expression")) if method != ORIGINAL else None
+    result = studio.caricature(ref, method, data.get("params"), expression)
     _, faces = studio.original(ref)
     header = {"identity": ref.as_dict(), "method": method, "given": result.given,
+              "expression": list(expression) if expression else None,
               "values": _plain(result.values), "auto_seed": result.auto_seed,
               "seconds": result.seconds, "digest": digest(result.vertices),
               "topology": studio.topology_key(faces), "n_vertices": int(len(result.vertices))}
@@ -127,7 +129,17 @@ def flags():
     method = data.get("method")
     if method in (None, ORIGINAL):
         raise BadInput("flags need a method (the original has none)")
-    return jsonify(studio.flags(ref, method, data.get("params")))
+    return jsonify(studio.flags(ref, method, data.get("params"), studio.parse_expression(data.get("expression"))))
+
+
+@bp.get("/api/expressions")
+def expressions():
+    """The expressions the preview offers (empty with the reason when the module is missing)."""
+    try:
+        from generators.expressions import EXPRESSIONS, MAX_STRENGTH, NEUTRAL
+    except ImportError as exc:
+        return jsonify({"expressions": [], "max_strength": 0, "error": str(exc)})
+    return jsonify({"expressions": [NEUTRAL, *EXPRESSIONS], "max_strength": MAX_STRENGTH, "error": None})
 
 
 @bp.post("/api/upload")

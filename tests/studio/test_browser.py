@@ -280,7 +280,7 @@ def test_user_meshes_from_disk(page, study_faces, tmp_path):
     assert page.evaluate("window.studio.state().identity") == {"kind": "upload", "name": "from_disk"}
     assert "from_disk (uploaded)" in page.locator("#identity").inner_text()
     np.testing.assert_array_equal(shown_positions(page, "original"), faces[5].astype(np.float32).ravel())
-    np.testing.assert_array_equal(shown_positions(page), expected("edfm", faces[5], {"factor": 2.0}))
+    np.testing.assert_array_equal(shown_positions(page), expected("edfm", faces[5], {}))
 
     # another topology: only sela runs on it; the others say why, on the page
     ball = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
@@ -298,3 +298,28 @@ def test_user_meshes_from_disk(page, study_faces, tmp_path):
     bad.write_text("hello")
     page.set_input_files("#upload", str(bad))
     page.wait_for_function("window.studio.error().includes('upload a .ply or .obj mesh')")
+
+
+def test_expression_preview(page, study_faces):
+    from generators.expressions import MAX_STRENGTH, express
+
+    _, faces = study_faces
+    choose(page, "geo2")
+    page.select_option("#expression", "happy")
+    page.evaluate("window.studio.whenIdle()")
+    caricature = generators.caricaturize("geo2", faces[0])
+    np.testing.assert_array_equal(shown_positions(page), express(caricature, "happy", 1.0).astype(np.float32).ravel())
+    box = page.locator("#strength-value")
+    box.fill("1.5")
+    box.press("Enter")
+    page.evaluate("window.studio.whenIdle()")
+    assert page.evaluate("window.studio.shown().expression") == ["happy", 1.5]
+    np.testing.assert_array_equal(shown_positions(page), express(caricature, "happy", 1.5).astype(np.float32).ravel())
+    assert "happy 1.5" in page.locator('.cell-label[data-cell="result"]').inner_text()
+    shot(page, "expression")
+    box.fill(str(MAX_STRENGTH + 1))
+    box.press("Enter")
+    page.wait_for_function("window.studio.error().includes('strength')")
+    page.select_option("#expression", "neutral")
+    page.evaluate("window.studio.whenIdle()")
+    np.testing.assert_array_equal(shown_positions(page), caricature.astype(np.float32).ravel())

@@ -374,6 +374,7 @@ class Studio {
     this.gridToken = 0;
     this.gridBusy = false;
     this.ops = 0;              // page operations in progress (whenIdle waits for them)
+    this.expression = { name: 'neutral', strength: 1 };
   }
 
   async track(promise) {
@@ -384,6 +385,7 @@ class Studio {
   async init() {
     this.settings = await (await request('api/state')).json();
     const methods = await (await request('api/methods')).json();
+    this.expressions = await (await request('api/expressions')).json();
     for (const m of methods) {
       this.methods[m.id] = m;
       this.params[m.id] = Object.fromEntries(m.params.filter((p) => p.default !== null)
@@ -396,6 +398,7 @@ class Studio {
     this.view = new MultiView($('#viewer'), this.settings);
     this.bindControls();
     this.fillMethods();
+    this.fillExpressions();
     $('#seed').value = this.settings.seed;
     $('#count').value = this.settings.count;
     $('#source').textContent = this.settings.source === 'folder'
@@ -604,7 +607,31 @@ class Studio {
   }
 
   // requests ----------------------------------------------------------------------------------------
-  currentBody() { return { identity: this.identity, method: this.method, params: this.paramsFor(this.method) }; }
+  expressionBody() {
+    return this.expression.name === 'neutral' ? {} : { expression: { ...this.expression } };
+  }
+
+  currentBody() {
+    return { identity: this.identity, method: this.method, params: this.paramsFor(this.method), ...this.expressionBody() };
+  }
+
+  fillExpressions() {
+    const info = this.expressions;
+    $('#expression-box').hidden = !info.expressions.length;
+    if (!info.expressions.length) return;
+    $('#expression').replaceChildren(...info.expressions.map((e) => new Option(e, e)));
+    $('#strength').max = info.max_strength;
+    $('#strength-range').textContent = `[0, ${short(info.max_strength)}]`;
+  }
+
+  setExpression(name, strength) {
+    if (name !== undefined && name !== null) { this.expression.name = name; $('#expression').value = name; }
+    if (strength !== undefined && strength !== null) {
+      this.expression.strength = strength; $('#strength').value = strength; $('#strength-value').value = strength;
+    }
+    this.shownKey = null;
+    return this.requestRefresh(performance.now());
+  }
 
   requestRefresh(t0) {
     if (this.mode !== 'compare') return this.refreshGrid();
@@ -664,7 +691,7 @@ class Studio {
       this.view.setMesh('result', msg.arrays.positions, { info: msg.header,
         flipped: Array.from(msg.arrays.flipped || []),
         pinned: msg.header.fast_flags && msg.header.fast_flags.expect_fixed ? Array.from(msg.arrays.moved_fixed || []) : [] });
-      this.view.setLabel(this.view.cell('result'), `<b>${msg.header.method}</b> ${this.flagBadge(msg.header.fast_flags)}`);
+      this.view.setLabel(this.view.cell('result'), `<b>${msg.header.method}</b>${exprLabel(msg.header)} ${this.flagBadge(msg.header.fast_flags)}`);
       this.view.cell('result').label.classList.remove('stale');
     }
     this.renderFlags();
@@ -805,7 +832,7 @@ class Studio {
     const jobs = cells.map((cell) => {
       const method = cell.method || this.method;
       const identity = cell.identityIndex !== undefined ? this.identities[cell.identityIndex].identity : this.identity;
-      return { cell, body: { identity, method, params: this.paramsFor(method) } };
+      return { cell, body: { identity, method, params: this.paramsFor(method), ...this.expressionBody() } };
     });
     this.gridBusy = true;
     for (const { cell, body } of jobs) {
@@ -817,7 +844,7 @@ class Studio {
         await this.ensureTopology(msg.header.topology);
         this.view.setMesh(cell.id, msg.arrays.positions, { info: msg.header, flipped: Array.from(msg.arrays.flipped || []),
           pinned: msg.header.fast_flags.expect_fixed ? Array.from(msg.arrays.moved_fixed || []) : [] });
-        this.view.setLabel(cell, `<b>${name}</b>${this.mode === 'identities' ? ` · ${body.method}` : ''} ${this.flagBadge(msg.header.fast_flags)}`);
+        this.view.setLabel(cell, `<b>${name}</b>${this.mode === 'identities' ? ` · ${body.method}` : ''}${exprLabel(msg.header)} ${this.flagBadge(msg.header.fast_flags)}`);
       } catch (exc) {
         if (token !== this.gridToken) return;
         cell.error = exc.message;
@@ -848,7 +875,8 @@ class Studio {
         seed: identity.seed ?? this.settings.seed, identities: identity.count ?? this.settings.count })).json();
       $('#saved').hidden = false;
       $('#saved-path').textContent = saved.path;
-      $('#saved-command').textContent = saved.command;
+      $('#saved-command').textContent = saved.command + (this.expression.name !== 'neutral'
+        ? `\n(the ${this.expression.name} expression preview is not part of the preset)` : '');
       this.fillPresetList(saved.presets);
       this.showError('');
       return saved;
@@ -891,6 +919,13 @@ class Studio {
     $('#upload').addEventListener('change', (e) => this.track(this.upload(e.target.files[0])));
     $('#preset').addEventListener('change', (e) => { this.applyPreset(e.target.value); e.target.value = ''; });
     $('#reset').addEventListener('click', () => this.resetDefaults());
+    $('#expression').addEventListener('change', (e) => this.setExpression(e.target.value, null));
+    $('#strength').addEventListener('input', (e) => {
+      const v = Number(e.target.valueAsNumber.toFixed(2));
+      $('#strength-value').value = v;
+      this.setExpression(null, v);
+    });
+    $('#strength-value').addEventListener('change', (e) => this.setExpression(null, Number(e.target.value)));
     $('#study-view').addEventListener('click', () => this.view.view(this.settings.study_yaw));
     $('#front-view').addEventListener('click', () => this.view.view(0));
     $('#highlight').addEventListener('change', (e) => this.view.setHighlight(e.target.checked));
@@ -923,6 +958,8 @@ class Studio {
   }
 }
 
+const exprLabel = (h) => (h.expression ? ` · ${h.expression[0]} ${h.expression[1]}` : '');
+
 function escapeHtml(s) {
   return String(s).replace(/[&<>"']/g, (c) => ({ '&': '&amp;', '<': '&lt;', '>': '&gt;', '"': '&quot;', "'": '&#39;' }[c]));
 }
@@ -946,6 +983,7 @@ window.studio = {
     return studio.setValue(p, value, performance.now());
   },
   setMode: (mode) => studio.setMode(mode),
+  setExpression: (name, strength) => studio.setExpression(name, strength),
   whenIdle: () => studio.whenIdle(),
   positions: (cell = 'result') => { const c = studio.view.cell(cell); return c && c.positions ? Array.from(c.positions) : null; },
   shown: (cell = 'result') => { const c = studio.view.cell(cell); return c && c.positions ? c.info : null; },
