@@ -20,7 +20,8 @@ back-substitution:
 - Everything linear is folded into the vertex domain once: the scores are
   ``t = P x - p0`` and the change of the right-hand side is ``Q (t' - t)``
   with ``P = (E^T (w W / sd))^T`` and ``Q = E^T (sd W)``, stored as float32
-  (3 x 7,664 by ~300 on the default mesh).
+  (~160 by 3 x 7,664 on the default mesh).  The reconstruction of each
+  component's ``Q`` is solved once too (:func:`reconstruction_shifts`).
 
 The residual of the input outside the PCA subspace is kept (the paper
 rebuilds from the projection alone): weights 0 then return the input
@@ -65,24 +66,40 @@ class CurvatureModel:
         return cls(tuple(d["names"].tolist()), d["starts"], d["sigma"], d["project"],
                    d["offset"], d["lift"])
 
-    def rhs_change(self, vertices: np.ndarray, weights: dict) -> np.ndarray | None:
-        """Change ``(n, 3)`` of ``E^T g`` for the given region weights (None if
-        no weight changes anything)."""
-        x = np.asarray(vertices, float)
-        flat = x.ravel().astype(np.float32)
-        total = None
+    def coefficients(self, vertices: np.ndarray, weights: dict) -> list:
+        """``[(rows, dt)]``: the components each region's weight changes and
+        their score changes ``t' - t = (f sigma - 1) t`` (empty if none)."""
+        flat = np.asarray(vertices, float).ravel().astype(np.float32)
+        out = []
         for j, name in enumerate(self.names):
             f = float(weights.get(name, 0.0))
             lo, hi = int(self.starts[j]), int(self.starts[j + 1])
             sigma = self.sigma[lo:hi]
             used = int(np.count_nonzero(f * sigma > 1.0))  # sigma decreases
-            if used == 0:
-                continue
-            rows = slice(lo, lo + used)
-            t = (self.project[rows] @ flat).astype(np.float64) - self.offset[rows]
-            change = ((f * sigma[:used] - 1.0) * t).astype(np.float32) @ self.lift[rows]
-            total = change if total is None else total + change
-        return None if total is None else total.astype(np.float64).reshape(x.shape)
+            if used:
+                rows = slice(lo, lo + used)
+                t = (self.project[rows] @ flat).astype(np.float64) - self.offset[rows]
+                out.append((rows, ((f * sigma[:used] - 1.0) * t).astype(np.float32)))
+        return out
+
+    def rhs_change(self, vertices: np.ndarray, weights: dict) -> np.ndarray | None:
+        """Change ``(n, 3)`` of ``E^T g`` for the given region weights (None if
+        no weight changes anything)."""
+        terms = self.coefficients(vertices, weights)
+        if not terms:
+            return None
+        total = sum(dt @ self.lift[rows] for rows, dt in terms)
+        return total.astype(np.float64).reshape(np.shape(vertices))
+
+
+def reconstruction_shifts(model: CurvatureModel, solver: op.ConstrainedSolver) -> np.ndarray:
+    """(c, 3n) float32: the least-squares reconstruction's displacement for a
+    unit score change of each component (``solver.correction`` of its lift),
+    so that a face costs a product instead of a back-substitution."""
+    c, n3 = model.lift.shape
+    rhs = model.lift.astype(np.float64).reshape(c, n3 // 3, 3).transpose(1, 0, 2).reshape(n3 // 3, -1)
+    shift = solver.correction(rhs)                                    # (n, 3c)
+    return shift.reshape(n3 // 3, c, 3).transpose(1, 0, 2).reshape(c, n3).astype(np.float32)
 
 
 def edge_endpoints(faces):
@@ -179,10 +196,17 @@ def graph_laplacian_solver(faces, n_vertices, fixed) -> op.ConstrainedSolver:
 
 
 def exaggerate_curvature(vertices, model: CurvatureModel, solver: op.ConstrainedSolver,
-                         weights: dict) -> np.ndarray:
-    """Curvature-exaggerated copy of aligned ``vertices`` (n, 3)."""
+                         weights: dict, shifts: np.ndarray | None = None) -> np.ndarray:
+    """Curvature-exaggerated copy of aligned ``vertices`` (n, 3): the
+    least-squares reconstruction with the solver's fixed vertices, through the
+    precomputed ``shifts`` (:func:`reconstruction_shifts`) when given, else
+    one back-substitution."""
     x = np.asarray(vertices, float)
-    change = model.rhs_change(x, weights)
-    if change is None:
+    if shifts is None:
+        change = model.rhs_change(x, weights)
+        return x.copy() if change is None else x + solver.correction(change)
+    terms = model.coefficients(x, weights)
+    if not terms:
         return x.copy()
-    return x + solver.correction(change)
+    move = sum(dt @ shifts[rows] for rows, dt in terms)
+    return x + move.astype(np.float64).reshape(x.shape)

@@ -14,7 +14,7 @@ import numpy as np
 from generators.alignment import in_frame
 from generators.params import Param
 
-DEFAULT_FACTOR = 2.0
+DEFAULT_FACTOR = 1.5   # 2 crumples the nostrils and lips of some study faces
 MAX_FACTOR = 4.0
 
 PARAMS = (

@@ -21,7 +21,8 @@ from caristudy.paths import cache_dir
 from generators import operators as op
 from generators.alignment import in_frame
 from generators.curvature_pca import (MAX_FACTOR, CurvatureModel, exaggerate_curvature,
-                                      fit_curvature_model, graph_laplacian_solver)
+                                      fit_curvature_model, graph_laplacian_solver,
+                                      reconstruction_shifts)
 from generators.faces import REGION_NAMES
 from generators.params import Param
 from generators.proportion import DEFAULT_K, ProportionModel, fit_proportion_model
@@ -96,13 +97,14 @@ class GeoModel:
         self.solver = op.cached(
             ("edge-laplacian", face_set.topology_key, op.array_key(fixed)),
             lambda: graph_laplacian_solver(face_set.faces, face_set.n_vertices, fixed))
+        self.shifts = reconstruction_shifts(curvature, self.solver)
 
     def caricaturize(self, vertices, params: dict) -> np.ndarray:
         curv = {r: CURVATURE_GAIN * params[knob("curvature", r)] for r in GEO_REGIONS}
         prop = {r: params[knob("proportion", r)] for r in GEO_REGIONS}
 
         def edit(aligned):
-            shaped = exaggerate_curvature(aligned, self.curvature, self.solver, curv)
+            shaped = exaggerate_curvature(aligned, self.curvature, self.solver, curv, self.shifts)
             delta = self.proportion.deformation(aligned, prop, int(params["k"]))
             return shaped if delta is None else shaped + delta
 

@@ -45,7 +45,9 @@ MIN_ANGLE_SIN = 1e-12    # guards cotangents of degenerate triangles
 def _corners(vertices, faces):
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
-    return v, f, v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    # np.take is several times faster than fancy indexing here
+    return (v, f, np.take(v, f[:, 0], axis=0), np.take(v, f[:, 1], axis=0),
+            np.take(v, f[:, 2], axis=0))
 
 
 def _cross(u, w):
@@ -83,12 +85,18 @@ def vertex_areas(vertices, faces) -> np.ndarray:
 
 def corner_angles(vertices, faces) -> np.ndarray:
     """Interior angles ``(f, 3)``; column ``k`` is the angle at corner ``k``."""
+    return angles_and_areas(vertices, faces)[0]
+
+
+def angles_and_areas(vertices, faces):
+    """Interior angles ``(f, 3)`` (column k at corner k) and areas ``(f,)``,
+    from one pass over the triangles."""
     _, _, a, b, c = _corners(vertices, faces)
     ab, bc, ca = b - a, c - b, a - c
     double_area = _norm(_cross(ab, -ca))  # |sin| * |u| |w| is the same at every corner
     dots = np.column_stack([-np.einsum("ij,ij->i", ab, ca), -np.einsum("ij,ij->i", bc, ab),
                             -np.einsum("ij,ij->i", ca, bc)])
-    return np.arctan2(double_area[:, None], dots)
+    return np.arctan2(double_area[:, None], dots), 0.5 * double_area
 
 
 def gradient_operator(vertices, faces) -> sp.csr_matrix:

@@ -23,7 +23,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
 from caristudy.errors import BadInput
 
@@ -36,8 +35,9 @@ class ProportionModel:
     """Caricature set and the per-region quantities its kNN needs.
 
     mean, sd : (n, 3) population mean and standard deviation
-    caricatures : (k, n, 3) caricature vertices (aligned like the population),
-        C-contiguous (rows are read in place)
+    caricatures : (k, n, 3) float32 caricature vertices (aligned like the
+        population), C-contiguous: a face reads the ~100 rows its regions pick
+        (float32 halves that read; the deformation changes by < 1e-7 m)
     names : region names; weights : (len(names), n) vertex weights per region
     basis : (r, 3n) float32 orthonormal rows spanning the standardized population
     dots : (len(names), k, r) caricature_std * w**2 projected on the basis
@@ -61,7 +61,7 @@ class ProportionModel:
     @classmethod
     def from_arrays(cls, d, mean, sd, caricatures) -> "ProportionModel":
         return cls(np.asarray(mean, float), np.where(np.asarray(sd, float) > 0, sd, 1.0),
-                   np.ascontiguousarray(caricatures, dtype=np.float64),
+                   np.ascontiguousarray(caricatures, dtype=np.float32),
                    tuple(d["p_names"].tolist()), d["p_weights"], d["p_basis"], d["p_dots"],
                    d["p_norms"])
 
@@ -70,14 +70,18 @@ class ProportionModel:
 
     def neighbours(self, vertices, region: str, k: int):
         """Indices and weights (sum 1) of the ``k`` nearest caricatures."""
-        j = self.names.index(region)
-        return self._neighbours(self.standardize(vertices).ravel(), j, k, None)
+        s = self.standardize(vertices).ravel()
+        return self._neighbours(s, self.names.index(region), k, self._project(s))
 
-    def _neighbours(self, s, j, k, projection):
-        if projection is None:
-            projection = (self.basis @ s.astype(np.float32)).astype(np.float64)
-        w = np.repeat(self.weights[j], 3)
-        query_norm = np.linalg.norm(s * w)
+    def _project(self, s):
+        """What the cosines need of a standardized face: its projection on the
+        basis, and its squared norm per vertex."""
+        return ((self.basis @ s.astype(np.float32)).astype(np.float64),
+                np.einsum("ij,ij->i", s.reshape(-1, 3), s.reshape(-1, 3)))
+
+    def _neighbours(self, s, j, k, projected):
+        projection, square = projected
+        query_norm = np.sqrt(self.weights[j] ** 2 @ square)      # |w * s|
         if query_norm == 0:
             raise BadInput("the input face equals the population mean in this region; "
                            "its proportions have no direction to exaggerate")
@@ -102,23 +106,20 @@ class ProportionModel:
             raise BadInput(f"geo: k={k} must be between 1 and the caricature set's size "
                            f"({len(self.caricatures)})")
         s = self.standardize(vertices).ravel()
-        projection = (self.basis @ s.astype(np.float32)).astype(np.float64)
-        rows, cols, vals = [], [], []
-        for row, (j, _) in enumerate(active):
-            idx, wts = self._neighbours(s, j, k, projection)
-            rows.append(np.full(len(idx), row))
-            cols.append(idx)
-            vals.append(wts)
-        # the weighted neighbour averages of every active region in one pass
-        # over the caricatures (a sparse row selection, no copy of the rows)
-        n_car = len(self.caricatures)
-        select = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
-                               shape=(len(active), n_car))
-        averages = select @ self.caricatures.reshape(n_car, -1)   # a view: kept C-contiguous
+        projected = self._project(s)
+        picks = [self._neighbours(s, j, k, projected) for j, _ in active]
+        # the weighted neighbour averages of every active region, reading each
+        # caricature that some region picked once
+        rows = np.unique(np.concatenate([idx for idx, _ in picks]))
+        mix = np.zeros((len(active), len(rows)), np.float32)
+        for a, (idx, wts) in enumerate(picks):
+            mix[a, np.searchsorted(rows, idx)] = wts
+        flat = self.caricatures.reshape(len(self.caricatures), -1)
+        averages = (mix @ np.take(flat, rows, axis=0)).astype(np.float64)
         total = np.zeros_like(self.mean)
-        for row, (j, f) in enumerate(active):
+        for a, (j, f) in enumerate(active):
             # f * w * delta_std * sd, with delta_std = w * (average - mean) / sd
-            total += f * self.weights[j][:, None] * (averages[row].reshape(-1, 3) - self.mean)
+            total += f * self.weights[j][:, None] * (averages[a].reshape(-1, 3) - self.mean)
         return total
 
 
@@ -145,5 +146,6 @@ def fit_proportion_model(population, caricatures, region_weights: dict, mean, sd
         w3 = np.repeat(w, 3)
         dots.append((cs * w3 ** 2) @ basis.T)
         norms.append(np.linalg.norm(cs * w3, axis=1))
-    return ProportionModel(mean, sd, np.ascontiguousarray(C), names, weights, basis.astype(np.float32),
+    return ProportionModel(mean, sd, np.ascontiguousarray(C, dtype=np.float32), names, weights,
+                           basis.astype(np.float32),
                            np.array(dots), np.array(norms))

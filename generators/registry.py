@@ -176,13 +176,20 @@ def _edfm_model(face_set):
     return model
 
 
+_SELA: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
 def _sela_operators(face_set):
     """Operators on the face set's mean face, shared by every face of its
     topology (keyed by topology, mean face and fixed vertices, not identity)."""
-    mean = face_set.stats.mean
-    border = np.asarray(face_set.border, np.int64)
-    key = ("sela", face_set.topology_key, op.array_key(mean), op.array_key(border))
-    return op.cached(key, lambda: sela_module.SelaOperators(mean, face_set.faces, border))
+    ops = _SELA.get(face_set)
+    if ops is None:
+        mean = face_set.stats.mean
+        border = np.asarray(face_set.border, np.int64)
+        key = ("sela", face_set.topology_key, op.array_key(mean), op.array_key(border))
+        ops = _SELA[face_set] = op.cached(
+            key, lambda: sela_module.SelaOperators(mean, face_set.faces, border))
+    return ops
 
 
 def describe(method: str) -> str:

@@ -93,7 +93,7 @@ def smoothing_matrix(vertices, faces, laplacian) -> sp.csr_matrix:
     return (sp.diags(op.vertex_areas(vertices, faces)) + t * laplacian).tocsr()
 
 
-def face_curvature(vertices, faces, operators: SelaOperators) -> np.ndarray:
+def face_curvature(vertices, faces, operators: SelaOperators, area=None, angles=None) -> np.ndarray:
     """|K| per face on the unit-area mesh: smoothed angle defect, face mean of
     its corners, clipped to [CURVATURE_FLOOR, CLIP_PERCENTILE percentile].
 
@@ -103,25 +103,26 @@ def face_curvature(vertices, faces, operators: SelaOperators) -> np.ndarray:
     """
     v = np.asarray(vertices, float)
     f = np.asarray(faces, np.int64)
-    angles = op.corner_angles(v, f)
-    defect = 2.0 * np.pi - np.bincount(f.ravel(), weights=angles.ravel(), minlength=len(v))
-    area = op.face_areas(v, f)
-    varea = np.bincount(f.ravel(), weights=np.repeat(area / 3.0, 3), minlength=len(v))
+    if area is None or angles is None:
+        angles, area = op.angles_and_areas(v, f)
+    corners = f.ravel()
+    defect = 2.0 * np.pi - np.bincount(corners, weights=angles.ravel(), minlength=len(v))
+    varea = np.bincount(corners, weights=np.repeat(area / 3.0, 3), minlength=len(v))
     inside = operators.interior
     measures = np.column_stack([np.where(inside, defect, 0.0), np.where(inside, varea, 0.0)])
     total_defect, total_area = operators.smoother.solve(measures, np.zeros((0, 2))).T
     # where hardly any interior area diffused to (tiny meshes), count as flat
     k_vertex = np.divide(total_defect, total_area, out=np.zeros(len(v)),
                          where=total_area > 1e-12 * np.abs(total_area).max())
-    k_face = np.abs(k_vertex[f].mean(axis=1)) * area.sum()
+    k_face = np.abs(np.take(k_vertex, f).mean(axis=1)) * area.sum()
     high = max(np.percentile(k_face, CLIP_PERCENTILE), CURVATURE_FLOOR)
     return np.clip(k_face, CURVATURE_FLOOR, high)
 
 
 def scale_field(vertices, faces, operators, gamma, beta=0.0, reference=None) -> np.ndarray:
     """Per-face gradient scale s (f,), area-weighted mean 1."""
-    k = face_curvature(vertices, faces, operators)
-    area = op.face_areas(vertices, faces)
+    angles, area = op.angles_and_areas(vertices, faces)
+    k = face_curvature(vertices, faces, operators, area, angles)
     exponent = np.full(len(k), float(gamma))
     if beta:
         if reference is None:

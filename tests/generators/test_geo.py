@@ -144,3 +144,14 @@ def test_bad_knobs_are_refused(face_set, faces_of_study):
     with pytest.raises(BadInput, match="k="):
         caricaturize("geo", x, face_set=face_set, proportion_full=1, k=5000)
     assert len([p for p in method_params("geo") if p.name != "k"]) == 2 * len(GEO_REGIONS) == 10
+
+
+def test_precomputed_reconstruction_equals_the_back_substitution(faces_of_study, model):
+    from generators.curvature_pca import exaggerate_curvature
+
+    x = faces_of_study[1][4]
+    weights = {"full": 3.0, "mouth": 2.5, "eyes": 2.0}
+    solved = exaggerate_curvature(x, model.curvature, model.solver, weights)
+    fast = exaggerate_curvature(x, model.curvature, model.solver, weights, model.shifts)
+    assert np.abs(solved - x).max() > 1e-3
+    np.testing.assert_allclose(fast, solved, atol=1e-7)   # float32 shifts
