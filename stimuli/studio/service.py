@@ -431,15 +431,17 @@ class Studio:
         from generators.quality import FIXED_TOLERANCE
 
         original, faces = self.original(ref)
-        n0 = self._normals.get(ref.key)
-        if n0 is None:
-            n0 = op.face_normals_areas(original, faces)[0]
-            self._normals.put(ref.key, n0)
+        cached = self._normals.get(ref.key)
+        if cached is None:
+            cached = op.face_normals_areas(original, faces)
+            self._normals.put(ref.key, cached)
+        n0, a0 = cached
         n1, _ = op.face_normals_areas(result.vertices, faces)
         flipped = np.flatnonzero(np.einsum("ij,ij->i", n0, n1) < 0)
         fixed = self.fixed_vertices(ref)
         move = np.linalg.norm(result.vertices[fixed] - original[fixed], axis=1) if fixed.size else np.zeros(0)
-        return {"flipped": flipped, "moved_fixed": fixed[move > FIXED_TOLERANCE],
+        return {"flipped": flipped, "flipped_area_fraction": float(a0[flipped].sum() / a0.sum()),
+                "moved_fixed": fixed[move > FIXED_TOLERANCE],
                 "fixed_vertex_movement": float(move.max()) if move.size else 0.0,
                 "expect_fixed": self.expect_fixed(method, result.values),
                 "n_triangles": int(len(faces))}
@@ -488,6 +490,18 @@ class Studio:
             except BadInput as exc:
                 report[m] = str(exc)
         return report
+
+
+def quality_limits() -> dict:
+    """The thresholds behind ``quality_flags``'s ``ok`` (the page colours the flags with them)."""
+    from generators import quality
+
+    names = {"flipped_area_fraction": "MAX_FLIPPED_AREA_FRACTION",
+             "flipped_fraction": "MAX_FLIPPED_FRACTION",
+             "new_self_intersections_per_triangle": "MAX_NEW_SELF_INTERSECTIONS",
+             "scale_drift": "MAX_SCALE_DRIFT", "log_area_ratio_spread": "MAX_LOG_AREA_SPREAD",
+             "fixed_tolerance": "FIXED_TOLERANCE"}
+    return {key: float(getattr(quality, name)) for key, name in names.items() if hasattr(quality, name)}
 
 
 def _folder(path, option: str):

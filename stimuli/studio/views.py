@@ -14,7 +14,7 @@ from flask import Blueprint, Response, current_app, jsonify, render_template, re
 
 from caristudy.errors import BadInput
 from stimuli.studio import presets, wire
-from stimuli.studio.service import ORIGINAL, digest
+from stimuli.studio.service import ORIGINAL, digest, quality_limits
 
 bp = Blueprint("studio", __name__, template_folder="templates", static_folder="static",
                static_url_path="/static/studio")
@@ -62,7 +62,8 @@ def state():
                     "config": str(st.config_path) if st.config_path else None,
                     "presets_dir": str(st.presets_dir), "presets": presets.list_presets(st.presets_dir),
                     "study_yaw": st.study_yaw, "field_of_view": st.field_of_view,
-                    "frame_margin": st.frame_margin, "warm_up": st.warm_up})
+                    "frame_margin": st.frame_margin, "warm_up": st.warm_up,
+                    "quality_limits": quality_limits()})
 
 
 @bp.get("/api/methods")
@@ -111,6 +112,7 @@ def mesh():
     if method != ORIGINAL:
         fast = studio.fast_flags(ref, method, result)
         header["fast_flags"] = {"flipped_triangles": int(len(fast["flipped"])),
+                                "flipped_area_fraction": fast["flipped_area_fraction"],
                                 "fixed_vertex_movement": fast["fixed_vertex_movement"],
                                 "moved_fixed_vertices": int(len(fast["moved_fixed"])),
                                 "expect_fixed": fast["expect_fixed"], "n_triangles": fast["n_triangles"]}

@@ -228,6 +228,8 @@ def test_study_view_flags_and_highlighted_triangles(page):
     table = page.locator("#flags-table").inner_text()
     assert f"{flags['flipped_triangles']} / {flags['n_triangles']}" in table
     assert ("flagged" if not flags["ok"] else "ok") in table
+    # rows are coloured with the generators' own thresholds: nothing red when ok
+    assert (page.locator("#flags-table .bad").count() == 0) == flags["ok"]
 
     page.click("#front-view")
     cam = page.evaluate("window.studio.camera()")

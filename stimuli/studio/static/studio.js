@@ -720,9 +720,25 @@ class Studio {
     box.textContent = text || '';
   }
 
+  // the thresholds of generators.quality_flags' "ok" (from the server)
+  flippedTooMuch(f) {
+    const lim = this.settings.quality_limits || {};
+    if (lim.flipped_area_fraction !== undefined && f.flipped_area_fraction !== undefined) {
+      return f.flipped_area_fraction > lim.flipped_area_fraction;
+    }
+    return f.flipped_triangles > (lim.flipped_fraction ?? 0.01) * f.n_triangles;
+  }
+
+  crossingTooMuch(f) {
+    const lim = this.settings.quality_limits || {};
+    const perTriangle = lim.new_self_intersections_per_triangle ?? 0;
+    const allowed = perTriangle < 1 ? perTriangle * f.n_triangles : perTriangle;
+    return f.self_intersections > f.self_intersections_original + allowed;
+  }
+
   flagBadge(f) {
     if (!f) return '';
-    const bad = f.flipped_triangles > 0.01 * f.n_triangles || (f.expect_fixed && f.moved_fixed_vertices > 0);
+    const bad = this.flippedTooMuch(f) || (f.expect_fixed && f.moved_fixed_vertices > 0);
     return `<span class="badge ${bad ? 'bad' : (f.flipped_triangles ? 'warn' : 'ok')}">${f.flipped_triangles} flipped</span>`;
   }
 
@@ -762,10 +778,12 @@ class Studio {
     const mm = (x) => (x === null || x === undefined ? '–' : `${(x * 1000).toFixed(3)} mm`);
     if (!fast && !f) { body.replaceChildren(); $('#flags-state').textContent = 'no result yet'; return; }
     if (f) rows.push(['verdict', f.ok ? '<span class="ok">ok</span>' : '<span class="bad">flagged</span>', 'verdict']);
-    const flipped = f ? f.flipped_triangles : fast.flipped_triangles;
-    const nT = f ? f.n_triangles : fast.n_triangles;
-    rows.push(['flipped triangles', `<span class="${flipped > 0.01 * nT ? 'bad' : flipped ? 'warn' : 'ok'}">${flipped}</span> / ${nT}`]);
-    rows.push(['self-intersections', f ? `<span class="${f.self_intersections > f.self_intersections_original ? 'bad' : 'ok'}">${f.self_intersections}</span> (input ${f.self_intersections_original})` : '…']);
+    const src = f || fast;
+    const flipped = src.flipped_triangles, nT = src.n_triangles;
+    const area = src.flipped_area_fraction;
+    rows.push(['flipped triangles', `<span class="${this.flippedTooMuch(src) ? 'bad' : flipped ? 'warn' : 'ok'}">${flipped}</span> / ${nT}`
+      + (area !== undefined ? `<br><span class="muted">${(area * 100).toFixed(2)} % of the area</span>` : '')]);
+    rows.push(['self-intersections', f ? `<span class="${this.crossingTooMuch(f) ? 'bad' : f.self_intersections > f.self_intersections_original ? 'warn' : 'ok'}">${f.self_intersections}</span> (input ${f.self_intersections_original})` : '…']);
     const move = f ? f.fixed_vertex_movement : fast.fixed_vertex_movement;
     const expect = (f || fast).expect_fixed;
     rows.push(['fixed-vertex movement', `<span class="${expect && move > 1e-9 ? 'bad' : ''}">${mm(move)}</span>${expect ? '' : ' <span class="muted">(free)</span>'}`]);
