@@ -371,7 +371,6 @@ class Studio {
     this.fullFlags = null;
     this.fastFlags = null;
     this.errorText = '';
-    this.gridToken = 0;
     this.gridBusy = false;
     this.ops = 0;              // page operations in progress (whenIdle waits for them)
     this.expression = { name: 'neutral', strength: 1 };
@@ -844,36 +843,53 @@ class Studio {
     }
   }
 
-  async refreshGrid() {
-    const token = ++this.gridToken;
+  // One grid pass at a time; changes made during a pass restart it with the
+  // latest values (as the single view coalesces its requests).
+  refreshGrid() {
+    this.gridWanted = true;
+    if (!this.gridRun) {
+      this.gridRun = (async () => {
+        this.gridBusy = true;
+        try {
+          while (this.gridWanted && this.mode !== 'compare') {
+            this.gridWanted = false;
+            await this.fillGrid();
+          }
+        } finally {
+          this.gridWanted = false;
+          this.gridBusy = false;
+          this.gridRun = null;
+        }
+        if (!this.view.userMoved) this.view.view(this.view.currentYaw ?? this.settings.study_yaw);
+        this.view.requestRender();
+      })();
+    }
+    return this.gridRun;
+  }
+
+  async fillGrid() {
     const cells = this.view.cells.filter((c) => c.id !== 'original');
-    const jobs = cells.map((cell) => {
+    for (const cell of cells) {
+      if (this.gridWanted || this.mode === 'compare') return;   // newer values: start over
       const method = cell.method || this.method;
       const identity = cell.identityIndex !== undefined ? this.identities[cell.identityIndex].identity : this.identity;
-      return { cell, body: { identity, method, params: this.paramsFor(method), ...this.expressionBody() } };
-    });
-    this.gridBusy = true;
-    for (const { cell, body } of jobs) {
-      if (token !== this.gridToken) return;
+      const body = { identity, method, params: this.paramsFor(method), ...this.expressionBody() };
+      const key = JSON.stringify(body);
+      if (cell.key === key) continue;                           // already showing these values
       const name = cell.method || this.identities[cell.identityIndex].name;
       try {
         const msg = await this.fetchMesh(body);
-        if (token !== this.gridToken) return;
         await this.ensureTopology(msg.header.topology);
         this.view.setMesh(cell.id, msg.arrays.positions, { info: msg.header, flipped: Array.from(msg.arrays.flipped || []),
           pinned: msg.header.fast_flags.expect_fixed ? Array.from(msg.arrays.moved_fixed || []) : [] });
         this.view.setLabel(cell, `<b>${name}</b>${this.mode === 'identities' ? ` · ${body.method}` : ''}${exprLabel(msg.header)} ${this.flagBadge(msg.header.fast_flags)}`);
+        cell.key = key;
       } catch (exc) {
-        if (token !== this.gridToken) return;
         cell.error = exc.message;
+        cell.key = null;
         this.view.clearMesh(cell.id);
         this.view.setLabel(cell, `<b>${name}</b><span class="err">${escapeHtml(exc.message)}</span>`);
       }
-    }
-    if (token === this.gridToken) {
-      this.gridBusy = false;
-      if (!this.view.userMoved) this.view.view(this.view.currentYaw ?? this.settings.study_yaw);
-      this.view.requestRender();
     }
   }
 
