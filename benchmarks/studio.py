@@ -100,6 +100,9 @@ def main(argv=None):
                     results[m] = {"knob": name, "n": len(ms), "median_ms": float(np.median(ms)),
                                   "p95_ms": float(np.percentile(ms, 95)), "max_ms": float(ms.max()),
                                   "server_median_ms": float(np.median(server)),
+                                  "server_p95_ms": float(np.percentile(server, 95)),
+                                  "overhead_median_ms": float(np.median(ms - server)),
+                                  "overhead_p95_ms": float(np.percentile(ms - server, 95)),
                                   "target_ms": TARGET_MS if m in RULE_BASED else None,
                                   "meets_target": bool(np.percentile(ms, 95) < TARGET_MS) if m in RULE_BASED else None}
                 browser.close()
@@ -107,14 +110,15 @@ def main(argv=None):
             proc.terminate()
             proc.wait(10)
     print(f"studio warm-up (face set + models): {warm_s:.1f} s; {args.steps} knob changes per method")
-    print(f"{'method':8} {'knob':16} {'median':>8} {'p95':>8} {'max':>8} {'server':>8}  target")
+    print(f"{'method':8} {'knob':16} {'median':>8} {'p95':>8} {'max':>8} {'server':>8} {'srv p95':>8} "
+          f"{'rest p95':>8}  target")
     for m, r in results.items():
         if "error" in r:
             print(f"{m:8} unavailable: {r['error']}")
             continue
         verdict = "" if r["target_ms"] is None else ("ok" if r["meets_target"] else "MISSED")
         print(f"{m:8} {r['knob']:16} {r['median_ms']:7.1f}  {r['p95_ms']:7.1f}  {r['max_ms']:7.1f}  "
-              f"{r['server_median_ms']:7.1f}  {verdict}")
+              f"{r['server_median_ms']:7.1f}  {r['server_p95_ms']:7.1f}  {r['overhead_p95_ms']:7.1f}  {verdict}")
     print(json.dumps({"warm_up_s": warm_s, "steps": args.steps, "cpu_count": os.cpu_count(),
                       "methods": results}))
 
