@@ -117,9 +117,11 @@ def load_model(model_dir=None) -> DeepModel:
 
 @lru_cache(maxsize=4)
 def _load(path: str, mtime_ns: int, size: int) -> DeepModel:
+    import pickle
+
     try:
         state = torch.load(path, weights_only=True)
-    except (RuntimeError, OSError, EOFError, ValueError) as exc:
+    except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as exc:
         raise BadInput(f"deep: {path} is not a readable model ({type(exc).__name__}: {exc})") from None
     if not isinstance(state, dict) or state.get("format_version") != FORMAT_VERSION:
         raise BadInput(f"deep: {path} is not a model of format {FORMAT_VERSION}")
