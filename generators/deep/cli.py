@@ -134,7 +134,9 @@ def evaluate(model_dir, n_faces, seed):
 @click.option("--styles", default="0,1", show_default=True,
               help="indices of two (or more) built-in caricatures used as style references")
 @click.option("--size", default=256, show_default=True, type=click.IntRange(64))
-def sheet(out_path, model_dir, identities, styles, size):
+@click.option("--smoothing", default=0.0, show_default=True, type=click.FloatRange(0, 20),
+              help="displacement smoothing (the method's `smoothing` parameter)")
+def sheet(out_path, model_dir, identities, styles, size, smoothing):
     """Contact sheet: study identities (rows) x reference styles, with the references on top."""
     import numpy as np
 
@@ -152,7 +154,7 @@ def sheet(out_path, model_dir, identities, styles, size):
     names, verts, _ = study_faces()
     rows = []
     for name, v in zip(names[:identities], verts[:identities]):
-        rows.append([v] + [model.translate(v, model.style_of(r)) for r in refs])
+        rows.append([v] + [model.translate(v, model.style_of(r), smoothing=smoothing) for r in refs])
     images, labels = [], []
     with Renderer(size) as renderer:
         framing = Framing.of(*[m for row in rows for m in row], *refs)
@@ -164,6 +166,7 @@ def sheet(out_path, model_dir, identities, styles, size):
         for name, row in zip(names, rows):
             for j, m in enumerate(row):
                 images.append(renderer.render(m, fs.faces, framing=framing))
-                labels.append(name if j == 0 else f"{name} deep style {style_ids[j - 1]}")
+                labels.append(name if j == 0 else f"{name} deep, style {style_ids[j - 1]}"
+                              + (f", smoothing {smoothing:g}" if smoothing else ""))
     contact_sheet(images, labels, columns=1 + len(refs), cell=size).save(out_path)
     click.echo(out_path)

@@ -40,6 +40,9 @@ PARAMS = (
           help="without a reference: a random training caricature's style, or a random latent"),
     Param("strength", 1.0, low=0.0, high=3.0,
           help="scale of the network's displacement (0 = input, 1 = network output)"),
+    Param("smoothing", 0.0, low=0.0, high=20.0,
+          help="implicit Laplacian smoothing of the displacement on the 1,951-vertex work mesh "
+               "(0 = raw network output; 1 removes the network's small bumps)"),
     Param("target", "caricature", kind=str, choices=TARGETS, help="domain to translate into"),
     Param("model_dir", None, kind=str, help="trained model folder (default: the committed model)"),
 )
@@ -91,4 +94,4 @@ def caricaturize(vertices, *, face_set, **params) -> np.ndarray:
         style = model.style_of(_reference_vertices(p["style_reference"], face_set), p["target"])
     else:
         style = model.sample_style(p["seed"], p["target"], p["style_source"])
-    return model.translate(v, style, p["strength"])
+    return model.translate(v, style, p["strength"], p["smoothing"])

@@ -59,6 +59,29 @@ class DeepModel:
 
     def __post_init__(self):
         self.mean_fine = self.transfer.up(self.mean)
+        self._smoothers = {}
+
+    def smooth(self, displacement: np.ndarray, amount: float) -> np.ndarray:
+        """Implicit graph-Laplacian smoothing ``(I + amount L) d' = d`` on the work mesh.
+
+        Removes the network's small bumps (a few edges long) and keeps the
+        large-scale deformation; factorized once per amount.
+        """
+        if amount <= 0:
+            return displacement
+        key = float(amount)
+        if key not in self._smoothers:
+            import scipy.sparse as sp
+            from scipy.sparse.linalg import splu
+
+            f = self.transfer.work_faces
+            k = len(self.mean)
+            e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+            adj = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(k, k)).tocsr()
+            adj = ((adj + adj.T) > 0).astype(float)
+            lap = sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj
+            self._smoothers[key] = splu(sp.csc_matrix(sp.identity(k) + key * lap))
+        return self._smoothers[key].solve(np.asarray(displacement, np.float64))
 
     # -- preparation ------------------------------------------------------------
     def _to_network(self, vertices: np.ndarray):
@@ -89,17 +112,19 @@ class DeepModel:
         raise BadInput(f"deep: style source {source!r} must be one of {list(STYLE_SOURCES)}")
 
     @torch.no_grad()
-    def translate(self, vertices: np.ndarray, style: torch.Tensor, strength: float = 1.0) -> np.ndarray:
+    def translate(self, vertices: np.ndarray, style: torch.Tensor, strength: float = 1.0,
+                  smoothing: float = 0.0) -> np.ndarray:
         """Apply the generator with ``style``; returns fine vertices (n, 3) in the input's frame.
 
         The network's displacement on the work mesh goes up to the fine mesh
         through the transfer (Loop subdivision on the built-in topology) and is
-        scaled by ``strength`` (0 = input, 1 = network output).
+        scaled by ``strength`` (0 = input, 1 = network output), after an
+        optional :meth:`smooth` of the displacement.
         """
         v = np.asarray(vertices, np.float64)
         x, aligned, (rot, t) = self._to_network(v)
         out = self.nets.generator(x, style)
-        disp_work = (out - x)[0].double().numpy() * self.scale
+        disp_work = self.smooth((out - x)[0].double().numpy() * self.scale, smoothing)
         result = aligned + strength * self.transfer.up(disp_work)
         return (result - t) @ rot  # undo the alignment (rot is orthogonal)
 

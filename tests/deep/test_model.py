@@ -95,6 +95,24 @@ def test_output_keeps_topology_and_is_deterministic(model, face_set, held_out):
     assert np.allclose(half, (v + out) / 2, atol=1e-9)
 
 
+def test_smoothing_removes_bumps_and_keeps_the_large_scale_change(face_set, held_out, classifier):
+    from generators.quality import quality_flags
+
+    raw = np.stack([caricaturize(v, face_set=face_set, seed=i) for i, v in enumerate(held_out[:8])])
+    smooth = np.stack([caricaturize(v, face_set=face_set, seed=i, smoothing=1.0)
+                       for i, v in enumerate(held_out[:8])])
+    flips = [np.mean([quality_flags(v, o, face_set)["flipped_triangles"] for v, o in zip(held_out[:8], out)])
+             for out in (raw, smooth)]
+    assert flips[1] < 0.5 * flips[0], flips              # measured: 73 -> 15 per face
+    s = summary(classifier, held_out[:8], smooth)
+    assert s["outputs_mean_decision"] > s["inputs_mean_decision"] + 0.8, s   # measured: +1.4
+    assert s["identity_kept_fraction"] == 1.0, s
+    # the displacement keeps most of its size
+    d_raw = np.sqrt(((raw - held_out[:8]) ** 2).sum(-1).mean(-1))
+    d_smooth = np.sqrt(((smooth - held_out[:8]) ** 2).sum(-1).mean(-1))
+    assert (d_smooth > 0.6 * d_raw).all() and (d_smooth < d_raw).all()
+
+
 def test_rigid_motion_of_the_input_moves_the_output_alike(face_set, held_out):
     v = held_out[1]
     a = np.radians(20)
