@@ -116,6 +116,7 @@ def _participant(i, ctx):
         client.token = body["token"]
         public_id = body["participant"]
         worths = model.participant_worths(list(METHODS), rng)
+        remembered = {}  # image url -> the rank this participant gave it
         status, st = client.request("GET", f"{base}/api/state")
         while True:
             if status != 200 and status != 201:
@@ -144,13 +145,19 @@ def _participant(i, ctx):
                     for s in trial["statements"]}
             else:
                 positions = [it["position"] for it in trial["items"]]
-                if methods_of:
+                urls = [it["url"] for it in trial["items"]]
+                if all(u in remembered for u in urls):
+                    # a repeated trial (test-retest check): a person with a stable
+                    # opinion ranks the same images the same way
+                    body["ranks"] = [remembered[u] for u in urls]
+                elif methods_of:
                     ms = [methods_of[it["url"].rsplit("/", 1)[1]] for it in trial["items"]]
                     rank_of = model.rank(ms, rng, worths={m: worths.get(m, 1.0) for m in ms})
                     body["ranks"] = [rank_of[m] for m in ms]
                 else:
                     order = rng.permutation(len(positions))
                     body["ranks"] = [int(r) + 1 for r in order]
+                remembered.update(zip(urls, body["ranks"]))
             status, reply = client.request("POST", f"{base}/api/answers", body, timed=True)
             if status in (200, 201):
                 if reply["status"] == "duplicate":

@@ -1,0 +1,126 @@
+"""The whole pipeline as a new user runs it: `caristudy demo` on the built-in
+data (small images), one participant in a real browser, simulated ones over
+HTTP, then export and analysis; the report's counts must equal the number of
+participants who finished.  A second run reuses the cached stimuli."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+import requests
+
+from tests.study_app.test_browser import ARGS, CHROMIUM, Journey, consent_and_demographics, run_pages
+
+CLI = [sys.executable, "-m", "caristudy.cli"]
+SIZE = "160"
+pytestmark = [pytest.mark.slow, pytest.mark.browser,
+              pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs /usr/bin/chromium")]
+sync_api = pytest.importorskip("playwright.sync_api", reason="needs the playwright package")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class DemoJourney(Journey):
+    def start(self, params=""):
+        self.page.goto(f"{self.server['link']}{params}")
+
+
+def read_until_links(proc, timeout=900):
+    """Lines the demo prints until it says the study is running."""
+    lines, deadline = [], time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            if proc.poll() is not None:
+                raise AssertionError("demo exited early:\n" + "".join(lines))
+            continue
+        lines.append(line)
+        if "Press Ctrl+C" in line:
+            return "".join(lines)
+    raise AssertionError("demo did not start in time:\n" + "".join(lines))
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("demo") / "demo"
+
+
+def test_demo_serves_the_study_and_the_report_counts_finishers(demo_dir, tmp_path):
+    port = free_port()
+    proc = subprocess.Popen(CLI + ["demo", "--out", str(demo_dir), "--size", SIZE, "--port", str(port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        out = read_until_links(proc)
+        link = re.search(r"participant link: (\S+)", out).group(1)
+        admin, password = re.search(r"admin link:\s+(\S+)\s+\(password: (\S+)\)", out).groups()
+        assert link.startswith(f"http://127.0.0.1:{port}/s/")
+        assert (demo_dir / "instance" / "admin_password.txt").read_text().strip() == password
+
+        # one participant in a real browser, by drag and drop
+        db = demo_dir / "instance" / "study.db"
+        server = {"link": link, "db": db, "stimuli": demo_dir / "stimuli",
+                  "url": link.rsplit("/s/", 1)[0]}
+        with sync_api.sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+            page = browser.new_context(viewport={"width": 1280, "height": 900}).new_page()
+            page.set_default_timeout(20000)
+            j = DemoJourney(page, server)
+            consent_and_demographics(j, "browser1")
+            run_pages(j, "drag", screenshots=True)
+            assert page.locator("#completion-code").is_visible()
+            # the admin page takes the printed password
+            page.goto(admin)
+            page.fill("input[name=password]", password)
+            page.click("button[type=submit]")
+            page.wait_for_load_state()
+            assert "login" not in page.url
+            browser.close()
+
+        # two simulated participants through the live server
+        r = subprocess.run(CLI + ["simulate", "--url", link, "--participants", "2", "--seed", "3"],
+                           capture_output=True, text=True, timeout=300)
+        assert r.returncode == 0, r.stderr
+        assert json.loads(r.stdout)["completed"] == 2
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=60)
+    assert proc.returncode == 0
+    with pytest.raises(requests.RequestException):
+        requests.get(link, timeout=2)  # the demo stopped its server
+
+    exported = tmp_path / "export"
+    r = subprocess.run(CLI + ["export", "--db", str(db), "--out", str(exported)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    report = tmp_path / "report"
+    r = subprocess.run(CLI + ["analyze", "--data", str(exported), "--out", str(report)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    people = pd.read_csv(exported / "participants.csv")
+    finished = int((people.status == "completed").sum())
+    stats = json.loads((report / "stats.json").read_text())
+    assert finished == 3 == stats["n_participants"]
+    assert len(pd.read_csv(exported / "rankings.csv")) == 3 * 12 * len(stats["methods"])
+    assert "3 participants entered the analysis" in (report / "report.html").read_text()
+
+
+def test_second_run_reuses_the_stimuli_and_simulates(demo_dir):
+    r = subprocess.run(CLI + ["demo", "--out", str(demo_dir), "--size", SIZE, "--port", str(free_port()),
+                              "--simulate", "4", "--exit"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert re.search(r"generated 0, rendered 0", r.stdout), r.stdout
+    report = re.search(r"report: (\S+report\.html)", r.stdout).group(1)
+    stats = json.loads((Path(report).parent / "stats.json").read_text())
+    assert stats["n_participants"] == 3 + 4  # the earlier run's participants are still in the database
