@@ -11,7 +11,7 @@ population member, caricature and study face Loop-subdivided once more,
   (12 study faces x 5 rounds);
 - ratio: warm / one ``scipy.sparse.linalg.spsolve`` of the mesh's cotangent
   Laplacian system with the face set's fixed vertices (three right-hand
-  sides), measured in the same run.
+  sides), timed between the caricatures so that both see the same load.
 
 Targets (issue 3): ratio <= 0.25 and, on the default mesh, warm < 25 ms.
 The machine's BLAS thread count is printed: on a shared 2-core machine
@@ -68,43 +68,44 @@ def finer_face_set(face_set, study):
     return fine, up(study)
 
 
-def spsolve_time(face_set, face, rounds=5):
+def spsolve_problem(face_set, face):
+    """The reference system: the mean face's cotangent Laplacian with the
+    face set's fixed vertices, right-hand sides from ``face``."""
     import numpy as np
-    import scipy.sparse.linalg as spla
 
     from generators import operators as op
 
     L = op.cotangent_laplacian(face_set.stats.mean, face_set.faces)
     fixed = np.asarray(face_set.border)
     free = np.setdiff1d(np.arange(face_set.n_vertices), fixed)
-    A = L[free][:, free].tocsc()
-    b = (L @ face)[free] - L[free][:, fixed] @ face[fixed]
-    times = []
-    for _ in range(rounds):
-        t = time.perf_counter()
-        spla.spsolve(A, b)
-        times.append(time.perf_counter() - t)
-    return float(np.median(times))
+    return L[free][:, free].tocsc(), (L @ face)[free] - L[free][:, fixed] @ face[fixed]
 
 
 def measure(face_set, study, rounds):
+    """{method: (set-up s, warm median s, spsolve median s)}; one spsolve is
+    timed after every identity, so that both medians see the same load."""
     import numpy as np
+    import scipy.sparse.linalg as spla
 
     from generators import caricaturize
 
     face_set.stats  # the population's PCA belongs to the face data layer, not to a method
+    A, b = spsolve_problem(face_set, study[0])
     rows = {}
     for method in METHODS:
         t = time.perf_counter()
         caricaturize(method, study[0], face_set=face_set)
         setup = time.perf_counter() - t
-        times = []
+        times, solves = [], []
         for _ in range(rounds):
             for x in study:
                 t = time.perf_counter()
                 caricaturize(method, x, face_set=face_set)
                 times.append(time.perf_counter() - t)
-        rows[method] = (setup, float(np.median(times)))
+                t = time.perf_counter()
+                spla.spsolve(A, b)
+                solves.append(time.perf_counter() - t)
+        rows[method] = (setup, float(np.median(times)), float(np.median(solves)))
     return rows
 
 
@@ -126,8 +127,7 @@ def main(argv=None):
           f"{'ratio':>6}  target")
     for level in args.levels:
         face_set, faces = (base, study) if level == 0 else finer_face_set(base, study)
-        solve = spsolve_time(face_set, faces[0])
-        for method, (setup, warm) in measure(face_set, faces, args.rounds).items():
+        for method, (setup, warm, solve) in measure(face_set, faces, args.rounds).items():
             ratio = warm / solve
             ok = ratio <= TARGET_RATIO and (level > 0 or warm * 1e3 < TARGET_MS)
             print(f"{face_set.n_vertices:>8} verts {method:>7} {setup:9.2f} {warm * 1e3:9.2f} "

@@ -27,9 +27,9 @@ def _method_help() -> str:
 @click.command("generate")
 @click.option("--method", "method", required=True, metavar="M",
               help="edfm, sela, geo1, geo2, deep, or geo (10 knobs, no preset).")
-@click.option("--input", "input_path", required=True, type=click.Path(dir_okay=False),
+@click.option("--input", "input_path", type=click.Path(dir_okay=False),
               help="Input mesh (PLY or OBJ) in the face set's topology (any mesh for sela).")
-@click.option("--output", "output_path", required=True, type=click.Path(dir_okay=False),
+@click.option("--output", "output_path", type=click.Path(dir_okay=False),
               help="Where to write the caricature (.ply or .obj).")
 @click.option("--preset", default=None, help="A preset of the method (geo: geo1, geo2).")
 @click.option("--set", "sets", multiple=True, metavar="NAME=VALUE",
@@ -50,6 +50,8 @@ def generate(method, input_path, output_path, preset, sets, seed, list_params):
         for p in declared:
             click.echo(f"{p.name}\tdefault={p.default}\trange=[{p.low}, {p.high}]\t{p.help}")
         return
+    if not input_path or not output_path:
+        raise BadInput("generate needs --input IN and --output OUT")
     if seed is not None and any(p.name == "seed" for p in declared):
         params.setdefault("seed", seed)
     resolved = resolve_params(method, params, preset)  # fail on bad parameters before loading

@@ -42,7 +42,7 @@ REGION_SMOOTHING = 0.075
 # f * gain used in t' = t * max(f * gain * sigma, 1), so that geo2 stays a
 # strong but clean curvature caricature.  The knobs keep Table 1's values.
 CURVATURE_GAIN = 0.35
-MAX_CURVATURE = MAX_FACTOR / CURVATURE_GAIN   # largest curvature knob (12)
+MAX_CURVATURE = 16.0          # largest curvature knob (the fitted model covers knob x gain <= MAX_FACTOR)
 
 # Table 1 of the paper, exactly
 PRESETS = {
@@ -71,7 +71,7 @@ def geo_params(defaults: dict | None = None) -> tuple:
         where = "the full face" if r == "full" else f"the {r} region"
         name = knob("curvature", r)
         out.append(Param(name, defaults.get(name, 0.0), 0.0, MAX_CURVATURE,
-                         help=f"curvature (gradient-PCA EDFM) factor for {where}; <= {1 / CURVATURE_GAIN:g} has no effect"))
+                         help=f"curvature (gradient-PCA EDFM) factor for {where}; <= {1 / CURVATURE_GAIN:.3g} has no effect"))
     for r in GEO_REGIONS:
         where = "the full face" if r == "full" else f"the {r} region"
         name = knob("proportion", r)
@@ -109,6 +109,15 @@ class GeoModel:
             return shaped if delta is None else shaped + delta
 
         return in_frame(np.asarray(vertices, float), self.mean, edit)
+
+
+def geo(vertices, faces=None, *, model: GeoModel, **params) -> np.ndarray:
+    """The 10-knob caricature of ``vertices`` (n, 3) with a fitted ``model``;
+    ``params`` are checked against :data:`PARAMS` (missing knobs are 0).
+    ``faces`` is unused (the model fixes the topology)."""
+    from generators.params import resolve
+
+    return model.caricaturize(vertices, resolve("geo", PARAMS, params))
 
 
 _MODELS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()

@@ -144,6 +144,10 @@ def test_bad_knobs_are_refused(face_set, faces_of_study):
     with pytest.raises(BadInput, match="k="):
         caricaturize("geo", x, face_set=face_set, proportion_full=1, k=5000)
     assert len([p for p in method_params("geo") if p.name != "k"]) == 2 * len(GEO_REGIONS) == 10
+    # the largest knob stays within the components the fit kept
+    from generators.curvature_pca import MAX_FACTOR
+    from generators.geo import CURVATURE_GAIN, MAX_CURVATURE
+    assert MAX_CURVATURE * CURVATURE_GAIN <= MAX_FACTOR
 
 
 def test_precomputed_reconstruction_equals_the_back_substitution(faces_of_study, model):
