@@ -6,15 +6,21 @@ Target: inference under 100 ms per face on the default (7,664-vertex) mesh.
 Usage: .venv/bin/python benchmarks/deep.py [--repeats N] [--train-iterations N]
 """
 import argparse
+import pathlib
 import statistics
+import sys
 import time
 
-import numpy as np
-import torch
+# run as a script, this folder comes first on sys.path, where benchmarks/generators.py
+# would shadow the generators package
+_HERE = pathlib.Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if pathlib.Path(p or ".").resolve() != _HERE]
 
-from generators.deep.method import caricaturize
-from generators.deep.train import TrainConfig, Trainer
-from generators.faces import default_face_set, study_faces
+import torch  # noqa: E402
+
+from generators.deep.method import caricaturize  # noqa: E402
+from generators.deep.train import TrainConfig, Trainer  # noqa: E402
+from generators.faces import default_face_set, study_faces  # noqa: E402
 
 TARGET_MS = 100.0
 
@@ -49,15 +55,17 @@ def main():
     fs = default_face_set()
     _, faces, _ = study_faces()
     ref = fs.caricatures.vertices[0]
+    # inference always runs on one torch thread (generators.deep.model.INFERENCE_THREADS)
+    ref_ms = inference_ms(fs, faces, args.repeats, style_reference=ref)
+    sampled_ms = inference_ms(fs, faces, args.repeats)
+    smooth_ms = inference_ms(fs, faces, args.repeats, smoothing=1.0)
+    print(f"inference: {ref_ms:6.1f} ms/face with a reference style, {sampled_ms:6.1f} ms/face with a "
+          f"sampled style, {smooth_ms:6.1f} ms/face with smoothing=1 (target < {TARGET_MS:.0f} ms: "
+          f"{'ok' if max(ref_ms, sampled_ms, smooth_ms) < TARGET_MS else 'MISSED'})")
     for threads in (1, 2):
         torch.set_num_threads(threads)
-        ref_ms = inference_ms(fs, faces, args.repeats, style_reference=ref)
-        sampled_ms = inference_ms(fs, faces, args.repeats)
         its, batch = training_its(fs, args.train_iterations)
-        print(f"threads={threads}: inference {ref_ms:6.1f} ms/face with a reference style, "
-              f"{sampled_ms:6.1f} ms/face with a sampled style (target < {TARGET_MS:.0f} ms: "
-              f"{'ok' if max(ref_ms, sampled_ms) < TARGET_MS else 'MISSED'}); "
-              f"training {its:5.2f} it/s at batch {batch} ({its * batch:5.1f} meshes/s)")
+        print(f"training, threads={threads}: {its:5.2f} it/s at batch {batch} ({its * batch:5.1f} meshes/s)")
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ The committed model for the built-in face set lives in this package's
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -20,6 +21,20 @@ from generators.deep.transfer import Transfer
 
 DEFAULT_MODEL_DIR = Path(__file__).resolve().parent / "model"
 STYLE_SOURCES = ("dataset", "latent")
+INFERENCE_THREADS = 1   # the networks are small: more threads only contend (measured 8 vs ~200 ms
+                        # per face on 2 busy cores)
+
+
+@contextmanager
+def _threads(n: int):
+    before = torch.get_num_threads()
+    if before != n:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        if before != n:
+            torch.set_num_threads(before)
 
 
 def rigid_fit(points: np.ndarray, reference: np.ndarray) -> tuple:
@@ -96,7 +111,8 @@ class DeepModel:
     def style_of(self, reference: np.ndarray, domain: str = "caricature") -> torch.Tensor:
         """(1, style_dim) style code of a reference mesh (fine vertices) for ``domain``."""
         x, _, _ = self._to_network(np.asarray(reference, np.float64))
-        return self.nets.style_encoder(x, torch.tensor([DOMAINS.index(domain)]))
+        with _threads(INFERENCE_THREADS):
+            return self.nets.style_encoder(x, torch.tensor([DOMAINS.index(domain)]))
 
     @torch.no_grad()
     def sample_style(self, seed: int, domain: str = "caricature", source: str = "dataset") -> torch.Tensor:
@@ -108,7 +124,8 @@ class DeepModel:
             return bank[int(torch.randint(0, len(bank), (1,), generator=g))][None]
         if source == "latent":
             z = torch.randn(1, self.nets.cfg.latent_dim, generator=g)
-            return self.nets.mapping(z, torch.tensor([d]))
+            with _threads(INFERENCE_THREADS):
+                return self.nets.mapping(z, torch.tensor([d]))
         raise BadInput(f"deep: style source {source!r} must be one of {list(STYLE_SOURCES)}")
 
     @torch.no_grad()
@@ -123,7 +140,8 @@ class DeepModel:
         """
         v = np.asarray(vertices, np.float64)
         x, aligned, (rot, t) = self._to_network(v)
-        out = self.nets.generator(x, style)
+        with _threads(INFERENCE_THREADS):
+            out = self.nets.generator(x, style)
         disp_work = self.smooth((out - x)[0].double().numpy() * self.scale, smoothing)
         result = aligned + strength * self.transfer.up(disp_work)
         return (result - t) @ rot  # undo the alignment (rot is orthogonal)
