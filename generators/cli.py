@@ -19,11 +19,6 @@ def _parse_sets(items) -> dict:
     return out
 
 
-def _method_help() -> str:
-    from generators.registry import METHODS, describe
-    return "; ".join(f"{m}: {describe(m)}" for m in METHODS)
-
-
 @click.command("generate")
 @click.option("--method", "method", required=True, metavar="M",
               help="edfm, sela, geo1, geo2, deep, or geo (10 knobs, no preset).")

@@ -37,6 +37,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from caristudy.errors import BadInput
+from generators.faces.builtin import boundary_vertices  # noqa: F401  (re-exported: meshes' boundary)
 
 SOLVER_CACHE_SIZE = 16   # factorizations kept in memory (a few MB each)
 MIN_ANGLE_SIN = 1e-12    # guards cotangents of degenerate triangles
@@ -167,14 +168,6 @@ def edge_operator(faces, n_vertices: int) -> sp.csr_matrix:
     return sp.csr_matrix((np.concatenate([np.ones(3 * nf), -np.ones(3 * nf)]),
                           (np.concatenate([r, r]), np.concatenate([heads, tails]))),
                          shape=(3 * nf, int(n_vertices)))
-
-
-def boundary_vertices(faces) -> np.ndarray:
-    """Sorted ids of the vertices on boundary edges (edges used by one triangle)."""
-    f = np.asarray(faces, dtype=np.int64)
-    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    uniq, counts = np.unique(edges, axis=0, return_counts=True)
-    return np.unique(uniq[counts == 1])
 
 
 class ConstrainedSolver:

@@ -19,7 +19,7 @@ from generators import edfm as edfm_module
 from generators import geo as geo_module
 from generators import operators as op
 from generators import sela as sela_module
-from generators.params import Param, resolve
+from generators.params import resolve
 
 STUDY_METHODS = ("edfm", "sela", "geo1", "geo2", "deep")
 METHODS = (*STUDY_METHODS, "geo")
@@ -197,5 +197,5 @@ def describe(method: str) -> str:
     return SUMMARIES[_check_method(method)]
 
 
-__all__ = ["METHODS", "STUDY_METHODS", "Param", "caricaturize", "method_params", "method_presets",
+__all__ = ["METHODS", "STUDY_METHODS", "caricaturize", "method_params", "method_presets",
            "preset_values", "resolve_params", "keeps_fixed_vertices", "describe"]
