@@ -41,6 +41,35 @@ def _check_pair(face_set, caricatures_dir):
                        f"set's topology ({car.n_vertices} vs {face_set.n_vertices} vertices)")
 
 
+def parse_config(items) -> dict:
+    """``NAME=VALUE`` strings -> TrainConfig overrides, typed like the defaults."""
+    from dataclasses import fields
+
+    from generators.deep.train import TrainConfig
+
+    known = {f.name: f for f in fields(TrainConfig)}
+    defaults = TrainConfig()
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        if not sep or name not in known:
+            raise BadInput(f"--config {item!r}: expected NAME=VALUE with NAME one of {', '.join(known)}")
+        kind = type(getattr(defaults, name))
+        try:
+            if kind is bool:
+                if value.lower() not in ("1", "0", "true", "false", "yes", "no"):
+                    raise ValueError(value)
+                out[name] = value.lower() in ("1", "true", "yes")
+            else:
+                out[name] = kind(value)
+        except ValueError:
+            raise BadInput(f"--config {name}={value!r} is not a valid {kind.__name__}") from None
+        if kind in (int, float) and out[name] < 0:
+            raise BadInput(f"--config {name}={value} must not be negative")
+    return out
+
+
 @click.group()
 def deep():
     """The deep method (StarGAN v2 on meshes with SpiralNet++ convolutions)."""
@@ -60,7 +89,10 @@ def deep():
 @click.option("--checkpoint-every", default=None, type=click.IntRange(1), help="iterations between checkpoints")
 @click.option("--threads", default=DEFAULT_THREADS, show_default=True, type=click.IntRange(1),
               help="CPU threads for torch")
-def train(out_dir, iterations, seed, faces_dir, caricatures_dir, resume, batch_size, checkpoint_every, threads):
+@click.option("--config", "config_sets", multiple=True, metavar="NAME=VALUE",
+              help="any TrainConfig field, e.g. --config lambda_cyc=2 --config lr=5e-4 (new runs only)")
+def train(out_dir, iterations, seed, faces_dir, caricatures_dir, resume, batch_size, checkpoint_every, threads,
+          config_sets):
     """Train (or resume training of) a deep model; deterministic under --seed."""
     from dataclasses import replace
 
@@ -73,14 +105,15 @@ def train(out_dir, iterations, seed, faces_dir, caricatures_dir, resume, batch_s
     _check_pair(face_set, caricatures_dir)
     out = Path(out_dir)
     args = (face_set.vertices, face_set.caricatures.vertices, face_set.faces, face_set.topology_key)
+    overrides = parse_config(config_sets)
     if resume:
         trainer = Trainer.resume(out, *args, iterations=iterations)
-        if batch_size or checkpoint_every:
-            click.echo("note: --batch-size / --checkpoint-every are taken from the checkpoint", err=True)
+        if batch_size or checkpoint_every or overrides:
+            click.echo("note: --batch-size / --checkpoint-every / --config are taken from the checkpoint", err=True)
     else:
         if (out / CHECKPOINT_NAME).exists():
             raise BadInput(f"{out}: already holds a checkpoint; use --resume or another --out")
-        config = TrainConfig()
+        config = replace(TrainConfig(), **overrides)
         if iterations:
             config = replace(config, iterations=iterations)
         if batch_size:

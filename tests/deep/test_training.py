@@ -114,3 +114,13 @@ def test_cli_trains_from_folders_and_resumes(tmp_path):
     assert result.exit_code == 0, result.output
     info = json.loads((out / "info.json").read_text())
     assert info["iterations"] == 3 and info["n_faces"] == 6 and info["work_vertices"] == 1951
+    # loss weights are configuration
+    other = tmp_path / "other"
+    args[args.index(str(out))] = str(other)
+    result = runner.invoke(deep, args + ["--iterations", "1", "--config", "lambda_cyc=2.5",
+                                         "--config", "cross_domain=false"])
+    assert result.exit_code == 0, result.output
+    cfg = json.loads((other / "info.json").read_text())["train_config"]
+    assert cfg["lambda_cyc"] == 2.5 and cfg["cross_domain"] is False
+    bad = runner.invoke(deep, args + ["--config", "lambda_nothing=1"])
+    assert bad.exit_code != 0 and "lambda_nothing" in str(bad.exception)
