@@ -40,6 +40,7 @@ from caristudy.errors import BadInput
 from generators.faces.builtin import boundary_vertices  # noqa: F401  (re-exported: meshes' boundary)
 
 SOLVER_CACHE_SIZE = 16   # factorizations kept in memory (a few MB each)
+SOLVE_BLOCK = 16         # right-hand sides per SuperLU call
 MIN_ANGLE_SIN = 1e-12    # guards cotangents of degenerate triangles
 
 
@@ -202,7 +203,7 @@ class ConstrainedSolver:
         xb = np.asarray(fixed_values, dtype=np.float64)
         out = np.empty_like(rhs)
         out[self.fixed] = xb
-        out[self.free] = self._lu.solve(np.ascontiguousarray(rhs[self.free] - self._M_UB @ xb))
+        out[self.free] = self._back_substitute(rhs[self.free] - self._M_UB @ xb)
         return out
 
     def correction(self, delta_rhs) -> np.ndarray:
@@ -210,8 +211,16 @@ class ConstrainedSolver:
         ``delta_rhs`` and the fixed values do not (zero at fixed vertices)."""
         delta = np.asarray(delta_rhs, dtype=np.float64)
         out = np.zeros_like(delta)
-        out[self.free] = self._lu.solve(np.ascontiguousarray(delta[self.free]))
+        out[self.free] = self._back_substitute(delta[self.free])
         return out
+
+    def _back_substitute(self, b):
+        # SuperLU slows down sharply with many right-hand sides at once (7 s
+        # for 477 columns, 0.15 s in Fortran-ordered blocks of 16)
+        if b.ndim == 1 or b.shape[1] <= SOLVE_BLOCK:
+            return self._lu.solve(np.asfortranarray(b))
+        return np.column_stack([self._lu.solve(np.asfortranarray(b[:, i:i + SOLVE_BLOCK]))
+                                for i in range(0, b.shape[1], SOLVE_BLOCK)])
 
 
 _CACHE: "OrderedDict[tuple, object]" = OrderedDict()
