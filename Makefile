@@ -14,7 +14,7 @@ test: setup
 	bash scripts/run_tests.sh
 
 bench: setup
-	@for b in benchmarks/*.py; do echo "== $$b"; $(VENV)/bin/python $$b || exit 1; done
+	@for b in benchmarks/*.py; do echo "== $$b"; $(VENV)/bin/python -P $$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) .pytest_cache

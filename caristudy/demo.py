@@ -81,7 +81,8 @@ def _build_stimuli(folder: Path, size: int, workers) -> list:
     from stimuli.config import load_config
 
     click.echo(f"building the stimulus set in {folder} (cached: a rebuild only redoes what changed)")
-    config = load_config(None, size=size)
+    # the example study file's [build] table is the demo's stimulus configuration
+    config = load_config(repo_root() / "examples" / "study.toml", size=size)
     report = build_set(config, folder, workers=workers, progress=True)
     for line in report.summary():
         click.echo(line)

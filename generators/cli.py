@@ -32,8 +32,19 @@ def _parse_sets(items) -> dict:
 @click.option("--seed", type=int, default=None,
               help="Seed for methods that sample (deep); the rule-based methods are deterministic.")
 @click.option("--list-params", is_flag=True, help="Print the method's parameters and exit.")
-def generate(method, input_path, output_path, preset, sets, seed, list_params):
-    """Caricature one mesh with method M; prints the quality flags as JSON."""
+@click.option("--input-photo", "input_photo", type=click.Path(dir_okay=False), default=None,
+              help="A face photograph instead of --input: fitted to the face set and textured "
+                   "(needs the photo extra: MediaPipe).")
+@click.option("--texture-style", default="natural", show_default=True,
+              help="With --input-photo: natural, green, orange or black-and-white.")
+@click.option("--expression", default=None,
+              help="Apply a facial expression after the caricature (happy/smile, sad, fear, "
+                   "surprise, anger, disgust).")
+@click.option("--strength", type=float, default=1.0, show_default=True,
+              help="Expression strength t: 0 neutral, 1 the expression, >1 exaggerated.")
+def generate(method, input_path, output_path, preset, sets, seed, list_params, input_photo,
+             texture_style, expression, strength):
+    """Caricature one mesh (or a face photo) with method M; prints the quality flags as JSON."""
     from generators.faces import default_face_set, read_mesh, write_mesh
     from generators.quality import quality_flags
     from generators.registry import (caricaturize, keeps_fixed_vertices, method_params,
@@ -45,19 +56,36 @@ def generate(method, input_path, output_path, preset, sets, seed, list_params):
         for p in declared:
             click.echo(f"{p.name}\tdefault={p.default}\trange=[{p.low}, {p.high}]\t{p.help}")
         return
-    if not input_path or not output_path:
-        raise BadInput("generate needs --input IN and --output OUT")
+    if bool(input_path) == bool(input_photo) or not output_path:
+        raise BadInput("generate needs one of --input IN or --input-photo PHOTO, and --output OUT")
+    if expression is not None:
+        from generators.expressions.fdt import canonical_expression, check_strength
+
+        expression, strength = canonical_expression(expression), check_strength(strength)
     if seed is not None and any(p.name == "seed" for p in declared):
         params.setdefault("seed", seed)
     resolved = resolve_params(method, params, preset)  # fail on bad parameters before loading
-    vertices, faces = read_mesh(input_path)
     out = Path(output_path)
     if out.suffix.lower() not in (".ply", ".obj"):
         raise BadInput(f"{out}: unsupported mesh format (use .ply or .obj)")
     face_set = default_face_set()
+    colors = None
+    if input_photo:
+        from generators.photo import face_from_photo
+
+        photo_face = face_from_photo(input_photo, face_set=face_set, texture_style=texture_style)
+        vertices, faces, colors = photo_face.vertices, photo_face.faces, photo_face.colors
+    else:
+        vertices, faces = read_mesh(input_path)
     result = caricaturize(method, vertices, face_set=face_set, faces=faces, **resolved)
-    write_mesh(out, result, faces)
+    if expression is not None:
+        # caricature first, then expression: the methods were built on neutral faces
+        from generators.expressions import express
+
+        result = express(result, expression, strength, face_set=face_set)
+    write_mesh(out, result, faces, vertex_colors=colors)
     flags = quality_flags(vertices, result, face_set, faces=faces,
                           expect_fixed=keeps_fixed_vertices(method, resolved))
     click.echo(json.dumps({"method": method, "preset": preset, "params": resolved,
+                           "expression": expression, "strength": strength if expression else None,
                            "output": str(out), "quality": flags}, indent=1))

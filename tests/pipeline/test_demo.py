@@ -24,7 +24,6 @@ CLI = [sys.executable, "-m", "caristudy.cli"]
 SIZE = "160"
 pytestmark = [pytest.mark.slow, pytest.mark.browser,
               pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs /usr/bin/chromium")]
-sync_api = pytest.importorskip("playwright.sync_api", reason="needs the playwright package")
 
 
 def free_port() -> int:
@@ -58,7 +57,7 @@ def demo_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("demo") / "demo"
 
 
-def test_demo_serves_the_study_and_the_report_counts_finishers(demo_dir, tmp_path):
+def test_demo_serves_the_study_and_the_report_counts_finishers(demo_dir, tmp_path, playwright_instance):
     port = free_port()
     proc = subprocess.Popen(CLI + ["demo", "--out", str(demo_dir), "--size", SIZE, "--port", str(port)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -73,21 +72,20 @@ def test_demo_serves_the_study_and_the_report_counts_finishers(demo_dir, tmp_pat
         db = demo_dir / "instance" / "study.db"
         server = {"link": link, "db": db, "stimuli": demo_dir / "stimuli",
                   "url": link.rsplit("/s/", 1)[0]}
-        with sync_api.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
-            page = browser.new_context(viewport={"width": 1280, "height": 900}).new_page()
-            page.set_default_timeout(20000)
-            j = DemoJourney(page, server)
-            consent_and_demographics(j, "browser1")
-            run_pages(j, "drag", screenshots=True)
-            assert page.locator("#completion-code").is_visible()
-            # the admin page takes the printed password
-            page.goto(admin)
-            page.fill("input[name=password]", password)
-            page.click("button[type=submit]")
-            page.wait_for_load_state()
-            assert "login" not in page.url
-            browser.close()
+        browser = playwright_instance.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        page = browser.new_context(viewport={"width": 1280, "height": 900}).new_page()
+        page.set_default_timeout(20000)
+        j = DemoJourney(page, server)
+        consent_and_demographics(j, "browser1")
+        run_pages(j, "drag", screenshots=True)
+        assert page.locator("#completion-code").is_visible()
+        # the admin page takes the printed password
+        page.goto(admin)
+        page.fill("input[name=password]", password)
+        page.click("button[type=submit]")
+        page.wait_for_load_state()
+        assert "login" not in page.url
+        browser.close()
 
         # two simulated participants through the live server
         r = subprocess.run(CLI + ["simulate", "--url", link, "--participants", "2", "--seed", "3"],
