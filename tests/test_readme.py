@@ -1,0 +1,114 @@
+"""Every command the README shows is run here, in order, in a fresh folder,
+so the README cannot go stale.
+
+Commands are the lines of its ```sh blocks.  Servers (`serve`, `studio`, and
+`demo` without --exit) are started, must answer, and are then stopped.  The
+PostgreSQL lines get $DATABASE_URL from the test server the fixtures start.
+`make test` is this suite itself and `make demo` runs `caristudy demo`, which
+runs here too; `make bench` runs the benchmarks (not tests).
+"""
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import requests
+
+from tests.study_app.conftest import postgres_server, postgres_url  # noqa: F401 (fixtures)
+
+ROOT = Path(__file__).resolve().parent.parent
+README = ROOT / "README.md"
+NOT_RUN_HERE = {"make test", "make demo", "make bench"}
+SERVER_TIMEOUT_S = 900
+COMMAND_TIMEOUT_S = 900
+
+pytestmark = pytest.mark.slow
+
+
+def readme_commands() -> list:
+    text = README.read_text()
+    lines = []
+    for block in re.findall(r"```sh\n(.*?)```", text, re.S):
+        for line in block.splitlines():
+            line = re.sub(r"\s+#.*$", "", line).strip()
+            if line and not line.startswith("#"):
+                lines.append(line)
+    return lines
+
+
+def test_readme_shows_both_make_commands():
+    commands = readme_commands()
+    assert "make demo" in commands and "make test" in commands
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert "make test" in ci
+
+
+def _server_url(line: str):
+    """The URL a server command answers on, or None if the line is not a server."""
+    if line.startswith("caristudy serve"):
+        port = re.search(r"--port (\d+)", line)
+        return f"http://127.0.0.1:{port.group(1) if port else 8000}/s/caricatures/"
+    if line.startswith("caristudy studio"):
+        port = re.search(r"--port (\d+)", line)
+        return f"http://127.0.0.1:{port.group(1) if port else 5077}/"
+    if line.startswith("caristudy demo") and "--exit" not in line:
+        return "Press Ctrl+C"
+    return None
+
+
+def _run_server(line, cwd, env, marker):
+    proc = subprocess.Popen(["bash", "-c", f"exec {line}"], cwd=cwd, env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+    output = []
+    try:
+        deadline = time.monotonic() + SERVER_TIMEOUT_S
+        if marker.startswith("http"):
+            while time.monotonic() < deadline:
+                assert proc.poll() is None, f"{line!r} exited:\n{proc.stdout.read()}"
+                try:
+                    if requests.get(marker, timeout=2).status_code == 200:
+                        return
+                except requests.RequestException:
+                    time.sleep(0.5)
+        else:
+            for out in proc.stdout:
+                output.append(out)
+                if marker in out:
+                    return
+        raise AssertionError(f"{line!r} did not come up:\n{''.join(output)}")
+    finally:
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+        if marker.startswith("http"):
+            proc.stdout.close()
+
+
+def test_every_readme_command_runs(tmp_path, postgres_url):  # noqa: F811
+    work = tmp_path / "work"
+    work.mkdir()
+    shutil.copytree(ROOT / "examples", work / "examples")
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}",
+               DATABASE_URL=postgres_url)
+    ran = 0
+    for line in readme_commands():
+        if line in NOT_RUN_HERE:
+            continue
+        marker = _server_url(line)
+        if marker:
+            _run_server(line, work, env, marker)
+        else:
+            r = subprocess.run(["bash", "-c", line], cwd=work, env=env, capture_output=True,
+                               text=True, timeout=COMMAND_TIMEOUT_S)
+            assert r.returncode == 0, f"README command failed: {line}\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+        ran += 1
+    assert ran >= 20
