@@ -26,6 +26,26 @@ def cache_dir(*parts: str) -> Path:
     return path
 
 
+def writable_folder(path) -> Path:
+    """Create ``path`` if needed and check that files can be written there.
+
+    Raises
+    ------
+    BadInput naming the folder when it cannot be created or written to.
+    """
+    from caristudy.errors import BadInput
+
+    out = Path(path).expanduser()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise BadInput(f"output folder {str(out)!r} is not writable ({exc.strerror or exc})") from None
+    return out
+
+
 def repo_root() -> Path:
     """The source checkout (where examples/ and docs/ live)."""
     return Path(__file__).resolve().parent.parent

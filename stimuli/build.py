@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from caristudy.errors import BadInput
+from caristudy.paths import writable_folder
 from stimuli import manifest as mf
 from stimuli import worker
 from stimuli.config import BuildConfig
@@ -163,7 +164,7 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     from tqdm import tqdm
 
     start = time.perf_counter()
-    out = _writable_folder(out)
+    out = writable_folder(out)
     workers = workers or min(os.cpu_count() or 1, DEFAULT_MAX_WORKERS)
     if workers < 1:
         raise BadInput(f"--workers must be at least 1, got {workers}")
@@ -521,18 +522,6 @@ def _salt(out: Path) -> str:
         return json.loads((out / BUILD_INFO).read_text())["blinding_salt"]
     except (OSError, ValueError, KeyError, TypeError):
         return secrets.token_hex(16)
-
-
-def _writable_folder(out) -> Path:
-    out = Path(out).expanduser()
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as exc:
-        raise BadInput(f"output folder {str(out)!r} is not writable ({exc.strerror or exc})") from None
-    return out
 
 
 # -- versions and keys ----------------------------------------------------------------

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from caristudy.errors import BadInput
+from caristudy.paths import writable_folder
 
 
 @click.group()
@@ -32,7 +33,7 @@ def sample(n, seed, out, females, size):
 
     if n < 1:
         raise BadInput(f"--n must be at least 1, got {n}")
-    out = _writable_folder(out)
+    out = writable_folder(out)
     model = builtin.load_face_model()
     if females is None:
         identities = sampling.study_identities(model, seed=seed, n=n)
@@ -79,18 +80,6 @@ def build():
     click.echo(f"{fs.description}: {len(fs)} faces, {fs.n_vertices} vertices, "
                f"{len(fs.caricatures)} caricatures, {len(stats.eigenvalues)} PCA components "
                f"({time.perf_counter() - start:.1f} s)")
-
-
-def _writable_folder(out) -> Path:
-    out = Path(out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = out / ".write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as exc:
-        raise BadInput(f"{out}: cannot write there ({exc.strerror})") from None
-    return out
 
 
 def _contact_sheet(vertices, faces, names, size):
