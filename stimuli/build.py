@@ -540,7 +540,7 @@ def code_versions() -> dict:
 
     gen_files = [p for p in (_PACKAGE_ROOT / "generators").rglob("*")
                  if p.is_file() and "__pycache__" not in p.parts and p.suffix in (".py", ".json", ".npz", ".gz")]
-    render_files = [_PACKAGE_ROOT / "stimuli" / name for name in ("render.py", "cartoon.py")]
+    render_files = [_PACKAGE_ROOT / "stimuli" / name for name in ("render.py", "cartoon.py", "sketch.py")]
     gen, ren = digest(gen_files), digest(render_files)
     return {"generators": gen, "render": ren, "code_version": f"{__version__}+g{gen[:8]}.r{ren[:8]}"}
 

@@ -16,6 +16,7 @@ size = 768                 # image width = height (px)
 yaw = 30.0                 # degrees about the vertical axis (paper section 5.2)
 supersample = 1            # extra supersampling on top of the 4x MSAA
 background = [0.94, 0.94, 0.94]
+style = "shaded"           # or "sketch": Obaid et al.'s moment-based strokes (stimuli/sketch.py)
 
 [build.cartoon]            # paper section 3; `cartoon = false` turns it off
 blur = 0.012               # albedo blur sigma / bounding-box diagonal (textured or coloured meshes)
@@ -40,7 +41,7 @@ DEFAULT_IDENTITIES = 12
 MAX_IDENTITIES = 1000
 DEFAULT_METHODS = ("edfm", "sela", "geo1", "geo2", "deep")
 BUILD_KEYS = {"identities", "seed", "faces", "population", "caricatures", "methods", "size", "yaw",
-              "supersample", "background", "skin", "cartoon", "params"}
+              "supersample", "background", "skin", "cartoon", "params", "style"}
 CARTOON_KEYS = {"blur", "contrast"}
 
 
@@ -163,7 +164,8 @@ def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=No
         supersample=_typed(build, "supersample", int, where, defaults.supersample),
         background=tuple(_typed(build, "background", list, where, list(defaults.background))),
         skin=tuple(_typed(build, "skin", list, where, list(defaults.skin))),
-        cartoon=cartoon)
+        cartoon=cartoon,
+        style=_typed(build, "style", str, where, defaults.style))
     return BuildConfig(identities=n, seed=_typed(build, "seed", int, where, 0), faces=faces,
                        population=folder("population"), caricatures=folder("caricatures"),
                        methods=methods, params={m: dict(v) for m, v in params.items()},

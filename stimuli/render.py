@@ -54,6 +54,9 @@ AMBIENT = 0.03
 _LIVE_RENDERERS = 0  # open renderers of this process (they share one EGL display)
 
 
+RENDER_STYLES = ("shaded", "sketch")
+
+
 @dataclass(frozen=True)
 class RenderSettings:
     """Everything that decides an image besides the mesh and its framing.
@@ -64,6 +67,7 @@ class RenderSettings:
     background : sRGB floats of the background
     skin : sRGB floats of the material of untextured meshes
     cartoon : :class:`stimuli.cartoon.Cartoon` strengths (``Cartoon.off()`` to disable)
+    style : "shaded" (the paper's look) or "sketch" (Obaid et al.'s strokes, stimuli.sketch)
     """
 
     size: int = DEFAULT_SIZE
@@ -72,9 +76,13 @@ class RenderSettings:
     background: tuple = BACKGROUND_RGB
     skin: tuple = SKIN_RGB
     cartoon: Cartoon = field(default_factory=Cartoon)
+    style: str = "shaded"
 
     def __post_init__(self):
         from caristudy.errors import BadInput
+
+        if self.style not in RENDER_STYLES:
+            raise BadInput(f"render style must be one of {', '.join(RENDER_STYLES)}, got {self.style!r}")
 
         if not isinstance(self.size, (int, np.integer)) or not MIN_SIZE <= self.size <= MAX_SIZE:
             raise BadInput(f"image size must be an integer in [{MIN_SIZE}, {MAX_SIZE}] px, got {self.size!r}")

@@ -101,8 +101,15 @@ def render(identity: str, method: str, vertices, framing, vertex_colors=None) ->
     if "renderer" not in _STATE:
         _STATE["renderer"] = Renderer(settings=_STATE["settings"])
     start = _clock()
-    image = _STATE["renderer"].render(vertices, _STATE["faces"], framing=framing,
-                                      vertex_colors=vertex_colors)
+    if _STATE["settings"].style == "sketch":
+        from stimuli.sketch import render_sketch
+
+        # strokes are random: seed them by the cell so a rebuild draws the same picture
+        seed = int.from_bytes(hashlib.sha256(f"{identity}/{method}".encode()).digest()[:4], "little")
+        image = render_sketch(_STATE["renderer"], vertices, _STATE["faces"], seed=seed, framing=framing)
+    else:
+        image = _STATE["renderer"].render(vertices, _STATE["faces"], framing=framing,
+                                          vertex_colors=vertex_colors)
     rendered = _clock()
     buf = io.BytesIO()
     Image.fromarray(image).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
