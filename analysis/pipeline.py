@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from caristudy.jsonable import jsonable
 import pandas as pd
 
 from analysis.constants import (ALPHA, FIGURES_DIR, REPORT_FILE, STATEMENTS, STATS_FILE,
@@ -62,23 +64,6 @@ def _num(x):
         return int(x)
     x = float(x)
     return x if math.isfinite(x) else None
-
-
-def jsonable(obj):
-    """Plain JSON types all the way down (numpy scalars, NaN -> None, tuples -> lists)."""
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, (np.ndarray,)):
-        return [jsonable(v) for v in obj.tolist()]
-    if obj is None or isinstance(obj, str):
-        return obj
-    if obj is pd.NA:
-        return None
-    if isinstance(obj, (bool, np.bool_, int, np.integer, float, np.floating)):
-        return _num(obj)
-    return str(obj)
 
 
 def _friedman_dict(row, w: bool = True) -> dict:

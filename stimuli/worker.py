@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from caristudy.errors import BadInput
+from caristudy.jsonable import jsonable
 
 _STATE: dict = {}
 PNG_COMPRESS_LEVEL = 3  # zlib level: level 6 (PIL's default) doubles the encoding time for ~5 % smaller files
@@ -77,7 +78,7 @@ def generate(method: str, vertices, params: dict) -> dict:
         generated = _clock()
         quality = generators.quality_flags(np.asarray(vertices), result, face_set=face_set, **extra)
         seconds = _phases(("generate", start, generated), ("quality", generated, _clock()))
-        return {"vertices": result, "quality": _jsonable(quality), "error": None, "error_kind": None,
+        return {"vertices": result, "quality": jsonable(quality), "error": None, "error_kind": None,
                 "seconds": seconds}
     except BadInput as exc:
         return {"vertices": None, "quality": {}, "error": str(exc), "error_kind": "bad_input"}
@@ -143,18 +144,3 @@ def blinded_id(salt: str, identity: str, method: str, content_sha: str) -> str:
     return hashlib.sha256(f"{salt}/{identity}/{method}/{content_sha}".encode()).hexdigest()[:12]
 
 
-def _jsonable(value):
-    """Quality flags as plain JSON types (numpy scalars and arrays converted)."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, np.bool_):
-        return bool(value)
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating):
-        return float(value)
-    return value

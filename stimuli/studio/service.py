@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from caristudy.errors import BadInput
+from caristudy.jsonable import jsonable
 
 ORIGINAL = "original"
 DEFAULT_COUNT = 12           # the study's identities (stimuli.config.DEFAULT_IDENTITIES)
@@ -469,7 +470,7 @@ class Studio:
             pairs_of = getattr(quality, "self_intersecting_pairs", None)
             pairs = pairs_of(result.vertices, faces) if pairs_of is not None else np.zeros((0, 2), int)
         fast = self.fast_flags(ref, method, result)
-        out = _jsonable(flags)
+        out = jsonable(flags)
         out.update({"flipped": fast["flipped"].tolist(), "moved_fixed": fast["moved_fixed"].tolist(),
                     "self_intersecting": np.unique(np.asarray(pairs, np.int64)).tolist(),
                     "expect_fixed": fast["expect_fixed"], "seconds": time.perf_counter() - start})
@@ -514,7 +515,7 @@ def _folder(path, option: str):
 
 
 def _canonical(values: dict) -> str:
-    return json.dumps(_jsonable(values), sort_keys=True, default=str)
+    return json.dumps(jsonable(values), sort_keys=True, default=str)
 
 
 def _param_dict(p) -> dict:
@@ -522,25 +523,6 @@ def _param_dict(p) -> dict:
     default = p.default if isinstance(p.default, (int, float, str, bool)) or p.default is None else str(p.default)
     return {"name": p.name, "default": default, "low": p.low, "high": p.high, "kind": kind,
             "help": p.help, "choices": list(p.choices) if p.choices is not None else None}
-
-
-def _jsonable(value):
-    """Plain JSON types (numpy scalars and arrays converted, NaN/inf as None)."""
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    if isinstance(value, (int, np.integer)):
-        return int(value)
-    if isinstance(value, (float, np.floating)):
-        return float(value) if np.isfinite(value) else None
-    if value is None or isinstance(value, str):
-        return value
-    return str(value)
 
 
 def digest(vertices) -> str:
