@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 
 from caristudy.jsonable import jsonable
-import pandas as pd
 
 from analysis.constants import (ALPHA, FIGURES_DIR, REPORT_FILE, STATEMENTS, STATS_FILE,
                                 TABLES_DIR, TOP_K)
