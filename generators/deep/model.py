@@ -39,12 +39,10 @@ def _threads(n: int):
 
 def rigid_fit(points: np.ndarray, reference: np.ndarray) -> tuple:
     """Rotation R and translation t with ``points @ R.T + t`` closest to reference (Kabsch)."""
-    pc, rc = points.mean(axis=0), reference.mean(axis=0)
-    h = (points - pc).T @ (reference - rc)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return rot, rc - pc @ rot.T
+    from generators.alignment import fit_rigid
+
+    tr = fit_rigid(points, reference)
+    return tr.rotation, tr.target_centre - tr.source_centre @ tr.rotation.T
 
 
 @dataclass(eq=False)

@@ -24,12 +24,10 @@ M_TO_MM = 1000.0
 
 def _kabsch(points: np.ndarray, reference: np.ndarray):
     """Rotation and translation that rigidly align points onto reference."""
-    pc, rc = points.mean(axis=0), reference.mean(axis=0)
-    h = (points - pc).T @ (reference - rc)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return rot, rc - pc @ rot.T
+    from generators.alignment import fit_rigid
+
+    tr = fit_rigid(points, reference)
+    return tr.rotation, tr.target_centre - tr.source_centre @ tr.rotation.T
 
 
 def training_pairs(expression: str, n_identities: int, seed: int, include_template: bool = True):

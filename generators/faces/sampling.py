@@ -105,12 +105,9 @@ def coarse_vertices(identity: Identity, model: FaceModel) -> np.ndarray:
 
 def procrustes_align(points: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """Rigidly (rotation + translation, no scale) align points onto reference (Kabsch)."""
-    pc, rc = points.mean(axis=0), reference.mean(axis=0)
-    h = (points - pc).T @ (reference - rc)
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(vt.T @ u.T))
-    rot = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    return (points - pc) @ rot.T + rc
+    from generators.alignment import fit_rigid
+
+    return fit_rigid(points, reference).apply(points)
 
 
 def identity_vertices(identities, model: FaceModel) -> np.ndarray:
