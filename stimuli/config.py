@@ -28,11 +28,11 @@ gamma = 0.3
 """
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from caristudy.errors import BadInput
+from caristudy.tomlfile import read_toml
 from stimuli.cartoon import Cartoon
 from stimuli.methods import CONTRACT_METHODS, ORIGINAL
 from stimuli.render import RenderSettings
@@ -84,12 +84,7 @@ def load_config(path=None, *, size=None, identities=None, methods=None) -> Build
     data, base, where = {}, Path.cwd(), "defaults"
     if path is not None:
         path = Path(path).expanduser()
-        if not path.is_file():
-            raise BadInput(f"config file {str(path)!r} does not exist")
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise BadInput(f"config file {str(path)!r} is not valid TOML: {exc}") from None
+        data = read_toml(path, "config file")
         base, where = path.resolve().parent, str(path)
     build = data.get("build", {})
     if not isinstance(build, dict):

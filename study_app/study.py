@@ -7,11 +7,11 @@ protocol.
 from __future__ import annotations
 
 import re
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from caristudy.errors import BadInput
+from caristudy.tomlfile import read_toml
 
 from .constants import (LIKERT_MAX, LIKERT_MIN, METHODS, REFERENCE, STATEMENTS)
 from .stimulus_set import StimulusSet, load_stimulus_set
@@ -120,12 +120,7 @@ def load_study(path, *, stimuli=None) -> Study:
         Relative paths in the file resolve against the file's folder.
     """
     path = Path(path).expanduser()
-    if not path.is_file():
-        raise BadInput(f"study file {str(path)!r} does not exist")
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise BadInput(f"study file {str(path)!r} is not valid TOML: {exc}") from None
+    data = read_toml(path, "study file")
     return study_from_dict(data, base=path.resolve().parent, stimuli=stimuli, source=str(path))
 
 
