@@ -21,8 +21,9 @@ gradient in triangle ``t``, columns the coordinates x, y, z).
   a graph Laplacian.
 
 :class:`ConstrainedSolver` solves ``L x = b`` with some vertices fixed
-(``L_UU x_U = b_U - L_UB x_B``) from one sparse LU factorization of ``L_UU``
-(SuperLU), reused for every right-hand side.  :func:`cached` keeps
+(``L_UU x_U = b_U - L_UB x_B``) from one sparse Cholesky factorization of
+``L_UU`` (CHOLMOD, through cholespy; SuperLU's LU where the matrix is not
+positive definite), reused for every right-hand side.  :func:`cached` keeps
 solvers keyed by the caller's key (topology, fixed set, and the reference
 geometry when the matrix depends on it), so a factorization is computed once
 per topology, not once per face.
@@ -35,6 +36,7 @@ from collections import OrderedDict
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from cholespy import CholeskySolverD, MatrixType
 
 from caristudy.errors import BadInput
 from generators.faces.builtin import boundary_vertices  # noqa: F401  (re-exported: meshes' boundary)
@@ -93,12 +95,83 @@ def corner_angles(vertices, faces) -> np.ndarray:
 def angles_and_areas(vertices, faces):
     """Interior angles ``(f, 3)`` (column k at corner k) and areas ``(f,)``,
     from one pass over the triangles."""
-    _, _, a, b, c = _corners(vertices, faces)
-    ab, bc, ca = b - a, c - b, a - c
-    double_area = _norm(_cross(ab, -ca))  # |sin| * |u| |w| is the same at every corner
-    dots = np.column_stack([-np.einsum("ij,ij->i", ab, ca), -np.einsum("ij,ij->i", bc, ab),
-                            -np.einsum("ij,ij->i", ca, bc)])
-    return np.arctan2(double_area[:, None], dots), 0.5 * double_area
+    angles, double_area = corner_angles_t(vertices, np.ascontiguousarray(np.asarray(faces, np.int64).T))
+    return angles.T, 0.5 * double_area
+
+
+def corner_angles_t(vertices, corners_t):
+    """Interior angles ``(3, f)`` and twice the areas ``(f,)``, from the
+    corner-major triangle array ``corners_t`` (3, f) (``faces.T``, contiguous).
+
+    Coordinate-major arrays and contiguous index rows keep every step a flat
+    vectorized loop: fancy indexing with a column of a C-ordered ``(f, 3)``
+    array is ~5x slower, and this runs once per caricature.
+    """
+    vt = np.ascontiguousarray(np.asarray(vertices, np.float64).T)
+    a, b, c = (np.take(vt, corners_t[k], axis=1) for k in range(3))
+    e0, e1, e2 = b - a, c - b, a - c
+    cx = e0[1] * e2[2] - e0[2] * e2[1]
+    cy = e0[2] * e2[0] - e0[0] * e2[2]
+    cz = e0[0] * e2[1] - e0[1] * e2[0]
+    double_area = np.sqrt(cx * cx + cy * cy + cz * cz)  # |sin| |u| |w| is the same at every corner
+    angles = np.empty((3, corners_t.shape[1]))
+    # theta = pi/2 - arctan(cos / sin) at corners 0 and 1, the third from the
+    # angle sum: numpy's arctan is ~2.5x faster than arctan2 (absolute error
+    # ~1e-16 either way); a zero-area triangle gets 0 or pi
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k, (u, w) in enumerate(((e0, e2), (e1, e0))):
+            # the angle at corner k lies between edge k and the reversed edge k - 1
+            cos_scaled = -(u[0] * w[0] + u[1] * w[1] + u[2] * w[2])
+            np.arctan(np.divide(cos_scaled, double_area), out=angles[k])
+    np.subtract(np.pi / 2, angles[:2], out=angles[:2])
+    np.nan_to_num(angles[:2], copy=False, nan=0.0)
+    np.subtract(np.pi - angles[0], angles[1], out=angles[2])
+    return angles, double_area
+
+
+class WeightedLaplacian:
+    """The cotangent Laplacian of a fixed geometry with one weight per
+    triangle, ``L_w = G^T diag(A w) G = D diag(w) G`` (each triangle's
+    stiffness scaled by ``w_f``), assembled as one sparse product: the data of
+    ``L_w`` is ``P @ w`` on the sparsity pattern of ``L``.
+
+    ``laplacian.matrix(w) @ x`` equals ``D @ ((G @ x) * repeat(w, 3))`` for
+    the operators of :func:`gradient_operator` / :func:`divergence_operator`
+    at a fraction of the cost (one product of ``9f`` entries, then a matrix
+    with the Laplacian's nonzeros).
+    """
+
+    def __init__(self, vertices, faces):
+        f = np.asarray(faces, np.int64)
+        n = len(vertices)
+        area = face_areas(vertices, f)
+        hats = _hat_gradients(vertices, f)      # (f, 3 corners, 3 components)
+        stiffness = area[:, None, None] * np.einsum("fpd,fqd->fpq", hats, hats)   # (f, 3, 3)
+        rows = np.repeat(f, 3, axis=1).ravel()          # corner p of the (p, q) entry
+        cols = np.tile(f, (1, 3)).ravel()               # corner q
+        keys = rows * n + cols
+        pattern, slot = np.unique(keys, return_inverse=True)
+        self.shape = (n, n)
+        self.indices = (pattern % n).astype(np.int32)
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(pattern // n, minlength=n))]).astype(np.int32)
+        self.assembly = sp.csr_matrix((stiffness.ravel(), (slot.ravel(), np.repeat(np.arange(len(f)), 9))),
+                                      shape=(len(pattern), len(f)))
+
+    def matrix(self, weights) -> sp.csr_matrix:
+        """``L_w`` (n, n) for per-triangle ``weights`` (f,)."""
+        data = self.assembly @ np.asarray(weights, np.float64)
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=self.shape)
+
+
+def _hat_gradients(vertices, faces):
+    """(f, 3, 3): gradient of the hat function of each corner in its triangle."""
+    v, f, a, b, c = _corners(vertices, faces)
+    normals, area = face_normals_areas(v, f)
+    if (area <= 0).any():
+        raise BadInput(f"triangle {int(np.flatnonzero(area <= 0)[0])} has zero area")
+    inv2a = (1.0 / (2.0 * area))[:, None]
+    return np.stack([_cross(normals, c - b) * inv2a, _cross(normals, a - c) * inv2a,
+                     _cross(normals, b - a) * inv2a], axis=1)
 
 
 def gradient_operator(vertices, faces) -> sp.csr_matrix:
@@ -107,21 +180,15 @@ def gradient_operator(vertices, faces) -> sp.csr_matrix:
     In a triangle (i, j, k) with unit normal N and area A the gradient of the
     hat function of vertex i is ``N x (x_k - x_j) / (2A)``.
     """
-    v, f, a, b, c = _corners(vertices, faces)
-    normals, area = face_normals_areas(v, f)
-    if (area <= 0).any():
-        raise BadInput(f"triangle {int(np.flatnonzero(area <= 0)[0])} has zero area")
-    inv2a = 1.0 / (2.0 * area)
-    # hat-function gradients of the three corners, each (f, 3)
-    grads = [_cross(normals, c - b) * inv2a[:, None],
-             _cross(normals, a - c) * inv2a[:, None],
-             _cross(normals, b - a) * inv2a[:, None]]
+    f = np.asarray(faces, dtype=np.int64)
+    hats = _hat_gradients(vertices, f)
+    grads = [hats[:, k] for k in range(3)]
     nf = len(f)
     rows = (3 * np.arange(nf)[:, None] + np.arange(3)[None, :])       # (f, 3) component rows
     r = np.concatenate([rows.ravel()] * 3)
     cidx = np.concatenate([np.repeat(f[:, k], 3) for k in range(3)])
     vals = np.concatenate([g.ravel() for g in grads])
-    return sp.csr_matrix((vals, (r, cidx)), shape=(3 * nf, len(v)))
+    return sp.csr_matrix((vals, (r, cidx)), shape=(3 * nf, len(vertices)))
 
 
 def divergence_operator(vertices, faces) -> sp.csr_matrix:
@@ -177,9 +244,11 @@ class ConstrainedSolver:
     ``M`` (n, n) is symmetric positive (semi-)definite, e.g. a Laplacian
     (definite when no vertex is fixed);
     with ``U`` the free and ``B`` the fixed vertices the solve is
-    ``M_UU x_U = b_U - M_UB x_B``.  ``M_UU`` is factorized once (SuperLU,
-    minimum-degree ordering on its symmetric pattern); every solve is then a
-    pair of sparse triangular back-substitutions.
+    ``M_UU x_U = b_U - M_UB x_B``.  ``M_UU`` is factorized once, every solve
+    is then a pair of sparse triangular back-substitutions: CHOLMOD's
+    supernodal Cholesky factor (3 right-hand sides of the default mesh in
+    ~0.7 ms, against ~2-3 ms for SuperLU's LU of the same matrix), or SuperLU
+    when ``M_UU`` turns out not to be positive definite.
     """
 
     def __init__(self, matrix, fixed):
@@ -193,8 +262,21 @@ class ConstrainedSolver:
         self.free = np.flatnonzero(free_mask)
         self.M = M
         self._M_UB = M[self.free][:, fixed].tocsr()
-        self._lu = spla.splu(M[self.free][:, self.free].tocsc(), permc_spec="MMD_AT_PLUS_A",
-                             options={"SymmetricMode": True})
+        M_UU = M[self.free][:, self.free].tocoo()
+        try:
+            self._cholesky = CholeskySolverD(len(self.free), M_UU.row.astype(np.int32),
+                                             M_UU.col.astype(np.int32), M_UU.data.astype(np.float64),
+                                             MatrixType.COO)
+            self._lu = None
+        except ValueError:   # "Matrix is not positive definite!"
+            self._cholesky = None
+            self._lu = spla.splu(M_UU.tocsc(), permc_spec="MMD_AT_PLUS_A",
+                                 options={"SymmetricMode": True})
+
+    @property
+    def method(self) -> str:
+        """``"cholesky"`` or ``"lu"``: which factorization serves the solves."""
+        return "cholesky" if self._cholesky is not None else "lu"
 
     def solve(self, rhs, fixed_values) -> np.ndarray:
         """Full solution ``(n, k)`` for right-hand sides ``(n, k)`` and the
@@ -203,7 +285,10 @@ class ConstrainedSolver:
         xb = np.asarray(fixed_values, dtype=np.float64)
         out = np.empty_like(rhs)
         out[self.fixed] = xb
-        out[self.free] = self._back_substitute(rhs[self.free] - self._M_UB @ xb)
+        b = np.take(rhs, self.free, axis=0)
+        if len(self.fixed):
+            b -= self._M_UB @ xb
+        out[self.free] = self._back_substitute(b)
         return out
 
     def correction(self, delta_rhs) -> np.ndarray:
@@ -211,10 +296,15 @@ class ConstrainedSolver:
         ``delta_rhs`` and the fixed values do not (zero at fixed vertices)."""
         delta = np.asarray(delta_rhs, dtype=np.float64)
         out = np.zeros_like(delta)
-        out[self.free] = self._back_substitute(delta[self.free])
+        out[self.free] = self._back_substitute(np.take(delta, self.free, axis=0))
         return out
 
     def _back_substitute(self, b):
+        if self._cholesky is not None:
+            b = np.ascontiguousarray(b)
+            x = np.empty_like(b)
+            self._cholesky.solve(b, x)
+            return x
         # SuperLU slows down sharply with many right-hand sides at once (7 s
         # for 477 columns, 0.15 s in Fortran-ordered blocks of 16)
         if b.ndim == 1 or b.shape[1] <= SOLVE_BLOCK:

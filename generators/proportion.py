@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
 
 from caristudy.errors import BadInput
 
@@ -40,7 +41,9 @@ class ProportionModel:
         (float32 halves that read; the deformation changes by < 1e-7 m)
     names : region names; weights : (len(names), n) vertex weights per region
     basis : (r, 3n) float32 orthonormal rows spanning the standardized population
-    dots : (len(names), k, r) caricature_std * w**2 projected on the basis
+    dots : (len(names), k, r) float32 caricature_std * w**2 projected on the
+        basis (the face's projection is float32 too; float64 doubles the
+        ~12 MB a face reads here)
     norms : (len(names), k) exact norms of w * caricature_std
     """
 
@@ -62,8 +65,8 @@ class ProportionModel:
     def from_arrays(cls, d, mean, sd, caricatures) -> "ProportionModel":
         return cls(np.asarray(mean, float), np.where(np.asarray(sd, float) > 0, sd, 1.0),
                    np.ascontiguousarray(caricatures, dtype=np.float32),
-                   tuple(d["p_names"].tolist()), d["p_weights"], d["p_basis"], d["p_dots"],
-                   d["p_norms"])
+                   tuple(d["p_names"].tolist()), d["p_weights"], d["p_basis"],
+                   np.ascontiguousarray(d["p_dots"], dtype=np.float32), d["p_norms"])
 
     def standardize(self, vertices) -> np.ndarray:
         return (np.asarray(vertices, float) - self.mean) / self.sd
@@ -75,18 +78,29 @@ class ProportionModel:
 
     def _project(self, s):
         """What the cosines need of a standardized face: its projection on the
-        basis, and its squared norm per vertex."""
-        return ((self.basis @ s.astype(np.float32)).astype(np.float64),
+        basis (float32, like the basis and the caricatures' projections), and
+        its squared norm per vertex."""
+        return (self.basis @ s.astype(np.float32),
                 np.einsum("ij,ij->i", s.reshape(-1, 3), s.reshape(-1, 3)))
 
     def _neighbours(self, s, j, k, projected):
+        return self._pick(self._distances(np.array([j]), projected)[0], k)
+
+    def _distances(self, regions, projected) -> np.ndarray:
+        """Cosine distances (len(regions), k) of the face to every caricature,
+        for the region indices ``regions``."""
         projection, square = projected
-        query_norm = np.sqrt(self.weights[j] ** 2 @ square)      # |w * s|
-        if query_norm == 0:
-            raise BadInput("the input face equals the population mean in this region; "
+        query_norm = np.sqrt(self.weights[regions] ** 2 @ square)      # |w * s| per region
+        if (query_norm == 0).any():
+            raise BadInput("the input face equals the population mean in the "
+                           f"{self.names[int(regions[np.argmax(query_norm == 0)])]} region; "
                            "its proportions have no direction to exaggerate")
-        cosine = (self.dots[j] @ projection) / (self.norms[j] * query_norm)
-        distance = np.clip(1.0 - cosine, 0.0, 2.0)
+        # one product per region on a view: indexing dots[regions] would copy ~10 MB
+        dots = np.stack([self.dots[j] @ projection for j in regions]).astype(np.float64)
+        return np.clip(1.0 - dots / (self.norms[regions] * query_norm[:, None]), 0.0, 2.0)
+
+    @staticmethod
+    def _pick(distance, k):
         idx = np.argpartition(distance, k - 1)[:k] if k < len(distance) else np.arange(len(distance))
         idx = idx[np.argsort(distance[idx], kind="stable")]
         d = distance[idx]
@@ -105,21 +119,27 @@ class ProportionModel:
         if not 1 <= k <= len(self.caricatures):
             raise BadInput(f"geo: k={k} must be between 1 and the caricature set's size "
                            f"({len(self.caricatures)})")
+        regions = np.array([j for j, _ in active])
         s = self.standardize(vertices).ravel()
-        projected = self._project(s)
-        picks = [self._neighbours(s, j, k, projected) for j, _ in active]
-        # the weighted neighbour averages of every active region, reading each
-        # caricature that some region picked once
-        rows = np.unique(np.concatenate([idx for idx, _ in picks]))
-        mix = np.zeros((len(active), len(rows)), np.float32)
-        for a, (idx, wts) in enumerate(picks):
-            mix[a, np.searchsorted(rows, idx)] = wts
-        flat = self.caricatures.reshape(len(self.caricatures), -1)
-        averages = (mix @ np.take(flat, rows, axis=0)).astype(np.float64)
+        distances = self._distances(regions, self._project(s))
+        picks = [self._pick(d, k) for d in distances]
+        # the weighted neighbour averages of every active region as one sparse
+        # (regions x caricatures) product, which reads only the picked rows
+        counts = np.array([len(i) for i, _ in picks])
+        mix = sp.csr_matrix((np.concatenate([w for _, w in picks]).astype(np.float32),
+                             np.concatenate([i for i, _ in picks]),
+                             np.concatenate([[0], np.cumsum(counts)])),
+                            shape=(len(picks), len(self.caricatures)))
+        averages = mix @ self.caricatures.reshape(len(self.caricatures), -1)
+        # sum_r f_r w_r * (average_r - mean): f * w * delta_std * sd, with
+        # delta_std = w * (average - mean) / sd (the neighbour weights sum to 1)
         total = np.zeros_like(self.mean)
+        gain_sum = np.zeros(len(self.mean))
         for a, (j, f) in enumerate(active):
-            # f * w * delta_std * sd, with delta_std = w * (average - mean) / sd
-            total += f * self.weights[j][:, None] * (averages[a].reshape(-1, 3) - self.mean)
+            gain = f * self.weights[j]
+            total += gain[:, None] * averages[a].reshape(-1, 3)
+            gain_sum += gain
+        total -= gain_sum[:, None] * self.mean
         return total
 
 
@@ -148,4 +168,4 @@ def fit_proportion_model(population, caricatures, region_weights: dict, mean, sd
         norms.append(np.linalg.norm(cs * w3, axis=1))
     return ProportionModel(mean, sd, np.ascontiguousarray(C, dtype=np.float32), names, weights,
                            basis.astype(np.float32),
-                           np.array(dots), np.array(norms))
+                           np.array(dots, dtype=np.float32), np.array(norms))

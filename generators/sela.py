@@ -69,20 +69,42 @@ PARAMS = (
 
 
 class SelaOperators:
-    """What Sela needs from one (metric) geometry: gradient and divergence
-    operators, the Poisson solver with the fixed vertices and the factorized
-    curvature smoother, all built once."""
+    """What Sela needs from one (metric) geometry, built once: the Poisson
+    solver with the fixed vertices, the factorized curvature smoother, the
+    face-weighted Laplacian that assembles the right-hand side, and the
+    corner bookkeeping of the curvature measures.
+
+    ``G`` and ``D`` (gradient and divergence) define the method; the
+    per-face work goes through ``weighted``, which is ``D diag(s) G`` in one
+    sparse product.
+    """
 
     def __init__(self, metric, faces, fixed):
         metric = np.asarray(metric, float)
         self.faces = np.asarray(faces, np.int64)
+        self.corners_t = np.ascontiguousarray(self.faces.T)          # (3, f)
+        n, nf = len(metric), len(self.faces)
         self.G = op.gradient_operator(metric, self.faces)
         self.D = op.divergence_operator(metric, self.faces)
         laplacian = self.D @ self.G
+        self.weighted = op.WeightedLaplacian(metric, self.faces)
         self.solver = op.ConstrainedSolver(laplacian, fixed)
         self.smoother = op.ConstrainedSolver(smoothing_matrix(metric, self.faces, laplacian), [])
-        self.interior = np.ones(len(metric), dtype=bool)
+        self.interior = np.ones(n, dtype=bool)
         self.interior[op.boundary_vertices(self.faces)] = False
+        # the curvature measures of the interior vertices (boundary rows
+        # empty): corner angles -> angle sums (n, 3f), triangle areas ->
+        # barycentric vertex areas (n, f); and the face mean of vertex values (f, n)
+        corner_ids = self.corners_t.ravel()
+        corner_faces = np.tile(np.arange(nf), 3)
+        inside = self.interior[corner_ids]
+        self.angle_sum = sp.csr_matrix((np.ones(inside.sum()), (corner_ids[inside],
+                                                                np.flatnonzero(inside))),
+                                       shape=(n, 3 * nf))
+        self.area_share = sp.csr_matrix((np.full(inside.sum(), 1.0 / 3.0),
+                                         (corner_ids[inside], corner_faces[inside])), shape=(n, nf))
+        self.face_mean = sp.csr_matrix((np.full(3 * nf, 1.0 / 3.0), (corner_faces, corner_ids)),
+                                       shape=(nf, n))
 
 
 def smoothing_matrix(vertices, faces, laplacian) -> sp.csr_matrix:
@@ -93,43 +115,45 @@ def smoothing_matrix(vertices, faces, laplacian) -> sp.csr_matrix:
     return (sp.diags(op.vertex_areas(vertices, faces)) + t * laplacian).tocsr()
 
 
-def face_curvature(vertices, faces, operators: SelaOperators, area=None, angles=None) -> np.ndarray:
+def face_curvature(vertices, faces, operators: SelaOperators, area=None, angles_t=None) -> np.ndarray:
     """|K| per face on the unit-area mesh: smoothed angle defect, face mean of
     its corners, clipped to [CURVATURE_FLOOR, CLIP_PERCENTILE percentile].
 
     Smoothing diffuses the angle defect and the vertex areas (both measures)
     of the interior vertices and takes their ratio, a local area-weighted
-    average of the curvature that leaves the boundary out.
+    average of the curvature that leaves the boundary out.  ``angles_t``
+    (3, f) and ``area`` (f,) are the input's corner angles and triangle
+    areas when the caller has them.
     """
-    v = np.asarray(vertices, float)
-    f = np.asarray(faces, np.int64)
-    if area is None or angles is None:
-        angles, area = op.angles_and_areas(v, f)
-    corners = f.ravel()
-    defect = 2.0 * np.pi - np.bincount(corners, weights=angles.ravel(), minlength=len(v))
-    varea = np.bincount(corners, weights=np.repeat(area / 3.0, 3), minlength=len(v))
-    inside = operators.interior
-    measures = np.column_stack([np.where(inside, defect, 0.0), np.where(inside, varea, 0.0)])
+    if area is None or angles_t is None:
+        angles_t, double_area = op.corner_angles_t(vertices, operators.corners_t)
+        area = 0.5 * double_area
+    measures = np.empty((len(operators.interior), 2))
+    np.subtract(2.0 * np.pi * operators.interior, operators.angle_sum @ angles_t.ravel(),
+                out=measures[:, 0])                                   # angle defect
+    measures[:, 1] = operators.area_share @ area                     # vertex area
     total_defect, total_area = operators.smoother.solve(measures, np.zeros((0, 2))).T
     # where hardly any interior area diffused to (tiny meshes), count as flat
-    k_vertex = np.divide(total_defect, total_area, out=np.zeros(len(v)),
+    k_vertex = np.divide(total_defect, total_area, out=np.zeros(len(total_area)),
                          where=total_area > 1e-12 * np.abs(total_area).max())
-    k_face = np.abs(np.take(k_vertex, f).mean(axis=1)) * area.sum()
+    k_face = np.abs(operators.face_mean @ k_vertex) * area.sum()
     high = max(np.percentile(k_face, CLIP_PERCENTILE), CURVATURE_FLOOR)
     return np.clip(k_face, CURVATURE_FLOOR, high)
 
 
 def scale_field(vertices, faces, operators, gamma, beta=0.0, reference=None) -> np.ndarray:
     """Per-face gradient scale s (f,), area-weighted mean 1."""
-    angles, area = op.angles_and_areas(vertices, faces)
-    k = face_curvature(vertices, faces, operators, area, angles)
-    exponent = np.full(len(k), float(gamma))
+    angles_t, double_area = op.corner_angles_t(vertices, operators.corners_t)
+    area = 0.5 * double_area
+    k = face_curvature(vertices, faces, operators, area, angles_t)
     if beta:
         if reference is None:
             raise BadInput("sela: beta needs a reference mesh (the population mean)")
         ref_area = op.face_areas(reference, faces)
-        exponent += beta * np.log((area / area.sum()) / (ref_area / ref_area.sum()))
-    s = k ** exponent
+        exponent = gamma + beta * np.log((area / area.sum()) / (ref_area / ref_area.sum()))
+        s = k ** exponent
+    else:
+        s = k ** float(gamma)
     return s / (np.dot(area, s) / area.sum())
 
 
@@ -161,6 +185,7 @@ def sela(vertices, faces, *, gamma: float = DEFAULT_GAMMA, beta: float = 0.0, fi
                 fixed = np.array([0])
         operators = SelaOperators(x0, faces, fixed)
     s = scale_field(x0, faces, operators, gamma, beta, reference)
-    field = (operators.G @ x0) * np.repeat(s, 3)[:, None]
+    # D (s * G x0): the divergence of the scaled gradient field
+    rhs = operators.weighted.matrix(s) @ x0
     solver = operators.solver
-    return solver.solve(operators.D @ field, x0[solver.fixed])
+    return solver.solve(rhs, x0[solver.fixed])

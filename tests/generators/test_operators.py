@@ -1,6 +1,7 @@
 """Mesh operators: gradient, divergence, cotangent Laplacian, edge operator,
 constrained solves and the per-topology cache."""
 import numpy as np
+import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import trimesh
 
@@ -53,6 +54,49 @@ def test_corner_angles_sum_to_pi_and_vertex_areas_to_the_total():
     np.testing.assert_allclose(op.corner_angles(v, f).sum(axis=1), np.pi, atol=1e-12)
     assert np.isclose(op.vertex_areas(v, f).sum(), op.face_areas(v, f).sum())
     assert len(op.boundary_vertices(f)) == 4 * 9 - 4
+
+
+def test_corner_angles_match_each_corners_own_arctan2():
+    # the fast path derives the third angle from the other two; check every
+    # corner against the textbook formula, on a mesh with obtuse triangles
+    mesh = trimesh.creation.icosphere(2)
+    v = mesh.vertices * np.array([2.5, 0.4, 1.0])
+    f = mesh.faces
+    angles = op.corner_angles(v, f)
+    for k in range(3):
+        p, q, r = v[f[:, k]], v[f[:, (k + 1) % 3]], v[f[:, (k + 2) % 3]]
+        u, w = q - p, r - p
+        expected = np.arctan2(np.linalg.norm(np.cross(u, w), axis=1), np.sum(u * w, axis=1))
+        np.testing.assert_allclose(angles[:, k], expected, atol=1e-14)
+    assert (angles > np.pi / 2).any()
+    # a zero-area triangle gets angles 0, 0, pi instead of NaN
+    flat = op.corner_angles(np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0.0]]), np.array([[0, 1, 2]]))
+    np.testing.assert_allclose(np.sort(flat[0]), [0, 0, np.pi], atol=1e-15)
+
+
+def test_weighted_laplacian_is_divergence_of_the_scaled_gradient():
+    v, f = bumpy_grid()
+    rng = np.random.default_rng(3)
+    w = rng.uniform(0.5, 2.0, size=len(f))
+    x = rng.normal(size=(len(v), 3))
+    G, D = op.gradient_operator(v, f), op.divergence_operator(v, f)
+    Lw = op.WeightedLaplacian(v, f)
+    np.testing.assert_allclose(Lw.matrix(w) @ x, D @ ((G @ x) * np.repeat(w, 3)[:, None]),
+                               atol=1e-12)
+    assert abs(Lw.matrix(np.ones(len(f))) - op.cotangent_laplacian(v, f)).max() < 1e-12
+
+
+def test_constrained_solver_uses_cholesky_and_falls_back_to_lu():
+    v, f = bumpy_grid()
+    L = op.cotangent_laplacian(v, f)
+    assert op.ConstrainedSolver(L, op.boundary_vertices(f)).method == "cholesky"
+    # symmetric but indefinite: Cholesky fails, the LU still solves it exactly
+    indefinite = (L - 2.0 * sp.identity(len(v))).tocsr()
+    solver = op.ConstrainedSolver(indefinite, [0])
+    assert solver.method == "lu"
+    rhs = np.random.default_rng(4).normal(size=(len(v), 2))
+    x = solver.solve(rhs, np.zeros((1, 2)))
+    np.testing.assert_allclose((indefinite @ x)[1:], rhs[1:], atol=1e-9)
 
 
 def test_constrained_solver_matches_a_direct_solve():
