@@ -1,6 +1,6 @@
 """Throughput, latency and crash safety of the study server.
 
-1. Starts the production server (``caristudy serve``: gunicorn, SQLite in WAL
+1. Starts the production server (``caristudy serve``: Granian, SQLite in WAL
    mode) on loopback and runs the simulator with 50 concurrent participants
    through complete studies: prints answers per second, p50/p99 latency of the
    answer endpoint, and lost or duplicated answers (must be 0).
@@ -12,7 +12,7 @@
    SQLite insert per request, and prints our throughput as a ratio of it.
 
 Usage: python benchmarks/server.py [--participants 200] [--concurrency 50]
-       [--workers 2] [--threads 8]
+       [--workers 2] [--threads 1]
 """
 from __future__ import annotations
 
@@ -188,7 +188,7 @@ def main():
     ap.add_argument("--participants", type=int, default=200)
     ap.add_argument("--concurrency", type=int, default=50)
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--threads", type=int, default=8)
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     from study_app.simulator import run
@@ -201,7 +201,7 @@ def main():
     db = tmp / "bench.db"
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    print(f"server: gunicorn, {args.workers} worker(s) x {args.threads} thread(s), SQLite WAL "
+    print(f"server: Granian, {args.workers} worker(s) x {args.threads} thread(s), SQLite WAL "
           f"({db}); {os.cpu_count()} CPU cores; {args.concurrency} concurrent participants")
 
     # 1. steady load
@@ -240,10 +240,10 @@ def main():
     con.close()
     bport = free_port()
     burl = f"http://127.0.0.1:{bport}"
-    worker_class = "gthread" if args.threads > 1 else "sync"
-    bproc = start([sys.executable, "-m", "gunicorn", "--pythonpath", str(ROOT / "benchmarks"),
-                   "-w", str(args.workers), "--threads", str(args.threads), "-k", worker_class,
-                   "--keep-alive", "5", "-b", f"127.0.0.1:{bport}", "server:bare_app()"],
+    bproc = start([sys.executable, "-m", "granian", "--interface", "wsgi", "--factory",
+                   "--working-dir", str(ROOT / "benchmarks"), "--workers", str(args.workers),
+                   "--blocking-threads", str(args.threads), "--runtime-mode", "st",
+                   "--host", "127.0.0.1", "--port", str(bport), "server:bare_app"],
                   burl, env={"BENCH_BARE_DB": str(bare_db)})
     try:
         bare = bare_load(burl, s1["answers_acknowledged"], args.concurrency)

@@ -3,10 +3,10 @@
 ``create_app(config)`` builds a Flask app serving one or more studies (each
 under ``/s/<slug>/``) and the admin pages (``/admin/``) on one database.
 Without ``config`` it reads the environment, so that a WSGI server can run
-it directly::
+it directly (this is what ``caristudy serve`` does, with Granian)::
 
     DATABASE_URL=study.db CARISTUDY_STUDY=examples/study.toml \\
-        gunicorn -w 2 'study_app:create_app()'
+        granian --interface wsgi --factory --workers 2 study_app:create_app
 """
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import secrets
 from dataclasses import dataclass
 
 from flask import Flask, jsonify, render_template, request
+from flask.sessions import SecureCookieSessionInterface
 from sqlalchemy import insert, select
 from sqlalchemy.exc import IntegrityError
 from werkzeug.exceptions import HTTPException
@@ -22,7 +23,7 @@ from werkzeug.exceptions import HTTPException
 from caristudy.errors import BadInput
 
 from .constants import (ADMIN_PASSWORD_ENV, ADMIN_PASSWORD_HASH_ENV, DATABASE_URL_ENV,
-                        MAX_BODY_BYTES, STUDY_ENV)
+                        MAX_BODY_BYTES, MIGRATE_ENV, SECURE_COOKIES_ENV, STIMULI_ENV, STUDY_ENV)
 from .db import check_schema, make_engine, read_transaction, upgrade, write_transaction
 from .models import settings
 from .service import ProtocolError
@@ -77,8 +78,12 @@ def _shared_secret(engine) -> str:
 
 def _config_from_env() -> dict:
     studies = [s for s in os.environ.get(STUDY_ENV, "").split(os.pathsep) if s]
-    return {"DATABASE_URL": os.environ.get(DATABASE_URL_ENV, "study.db"), "STUDIES": studies,
-            "STIMULI": os.environ.get("CARISTUDY_STIMULI") or None}
+    config = {"DATABASE_URL": os.environ.get(DATABASE_URL_ENV, "study.db"), "STUDIES": studies,
+              "STIMULI": os.environ.get(STIMULI_ENV) or None}
+    for key, env in (("SESSION_COOKIE_SECURE", SECURE_COOKIES_ENV), ("MIGRATE", MIGRATE_ENV)):
+        if os.environ.get(env):
+            config[key] = os.environ[env] not in ("0", "false", "no", "off")
+    return config
 
 
 def load_studies(entries, stimuli=None) -> dict:
@@ -98,6 +103,17 @@ def load_studies(entries, stimuli=None) -> dict:
     return out
 
 
+class _LazySessionInterface(SecureCookieSessionInterface):
+    """Flask's signed-cookie session, without building the signer for
+    requests that carry no session cookie (every participant request: only
+    the admin pages use the session)."""
+
+    def open_session(self, app, request):
+        if not request.cookies.get(self.get_cookie_name(app)):
+            return self.session_class()
+        return super().open_session(app, request)
+
+
 def create_app(config: dict | None = None) -> Flask:
     """Build the app.
 
@@ -113,6 +129,7 @@ def create_app(config: dict | None = None) -> Flask:
     """
     config = dict(_config_from_env() if config is None else config)
     app = Flask(__name__)
+    app.session_interface = _LazySessionInterface()
     app.config.update(
         MAX_CONTENT_LENGTH=MAX_BODY_BYTES, SESSION_COOKIE_HTTPONLY=True,
         SESSION_COOKIE_SAMESITE="Strict", SESSION_COOKIE_SECURE=True,

@@ -5,13 +5,19 @@ import ipaddress
 import os
 import socket
 import sys
+from pathlib import Path
 
 import click
 
 from caristudy.errors import BadInput
 
-from .constants import DATABASE_URL_ENV, MIN_PASSWORD_LENGTH
+from .constants import (DATABASE_URL_ENV, MIGRATE_ENV, MIN_PASSWORD_LENGTH, SECURE_COOKIES_ENV,
+                        STIMULI_ENV, STUDY_ENV)
 
+# Granian runs the WSGI app on blocking threads: with one per worker a request
+# never waits for another's Python code (the GIL), and on two cores two
+# workers x 1 thread served the most answers per second (benchmarks/server.py)
+SERVE_THREADS = 1
 DB_HELP = "SQLAlchemy URL or SQLite file path (default: $DATABASE_URL or study.db)"
 
 
@@ -47,15 +53,16 @@ def _check_port(host: str, port: int) -> None:
 @click.option("--stimuli", default=None, type=click.Path(),
               help="stimulus folder replacing the study file's `stimuli` (one study only)")
 @click.option("--workers", default=2, show_default=True, type=click.IntRange(1, 64),
-              help="gunicorn worker processes")
-@click.option("--threads", default=8, show_default=True, type=click.IntRange(1, 64),
-              help="threads per worker (more than 1 selects gunicorn's gthread workers)")
+              help="server worker processes")
+@click.option("--threads", default=SERVE_THREADS, show_default=True, type=click.IntRange(1, 64),
+              help="threads per worker running the app (Granian's blocking threads)")
 @click.option("--secure-cookies/--insecure-cookies", default=None,
               help="Secure flag on cookies (default: on, except on a loopback address, "
                    "where the site is reached over plain http)")
-@click.option("--dev", is_flag=True, help="Flask's single-process development server instead of gunicorn")
+@click.option("--dev", is_flag=True, help="Flask's single-process development server instead of Granian")
 def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, dev):
-    """Run the study server (gunicorn) for one or more study files."""
+    """Run the study server (Granian, a WSGI server with its HTTP layer in
+    Rust) for one or more study files."""
     from .app import load_studies
     from .db import make_engine, upgrade
 
@@ -77,22 +84,21 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, de
     if dev:
         create_app(config).run(host=host, port=port, threaded=True)
         return
-    from gunicorn.app.base import BaseApplication
+    # the workers build the app with create_app() from the environment
+    from .db import database_url
 
-    class Server(BaseApplication):
-        def load_config(self):
-            self.cfg.set("bind", f"[{host}]:{port}" if ":" in host else f"{host}:{port}")
-            self.cfg.set("workers", workers)
-            self.cfg.set("threads", threads)
-            self.cfg.set("worker_class", "gthread" if threads > 1 else "sync")
-            self.cfg.set("accesslog", None)
-            self.cfg.set("graceful_timeout", 5)
-            self.cfg.set("keepalive", 5)
+    os.environ.update({DATABASE_URL_ENV: database_url(url), STUDY_ENV: os.pathsep.join(
+        str(Path(p).resolve()) for p in studies), SECURE_COOKIES_ENV: "1" if secure else "0",
+        MIGRATE_ENV: "0"})
+    if stimuli is not None:
+        os.environ[STIMULI_ENV] = str(Path(stimuli).resolve())
+    from granian import Granian
+    from granian.constants import Interfaces, RuntimeModes
 
-        def load(self):
-            return create_app(config)
-
-    Server().run()
+    Granian("study_app:create_app", factory=True, interface=Interfaces.WSGI, address=host,
+            port=port, workers=workers, blocking_threads=threads,
+            runtime_mode=RuntimeModes.st, respawn_failed_workers=True,
+            log_access=False).serve()
 
 
 @click.group()

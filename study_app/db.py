@@ -87,7 +87,9 @@ def _sqlite_events(engine: Engine, synchronous: str) -> None:
     @event.listens_for(engine, "begin")
     def _begin(conn):
         immediate = conn.get_execution_options().get(_IMMEDIATE, False)
-        conn.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
+        # straight on the DB-API connection: exec_driver_sql costs a statement's
+        # full SQLAlchemy round (~0.1 ms) on every transaction
+        conn.connection.dbapi_connection.execute("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
 
 class _WriteLock:

@@ -59,8 +59,10 @@ def _set_token(response, token):
     return response
 
 
-def _image_url(image_id):
-    return f"/s/{g.study.slug}/img/{image_id}"
+def _image_url():
+    """image id -> URL for this request's study (read ``g`` once: it is a
+    context-local proxy, slow to read for each of a reply's images)."""
+    return f"/s/{g.study.slug}/img/".__add__
 
 
 def _body():
@@ -150,20 +152,20 @@ def api_enrol():
 
 @api.get("/state")
 def api_state():
-    return jsonify(service.state(_state().engine, g.study, _token(), _image_url))
+    return jsonify(service.state(_state().engine, g.study, _token(), _image_url()))
 
 
 @api.post("/demographics")
 def api_demographics():
     result = service.demographics(_state().engine, g.study, _token(), _body())
-    result["next"] = service.state(_state().engine, g.study, _token(), _image_url)
+    result["next"] = service.state(_state().engine, g.study, _token(), _image_url())
     return jsonify(result), 201 if result["status"] == "stored" else 200
 
 
 @api.post("/answers")
 def api_answer():
     token = _token()
-    result = service.submit(_state().engine, g.study, token, _body(), _image_url)
+    result = service.submit(_state().engine, g.study, token, _body(), _image_url())
     return jsonify(result), 201 if result["status"] == "stored" else 200
 
 

@@ -8,6 +8,7 @@ acknowledged.
 """
 from __future__ import annotations
 
+import functools
 import hashlib
 import re
 import secrets
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from types import SimpleNamespace
 
-from sqlalchemy import and_, func, insert, select, text, update
+from sqlalchemy import select, text, update
 from sqlalchemy.engine import Engine
 from sqlalchemy.exc import IntegrityError
 
@@ -29,7 +30,7 @@ from .constants import (AGE_MAX, AGE_MIN, ATTENTION_STATEMENT, CODE_ALPHABET, CO
                         TOKEN_BYTES, WITHDRAWN)
 from .db import read_transaction, write_transaction
 from .design import plan_participant
-from .models import answers, likert_values, participants, rank_values, trial_items, trials
+from .models import answers, likert_values, participants, rank_values, trials
 from .quality import assess
 from .study import Study
 
@@ -94,19 +95,18 @@ def enrol(engine: Engine, study: Study, params=None, user_agent: str = "") -> di
         try:
             with write_transaction(engine) as conn:
                 if external:
-                    row = conn.execute(select(participants.c.id, participants.c.public_id)
-                                       .where(participants.c.study == study.slug,
-                                              participants.c.external_id == external)).first()
+                    row = _SQL_BY_EXTERNAL.execute(conn, {"s": study.slug,
+                                                          "e": external}).fetchone()
                     if row is not None:
+                        row_id, public_id = row
                         if study.repeat_visits == "refuse":
                             raise ProtocolError(409, f"{external.split(':')[0]} "
                                                      "has already taken part in this study")
                         # a second visit resumes: the new token replaces the old one
-                        conn.execute(update(participants).where(participants.c.id == row.id)
+                        conn.execute(update(participants).where(participants.c.id == row_id)
                                      .values(token_hash=token_hash(token), last_seen_at=utcnow()))
-                        return {"token": token, "participant": row.public_id, "resumed": True}
-                seq = conn.execute(select(func.coalesce(func.max(participants.c.seq) + 1, 0))
-                                   .where(participants.c.study == study.slug)).scalar_one()
+                        return {"token": token, "participant": public_id, "resumed": True}
+                seq = _SQL_NEXT_SEQ.execute(conn, {"s": study.slug}).fetchone()[0]
                 pid, layout = _insert_participant(conn, study, seq, token, fields, user_agent)
             _cache(engine).put(pid, layout)
             return {"token": token, "participant": _public_id(study, seq), "resumed": False}
@@ -121,22 +121,25 @@ def _public_id(study: Study, seq: int) -> str:
 
 def _insert_participant(conn, study, seq, token, fields, user_agent):
     plan = plan_participant(study, seq)
-    now = utcnow()
-    pid = conn.execute(insert(participants).returning(participants.c.id).values(
-        study=study.slug, seq=seq, public_id=_public_id(study, seq),
-        token_hash=token_hash(token), status=IN_PROGRESS, started_at=now, last_seen_at=now,
-        demographics_done=not study.demographics, progress=0, n_trials=len(plan.trials),
-        seed=plan.seed, latin_row=plan.latin_row, user_agent=(user_agent or "")[:256],
-        flags="", excluded_reason="", **fields)).scalar_one()
-    rows = [dict(participant_id=pid, idx=i, kind=t.kind, number=t.number, identity=t.identity,
-                 method=t.method, repeat_of=t.repeat_of, attention=t.attention)
-            for i, t in enumerate(plan.trials)]
-    ids = conn.execute(insert(trials).returning(trials.c.id, sort_by_parameter_order=True),
-                       rows).scalars().all()
-    items = [dict(trial_id=tid, position=pos, image_id=img.image_id, identity=img.identity,
-                  method=img.method)
-             for tid, t in zip(ids, plan.trials) for pos, img in t.items]
-    conn.execute(insert(trial_items), items)
+    now = _db_time(conn, utcnow())
+    row = dict(study=study.slug, seq=seq, public_id=_public_id(study, seq),
+               token_hash=token_hash(token), status=IN_PROGRESS, started_at=now,
+               last_seen_at=now, demographics_done=not study.demographics, progress=0,
+               n_trials=len(plan.trials), seed=plan.seed, latin_row=plan.latin_row,
+               user_agent=(user_agent or "")[:256], flags="", excluded_reason="", **fields)
+    # raw DB-API statements: this runs under the write lock, and SQLAlchemy's
+    # per-row work on the ~100 trial and item rows was most of an enrolment
+    pid = _insert_sql("participants", tuple(row), returning="id").execute(conn, row).fetchone()[0]
+    _SQL_TRIAL.executemany(conn, [
+        {"p": pid, "idx": i, "kind": t.kind, "number": t.number, "identity": t.identity,
+         "method": t.method, "repeat_of": t.repeat_of, "attention": t.attention}
+        for i, t in enumerate(plan.trials)])
+    ids = [r[0] for r in _SQL_TRIAL_IDS.execute(conn, {"p": pid}).fetchall()]
+    if len(ids) != len(plan.trials):
+        raise RuntimeError(f"participant {pid}: {len(ids)} trial rows, {len(plan.trials)} planned")
+    _SQL_ITEM.executemany(conn, [
+        {"t": tid, "pos": pos, "img": img.image_id, "identity": img.identity, "method": img.method}
+        for tid, t in zip(ids, plan.trials) for pos, img in t.items])
     layout = _make_layout(
         [(tid, i, t.kind, t.attention) for i, (tid, t) in enumerate(zip(ids, plan.trials))],
         {tid: {pos: img.image_id for pos, img in t.items} for tid, t in zip(ids, plan.trials)})
@@ -252,6 +255,13 @@ class _Sql:
         return cur
 
 
+@functools.lru_cache(maxsize=64)
+def _insert_sql(table: str, columns: tuple, returning: str | None = None) -> _Sql:
+    sql = (f"INSERT INTO {table} ({', '.join(columns)}) "
+           f"VALUES ({', '.join(':' + c for c in columns)})")
+    return _Sql(sql + (f" RETURNING {returning}" if returning else ""))
+
+
 def _db_time(conn, value: datetime):
     # the text format SQLAlchemy's SQLite DateTime reads back
     return value.strftime("%Y-%m-%d %H:%M:%S.%f") if conn.dialect.name == "sqlite" else value
@@ -269,6 +279,24 @@ _SQL_ANSWER = _Sql("INSERT INTO answers (trial_id, participant_id, submission_id
                    "received_at) VALUES (:t, :p, :s, :rt, :now) RETURNING id")
 _SQL_RANK = _Sql("INSERT INTO rank_values (answer_id, position, rank) VALUES (:a, :k, :v)")
 _SQL_LIKERT = _Sql("INSERT INTO likert_values (answer_id, statement, score) VALUES (:a, :k, :v)")
+_SQL_BY_EXTERNAL = _Sql("SELECT id, public_id FROM participants "
+                        "WHERE study = :s AND external_id = :e")
+_SQL_NEXT_SEQ = _Sql("SELECT COALESCE(MAX(seq) + 1, 0) FROM participants WHERE study = :s")
+_SQL_TRIAL = _Sql("INSERT INTO trials (participant_id, idx, kind, number, identity, method, "
+                  "repeat_of, attention) VALUES (:p, :idx, :kind, :number, :identity, :method, "
+                  ":repeat_of, :attention)")
+_SQL_TRIAL_IDS = _Sql("SELECT id FROM trials WHERE participant_id = :p ORDER BY idx")
+_SQL_ITEM = _Sql("INSERT INTO trial_items (trial_id, position, image_id, identity, method) "
+                 "VALUES (:t, :pos, :img, :identity, :method)")
+_SQL_FINISH_RANKS = _Sql(
+    "SELECT t.idx, t.kind, t.repeat_of, a.rt_ms, i.method, r.rank FROM trials t "
+    "JOIN answers a ON a.trial_id = t.id JOIN rank_values r ON r.answer_id = a.id "
+    "JOIN trial_items i ON i.trial_id = t.id AND i.position = r.position "
+    "WHERE t.participant_id = :p AND t.kind IN (:k1, :k2)")
+_SQL_FINISH_LIKERT = _Sql("SELECT l.statement, l.score FROM likert_values l "
+                          "JOIN answers a ON a.id = l.answer_id WHERE a.participant_id = :p")
+_SQL_DEMOGRAPHICS = _Sql("UPDATE participants SET age = :age, gender = :gender, "
+                         "demographics_done = :done, last_seen_at = :now WHERE id = :id")
 _SQL_PROGRESS = _Sql("UPDATE participants SET progress = :new, last_seen_at = :now "
                      "WHERE id = :id AND progress = :old")
 
@@ -506,26 +534,18 @@ def _submit(conn, study, token, ans, cache):
 
 def _finish(conn, study, p, now) -> dict:
     """Quality checks and exclusion rules once the last answer is in."""
-    rank_rows = conn.execute(
-        select(trials.c.idx, trials.c.kind, trials.c.repeat_of, answers.c.rt_ms,
-               trial_items.c.method, rank_values.c.rank)
-        .join(answers, answers.c.trial_id == trials.c.id)
-        .join(rank_values, rank_values.c.answer_id == answers.c.id)
-        .join(trial_items, and_(trial_items.c.trial_id == trials.c.id,
-                                trial_items.c.position == rank_values.c.position))
-        .where(trials.c.participant_id == p.id, trials.c.kind.in_((RANKING, REPEAT)))).all()
-    rts = {r.idx: r.rt_ms for r in rank_rows if r.kind == RANKING}
+    rank_rows = _SQL_FINISH_RANKS.execute(conn, {"p": p.id, "k1": RANKING,
+                                                 "k2": REPEAT}).fetchall()
+    rts = {idx: rt for idx, kind, _, rt, _, _ in rank_rows if kind == RANKING}
     by_idx: dict = {}
     repeat_of = None
-    for r in rank_rows:
-        by_idx.setdefault(r.idx, {})[r.method] = r.rank
-        if r.kind == REPEAT:
-            repeat_idx, repeat_of = r.idx, r.repeat_of
+    for idx, kind, of, _, method, rank in rank_rows:
+        by_idx.setdefault(idx, {})[method] = rank
+        if kind == REPEAT:
+            repeat_idx, repeat_of = idx, of
     first = by_idx.get(repeat_of) if repeat_of is not None else None
     second = by_idx.get(repeat_idx) if repeat_of is not None else None
-    lik = conn.execute(select(likert_values.c.statement, likert_values.c.score)
-                       .join(answers, answers.c.id == likert_values.c.answer_id)
-                       .where(answers.c.participant_id == p.id)).all()
+    lik = _SQL_FINISH_LIKERT.execute(conn, {"p": p.id}).fetchall()
     scores = [s for st, s in lik if st != ATTENTION_STATEMENT]
     att = [s for st, s in lik if st == ATTENTION_STATEMENT]
     q = assess(study, ranking_rts=list(rts.values()), likert_scores=scores,
@@ -562,8 +582,8 @@ def demographics(engine: Engine, study: Study, token: str | None, payload) -> di
             raise ProtocolError(409, "demographics were already answered; the first answer is kept")
         if p.status != IN_PROGRESS:
             raise ProtocolError(409, f"participant has status {p.status}")
-        conn.execute(update(participants).where(participants.c.id == p.id).values(
-            age=age, gender=gender, demographics_done=True, last_seen_at=utcnow()))
+        _SQL_DEMOGRAPHICS.execute(conn, {"age": age, "gender": gender, "done": True,
+                                         "now": _db_time(conn, utcnow()), "id": p.id})
     return {"status": "stored"}
 
 

@@ -1,4 +1,4 @@
-"""A real server process (``caristudy serve``, gunicorn) on a free loopback port."""
+"""A real server process (``caristudy serve``, Granian) on a free loopback port."""
 from __future__ import annotations
 
 import os
@@ -45,7 +45,7 @@ class LiveServer:
         raise RuntimeError("server did not start")
 
     def kill(self):
-        """SIGKILL the whole server (gunicorn master and workers) at once."""
+        """SIGKILL the whole server (Granian's main process and workers) at once."""
         os.killpg(self.proc.pid, signal.SIGKILL)
         self.proc.wait()
 

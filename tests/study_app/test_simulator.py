@@ -1,4 +1,4 @@
-"""The simulator against a live gunicorn server: every acknowledged answer is
+"""The simulator against a live Granian server: every acknowledged answer is
 in the database exactly once."""
 from __future__ import annotations
 
