@@ -80,3 +80,12 @@ MIN_PASSWORD_LENGTH = 8
 
 #: SQLite: how long a writer waits for the lock before failing.
 SQLITE_BUSY_TIMEOUT_S = 10.0
+#: SQLite WAL checkpoints run in a background thread of each writing process
+#: this often (a checkpoint copies pages and fsyncs: ~20 ms that a request
+#: holding the write lock would otherwise wait for) ...
+SQLITE_CHECKPOINT_INTERVAL_S = 1.0
+#: ... which stops after this long without writes, and starts again with the next one
+SQLITE_CHECKPOINT_IDLE_S = 30.0
+#: a writer still checkpoints itself if the WAL grows past this many pages
+#: (SQLite's default is 1,000; the background thread normally keeps it far below)
+SQLITE_WAL_AUTOCHECKPOINT_PAGES = 20000

@@ -12,8 +12,11 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sqlite3
 import threading
+import time
 from pathlib import Path
+from urllib.parse import quote
 
 try:
     import fcntl
@@ -26,7 +29,8 @@ from sqlalchemy.exc import ArgumentError
 
 from caristudy.errors import BadInput
 
-from .constants import SQLITE_BUSY_TIMEOUT_S
+from .constants import (SQLITE_BUSY_TIMEOUT_S, SQLITE_CHECKPOINT_IDLE_S,
+                        SQLITE_CHECKPOINT_INTERVAL_S, SQLITE_WAL_AUTOCHECKPOINT_PAGES)
 
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
 _IMMEDIATE = "caristudy_immediate"
@@ -82,6 +86,7 @@ def _sqlite_events(engine: Engine, synchronous: str) -> None:
         cur.execute(f"PRAGMA synchronous={synchronous.upper()}")
         cur.execute("PRAGMA foreign_keys=ON")
         cur.execute(f"PRAGMA busy_timeout={int(SQLITE_BUSY_TIMEOUT_S * 1000)}")
+        cur.execute(f"PRAGMA wal_autocheckpoint={SQLITE_WAL_AUTOCHECKPOINT_PAGES}")
         cur.close()
 
     @event.listens_for(engine, "begin")
@@ -99,6 +104,7 @@ class _WriteLock:
     contention a writer sleeps long after the lock is free; ``flock`` hands
     the lock over at once.  One lock file next to the database serves all
     threads and processes; where ``fcntl`` is missing the busy handler stays.
+    Each process that writes also runs a :class:`_Checkpointer`.
     """
 
     def __init__(self, path: str):
@@ -106,6 +112,7 @@ class _WriteLock:
         self.thread_lock = threading.Lock()
         self.fd = None
         self.pid = None
+        self.checkpointer = _Checkpointer(path)
 
     def __enter__(self):
         self.thread_lock.acquire()
@@ -126,6 +133,68 @@ class _WriteLock:
                 fcntl.flock(self.fd, fcntl.LOCK_UN)
         finally:
             self.thread_lock.release()
+        self.checkpointer.wrote()
+
+
+class _Checkpointer:
+    """WAL checkpoints of one SQLite file in a background thread.
+
+    Left to SQLite, the commit that fills the WAL past 1,000 pages copies
+    them into the database and fsyncs both files while it holds the write
+    lock, and every other writer waits (~20 ms here, the answer endpoint's
+    p99).  This thread runs ``PRAGMA wal_checkpoint(PASSIVE)`` every
+    ``SQLITE_CHECKPOINT_INTERVAL_S`` instead, on its own connection, beside
+    the writers; it ends after ``SQLITE_CHECKPOINT_IDLE_S`` without writes
+    (the next write starts it again), and if it cannot run, writers fall
+    back to checkpointing themselves past ``SQLITE_WAL_AUTOCHECKPOINT_PAGES``.
+    """
+
+    def __init__(self, path: str):
+        self.path = path
+        self.lock = threading.Lock()
+        self.thread = None
+        self.pid = None
+        self.writes = 0
+        self.last_write = 0.0
+
+    def wrote(self) -> None:
+        self.writes += 1
+        self.last_write = time.monotonic()
+        if self.thread is None or self.pid != os.getpid():
+            with self.lock:
+                if self.thread is None or self.pid != os.getpid():  # none yet, or forked
+                    self.pid = os.getpid()
+                    self.thread = threading.Thread(target=self._run, daemon=True,
+                                                   name=f"wal-checkpoint {self.path}")
+                    self.thread.start()
+
+    def _run(self) -> None:
+        me = threading.current_thread()
+        done = self.writes
+        try:
+            # mode=rw: never create a database that was removed meanwhile
+            con = sqlite3.connect(f"file:{quote(self.path)}?mode=rw", uri=True,
+                                  timeout=SQLITE_BUSY_TIMEOUT_S, check_same_thread=False)
+        except sqlite3.Error:
+            return  # left dead, not restarted: the writers' own checkpoints take over
+        try:
+            while True:
+                time.sleep(SQLITE_CHECKPOINT_INTERVAL_S)
+                with self.lock:
+                    if time.monotonic() - self.last_write > SQLITE_CHECKPOINT_IDLE_S:
+                        if self.thread is me:
+                            self.thread = None
+                        return
+                if self.writes != done:
+                    done = self.writes
+                    try:
+                        con.execute("PRAGMA wal_checkpoint(PASSIVE)")
+                    except sqlite3.OperationalError:
+                        pass  # busy (another process's checkpoint): the next round
+        except sqlite3.Error:
+            return  # left dead, as above
+        finally:
+            con.close()
 
 
 _WRITE_LOCKS: dict = {}

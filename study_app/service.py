@@ -264,7 +264,7 @@ def _insert_sql(table: str, columns: tuple, returning: str | None = None) -> _Sq
 
 def _db_time(conn, value: datetime):
     # the text format SQLAlchemy's SQLite DateTime reads back
-    return value.strftime("%Y-%m-%d %H:%M:%S.%f") if conn.dialect.name == "sqlite" else value
+    return value.isoformat(" ", "microseconds") if conn.dialect.name == "sqlite" else value
 
 
 _P_COLUMNS = ("id", "study", "public_id", "status", "progress", "n_trials", "demographics_done",

@@ -1,0 +1,86 @@
+"""SQLite storage details: WAL checkpoints in the background, off the write lock."""
+from __future__ import annotations
+
+import shutil
+import sqlite3
+import time
+
+from study_app import db
+
+
+def _write_rows(engine, n, start=0):
+    for i in range(start, start + n):
+        with db.write_transaction(engine) as conn:
+            conn.exec_driver_sql("INSERT INTO settings (key, value) VALUES (?, ?)", (f"k{i}", "v"))
+
+
+def _wait(predicate, timeout):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return predicate()
+
+
+def _rows_in_main_file(path, tmp_path):
+    """Rows readable from the database file alone (without its WAL): what was checkpointed."""
+    copy = tmp_path / "copy.db"
+    shutil.copyfile(path, copy)
+    con = sqlite3.connect(copy)
+    try:
+        return con.execute("SELECT count(*) FROM settings WHERE key LIKE 'k%'").fetchone()[0]
+    except sqlite3.OperationalError:  # not even the schema is in the file yet
+        return 0
+    finally:
+        con.close()
+
+
+def test_writes_reach_the_database_file_through_the_background_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.setattr(db, "SQLITE_CHECKPOINT_INTERVAL_S", 0.1)
+    path = tmp_path / "study.db"
+    engine = db.make_engine(path)
+    db.upgrade(engine)
+    _write_rows(engine, 30)
+    # far below the writers' own threshold: only the background thread checkpoints
+    assert db.SQLITE_WAL_AUTOCHECKPOINT_PAGES > 100
+    assert _wait(lambda: _rows_in_main_file(path, tmp_path) == 30, timeout=10)
+    with engine.connect() as conn:
+        assert conn.exec_driver_sql("pragma wal_autocheckpoint").scalar() == \
+            db.SQLITE_WAL_AUTOCHECKPOINT_PAGES
+    engine.dispose()
+
+
+def test_the_checkpoint_thread_stops_when_idle_and_restarts_with_the_next_write(
+        tmp_path, monkeypatch):
+    monkeypatch.setattr(db, "SQLITE_CHECKPOINT_INTERVAL_S", 0.05)
+    monkeypatch.setattr(db, "SQLITE_CHECKPOINT_IDLE_S", 0.2)
+    path = tmp_path / "study.db"
+    engine = db.make_engine(path)
+    db.upgrade(engine)
+    checkpointer = db._write_lock(engine).checkpointer
+    _write_rows(engine, 1)
+    first = checkpointer.thread
+    assert first is not None and first.is_alive()
+    assert _wait(lambda: not first.is_alive(), timeout=10)
+    assert checkpointer.thread is None
+    _write_rows(engine, 5, start=1)
+    assert checkpointer.thread is not None and checkpointer.thread is not first
+    assert _wait(lambda: _rows_in_main_file(path, tmp_path) == 6, timeout=10)
+    engine.dispose()
+
+
+def test_the_checkpoint_thread_never_recreates_a_removed_database(tmp_path, monkeypatch):
+    monkeypatch.setattr(db, "SQLITE_CHECKPOINT_INTERVAL_S", 0.05)
+    path = tmp_path / "study.db"
+    engine = db.make_engine(path)
+    db.upgrade(engine)
+    checkpointer = db._write_lock(engine).checkpointer
+    _write_rows(engine, 1)
+    engine.dispose()
+    for suffix in ("", "-wal", "-shm"):
+        (tmp_path / f"study.db{suffix}").unlink(missing_ok=True)
+    checkpointer.thread = None
+    checkpointer.wrote()  # a new thread that finds no database
+    assert _wait(lambda: not checkpointer.thread.is_alive(), timeout=10)
+    assert not path.exists()
