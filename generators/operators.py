@@ -144,8 +144,7 @@ class WeightedLaplacian:
     def __init__(self, vertices, faces):
         f = np.asarray(faces, np.int64)
         n = len(vertices)
-        area = face_areas(vertices, f)
-        hats = _hat_gradients(vertices, f)      # (f, 3 corners, 3 components)
+        hats, area = _hat_gradients(vertices, f)      # (f, 3 corners, 3 components), (f,)
         stiffness = area[:, None, None] * np.einsum("fpd,fqd->fpq", hats, hats)   # (f, 3, 3)
         rows = np.repeat(f, 3, axis=1).ravel()          # corner p of the (p, q) entry
         cols = np.tile(f, (1, 3)).ravel()               # corner q
@@ -164,14 +163,15 @@ class WeightedLaplacian:
 
 
 def _hat_gradients(vertices, faces):
-    """(f, 3, 3): gradient of the hat function of each corner in its triangle."""
+    """(f, 3, 3) gradient of the hat function of each corner in its triangle,
+    and the triangle areas (f,)."""
     v, f, a, b, c = _corners(vertices, faces)
     normals, area = face_normals_areas(v, f)
     if (area <= 0).any():
         raise BadInput(f"triangle {int(np.flatnonzero(area <= 0)[0])} has zero area")
     inv2a = (1.0 / (2.0 * area))[:, None]
     return np.stack([_cross(normals, c - b) * inv2a, _cross(normals, a - c) * inv2a,
-                     _cross(normals, b - a) * inv2a], axis=1)
+                     _cross(normals, b - a) * inv2a], axis=1), area
 
 
 def gradient_operator(vertices, faces) -> sp.csr_matrix:
@@ -181,7 +181,7 @@ def gradient_operator(vertices, faces) -> sp.csr_matrix:
     hat function of vertex i is ``N x (x_k - x_j) / (2A)``.
     """
     f = np.asarray(faces, dtype=np.int64)
-    hats = _hat_gradients(vertices, f)
+    hats, _ = _hat_gradients(vertices, f)
     grads = [hats[:, k] for k in range(3)]
     nf = len(f)
     rows = (3 * np.arange(nf)[:, None] + np.arange(3)[None, :])       # (f, 3) component rows

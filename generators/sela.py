@@ -74,9 +74,10 @@ class SelaOperators:
     face-weighted Laplacian that assembles the right-hand side, and the
     corner bookkeeping of the curvature measures.
 
-    ``G`` and ``D`` (gradient and divergence) define the method; the
-    per-face work goes through ``weighted``, which is ``D diag(s) G`` in one
-    sparse product.
+    The method is ``(D G) x = D (s * G x0)`` with the gradient ``G`` and
+    divergence ``D`` of :mod:`generators.operators`; ``weighted.matrix(s)``
+    is ``D diag(s) G`` in one sparse product, and with ``s = 1`` the
+    cotangent Laplacian ``D G`` of the solver and smoother.
     """
 
     def __init__(self, metric, faces, fixed):
@@ -84,10 +85,8 @@ class SelaOperators:
         self.faces = np.asarray(faces, np.int64)
         self.corners_t = np.ascontiguousarray(self.faces.T)          # (3, f)
         n, nf = len(metric), len(self.faces)
-        self.G = op.gradient_operator(metric, self.faces)
-        self.D = op.divergence_operator(metric, self.faces)
-        laplacian = self.D @ self.G
         self.weighted = op.WeightedLaplacian(metric, self.faces)
+        laplacian = self.weighted.matrix(np.ones(nf))
         self.solver = op.ConstrainedSolver(laplacian, fixed)
         self.smoother = op.ConstrainedSolver(smoothing_matrix(metric, self.faces, laplacian), [])
         self.interior = np.ones(n, dtype=bool)
@@ -115,19 +114,16 @@ def smoothing_matrix(vertices, faces, laplacian) -> sp.csr_matrix:
     return (sp.diags(op.vertex_areas(vertices, faces)) + t * laplacian).tocsr()
 
 
-def face_curvature(vertices, faces, operators: SelaOperators, area=None, angles_t=None) -> np.ndarray:
+def face_curvature(angles_t, area, operators: SelaOperators) -> np.ndarray:
     """|K| per face on the unit-area mesh: smoothed angle defect, face mean of
     its corners, clipped to [CURVATURE_FLOOR, CLIP_PERCENTILE percentile].
 
     Smoothing diffuses the angle defect and the vertex areas (both measures)
     of the interior vertices and takes their ratio, a local area-weighted
     average of the curvature that leaves the boundary out.  ``angles_t``
-    (3, f) and ``area`` (f,) are the input's corner angles and triangle
-    areas when the caller has them.
+    (3, f) and ``area`` (f,) are the mesh's corner angles
+    (:func:`operators.corner_angles_t`) and triangle areas.
     """
-    if area is None or angles_t is None:
-        angles_t, double_area = op.corner_angles_t(vertices, operators.corners_t)
-        area = 0.5 * double_area
     measures = np.empty((len(operators.interior), 2))
     np.subtract(2.0 * np.pi * operators.interior, operators.angle_sum @ angles_t.ravel(),
                 out=measures[:, 0])                                   # angle defect
@@ -145,15 +141,14 @@ def scale_field(vertices, faces, operators, gamma, beta=0.0, reference=None) -> 
     """Per-face gradient scale s (f,), area-weighted mean 1."""
     angles_t, double_area = op.corner_angles_t(vertices, operators.corners_t)
     area = 0.5 * double_area
-    k = face_curvature(vertices, faces, operators, area, angles_t)
+    k = face_curvature(angles_t, area, operators)
+    exponent = float(gamma)
     if beta:
         if reference is None:
             raise BadInput("sela: beta needs a reference mesh (the population mean)")
         ref_area = op.face_areas(reference, faces)
         exponent = gamma + beta * np.log((area / area.sum()) / (ref_area / ref_area.sum()))
-        s = k ** exponent
-    else:
-        s = k ** float(gamma)
+    s = k ** exponent
     return s / (np.dot(area, s) / area.sum())
 
 
