@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import secrets
 from dataclasses import dataclass
+from pathlib import Path
 
 from flask import Flask, jsonify, render_template, request
 from flask.sessions import SecureCookieSessionInterface
@@ -76,14 +77,34 @@ def _shared_secret(engine) -> str:
     return get_setting(engine, SECRET_SETTING)
 
 
+_FLAG_ENVS = (("SESSION_COOKIE_SECURE", SECURE_COOKIES_ENV), ("MIGRATE", MIGRATE_ENV))
+
+
 def _config_from_env() -> dict:
     studies = [s for s in os.environ.get(STUDY_ENV, "").split(os.pathsep) if s]
     config = {"DATABASE_URL": os.environ.get(DATABASE_URL_ENV, "study.db"), "STUDIES": studies,
               "STIMULI": os.environ.get(STIMULI_ENV) or None}
-    for key, env in (("SESSION_COOKIE_SECURE", SECURE_COOKIES_ENV), ("MIGRATE", MIGRATE_ENV)):
+    for key, env in _FLAG_ENVS:
         if os.environ.get(env):
             config[key] = os.environ[env] not in ("0", "false", "no", "off")
     return config
+
+
+def config_environment(database_url: str, studies, stimuli=None, **flags) -> dict:
+    """The environment from which ``create_app()`` (no argument) builds the
+    app of this configuration: what a WSGI server's workers read.
+
+    ``studies`` are study-file paths; ``flags`` are ``SESSION_COOKIE_SECURE``
+    and ``MIGRATE`` (booleans).  Paths are made absolute.
+    """
+    env = {DATABASE_URL_ENV: database_url,
+           STUDY_ENV: os.pathsep.join(str(Path(p).resolve()) for p in studies)}
+    if stimuli is not None:
+        env[STIMULI_ENV] = str(Path(stimuli).resolve())
+    for key, name in _FLAG_ENVS:
+        if key in flags:
+            env[name] = "1" if flags[key] else "0"
+    return env
 
 
 def load_studies(entries, stimuli=None) -> dict:

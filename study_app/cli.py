@@ -5,14 +5,12 @@ import ipaddress
 import os
 import socket
 import sys
-from pathlib import Path
 
 import click
 
 from caristudy.errors import BadInput
 
-from .constants import (DATABASE_URL_ENV, MIGRATE_ENV, MIN_PASSWORD_LENGTH, SECURE_COOKIES_ENV,
-                        STIMULI_ENV, STUDY_ENV)
+from .constants import DATABASE_URL_ENV, MIN_PASSWORD_LENGTH
 
 # Granian runs the WSGI app on blocking threads: with one per worker a request
 # never waits for another's Python code (the GIL), and on two cores two
@@ -79,19 +77,16 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, de
         click.echo(f"study {study.title!r}: http://{host}:{port}/s/{slug}/ "
                    f"({len(study.stimuli.images)} images from {study.stimuli.root})")
     click.echo(f"admin: http://{host}:{port}/admin/   database: {url}")
-    from .app import create_app
+    from .app import config_environment, create_app
 
     if dev:
         create_app(config).run(host=host, port=port, threaded=True)
         return
-    # the workers build the app with create_app() from the environment
+    # the workers build the same app with create_app() from the environment
     from .db import database_url
 
-    os.environ.update({DATABASE_URL_ENV: database_url(url), STUDY_ENV: os.pathsep.join(
-        str(Path(p).resolve()) for p in studies), SECURE_COOKIES_ENV: "1" if secure else "0",
-        MIGRATE_ENV: "0"})
-    if stimuli is not None:
-        os.environ[STIMULI_ENV] = str(Path(stimuli).resolve())
+    os.environ.update(config_environment(database_url(url), studies, stimuli, MIGRATE=False,
+                                         SESSION_COOKIE_SECURE=secure))
     from granian import Granian
     from granian.constants import Interfaces, RuntimeModes
 

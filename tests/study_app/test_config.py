@@ -138,3 +138,18 @@ def test_cli_errors_exit_2_with_one_line(tmp_path, stimulus_dir):
     r = caristudy("admin", "set-password", "--db", str(tmp_path / "d.db"), "--password-stdin",
                   input="short\n")
     assert r.returncode == 2 and "at least 8" in r.stderr
+
+
+def test_the_server_environment_gives_the_workers_the_same_configuration(
+        tmp_path, stimulus_dir, monkeypatch):
+    from study_app.app import _config_from_env, config_environment
+
+    study = write_study(tmp_path, stimulus_dir)
+    env = config_environment("sqlite:///" + str(tmp_path / "s.db"), [study], stimulus_dir,
+                             MIGRATE=False, SESSION_COOKIE_SECURE=True)
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    assert _config_from_env() == {
+        "DATABASE_URL": "sqlite:///" + str(tmp_path / "s.db"),
+        "STUDIES": [str(Path(study).resolve())], "STIMULI": str(Path(stimulus_dir).resolve()),
+        "SESSION_COOKIE_SECURE": True, "MIGRATE": False}

@@ -5,7 +5,20 @@ import shutil
 import sqlite3
 import time
 
+import pytest
+
 from study_app import db
+
+
+@pytest.fixture
+def database(tmp_path, monkeypatch):
+    """(path, engine) of a fresh study database whose checkpoints run every 50 ms."""
+    monkeypatch.setattr(db, "SQLITE_CHECKPOINT_INTERVAL_S", 0.05)
+    path = tmp_path / "study.db"
+    engine = db.make_engine(path)
+    db.upgrade(engine)
+    yield path, engine
+    engine.dispose()
 
 
 def _write_rows(engine, n, start=0):
@@ -36,11 +49,8 @@ def _rows_in_main_file(path, tmp_path):
         con.close()
 
 
-def test_writes_reach_the_database_file_through_the_background_checkpoint(tmp_path, monkeypatch):
-    monkeypatch.setattr(db, "SQLITE_CHECKPOINT_INTERVAL_S", 0.1)
-    path = tmp_path / "study.db"
-    engine = db.make_engine(path)
-    db.upgrade(engine)
+def test_writes_reach_the_database_file_through_the_background_checkpoint(database, tmp_path):
+    path, engine = database
     _write_rows(engine, 30)
     # far below the writers' own threshold: only the background thread checkpoints
     assert db.SQLITE_WAL_AUTOCHECKPOINT_PAGES > 100
@@ -48,16 +58,12 @@ def test_writes_reach_the_database_file_through_the_background_checkpoint(tmp_pa
     with engine.connect() as conn:
         assert conn.exec_driver_sql("pragma wal_autocheckpoint").scalar() == \
             db.SQLITE_WAL_AUTOCHECKPOINT_PAGES
-    engine.dispose()
 
 
 def test_the_checkpoint_thread_stops_when_idle_and_restarts_with_the_next_write(
-        tmp_path, monkeypatch):
-    monkeypatch.setattr(db, "SQLITE_CHECKPOINT_INTERVAL_S", 0.05)
+        database, tmp_path, monkeypatch):
     monkeypatch.setattr(db, "SQLITE_CHECKPOINT_IDLE_S", 0.2)
-    path = tmp_path / "study.db"
-    engine = db.make_engine(path)
-    db.upgrade(engine)
+    path, engine = database
     checkpointer = db._write_lock(engine).checkpointer
     _write_rows(engine, 1)
     first = checkpointer.thread
@@ -67,14 +73,10 @@ def test_the_checkpoint_thread_stops_when_idle_and_restarts_with_the_next_write(
     _write_rows(engine, 5, start=1)
     assert checkpointer.thread is not None and checkpointer.thread is not first
     assert _wait(lambda: _rows_in_main_file(path, tmp_path) == 6, timeout=10)
-    engine.dispose()
 
 
-def test_the_checkpoint_thread_never_recreates_a_removed_database(tmp_path, monkeypatch):
-    monkeypatch.setattr(db, "SQLITE_CHECKPOINT_INTERVAL_S", 0.05)
-    path = tmp_path / "study.db"
-    engine = db.make_engine(path)
-    db.upgrade(engine)
+def test_the_checkpoint_thread_never_recreates_a_removed_database(database, tmp_path):
+    path, engine = database
     checkpointer = db._write_lock(engine).checkpointer
     _write_rows(engine, 1)
     engine.dispose()
