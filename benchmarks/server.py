@@ -151,33 +151,34 @@ def report(title, summary, check):
 
 def bare_load(url, requests_total, concurrency):
     """The simulator's HTTP client posting answer-sized bodies to the bare endpoint."""
+    import asyncio
     import uuid
+
+    import numpy as np
 
     from study_app.simulator import Client
 
     host, port = url.split("//")[1].split(":")
-    latencies, lock = [], threading.Lock()
+    latencies = []
     per = [requests_total // concurrency + (1 if i < requests_total % concurrency else 0)
            for i in range(concurrency)]
 
-    def worker(n):
-        c = Client(host, int(port), 30, latencies, lock)
+    async def worker(n):
+        c = Client(host, int(port), 30, latencies)
         for _ in range(n):
-            status, _ = c.request("POST", "/answer", {
+            status, _ = await c.request("POST", "/answer", {
                 "trial_id": 1, "submission_id": uuid.uuid4().hex, "rt_ms": 1234,
                 "ranks": [3, 1, 2, 5, 4]}, timed=True)
-            assert status == 201
+            if status != 201:
+                raise SystemExit(f"bare endpoint answered {status}")
         c.close()
 
-    t0 = time.perf_counter()
-    threads = [threading.Thread(target=worker, args=(n,)) for n in per]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    wall = time.perf_counter() - t0
-    import numpy as np
+    async def all_workers():
+        await asyncio.gather(*(worker(n) for n in per))
 
+    t0 = time.perf_counter()
+    asyncio.run(all_workers())
+    wall = time.perf_counter() - t0
     lat = np.array(latencies) * 1000
     return {"rps": requests_total / wall, "p50": float(np.percentile(lat, 50)),
             "p99": float(np.percentile(lat, 99))}

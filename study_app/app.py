@@ -15,7 +15,7 @@ import secrets
 from dataclasses import dataclass
 from pathlib import Path
 
-from flask import Flask, jsonify, render_template, request
+from flask import Flask, Response, jsonify, render_template, request
 from flask.sessions import SecureCookieSessionInterface
 from sqlalchemy import insert, select
 from sqlalchemy.exc import IntegrityError
@@ -124,12 +124,49 @@ def load_studies(entries, stimuli=None) -> dict:
     return out
 
 
+SECURITY_HEADERS = (("X-Content-Type-Options", "nosniff"), ("Referrer-Policy", "same-origin"),
+                    ("X-Frame-Options", "DENY"))
+
+
+class StudyResponse(Response):
+    """Flask's response with two changes for the server's sake.
+
+    * The security headers every reply carries are added to the WSGI header
+      list in one pass (``Headers.setdefault`` scans the headers per call).
+    * A body already in memory (JSON, rendered pages) goes to the WSGI server
+      as a one-item list, which Granian sends in one call; an iterator makes it
+      call back into Python for every chunk.  Files and streams are unchanged.
+    """
+
+    def __call__(self, environ, start_response):
+        app_iter, status, headers = self.get_wsgi_response(environ)
+        present = {name.lower() for name, _ in headers}
+        headers.extend(h for h in SECURITY_HEADERS if h[0].lower() not in present)
+        start_response(status, headers)
+        return app_iter
+
+    def get_app_iter(self, environ):
+        if self.direct_passthrough or not self.is_sequence:
+            return super().get_app_iter(environ)
+        status = self.status_code
+        if environ["REQUEST_METHOD"] == "HEAD" or 100 <= status < 200 or status in (204, 304):
+            body = []
+        else:
+            body = [b"".join(self.iter_encoded())]
+        self.close()  # a list has no close() for the server to call
+        return body
+
+
 class _LazySessionInterface(SecureCookieSessionInterface):
-    """Flask's signed-cookie session, without building the signer for
-    requests that carry no session cookie (every participant request: only
-    the admin pages use the session)."""
+    """Flask's signed-cookie session, without parsing cookies or building
+    the signer for requests that carry no session cookie (every participant
+    request: only the admin pages use the session)."""
 
     def open_session(self, app, request):
+        # a substring test of the raw header first: Werkzeug's cookie parsing
+        # walks the whole WSGI environ
+        if self.get_cookie_name(app) not in request.environ.get("HTTP_COOKIE", ""):
+            return self.session_class()
         if not request.cookies.get(self.get_cookie_name(app)):
             return self.session_class()
         return super().open_session(app, request)
@@ -150,6 +187,7 @@ def create_app(config: dict | None = None) -> Flask:
     """
     config = dict(_config_from_env() if config is None else config)
     app = Flask(__name__)
+    app.response_class = StudyResponse
     app.session_interface = _LazySessionInterface()
     app.config.update(
         MAX_CONTENT_LENGTH=MAX_BODY_BYTES, SESSION_COOKIE_HTTPONLY=True,
@@ -200,12 +238,5 @@ def create_app(config: dict | None = None) -> Flask:
                 f"request body is larger than {MAX_BODY_BYTES} bytes")
             return jsonify(error=message), exc.code
         return render_template("error.html", code=exc.code, message=exc.description), exc.code
-
-    @app.after_request
-    def _headers(response):
-        response.headers.setdefault("X-Content-Type-Options", "nosniff")
-        response.headers.setdefault("Referrer-Policy", "same-origin")
-        response.headers.setdefault("X-Frame-Options", "DENY")
-        return response
 
     return app

@@ -210,21 +210,100 @@ def _write_lock(engine: Engine):
     return lock
 
 
+_KEPT_LOCK = threading.Lock()
+
+
+class _KeptConnections:
+    """One long-lived SQLAlchemy connection per thread and per transaction
+    kind, for SQLite engines.
+
+    A pool checkout, the ``Connection`` around it and the check-in cost about
+    40 us, as much as an answer's own statements: a server thread instead
+    keeps its connection between transactions.  An idle SQLite connection
+    holds no lock and cannot go stale.  Connections of threads that ended are
+    closed when a new thread registers.  Kept on the engine itself (not in a
+    weak mapping, whose values would keep the engine alive), so they go when
+    the engine does.
+    """
+
+    def __init__(self, engine: Engine, inherited=None):
+        self.engines = {False: engine, True: engine.execution_options(**{_IMMEDIATE: True})}
+        self.by_thread: dict = {}
+        self.lock = threading.Lock()
+        self.pid = os.getpid()
+        # a forked child never touches (nor closes) its parent's connections
+        self.inherited = inherited
+
+    @staticmethod
+    def of(engine: Engine) -> "_KeptConnections":
+        kept = engine.__dict__.get("_caristudy_kept")
+        if kept is None or kept.pid != os.getpid():
+            with _KEPT_LOCK:
+                kept = engine.__dict__.get("_caristudy_kept")
+                if kept is None or kept.pid != os.getpid():
+                    kept = engine.__dict__["_caristudy_kept"] = _KeptConnections(engine, kept)
+        return kept
+
+    def get(self, immediate: bool):
+        """The thread's connection, or None when it is busy (a nested transaction)."""
+        key = (threading.get_ident(), immediate)
+        entry = self.by_thread.get(key)
+        if entry is not None and entry[0] is threading.current_thread():
+            conn = entry[1]
+            if not (conn.closed or conn.invalidated):
+                return None if conn.in_transaction() else conn
+        conn = self.engines[immediate].connect()
+        with self.lock:
+            for other, (thread, old) in list(self.by_thread.items()):
+                if not thread.is_alive() or other == key:
+                    del self.by_thread[other]
+                    old.close()
+            self.by_thread[key] = (threading.current_thread(), conn)
+        return conn
+
+    def drop(self, conn) -> None:
+        """Forget (and close) a connection an error may have left in a bad state."""
+        with self.lock:
+            for key, (_, kept) in list(self.by_thread.items()):
+                if kept is conn:
+                    del self.by_thread[key]
+        conn.close()
+
+
+@contextlib.contextmanager
+def _transaction(engine: Engine, immediate: bool):
+    if engine.dialect.name != "sqlite":
+        with engine.connect() as conn, conn.begin():
+            yield conn
+        return
+    kept = _KeptConnections.of(engine)
+    conn = kept.get(immediate)
+    if conn is None:  # nested in another transaction of this thread: a pooled connection
+        with kept.engines[immediate].connect() as conn, conn.begin():
+            yield conn
+        return
+    try:
+        with conn.begin():
+            yield conn
+    except BaseException:
+        if conn.invalidated or conn.in_transaction() or \
+                conn.connection.dbapi_connection.in_transaction:
+            kept.drop(conn)
+        raise
+
+
 @contextlib.contextmanager
 def write_transaction(engine: Engine):
     """A connection in a write transaction (``BEGIN IMMEDIATE`` on SQLite, after
     taking the write lock), committed on success and rolled back on any exception."""
-    with _write_lock(engine), engine.connect() as conn:
-        conn = conn.execution_options(**{_IMMEDIATE: True})
-        with conn.begin():
-            yield conn
+    with _write_lock(engine), _transaction(engine, immediate=True) as conn:
+        yield conn
 
 
 @contextlib.contextmanager
 def read_transaction(engine: Engine):
-    with engine.connect() as conn:
-        with conn.begin():
-            yield conn
+    with _transaction(engine, immediate=False) as conn:
+        yield conn
 
 
 def alembic_config(engine: Engine):

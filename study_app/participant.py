@@ -146,7 +146,7 @@ def api_enrol():
     if not isinstance(params, dict):
         raise ProtocolError(400, "'params' must be an object of recruiter query parameters")
     result = service.enrol(_state().engine, g.study, params,
-                           request.headers.get("User-Agent", ""))
+                           request.headers.get("User-Agent", ""), _image_url())
     return _set_token(make_response(jsonify(result), 201), result["token"])
 
 

@@ -82,10 +82,12 @@ def recruiter_fields(params) -> dict:
 
 
 # --------------------------------------------------------------------- enrol
-def enrol(engine: Engine, study: Study, params=None, user_agent: str = "") -> dict:
+def enrol(engine: Engine, study: Study, params=None, user_agent: str = "",
+          image_url=None) -> dict:
     """Create a participant who consented (or resume one by external id).
 
-    Returns ``{"token", "participant", "resumed"}``.  The token is the
+    Returns ``{"token", "participant", "resumed", "next"}``; ``next`` is the
+    participant's state, as :func:`state` gives it.  The token is the
     participant's only credential; only its hash is stored.
     """
     fields = recruiter_fields(params or {})
@@ -94,22 +96,32 @@ def enrol(engine: Engine, study: Study, params=None, user_agent: str = "") -> di
     for _ in range(_SEQ_RETRIES):
         try:
             with write_transaction(engine) as conn:
-                if external:
-                    row = _SQL_BY_EXTERNAL.execute(conn, {"s": study.slug,
-                                                          "e": external}).fetchone()
-                    if row is not None:
-                        row_id, public_id = row
-                        if study.repeat_visits == "refuse":
-                            raise ProtocolError(409, f"{external.split(':')[0]} "
-                                                     "has already taken part in this study")
-                        # a second visit resumes: the new token replaces the old one
-                        conn.execute(update(participants).where(participants.c.id == row_id)
-                                     .values(token_hash=token_hash(token), last_seen_at=utcnow()))
-                        return {"token": token, "participant": public_id, "resumed": True}
-                seq = _SQL_NEXT_SEQ.execute(conn, {"s": study.slug}).fetchone()[0]
-                pid, layout = _insert_participant(conn, study, seq, token, fields, user_agent)
+                row = (_SQL_BY_EXTERNAL.execute(conn, {"s": study.slug, "e": external}).fetchone()
+                       if external else None)
+                resumed = row is not None
+                if resumed:
+                    row_id, public_id = row
+                    if study.repeat_visits == "refuse":
+                        raise ProtocolError(409, f"{external.split(':')[0]} "
+                                                 "has already taken part in this study")
+                    # a second visit resumes: the new token replaces the old one
+                    conn.execute(update(participants).where(participants.c.id == row_id)
+                                 .values(token_hash=token_hash(token), last_seen_at=utcnow()))
+                else:
+                    seq = _SQL_NEXT_SEQ.execute(conn, {"s": study.slug}).fetchone()[0]
+                    pid, ids, plan = _insert_participant(conn, study, seq, token, fields,
+                                                         user_agent)
+            if resumed:
+                return {"token": token, "participant": public_id, "resumed": True,
+                        "next": state(engine, study, token, image_url)}
+            layout = _plan_layout(ids, plan)  # after the commit: off the write lock
             _cache(engine).put(pid, layout)
-            return {"token": token, "participant": _public_id(study, seq), "resumed": False}
+            # a new participant's state is known without reading it back
+            p = SimpleNamespace(public_id=_public_id(study, seq), status=IN_PROGRESS, progress=0,
+                                n_trials=len(layout.trials), completed_at=None,
+                                demographics_done=not study.demographics)
+            return {"token": token, "participant": p.public_id, "resumed": False,
+                    "next": _state(study, p, layout, image_url)}
         except IntegrityError:
             continue  # a concurrent enrolment took this seq (PostgreSQL): take the next
     raise ProtocolError(503, "could not enrol: too many concurrent enrolments, try again")
@@ -140,10 +152,13 @@ def _insert_participant(conn, study, seq, token, fields, user_agent):
     _SQL_ITEM.executemany(conn, [
         {"t": tid, "pos": pos, "img": img.image_id, "identity": img.identity, "method": img.method}
         for tid, t in zip(ids, plan.trials) for pos, img in t.items])
-    layout = _make_layout(
+    return pid, ids, plan
+
+
+def _plan_layout(ids, plan) -> "Layout":
+    return _make_layout(
         [(tid, i, t.kind, t.attention) for i, (tid, t) in enumerate(zip(ids, plan.trials))],
         {tid: {pos: img.image_id for pos, img in t.items} for tid, t in zip(ids, plan.trials)})
-    return pid, layout
 
 
 # --------------------------------------------------------------------- state
@@ -203,23 +218,20 @@ def _cache(engine) -> LayoutCache:
     return cache
 
 
+_PART_OF_KIND = {PRACTICE: 0, RANKING: 1, REPEAT: 1, LIKERT: 2}
+
+
 def _make_layout(rows, items) -> Layout:
     """rows: (id, idx, kind, attention) in idx order; items: trial id -> {position: image id}."""
-    kinds = [r[2] for r in rows]
-    part1 = [i for i, k in enumerate(kinds) if k in (RANKING, REPEAT)]
-    part2 = [i for i, k in enumerate(kinds) if k == LIKERT]
-    practice = [i for i, k in enumerate(kinds) if k == PRACTICE]
+    parts = [_PART_OF_KIND[r[2]] for r in rows]
+    totals = {part: parts.count(part) for part in set(parts)}
+    seen = dict.fromkeys(totals, 0)
     out = []
-    for i, (tid, idx, kind, attention) in enumerate(rows):
-        if kind == LIKERT:
-            part, number, of = 2, part2.index(i) + 1, len(part2)
-        elif kind == PRACTICE:
-            part, number, of = 0, practice.index(i) + 1, len(practice)
-        else:
-            part, number, of = 1, part1.index(i) + 1, len(part1)
+    for (tid, idx, kind, attention), part in zip(rows, parts):
+        seen[part] += 1
         its = items.get(tid, {})
-        out.append(TrialInfo(tid, idx, kind, bool(attention), part, number, of, its.get(0),
-                             tuple(its[k] for k in sorted(its) if k > 0)))
+        out.append(TrialInfo(tid, idx, kind, bool(attention), part, seen[part], totals[part],
+                             its.get(0), tuple(its[k] for k in sorted(its) if k > 0)))
     return Layout(trials=tuple(out), by_id={t.id: t for t in out})
 
 

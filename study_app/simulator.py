@@ -14,14 +14,14 @@ ids to methods).
 """
 from __future__ import annotations
 
-import http.client
+import asyncio
 import json
-import threading
 import time
 import uuid
 from concurrent.futures import ThreadPoolExecutor
 from urllib.parse import urlsplit
 
+import httptools
 import numpy as np
 
 from caristudy.errors import BadInput
@@ -29,63 +29,105 @@ from caristudy.errors import BadInput
 from .constants import ATTENTION_STATEMENT, GENDERS, METHODS
 
 RETRY_STATUSES = (429, 500, 502, 503, 504)
+READ_LIMIT = 2 ** 16  # bytes read from the socket at a time
+REQUEST_TIMEOUT_S = 30.0
 
 
 class _Gone(Exception):
     """The server stayed unreachable for longer than ``retry_for``."""
 
 
+class _Response:
+    """One HTTP response, filled in by httptools' parser callbacks."""
+
+    def __init__(self):
+        self.parser = httptools.HttpResponseParser(self)
+        self.body = []
+        self.keep_alive = True
+        self.complete = False
+
+    def on_headers_complete(self):
+        # llhttp answers this only while the message is being parsed
+        self.keep_alive = self.parser.should_keep_alive()
+
+    def on_body(self, chunk):
+        self.body.append(chunk)
+
+    def on_message_complete(self):
+        self.complete = True
+
+
 class Client:
-    """A keep-alive HTTP/1.1 client for one simulated participant."""
+    """A keep-alive HTTP/1.1 connection of one simulated participant.
 
-    def __init__(self, host, port, retry_for, latencies, lock):
+    All participants share one asyncio event loop: a thread per participant
+    cost the client three times the CPU per request (GIL hand-offs and
+    http.client's header parsing), CPU the server it measures then lacked.
+    """
+
+    def __init__(self, host, port, retry_for, latencies):
         self.host, self.port, self.retry_for = host, port, retry_for
-        self.conn = None
+        self.reader = self.writer = None
         self.token = None
-        self.latencies, self.lock = latencies, lock
+        self.latencies = latencies
         self.retries = 0
+        self._host_header = f"Host: {host}:{port}\r\n".encode()
 
-    def _connect(self):
-        self.conn = http.client.HTTPConnection(self.host, self.port, timeout=30)
+    def _encode(self, method, path, data):
+        head = [f"{method} {path} HTTP/1.1\r\n".encode(), self._host_header]
+        if self.token:
+            head.append(f"X-Participant-Token: {self.token}\r\n".encode())
+        if data is not None:
+            head.append(b"Content-Type: application/json\r\nContent-Length: %d\r\n" % len(data))
+        head.append(b"\r\n")
+        if data is not None:
+            head.append(data)
+        return b"".join(head)
 
-    def request(self, method, path, body=None, timed=False):
+    async def _exchange(self, raw):
+        if self.writer is None:
+            self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+        self.writer.write(raw)
+        res = _Response()
+        while not res.complete:
+            chunk = await self.reader.read(READ_LIMIT)
+            if not chunk:
+                raise ConnectionResetError("the server closed the connection")
+            res.parser.feed_data(chunk)
+        if not res.keep_alive:
+            self._drop()
+        return res.parser.get_status_code(), b"".join(res.body)
+
+    def _drop(self):
+        if self.writer is not None:
+            self.writer.close()
+        self.reader = self.writer = None
+
+    async def request(self, method, path, body=None, timed=False):
         """(status, json) of one request, retried while the server is unreachable."""
         deadline = time.monotonic() + self.retry_for
         delay = 0.05
         data = None if body is None else json.dumps(body).encode()
-        headers = {"Content-Type": "application/json"} if data is not None else {}
-        if self.token:
-            headers["X-Participant-Token"] = self.token
+        raw = self._encode(method, path, data)
         while True:
             try:
-                if self.conn is None:
-                    self._connect()
                 t0 = time.perf_counter()
-                self.conn.request(method, path, body=data, headers=headers)
-                res = self.conn.getresponse()
-                payload = res.read()
+                status, payload = await asyncio.wait_for(self._exchange(raw), REQUEST_TIMEOUT_S)
                 elapsed = time.perf_counter() - t0
-                if res.getheader("Connection", "").lower() == "close":
-                    self.conn.close()
-                    self.conn = None
-                if res.status not in RETRY_STATUSES:
+                if status not in RETRY_STATUSES:
                     if timed:
-                        with self.lock:
-                            self.latencies.append(elapsed)
-                    return res.status, (json.loads(payload) if payload else None)
-            except (OSError, http.client.HTTPException):
-                if self.conn is not None:
-                    self.conn.close()
-                self.conn = None
+                        self.latencies.append(elapsed)
+                    return status, (json.loads(payload) if payload else None)
+            except (OSError, asyncio.TimeoutError, httptools.HttpParserError):
+                self._drop()
             if time.monotonic() > deadline:
                 raise _Gone(f"{method} {path}: no answer for {self.retry_for:.0f} s")
             self.retries += 1
-            time.sleep(delay)
+            await asyncio.sleep(delay)
             delay = min(1.0, delay * 2)
 
     def close(self):
-        if self.conn is not None:
-            self.conn.close()
+        self._drop()
 
 
 def _manifest_methods(stimuli) -> dict:
@@ -101,14 +143,14 @@ def _resolve(url: str):
     return parts
 
 
-def _participant(i, ctx):
+async def _participant(i, ctx):
     rng = np.random.default_rng([ctx["seed"], i])
     model, methods_of = ctx["model"], ctx["methods_of"]
-    client = Client(ctx["host"], ctx["port"], ctx["retry_for"], ctx["latencies"], ctx["lock"])
+    client = Client(ctx["host"], ctx["port"], ctx["retry_for"], ctx["latencies"])
     base = ctx["base"]
     acked, stats = [], {"duplicates": 0, "conflicts": 0, "completed": False, "code": None}
     try:
-        status, body = client.request("POST", f"{base}/api/participants", {
+        status, body = await client.request("POST", f"{base}/api/participants", {
             "consent": True, "params": {"PROLIFIC_PID": f"sim-{ctx['seed']}-{i}",
                                         "SESSION_ID": uuid.uuid4().hex[:12]}})
         if status != 201:
@@ -117,7 +159,7 @@ def _participant(i, ctx):
         public_id = body["participant"]
         worths = model.participant_worths(list(METHODS), rng)
         remembered = {}  # image url -> the rank this participant gave it
-        status, st = client.request("GET", f"{base}/api/state")
+        status, st = 200, body["next"]  # enrolment answers with the first page
         while True:
             if status != 200 and status != 201:
                 raise RuntimeError(f"unexpected reply {status}: {st}")
@@ -127,9 +169,9 @@ def _participant(i, ctx):
             if phase == "demographics":
                 answer = {"age": int(rng.integers(18, 64)),
                           "gender": str(GENDERS[rng.integers(len(GENDERS))])}
-                status, st = client.request("POST", f"{base}/api/demographics", answer)
+                status, st = await client.request("POST", f"{base}/api/demographics", answer)
                 if status == 409:
-                    status, st = client.request("GET", f"{base}/api/state")
+                    status, st = await client.request("GET", f"{base}/api/state")
                 continue
             if phase not in ("practice", "ranking", "likert"):
                 break
@@ -158,7 +200,7 @@ def _participant(i, ctx):
                     order = rng.permutation(len(positions))
                     body["ranks"] = [int(r) + 1 for r in order]
                 remembered.update(zip(urls, body["ranks"]))
-            status, reply = client.request("POST", f"{base}/api/answers", body, timed=True)
+            status, reply = await client.request("POST", f"{base}/api/answers", body, timed=True)
             if status in (200, 201):
                 if reply["status"] == "duplicate":
                     stats["duplicates"] += 1
@@ -166,10 +208,10 @@ def _participant(i, ctx):
                 status, st = status, reply
             elif status == 409:
                 stats["conflicts"] += 1
-                status, st = client.request("GET", f"{base}/api/state")
+                status, st = await client.request("GET", f"{base}/api/state")
             else:
                 raise RuntimeError(f"answer refused ({status}): {reply}")
-        status, info = client.request("GET", f"{base}/api/completion")
+        status, info = await client.request("GET", f"{base}/api/completion")
         if status == 200:
             stats["completed"] = True
             stats["code"] = info["code"]
@@ -181,6 +223,40 @@ def _participant(i, ctx):
     stats["acked"] = acked
     stats["retries"] = client.retries
     return stats
+
+
+def _run_async(coro):
+    """Run ``coro`` to completion, also when called from inside an event loop
+    (Playwright's sync API runs one): then on a thread of its own."""
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return asyncio.run(coro)
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        return pool.submit(asyncio.run, coro).result()
+
+
+async def _probe(host, port, path, retry_for):
+    client = Client(host, port, retry_for, [])
+    try:
+        return await client.request("GET", path)
+    finally:
+        client.close()
+
+
+async def _run_all(participants, concurrency, ctx, bar):
+    """Participants 0..n-1, at most ``concurrency`` at a time, results in order."""
+    results = [None] * participants
+    todo = iter(range(participants))
+
+    async def worker():
+        for i in todo:  # a shared iterator: each index is taken once
+            results[i] = await _participant(i, ctx)
+            if bar:
+                bar.update()
+
+    await asyncio.gather(*(worker() for _ in range(min(concurrency, participants))))
+    return results
 
 
 def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, model=None,
@@ -221,9 +297,8 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
                        "manifest.csv>: the server never says which method an image shows")
     path = parts.path.rstrip("/")
     if "/s/" not in path + "/":
-        probe = Client(parts.hostname, parts.port or 80, min(retry_for, 10), [], threading.Lock())
-        status, body = probe.request("GET", f"{path}/api/studies")
-        probe.close()
+        status, body = _run_async(_probe(parts.hostname, parts.port or 80,
+                                         f"{path}/api/studies", min(retry_for, 10)))
         slugs = (body or {}).get("studies", []) if status == 200 else []
         if len(slugs) != 1:
             raise BadInput(f"{url} runs studies {slugs}: give the study URL "
@@ -231,21 +306,18 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
         path = f"{path}/s/{slugs[0]}"
     ctx = {"host": parts.hostname, "port": parts.port or 80, "base": path, "seed": seed,
            "model": model, "methods_of": methods_of, "retry_for": retry_for,
-           "latencies": [], "lock": threading.Lock(), "instructed": instructed_answer}
+           "latencies": [], "instructed": instructed_answer}
     t0 = time.perf_counter()
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=participants, desc="participants", unit="p")
-    results = []
-    with ThreadPoolExecutor(max_workers=concurrency) as pool:
-        for res in pool.map(lambda i: _participant(i, ctx), range(participants)):
-            results.append(res)
-            if bar:
-                bar.update()
-    if bar:
-        bar.close()
+    try:
+        results = _run_async(_run_all(participants, concurrency, ctx, bar))
+    finally:
+        if bar:
+            bar.close()
     wall = time.perf_counter() - t0
     lat = np.array(ctx["latencies"]) * 1000
     acked = [a for r in results for a in r["acked"]]

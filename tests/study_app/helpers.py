@@ -15,6 +15,7 @@ class Participant:
         assert r.status_code == 201, r.get_json()
         self.token = r.get_json()["token"]
         self.public_id = r.get_json()["participant"]
+        self.first_state = r.get_json()["next"]  # enrolment answers with the first page
         self.given = []  # (trial state, body) of every stored answer
 
     @property

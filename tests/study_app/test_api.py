@@ -203,6 +203,51 @@ def test_resume_after_reload_starts_at_first_unanswered(client):
     assert again["trial"]["id"] not in answered
 
 
+def test_enrolment_answers_with_the_state_get_state_gives(client):
+    p = Participant(client, params={"PROLIFIC_PID": "again"})
+    assert p.first_state == p.state()
+    assert p.first_state["phase"] == "demographics"
+    p.demographics()
+    st = p.answer(p.state())
+    # a second visit resumes: its enrolment reply is the resumed participant's state
+    r = client.post("/s/pilot/api/participants",
+                    json={"consent": True, "params": {"PROLIFIC_PID": "again"}})
+    assert r.status_code == 201 and r.get_json()["resumed"] is True
+    assert r.get_json()["next"] == st
+    assert r.get_json()["next"]["answered"] == 1
+
+
+def _wsgi_call(app, path, method="GET"):
+    from werkzeug.test import EnvironBuilder
+
+    env = EnvironBuilder(path=path, method=method).get_environ()
+    got = {}
+    body = app(env, lambda status, headers, exc_info=None: got.update(status=status,
+                                                                     headers=headers))
+    return body, got["status"], got["headers"]
+
+
+def test_every_reply_carries_the_security_headers_once_and_memory_bodies_go_as_one_chunk(
+        client, app):
+    p = Participant(client)
+    p.demographics()
+    image = p.state()["trial"]["items"][0]["url"]
+    for path in ("/s/pilot/", "/api/studies", "/s/pilot/api/state", "/s/pilot/api/nothing",
+                 "/nowhere", image):
+        body, status, headers = _wsgi_call(app, path)
+        names = [name.lower() for name, _ in headers]
+        for name in ("x-content-type-options", "referrer-policy", "x-frame-options"):
+            assert names.count(name) == 1, (path, headers)
+        if path == image:  # a file is streamed, not read into memory
+            assert not isinstance(body, list)
+            assert b"".join(body).startswith(b"\x89PNG")
+            body.close()
+        else:  # JSON and pages: one chunk, which Granian sends without calling back
+            assert isinstance(body, list) and len(body) == 1 and body[0], path
+    body, status, _ = _wsgi_call(app, "/s/pilot/", method="HEAD")
+    assert status.startswith("200") and body == []
+
+
 def test_decline_stores_nothing(client, db_path):
     before = table_counts(db_path)
     r = client.post("/s/pilot/consent", data={"choice": "decline", "PROLIFIC_PID": "zz"})

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import shutil
 import sqlite3
+import threading
 import time
 
 import pytest
@@ -86,3 +87,58 @@ def test_the_checkpoint_thread_never_recreates_a_removed_database(database, tmp_
     checkpointer.wrote()  # a new thread that finds no database
     assert _wait(lambda: not checkpointer.thread.is_alive(), timeout=10)
     assert not path.exists()
+
+
+# ------------------------------------------------------- kept connections
+def _dbapi(conn):
+    return conn.connection.dbapi_connection
+
+
+def test_a_thread_keeps_its_connections_between_transactions(database):
+    _, engine = database
+    with db.write_transaction(engine) as conn:
+        first_write = _dbapi(conn)
+    with db.write_transaction(engine) as conn:
+        assert _dbapi(conn) is first_write
+    with db.read_transaction(engine) as conn:
+        first_read = _dbapi(conn)
+        assert first_read is not first_write  # reads never hold BEGIN IMMEDIATE
+        with db.read_transaction(engine) as inner:  # nested: a connection of its own
+            assert _dbapi(inner) is not first_read
+    with db.read_transaction(engine) as conn:
+        assert _dbapi(conn) is first_read
+
+
+def test_a_failed_transaction_is_rolled_back_and_the_next_one_works(database):
+    _, engine = database
+    _write_rows(engine, 1)
+    with pytest.raises(RuntimeError):
+        with db.write_transaction(engine) as conn:
+            conn.exec_driver_sql("INSERT INTO settings (key, value) VALUES ('lost', 'v')")
+            raise RuntimeError("the request failed half-way")
+    with pytest.raises(Exception, match="UNIQUE"):
+        with db.write_transaction(engine) as conn:
+            conn.exec_driver_sql("INSERT INTO settings (key, value) VALUES ('k0', 'again')")
+    _write_rows(engine, 1, start=1)
+    with db.read_transaction(engine) as conn:
+        keys = [k for (k,) in conn.exec_driver_sql("SELECT key FROM settings WHERE key LIKE 'k%' "
+                                                   "OR key = 'lost' ORDER BY key")]
+    assert keys == ["k0", "k1"]
+
+
+def test_connections_of_threads_that_ended_are_closed(database):
+    _, engine = database
+    seen = []
+
+    def work():
+        with db.write_transaction(engine) as conn:
+            seen.append(conn)
+
+    first = threading.Thread(target=work)
+    first.start()
+    first.join()
+    assert not seen[0].closed
+    second = threading.Thread(target=work)
+    second.start()
+    second.join()
+    assert seen[0].closed and not seen[1].closed

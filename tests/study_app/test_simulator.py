@@ -2,7 +2,10 @@
 in the database exactly once."""
 from __future__ import annotations
 
+import asyncio
 import sqlite3
+import threading
+import time
 
 import pytest
 
@@ -52,3 +55,36 @@ def test_base_url_and_bad_arguments(live, db_path):
         run(live.url, participants=1, model=PreferenceModel.planted("edfm"))
     with pytest.raises(BadInput, match="must be http"):
         run("ftp://x", participants=1)
+
+
+def test_participants_ride_out_a_server_crash_and_every_answer_is_stored_once(live, db_path):
+    result = {}
+    sim = threading.Thread(target=lambda: result.update(run(
+        live.url + "/s/pilot/", participants=20, concurrency=2, seed=8, retry_for=30)))
+    sim.start()
+    deadline = time.monotonic() + 30
+    while len(stored(db_path)) < 20 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    live.kill()  # SIGKILL mid-run: replies in flight are lost
+    time.sleep(0.5)
+    live.start()
+    sim.join(90)
+    assert result["errors"] == [] and result["completed"] == 20
+    assert result["retries"] > 0  # the crash did hit the participants
+    rows = stored(db_path)
+    assert len(rows) == 20 * 19
+    assert sorted(rows) == sorted(result["acknowledged"])
+
+
+def test_runs_from_inside_a_running_event_loop(live):
+    # Playwright's sync API, for one, runs an event loop in the calling thread
+    # (a thread of the test's own: the browser tests may have left one in this one)
+    summary = {}
+
+    async def inside():
+        summary.update(run(live.url + "/s/pilot/", participants=2, concurrency=2, seed=5))
+
+    thread = threading.Thread(target=asyncio.run, args=(inside(),))
+    thread.start()
+    thread.join(60)
+    assert summary["errors"] == [] and summary["completed"] == 2
