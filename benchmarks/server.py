@@ -7,12 +7,14 @@
 2. Runs the simulator again and SIGKILLs the whole server mid-run, restarts
    it, lets the participants resume: every acknowledged answer must be in the
    database exactly once.
-3. Runs, on the same server stack and under the same load (same client, same
-   concurrency, same number of requests), a bare Flask endpoint doing one
-   SQLite insert per request, and prints our throughput as a ratio of it.
+3. Right after each steady-load round (3 by default), runs a bare Flask
+   endpoint doing one SQLite insert per request on the same server stack and
+   under the same load (same client, same concurrency, same number of
+   requests), and prints our throughput as a ratio of it, per round and the
+   median.
 
 Usage: python benchmarks/server.py [--participants 200] [--concurrency 50]
-       [--workers 2] [--threads 1]
+       [--workers 2] [--threads 1] [--rounds 3]
 """
 from __future__ import annotations
 
@@ -184,14 +186,34 @@ def bare_load(url, requests_total, concurrency):
             "p99": float(np.percentile(lat, 99))}
 
 
+def start_bare(tmp, workers, threads):
+    bare_db = tmp / "bare.db"
+    con = sqlite3.connect(bare_db)
+    con.execute("pragma journal_mode=wal")
+    con.execute("create table answers (id integer primary key, submission_id text unique, "
+                "payload text)")
+    con.close()
+    url = f"http://127.0.0.1:{free_port()}"
+    proc = start([sys.executable, "-m", "granian", "--interface", "wsgi", "--factory",
+                  "--working-dir", str(ROOT / "benchmarks"), "--workers", str(workers),
+                  "--blocking-threads", str(threads), "--runtime-mode", "st",
+                  "--host", "127.0.0.1", "--port", url.rsplit(":", 1)[1], "server:bare_app"],
+                 url, env={"BENCH_BARE_DB": str(bare_db)})
+    return proc, url
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--participants", type=int, default=200)
     ap.add_argument("--concurrency", type=int, default=50)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="steady-load rounds, each followed at once by the bare endpoint's")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    import numpy as np
+
     from study_app.simulator import run
 
     tmp = Path(tempfile.mkdtemp(prefix="caristudy-bench-"))
@@ -205,24 +227,52 @@ def main():
     print(f"server: Granian, {args.workers} worker(s) x {args.threads} thread(s), SQLite WAL "
           f"({db}); {os.cpu_count()} CPU cores; {args.concurrency} concurrent participants")
 
-    # 1. steady load
+    # 1. steady load, each round followed at once by the bare endpoint under the
+    # same client and load: the machine's speed drifts, so the ratio's two halves
+    # are measured seconds apart
     proc = start(serve_cmd(study, db, port, args.workers, args.threads), url)
+    bproc, burl = start_bare(tmp, args.workers, args.threads)
+    rounds = []
     try:
-        s1 = run(url + "/s/bench/", participants=args.participants, concurrency=args.concurrency,
-                 seed=args.seed, progress=False)
+        for r in range(args.rounds):
+            s = run(url + "/s/bench/", participants=args.participants,
+                    concurrency=args.concurrency, seed=args.seed + r, progress=False)
+            bare = bare_load(burl, s["answers_acknowledged"], args.concurrency)
+            rounds.append((s, bare))
     finally:
         stop(proc)
-    c1 = check_db(db, s1["acknowledged"])
-    report("steady load", s1, c1)
+        stop(bproc)
+    acknowledged = [a for s, _ in rounds for a in s["acknowledged"]]
+    c1 = check_db(db, acknowledged)
+    print(f"\n== steady load, {args.rounds} round(s) of {args.participants} participants, "
+          "each followed by the bare Flask endpoint (one SQLite insert per request, "
+          "same stack, same client, same number of requests)")
+    print("round   answers/s  p50 / p99 ms      bare req/s  p50 / p99 ms     ratio")
+    for r, (s, bare) in enumerate(rounds, start=1):
+        lat = s["latency_ms"]
+        print(f"{r:5d}   {s['answers_per_s']:9.0f}  {lat['p50']:5.1f} / {lat['p99']:5.1f}    "
+              f"{bare['rps']:10.0f}  {bare['p50']:5.1f} / {bare['p99']:5.1f}    "
+              f"{s['answers_per_s'] / bare['rps']:.2f}x")
+    med = lambda xs: float(np.median(xs))  # noqa: E731
+    print(f"median  {med([s['answers_per_s'] for s, _ in rounds]):9.0f}  "
+          f"{med([s['latency_ms']['p50'] for s, _ in rounds]):5.1f} / "
+          f"{med([s['latency_ms']['p99'] for s, _ in rounds]):5.1f}    "
+          f"{med([b['rps'] for _, b in rounds]):10.0f}  {med([b['p50'] for _, b in rounds]):5.1f}"
+          f" / {med([b['p99'] for _, b in rounds]):5.1f}    "
+          f"{med([s['answers_per_s'] / b['rps'] for s, b in rounds]):.2f}x")
+    errors = [e for s, _ in rounds for e in s["errors"]]
+    print(f"errors {len(errors)} {errors[:3]}; client retries "
+          f"{sum(s['retries'] for s, _ in rounds)}")
+    print(f"lost / duplicated        {c1['lost']} / {c1['duplicated']}  (stored rows {c1['stored']})")
 
     # 2. SIGKILL mid-run, restart, resume
     result = {}
     proc = start(serve_cmd(study, db, port, args.workers, args.threads), url)
     sim = threading.Thread(target=lambda: result.update(run(
         url + "/s/bench/", participants=args.participants, concurrency=args.concurrency,
-        seed=args.seed + 1, retry_for=60)))
+        seed=args.seed + 1000, retry_for=60)))
     sim.start()
-    time.sleep(max(0.5, s1["wall_s"] / 3))
+    time.sleep(max(0.5, rounds[0][0]["wall_s"] / 3))
     stop(proc, signal.SIGKILL)
     killed_at = time.perf_counter()
     time.sleep(1.0)
@@ -230,35 +280,13 @@ def main():
     print(f"\nserver SIGKILLed and restarted ({time.perf_counter() - killed_at:.1f} s down)")
     sim.join()
     stop(proc)
-    c2 = check_db(db, s1["acknowledged"] + result["acknowledged"])
-    report("SIGKILL mid-run + restart (both runs checked)", result, c2)
+    c2 = check_db(db, acknowledged + result["acknowledged"])
+    report("SIGKILL mid-run + restart (all runs checked)", result, c2)
 
-    # 3. bare endpoint on the same stack
-    bare_db = tmp / "bare.db"
-    con = sqlite3.connect(bare_db)
-    con.execute("pragma journal_mode=wal")
-    con.execute("create table answers (id integer primary key, submission_id text unique, payload text)")
-    con.close()
-    bport = free_port()
-    burl = f"http://127.0.0.1:{bport}"
-    bproc = start([sys.executable, "-m", "granian", "--interface", "wsgi", "--factory",
-                   "--working-dir", str(ROOT / "benchmarks"), "--workers", str(args.workers),
-                   "--blocking-threads", str(args.threads), "--runtime-mode", "st",
-                   "--host", "127.0.0.1", "--port", str(bport), "server:bare_app"],
-                  burl, env={"BENCH_BARE_DB": str(bare_db)})
-    try:
-        bare = bare_load(burl, s1["answers_acknowledged"], args.concurrency)
-    finally:
-        stop(bproc)
-    print(f"\n== bare Flask endpoint, one SQLite insert per request (same stack, same client)")
-    print(f"requests per second      {bare['rps']:.0f}")
-    print(f"latency p50/p99          {bare['p50']:.1f} ms / {bare['p99']:.1f} ms")
-    ratio = s1["answers_per_s"] / bare["rps"]
-    print(f"\nratio study/bare         {ratio:.2f}x")
     ok = (c1["lost"] == c1["duplicated"] == 0 and c2["lost"] == c2["duplicated"] == 0
-          and not s1["errors"] and not result["errors"])
-    print("integrity                " + ("OK: every acknowledged answer stored exactly once"
-                                         if ok else "FAILED"))
+          and not errors and not result["errors"])
+    print("\nintegrity                " + ("OK: every acknowledged answer stored exactly once"
+                                           if ok else "FAILED"))
     return 0 if ok else 1
 
 

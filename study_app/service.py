@@ -309,6 +309,10 @@ _SQL_FINISH_LIKERT = _Sql("SELECT l.statement, l.score FROM likert_values l "
                           "JOIN answers a ON a.id = l.answer_id WHERE a.participant_id = :p")
 _SQL_DEMOGRAPHICS = _Sql("UPDATE participants SET age = :age, gender = :gender, "
                          "demographics_done = :done, last_seen_at = :now WHERE id = :id")
+_SQL_COMPLETE = _Sql("UPDATE participants SET progress = :new, last_seen_at = :now, "
+                     "status = :status, completed_at = :now, completion_code = :code, "
+                     "attention_passed = :attention, retest_tau = :tau, flags = :flags, "
+                     "excluded_reason = :reason WHERE id = :id AND progress = :old")
 _SQL_PROGRESS = _Sql("UPDATE participants SET progress = :new, last_seen_at = :now "
                      "WHERE id = :id AND progress = :old")
 
@@ -530,10 +534,10 @@ def _submit(conn, study, token, ans, cache):
         conn, [{"a": answer_id, "k": k, "v": v} for k, v in values.items()])
     done = p.progress + 1 == p.n_trials
     if done:
-        changes = dict(progress=p.progress + 1, last_seen_at=now, **_finish(conn, study, p, now))
-        moved = conn.execute(update(participants).where(
-            participants.c.id == p.id, participants.c.progress == p.progress)
-            .values(**changes)).rowcount
+        changes = _finish(conn, study, p)
+        moved = _SQL_COMPLETE.execute(conn, dict(
+            changes, new=p.progress + 1, now=_db_time(conn, now), id=p.id,
+            old=p.progress)).rowcount
         p.status, p.completed_at = changes["status"], now
     else:
         moved = _SQL_PROGRESS.execute(conn, {"new": p.progress + 1, "now": _db_time(conn, now),
@@ -544,8 +548,9 @@ def _submit(conn, study, token, ans, cache):
     return {"status": "stored", "trial_id": trial.id, "completed": done}, p, layout
 
 
-def _finish(conn, study, p, now) -> dict:
-    """Quality checks and exclusion rules once the last answer is in."""
+def _finish(conn, study, p) -> dict:
+    """Quality checks and exclusion rules once the last answer is in: the
+    columns of :data:`_SQL_COMPLETE`."""
     rank_rows = _SQL_FINISH_RANKS.execute(conn, {"p": p.id, "k1": RANKING,
                                                  "k2": REPEAT}).fetchall()
     rts = {idx: rt for idx, kind, _, rt, _, _ in rank_rows if kind == RANKING}
@@ -563,10 +568,9 @@ def _finish(conn, study, p, now) -> dict:
     q = assess(study, ranking_rts=list(rts.values()), likert_scores=scores,
                attention_answer=att[0] if att else None,
                first_ranks=first, repeat_ranks=second)
-    return dict(status=EXCLUDED if q.excluded else COMPLETED, completed_at=now,
-                completion_code=new_code(study), attention_passed=q.attention_passed,
-                retest_tau=q.retest_tau, flags=",".join(q.flags),
-                excluded_reason="; ".join(q.excluded))
+    return dict(status=EXCLUDED if q.excluded else COMPLETED, code=new_code(study),
+                attention=q.attention_passed, tau=q.retest_tau, flags=",".join(q.flags),
+                reason="; ".join(q.excluded))
 
 
 # ------------------------------------------------------------ other steps
