@@ -3,13 +3,16 @@
 ``create_app(config)`` builds a Flask app serving one or more studies (each
 under ``/s/<slug>/``) and the admin pages (``/admin/``) on one database.
 Without ``config`` it reads the environment, so that a WSGI server can run
-it directly (this is what ``caristudy serve`` does, with Granian)::
+it directly; ``serve_app()`` does that and also takes what start-up built out
+of the garbage collector's sight (this is what ``caristudy serve`` runs, with
+Granian)::
 
     DATABASE_URL=study.db CARISTUDY_STUDY=examples/study.toml \\
-        granian --interface wsgi --factory --workers 2 study_app:create_app
+        granian --interface wsgi --factory --workers 2 study_app.app:serve_app
 """
 from __future__ import annotations
 
+import gc
 import os
 import secrets
 from dataclasses import dataclass
@@ -239,4 +242,19 @@ def create_app(config: dict | None = None) -> Flask:
             return jsonify(error=message), exc.code
         return render_template("error.html", code=exc.code, message=exc.description), exc.code
 
+    return app
+
+
+def serve_app() -> Flask:
+    """The app of a server worker: :func:`create_app` from the environment.
+
+    Start-up leaves ~125,000 long-lived objects (Flask, SQLAlchemy, NumPy,
+    the study), and every full collection of the garbage collector walks them
+    all: ~100 ms during which the worker answers nobody.  Frozen here, after
+    start-up, they are never walked again; what requests allocate is
+    collected as before.
+    """
+    app = create_app()
+    gc.collect()
+    gc.freeze()
     return app

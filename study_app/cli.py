@@ -82,7 +82,7 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, de
     if dev:
         create_app(config).run(host=host, port=port, threaded=True)
         return
-    # the workers build the same app with create_app() from the environment
+    # the workers build the same app with serve_app() (create_app()) from the environment
     from .db import database_url
 
     os.environ.update(config_environment(database_url(url), studies, stimuli, MIGRATE=False,
@@ -90,7 +90,7 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, de
     from granian import Granian
     from granian.constants import Interfaces, RuntimeModes
 
-    Granian("study_app:create_app", factory=True, interface=Interfaces.WSGI, address=host,
+    Granian("study_app.app:serve_app", factory=True, interface=Interfaces.WSGI, address=host,
             port=port, workers=workers, blocking_threads=threads,
             runtime_mode=RuntimeModes.st, respawn_failed_workers=True,
             log_access=False).serve()

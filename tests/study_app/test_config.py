@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import csv
+import json
+import os
 import shutil
 import subprocess
 import sys
@@ -153,3 +155,21 @@ def test_the_server_environment_gives_the_workers_the_same_configuration(
         "DATABASE_URL": "sqlite:///" + str(tmp_path / "s.db"),
         "STUDIES": [str(Path(study).resolve())], "STIMULI": str(Path(stimulus_dir).resolve()),
         "SESSION_COOKIE_SECURE": True, "MIGRATE": False}
+
+
+def test_a_server_worker_builds_its_app_from_the_environment_and_freezes_start_up(
+        tmp_path, stimulus_dir):
+    # in a process of its own: a frozen heap is never collected
+    from study_app.app import config_environment
+
+    study = write_study(tmp_path, stimulus_dir)
+    env = config_environment("sqlite:///" + str(tmp_path / "s.db"), [study], stimulus_dir)
+    code = ("import gc, json; from study_app.app import serve_app; app = serve_app(); "
+            "r = app.test_client().get('/api/studies'); "
+            "print(json.dumps([r.status_code, r.get_json(), gc.get_freeze_count()]))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                         env=dict(os.environ, **env), timeout=120)
+    assert res.returncode == 0, res.stderr
+    status, body, frozen = json.loads(res.stdout.strip().splitlines()[-1])
+    assert status == 200 and body == {"studies": ["pilot"]}
+    assert frozen > 10000  # Flask, SQLAlchemy, the study: out of the collector's sight
