@@ -57,6 +57,13 @@ class _Response:
         self.complete = True
 
 
+async def _with_timeout(coro, seconds):
+    if hasattr(asyncio, "timeout"):  # Python 3.11: no task per request, unlike wait_for
+        async with asyncio.timeout(seconds):
+            return await coro
+    return await asyncio.wait_for(coro, seconds)
+
+
 class Client:
     """A keep-alive HTTP/1.1 connection of one simulated participant.
 
@@ -112,7 +119,7 @@ class Client:
         while True:
             try:
                 t0 = time.perf_counter()
-                status, payload = await asyncio.wait_for(self._exchange(raw), REQUEST_TIMEOUT_S)
+                status, payload = await _with_timeout(self._exchange(raw), REQUEST_TIMEOUT_S)
                 elapsed = time.perf_counter() - t0
                 if status not in RETRY_STATUSES:
                     if timed:
