@@ -143,14 +143,13 @@ def _insert_participant(conn, study, seq, token, fields, user_agent):
     # per-row work on the ~100 trial and item rows was most of an enrolment
     pid = _insert_sql("participants", tuple(row), returning="id").execute(conn, row).fetchone()[0]
     _SQL_TRIAL.executemany(conn, [
-        {"p": pid, "idx": i, "kind": t.kind, "number": t.number, "identity": t.identity,
-         "method": t.method, "repeat_of": t.repeat_of, "attention": t.attention}
+        (pid, i, t.kind, t.number, t.identity, t.method, t.repeat_of, t.attention)
         for i, t in enumerate(plan.trials)])
     ids = [r[0] for r in _SQL_TRIAL_IDS.execute(conn, {"p": pid}).fetchall()]
     if len(ids) != len(plan.trials):
         raise RuntimeError(f"participant {pid}: {len(ids)} trial rows, {len(plan.trials)} planned")
     _SQL_ITEM.executemany(conn, [
-        {"t": tid, "pos": pos, "img": img.image_id, "identity": img.identity, "method": img.method}
+        (tid, pos, img.image_id, img.identity, img.method)
         for tid, t in zip(ids, plan.trials) for pos, img in t.items])
     return pid, ids, plan
 
@@ -249,8 +248,8 @@ class _Sql:
     server time otherwise."""
 
     def __init__(self, sql: str):
-        self.sqlite = sql
-        self.pyformat = re.sub(r":(\w+)", r"%(\1)s", sql)
+        self.sqlite = sql  # ":name" (dict rows) or "?" (tuple rows, cheaper to bind in bulk)
+        self.pyformat = re.sub(r":(\w+)", r"%(\1)s", sql).replace("?", "%s")
 
     def cursor(self, conn):
         cur = conn.connection.dbapi_connection.cursor()
@@ -295,11 +294,10 @@ _SQL_BY_EXTERNAL = _Sql("SELECT id, public_id FROM participants "
                         "WHERE study = :s AND external_id = :e")
 _SQL_NEXT_SEQ = _Sql("SELECT COALESCE(MAX(seq) + 1, 0) FROM participants WHERE study = :s")
 _SQL_TRIAL = _Sql("INSERT INTO trials (participant_id, idx, kind, number, identity, method, "
-                  "repeat_of, attention) VALUES (:p, :idx, :kind, :number, :identity, :method, "
-                  ":repeat_of, :attention)")
+                  "repeat_of, attention) VALUES (?, ?, ?, ?, ?, ?, ?, ?)")
 _SQL_TRIAL_IDS = _Sql("SELECT id FROM trials WHERE participant_id = :p ORDER BY idx")
 _SQL_ITEM = _Sql("INSERT INTO trial_items (trial_id, position, image_id, identity, method) "
-                 "VALUES (:t, :pos, :img, :identity, :method)")
+                 "VALUES (?, ?, ?, ?, ?)")
 _SQL_FINISH_RANKS = _Sql(
     "SELECT t.idx, t.kind, t.repeat_of, a.rt_ms, i.method, r.rank FROM trials t "
     "JOIN answers a ON a.trial_id = t.id JOIN rank_values r ON r.answer_id = a.id "
