@@ -182,5 +182,7 @@ class PreferenceModel:
     def likert(self, method: str, statement: str, rng: np.random.Generator) -> int:
         """Sample one Likert score in 1..5."""
         mu = self.likert_mean.get(statement, {}).get(method, 3.0)
-        score = int(np.rint(rng.normal(mu, self.likert_sd)))
-        return int(np.clip(score, LIKERT_MIN, LIKERT_MAX))
+        # round() rounds half to even, as np.rint does; scalar NumPy calls cost
+        # the live simulator ~50 us a score
+        score = round(float(rng.normal(mu, self.likert_sd)))
+        return min(max(score, LIKERT_MIN), LIKERT_MAX)
