@@ -170,8 +170,6 @@ class _LazySessionInterface(SecureCookieSessionInterface):
         # walks the whole WSGI environ
         if self.get_cookie_name(app) not in request.environ.get("HTTP_COOKIE", ""):
             return self.session_class()
-        if not request.cookies.get(self.get_cookie_name(app)):
-            return self.session_class()
         return super().open_session(app, request)
 
 

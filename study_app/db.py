@@ -272,14 +272,10 @@ class _KeptConnections:
 
 @contextlib.contextmanager
 def _transaction(engine: Engine, immediate: bool):
-    if engine.dialect.name != "sqlite":
-        with engine.connect() as conn, conn.begin():
-            yield conn
-        return
-    kept = _KeptConnections.of(engine)
-    conn = kept.get(immediate)
-    if conn is None:  # nested in another transaction of this thread: a pooled connection
-        with kept.engines[immediate].connect() as conn, conn.begin():
+    kept = _KeptConnections.of(engine) if engine.dialect.name == "sqlite" else None
+    conn = kept.get(immediate) if kept is not None else None
+    if conn is None:  # PostgreSQL, or nested in another transaction of this thread: the pool
+        with (kept.engines[immediate] if kept else engine).connect() as conn, conn.begin():
             yield conn
         return
     try:

@@ -57,11 +57,12 @@ class _Response:
         self.complete = True
 
 
-async def _with_timeout(coro, seconds):
-    if hasattr(asyncio, "timeout"):  # Python 3.11: no task per request, unlike wait_for
+if hasattr(asyncio, "timeout"):  # Python 3.11: no task per request, unlike wait_for
+    async def _with_timeout(coro, seconds):
         async with asyncio.timeout(seconds):
             return await coro
-    return await asyncio.wait_for(coro, seconds)
+else:
+    _with_timeout = asyncio.wait_for
 
 
 class Client:

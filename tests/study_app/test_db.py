@@ -1,4 +1,5 @@
-"""SQLite storage details: WAL checkpoints in the background, off the write lock."""
+"""SQLite storage details: WAL checkpoints in the background, off the write lock,
+and the connections each thread keeps between transactions."""
 from __future__ import annotations
 
 import shutil
