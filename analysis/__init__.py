@@ -26,7 +26,7 @@ _EXPORTS = {
     "analysis.likert": ["analyze_statement", "likert_means"],
     "analysis.plackett_luce": ["fit_plackett_luce"],
     "analysis.preference": ["PreferenceModel"],
-    "analysis.simulate": ["simulate_tables", "write_tables"],
+    "analysis.synthetic": ["simulate_tables", "write_tables"],
     "analysis.power": ["power_curve", "fit_model"],
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}

@@ -1,7 +1,7 @@
 """Study answers: read the export CSVs (or a database) and validate them.
 
 The three tables follow the export contract of ../shared/DESIGN.md.  Every
-problem found is a :class:`caristudy.errors.BadInput` naming the file, the
+problem found is a :class:`caristudy_common.errors.BadInput` naming the file, the
 line (1 = header) and what is wrong.  Validation is vectorised: 10,000
 participants (600,000 ranking rows) take well under a second.
 """
@@ -17,7 +17,7 @@ import pandas as pd
 from analysis.constants import (CSV_COLUMNS, LIKERT_FILE, LIKERT_MAX, LIKERT_MIN, METHODS,
                                 PARTICIPANTS_FILE, RANKINGS_FILE, STATEMENTS, STATUSES,
                                 TABLE_FILES)
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 # Columns read as text, so that ids such as "007" keep their spelling.
 _TEXT_COLUMNS = ("participant", "identity", "method", "statement", "status",
@@ -86,23 +86,6 @@ def read_csv_dir(folder) -> dict:
         except (pd.errors.ParserError, UnicodeDecodeError) as exc:
             raise BadInput(f"{path}: not a readable CSV file ({str(exc).strip()})") from None
     return tables
-
-
-def load_db(db: str, study: str | None = None) -> dict:
-    """The export tables of a study database (SQLAlchemy URL or SQLite path).
-
-    Delegates to ``study_app.export.load_tables(db, include_all=False)``
-    (completed participants only), for one study slug if given.
-    """
-    try:
-        from study_app.export import load_tables
-    except ImportError as exc:
-        raise BadInput(f"--db needs the study app's exporter (study_app.export.load_tables), "
-                       f"which cannot be imported: {exc}; export the CSVs with "
-                       f"`caristudy export --db DB --out DIR` and use --data DIR") from None
-    if study is None:
-        return load_tables(db, include_all=False)
-    return load_tables(db, include_all=False, study=study)
 
 
 # --------------------------------------------------------------------------- validation
@@ -326,12 +309,21 @@ def select_study(tables: dict, study: str | None, source: str = "") -> dict:
             for k, df in tables.items()}
 
 
-def load(data_dir=None, db=None, study: str | None = None) -> StudyData:
-    """Read and validate a study's answers from a CSV folder or a database."""
-    if (data_dir is None) == (db is None):
+def load(data_dir=None, tables=None, study: str | None = None, source: str | None = None) -> StudyData:
+    """Read and validate a study's answers from a CSV folder or from export tables.
+
+    Parameters
+    ----------
+    data_dir : path of a folder with the export CSVs, or None
+    tables : dict with the ``rankings``, ``likert`` and ``participants`` DataFrames
+        (as the study app's exporter returns them), or None
+    study : keep only this study slug when the tables hold several
+    source : how errors name ``tables`` (e.g. the database URL)
+    """
+    if (data_dir is None) == (tables is None):
         raise BadInput("give exactly one of --data DIR or --db DB")
     if data_dir is not None:
-        tables = select_study(read_csv_dir(data_dir), study, str(data_dir))
-        return validate(tables, source=str(data_dir))
-    tables = select_study(load_db(db, study), study, str(db))
-    return validate(tables, source=str(db))
+        source = str(data_dir)
+        tables = read_csv_dir(data_dir)
+    source = source or "<tables>"
+    return validate(select_study(tables, study, source), source=source)

@@ -24,7 +24,7 @@ import pandas as pd
 
 from analysis.constants import COMPLETED, STATUSES
 from analysis.data import StudyData
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 ATTENTION_PREFIX = "attention"
 RETEST_COLUMN = "retest_tau"

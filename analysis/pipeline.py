@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from caristudy.jsonable import jsonable
+from caristudy_common.jsonable import jsonable
 
 from analysis.constants import (ALPHA, FIGURES_DIR, REPORT_FILE, STATEMENTS, STATS_FILE,
                                 TABLES_DIR, TOP_K)
@@ -26,7 +26,7 @@ from analysis.plackett_luce import fit_plackett_luce
 from analysis.rankings import (average_ranks, by_identity, family, identity_method_means,
                                per_participant, position_bias, rank_cube, rank_distribution,
                                top_k_counts)
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 MIN_PARTICIPANTS = 2
 
@@ -305,12 +305,12 @@ def write_outputs(result: AnalysisResult, out, figures: bool = True) -> dict:
             "tables": table_paths}
 
 
-def analyze(data_dir=None, db=None, out=None, rules: ExclusionRules | None = None,
-            figures: bool = True) -> AnalysisResult:
-    """Load, analyse and (if ``out`` is given) write everything."""
+def analyze(data_dir=None, tables=None, out=None, rules: ExclusionRules | None = None,
+            figures: bool = True, source: str | None = None) -> AnalysisResult:
+    """Load (a CSV folder, or export tables), analyse and (if ``out`` is given) write everything."""
     from analysis.data import load
     t = time.perf_counter()
-    data = load(data_dir=data_dir, db=db)
+    data = load(data_dir=data_dir, tables=tables, source=source)
     load_s = time.perf_counter() - t
     result = run_analysis(data, rules)
     result.timings["load"] = load_s

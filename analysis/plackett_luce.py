@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 import scipy.stats as st
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 PL_COLUMNS = ["method", "worth", "ci_low", "ci_high", "log_worth", "se", "p_first"]
 _MAX_ITER = 100

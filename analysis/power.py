@@ -21,7 +21,7 @@ from analysis.plackett_luce import fit_plackett_luce
 from analysis.preference import PreferenceModel
 from analysis.rankings import rank_cube
 from analysis.stats import friedman_batch
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 POWER_COLUMNS = ["participants", "power", "se", "ci_low", "ci_high", "n_sims"]
 # Elements (participants x trials x methods) simulated per batch: bounds memory.

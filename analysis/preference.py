@@ -15,7 +15,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from analysis.constants import LIKERT_MAX, LIKERT_MIN, METHODS, STATEMENTS
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 __all__ = ["PreferenceModel", "METHODS", "STATEMENTS", "LIKERT_MIN", "LIKERT_MAX"]
 

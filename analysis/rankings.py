@@ -15,7 +15,7 @@ import pandas as pd
 
 from analysis.constants import ALPHA, METHODS
 from analysis.stats import friedman, friedman_batch, holm, kendall_w, pairwise_wilcoxon
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 
 @dataclass

@@ -26,7 +26,7 @@ import pingouin as pg
 import scipy.stats as st
 
 from analysis.constants import WILCOXON_DECIMALS, WILCOXON_EXACT_BELOW
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 FRIEDMAN_COLUMNS = ["chi2", "df", "p", "kendall_w", "n", "k"]
 POSTHOC_COLUMNS = ["a", "b", "n", "W", "p", "p_holm", "rbc", "method", "median_diff"]

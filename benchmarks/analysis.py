@@ -26,7 +26,7 @@ import scipy.stats as st  # noqa: E402
 
 from analysis.pipeline import analyze  # noqa: E402
 from analysis.preference import PreferenceModel  # noqa: E402
-from analysis.simulate import simulate_tables, write_tables  # noqa: E402
+from analysis.synthetic import simulate_tables, write_tables  # noqa: E402
 from analysis.stats import friedman_batch  # noqa: E402
 
 TARGETS_S = {1000: 3.0, 10000: 10.0}  # with figures

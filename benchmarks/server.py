@@ -158,7 +158,7 @@ def bare_load(url, requests_total, concurrency):
 
     import numpy as np
 
-    from study_app.simulator import Client
+    from caristudy.simulator import Client
 
     host, port = url.split("//")[1].split(":")
     latencies = []
@@ -214,7 +214,7 @@ def main():
     args = ap.parse_args()
     import numpy as np
 
-    from study_app.simulator import run
+    from caristudy.simulator import run
 
     tmp = Path(tempfile.mkdtemp(prefix="caristudy-bench-"))
     make_stimuli(tmp / "stimuli")

@@ -1,13 +1,9 @@
-"""caricature-study: the product's front door.
+"""caricature-study: the command line and the wiring between the parts.
 
-Public API
-----------
-BadInput   -- exception for invalid user input (the CLI turns it into exit code 2)
-cache_dir  -- where derived data is cached (``CARISTUDY_CACHE`` overrides)
-writable_folder -- create an output folder or raise BadInput naming it
+This package sits above generators, stimuli, study_app and analysis: it may
+import all of them, and none of them imports it.  Shared plumbing lives below
+them in ``caristudy_common``.
 """
-from caristudy.errors import BadInput
-from caristudy.paths import cache_dir, repo_root, writable_folder
+from caristudy_common import __version__
 
-__version__ = "0.1.0"
-__all__ = ["BadInput", "cache_dir", "repo_root", "writable_folder", "__version__"]
+__all__ = ["__version__"]

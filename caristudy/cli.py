@@ -1,9 +1,9 @@
 """The ``caristudy`` command.
 
-Each area owns its subcommands in its own package (``generators.cli``,
-``stimuli.cli``, ``study_app.cli``, ``analysis.cli``); this module only lists
-them and loads each one when it is used, so ``caristudy --help`` stays fast and
-a missing optional dependency only affects its own command.
+The subcommands live in ``caristudy.commands`` (one module per area, above
+the four parts it wires together); this module only lists them and loads each
+one when it is used, so ``caristudy --help`` stays fast and a missing optional
+dependency only affects its own command.
 """
 from __future__ import annotations
 
@@ -13,22 +13,22 @@ import sys
 
 import click
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 # name -> "module:attribute" of a click command or group.
 SUBCOMMANDS: dict[str, str] = {
-    "faces": "generators.faces.cli:faces",
-    "generate": "generators.cli:generate",
-    "deep": "generators.deep.cli:deep",
-    "stimuli": "stimuli.cli:stimuli",
-    "serve": "study_app.cli:serve",
-    "admin": "study_app.cli:admin",
-    "export": "study_app.cli:export",
-    "simulate": "analysis.cli:simulate",
-    "analyze": "analysis.cli:analyze",
-    "power": "analysis.cli:power",
-    "studio": "stimuli.studio.cli:studio",
-    "expressions": "generators.expressions.cli:expressions",
+    "faces": "caristudy.commands.faces:faces",
+    "generate": "caristudy.commands.generate:generate",
+    "deep": "caristudy.commands.deep:deep",
+    "stimuli": "caristudy.commands.stimuli:stimuli",
+    "serve": "caristudy.commands.study:serve",
+    "admin": "caristudy.commands.study:admin",
+    "export": "caristudy.commands.study:export",
+    "simulate": "caristudy.commands.analysis:simulate",
+    "analyze": "caristudy.commands.analysis:analyze",
+    "power": "caristudy.commands.analysis:power",
+    "studio": "caristudy.commands.studio:studio",
+    "expressions": "caristudy.commands.expressions:expressions",
     "demo": "caristudy.demo:demo",
 }
 

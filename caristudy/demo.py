@@ -20,8 +20,8 @@ from pathlib import Path
 
 import click
 
-from caristudy.errors import BadInput
-from caristudy.paths import repo_root
+from caristudy_common.errors import BadInput
+from caristudy_common.paths import repo_root
 
 SERVER_START_TIMEOUT_S = 90
 PASSWORD_FILE = "admin_password.txt"
@@ -172,7 +172,7 @@ def _simulate_and_analyse(url: str, n: int, prefer, out: Path, db: Path, slug: s
     from analysis.pipeline import analyze
     from analysis.preference import PreferenceModel
     from study_app.export import export
-    from study_app.simulator import run
+    from caristudy.simulator import run
 
     model = PreferenceModel.planted(prefer) if prefer else PreferenceModel.uniform()
     click.echo(f"simulating {n} participants through {url} ...")

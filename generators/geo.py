@@ -17,7 +17,7 @@ import weakref
 
 import numpy as np
 
-from caristudy.paths import cache_dir
+from caristudy_common.paths import cache_dir
 from generators import operators as op
 from generators.alignment import in_frame
 from generators.curvature_pca import (MAX_FACTOR, CurvatureModel, exaggerate_curvature,
@@ -131,7 +131,7 @@ def geo_model(face_set, *, progress: bool = True) -> GeoModel:
     if model is not None:
         return model
     if face_set.caricatures is None:
-        from caristudy.errors import BadInput
+        from caristudy_common.errors import BadInput
         raise BadInput("geo needs a caricature set in the face set's topology")
     smooth = smoothed_regions(face_set)
     vertex_w = {r: smooth[:, j] for j, r in enumerate(REGION_NAMES)}

@@ -38,7 +38,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from cholespy import CholeskySolverD, MatrixType
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.faces.builtin import boundary_vertices  # noqa: F401  (re-exported: meshes' boundary)
 
 SOLVER_CACHE_SIZE = 16   # factorizations kept in memory (a few MB each)

@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 DEFAULT_K = 40
 POPULATION_ENERGY = 1.0 - 1e-6   # fraction of the standardized population's energy kept

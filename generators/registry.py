@@ -14,14 +14,14 @@ import weakref
 
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.contract import METHODS as STUDY_METHODS
+from caristudy_common.errors import BadInput
 from generators import edfm as edfm_module
 from generators import geo as geo_module
 from generators import operators as op
 from generators import sela as sela_module
 from generators.params import resolve
 
-STUDY_METHODS = ("edfm", "sela", "geo1", "geo2", "deep")
 METHODS = (*STUDY_METHODS, "geo")
 DEEP_MODULE = "generators.deep.method"
 

@@ -48,7 +48,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators import operators as op
 from generators.params import Param
 

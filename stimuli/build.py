@@ -34,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy.errors import BadInput
-from caristudy.paths import writable_folder
+from caristudy_common.errors import BadInput
+from caristudy_common.paths import writable_folder
 from stimuli import manifest as mf
 from stimuli import worker
 from stimuli.config import BuildConfig
@@ -529,7 +529,7 @@ def _salt(out: Path) -> str:
 @lru_cache(maxsize=1)
 def code_versions() -> dict:
     """Content hashes of the code that decides a mesh (generators/) and an image (render + cartoon)."""
-    from caristudy import __version__
+    from caristudy_common import __version__
 
     def digest(paths):
         h = hashlib.sha256()

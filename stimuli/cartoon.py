@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 DEFAULT_BLUR = 0.012      # albedo blur sigma, fraction of the face's bounding-box diagonal
 DEFAULT_CONTRAST = 0.8    # contrast strength: slope of the tone curve at the pivot minus 1 (0 = off)

@@ -31,15 +31,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from caristudy.errors import BadInput
-from caristudy.tomlfile import read_toml
+from caristudy_common.errors import BadInput
+from caristudy_common.tomlfile import check_keys, read_toml, typed_value
 from stimuli.cartoon import Cartoon
 from stimuli.methods import CONTRACT_METHODS, ORIGINAL
 from stimuli.render import RenderSettings
 
 DEFAULT_IDENTITIES = 12
 MAX_IDENTITIES = 1000
-DEFAULT_METHODS = ("edfm", "sela", "geo1", "geo2", "deep")
+DEFAULT_METHODS = CONTRACT_METHODS
 BUILD_KEYS = {"identities", "seed", "faces", "population", "caricatures", "methods", "size", "yaw",
               "supersample", "background", "skin", "cartoon", "params", "style"}
 CARTOON_KEYS = {"blur", "contrast"}
@@ -97,14 +97,11 @@ def load_config(path=None, *, size=None, identities=None, methods=None) -> Build
 def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=None, size=None,
                      identities=None, methods=None) -> BuildConfig:
     """Build a :class:`BuildConfig` from a parsed ``[build]`` table (see :func:`load_config`)."""
-    unknown = sorted(set(build) - BUILD_KEYS)
-    if unknown:
-        raise BadInput(f"{where}: unknown key(s) {', '.join(map(repr, unknown))} "
-                       f"(allowed: {', '.join(sorted(BUILD_KEYS))})")
+    check_keys(build, BUILD_KEYS, where)
     base = Path(base)
 
     def folder(key):
-        value = _typed(build, key, str, where, None)
+        value = typed_value(build, key, str, where, None)
         if value is None:
             return None
         p = Path(value).expanduser()
@@ -114,7 +111,7 @@ def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=No
         return p
 
     faces = folder("faces")
-    n = identities if identities is not None else _typed(build, "identities", int, where,
+    n = identities if identities is not None else typed_value(build, "identities", int, where,
                                                          None if faces else DEFAULT_IDENTITIES)
     if n is not None and not 1 <= n <= MAX_IDENTITIES:
         raise BadInput(f"{where}: identities must be between 1 and {MAX_IDENTITIES}, got {n}")
@@ -144,35 +141,21 @@ def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=No
     elif cartoon_table is True or cartoon_table == {}:
         cartoon = Cartoon()
     elif isinstance(cartoon_table, dict):
-        extra = sorted(set(cartoon_table) - CARTOON_KEYS)
-        if extra:
-            raise BadInput(f"{where}.cartoon: unknown key(s) {', '.join(map(repr, extra))} "
-                           f"(allowed: {', '.join(sorted(CARTOON_KEYS))})")
+        check_keys(cartoon_table, CARTOON_KEYS, f"{where}.cartoon")
         cartoon = Cartoon(**cartoon_table)
     else:
         raise BadInput(f"{where}: cartoon must be a table or true/false, got {cartoon_table!r}")
 
     defaults = RenderSettings()
     render = RenderSettings(
-        size=size if size is not None else _typed(build, "size", int, where, defaults.size),
-        yaw=_typed(build, "yaw", float, where, defaults.yaw),
-        supersample=_typed(build, "supersample", int, where, defaults.supersample),
-        background=tuple(_typed(build, "background", list, where, list(defaults.background))),
-        skin=tuple(_typed(build, "skin", list, where, list(defaults.skin))),
+        size=size if size is not None else typed_value(build, "size", int, where, defaults.size),
+        yaw=typed_value(build, "yaw", float, where, defaults.yaw),
+        supersample=typed_value(build, "supersample", int, where, defaults.supersample),
+        background=tuple(typed_value(build, "background", list, where, list(defaults.background))),
+        skin=tuple(typed_value(build, "skin", list, where, list(defaults.skin))),
         cartoon=cartoon,
-        style=_typed(build, "style", str, where, defaults.style))
-    return BuildConfig(identities=n, seed=_typed(build, "seed", int, where, 0), faces=faces,
+        style=typed_value(build, "style", str, where, defaults.style))
+    return BuildConfig(identities=n, seed=typed_value(build, "seed", int, where, 0), faces=faces,
                        population=folder("population"), caricatures=folder("caricatures"),
                        methods=methods, params={m: dict(v) for m, v in params.items()},
                        render=render, source=where)
-
-
-def _typed(table, key, kind, where, default):
-    if key not in table:
-        return default
-    value = table[key]
-    if kind is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if not isinstance(value, kind) or (kind is int and isinstance(value, bool)):
-        raise BadInput(f"{where}: {key} must be {kind.__name__}, got {value!r}")
-    return value

@@ -15,14 +15,15 @@ import os
 import re
 from pathlib import Path
 
-from caristudy.errors import BadInput
+from caristudy_common.contract import MANIFEST_COLUMNS
+from caristudy_common.contract import MANIFEST_FILE as MANIFEST
+from caristudy_common.errors import BadInput
 from stimuli.methods import ALL_METHODS, ORIGINAL
 
-MANIFEST = "manifest.csv"
-COLUMNS = ("image_id", "identity", "method", "file", "params", "seed", "status", "quality",
+COLUMNS = (*MANIFEST_COLUMNS, "params", "seed", "status", "quality",
            "mesh_file", "mesh_sha256", "image_sha256", "code_version", "render_settings",
            "framing", "source", "error", "generation_key", "render_key")
-CONTRACT_COLUMNS = COLUMNS[:4]
+CONTRACT_COLUMNS = MANIFEST_COLUMNS
 STATUSES = ("ok", "flagged", "failed")
 OK, FLAGGED, FAILED = STATUSES
 BLINDED_ID = re.compile(r"^[0-9a-f]{12}$")

@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import importlib
 
-from caristudy.errors import BadInput
+from caristudy_common.contract import ALL_METHODS, ORIGINAL
+from caristudy_common.contract import METHODS as CONTRACT_METHODS
+from caristudy_common.errors import BadInput
 
-ORIGINAL = "original"
-#: The contract ids of ../shared/DESIGN.md, in the paper's order; a build takes
-#: no other (the study app accepts no other, e.g. not the generators' free ``geo``).
-CONTRACT_METHODS = ("edfm", "sela", "geo1", "geo2", "deep")
-ALL_METHODS = (ORIGINAL,) + CONTRACT_METHODS
+# A build takes only the contract ids (the study app accepts no other, e.g. not
+# the generators' free ``geo``).
+__all__ = ["ALL_METHODS", "CONTRACT_METHODS", "ORIGINAL"]
 
 
 def generators_api():

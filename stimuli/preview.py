@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from stimuli.config import MAX_IDENTITIES
 from stimuli.render import FRONTAL_YAW_DEG, Framing, Renderer, RenderSettings, contact_sheet
 

@@ -79,7 +79,7 @@ class RenderSettings:
     style: str = "shaded"
 
     def __post_init__(self):
-        from caristudy.errors import BadInput
+        from caristudy_common.errors import BadInput
 
         if self.style not in RENDER_STYLES:
             raise BadInput(f"render style must be one of {', '.join(RENDER_STYLES)}, got {self.style!r}")
@@ -136,7 +136,7 @@ class Framing:
         """
         pts = np.concatenate([np.asarray(v, float).reshape(-1, 3) for v in vertex_sets])
         if not len(pts) or not np.isfinite(pts).all():
-            from caristudy.errors import BadInput
+            from caristudy_common.errors import BadInput
             raise BadInput("cannot frame an empty mesh or one with non-finite coordinates")
         lo, hi = pts.min(axis=0), pts.max(axis=0)
         centre = (lo + hi) / 2.0
@@ -299,7 +299,7 @@ class Renderer:
         tex = None
         if texture is not None:
             if uv is None:
-                from caristudy.errors import BadInput
+                from caristudy_common.errors import BadInput
                 raise BadInput("a texture needs per-vertex uv coordinates")
             image = cartoon_mod.blur_texture(np.asarray(texture), vertices, faces, np.asarray(uv),
                                              cartoon.blur)

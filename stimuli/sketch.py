@@ -30,7 +30,7 @@ from functools import lru_cache
 import numpy as np
 from scipy import ndimage
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 REFERENCE_SIZE = 768           # image size the pixel defaults below are tuned for
 DEFAULT_WINDOW = 8             # s at REFERENCE_SIZE

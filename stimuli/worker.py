@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy.errors import BadInput
-from caristudy.jsonable import jsonable
+from caristudy_common.errors import BadInput
+from caristudy_common.jsonable import jsonable
 
 _STATE: dict = {}
 PNG_COMPRESS_LEVEL = 3  # zlib level: level 6 (PIL's default) doubles the encoding time for ~5 % smaller files

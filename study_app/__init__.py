@@ -1,5 +1,5 @@
 """The browser study: consent, ranking trials, Likert ratings, stored in SQLite
-(or PostgreSQL), with admin pages, the export and a participant simulator.
+(or PostgreSQL), with admin pages and the export.
 
 Public API
 ----------

@@ -24,7 +24,7 @@ from sqlalchemy import insert, select
 from sqlalchemy.exc import IntegrityError
 from werkzeug.exceptions import HTTPException
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 from .constants import (ADMIN_PASSWORD_ENV, ADMIN_PASSWORD_HASH_ENV, DATABASE_URL_ENV,
                         MAX_BODY_BYTES, MIGRATE_ENV, SECURE_COOKIES_ENV, STIMULI_ENV, STUDY_ENV)

@@ -5,26 +5,18 @@ the export and the analysis rely on them.
 """
 from __future__ import annotations
 
-#: Caricature methods (contract ids) and the unmodified face.
-METHODS = ("edfm", "sela", "geo1", "geo2", "deep")
-REFERENCE = "original"
-ALL_METHODS = (REFERENCE,) + METHODS
+# Contract ids (method, statement, status, manifest) come from the floor package.
+from caristudy_common.contract import (ALL_METHODS, COMPLETED, EXCLUDED, IN_PROGRESS,  # noqa: F401
+                                       LIKERT_MAX, LIKERT_MIN, MANIFEST_COLUMNS, METHODS,
+                                       STATUSES, WITHDRAWN)
+from caristudy_common.contract import MANIFEST_FILE as MANIFEST  # noqa: F401
+from caristudy_common.contract import ORIGINAL as REFERENCE  # noqa: F401
+from caristudy_common.contract import STATEMENT_TEXT as STATEMENTS  # noqa: F401
 
-#: Likert statements of Part 2 (contract ids) and their default wording (paper 5.3).
-STATEMENTS = {
-    "identity": "They preserve the identity of the person",
-    "expected": "They correspond to what would be expected of a caricature",
-    "like": "I like the results",
-}
-LIKERT_MIN, LIKERT_MAX = 1, 5
 LIKERT_LABELS = ("Strongly disagree", "Disagree", "Neither agree nor disagree",
                  "Agree", "Strongly agree")
 #: Statement id of the instructed-response item (never exported to likert.csv).
 ATTENTION_STATEMENT = "attention"
-
-#: Participant status values (contract).
-IN_PROGRESS, COMPLETED, WITHDRAWN, EXCLUDED = "in_progress", "completed", "withdrawn", "excluded"
-STATUSES = (IN_PROGRESS, COMPLETED, WITHDRAWN, EXCLUDED)
 
 #: Trial kinds, in protocol order.  Only ``ranking`` and ``likert`` are exported.
 PRACTICE, RANKING, REPEAT, LIKERT = "practice", "ranking", "repeat", "likert"
@@ -50,8 +42,6 @@ AGE_MIN, AGE_MAX = 18, 120
 #: Image files a stimulus set may use.
 IMAGE_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg",
                ".webp": "image/webp"}
-MANIFEST = "manifest.csv"
-MANIFEST_COLUMNS = ("image_id", "identity", "method", "file")
 
 #: Request limits.
 MAX_BODY_BYTES = 16 * 1024

@@ -27,7 +27,7 @@ from sqlalchemy import create_engine, event, inspect
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import ArgumentError
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 from .constants import (SQLITE_BUSY_TIMEOUT_S, SQLITE_CHECKPOINT_IDLE_S,
                         SQLITE_CHECKPOINT_INTERVAL_S, SQLITE_WAL_AUTOCHECKPOINT_PAGES)

@@ -15,15 +15,16 @@ import pandas as pd
 from sqlalchemy import and_, select
 from sqlalchemy.engine import Engine
 
-from caristudy.errors import BadInput
+from caristudy_common import contract
+from caristudy_common.errors import BadInput
 
 from .constants import ATTENTION_STATEMENT, COMPLETED, LIKERT, RANKING
 from .db import check_schema, make_engine, read_transaction
 from .models import answers, likert_values, participants, rank_values, trial_items, trials
 
-RANKING_COLUMNS = ["participant", "trial", "identity", "method", "position", "rank", "rt_ms"]
-LIKERT_COLUMNS = ["participant", "method", "statement", "score", "rt_ms"]
-PARTICIPANT_COLUMNS = ["participant", "status", "started_at", "completed_at", "age", "gender"]
+RANKING_COLUMNS = list(contract.RANKINGS_COLUMNS)
+LIKERT_COLUMNS = list(contract.LIKERT_COLUMNS)
+PARTICIPANT_COLUMNS = list(contract.PARTICIPANTS_COLUMNS)
 PARTICIPANT_EXTRA = ["study", "external_id", "prolific_pid", "prolific_study_id",
                      "prolific_session_id", "worker_id", "assignment_id", "hit_id",
                      "attention_passed", "retest_tau", "flags", "excluded_reason",

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 from .constants import ALL_METHODS, IMAGE_TYPES, MANIFEST, MANIFEST_COLUMNS
 

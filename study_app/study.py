@@ -10,8 +10,8 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from caristudy.errors import BadInput
-from caristudy.tomlfile import read_toml
+from caristudy_common.errors import BadInput
+from caristudy_common.tomlfile import check_keys, read_toml, typed_value
 
 from .constants import (LIKERT_MAX, LIKERT_MIN, METHODS, REFERENCE, STATEMENTS)
 from .stimulus_set import StimulusSet, load_stimulus_set
@@ -90,26 +90,6 @@ _TOP_KEYS = {"slug", "title", "description", "stimuli", "methods", "trials", "id
              "build"}
 
 
-def _get(table, key, kind, where, default):
-    if key not in table:
-        return default
-    value = table[key]
-    ok = isinstance(value, kind) and not (kind is int and isinstance(value, bool))
-    if kind is float and isinstance(value, int) and not isinstance(value, bool):
-        value, ok = float(value), True
-    if not ok:
-        name = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__ for k in kind)
-        raise BadInput(f"{where}: {key!r} must be {name}, got {value!r}")
-    return value
-
-
-def _check_keys(table, allowed, where):
-    unknown = sorted(set(table) - set(allowed))
-    if unknown:
-        raise BadInput(f"{where}: unknown key(s) {', '.join(map(repr, unknown))} "
-                       f"(allowed: {', '.join(sorted(allowed))})")
-
-
 def load_study(path, *, stimuli=None) -> Study:
     """Read a study TOML file.
 
@@ -127,14 +107,14 @@ def load_study(path, *, stimuli=None) -> Study:
 def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>") -> Study:
     """Build a :class:`Study` from the parsed TOML (see :func:`load_study`)."""
     where = source
-    _check_keys(data, _TOP_KEYS, where)
-    slug = _get(data, "slug", str, where, "study")
+    check_keys(data, _TOP_KEYS, where)
+    slug = typed_value(data, "slug", str, where, "study")
     if not SLUG_RE.match(slug):
         raise BadInput(f"{where}: slug {slug!r} must be 1-40 lowercase letters, digits or -")
-    title = _get(data, "title", str, where, None)
+    title = typed_value(data, "title", str, where, None)
     if not title:
         raise BadInput(f"{where}: 'title' is required")
-    folder = stimuli if stimuli is not None else _get(data, "stimuli", str, where, None)
+    folder = stimuli if stimuli is not None else typed_value(data, "stimuli", str, where, None)
     if folder is None:
         raise BadInput(f"{where}: 'stimuli' (the stimulus folder) is required")
     folder = Path(folder).expanduser()
@@ -142,20 +122,20 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>") -> S
         folder = Path(base) / folder if stimuli is None else Path.cwd() / folder
     stimulus_set = load_stimulus_set(folder)
 
-    methods = tuple(_get(data, "methods", list, where, list(METHODS)))
+    methods = tuple(typed_value(data, "methods", list, where, list(METHODS)))
     bad = [m for m in methods if m not in METHODS]
     if bad or len(set(methods)) != len(methods) or len(methods) < 2:
         raise BadInput(f"{where}: 'methods' must be 2 or more distinct ids out of "
                        f"{', '.join(METHODS)}, got {list(methods)}")
     needed = (REFERENCE,) + methods
     complete = stimulus_set.complete_identities(needed)
-    identities = tuple(_get(data, "identities", list, where, []))
+    identities = tuple(typed_value(data, "identities", list, where, []))
     for ident in identities:
         if ident not in complete:
             raise BadInput(f"{where}: identity {ident!r} lacks images for some of "
                            f"{', '.join(needed)} in {stimulus_set.root}")
     pool = list(identities) or complete
-    trials = _get(data, "trials", int, where, len(pool))
+    trials = typed_value(data, "trials", int, where, len(pool))
     if not 1 <= trials <= len(pool):
         raise BadInput(f"{where}: 'trials' is {trials} but {len(pool)} identities have "
                        f"images for all of {', '.join(needed)} in {stimulus_set.root}")
@@ -163,33 +143,33 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>") -> S
     consent = data.get("consent", {})
     if not isinstance(consent, dict):
         raise BadInput(f"{where}: [consent] must be a table")
-    _check_keys(consent, {"text"}, f"{where} [consent]")
-    consent_text = _get(consent, "text", str, f"{where} [consent]", DEFAULT_CONSENT)
+    check_keys(consent, {"text"}, f"{where} [consent]")
+    consent_text = typed_value(consent, "text", str, f"{where} [consent]", DEFAULT_CONSENT)
 
     statements = []
-    for i, item in enumerate(_get(data, "statements", list, where, [])):
+    for i, item in enumerate(typed_value(data, "statements", list, where, [])):
         w = f"{where} [[statements]] #{i + 1}"
         if not isinstance(item, dict):
             raise BadInput(f"{w}: must be a table with id and text")
-        _check_keys(item, {"id", "text"}, w)
-        sid = _get(item, "id", str, w, None)
+        check_keys(item, {"id", "text"}, w)
+        sid = typed_value(item, "id", str, w, None)
         if sid not in STATEMENTS:
             raise BadInput(f"{w}: statement id {sid!r} is not one of {', '.join(STATEMENTS)}")
-        statements.append((sid, _get(item, "text", str, w, STATEMENTS[sid])))
+        statements.append((sid, typed_value(item, "text", str, w, STATEMENTS[sid])))
     if not statements:
         statements = list(STATEMENTS.items())
     if len({s for s, _ in statements}) != len(statements):
         raise BadInput(f"{where}: statement ids repeat")
 
     att = data.get("attention", {})
-    _check_keys(att, {"instructed_item", "instructed_text", "instructed_answer",
+    check_keys(att, {"instructed_item", "instructed_text", "instructed_answer",
                       "repeat_trial"}, f"{where} [attention]")
     w = f"{where} [attention]"
     attention = Attention(
-        instructed_item=_get(att, "instructed_item", bool, w, False),
-        instructed_text=_get(att, "instructed_text", str, w, DEFAULT_INSTRUCTED),
-        instructed_answer=_get(att, "instructed_answer", int, w, 2),
-        repeat_trial=_get(att, "repeat_trial", bool, w, False))
+        instructed_item=typed_value(att, "instructed_item", bool, w, False),
+        instructed_text=typed_value(att, "instructed_text", str, w, DEFAULT_INSTRUCTED),
+        instructed_answer=typed_value(att, "instructed_answer", int, w, 2),
+        repeat_trial=typed_value(att, "repeat_trial", bool, w, False))
     if not LIKERT_MIN <= attention.instructed_answer <= LIKERT_MAX:
         raise BadInput(f"{w}: instructed_answer must be in {LIKERT_MIN}..{LIKERT_MAX}")
     if attention.repeat_trial and trials < 2:
@@ -197,35 +177,35 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>") -> S
 
     exc = data.get("exclusion", {})
     w = f"{where} [exclusion]"
-    _check_keys(exc, {"attention_failed", "min_retest_tau", "speeder_median_rt_ms",
+    check_keys(exc, {"attention_failed", "min_retest_tau", "speeder_median_rt_ms",
                       "straightlining"}, w)
     exclusion = Exclusion(
-        attention_failed=_get(exc, "attention_failed", bool, w, True),
-        min_retest_tau=_get(exc, "min_retest_tau", float, w, None),
-        speeder_median_rt_ms=_get(exc, "speeder_median_rt_ms", int, w, None),
-        straightlining=_get(exc, "straightlining", bool, w, False))
+        attention_failed=typed_value(exc, "attention_failed", bool, w, True),
+        min_retest_tau=typed_value(exc, "min_retest_tau", float, w, None),
+        speeder_median_rt_ms=typed_value(exc, "speeder_median_rt_ms", int, w, None),
+        straightlining=typed_value(exc, "straightlining", bool, w, False))
 
-    practice_identity = _get(data, "practice_identity", str, where, None) or None
+    practice_identity = typed_value(data, "practice_identity", str, where, None) or None
     if practice_identity is not None and practice_identity not in complete:
         raise BadInput(f"{where}: practice_identity {practice_identity!r} lacks images "
                        f"for some of {', '.join(needed)}")
-    repeat_visits = _get(data, "repeat_visits", str, where, "resume")
+    repeat_visits = typed_value(data, "repeat_visits", str, where, "resume")
     if repeat_visits not in REPEAT_VISITS:
         raise BadInput(f"{where}: repeat_visits must be one of {', '.join(REPEAT_VISITS)}")
-    redirect = _get(data, "redirect_url", str, where, "")
+    redirect = typed_value(data, "redirect_url", str, where, "")
     if redirect and not redirect.startswith(("https://", "http://")):
         raise BadInput(f"{where}: redirect_url {redirect!r} must start with https://")
-    seed = _get(data, "seed", int, where, 0)
+    seed = typed_value(data, "seed", int, where, 0)
     if seed < 0:
         raise BadInput(f"{where}: seed must be >= 0")
     return Study(
         slug=slug, title=title, stimuli=stimulus_set,
-        description=_get(data, "description", str, where, ""),
-        consent=consent_text, debrief=_get(data, "debrief", str, where, DEFAULT_DEBRIEF),
+        description=typed_value(data, "description", str, where, ""),
+        consent=consent_text, debrief=typed_value(data, "debrief", str, where, DEFAULT_DEBRIEF),
         methods=methods, trials=trials, identities=tuple(pool),
         statements=tuple(statements),
-        demographics=_get(data, "demographics", bool, where, True),
-        practice=_get(data, "practice", bool, where, True),
+        demographics=typed_value(data, "demographics", bool, where, True),
+        practice=typed_value(data, "practice", bool, where, True),
         practice_identity=practice_identity, seed=seed, repeat_visits=repeat_visits,
-        completion_code=_get(data, "completion_code", str, where, ""),
+        completion_code=typed_value(data, "completion_code", str, where, ""),
         redirect_url=redirect, attention=attention, exclusion=exclusion, source=source)

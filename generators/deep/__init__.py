@@ -14,5 +14,4 @@ generators.deep.networks                     -- SpiralConv, Generator, MappingNe
                                                 StyleEncoder, Discriminator
 generators.deep.mesh_ops                     -- spiral sequences, decimation hierarchy
 generators.deep.evaluate                     -- domain classifier, identity measure
-generators.deep.cli.deep                     -- ``caristudy deep train | evaluate | sheet``
 """

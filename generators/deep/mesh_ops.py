@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy.paths import cache_dir
+from caristudy_common.paths import cache_dir
 
 HIERARCHY_VERSION = "1"      # bump when the construction below changes
 SPIRAL_LENGTH = 9            # SpiralNet++'s length for COMA-sized meshes: vertex + ~1.3 rings

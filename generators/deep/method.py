@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.params import Param, resolve
 
 METHOD = "deep"

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.deep.mesh_ops import Hierarchy
 from generators.deep.networks import DOMAINS, NetConfig, Networks
 from generators.deep.train import FORMAT_VERSION, MODEL_NAME, _numpy_dict

@@ -32,7 +32,7 @@ import torch
 from torch.nn import functional as F
 from tqdm import tqdm
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.deep.mesh_ops import cached_hierarchy
 from generators.deep.networks import DOMAINS, NetConfig, Networks
 from generators.deep.transfer import transfer_for

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.expressions.fdt import MAX_STRENGTH, canonical_expression, check_strength, express
 from generators.expressions.recipes import EXPRESSIONS
 

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.expressions import recipes
 from generators.expressions.frame import Openings, face_frame, find_openings
 from generators.expressions.regions import BLEND_SIGMA, REGION_NAMES, edge_graph, region_labels, soft_weights

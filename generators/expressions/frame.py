@@ -19,7 +19,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 
 @dataclass(frozen=True)

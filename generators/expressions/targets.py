@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.expressions import recipes
 from generators.faces import anny_data, load_face_model
 from generators.faces.builtin import DM_TO_M

@@ -15,7 +15,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
-from caristudy.paths import cache_dir
+from caristudy_common.paths import cache_dir
 from generators.faces import anny_data
 from generators.faces.mask import cut_facial_mask
 from generators.faces.subdivision import subdivision_matrix

@@ -8,7 +8,7 @@ from functools import lru_cache
 import numpy as np
 from tqdm import tqdm
 
-from caristudy.paths import cache_dir
+from caristudy_common.paths import cache_dir
 from generators.faces import builtin, sampling
 from generators.faces.faceset import FaceSet
 

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy.errors import BadInput
-from caristudy.paths import cache_dir
+from caristudy_common.errors import BadInput
+from caristudy_common.paths import cache_dir
 from generators.faces.builtin import REGION_NAMES, boundary_vertices
 from generators.faces.meshio import MESH_SUFFIXES, read_mesh
 

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 MESH_SUFFIXES = (".ply", ".obj")
 

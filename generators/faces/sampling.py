@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.faces.builtin import AGES, GENDERS, MUSCLES, RACES, WEIGHTS, FaceModel
 
 MODIFIER_SD = 0.3            # spread of a modifier value in the face population

@@ -21,8 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy.errors import BadInput
-from caristudy.paths import cache_dir
+from caristudy_common.errors import BadInput
+from caristudy_common.paths import cache_dir
 from generators.photo.landmarks import N_LANDMARKS
 
 DATA_FILE = Path(__file__).parent / "data" / "mediapipe_landmarks.npz"

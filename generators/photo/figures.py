@@ -18,7 +18,7 @@ from pathlib import Path
 import click
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 CELL = 320
 CROP_MARGIN = 0.3    # crop around the face, fraction of its box size

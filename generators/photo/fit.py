@@ -35,7 +35,7 @@ from functools import lru_cache
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.photo.correspondence import Correspondence, load_correspondence
 from generators.photo.landmarks import N_LANDMARKS, Landmarks
 from generators.photo.texture import vertex_normals

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 N_LANDMARKS = 468               # the face mesh's landmarks (the 10 iris points are not used)
 MIN_FACE_PX = 40                # narrower detected faces are refused: too few pixels to fit or texture

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.photo import fit as fit_mod
 from generators.photo.landmarks import (INSTALL_HINT, Landmarks, check_photo, detect_landmarks, load_photo,
                                         mediapipe_available)

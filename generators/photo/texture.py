@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 TEXTURE_STYLES = ("natural", "green", "orange", "black-and-white")
 # duotone ends (sRGB floats): luminance 0 -> dark, 1 -> light

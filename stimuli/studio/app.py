@@ -23,7 +23,7 @@ from pathlib import Path
 
 from flask import Flask
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from stimuli.studio.service import DEFAULT_COUNT, Studio
 
 DEFAULT_PRESETS_DIR = "studio_presets"

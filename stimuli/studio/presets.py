@@ -18,7 +18,7 @@ from pathlib import Path
 
 import tomli_w
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 SUFFIX = ".toml"

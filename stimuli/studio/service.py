@@ -26,10 +26,10 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy.errors import BadInput
-from caristudy.jsonable import jsonable
+from caristudy_common.contract import ORIGINAL
+from caristudy_common.errors import BadInput
+from caristudy_common.jsonable import jsonable
 
-ORIGINAL = "original"
 DEFAULT_COUNT = 12           # the study's identities (stimuli.config.DEFAULT_IDENTITIES)
 MAX_COUNT = 1000             # stimuli.config.MAX_IDENTITIES
 MAX_UPLOADS = 16

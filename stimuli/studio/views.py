@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from flask import Blueprint, Response, current_app, jsonify, render_template, request
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from stimuli.studio import presets, wire
 from stimuli.studio.service import ORIGINAL, digest, quality_limits
 

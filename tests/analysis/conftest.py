@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from analysis.preference import PreferenceModel
-from analysis.simulate import simulate_tables, write_tables
+from analysis.synthetic import simulate_tables, write_tables
 from caristudy.cli import main
 
 

@@ -4,8 +4,8 @@ import pytest
 
 from analysis.data import read_csv_dir, validate
 from analysis.pipeline import run_analysis
-from analysis.simulate import write_tables
-from caristudy.errors import BadInput
+from analysis.synthetic import write_tables
+from caristudy_common.errors import BadInput
 from tests.analysis.conftest import run_cli, run_process
 
 

@@ -3,7 +3,6 @@
 Participants go through the study app's HTTP API (Flask test client) and
 their answers land in a real SQLite file; `analyze --db` must give the same
 statistics as exporting that database to CSV and analysing the folder.
-Skipped, with the reason, when the study app's pieces are not importable.
 """
 import json
 
@@ -12,14 +11,11 @@ import pytest
 
 from tests.analysis.conftest import run_cli
 
-export = pytest.importorskip("study_app.export", reason="study_app.export is not available")
-try:
-    from study_app import create_app
-    from tests.study_app.conftest import write_study
-    from tests.study_app.helpers import Participant
-    from tests.study_app.stimuli_factory import build_set
-except ImportError as exc:  # the study app's test helpers moved
-    pytest.skip(f"study app test helpers not importable: {exc}", allow_module_level=True)
+from study_app import create_app
+from study_app.export import export
+from tests.study_app.conftest import write_study
+from tests.study_app.helpers import Participant
+from tests.study_app.stimuli_factory import build_set
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +43,7 @@ def test_analyze_db_equals_analyze_of_the_export(study_db, tmp_path):
     from_db = json.loads((tmp_path / "from_db" / "stats.json").read_text())
     assert from_db["n_participants"] == 5  # only the completed ones
 
-    export.export(str(study_db), tmp_path / "csv")
+    export(str(study_db), tmp_path / "csv")
     res = run_cli("analyze", "--data", tmp_path / "csv", "--out", tmp_path / "from_csv",
                   "--no-figures")
     assert res.returncode == 0, res.stderr
@@ -65,7 +61,6 @@ def test_missing_database_is_bad_input(tmp_path):
 
 def test_simulate_url_through_a_live_server_then_analyze_db(tmp_path):
     """`caristudy simulate --url` against a real server, then `analyze --db` on its database."""
-    pytest.importorskip("study_app.simulator", reason="study_app.simulator is not available")
     import threading
 
     from werkzeug.serving import make_server

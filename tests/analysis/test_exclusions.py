@@ -6,8 +6,8 @@ import pytest
 from analysis.data import validate
 from analysis.exclusions import ExclusionRules, apply_exclusions
 from analysis.preference import PreferenceModel
-from analysis.simulate import simulate_tables, write_tables
-from caristudy.errors import BadInput
+from analysis.synthetic import simulate_tables, write_tables
+from caristudy_common.errors import BadInput
 from tests.analysis.conftest import run_cli
 
 

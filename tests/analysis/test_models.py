@@ -11,7 +11,7 @@ from analysis.data import load
 from analysis.plackett_luce import fit_plackett_luce
 from analysis.power import fit_model, power_curve, smallest_sufficient
 from analysis.preference import PreferenceModel
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from tests.analysis.conftest import run_cli, run_process
 
 METHODS = ["edfm", "sela", "geo1", "geo2", "deep"]
@@ -125,16 +125,6 @@ def test_simulate_bad_options(tmp_path):
     assert res.returncode == 2 and "at least 1" in res.stderr
 
 
-def test_simulate_url_needs_the_study_app_simulator(tmp_path):
-    try:
-        import study_app.simulator  # noqa: F401
-    except ImportError:
-        res = run_cli("simulate", "--url", "http://127.0.0.1:9", "--participants", 2)
-        assert res.returncode == 2 and "study_app.simulator" in res.stderr
-    else:
-        pytest.skip("study_app.simulator exists: the live-server path is tested in test_db.py")
-
-
 # --------------------------------------------------------------------------- power
 
 def test_power_is_alpha_without_effect_and_grows_with_participants():
@@ -148,7 +138,7 @@ def test_power_is_alpha_without_effect_and_grows_with_participants():
 
 
 def test_fit_model_recovers_worths_and_taste_spread(tmp_path):
-    from analysis.simulate import simulate_tables
+    from analysis.synthetic import simulate_tables
     from analysis.data import validate
     truth = PreferenceModel(worth={"edfm": 2.0, "sela": 1.0, "geo1": 1.0, "geo2": 1.0,
                                    "deep": 0.5}, participant_sd=0.6)

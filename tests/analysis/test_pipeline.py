@@ -16,7 +16,7 @@ from analysis.pipeline import run_analysis
 from analysis.power import simulate_average_rank_p
 from analysis.preference import PreferenceModel
 from analysis.rankings import average_ranks, rank_cube
-from analysis.simulate import simulate_tables
+from analysis.synthetic import simulate_tables
 from analysis.stats import friedman_batch, pairwise_wilcoxon, rm_anova
 from tests.analysis.conftest import run_process
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.deep.evaluate import DomainClassifier, summary
 from generators.deep.method import PARAMS, caricaturize
 from generators.deep.model import DEFAULT_MODEL_DIR, load_model
@@ -190,7 +190,7 @@ def test_sheet_command_renders_identities_by_styles(tmp_path):
     from click.testing import CliRunner
     from PIL import Image
 
-    from generators.deep.cli import deep
+    from caristudy.commands.deep import deep
 
     out = tmp_path / "sheet.png"
     result = CliRunner().invoke(deep, ["sheet", "--out", str(out), "--identities", "1", "--styles", "0,1",

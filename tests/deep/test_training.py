@@ -6,7 +6,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from generators.deep.cli import deep
+from caristudy.commands.deep import deep
 from generators.deep.train import CHECKPOINT_NAME, LOSS_CSV, LOSS_PNG, MODEL_NAME, TrainConfig, Trainer
 from generators.faces import default_face_set, write_mesh
 

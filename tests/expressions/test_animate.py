@@ -4,10 +4,10 @@ import pytest
 from click.testing import CliRunner
 from PIL import Image
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.expressions import animation
 from generators.expressions import express
-from generators.expressions.cli import animate_command, expressions, sheet_command
+from caristudy.commands.expressions import animate_command, expressions, sheet_command
 from generators.faces import load_face_model, study_faces
 
 

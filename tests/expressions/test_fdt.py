@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.expressions import EXPRESSIONS, REGION_NAMES, express, load_tables
 from generators.expressions import fdt, fit, recipes, targets
 from generators.expressions.frame import face_frame, find_openings

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from stimuli import sketch
 from stimuli.sketch import SketchStyle
 

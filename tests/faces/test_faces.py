@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.faces import REGION_NAMES, FaceSet, default_face_set, load_face_model, study_faces
 from generators.faces.faceset import boundary_loops
 from generators.faces.meshio import write_mesh

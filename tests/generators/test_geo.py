@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from sklearn.neighbors import KNeighborsRegressor
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators import caricaturize, method_params, operators as op, resolve_params
 from generators.curvature_pca import fit_curvature_model
 from generators.geo import GEO_REGIONS, geo_model

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators import METHODS, STUDY_METHODS, caricaturize, method_params, method_presets, registry
 from generators.faces import read_mesh, write_mesh
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators import caricaturize
 from generators import sela as sela_module
 from generators.quality import distinctiveness

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.photo import Landmarks, fit_landmarks, landmark_model
 from generators.photo import fit as fit_mod
 from generators.photo.fit import Camera

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.faces.faceset import boundary_loops
 from generators.photo.correspondence import vertex_mirror
 from tests.photo.conftest import needs_mediapipe

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.photo import TEXTURE_STYLES, apply_style
 from tests.photo.conftest import needs_mediapipe
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from stimuli.build import build_set
 from stimuli.config import load_config
 from stimuli.manifest import CONTRACT_COLUMNS, check_set, read_manifest

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from stimuli.preview import load_inputs, render_views, save_turntable, save_views, turntable_frames
 from stimuli.render import RenderSettings
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from stimuli.cartoon import Cartoon, blur_vertex_colors, enhance_contrast
 from stimuli.render import BACKGROUND_RGB, Framing, Renderer, RenderSettings
 

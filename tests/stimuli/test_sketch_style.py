@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from stimuli.build import build_set
 from stimuli.config import config_from_dict
 

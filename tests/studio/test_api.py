@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import generators
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from stimuli.studio import build_table, decode, encode, presets, write_preset
 
 

@@ -13,7 +13,7 @@ import pytest
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from study_app import load_stimulus_set, load_study, make_engine, upgrade
 from study_app.models import Base
 

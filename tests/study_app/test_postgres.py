@@ -11,7 +11,7 @@ from sqlalchemy import text
 
 from study_app import create_app, load_tables, make_engine
 from study_app.models import Base
-from study_app.simulator import run
+from caristudy.simulator import run
 
 from .helpers import Participant
 from .live import LiveServer

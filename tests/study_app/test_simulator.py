@@ -10,9 +10,9 @@ import time
 import pytest
 
 from analysis.preference import PreferenceModel
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from study_app import load_tables
-from study_app.simulator import run
+from caristudy.simulator import run
 
 from .live import LiveServer
 

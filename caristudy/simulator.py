@@ -24,9 +24,9 @@ from urllib.parse import urlsplit
 import httptools
 import numpy as np
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
-from .constants import ATTENTION_STATEMENT, GENDERS, METHODS
+from study_app.constants import ATTENTION_STATEMENT, GENDERS, METHODS
 
 RETRY_STATUSES = (429, 500, 502, 503, 504)
 READ_LIMIT = 2 ** 16  # bytes read from the socket at a time
@@ -139,7 +139,7 @@ class Client:
 
 
 def _manifest_methods(stimuli) -> dict:
-    from .stimulus_set import load_stimulus_set
+    from study_app.stimulus_set import load_stimulus_set
 
     return {i: img.method for i, img in load_stimulus_set(stimuli).images.items()}
 

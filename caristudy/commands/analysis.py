@@ -1,6 +1,6 @@
 """``caristudy analyze``, ``caristudy power`` and ``caristudy simulate``.
 
-Every user error raises :class:`caristudy.errors.BadInput` (exit code 2 with a
+Every user error raises :class:`caristudy_common.errors.BadInput` (exit code 2 with a
 one-line message); see docs/analysis.md for examples.
 """
 from __future__ import annotations
@@ -11,7 +11,7 @@ from pathlib import Path
 import click
 
 from analysis.constants import ALPHA, METHODS, N_IDENTITIES
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 
 def _rules(exclusions, keep_status, min_trial_ms, min_duration_s):
@@ -54,12 +54,12 @@ def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min
     Writes OUT/stats.json, a self-contained OUT/report.html, OUT/figures/*.png
     and OUT/tables/*.csv.
     """
-    from analysis.data import load
     from analysis.pipeline import run_analysis, write_outputs
+    from caristudy.wiring import load_answers
     if not 0 < alpha < 1:
         raise BadInput(f"--alpha must be in (0, 1), got {alpha}")
     rules = _rules(exclusions, keep_status, min_trial_ms, min_duration_s)
-    data = load(data_dir=data_dir, db=db, study=study)
+    data = load_answers(data_dir=data_dir, db=db, study=study)
     result = run_analysis(data, rules, alpha=alpha)
     paths = write_outputs(result, out, figures=not no_figures)
     st = result.stats
@@ -162,9 +162,9 @@ def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, pa
         raise BadInput(f"--target must be in (0, 1], got {target}")
     n_sizes = _parse_sizes(sizes)
     if from_data is not None or from_db is not None:
-        from analysis.data import load
         from analysis.exclusions import apply_exclusions
-        data, _, _ = apply_exclusions(load(data_dir=from_data, db=from_db))
+        from caristudy.wiring import load_answers
+        data, _, _ = apply_exclusions(load_answers(data_dir=from_data, db=from_db))
         if data.rankings["participant"].nunique() < 2:
             raise BadInput("the pilot data need at least 2 participants with complete answers")
         model = fit_model(data, seed=seed)
@@ -252,25 +252,12 @@ def simulate(url, out, participants, concurrency, seed, prefer, strength, model_
     if stimuli is not None and url is None:
         raise BadInput("--stimuli goes with --url (with --out the simulator knows the methods)")
     if url is not None:
-        try:
-            from study_app.simulator import run
-        except ImportError as exc:
-            raise BadInput(f"--url needs the study app's simulator (study_app.simulator.run), "
-                           f"which cannot be imported: {exc}") from None
-        import inspect
-        accepted = inspect.signature(run).parameters
-        extra = {}
-        if stimuli is not None:
-            if "stimuli" not in accepted:
-                raise BadInput("this study app's simulator does not take --stimuli")
-            extra["stimuli"] = stimuli
-        if "progress" in accepted:
-            extra["progress"] = True
+        from caristudy.simulator import run
         summary = run(url, participants=participants, concurrency=concurrency, seed=seed,
-                      model=model, **extra)
+                      model=model, stimuli=stimuli, progress=True)
         click.echo(json.dumps(summary, indent=1, default=str))
         return
-    from analysis.simulate import simulate_tables, write_tables
+    from analysis.synthetic import simulate_tables, write_tables
     tables = simulate_tables(model, participants=participants, seed=seed)
     paths = write_tables(tables, out)
     click.echo(json.dumps({"out": str(out), "participants": participants, "seed": seed,

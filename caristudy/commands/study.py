@@ -8,9 +8,9 @@ import sys
 
 import click
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
-from .constants import DATABASE_URL_ENV, MIN_PASSWORD_LENGTH
+from study_app.constants import DATABASE_URL_ENV, MIN_PASSWORD_LENGTH
 
 # Granian runs the WSGI app on blocking threads: with one per worker a request
 # never waits for another's Python code (the GIL), and on two cores two
@@ -61,8 +61,8 @@ def _check_port(host: str, port: int) -> None:
 def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, dev):
     """Run the study server (Granian, a WSGI server with its HTTP layer in
     Rust) for one or more study files."""
-    from .app import load_studies
-    from .db import make_engine, upgrade
+    from study_app.app import load_studies
+    from study_app.db import make_engine, upgrade
 
     url = _db(db)
     loaded = load_studies(studies, stimuli)  # BadInput before anything starts
@@ -77,13 +77,13 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, de
         click.echo(f"study {study.title!r}: http://{host}:{port}/s/{slug}/ "
                    f"({len(study.stimuli.images)} images from {study.stimuli.root})")
     click.echo(f"admin: http://{host}:{port}/admin/   database: {url}")
-    from .app import config_environment, create_app
+    from study_app.app import config_environment, create_app
 
     if dev:
         create_app(config).run(host=host, port=port, threaded=True)
         return
     # the workers build the same app with serve_app() (create_app()) from the environment
-    from .db import database_url
+    from study_app.db import database_url
 
     os.environ.update(config_environment(database_url(url), studies, stimuli, MIGRATE=False,
                                          SESSION_COOKIE_SECURE=secure))
@@ -108,8 +108,8 @@ def set_password(db, password_stdin):
     """Set the password of the admin pages (stored as a scrypt hash)."""
     from werkzeug.security import generate_password_hash
 
-    from .app import PASSWORD_SETTING, set_setting
-    from .db import make_engine, upgrade
+    from study_app.app import PASSWORD_SETTING, set_setting
+    from study_app.db import make_engine, upgrade
 
     if password_stdin:
         password = sys.stdin.readline().rstrip("\r\n")
@@ -128,7 +128,7 @@ def set_password(db, password_stdin):
 @click.option("--db", default=None, help=DB_HELP)
 def migrate(db):
     """Create or upgrade the database schema (Alembic)."""
-    from .db import current_revision, make_engine, upgrade
+    from study_app.db import current_revision, make_engine, upgrade
 
     engine = make_engine(_db(db))
     upgrade(engine)
@@ -143,7 +143,7 @@ def migrate(db):
 @click.option("--study", default=None, help="only this study slug")
 def export(db, out, include_all, study):
     """Write rankings.csv, likert.csv and participants.csv."""
-    from .export import load_tables, write_csvs
+    from study_app.export import load_tables, write_csvs
 
     tables = load_tables(db, include_all=include_all, study=study)
     paths = write_csvs(tables, out)

@@ -37,7 +37,7 @@ def studio(faces, population, caricatures, config_path, seed, identities, preset
     """
     from werkzeug.serving import make_server
 
-    from caristudy.errors import BadInput
+    from caristudy_common.errors import BadInput
     from stimuli.studio.app import create_app
 
     if not 0 <= port <= 65535:

@@ -16,7 +16,7 @@ import pandas as pd
 from analysis.constants import (COMPLETED, IDENTITY_NAMES, LIKERT_COLUMNS, METHODS,
                                 PARTICIPANTS_COLUMNS, RANKINGS_COLUMNS, STATEMENTS, TABLE_FILES)
 from analysis.preference import PreferenceModel
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 # Typical times (ms): a ranking trial ~ 15 s, a Likert answer ~ 4 s.
 _RT_RANK_MS = 15000

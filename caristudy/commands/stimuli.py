@@ -6,7 +6,7 @@ import sys
 
 import click
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 
 @click.group()

@@ -33,7 +33,7 @@ def writable_folder(path) -> Path:
     ------
     BadInput naming the folder when it cannot be created or written to.
     """
-    from caristudy.errors import BadInput
+    from caristudy_common.errors import BadInput
 
     out = Path(path).expanduser()
     try:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 
 def _parse_sets(items) -> dict:

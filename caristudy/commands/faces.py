@@ -6,8 +6,8 @@ from pathlib import Path
 
 import click
 
-from caristudy.errors import BadInput
-from caristudy.paths import writable_folder
+from caristudy_common.errors import BadInput
+from caristudy_common.paths import writable_folder
 
 
 @click.group()
@@ -92,5 +92,5 @@ def _contact_sheet(vertices, faces, names, size):
 
 
 # `caristudy faces from-photo` lives with the photo pipeline (MediaPipe is imported only when it runs)
-from generators.photo.cli import from_photo  # noqa: E402
+from caristudy.commands.photo import from_photo  # noqa: E402
 faces.add_command(from_photo)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import click
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 
 DEFAULT_THREADS = 2
 

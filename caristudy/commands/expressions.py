@@ -10,7 +10,7 @@ from pathlib import Path
 
 import click
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.expressions.animation import DEFAULT_FPS, DEFAULT_FRAMES, DEFAULT_T_MAX, STYLES
 
 

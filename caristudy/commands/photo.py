@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from caristudy.errors import BadInput
+from caristudy_common.errors import BadInput
 from generators.photo.texture import TEXTURE_STYLES
 
 
