@@ -88,8 +88,9 @@ def rank_distribution(dist: pd.DataFrame, path: Path) -> Path:
 
 
 def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame | None,
-                      path: Path) -> Path:
-    """Mean Likert score with 95% CI per method for one statement (paper Figs. 12-14)."""
+                      path: Path, key: str = "p_holm") -> Path:
+    """Mean Likert score with 95% CI per method for one statement (paper Figs. 12-14);
+    brackets mark the pairs whose ``key`` column ("p_holm" or "p") is below .05."""
     sub = means[means["statement"] == statement]
     methods = list(sub["method"])
     m = sub["mean"].to_numpy()
@@ -108,9 +109,10 @@ def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame
     ax.set_title(f"\u201c{STATEMENT_TEXT.get(statement, statement)}\u201d", fontsize=10)
     ax.set_ylabel("mean score, 95% CI\n(1 = strongly disagree, 5 = strongly agree)", fontsize=9)
     ax.grid(axis="y", alpha=0.3)
-    # Significant pairs (Holm) as brackets above the bars, the shortest first.
+    # Significant pairs (on ``key``: Holm's p, or the uncorrected p in paper mode)
+    # as brackets above the bars, the shortest first.
     if posthoc is not None and len(posthoc):
-        sig = posthoc[posthoc["p_holm"] < 0.05].copy()
+        sig = posthoc[posthoc[key] < 0.05].copy()
         if len(sig):
             pos = {mm: i for i, mm in enumerate(methods)}
             sig["span"] = [abs(pos[a] - pos[b]) for a, b in zip(sig["a"], sig["b"])]
@@ -122,7 +124,8 @@ def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame
                 x0, x1 = sorted((pos[r.a], pos[r.b]))
                 yb = top + i * step
                 ax.plot([x0, x0, x1, x1], [yb - 0.04, yb, yb, yb - 0.04], color="#444", lw=0.8)
-                stars = "***" if r.p_holm < 0.001 else "**" if r.p_holm < 0.01 else "*"
+                p = getattr(r, key)
+                stars = "***" if p < 0.001 else "**" if p < 0.01 else "*"
                 ax.text((x0 + x1) / 2, yb - 0.01, stars, ha="center", va="bottom", fontsize=7)
             ax.set_ylim(1, max(5.05, top + len(sig) * step + 0.05))
     return _save(fig, path)
@@ -200,7 +203,8 @@ def make_figures(result, folder) -> dict:
         post = tb["likert_posthoc"]
         out[f"likert_{s}"] = likert_means_plot(tb["likert_means"], s,
                                                post[post["statement"] == s],
-                                               folder / f"likert_{s}.png")
+                                               folder / f"likert_{s}.png",
+                                               key=st.get("mode", {}).get("posthoc_p", "p_holm"))
     sig = tb["by_identity"].set_index("identity")["significant"]
     out["identity_heatmap"] = identity_heatmap(tb["identity_method_mean_rank"], sig,
                                                folder / FIGURE_FILES["identity_heatmap"])

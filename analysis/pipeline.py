@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,8 +25,9 @@ from analysis.exclusions import ExclusionRules, apply_exclusions
 from analysis.likert import analyze_statement, likert_means
 from analysis.plackett_luce import fit_plackett_luce
 from analysis.rankings import (average_ranks, by_identity, family, identity_method_means,
-                               per_participant, position_bias, rank_cube, rank_distribution,
-                               top_k_counts)
+                               per_participant, per_participant_top1, position_bias, rank_cube,
+                               rank_distribution, top_k_counts)
+from analysis.replication import replicate
 from caristudy_common.errors import BadInput
 
 MIN_PARTICIPANTS = 2
@@ -78,120 +80,123 @@ def _posthoc_list(df: pd.DataFrame) -> list:
             for r in df.itertuples()]
 
 
-def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
-                 alpha: float = ALPHA) -> AnalysisResult:
-    """Compute every statistic of the paper's section 5.4 and the extras.
+class Timings(dict):
+    """Seconds per stage; :meth:`stage` times one ``with`` block (repeats add up)."""
 
-    Parameters
-    ----------
-    data : StudyData
-        Validated answers (see :func:`analysis.data.load`).
-    rules : ExclusionRules, optional
-        Applied first; default: completed participants with complete data.
-    alpha : float
-        Significance level for counting significant identities and participants.
+    @contextmanager
+    def stage(self, name: str):
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self[name] = self.get(name, 0.0) + time.perf_counter() - t
 
-    Raises
-    ------
-    BadInput
-        When fewer than 2 participants remain after the exclusions.
-    """
-    t0 = time.perf_counter()
-    timings = {}
-    rules = rules or ExclusionRules()
-    n_total = len(data.participants)
-    kept, excluded, notes = apply_exclusions(data, rules)
-    n = kept.rankings["participant"].nunique()
-    if n < MIN_PARTICIPANTS:
-        where = f" in {data.source}" if data.source else ""
-        raise BadInput(f"{n} participant(s) with complete answers left{where} after the "
-                       f"exclusions ({len(excluded)} of {n_total} excluded); the within-subject "
-                       f"tests need at least {MIN_PARTICIPANTS}")
-    methods = list(kept.methods)
-    k = len(methods)
-    timings["exclusions"] = time.perf_counter() - t0
 
-    t = time.perf_counter()
-    cube = rank_cube(kept.rankings, methods)
-    timings["cube"] = time.perf_counter() - t
-    tables = {"exclusions": excluded}
-    stats = {"n_participants": int(n), "methods": methods}
+@dataclass
+class _Run:
+    """What the sections of :func:`run_analysis` read and fill in."""
 
-    # 5.4.1 average rankings
-    t = time.perf_counter()
-    avg = average_ranks(cube)
+    kept: StudyData
+    cube: object
+    methods: list
+    alpha: float
+    posthoc_p: str
+    stats: dict
+    tables: dict
+    notes: list
+    extras: dict = field(default_factory=dict)
+
+
+def _section_average_rank(r: _Run) -> None:
+    """5.4.1: Friedman on the participants' average ranks, Wilcoxon post-hoc."""
+    methods = r.methods
+    avg = average_ranks(r.cube)
     fam = family(avg, "avg_rank", methods)
     fr = fam["friedman"].iloc[0]
     mean_rank = avg.groupby("method")["avg_rank"].mean().reindex(methods)
-    stats["average_rank"] = {"mean": {m: _num(mean_rank[m]) for m in methods},
-                             "friedman": _friedman_dict(fr),
-                             "posthoc": _posthoc_list(fam["posthoc"])}
+    r.stats["average_rank"] = {"mean": {m: _num(mean_rank[m]) for m in methods},
+                               "friedman": _friedman_dict(fr),
+                               "posthoc": _posthoc_list(fam["posthoc"])}
     if not math.isfinite(fr["chi2"]):
-        notes.append("average ranks: the Friedman test is undefined (every participant gave "
-                     "every method the same average rank)")
-    tables["average_ranks"] = avg.pivot(index="participant", columns="method",
-                                        values="avg_rank")[methods]
-    tables["average_rank_posthoc"] = fam["posthoc"]
-    timings["average_rank"] = time.perf_counter() - t
+        r.notes.append("average ranks: the Friedman test is undefined (every participant gave "
+                       "every method the same average rank)")
+    r.tables["average_ranks"] = avg.pivot(index="participant", columns="method",
+                                          values="avg_rank")[methods]
+    r.tables["average_rank_posthoc"] = fam["posthoc"]
+    r.extras["overall_kendall_w"] = _num(fr["kendall_w"])
 
-    # per identity
-    t = time.perf_counter()
-    ident = by_identity(cube, alpha)
-    stats["by_identity"] = {str(r.identity): {"chi2": _num(r.chi2), "df": int(r.df), "p": _num(r.p)}
-                            for r in ident.itertuples()}
-    tables["by_identity"] = ident
-    tables["identity_method_mean_rank"] = identity_method_means(cube)
-    timings["by_identity"] = time.perf_counter() - t
 
-    # 5.4.2 top-X
-    t = time.perf_counter()
-    stats["top_k"] = {}
-    top_rows = []
-    top_w = {}
+def _section_by_identity(r: _Run) -> None:
+    """5.4.1 (second half): one Friedman test per identity, participants as blocks."""
+    ident = by_identity(r.cube, r.alpha)
+    r.stats["by_identity"] = {str(x.identity): {"chi2": _num(x.chi2), "df": int(x.df),
+                                                "p": _num(x.p)} for x in ident.itertuples()}
+    r.tables["by_identity"] = ident
+    r.tables["identity_method_mean_rank"] = identity_method_means(r.cube)
+
+
+def _section_top_k(r: _Run) -> None:
+    """5.4.2: Friedman on the Top-X counts, Wilcoxon post-hoc."""
+    r.stats["top_k"] = {}
+    top_rows, top_w = [], {}
     for x in TOP_K:
-        if x >= k:
+        if x >= len(r.methods):
             continue
-        cnt = top_k_counts(cube, x)
-        f = family(cnt, "count", methods)
+        cnt = top_k_counts(r.cube, x)
+        f = family(cnt, "count", r.methods)
         row = f["friedman"].iloc[0]
         top_w[str(x)] = _num(row["kendall_w"])
-        stats["top_k"][str(x)] = {"friedman": _friedman_dict(row, w=False),
-                                  "posthoc": _posthoc_list(f["posthoc"])}
+        r.stats["top_k"][str(x)] = {"friedman": _friedman_dict(row, w=False),
+                                    "posthoc": _posthoc_list(f["posthoc"])}
         if not math.isfinite(row["chi2"]):
-            notes.append(f"Top-{x}: the Friedman test is undefined (every participant's counts "
-                         f"are tied across methods)")
+            r.notes.append(f"Top-{x}: the Friedman test is undefined (every participant's "
+                           f"counts are tied across methods)")
         top_rows.append(f["posthoc"].assign(top=x))
-        tables[f"top{x}_counts"] = cnt.pivot(index="participant", columns="method",
-                                             values="count")[methods]
+        r.tables[f"top{x}_counts"] = cnt.pivot(index="participant", columns="method",
+                                               values="count")[r.methods]
     if top_rows:
-        tables["top_k_posthoc"] = pd.concat(top_rows, ignore_index=True)
-    timings["top_k"] = time.perf_counter() - t
+        r.tables["top_k_posthoc"] = pd.concat(top_rows, ignore_index=True)
+    r.extras["top_k_kendall_w"] = top_w
 
-    # 5.4.3 per participant
-    t = time.perf_counter()
-    pp = per_participant(cube, alpha)
-    stats["per_participant"] = {
-        "alpha": alpha, "n_significant": int(pp["significant"].sum()),
-        "tests": {str(r.participant): {"chi2": _num(r.chi2), "p": _num(r.p)}
-                  for r in pp.itertuples()}}
-    tables["per_participant"] = pp
-    timings["per_participant"] = time.perf_counter() - t
 
-    # 5.4.4 Likert
-    t = time.perf_counter()
-    stats["likert"] = {}
-    lk = kept.likert
+def _tests_dict(df: pd.DataFrame) -> dict:
+    return {str(x.participant): {"chi2": _num(x.chi2), "p": _num(x.p)} for x in df.itertuples()}
+
+
+def _section_per_participant(r: _Run) -> None:
+    """5.4.3: one Friedman test per participant, on ranks and on the Top-1 indicator."""
+    pp = per_participant(r.cube, r.alpha)
+    r.stats["per_participant"] = {"alpha": r.alpha, "n_significant": int(pp["significant"].sum()),
+                                  "tests": _tests_dict(pp)}
+    r.tables["per_participant"] = pp
+    top1 = per_participant_top1(r.cube, r.alpha)
+    sig = top1[top1["significant"]]
+    r.stats["per_participant_top1"] = {"alpha": r.alpha,
+                                       "n_significant": int(top1["significant"].sum()),
+                                       "tests": _tests_dict(top1)}
+    r.tables["per_participant_top1"] = top1
+    single = sig["single_method"].dropna()
+    r.extras["per_participant_top1"] = {
+        "n_single_method": int(len(single)),
+        "single_method_counts": {str(m): int(c) for m, c in single.value_counts().items()},
+        "n_undefined": int(top1["chi2"].isna().sum())}
+
+
+def _section_likert(r: _Run) -> None:
+    """5.4.4: one-way repeated-measures ANOVA per statement, Wilcoxon post-hoc."""
+    methods = r.methods
+    r.stats["likert"] = {}
+    lk = r.kept.likert
     means = likert_means(lk, methods) if len(lk) else pd.DataFrame()
-    tables["likert_means"] = means
-    anova_rows, lk_posthoc = [], []
-    likert_extra = {}
+    r.tables["likert_means"] = means
+    anova_rows, lk_posthoc, likert_extra = [], [], {}
     if not len(lk):
-        notes.append("no Likert answers: Part 2 is not analysed")
+        r.notes.append("no Likert answers: Part 2 is not analysed")
     for s in [s for s in STATEMENTS if len(lk) and s in set(lk["statement"])]:
         res = analyze_statement(lk, s, methods)
         a = res["anova"].iloc[0]
         ms = means[means["statement"] == s].set_index("method")
-        stats["likert"][s] = {
+        r.stats["likert"][s] = {
             "mean": {m: _num(ms.loc[m, "mean"]) for m in methods},
             "anova": {"F": _num(a["F"]), "df1": _num(a["df1"]), "df2": _num(a["df2"]),
                       "p": _num(a["p"]), "eps_gg": _num(a["eps_gg"]), "p_gg": _num(a["p_gg"]),
@@ -203,66 +208,133 @@ def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
                            "p_sphericity": _num(a["p_sphericity"]),
                            "sphericity": a["sphericity"], "n": int(a["n"])}
         if not math.isfinite(a["F"]):
-            notes.append(f"Likert '{s}': the ANOVA is undefined (no variance in the scores)")
+            r.notes.append(f"Likert '{s}': the ANOVA is undefined (no variance in the scores)")
         anova_rows.append(res["anova"].assign(statement=s))
         lk_posthoc.append(res["posthoc"].assign(statement=s))
     if anova_rows:
-        tables["likert_anova"] = pd.concat(anova_rows, ignore_index=True)
-        tables["likert_posthoc"] = pd.concat(lk_posthoc, ignore_index=True)
-    timings["likert"] = time.perf_counter() - t
+        r.tables["likert_anova"] = pd.concat(anova_rows, ignore_index=True)
+        r.tables["likert_posthoc"] = pd.concat(lk_posthoc, ignore_index=True)
+    r.extras["likert"] = likert_extra
 
-    # beyond the paper
-    t = time.perf_counter()
-    pl = fit_plackett_luce(cube.ranks.reshape(-1, k), methods)
+
+def _section_replication(r: _Run) -> None:
+    """The paper's published values beside this study's (analysis.replication)."""
+    top1 = r.tables["per_participant_top1"]
+    r.stats["replication"] = replicate(r.stats, r.tables, n_single_method=int(
+        top1.loc[top1["significant"], "single_method"].notna().sum()), alpha=r.alpha)
+    r.tables["replication"] = pd.DataFrame(r.stats["replication"]["claims"])
+
+
+def _section_beyond(r: _Run) -> None:
+    """Beyond the paper: Plackett-Luce, position bias, agreement."""
+    methods, cube = r.methods, r.cube
+    pl = fit_plackett_luce(cube.ranks.reshape(-1, len(methods)), methods)
     if not pl["converged"]:
-        notes.append("Plackett-Luce: the worths cannot be estimated (the maximum-likelihood "
-                     "estimate does not exist when a method always wins or always loses)")
-    tables["plackett_luce"] = pl["table"]
+        r.notes.append("Plackett-Luce: the worths cannot be estimated (the maximum-likelihood "
+                       "estimate does not exist when a method always wins or always loses)")
+    r.tables["plackett_luce"] = pl["table"]
     pos = position_bias(cube)
-    tables["position_bias"] = pos["table"]
-    tables["rank_distribution"] = rank_distribution(cube)
+    r.tables["position_bias"] = pos["table"]
+    r.tables["rank_distribution"] = rank_distribution(cube)
     ptab = pl["table"].set_index("method")
-    extras = {
-        "plackett_luce": {
-            "worth": {m: _num(ptab.loc[m, "worth"]) for m in methods},
-            "ci95": {m: [_num(ptab.loc[m, "ci_low"]), _num(ptab.loc[m, "ci_high"])] for m in methods},
-            "log_worth": {m: _num(ptab.loc[m, "log_worth"]) for m in methods},
-            "se": {m: _num(ptab.loc[m, "se"]) for m in methods},
-            "lr_test": {key: _num(v) for key, v in pl["lr_test"].items()},
-            "n_rankings": pl["n_rankings"], "converged": pl["converged"]},
-        "position_bias": {
-            "mean_rank": {str(r.position): _num(r.mean_rank) for r in pos["table"].itertuples()},
-            "friedman": (None if pos["friedman"] is None
-                         else _friedman_dict(pos["friedman"].iloc[0]))},
-        "agreement": {
-            "overall_kendall_w": _num(fr["kendall_w"]),
-            "by_identity_kendall_w": {str(r.identity): _num(r.kendall_w) for r in ident.itertuples()},
-            "n_identities_significant": int(ident["significant"].sum()),
-            "identities_significant": [str(i) for i in ident.loc[ident["significant"], "identity"]],
-            "by_identity_p_holm": {str(r.identity): _num(r.p_holm) for r in ident.itertuples()}},
-        "likert": likert_extra,
-        "top_k_kendall_w": top_w,
-    }
-    timings["extras"] = time.perf_counter() - t
+    ident = r.tables["by_identity"]
+    r.extras["plackett_luce"] = {
+        "worth": {m: _num(ptab.loc[m, "worth"]) for m in methods},
+        "ci95": {m: [_num(ptab.loc[m, "ci_low"]), _num(ptab.loc[m, "ci_high"])] for m in methods},
+        "log_worth": {m: _num(ptab.loc[m, "log_worth"]) for m in methods},
+        "se": {m: _num(ptab.loc[m, "se"]) for m in methods},
+        "lr_test": {key: _num(v) for key, v in pl["lr_test"].items()},
+        "n_rankings": pl["n_rankings"], "converged": pl["converged"]}
+    r.extras["position_bias"] = {
+        "mean_rank": {str(x.position): _num(x.mean_rank) for x in pos["table"].itertuples()},
+        "friedman": (None if pos["friedman"] is None
+                     else _friedman_dict(pos["friedman"].iloc[0]))}
+    r.extras["agreement"] = {
+        "overall_kendall_w": r.extras["overall_kendall_w"],
+        "by_identity_kendall_w": {str(x.identity): _num(x.kendall_w) for x in ident.itertuples()},
+        "n_identities_significant": int(ident["significant"].sum()),
+        "identities_significant": [str(i) for i in ident.loc[ident["significant"], "identity"]],
+        "by_identity_p_holm": {str(x.identity): _num(x.p_holm) for x in ident.itertuples()}}
 
-    people = kept.participants
+
+# In the order of the paper's section 5.4; each fills its part of stats and tables.
+SECTIONS = (("average_rank", _section_average_rank),      # 5.4.1
+            ("by_identity", _section_by_identity),        # 5.4.1
+            ("top_k", _section_top_k),                    # 5.4.2
+            ("per_participant", _section_per_participant),  # 5.4.3
+            ("likert", _section_likert),                  # 5.4.4
+            ("extras", _section_beyond),
+            ("replication", _section_replication))
+
+
+def _demographics(people: pd.DataFrame) -> dict:
     ages = pd.to_numeric(people["age"], errors="coerce").dropna()
     genders = people["gender"].fillna("unknown").replace("", "unknown").value_counts()
-    stats["demographics"] = {
-        "age_mean": _num(ages.mean()) if len(ages) else None,
-        "age_sd": _num(ages.std(ddof=1)) if len(ages) > 1 else None,
-        "age_min": _num(ages.min()) if len(ages) else None,
-        "age_max": _num(ages.max()) if len(ages) else None,
-        "n_age": int(len(ages)),
-        "gender": {str(g): int(c) for g, c in genders.items()}}
-    stats["exclusions"] = {"n_total": int(n_total), "n_excluded": int(len(excluded)),
-                           "rules": rules.describe(),
-                           "excluded": excluded.to_dict(orient="records")}
-    stats["extras"] = extras
-    stats["notes"] = notes
-    stats = jsonable(stats)
-    timings["total"] = time.perf_counter() - t0
-    return AnalysisResult(stats=stats, tables=tables, notes=notes, timings=timings,
+    return {"age_mean": _num(ages.mean()) if len(ages) else None,
+            "age_sd": _num(ages.std(ddof=1)) if len(ages) > 1 else None,
+            "age_min": _num(ages.min()) if len(ages) else None,
+            "age_max": _num(ages.max()) if len(ages) else None,
+            "n_age": int(len(ages)),
+            "gender": {str(g): int(c) for g, c in genders.items()}}
+
+
+def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
+                 alpha: float = ALPHA, paper: bool = False) -> AnalysisResult:
+    """Compute every statistic of the paper's section 5.4 and the extras.
+
+    Parameters
+    ----------
+    data : StudyData
+        Validated answers (see :func:`analysis.data.load`).
+    rules : ExclusionRules, optional
+        Applied first; default: completed participants with complete data.
+    alpha : float
+        Significance level for counting significant identities and participants.
+    paper : bool
+        Paper mode: the report calls post-hoc pairs significant on the
+        uncorrected p, as the paper does; by default it uses Holm's p.
+        ``stats.json`` holds both either way (``mode`` says which the report used).
+
+    Raises
+    ------
+    BadInput
+        When fewer than 2 participants remain after the exclusions.
+    """
+    timings = Timings()
+    with timings.stage("total"):
+        with timings.stage("exclusions"):
+            rules = rules or ExclusionRules()
+            n_total = len(data.participants)
+            kept, excluded, notes = apply_exclusions(data, rules)
+            n = kept.rankings["participant"].nunique()
+            if n < MIN_PARTICIPANTS:
+                where = f" in {data.source}" if data.source else ""
+                raise BadInput(f"{n} participant(s) with complete answers left{where} after the "
+                               f"exclusions ({len(excluded)} of {n_total} excluded); the "
+                               f"within-subject tests need at least {MIN_PARTICIPANTS}")
+            methods = list(kept.methods)
+        with timings.stage("cube"):
+            cube = rank_cube(kept.rankings, methods)
+        stats = {"n_participants": int(n), "methods": methods,
+                 "mode": {"name": "paper" if paper else "recommended",
+                          "posthoc_p": "p" if paper else "p_holm", "alpha": alpha}}
+        run = _Run(kept=kept, cube=cube, methods=methods, alpha=alpha,
+                   posthoc_p=stats["mode"]["posthoc_p"], stats=stats,
+                   tables={"exclusions": excluded}, notes=notes)
+        for name, section in SECTIONS:
+            with timings.stage(name):
+                section(run)
+        stats["demographics"] = _demographics(kept.participants)
+        stats["exclusions"] = {"n_total": int(n_total), "n_excluded": int(len(excluded)),
+                               "rules": rules.describe(),
+                               "excluded": excluded.to_dict(orient="records")}
+        ex = run.extras
+        stats["extras"] = {key: ex[key] for key in ("plackett_luce", "position_bias", "agreement",
+                                                    "likert", "top_k_kendall_w",
+                                                    "per_participant_top1")}
+        stats["notes"] = notes
+        stats = jsonable(stats)
+    return AnalysisResult(stats=stats, tables=run.tables, notes=notes, timings=timings,
                           source=data.source)
 
 
@@ -280,40 +352,40 @@ def write_outputs(result: AnalysisResult, out, figures: bool = True) -> dict:
         (out / TABLES_DIR).mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise BadInput(f"cannot create output folder {str(out)!r}: {exc.strerror}") from None
-    t = time.perf_counter()
+    timings = result.timings if isinstance(result.timings, Timings) else Timings(result.timings)
+    result.timings = timings
     stats_path = out / STATS_FILE
-    stats_path.write_text(json.dumps(result.stats, indent=1, allow_nan=False) + "\n",
-                          encoding="utf-8")
     table_paths = []
-    for name, df in result.tables.items():
-        path = out / TABLES_DIR / f"{name}.csv"
-        keep_index = not isinstance(df.index, pd.RangeIndex)
-        df.to_csv(path, index=keep_index)
-        table_paths.append(path)
-    result.timings["write_tables"] = time.perf_counter() - t
+    with timings.stage("write_tables"):
+        stats_path.write_text(json.dumps(result.stats, indent=1, allow_nan=False) + "\n",
+                              encoding="utf-8")
+        for name, df in result.tables.items():
+            path = out / TABLES_DIR / f"{name}.csv"
+            keep_index = not isinstance(df.index, pd.RangeIndex)
+            df.to_csv(path, index=keep_index)
+            table_paths.append(path)
     figs = {}
     if figures:
         from analysis.figures import make_figures
-        t = time.perf_counter()
-        figs = make_figures(result, out / FIGURES_DIR)
-        result.timings["figures"] = time.perf_counter() - t
-    t = time.perf_counter()
+        with timings.stage("figures"):
+            figs = make_figures(result, out / FIGURES_DIR)
     report_path = out / REPORT_FILE
-    report_path.write_text(render_report(result, figs), encoding="utf-8")
-    result.timings["report"] = time.perf_counter() - t
+    with timings.stage("report"):
+        report_path.write_text(render_report(result, figs), encoding="utf-8")
     return {"stats": stats_path, "report": report_path, "figures": list(figs.values()),
             "tables": table_paths}
 
 
 def analyze(data_dir=None, tables=None, out=None, rules: ExclusionRules | None = None,
-            figures: bool = True, source: str | None = None) -> AnalysisResult:
+            figures: bool = True, source: str | None = None,
+            paper: bool = False) -> AnalysisResult:
     """Load (a CSV folder, or export tables), analyse and (if ``out`` is given) write everything."""
     from analysis.data import load
-    t = time.perf_counter()
-    data = load(data_dir=data_dir, tables=tables, source=source)
-    load_s = time.perf_counter() - t
-    result = run_analysis(data, rules)
-    result.timings["load"] = load_s
+    load_timer = Timings()
+    with load_timer.stage("load"):
+        data = load(data_dir=data_dir, tables=tables, source=source)
+    result = run_analysis(data, rules, paper=paper)
+    result.timings.update(load_timer)
     if out is not None:
         write_outputs(result, out, figures=figures)
     return result

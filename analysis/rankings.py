@@ -175,6 +175,61 @@ def per_participant(cube: RankCube, alpha: float = ALPHA) -> pd.DataFrame:
                          "significant": p < alpha, "preferred": best})
 
 
+def top1_indicator(cube: RankCube) -> np.ndarray:
+    """1 where a method was ranked first in a trial, 0 elsewhere, NaN where there was no trial.
+
+    Returns
+    -------
+    ndarray, shape (n_participants, n_identities, n_methods), float
+    """
+    return np.where(np.isfinite(cube.ranks), (cube.ranks == 1).astype(float), np.nan)
+
+
+def per_participant_top1(cube: RankCube, alpha: float = ALPHA) -> pd.DataFrame:
+    """The paper's per-participant test (5.4.3): Friedman on the Top-1 indicator.
+
+    For each participant, the blocks are the trials (identities) and the
+    values the indicator "ranked first" (1 for one method, 0 for the others),
+    tie-corrected as R's ``friedman.test`` does (:func:`analysis.stats.friedman_batch`).
+    With complete rankings each block holds one 1 and ``k - 1`` tied zeros, and
+    R's statistic reduces to Pearson's chi-squared of the first-place counts
+    against equal counts: ``sum_j (c_j - n/k)^2 / (n/k)`` (docs/analysis.md).
+
+    Returns
+    -------
+    DataFrame
+        Columns ``participant, chi2, df, p, n_blocks, significant``, then
+        ``first_<method>`` (the number of trials in which the method was ranked
+        first), ``above_expected`` (the methods ranked first more often than
+        ``n/k``, the count under no preference, joined by ";") and
+        ``single_method`` (that method when it is the only one: the paper's
+        "preference towards a specific method"; else None).
+    """
+    k = len(cube.methods)
+    x = top1_indicator(cube)
+    if np.isfinite(x).all():
+        chi2, p = friedman_batch(x)
+        n = np.full(len(x), x.shape[1])
+    else:
+        chi2, p, n = [], [], []
+        for xi in x:
+            xi = xi[np.isfinite(xi).all(axis=1)]
+            c, q = friedman_batch(xi) if len(xi) >= 2 else (np.nan, np.nan)
+            chi2.append(float(c)), p.append(float(q)), n.append(len(xi))
+        chi2, p, n = map(np.asarray, (chi2, p, n))
+    counts = np.nansum(x, axis=1)                       # participants x methods
+    above = counts > (n / k)[:, None]
+    names = np.asarray(cube.methods, dtype=object)
+    above_lists = [list(names[row]) for row in above]
+    out = pd.DataFrame({"participant": cube.participants, "chi2": chi2, "df": k - 1, "p": p,
+                        "n_blocks": n, "significant": p < alpha})
+    for j, m in enumerate(cube.methods):
+        out[f"first_{m}"] = counts[:, j].astype(int)
+    out["above_expected"] = [";".join(a) for a in above_lists]
+    out["single_method"] = [a[0] if len(a) == 1 else None for a in above_lists]
+    return out
+
+
 # --------------------------------------------------------------------------- beyond the paper
 
 def position_bias(cube: RankCube) -> dict:

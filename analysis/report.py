@@ -99,28 +99,72 @@ def fmt_p_cell(p) -> str:
     return fmt_p(p).replace("p = ", "", 1).replace("p ", "", 1)
 
 
-def posthoc_rows(posthoc) -> list:
-    """Table rows of a post-hoc DataFrame (see analysis.stats.pairwise_wilcoxon)."""
+# The p-value a post-hoc call is made on (stats["mode"]["posthoc_p"]) and its name in the text.
+P_NAMES = {"p_holm": "p_Holm", "p": "p"}
+
+
+def posthoc_rows(posthoc, key: str = "p_holm") -> list:
+    """Table rows of a post-hoc DataFrame (see analysis.stats.pairwise_wilcoxon);
+    the stars follow ``key`` ("p_holm" or the uncorrected "p")."""
     return [{"pair": f"{label(r['a'])} \u2013 {label(r['b'])}",
              "W": fmt_num(r["W"], 1), "p": fmt_p_cell(r["p"]),
              "p_holm": fmt_p_cell(r["p_holm"]), "rbc": fmt_num(r.get("rbc"), 2),
-             "stars": stars(r["p_holm"])}
+             "stars": stars(r[key])}
             for r in posthoc.to_dict(orient="records")]
 
 
-def significant_pairs(posthoc: list, means: dict | None = None, lower_better: bool = True) -> str:
-    """ "EDFM better than Deep (p_Holm = .012), ..." or "none" """
+def significant_pairs(posthoc: list, means: dict | None = None, lower_better: bool = True,
+                      key: str = "p_holm") -> str:
+    """ "EDFM over Deep (p_Holm = .012), ..." or "none"; ``key`` is the p the call is made on."""
     out = []
+    name = P_NAMES[key]
     for r in posthoc:
-        if _ok(r["p_holm"]) and r["p_holm"] < 0.05:
+        if _ok(r[key]) and r[key] < 0.05:
             a, b = r["a"], r["b"]
             if means is not None and _ok(means.get(a)) and _ok(means.get(b)):
                 a_first = (means[a] < means[b]) == lower_better
                 win, lose = (a, b) if a_first else (b, a)
-                out.append(f"{label(win)} over {label(lose)} ({fmt_p(r['p_holm'], 'p_Holm')})")
+                out.append(f"{label(win)} over {label(lose)} ({fmt_p(r[key], name)})")
             else:
-                out.append(f"{label(a)} vs {label(b)} ({fmt_p(r['p_holm'], 'p_Holm')})")
+                out.append(f"{label(a)} vs {label(b)} ({fmt_p(r[key], name)})")
     return "; ".join(out) if out else "none"
+
+
+def _top1_context(st: dict, ex: dict, tb: dict) -> dict:
+    """The paper's per-participant test (Friedman on the Top-1 indicator) for the report."""
+    t1 = st["per_participant_top1"]
+    single = ex["per_participant_top1"]["single_method_counts"]
+    return {"n_sig": t1["n_significant"],
+            "n_single": ex["per_participant_top1"]["n_single_method"],
+            "single": ", ".join(f"{label(m)} {c}" for m, c in single.items()) or "none",
+            "n_undefined": ex["per_participant_top1"]["n_undefined"]}
+
+
+VERDICT_CLASS = {"same": "same", "differs": "differs", "not testable": "untestable", None: ""}
+
+
+def _replication_context(rep: dict | None):
+    """Rows of the replication table and the power table (None without a replication)."""
+    if rep is None:
+        return None
+    claims = [{"section": c["section"], "what": c["what"], "paper": c["paper"],
+               "this": c["this"], "n": f"{c['n_paper']} / {c['n_this']}",
+               "verdict": c["verdict"] or "(quoted, no test)",
+               "cls": VERDICT_CLASS.get(c["verdict"], "")} for c in rep["claims"]]
+    power = []
+    for r in rep["power"]:
+        power.append({"test": r["test"], "published": r["published"] or "",
+                      "effect": "" if r["effect"] is None
+                      else f"{r['effect_name']} = {fmt_small(r['effect'], 3)}",
+                      "n": r["n_needed"] if r["n_needed"] is not None else "\u2013",
+                      "n_plugin": r["n_needed_plugin"] if r["n_needed_plugin"] is not None
+                      else "\u2013",
+                      "at_paper": fmt_num(r["power_at_paper_n"]),
+                      "at_this": fmt_num(r["power_at_this_n"]),
+                      "reason": r["reason"] or ""})
+    return {"claims": claims, "summary": rep["summary"], "power": power,
+            "source": rep["source"], "paper_n": rep["paper_n"], "this_n": rep["this_n"],
+            "rule": rep["verdict_rule"], "alpha": rep["alpha"]}
 
 
 def _embed(path) -> str:
@@ -137,6 +181,8 @@ def render_report(result, figures: dict) -> str:
     methods = st["methods"]
     ar = st["average_rank"]
     ex = st["extras"]
+    key = st.get("mode", {}).get("posthoc_p", "p_holm")
+    paper_mode = key == "p"
 
     avg = tb["average_ranks"]
     mean_table = [{"method": label(m), "mean": fmt_num(ar["mean"][m]),
@@ -163,8 +209,8 @@ def render_report(result, figures: dict) -> str:
                     "mean": ", ".join(f"{label(m)} {counts[m].mean():.2f}" for m in methods),
                     "pairs": significant_pairs(d["posthoc"],
                                                {m: counts[m].mean() for m in methods},
-                                               lower_better=False),
-                    "posthoc": posthoc_rows(post[post["top"] == int(x)])})
+                                               lower_better=False, key=key),
+                    "posthoc": posthoc_rows(post[post["top"] == int(x)], key)})
 
     pp = tb["per_participant"]
     sig_pp = pp[pp["significant"]]
@@ -182,8 +228,9 @@ def render_report(result, figures: dict) -> str:
             "means": [{"method": label(r.method), "mean": fmt_num(r.mean),
                        "ci": f"[{fmt_num(r.ci_low)}, {fmt_num(r.ci_high)}]",
                        "sd": fmt_num(r.sd), "n": r.n} for r in mrows.itertuples()],
-            "pairs": significant_pairs(d["posthoc"], d["mean"], lower_better=False),
-            "posthoc": posthoc_rows(tb["likert_posthoc"][tb["likert_posthoc"]["statement"] == s]),
+            "pairs": significant_pairs(d["posthoc"], d["mean"], lower_better=False, key=key),
+            "posthoc": posthoc_rows(tb["likert_posthoc"][tb["likert_posthoc"]["statement"] == s],
+                                    key),
             "figure": figures.get(f"likert_{s}")})
 
     pl = ex["plackett_luce"]
@@ -213,8 +260,13 @@ def render_report(result, figures: dict) -> str:
         avg_friedman=friedman_text(ar["friedman"]), mean_table=mean_table,
         avg_lo=label(lo), avg_hi=label(hi), avg_lo_v=fmt_num(ar["mean"][lo]),
         avg_hi_v=fmt_num(ar["mean"][hi]),
-        avg_pairs=significant_pairs(ar["posthoc"], ar["mean"]),
-        avg_posthoc=posthoc_rows(tb["average_rank_posthoc"]),
+        avg_pairs=significant_pairs(ar["posthoc"], ar["mean"], key=key),
+        avg_posthoc=posthoc_rows(tb["average_rank_posthoc"], key),
+        paper_mode=paper_mode,
+        correction=("uncorrected (the paper's calls; Holm-corrected p beside them)" if paper_mode
+                    else "Holm-corrected over the pairs of each family (uncorrected p beside them)"),
+        top1=_top1_context(st, ex, tb),
+        replication=_replication_context(st.get("replication")),
         ident_rows=ident_rows, sig_ids=sig_ids,
         n_sig_holm=int((ident["p_holm"] < 0.05).sum()),
         top=top,
