@@ -214,7 +214,8 @@ def per_participant_top1(cube: RankCube, alpha: float = ALPHA) -> pd.DataFrame:
         chi2, p, n = [], [], []
         for xi in x:
             xi = xi[np.isfinite(xi).all(axis=1)]
-            c, q = friedman_batch(xi) if len(xi) >= 2 else (np.nan, np.nan)
+            # R's friedman.test takes a single block too; no block at all: undefined.
+            c, q = friedman_batch(xi) if len(xi) else (np.nan, np.nan)
             chi2.append(float(c)), p.append(float(q)), n.append(len(xi))
         chi2, p, n = map(np.asarray, (chi2, p, n))
     counts = np.nansum(x, axis=1)                       # participants x methods

@@ -47,12 +47,15 @@ def _rules(exclusions, keep_status, min_trial_ms, min_duration_s):
 @click.option("--alpha", type=float, default=ALPHA, show_default=True,
               help="Significance level for counting identities and participants.")
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures (faster).")
+@click.option("--paper", is_flag=True,
+              help="Paper mode: the report calls post-hoc pairs significant on the uncorrected "
+                   "p, as the paper does (default: Holm's p; stats.json holds both).")
 def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min_duration_s, alpha,
-            no_figures):
+            no_figures, paper):
     """Reproduce the paper's section 5.4 statistics from a study's answers.
 
     Writes OUT/stats.json, a self-contained OUT/report.html, OUT/figures/*.png
-    and OUT/tables/*.csv.
+    and OUT/tables/*.csv, with a replication table beside the paper's values.
     """
     from analysis.pipeline import run_analysis, write_outputs
     from caristudy.wiring import load_answers
@@ -60,7 +63,7 @@ def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min
         raise BadInput(f"--alpha must be in (0, 1), got {alpha}")
     rules = _rules(exclusions, keep_status, min_trial_ms, min_duration_s)
     data = load_answers(data_dir=data_dir, db=db, study=study)
-    result = run_analysis(data, rules, alpha=alpha)
+    result = run_analysis(data, rules, alpha=alpha, paper=paper)
     paths = write_outputs(result, out, figures=not no_figures)
     st = result.stats
     f = st["average_rank"]["friedman"]
@@ -70,6 +73,10 @@ def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min
                f"Friedman chi2({f['df']}) = {f['chi2']:.2f}, {fmt_p(f['p'])}"
                if f["chi2"] is not None else
                f"{st['n_participants']} participants analysed; average-rank Friedman undefined")
+    rep = st["replication"]["summary"]
+    click.echo(f"replication of the paper's section 5.4: {rep['same']} claim(s) the same, "
+               f"{rep['differs']} different, {rep['not testable']} not testable"
+               f"{' (paper mode: post-hoc calls on uncorrected p)' if paper else ''}")
     click.echo(f"wrote {paths['stats']} and {paths['report']}")
 
 
@@ -143,19 +150,31 @@ def _model(prefer, strength, model_file, participant_sd):
 @click.option("--out", type=click.Path(dir_okay=False, path_type=Path),
               help="Also write the power table (.csv or .json).")
 @click.option("--json", "as_json", is_flag=True, help="Print JSON instead of a table.")
+@click.option("--paper", is_flag=True,
+              help="Against the paper: participants a replication needs on each of the paper's "
+                   "tests, from its published statistics (analytic, no simulation).")
 def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, participant_sd,
-          identities, seed, out, as_json):
+          identities, seed, out, as_json, paper):
     """Power of the average-rank Friedman test, by simulating studies.
 
     The ranking model is fitted to pilot data (--from-data / --from-db) or
     specified (--effect or --model).  Prints, per study size, the probability
     that the test is significant, and the smallest size reaching --target.
+    With --paper: for each test the paper publishes, the participants a
+    replication needs to reach --target if the paper's observed effect is true.
     """
     from analysis.power import fit_model, power_curve, smallest_sufficient
     from analysis.preference import PreferenceModel
     chosen = [x for x in (from_data, from_db, effect, model_file) if x is not None]
+    if paper:
+        if chosen:
+            raise BadInput("--paper takes the paper's published statistics: give none of "
+                           "--from-data, --from-db, --effect, --model with it")
+        _paper_power(alpha, target, out, as_json)
+        return
     if len(chosen) != 1:
-        raise BadInput("give exactly one of --from-data DIR, --from-db DB, --effect SPEC, --model FILE")
+        raise BadInput("give exactly one of --from-data DIR, --from-db DB, --effect SPEC, "
+                       "--model FILE, or --paper")
     if sims < 1 or identities < 1:
         raise BadInput("--sims and --identities must be positive")
     if not 0 < target <= 1:
@@ -211,6 +230,41 @@ def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, pa
         click.echo(f"none of these sizes reaches power {target}: try larger ones")
     else:
         click.echo(f"smallest size with power >= {target}: {need} participants")
+
+
+def _paper_power(alpha, target, out, as_json):
+    """`caristudy power --paper`: the table of analysis.power.paper_power."""
+    from analysis.power import paper_power
+    if not 0 < target < 1:
+        raise BadInput(f"--target must be in (0, 1) with --paper, got {target}")
+    if not 0 < alpha < 1:
+        raise BadInput(f"--alpha must be in (0, 1), got {alpha}")
+    rows = paper_power(target=target, alpha=alpha)
+    summary = {"source": "Olivier et al. (2021), section 5.4 (n = 49)", "alpha": alpha,
+               "target": target, "tests": rows}
+    if out is not None:
+        import pandas as pd
+        out.parent.mkdir(parents=True, exist_ok=True)
+        if out.suffix.lower() == ".json":
+            out.write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
+        else:
+            pd.DataFrame(rows).to_csv(out, index=False)
+    if as_json:
+        click.echo(json.dumps(summary, indent=1))
+        return
+    click.echo(f"participants for power {target} (alpha = {alpha}) if the paper's observed "
+               f"effects (section 5.4, 49 participants) are the true ones:")
+    click.echo(f"{'test':<40} {'effect':<28} {'n':>7} {'plug-in':>8}  power at 49")
+    for r in rows:
+        if r["effect"] is None:
+            click.echo(f"{r['test']:<40} not computable: {r['reason']}")
+            continue
+        eff = f"{r['effect_name']} {r['effect']:.3f}"
+        n = "-" if r["n_needed"] is None else str(r["n_needed"])
+        n_plug = "-" if r["n_needed_plugin"] is None else str(r["n_needed_plugin"])
+        click.echo(f"{r['test']:<40} {eff:<28} {n:>7} {n_plug:>8}  {r['power_at_paper_n']:.2f}")
+    click.echo("n: noncentrality estimated as statistic - df (method of moments); plug-in: the "
+               "statistic itself (observed power, biased upwards)")
 
 
 @click.command()
