@@ -355,14 +355,17 @@ def test_paper_power_sizes_are_the_smallest_reaching_80_percent():
 
 def test_noncentral_approximation_predicts_simulated_power():
     """lambda from the mean chi2 at 49 participants predicts the simulated power at 100."""
-    model = PreferenceModel(worth={"edfm": 1.25, "sela": 1, "geo1": 1, "geo2": 1, "deep": 0.9},
+    # A small effect (power about .2 at 49, .4 at 100), where the prediction matters.
+    model = PreferenceModel(worth={"edfm": 1.12, "sela": 1, "geo1": 1, "geo2": 1, "deep": 0.95},
                             participant_sd=0.3)
     rng = np.random.default_rng(3)
-    p49 = simulate_average_rank_p(model, 49, 600, rng)
+    p49 = simulate_average_rank_p(model, 49, 800, rng)
     lam_pp = (float(np.mean(st.chi2.isf(p49, 4))) - 4) / 49
-    p100 = simulate_average_rank_p(model, 100, 600, rng)
+    p100 = simulate_average_rank_p(model, 100, 800, rng)
     simulated = float(np.mean(p100 < 0.05))
     predicted = _power_at("chi2", lam_pp, 100, 4, 0.05)
+    # Monte Carlo SE of the simulated power ~.017; lambda's estimate adds some more.
+    assert 0.25 < simulated < 0.6
     assert abs(predicted - simulated) < 0.07, (predicted, simulated)
 
 

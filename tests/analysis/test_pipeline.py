@@ -59,6 +59,14 @@ def test_stats_json_follows_the_contract(planted):
     assert set(pp) == {"alpha", "n_significant", "tests"} and pp["alpha"] == 0.05
     assert len(pp["tests"]) == 60 and all(set(v) == {"chi2", "p"} for v in pp["tests"].values())
     assert pp["n_significant"] == sum(v["p"] < 0.05 for v in pp["tests"].values())
+    t1 = s["per_participant_top1"]
+    assert set(t1) == {"alpha", "n_significant", "tests"} and t1["alpha"] == 0.05
+    assert set(t1["tests"]) == set(pp["tests"])
+    assert all(set(v) == {"chi2", "p"} for v in t1["tests"].values())
+    assert t1["n_significant"] == sum(v["p"] < 0.05 for v in t1["tests"].values())
+    rep = s["replication"]
+    assert {"source", "paper_n", "this_n", "claims", "summary", "verdict_rule", "power"} <= set(rep)
+    assert rep["this_n"]["participants"] == 60 and len(rep["claims"]) > 40
     assert set(s["likert"]) == {"identity", "expected", "like"}
     for v in s["likert"].values():
         assert set(v) == {"mean", "anova", "posthoc"}
