@@ -8,6 +8,7 @@ vectorised Friedman call, so thousands of studies take seconds.
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import Sequence
 
@@ -176,8 +177,11 @@ def _power_at(kind: str, lam_per_participant: float, n: int, df1: int, alpha: fl
     return float(st.ncf.sf(crit, df1, df2, lam)) if lam > 0 else alpha
 
 
+@functools.lru_cache(maxsize=256)
 def _smallest_n(kind: str, lam_pp: float, df1: int, alpha: float, target: float):
-    """Smallest n >= 2 with power >= target (power grows with n), None beyond MAX_PARTICIPANTS."""
+    """Smallest n >= 2 with power >= target (power grows with n), None beyond MAX_PARTICIPANTS.
+
+    Cached: every analysis asks the same questions of the paper's constants."""
     if lam_pp <= 0 or _power_at(kind, lam_pp, MAX_PARTICIPANTS, df1, alpha) < target:
         return None
     lo, hi = 2, 4

@@ -9,7 +9,7 @@ cost growing no faster than linearly.  For reference it also times the
 per-participant Friedman tests done the straightforward way (one scipy call
 per participant) against the vectorised call.
 
-    .venv/bin/python benchmarks/analysis.py [--sizes 50,1000,10000] [--repeat 1]
+    .venv/bin/python benchmarks/analysis.py [--sizes 50,1000,10000] [--repeat 1] [--paper]
 """
 from __future__ import annotations
 
@@ -32,11 +32,12 @@ from analysis.stats import friedman_batch  # noqa: E402
 TARGETS_S = {1000: 3.0, 10000: 10.0}  # with figures
 
 
-def time_analysis(data: Path, out: Path, figures: bool, repeat: int) -> tuple[float, dict]:
+def time_analysis(data: Path, out: Path, figures: bool, repeat: int,
+                  paper: bool = False) -> tuple[float, dict]:
     best, timings = np.inf, {}
     for _ in range(repeat):
         t = time.perf_counter()
-        result = analyze(data_dir=data, out=out, figures=figures)
+        result = analyze(data_dir=data, out=out, figures=figures, paper=paper)
         dt = time.perf_counter() - t
         if dt < best:
             best, timings = dt, result.timings
@@ -58,6 +59,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="50,1000,10000")
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--paper", action="store_true",
+                    help="paper mode (`caristudy analyze --paper`: calls on uncorrected p)")
     args = ap.parse_args(argv)
     sizes = [int(s) for s in args.sizes.split(",")]
     # Warm-up: imports and first-call costs of pandas/pingouin/matplotlib.
@@ -74,8 +77,10 @@ def main(argv=None):
             data = Path(tmp) / f"data{n}"
             write_tables(simulate_tables(PreferenceModel.planted("edfm", 1.3), participants=n,
                                          seed=1), data)
-            t_plain, _ = time_analysis(data, Path(tmp) / f"plain{n}", False, args.repeat)
-            t_fig, timings = time_analysis(data, Path(tmp) / f"fig{n}", True, args.repeat)
+            t_plain, _ = time_analysis(data, Path(tmp) / f"plain{n}", False, args.repeat,
+                                       args.paper)
+            t_fig, timings = time_analysis(data, Path(tmp) / f"fig{n}", True, args.repeat,
+                                           args.paper)
             target = TARGETS_S.get(n)
             ok = target is None or t_fig < target
             failed |= not ok
