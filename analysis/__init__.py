@@ -7,11 +7,13 @@ load, validate, read_csv_dir, StudyData       -- read and check the export table
 ExclusionRules, apply_exclusions              -- who is left out, and why
 run_analysis, write_outputs, analyze, AnalysisResult
 friedman, friedman_batch, kendall_w, wilcoxon_r, pairwise_wilcoxon, holm, rm_anova
-rank_cube, RankCube, average_ranks, by_identity, top_k_counts, per_participant, position_bias
+rank_cube, RankCube, average_ranks, by_identity, top_k_counts, per_participant,
+per_participant_top1, position_bias
 likert_means, analyze_statement
 fit_plackett_luce
 PreferenceModel, simulate_tables, write_tables
-power_curve, fit_model
+power_curve, fit_model, paper_power
+replicate                                     -- the paper's published values beside a study's
 """
 import importlib
 
@@ -22,12 +24,13 @@ _EXPORTS = {
     "analysis.stats": ["friedman", "friedman_batch", "holm", "kendall_w", "pairwise_wilcoxon",
                        "rm_anova", "wilcoxon_r"],
     "analysis.rankings": ["RankCube", "average_ranks", "by_identity", "per_participant",
-                          "position_bias", "rank_cube", "top_k_counts"],
+                          "per_participant_top1", "position_bias", "rank_cube", "top_k_counts"],
     "analysis.likert": ["analyze_statement", "likert_means"],
     "analysis.plackett_luce": ["fit_plackett_luce"],
     "analysis.preference": ["PreferenceModel"],
     "analysis.synthetic": ["simulate_tables", "write_tables"],
-    "analysis.power": ["power_curve", "fit_model"],
+    "analysis.power": ["power_curve", "fit_model", "paper_power"],
+    "analysis.replication": ["replicate"],
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 __all__ = sorted(_WHERE)
