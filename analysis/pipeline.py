@@ -100,7 +100,6 @@ class _Run:
     cube: object
     methods: list
     alpha: float
-    posthoc_p: str
     stats: dict
     tables: dict
     notes: list
@@ -318,8 +317,7 @@ def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
         stats = {"n_participants": int(n), "methods": methods,
                  "mode": {"name": "paper" if paper else "recommended",
                           "posthoc_p": "p" if paper else "p_holm", "alpha": alpha}}
-        run = _Run(kept=kept, cube=cube, methods=methods, alpha=alpha,
-                   posthoc_p=stats["mode"]["posthoc_p"], stats=stats,
+        run = _Run(kept=kept, cube=cube, methods=methods, alpha=alpha, stats=stats,
                    tables={"exclusions": excluded}, notes=notes)
         for name, section in SECTIONS:
             with timings.stage(name):
