@@ -140,7 +140,7 @@ def _top1_context(st: dict, ex: dict, tb: dict) -> dict:
             "n_undefined": ex["per_participant_top1"]["n_undefined"]}
 
 
-VERDICT_CLASS = {"same": "same", "differs": "differs", "not testable": "untestable", None: ""}
+VERDICT_CLASS = {"same": "same", "differs": "differs", "not testable": "untestable", None: "left"}
 
 
 def _replication_context(rep: dict | None):
@@ -150,7 +150,7 @@ def _replication_context(rep: dict | None):
     claims = [{"section": c["section"], "what": c["what"], "paper": c["paper"],
                "this": c["this"], "n": f"{c['n_paper']} / {c['n_this']}",
                "verdict": c["verdict"] or "(quoted, no test)",
-               "cls": VERDICT_CLASS.get(c["verdict"], "")} for c in rep["claims"]]
+               "cls": VERDICT_CLASS.get(c["verdict"], "left")} for c in rep["claims"]]
     power = []
     for r in rep["power"]:
         power.append({"test": r["test"], "published": r["published"] or "",
