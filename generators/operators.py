@@ -31,13 +31,13 @@ per topology, not once per face.
 from __future__ import annotations
 
 import hashlib
-from collections import OrderedDict
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from cholespy import CholeskySolverD, MatrixType
 
+from caristudy_common.cache import LRUCache
 from caristudy_common.errors import BadInput
 from generators.faces.builtin import boundary_vertices  # noqa: F401  (re-exported: meshes' boundary)
 
@@ -74,6 +74,33 @@ def face_normals_areas(vertices, faces):
     double = _norm(cross)
     normals = cross / np.maximum(double, 1e-300)[:, None]
     return normals, 0.5 * double
+
+
+def vertex_normals(vertices, faces) -> np.ndarray:
+    """Area-weighted unit vertex normals (the sum of the incident triangles' cross products).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float, faces : (f, 3) int
+
+    Returns
+    -------
+    (n, 3) float64; a vertex no triangle uses (or whose triangles cancel) gets zeros.
+
+    The sums run corner by corner (every triangle's first corner, then the
+    second, then the third), the order the stimuli's renders were made with,
+    so that their shading stays bit-identical (trimesh's normals differ in the
+    last bits).
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    tri = v[f]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    corners = f.T.ravel()
+    n = np.column_stack([np.bincount(corners, weights=np.tile(fn[:, d], 3), minlength=len(v))
+                         for d in range(3)])
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.where(length > 0, length, 1.0)
 
 
 def face_areas(vertices, faces) -> np.ndarray:
@@ -313,21 +340,14 @@ class ConstrainedSolver:
                                 for i in range(0, b.shape[1], SOLVE_BLOCK)])
 
 
-_CACHE: "OrderedDict[tuple, object]" = OrderedDict()
+_CACHE = LRUCache(SOLVER_CACHE_SIZE)
 
 
 def cached(key: tuple, build):
     """The factorization (or bundle of operators) stored under ``key``, built
-    by ``build()`` on first use; the least recently used are dropped."""
-    value = _CACHE.get(key)
-    if value is None:
-        value = build()
-        _CACHE[key] = value
-        while len(_CACHE) > SOLVER_CACHE_SIZE:
-            _CACHE.popitem(last=False)
-    else:
-        _CACHE.move_to_end(key)
-    return value
+    by ``build()`` on first use; the least recently used are dropped.  Safe
+    across threads (the studio's server calls the generators from several)."""
+    return _CACHE.get_or_build(key, build)
 
 
 def array_key(*arrays) -> str:

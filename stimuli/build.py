@@ -39,7 +39,7 @@ from caristudy_common.paths import writable_folder
 from stimuli import manifest as mf
 from stimuli import worker
 from stimuli.config import BuildConfig
-from stimuli.methods import ORIGINAL, generators_api, resolve_params, takes_seed
+from stimuli.methods import ORIGINAL, resolve_params, takes_seed
 from stimuli.render import Framing
 
 BUILD_INFO = "build.json"
@@ -178,8 +178,7 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
         (out / sub).mkdir(exist_ok=True)
 
     color_keys = [None if c is None else hashlib.sha256(c.tobytes()).hexdigest() for c in colors]
-    _, api_reason = generators_api()
-    cells = _plan(config, names, inputs, sources, versions, face_set_key, api_reason)
+    cells = _plan(config, names, inputs, sources, versions, face_set_key)
     by_identity: dict = {}
     for c in cells:
         by_identity.setdefault(c.identity, []).append(c)
@@ -371,7 +370,7 @@ def _folder_digest(folder) -> str:
     return h.hexdigest()
 
 
-def _plan(config, names, inputs, sources, versions, face_set_key, api_reason) -> list:
+def _plan(config, names, inputs, sources, versions, face_set_key) -> list:
     cells = []
     for i, ident in enumerate(names):
         input_sha = hashlib.sha256(np.ascontiguousarray(inputs[i], dtype=np.float64).tobytes()).hexdigest()
@@ -379,8 +378,6 @@ def _plan(config, names, inputs, sources, versions, face_set_key, api_reason) ->
             c = Cell(identity=ident, method=method, index=i, source=sources[i])
             if method == ORIGINAL:
                 c.generation_key = _key({"input": input_sha, "method": ORIGINAL})
-            elif api_reason:
-                c.status, c.error, c.error_kind = mf.FAILED, api_reason, "error"
             else:
                 c.params = resolve_params(method, config.params.get(method, {}))
                 if takes_seed(method) and "seed" not in config.params.get(method, {}):
@@ -526,9 +523,13 @@ def _salt(out: Path) -> str:
 
 # -- versions and keys ----------------------------------------------------------------
 
+# the stimuli modules that decide an image's pixels (part of the image cache key)
+RENDER_CODE = ("render.py", "cartoon.py", "strokes.py", "feature_lines.py")
+
+
 @lru_cache(maxsize=1)
 def code_versions() -> dict:
-    """Content hashes of the code that decides a mesh (generators/) and an image (render + cartoon)."""
+    """Content hashes of the code that decides a mesh (generators/) and an image (:data:`RENDER_CODE`)."""
     from caristudy_common import __version__
 
     def digest(paths):
@@ -540,7 +541,7 @@ def code_versions() -> dict:
 
     gen_files = [p for p in (_PACKAGE_ROOT / "generators").rglob("*")
                  if p.is_file() and "__pycache__" not in p.parts and p.suffix in (".py", ".json", ".npz", ".gz")]
-    render_files = [_PACKAGE_ROOT / "stimuli" / name for name in ("render.py", "cartoon.py", "sketch.py")]
+    render_files = [_PACKAGE_ROOT / "stimuli" / name for name in RENDER_CODE]
     gen, ren = digest(gen_files), digest(render_files)
     return {"generators": gen, "render": ren, "code_version": f"{__version__}+g{gen[:8]}.r{ren[:8]}"}
 

@@ -16,7 +16,7 @@ size = 768                 # image width = height (px)
 yaw = 30.0                 # degrees about the vertical axis (paper section 5.2)
 supersample = 1            # extra supersampling on top of the 4x MSAA
 background = [0.94, 0.94, 0.94]
-style = "shaded"           # or "sketch": Obaid et al.'s moment-based strokes (stimuli/sketch.py)
+style = "shaded"           # or "sketch": Obaid et al.'s moment-based strokes (stimuli/strokes.py)
 
 [build.cartoon]            # paper section 3; `cartoon = false` turns it off
 blur = 0.012               # albedo blur sigma / bounding-box diagonal (textured or coloured meshes)

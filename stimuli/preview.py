@@ -1,7 +1,12 @@
-"""Previews for the experimenter: study and frontal views, turntables (GIF or MP4).
+"""Previews for the experimenter: study and frontal views, turntables (GIF or MP4),
+and contact sheets of the methods' caricatures.
 
 Inputs are mesh files (OBJ/PLY) or ids of the built-in study identities
 (``id01`` ... ``id12``), optionally caricatured first with one method.
+:func:`method_sheet` renders the study's view of some study identities under
+each method, one row per identity, all images of a row framed alike so that
+sizes compare (``docs/figures/generators_contact_sheet.py`` writes the
+documentation's sheet with it).
 """
 from __future__ import annotations
 
@@ -15,6 +20,8 @@ from stimuli.config import MAX_IDENTITIES
 from stimuli.render import FRONTAL_YAW_DEG, Framing, Renderer, RenderSettings, contact_sheet
 
 IDENTITY_ID = re.compile(r"^id(\d{2,})$")
+SHEET_METHODS = ("edfm", "sela", "geo1", "geo2")
+SHEET_IDENTITIES = (0, 3, 1, 5)   # id01, id04, id02, id06: two men and two women
 VIEWS = {"study": None, "frontal": FRONTAL_YAW_DEG}
 TURNTABLE_FRAMES = 36
 TURNTABLE_SWEEP_DEG = 60.0
@@ -54,13 +61,11 @@ def load_inputs(inputs, *, method=None, params=None, seed: int = 0):
         triangles = np.asarray(f)
         meshes.append((Path(str(item)).stem, np.asarray(v, float)))
     if method:
-        from stimuli.methods import generators_api, resolve_params
+        from generators import caricaturize
+        from stimuli.methods import resolve_params
 
-        api, reason = generators_api()
-        if api is None:
-            raise BadInput(f"cannot caricature with {method}: {reason}")
         p = resolve_params(method, dict(params or {}))
-        meshes = [(f"{label} {method}", np.asarray(api.caricaturize(method, v, **p), float))
+        meshes = [(f"{label} {method}", np.asarray(caricaturize(method, v, **p), float))
                   for label, v in meshes]
     return meshes, triangles
 
@@ -142,3 +147,41 @@ def save_turntable(frames, path, fps: int = TURNTABLE_FPS) -> Path:
     else:
         raise BadInput(f"{path}: a turntable is a .gif or an .mp4")
     return path
+
+
+def render_rows(rows, faces, labels, *, size: int = 512, cell: int = 300):
+    """A contact sheet (PIL image) of ``rows`` (lists of (n, 3) vertex arrays), each row framed alike."""
+    from tqdm import tqdm
+
+    images = []
+    with Renderer(size) as renderer:
+        for row in tqdm(rows, desc="rendering", unit="row", leave=False):
+            framing = Framing.of(*row)
+            images += [renderer.render(v, faces, framing=framing) for v in row]
+    return contact_sheet(images, labels, columns=len(rows[0]), cell=cell)
+
+
+def method_sheet(identities=SHEET_IDENTITIES, methods=SHEET_METHODS, *, face_set=None,
+                 params: dict | None = None, size: int = 512, cell: int = 300):
+    """Contact sheet of the study identities ``identities`` (indices) under ``methods``,
+    each labelled with its flipped triangles (and "not ok" when the quality flags trip)."""
+    from generators import caricaturize, keeps_fixed_vertices, quality_flags, resolve_params
+    from generators.faces import default_face_set, study_faces
+
+    face_set = face_set or default_face_set()
+    names, vertices, _ = study_faces()          # the study's 12 (the sample depends on n)
+    params = params or {}
+    rows, labels = [], []
+    for i in identities:
+        x = vertices[i]
+        row, lab = [x], [f"{names[i]} original"]
+        for m in methods:
+            y = caricaturize(m, x, face_set=face_set, **params.get(m, {}))
+            flags = quality_flags(x, y, face_set,
+                                  expect_fixed=keeps_fixed_vertices(m, resolve_params(m, params.get(m))))
+            row.append(y)
+            lab.append(f"{names[i]} {m}  flipped {flags['flipped_triangles']}"
+                       f"{'' if flags['ok'] else '  (not ok)'}")
+        rows.append(row)
+        labels += lab
+    return render_rows(rows, face_set.faces, labels, size=size, cell=cell)

@@ -12,6 +12,12 @@ Antialiasing: pyrender resolves a 4x multisampled framebuffer (Mesa's llvmpipe
 supports it); ``RenderSettings.supersample`` adds supersampling on top.
 Cartoonization (see :mod:`stimuli.cartoon`) is applied to every image unless
 the settings turn it off.
+
+OpenGL platform: PyOpenGL reads ``PYOPENGL_PLATFORM`` once, when it is first
+imported.  Creating the first :class:`Renderer` sets it to ``egl`` (Mesa's
+software EGL, no display; pyrender pins PyOpenGL 3.1.0, which works with it)
+unless it is already set, just before pyrender and OpenGL are imported;
+importing this module changes no environment.
 """
 from __future__ import annotations
 
@@ -20,11 +26,12 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from generators.camera import Camera
+from generators.operators import vertex_normals
 from stimuli import cartoon as cartoon_mod
 from stimuli.cartoon import Cartoon
 
-# pyrender pins PyOpenGL 3.1.0, which works with Mesa's software EGL.
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+OPENGL_PLATFORM = "egl"   # PYOPENGL_PLATFORM set by the first Renderer unless already set
 
 STUDY_YAW_DEG = 30.0
 FRONTAL_YAW_DEG = 0.0
@@ -67,7 +74,7 @@ class RenderSettings:
     background : sRGB floats of the background
     skin : sRGB floats of the material of untextured meshes
     cartoon : :class:`stimuli.cartoon.Cartoon` strengths (``Cartoon.off()`` to disable)
-    style : "shaded" (the paper's look) or "sketch" (Obaid et al.'s strokes, stimuli.sketch)
+    style : "shaded" (the paper's look) or "sketch" (Obaid et al.'s strokes, stimuli.strokes and stimuli.feature_lines)
     """
 
     size: int = DEFAULT_SIZE
@@ -195,15 +202,19 @@ def srgb_to_linear(c):
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (smooth shading)."""
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(length > 0, length, 1.0)
+def render_camera(framing: Framing, yaw: float, size: int) -> Camera:
+    """The pinhole camera of a ``size`` px render at ``yaw`` with ``framing``.
+
+    It maps a mesh's model points to the image's pixels as :class:`Renderer`
+    draws them (``Camera.project``: ``generators.camera.CONTINUOUS`` pixels).
+    """
+    return Camera.looking_at(framing.centre, yaw_matrix(yaw), framing.camera_distance(), size,
+                             FIELD_OF_VIEW_DEG)
+
+
+def _use_opengl_platform() -> None:
+    """Pick Mesa's EGL for PyOpenGL before it is first imported (it reads the variable once)."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", OPENGL_PLATFORM)
 
 
 class Renderer:
@@ -216,6 +227,7 @@ class Renderer:
     """
 
     def __init__(self, size: int | None = None, settings: RenderSettings | None = None):
+        _use_opengl_platform()
         import pyrender
 
         settings = settings or RenderSettings()

@@ -25,7 +25,6 @@ PNG_COMPRESS_LEVEL = 3  # zlib level: level 6 (PIL's default) doubles the encodi
 
 def init(faces, settings, face_set_spec, salt: str, images_dir: str):
     """Set what every task of a build shares (the worker pool's initializer)."""
-    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     close()
     _STATE.update(faces=np.asarray(faces), settings=settings, face_set_spec=face_set_spec,
                   salt=salt, images_dir=Path(images_dir))
@@ -103,7 +102,7 @@ def render(identity: str, method: str, vertices, framing, vertex_colors=None) ->
         _STATE["renderer"] = Renderer(settings=_STATE["settings"])
     start = _clock()
     if _STATE["settings"].style == "sketch":
-        from stimuli.sketch import render_sketch
+        from stimuli.feature_lines import render_sketch
 
         # strokes are random: seed them by the cell so a rebuild draws the same picture
         seed = int.from_bytes(hashlib.sha256(f"{identity}/{method}".encode()).digest()[:4], "little")

@@ -11,7 +11,8 @@ from pathlib import Path
 import click
 
 from caristudy_common.errors import BadInput
-from generators.expressions.animation import DEFAULT_FPS, DEFAULT_FRAMES, DEFAULT_T_MAX, STYLES
+from generators.expressions.sweep import DEFAULT_FRAMES, DEFAULT_T_MAX
+from stimuli.animation import DEFAULT_FPS, STYLES
 
 
 def load_input(input_path: str | None, identity: str | None, face_set_dir: str | None):
@@ -76,7 +77,7 @@ def _with_inputs(func):
 def animate_command(expression, out, t_max, frames, style, size, yaw, fps, seed, input_path, identity,
                     face_set_dir):
     """Animate an expression: t sweeps from 0 (neutral) to t-max and back (paper Fig. 11)."""
-    from generators.expressions.animation import animate
+    from stimuli.animation import animate
 
     vertices, faces, face_set = load_input(input_path, identity, face_set_dir)
     path = animate(vertices, faces, expression, Path(out), t_max=t_max, n_frames=frames, style=style,
@@ -93,7 +94,7 @@ def animate_command(expression, out, t_max, frames, style, size, yaw, fps, seed,
 @_with_inputs
 def sheet_command(out, strengths, style, size, seed, input_path, identity, face_set_dir):
     """Contact sheet of the six expressions at several strengths."""
-    from generators.expressions.animation import expression_sheet
+    from stimuli.animation import expression_sheet
 
     try:
         ts = [float(s) for s in strengths.split(",") if s.strip()]

@@ -72,8 +72,10 @@ def generate(method, input_path, output_path, preset, sets, seed, list_params, i
     colors = None
     if input_photo:
         from generators.photo import face_from_photo
+        from stimuli.landmark_views import render_landmark_views
 
-        photo_face = face_from_photo(input_photo, face_set=face_set, texture_style=texture_style)
+        photo_face = face_from_photo(input_photo, face_set=face_set, texture_style=texture_style,
+                                     render_views=render_landmark_views)
         vertices, faces, colors = photo_face.vertices, photo_face.faces, photo_face.colors
     else:
         vertices, faces = read_mesh(input_path)

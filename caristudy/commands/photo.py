@@ -33,6 +33,7 @@ def from_photo(photo, out, texture_style, faces_dir, focal_px, overlay, preview)
     face under 40 px wide is refused (exit 2).
     """
     from generators.photo.photoface import face_from_photo
+    from stimuli.landmark_views import render_landmark_views
 
     out = Path(out)
     if out.suffix.lower() not in (".ply", ".obj"):
@@ -42,7 +43,9 @@ def from_photo(photo, out, texture_style, faces_dir, focal_px, overlay, preview)
         from generators.faces import FaceSet
 
         face_set = FaceSet.from_folder(faces_dir)
-    face = face_from_photo(Path(photo), texture_style=texture_style, face_set=face_set, focal_px=focal_px)
+    # a face set of a new topology gets its landmark correspondence from renders of its mean face
+    face = face_from_photo(Path(photo), texture_style=texture_style, face_set=face_set, focal_px=focal_px,
+                           render_views=render_landmark_views)
     try:
         face.write(out)
     except OSError as exc:

@@ -13,12 +13,16 @@ face_from_photo(image, *, texture_style="natural") -> PhotoFace
 PhotoFace                     -- vertices, faces, colors, camera, reprojection_error_px, ...
 TEXTURE_STYLES, apply_style   -- "natural", "green", "orange", "black-and-white"
 load_photo, detect_landmarks, detect_faces, Landmarks, mediapipe_available
-fit_landmarks, landmark_model, Camera, Fit
+fit_landmarks, landmark_model, Fit
+Camera                        -- the fitted pinhole camera (generators.camera.Camera)
 load_correspondence, build_correspondence, Correspondence
+                              -- where the landmarks sit on the face set (built from renders
+                                 the caller passes: render_views)
 draw_mesh                     -- the fitted mesh over the photo (PIL image)
 """
+from generators.camera import Camera
 from generators.photo.correspondence import Correspondence, build_correspondence, load_correspondence
-from generators.photo.fit import Camera, Fit, fit_landmarks, landmark_model
+from generators.photo.fit import Fit, fit_landmarks, landmark_model
 from generators.photo.landmarks import (Landmarks, detect_faces, detect_landmarks, load_photo,
                                         mediapipe_available)
 from generators.photo.overlay import draw_mesh

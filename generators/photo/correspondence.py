@@ -2,8 +2,10 @@
 
 Found once, by running the landmark detector on renders of the population's
 mean face from several views (yaw x pitch), casting each detected landmark's
-pixel ray through the renderer's camera onto the mesh, and combining the hits
-of all views.  MediaPipe's landmarks come in left/right mirror pairs (found
+pixel ray through the render's camera onto the mesh, and combining the hits
+of all views.  The renders come from the caller (a :data:`RenderViews`
+callable; the stimuli package's ``stimuli.landmark_views.render_landmark_views``
+is the one the command line passes): the generators render nothing.  MediaPipe's landmarks come in left/right mirror pairs (found
 here by matching the detector's landmarks on the frontal render to their
 reflections), so each pair is made exactly mirror-symmetric.  A landmark whose hits wander between views (the face
 contour slides along the silhouette as the head turns) gets a small weight.
@@ -11,19 +13,27 @@ contour slides along the silhouette as the head turns) gets a small weight.
 The result for the built-in face set is stored as data
 (``data/mediapipe_landmarks.npz``) so fitting needs neither the renderer nor
 the detector's renders; another topology gets its own, cached in the cache
-directory on first use.
+directory on first use (that needs ``render_views``).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
+from typing import Callable, Sequence
 
 import numpy as np
 
+from caristudy_common.cache import LRUCache
 from caristudy_common.errors import BadInput
 from caristudy_common.paths import cache_dir
+from generators.camera import Camera
 from generators.photo.landmarks import N_LANDMARKS
+
+# ``render_views(vertices (n, 3), faces (f, 3), views [(yaw_deg, pitch_deg)], size)`` ->
+# one ``(image (size, size, 3) uint8, camera, background sRGB floats)`` per view: the
+# mesh rendered without cartoonization, all views framed alike, and the pinhole
+# camera that maps the *given* vertices to that image's pixels.
+RenderViews = Callable[[np.ndarray, np.ndarray, Sequence[tuple], int], list]
 
 DATA_FILE = Path(__file__).parent / "data" / "mediapipe_landmarks.npz"
 FORMAT_VERSION = 1
@@ -97,35 +107,37 @@ class Correspondence:
                    topology_key=str(d["topology_key"]))
 
 
-def load_correspondence(face_set=None) -> Correspondence:
+_LOADED = LRUCache(4)   # topology key -> Correspondence
+
+
+def load_correspondence(face_set=None, *, render_views: RenderViews | None = None) -> Correspondence:
     """The stored correspondence of a face set (default: the built-in one).
 
-    A face set of another topology gets one built from its mean face (needs
-    MediaPipe and the renderer) and cached in the cache directory.
+    A face set of another topology gets one built from renders of its mean
+    face (needs MediaPipe and ``render_views``, see :data:`RenderViews`) and
+    cached in the cache directory.
     """
     if face_set is None:
         from generators.faces import default_face_set
 
         face_set = default_face_set()
-    return _load_for(face_set.topology_key, face_set)
+    key = face_set.topology_key
+    return _LOADED.get_or_build(key, lambda: _load_for(key, face_set, render_views))
 
 
-@lru_cache(maxsize=4)
-def _load_for(key: str, face_set) -> Correspondence:
+def _load_for(key: str, face_set, render_views) -> Correspondence:
     for path in (DATA_FILE, cache_dir("photo") / f"landmarks_{key}.npz"):
         if path.exists():
             corr = Correspondence.load(path)
             if corr.topology_key == key:
                 return corr
-    corr = build_correspondence(face_set.stats.mean, face_set.faces, topology_key=key)
+    if render_views is None:
+        raise BadInput(f"the face set's topology ({key}) has no landmark correspondence yet; it is built "
+                       "once from renders of its mean face: pass render_views "
+                       "(stimuli.landmark_views.render_landmark_views; the command line does)")
+    corr = build_correspondence(face_set.stats.mean, face_set.faces, render_views, topology_key=key)
     corr.save(cache_dir("photo") / f"landmarks_{key}.npz")
     return corr
-
-
-def _pitch_matrix(degrees: float) -> np.ndarray:
-    a = np.radians(degrees)
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
 
 
 def vertex_mirror(vertices: np.ndarray) -> np.ndarray:
@@ -138,53 +150,48 @@ def vertex_mirror(vertices: np.ndarray) -> np.ndarray:
     return idx.astype(np.int64)
 
 
-def build_correspondence(mean: np.ndarray, faces: np.ndarray, *, topology_key: str | None = None,
-                         progress: bool = False) -> Correspondence:
+def build_correspondence(mean: np.ndarray, faces: np.ndarray, render_views: RenderViews, *,
+                         topology_key: str | None = None, progress: bool = False) -> Correspondence:
     """Find the landmark correspondence from renders of ``mean`` (a face facing +z, +y up).
+
+    ``render_views`` renders the views (:data:`RenderViews`), e.g.
+    ``stimuli.landmark_views.render_landmark_views``.
 
     Raises
     ------
-    RuntimeError if the renderer's camera does not match the back-projection
-    (its silhouettes differ), or if too few views show a face.
+    RuntimeError if a view's camera does not match its render (their
+    silhouettes differ), or if too few views show a face.
     """
     import trimesh
     from tqdm import tqdm
 
     from generators.faces.faceset import topology_key as topo_key
     from generators.photo.landmarks import _detector, quiet_native_stderr
-    from stimuli.cartoon import Cartoon
-    from stimuli.render import Framing, Renderer, RenderSettings, yaw_matrix
 
     mean = np.asarray(mean, float)
     faces = np.asarray(faces, np.int64)
-    framing = Framing.of(mean)
-    settings = RenderSettings(size=RENDER_SIZE, cartoon=Cartoon.off())
-    centre = np.asarray(framing.centre)
     detector = _detector()
     hits = [[] for _ in range(N_LANDMARKS)]
     frontal = None
     views = [(y, p) for y in VIEW_YAWS_DEG for p in VIEW_PITCHES_DEG]
-    with Renderer(settings=settings) as renderer:
-        for yaw, pitch in tqdm(views, desc="landmark views", disable=not progress, leave=False):
-            pitched = (mean - centre) @ _pitch_matrix(pitch).T + centre
-            image = renderer.render(pitched, faces, yaw=yaw, framing=framing)
-            rotation = yaw_matrix(yaw) @ _pitch_matrix(pitch)
-            camera_space = (mean - centre) @ rotation.T
-            foreground = _paint_holes(image, settings.background)
-            _check_camera(camera_space, faces, framing, foreground)
-            with detector.lock, quiet_native_stderr():
-                result = detector.mesh.process(image)
-            if not result.multi_face_landmarks:
-                continue
-            lm3 = np.array([[q.x, q.y, q.z] for q in result.multi_face_landmarks[0].landmark[:N_LANDMARKS]])
-            if yaw == 0 and pitch == 0:
-                frontal = lm3
-            lm = lm3[:, :2]
-            origins, directions = _rays(lm, framing)
-            mesh = trimesh.Trimesh(camera_space, faces, process=False)
-            loc, ray_idx, _ = mesh.ray.intersects_location(origins, directions, multiple_hits=False)
-            for k, point in zip(ray_idx, loc @ rotation + centre):
-                hits[k].append(point)
+    rendered = render_views(mean, faces, views, RENDER_SIZE)
+    for (yaw, pitch), (image, camera, background) in tqdm(list(zip(views, rendered)), desc="landmark views",
+                                                         disable=not progress, leave=False):
+        foreground = paint_holes(image, background)
+        check_camera(camera, mean, faces, foreground)
+        with detector.lock, quiet_native_stderr():
+            result = detector.mesh.process(image)
+        if not result.multi_face_landmarks:
+            continue
+        lm3 = np.array([[q.x, q.y, q.z] for q in result.multi_face_landmarks[0].landmark[:N_LANDMARKS]])
+        if yaw == 0 and pitch == 0:
+            frontal = lm3
+        height, width = image.shape[:2]
+        origins, directions = camera.rays(lm3[:, :2] * [width, height])
+        mesh = trimesh.Trimesh(camera.camera_space(mean), faces, process=False)
+        loc, ray_idx, _ = mesh.ray.intersects_location(origins, directions, multiple_hits=False)
+        for k, point in zip(ray_idx, (loc - camera.translation) @ camera.rotation + camera.centre):
+            hits[k].append(point)
     n_hits = np.array([len(h) for h in hits])
     if (n_hits >= MIN_HITS).sum() < N_LANDMARKS // 2:
         raise RuntimeError(f"the landmark detector found the rendered mean face on too few views "
@@ -221,31 +228,12 @@ def build_correspondence(mean: np.ndarray, faces: np.ndarray, *, topology_key: s
                           topology_key=topology_key or topo_key(faces, len(mean)))
 
 
-def _rays(normalised_xy: np.ndarray, framing) -> tuple:
-    """Camera rays (origins, directions) through normalised image points, in camera space."""
-    from stimuli.render import FIELD_OF_VIEW_DEG
+def paint_holes(image: np.ndarray, background) -> np.ndarray:
+    """Paint background seen through the eye and mouth openings of a render dark
+    (in place, so that the detector sees a face); returns the face mask.
 
-    tan_half = np.tan(np.radians(FIELD_OF_VIEW_DEG) / 2.0)
-    x_ndc = 2.0 * normalised_xy[:, 0] - 1.0
-    y_ndc = 1.0 - 2.0 * normalised_xy[:, 1]
-    directions = np.column_stack([x_ndc * tan_half, y_ndc * tan_half, -np.ones(len(x_ndc))])
-    origins = np.tile([0.0, 0.0, framing.camera_distance()], (len(x_ndc), 1))
-    return origins, directions
-
-
-def project_render_camera(camera_space: np.ndarray, framing, size: int) -> np.ndarray:
-    """Pixel coordinates (continuous, x right, y down) of camera-space points in a render."""
-    from stimuli.render import FIELD_OF_VIEW_DEG
-
-    tan_half = np.tan(np.radians(FIELD_OF_VIEW_DEG) / 2.0)
-    depth = framing.camera_distance() - camera_space[:, 2]
-    x_ndc = camera_space[:, 0] / depth / tan_half
-    y_ndc = camera_space[:, 1] / depth / tan_half
-    return np.column_stack([(x_ndc + 1.0) / 2.0 * size, (1.0 - y_ndc) / 2.0 * size])
-
-
-def _paint_holes(image: np.ndarray, background) -> np.ndarray:
-    """Paint background seen through the eye and mouth openings (in place); returns the face mask."""
+    image : (h, w, 3) uint8; background : sRGB floats of the render's background
+    """
     from scipy import ndimage
 
     bg = np.all(np.abs(image.astype(int) - np.rint(np.asarray(background) * 255)) <= 2, axis=2)
@@ -256,13 +244,13 @@ def _paint_holes(image: np.ndarray, background) -> np.ndarray:
     return ~outside
 
 
-def _check_camera(camera_space, faces, framing, foreground) -> None:
-    """The mesh projected with our camera model must cover what the renderer drew."""
+def check_camera(camera: Camera, vertices, faces, foreground) -> None:
+    """The mesh projected with ``camera`` must cover what the renderer drew (``foreground``, (h, w) bool)."""
     from PIL import Image, ImageDraw
 
-    size = foreground.shape[0]
-    px = project_render_camera(camera_space, framing, size)
-    mask = Image.new("1", (size, size), 0)
+    height, width = foreground.shape
+    px = camera.project(vertices)
+    mask = Image.new("1", (width, height), 0)
     draw = ImageDraw.Draw(mask)
     for tri in px[faces]:
         draw.polygon([tuple(p) for p in tri], fill=1)

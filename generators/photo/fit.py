@@ -30,15 +30,16 @@ refines everything at once.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from caristudy_common.cache import LRUCache
 from caristudy_common.errors import BadInput
-from generators.photo.correspondence import Correspondence, load_correspondence
+from generators.camera import Camera
+from generators.operators import vertex_normals
+from generators.photo.correspondence import Correspondence, RenderViews, load_correspondence
 from generators.photo.landmarks import N_LANDMARKS, Landmarks
-from generators.photo.texture import vertex_normals
 
 N_COMPONENTS = 60          # principal components fitted (of the face set's ~200)
 SHAPE_PRIOR = 1e-2         # weight of |a|^2 against squared residuals in face-size units
@@ -52,71 +53,6 @@ ROBUST_SCALE = 0.02        # soft-L1 knee, in face-size units (~2 % of the face)
 MAX_ITERATIONS = 50
 FAR_SIDE_FACING = (0.0, 0.4)   # landmark weight fades in over this cosine between its normal and the camera
 MAX_STEP_HALVINGS = 10
-
-
-@dataclass(frozen=True)
-class Camera:
-    """Pinhole camera of one photo.
-
-    rotation : (3, 3) model -> camera (x right, y up, the camera looks down -z)
-    translation : (3,) camera-space position of ``centre`` (metres, z < 0)
-    focal_px : focal length in pixels
-    principal : (2,) principal point (px, x right, y down)
-    centre : (3,) model point the rotation turns about
-    image_size : (height, width) of the photo
-    """
-
-    rotation: np.ndarray
-    translation: np.ndarray
-    focal_px: float
-    principal: np.ndarray
-    centre: np.ndarray
-    image_size: tuple
-
-    def camera_space(self, vertices) -> np.ndarray:
-        """(..., 3) points in camera space (metres); depth is ``-z``."""
-        return (np.asarray(vertices, float) - self.centre) @ self.rotation.T + self.translation
-
-    def project(self, vertices) -> np.ndarray:
-        """Image pixel coordinates (..., 2), x right, y down (continuous, pixel centres at +0.5)."""
-        p = self.camera_space(vertices)
-        depth = -p[..., 2]
-        return np.stack([self.principal[0] + self.focal_px * p[..., 0] / depth,
-                         self.principal[1] - self.focal_px * p[..., 1] / depth], axis=-1)
-
-    def depth(self, vertices) -> np.ndarray:
-        """Distance in front of the camera (metres) along its axis."""
-        return -self.camera_space(vertices)[..., 2]
-
-    def towards_camera(self, vertices) -> np.ndarray:
-        """(..., 3) unit vectors in model space from each point towards the camera."""
-        p = self.camera_space(vertices)
-        d = -p @ self.rotation  # back to model space
-        return d / np.linalg.norm(d, axis=-1, keepdims=True)
-
-    @property
-    def distance(self) -> float:
-        """Camera distance from ``centre`` (metres)."""
-        return float(np.linalg.norm(self.translation))
-
-    @property
-    def angles_deg(self) -> dict:
-        """Head yaw (about +y; positive turns the nose to the viewer's right), pitch, roll.
-
-        Same convention as ``stimuli.render.yaw_matrix``: a render at yaw +30
-        and the fit of that render both report about +30.
-        """
-        from scipy.spatial.transform import Rotation
-
-        yaw, pitch, roll = Rotation.from_matrix(self.rotation).as_euler("YXZ", degrees=True)
-        return {"yaw": float(yaw), "pitch": float(pitch), "roll": float(roll)}
-
-    def as_dict(self) -> dict:
-        return {"model": "pinhole", "rotation": np.round(self.rotation, 9).tolist(),
-                "translation_m": [float(t) for t in self.translation], "focal_px": float(self.focal_px),
-                "principal_px": [float(c) for c in self.principal],
-                "centre_m": [float(c) for c in self.centre], "image_size": list(self.image_size),
-                **{f"{k}_deg": round(v, 3) for k, v in self.angles_deg.items()}}
 
 
 @dataclass(frozen=True)
@@ -160,9 +96,11 @@ class LandmarkModel:
     landmark_normals: np.ndarray   # (468, 3) surface normals of the mean face at the landmarks
 
     @classmethod
-    def of(cls, face_set, n_components: int = N_COMPONENTS) -> "LandmarkModel":
+    def of(cls, face_set, n_components: int = N_COMPONENTS, *,
+           render_views: RenderViews | None = None) -> "LandmarkModel":
+        """``render_views``: see :func:`generators.photo.correspondence.load_correspondence`."""
         stats = face_set.stats
-        corr = load_correspondence(face_set)
+        corr = load_correspondence(face_set, render_views=render_views)
         k = min(int(n_components), len(stats.eigenvalues))
         basis = np.ascontiguousarray((stats.components[:k] * np.sqrt(stats.eigenvalues[:k])[:, None]).T)
         w = corr.vertex_weights(face_set.faces)
@@ -190,18 +128,22 @@ class LandmarkModel:
         return self.landmark_mean + self.landmark_basis[..., :len(a)] @ a
 
 
-@lru_cache(maxsize=4)
-def _model_for(face_set, n_components: int) -> LandmarkModel:
-    return LandmarkModel.of(face_set, n_components)
+_MODELS = LRUCache(4)   # (face set, n_components) -> LandmarkModel
 
 
-def landmark_model(face_set=None, n_components: int = N_COMPONENTS) -> LandmarkModel:
-    """The (cached) landmark model of a face set, default the built-in one."""
+def landmark_model(face_set=None, n_components: int = N_COMPONENTS, *,
+                   render_views: RenderViews | None = None) -> LandmarkModel:
+    """The (cached) landmark model of a face set, default the built-in one.
+
+    ``render_views`` renders the mean face when the face set's topology has no
+    landmark correspondence yet (see :func:`generators.photo.correspondence.load_correspondence`).
+    """
     if face_set is None:
         from generators.faces import default_face_set
 
         face_set = default_face_set()
-    return _model_for(face_set, int(n_components))
+    n = int(n_components)
+    return _MODELS.get_or_build((face_set, n), lambda: LandmarkModel.of(face_set, n, render_views=render_views))
 
 
 def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from generators.photo.texture import vertex_normals
+from generators.operators import vertex_normals
 
 LIGHT_DIRECTION = (-0.4, 0.5, 1.0)   # camera space, towards the light
 MESH_RGB = (0.55, 0.75, 1.0)

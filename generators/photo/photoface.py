@@ -24,7 +24,7 @@ class PhotoFace:
     natural_colors : (n, 3) the colours as photographed (before the style)
     texture_style : one of ``TEXTURE_STYLES``
     observed : (n,) in [0, 1], how much of each vertex's colour comes from the photo itself
-    camera : :class:`generators.photo.fit.Camera`
+    camera : :class:`generators.camera.Camera`
     landmarks : :class:`generators.photo.landmarks.Landmarks`
     reprojection_error_px : mean landmark reprojection error (px), weighted by reliability
     landmark_errors_px : (468,) each landmark's error
@@ -79,7 +79,8 @@ def _texturing_for(face_set) -> MeshTexturing:
 
 
 def face_from_photo(image, *, texture_style: str = "natural", face_set=None,
-                    focal_px: float | None = None, shape_prior: float = fit_mod.SHAPE_PRIOR) -> PhotoFace:
+                    focal_px: float | None = None, shape_prior: float = fit_mod.SHAPE_PRIOR,
+                    render_views=None) -> PhotoFace:
     """Fit a face of the face set (default: the built-in one) to the one face in a photo.
 
     Parameters
@@ -89,6 +90,9 @@ def face_from_photo(image, *, texture_style: str = "natural", face_set=None,
     face_set : FaceSet whose PCA and topology the face is fitted in (default ``default_face_set()``)
     focal_px : focal length in pixels when known; default a normal lens (see ``fit.FOCAL_GUESS``)
     shape_prior : pull towards the population mean (see ``fit.SHAPE_PRIOR``)
+    render_views : renders the face set's mean face when its topology has no landmark
+        correspondence yet (``generators.photo.correspondence.RenderViews``, e.g.
+        ``stimuli.landmark_views.render_landmark_views``); the built-in face set needs none
 
     Raises
     ------
@@ -108,7 +112,7 @@ def face_from_photo(image, *, texture_style: str = "natural", face_set=None,
         from generators.faces import default_face_set
 
         face_set = default_face_set()
-    model = fit_mod.landmark_model(face_set)
+    model = fit_mod.landmark_model(face_set, render_views=render_views)
     landmarks = detect_landmarks(img, what)
     fitted = fit_mod.fit_landmarks(landmarks, model, shape_prior=shape_prior, focal_px=focal_px)
     natural, observed, _ = texture_from_photo(img, fitted.vertices, fitted.camera, landmarks.points,

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from caristudy_common.errors import BadInput
+from generators.operators import vertex_normals
 
 TEXTURE_STYLES = ("natural", "green", "orange", "black-and-white")
 # duotone ends (sRGB floats): luminance 0 -> dark, 1 -> light
@@ -68,16 +69,6 @@ def apply_style(colors: np.ndarray, style: str) -> np.ndarray:
     t = np.clip((luma - lo) / max(hi - lo, 1e-6), 0.0, 1.0) ** STYLE_GAMMA
     dark, light = (np.asarray(c, float) for c in STYLE_DUOTONES[style])
     return dark + t[:, None] * (light - dark)
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals."""
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    idx = faces.ravel()
-    n = np.column_stack([np.bincount(idx, np.repeat(fn[:, d], 3), minlength=len(vertices)) for d in range(3)])
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(length > 0, length, 1.0)
 
 
 def _smoothstep(x, lo, hi):

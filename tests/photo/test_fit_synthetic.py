@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 from caristudy_common.errors import BadInput
 from generators.photo import Landmarks, fit_landmarks, landmark_model
 from generators.photo import fit as fit_mod
-from generators.photo.fit import Camera
+from generators.camera import Camera
 
 IMAGE = (600, 800)  # height, width
 

@@ -1,12 +1,8 @@
 """Shared fixtures: the built-in study faces and one small offscreen renderer."""
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import pytest
-
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 SIZE = 128  # small images keep the suite fast; the geometry tests only need a few pixels
 
@@ -30,16 +26,12 @@ def renderer():
 
 @pytest.fixture(scope="session")
 def generator_methods():
-    """Caricature methods importable now (the generators are written in parallel).
+    """The caricature methods the build tests generate, and why none when empty.
 
     Only edfm is built in the tests (its quality flags, a self-intersection
-    test of every result, take seconds per mesh); an empty list
-    means the generators' API is missing, and method-specific assertions skip.
+    test of every result, take seconds per mesh).
     """
-    from stimuli.methods import generators_api
+    import generators
 
-    api, reason = generators_api()
-    if api is None:
-        return [], reason
-    listed = [m for m in ("edfm",) if m in getattr(api, "METHODS", ())]
+    listed = [m for m in ("edfm",) if m in generators.METHODS]
     return listed, "" if listed else "generators does not list edfm"

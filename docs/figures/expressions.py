@@ -1,4 +1,4 @@
-"""The figures of docs/expressions.md: ``python -m generators.expressions.figures docs``.
+"""The figures of docs/expressions.md: ``python docs/figures/expressions.py docs``.
 
 - expressions_regions.png   the 16 muscle regions (paper Fig. 4), hard cells and blend weights
 - expressions_fit.png       anny's target blend vs the fitted FDT at t = 1, and the error
@@ -96,7 +96,7 @@ def fit_figure(path: Path) -> None:
 
 
 def sheet_figures(shaded_path: Path, sketch_path: Path) -> None:
-    from generators.expressions.animation import expression_sheet
+    from stimuli.animation import expression_sheet
 
     _, v, faces = _identity(0)
     expression_sheet(v, faces, size=256).save(shaded_path)
@@ -104,7 +104,8 @@ def sheet_figures(shaded_path: Path, sketch_path: Path) -> None:
 
 
 def strip_figure(path: Path) -> None:
-    from generators.expressions.animation import expression_frames, render_frames
+    from generators.expressions.sweep import expression_frames
+    from stimuli.animation import render_frames
     from stimuli.render import contact_sheet
 
     _, v, faces = _identity(0)
@@ -115,38 +116,38 @@ def strip_figure(path: Path) -> None:
 
 def sketch_figures(pipeline_path: Path, expressions_path: Path) -> None:
     from generators.expressions import EXPRESSIONS, express
-    from stimuli import sketch
+    from stimuli import feature_lines, strokes
     from stimuli.render import Framing, Renderer, contact_sheet
 
     _, v, faces = _identity(0)
     size = 640
     framing = Framing.of(v, yaw=30.0)
-    style = sketch.SketchStyle()
+    style = strokes.SketchStyle()
     with Renderer(size=size) as r:
         shaded = r.render(v, faces, framing=framing)
-        lines = sketch.mesh_feature_lines(v, faces, framing=framing, size=size)
-        _, edges = sketch.image_feature_lines(shaded)
+        lines = feature_lines.mesh_feature_lines(v, faces, framing=framing, size=size)
+        _, edges = strokes.image_feature_lines(shaded)
         path_img = np.full((size, size, 3), 255.0)
         path_img[edges > 0.2] = (150, 150, 150)
         path_img = path_img * (1 - lines.main[..., None])
         scaled = style.scaled(size)
         large = np.ones((size, size))
-        strokes = sketch.large_strokes(lines.main, int(round(scaled.window)))
+        large_shapes = strokes.large_strokes(lines.main, int(round(scaled.window)))
         rows = np.array([[s.xc, s.yc, s.theta, max(s.height, scaled.stroke_width), max(s.width, scaled.stroke_width),
-                          0.06, 0.85] for s in strokes])
-        sketch.paint_strokes(large, rows)
+                          0.06, 0.85] for s in large_shapes])
+        strokes.paint_strokes(large, rows)
         large_rgb = np.repeat(np.clip(np.rint(large * 255), 0, 255).astype(np.uint8)[..., None], 3, axis=2)
-        final = sketch.render_sketch(r, v, faces, seed=0, framing=framing)
-        image_only = sketch.sketch_image(shaded, seed=0)
+        final = feature_lines.render_sketch(r, v, faces, seed=0, framing=framing)
+        image_only = strokes.sketch_image(shaded, seed=0)
         tiles = [shaded, path_img.astype(np.uint8), large_rgb, final, image_only]
         titles = ["render (study view)", "rendering path: mesh lines (black), image edges (grey)",
-                  f"large strokes only ({len(strokes)}, s = {scaled.window:.1f} px)",
+                  f"large strokes only ({len(large_shapes)}, s = {scaled.window:.1f} px)",
                   "sketch_mesh: + small strokes, pupils", "sketch_image: edges of the render only"]
         contact_sheet(tiles, titles, columns=5, cell=size // 2 + 64).save(pipeline_path)
 
         meshes = [v] + [express(v, e, 1.0) for e in EXPRESSIONS]
         framing = Framing.of(*meshes, yaw=30.0)
-        images = [sketch.render_sketch(r, m, faces, seed=1, framing=framing) for m in meshes]
+        images = [feature_lines.render_sketch(r, m, faces, seed=1, framing=framing) for m in meshes]
     contact_sheet(images, ["neutral"] + list(EXPRESSIONS), columns=4, cell=320).save(expressions_path)
 
 
@@ -154,7 +155,7 @@ def caricature_figure(path: Path) -> None:
     """Expressions on a caricature (the stand-in caricature set): caricature first, then expression."""
     from generators.expressions import express
     from generators.faces import builtin_caricatures
-    from stimuli import sketch
+    from stimuli.feature_lines import render_sketch
     from stimuli.render import Framing, Renderer, contact_sheet
 
     car = builtin_caricatures()
@@ -165,7 +166,7 @@ def caricature_figure(path: Path) -> None:
     framing = Framing.of(*meshes, yaw=30.0)
     with Renderer(size=320) as r:
         shaded = [r.render(m, faces, framing=framing) for m in meshes]
-        drawn = [sketch.render_sketch(r, m, faces, seed=2, framing=framing) for m in meshes]
+        drawn = [render_sketch(r, m, faces, seed=2, framing=framing) for m in meshes]
     labels = [f"{name} (t = {t:g})" if t else name for name, _, t in steps]
     contact_sheet(shaded + drawn, labels + labels, columns=4, cell=320).save(path)
 

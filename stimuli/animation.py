@@ -1,9 +1,10 @@
 """Expression animations and sheets (paper Figs. 5 and 11).
 
 A continuous sweep of the strength t animates an expression: t from 0
-(neutral) through 1 (the expression) to ``t_max`` (its exaggeration).  Frames
-share one framing so the face does not jump, and can be shaded renders or
-sketches (:mod:`stimuli.sketch`).  GIFs are written with Pillow; MP4 needs the
+(neutral) through 1 (the expression) to ``t_max`` (its exaggeration); the
+meshes come from :mod:`generators.expressions.sweep`.  Frames share one
+framing so the face does not jump, and can be shaded renders or sketches
+(:mod:`stimuli.feature_lines`).  GIFs are written with Pillow; MP4 needs the
 optional ``imageio-ffmpeg`` package.
 """
 from __future__ import annotations
@@ -13,34 +14,16 @@ from pathlib import Path
 import numpy as np
 
 from caristudy_common.errors import BadInput
-from generators.expressions.fdt import MAX_STRENGTH, canonical_expression, check_strength, express
+from generators.expressions.fdt import canonical_expression, check_strength, express
 from generators.expressions.recipes import EXPRESSIONS
+from generators.expressions.sweep import DEFAULT_FRAMES, DEFAULT_T_MAX, expression_frames
+from stimuli.feature_lines import default_reference, render_sketch
+from stimuli.render import STUDY_YAW_DEG, Framing, Renderer, contact_sheet
 
 STYLES = ("shaded", "sketch")
-DEFAULT_FRAMES = 16
-DEFAULT_T_MAX = 1.5
 DEFAULT_FPS = 10
 HOLD_FRAMES = 3          # repeats of the first and last frame, so the ends read
 SHEET_STRENGTHS = (0.5, 1.0, 1.5)
-MAX_FRAMES = 240
-
-
-def strengths(t_max: float = DEFAULT_T_MAX, n_frames: int = DEFAULT_FRAMES) -> np.ndarray:
-    """Evenly spaced strengths from 0 to ``t_max`` inclusive."""
-    t_max = check_strength(t_max)
-    if isinstance(n_frames, bool) or not isinstance(n_frames, (int, np.integer)) or not 2 <= n_frames <= MAX_FRAMES:
-        raise BadInput(f"number of frames must be an integer in [2, {MAX_FRAMES}], got {n_frames!r}")
-    if t_max <= 0:
-        raise BadInput(f"the animation's largest strength must be above 0 (up to {MAX_STRENGTH}), got {t_max}")
-    return np.linspace(0.0, t_max, int(n_frames))
-
-
-def expression_frames(vertices, expression: str, *, t_max: float = DEFAULT_T_MAX,
-                      n_frames: int = DEFAULT_FRAMES, face_set=None) -> tuple:
-    """Meshes of a strength sweep; returns (strengths (k,), list of (n, 3) arrays)."""
-    expression = canonical_expression(expression)
-    ts = strengths(t_max, n_frames)
-    return ts, [express(vertices, expression, t, face_set=face_set) for t in ts]
 
 
 def render_frames(frames, faces, *, style: str = "shaded", size: int = 384, yaw: float | None = None,
@@ -51,16 +34,12 @@ def render_frames(frames, faces, *, style: str = "shaded", size: int = 384, yaw:
     reference : neutral shape that places the sketch's brows (default: the built-in
         template for the built-in topology, else the first frame)
     """
-    from stimuli.render import STUDY_YAW_DEG, Framing, Renderer
-
     if style not in STYLES:
         raise BadInput(f"animation style must be one of {', '.join(STYLES)}, got {style!r}")
     frames = [np.asarray(f, dtype=float) for f in frames]
     yaw = STUDY_YAW_DEG if yaw is None else float(yaw)
     framing = Framing.of(*frames, yaw=yaw)
     if style == "sketch" and reference is None:
-        from stimuli.sketch import default_reference
-
         # the brows are placed once, on the neutral (or built-in) shape, so they ride the expression
         reference = default_reference(frames[0], np.asarray(faces))
     own = renderer is None
@@ -69,8 +48,6 @@ def render_frames(frames, faces, *, style: str = "shaded", size: int = 384, yaw:
         images = []
         for f in frames:
             if style == "sketch":
-                from stimuli.sketch import render_sketch
-
                 images.append(render_sketch(renderer, f, faces, seed=seed, yaw=yaw, framing=framing,
                                             style=sketch_style, reference=reference))
             else:
@@ -139,8 +116,6 @@ def expression_sheet(vertices, faces, *, strengths=SHEET_STRENGTHS, expressions=
 
     The neutral face heads every row, and every tile shares one framing.
     """
-    from stimuli.render import contact_sheet
-
     ts = [check_strength(t) for t in strengths]
     names = [canonical_expression(e) for e in expressions]
     v = np.asarray(vertices, dtype=float)

@@ -1,4 +1,4 @@
-"""The documentation's pictures of the photo pipeline (``python -m generators.photo.figures --out docs``).
+"""The documentation's pictures of the photo pipeline (``python docs/figures/photo.py --out docs``).
 
 - ``photo_overlay.png``: the astronaut photo, the fitted mesh drawn over it
   through the fitted camera (with MediaPipe's landmarks), the same for the
@@ -110,20 +110,21 @@ def pose_figure(face_set, seed: int = 777):
 
     from generators.faces import load_face_model
     from generators.faces.sampling import identity_vertices, sample_identities
-    from generators.photo.correspondence import _paint_holes
+    from generators.photo.correspondence import paint_holes
     from generators.photo.fit import fit_landmarks, landmark_model
     from generators.photo.landmarks import detect_landmarks
     from generators.photo.overlay import draw_mesh
+    from stimuli.landmark_views import render_landmark_views
 
     model = load_face_model()
     truth = identity_vertices(sample_identities(model, 1, seed=seed), model)[0]
     settings = RenderSettings(size=CELL * 2, cartoon=Cartoon.off())
-    lm_model = landmark_model(face_set)
+    lm_model = landmark_model(face_set, render_views=render_landmark_views)
     images, labels = [], []
     with Renderer(settings=settings) as renderer:
         for yaw in (-30.0, 0.0, 30.0):
             image = renderer.render(truth, face_set.faces, yaw=yaw, color=(0.8, 0.65, 0.55))
-            _paint_holes(image, settings.background)
+            paint_holes(image, settings.background)
             fit = fit_landmarks(detect_landmarks(image), lm_model)
             images.append(np.asarray(draw_mesh(image, fit.vertices, face_set.faces, fit.camera, alpha=0.45)))
             labels.append(f"render at yaw {yaw:+.0f}: fitted yaw {fit.camera.angles_deg['yaw']:+.1f}, "
@@ -139,13 +140,15 @@ def main(out):
 
     from generators.faces import default_face_set
     from generators.photo.photoface import face_from_photo
+    from stimuli.landmark_views import render_landmark_views
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     photo = np.ascontiguousarray(data.astronaut())
     face_set = default_face_set()
-    face = face_from_photo(photo, face_set=face_set)
-    mirrored = face_from_photo(np.ascontiguousarray(photo[:, ::-1]), face_set=face_set)
+    face = face_from_photo(photo, face_set=face_set, render_views=render_landmark_views)
+    mirrored = face_from_photo(np.ascontiguousarray(photo[:, ::-1]), face_set=face_set,
+                               render_views=render_landmark_views)
     overlay_figure(photo, face, mirrored).save(out / "photo_overlay.png")
     textured_figure(face).save(out / "photo_textured.png")
     sheet, missing = caricature_figure(face)

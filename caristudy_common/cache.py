@@ -1,0 +1,69 @@
+"""A small in-memory least-recently-used map, safe across threads.
+
+The generators keep costly per-topology results (factorizations, region
+models) and the studio keeps caricatures and flags; the studio's server calls
+them from several request threads, so every cache holds a lock around its
+bookkeeping.  ``get_or_build`` builds outside the lock (a build can take
+seconds and may itself use other caches): two threads missing the same key at
+once may both build it, and the first stored value wins, so every caller gets
+the same object.
+"""
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+
+_MISSING = object()
+
+
+class LRUCache:
+    """At most ``size`` entries (``None``: unbounded); the least recently used go first."""
+
+    def __init__(self, size: int | None):
+        if size is not None and (isinstance(size, bool) or not isinstance(size, int) or size < 1):
+            raise ValueError(f"cache size must be a positive integer or None, got {size!r}")
+        self.size = size
+        self._items: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key, default=None):
+        """The value under ``key`` (now the most recently used), or ``default``."""
+        with self._lock:
+            value = self._items.get(key, _MISSING)
+            if value is _MISSING:
+                return default
+            self._items.move_to_end(key)
+            return value
+
+    def put(self, key, value) -> None:
+        """Store ``value`` under ``key``, dropping the least recently used beyond ``size``."""
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while self.size is not None and len(self._items) > self.size:
+                self._items.popitem(last=False)
+
+    def get_or_build(self, key, build):
+        """The value under ``key``, built by ``build()`` (outside the lock) on a miss."""
+        value = self.get(key, _MISSING)
+        if value is not _MISSING:
+            return value
+        built = build()
+        with self._lock:
+            value = self._items.setdefault(key, built)
+            self._items.move_to_end(key)
+            while self.size is not None and len(self._items) > self.size:
+                self._items.popitem(last=False)
+            return value
+
+    def __contains__(self, key) -> bool:
+        with self._lock:
+            return key in self._items
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._items)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._items.clear()
