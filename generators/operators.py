@@ -39,7 +39,7 @@ from cholespy import CholeskySolverD, MatrixType
 
 from caristudy_common.cache import LRUCache
 from caristudy_common.errors import BadInput
-from generators.faces.builtin import boundary_vertices  # noqa: F401  (re-exported: meshes' boundary)
+from generators.faces.face_model import boundary_vertices  # noqa: F401  (re-exported: meshes' boundary)
 
 SOLVER_CACHE_SIZE = 16   # factorizations kept in memory (a few MB each)
 SOLVE_BLOCK = 16         # right-hand sides per SuperLU call

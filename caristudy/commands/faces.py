@@ -27,14 +27,14 @@ def sample(n, seed, out, females, size):
     """Sample N identities of the built-in face set (seeded) and write them as PLY."""
     import numpy as np
 
-    from generators.faces import builtin, sampling
+    from generators.faces import face_model, sampling
     from generators.faces.faceset import SIDECAR_NAME
     from generators.faces.meshio import write_mesh
 
     if n < 1:
         raise BadInput(f"--n must be at least 1, got {n}")
     out = writable_folder(out)
-    model = builtin.load_face_model()
+    model = face_model.load_face_model()
     if females is None:
         identities = sampling.study_identities(model, seed=seed, n=n)
     else:
@@ -72,7 +72,7 @@ def build():
     """Build (or load) the built-in population, caricature set and statistics cache."""
     import time
 
-    from generators.faces.default import default_face_set
+    from generators.faces.builtin_sets import default_face_set
 
     start = time.perf_counter()
     fs = default_face_set()

@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from caristudy_common.cache import LRUCache
 from caristudy_common.errors import BadInput
 from generators.expressions import recipes
 from generators.expressions.frame import Openings, face_frame, find_openings
@@ -205,7 +206,7 @@ def builtin_regions() -> RegionModel:
     return RegionModel.build(reference, faces, labels=labels, sigma=sigma)
 
 
-_REGION_CACHE: dict = {}
+_REGION_CACHE = LRUCache(None)   # topology key -> RegionModel of a user face set (a few per process)
 
 
 def regions_for(face_set=None, n_vertices: int | None = None) -> RegionModel:
@@ -218,9 +219,8 @@ def regions_for(face_set=None, n_vertices: int | None = None) -> RegionModel:
     key = face_set.topology_key
     if key == topology_key(faces, len(reference)):
         return builtin_regions()
-    if key not in _REGION_CACHE:
-        _REGION_CACHE[key] = RegionModel.build(np.asarray(face_set.vertices).mean(axis=0), face_set.faces)
-    return _REGION_CACHE[key]
+    return _REGION_CACHE.get_or_build(
+        key, lambda: RegionModel.build(np.asarray(face_set.vertices).mean(axis=0), face_set.faces))
 
 
 def displacement_field(vertices: np.ndarray, expression: str, regions: RegionModel,

@@ -17,7 +17,7 @@ import numpy as np
 from caristudy_common.errors import BadInput
 from generators.expressions import recipes
 from generators.faces import anny_data, load_face_model
-from generators.faces.builtin import DM_TO_M
+from generators.faces.face_model import DM_TO_M
 
 FACEUNITS_DIR = ("faceunits01", "targets", "faceunits")
 

@@ -11,8 +11,8 @@ study_faces(n=12, seed=0)       -- the study's identities: names, vertices, para
 load_face_model()               -- the linear anny mask model behind them
 read_mesh, write_mesh           -- PLY/OBJ without vertex reordering
 """
-from generators.faces.builtin import REGION_NAMES, load_face_model
-from generators.faces.default import builtin_caricatures, builtin_population, default_face_set, study_faces
+from generators.faces.face_model import REGION_NAMES, load_face_model
+from generators.faces.builtin_sets import builtin_caricatures, builtin_population, default_face_set, study_faces
 from generators.faces.faceset import FaceSet, PopulationStats
 from generators.faces.meshio import read_mesh, write_mesh
 

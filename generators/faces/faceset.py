@@ -19,7 +19,7 @@ import numpy as np
 
 from caristudy_common.errors import BadInput
 from caristudy_common.paths import cache_dir
-from generators.faces.builtin import REGION_NAMES, boundary_vertices
+from generators.faces.face_model import REGION_NAMES, boundary_vertices
 from generators.faces.meshio import MESH_SUFFIXES, read_mesh
 
 SIDECAR_NAME = "faceset.json"

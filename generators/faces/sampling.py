@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from caristudy_common.errors import BadInput
-from generators.faces.builtin import AGES, GENDERS, MUSCLES, RACES, WEIGHTS, FaceModel
+from generators.faces.face_model import AGES, GENDERS, MUSCLES, RACES, WEIGHTS, FaceModel
 
 MODIFIER_SD = 0.3            # spread of a modifier value in the face population
 MODIFIER_LIMIT = 1.0         # normal range of a modifier

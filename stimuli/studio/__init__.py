@@ -10,7 +10,8 @@ encode, decode            the binary mesh message (JSON header + typed arrays)
 """
 from stimuli.studio.app import create_app
 from stimuli.studio.presets import build_table, list_presets, read_preset, write_preset
-from stimuli.studio.service import IdentityRef, Studio
+from stimuli.studio.identities import IdentityRef
+from stimuli.studio.state import Studio
 from stimuli.studio.wire import decode, encode
 
 __all__ = ["create_app", "Studio", "IdentityRef", "build_table", "write_preset", "read_preset",

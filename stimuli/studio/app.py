@@ -24,7 +24,8 @@ from pathlib import Path
 from flask import Flask
 
 from caristudy_common.errors import BadInput
-from stimuli.studio.service import DEFAULT_COUNT, Studio
+from stimuli.studio.identities import DEFAULT_COUNT
+from stimuli.studio.state import Studio
 
 DEFAULT_PRESETS_DIR = "studio_presets"
 MAX_UPLOAD_BYTES = 64 * 1024 * 1024

@@ -14,7 +14,8 @@ from flask import Blueprint, Response, current_app, jsonify, render_template, re
 
 from caristudy_common.errors import BadInput
 from stimuli.studio import presets, wire
-from stimuli.studio.service import ORIGINAL, digest, quality_limits
+from stimuli.studio.limits import quality_limits
+from stimuli.studio.state import ORIGINAL, digest
 
 bp = Blueprint("studio", __name__, template_folder="templates", static_folder="static",
                static_url_path="/static/studio")

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import generators
-from stimuli.studio.service import digest
+from stimuli.studio.state import digest
 
 from .conftest import shot
 

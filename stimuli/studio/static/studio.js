@@ -719,20 +719,18 @@ class Studio {
     box.textContent = text || '';
   }
 
-  // the thresholds of generators.quality_flags' "ok" (from the server)
+  // the thresholds of generators.quality_flags' "ok" (stimuli/studio/limits.py sends every one)
   flippedTooMuch(f) {
-    const lim = this.settings.quality_limits || {};
-    if (lim.flipped_area_fraction !== undefined && f.flipped_area_fraction !== undefined) {
-      return f.flipped_area_fraction > lim.flipped_area_fraction;
-    }
-    return f.flipped_triangles > (lim.flipped_fraction ?? 0.01) * f.n_triangles;
+    return f.flipped_area_fraction > this.settings.quality_limits.flipped_area_fraction;
   }
 
   crossingTooMuch(f) {
-    const lim = this.settings.quality_limits || {};
-    const perTriangle = lim.new_self_intersections_per_triangle ?? 0;
-    const allowed = perTriangle < 1 ? perTriangle * f.n_triangles : perTriangle;
+    const allowed = this.settings.quality_limits.new_self_intersections_per_triangle * f.n_triangles;
     return f.self_intersections > f.self_intersections_original + allowed;
+  }
+
+  fixedMovedTooMuch(move) {
+    return move > this.settings.quality_limits.fixed_tolerance;
   }
 
   flagBadge(f) {
@@ -785,7 +783,7 @@ class Studio {
     rows.push(['self-intersections', f ? `<span class="${this.crossingTooMuch(f) ? 'bad' : f.self_intersections > f.self_intersections_original ? 'warn' : 'ok'}">${f.self_intersections}</span> (input ${f.self_intersections_original})` : '…']);
     const move = f ? f.fixed_vertex_movement : fast.fixed_vertex_movement;
     const expect = (f || fast).expect_fixed;
-    rows.push(['fixed-vertex movement', `<span class="${expect && move > 1e-9 ? 'bad' : ''}">${mm(move)}</span>${expect ? '' : ' <span class="muted">(free)</span>'}`]);
+    rows.push(['fixed-vertex movement', `<span class="${expect && this.fixedMovedTooMuch(move) ? 'bad' : ''}">${mm(move)}</span>${expect ? '' : ' <span class="muted">(free)</span>'}`]);
     if (f) {
       rows.push(['scale drift', `${(f.scale_drift * 100).toFixed(1)} %`]);
       rows.push(['log area-ratio spread', num(f.log_area_ratio_spread)]);

@@ -1,5 +1,8 @@
-"""What the studio computes, without Flask: identities, caricatures, quality
-flags and the offending triangles behind them.
+"""The studio's state, without Flask: where faces come from, the caricatures and
+quality flags it has computed (kept in small caches), and the offending
+triangles behind the flags.  Which face a request means is
+:mod:`stimuli.studio.identities`; the thresholds the page colours the flags
+with are :mod:`stimuli.studio.limits`.
 
 The identities and the face set the generators use are chosen exactly as
 ``caristudy stimuli build`` chooses them (``stimuli/build.py``), so that a
@@ -21,65 +24,23 @@ import json
 import threading
 import time
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+import generators
+from caristudy_common.cache import LRUCache
 from caristudy_common.contract import ORIGINAL
 from caristudy_common.errors import BadInput
 from caristudy_common.jsonable import jsonable
+from stimuli.studio.identities import (BUILTIN, DEFAULT_COUNT, FOLDER, MAX_COUNT, UPLOAD, IdentityRef,
+                                       folder_option, parse_int)
 
-DEFAULT_COUNT = 12           # the study's identities (stimuli.config.DEFAULT_IDENTITIES)
-MAX_COUNT = 1000             # stimuli.config.MAX_IDENTITIES
 MAX_UPLOADS = 16
 MAX_CACHED_IDENTITIES = 1200  # built-in identities kept in memory over all samples
 RESULT_CACHE_SIZE = 96       # caricatures kept (about 180 kB each)
 FLAGS_CACHE_SIZE = 64
-BUILTIN = "builtin"
-FOLDER = "folder"
-UPLOAD = "upload"
-
-
-@dataclass(frozen=True)
-class IdentityRef:
-    """Which face: a built-in identity (``seed``, ``count``, ``index``), a
-    mesh of the ``--faces`` folder (``index``) or an uploaded mesh (``name``)."""
-
-    kind: str
-    index: int = 0
-    seed: int = 0
-    count: int = DEFAULT_COUNT
-    name: str = ""
-
-    @property
-    def key(self) -> str:
-        if self.kind == BUILTIN:
-            return f"builtin:s{self.seed}:n{self.count}:i{self.index}"
-        if self.kind == FOLDER:
-            return f"folder:i{self.index}"
-        return f"upload:{self.name}"
-
-    def as_dict(self) -> dict:
-        if self.kind == BUILTIN:
-            return {"kind": BUILTIN, "seed": self.seed, "count": self.count, "index": self.index}
-        if self.kind == FOLDER:
-            return {"kind": FOLDER, "index": self.index}
-        return {"kind": UPLOAD, "name": self.name}
-
-
-def _int(data: dict, key: str, default, low: int, high: int | None = None) -> int:
-    value = data.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
-        raise BadInput(f"identity {key} must be an integer, got {value!r}")
-    try:
-        number = int(value)
-    except ValueError:
-        raise BadInput(f"identity {key} must be an integer, got {value!r}") from None
-    if number != float(value) or number < low or (high is not None and number > high):
-        bound = f"[{low}, {high}]" if high is not None else f">= {low}"
-        raise BadInput(f"identity {key} must be an integer in {bound}, got {value!r}")
-    return number
 
 
 @dataclass
@@ -91,29 +52,6 @@ class Result:
     values: dict          # all resolved values (defaults filled in)
     seconds: float
     auto_seed: bool = False
-
-
-@dataclass
-class _LRU:
-    """A small least-recently-used map, safe across the server's request threads."""
-
-    size: int
-    items: OrderedDict = field(default_factory=OrderedDict)
-    lock: threading.Lock = field(default_factory=threading.Lock)
-
-    def get(self, key):
-        with self.lock:
-            if key in self.items:
-                self.items.move_to_end(key)
-                return self.items[key]
-            return None
-
-    def put(self, key, value):
-        with self.lock:
-            self.items[key] = value
-            self.items.move_to_end(key)
-            while len(self.items) > self.size:
-                self.items.popitem(last=False)
 
 
 class Studio:
@@ -129,22 +67,22 @@ class Studio:
 
     def __init__(self, faces=None, population=None, caricatures=None, seed: int = 0,
                  count: int = DEFAULT_COUNT):
-        self.faces_dir = _folder(faces, "--faces")
-        self.population_dir = _folder(population, "--population")
-        self.caricatures_dir = _folder(caricatures, "--caricatures")
+        self.faces_dir = folder_option(faces, "--faces")
+        self.population_dir = folder_option(population, "--population")
+        self.caricatures_dir = folder_option(caricatures, "--caricatures")
         if self.caricatures_dir is not None and self.population_dir is None and self.faces_dir is None:
             raise BadInput("--caricatures needs --population too (the face set it belongs to)")
-        self.seed = _int({"seed": seed}, "seed", 0, 0)
-        self.count = _int({"count": count}, "count", DEFAULT_COUNT, 1, MAX_COUNT)
+        self.seed = parse_int({"seed": seed}, "seed", 0, 0)
+        self.count = parse_int({"count": count}, "count", DEFAULT_COUNT, 1, MAX_COUNT)
         self._lock = threading.RLock()        # generators build lazy caches: one call at a time
         self._flags_lock = threading.Lock()   # flags are slow: never in front of a mesh
         self._inputs: dict = {}
         self._folder_set = None
         self._generator_set = "unset"
         self._uploads: dict = OrderedDict()
-        self._results = _LRU(RESULT_CACHE_SIZE)
-        self._flags = _LRU(FLAGS_CACHE_SIZE)
-        self._normals = _LRU(FLAGS_CACHE_SIZE)   # face normals of the originals
+        self._results = LRUCache(RESULT_CACHE_SIZE)
+        self._flags = LRUCache(FLAGS_CACHE_SIZE)
+        self._normals = LRUCache(FLAGS_CACHE_SIZE)   # face normals of the originals
         self._topologies: dict = {}
 
     # -- faces ---------------------------------------------------------------
@@ -212,12 +150,12 @@ class Studio:
             if self.faces_dir is None:
                 raise BadInput("this studio has no --faces folder")
             n = len(self._folder_faces())
-            return IdentityRef(FOLDER, index=_int(data, "index", 0, 0, n - 1))
+            return IdentityRef(FOLDER, index=parse_int(data, "index", 0, 0, n - 1))
         if kind != BUILTIN:
             raise BadInput(f"identity kind must be builtin, folder or upload, got {kind!r}")
-        count = _int(data, "count", self.count, 1, MAX_COUNT)
-        return IdentityRef(BUILTIN, seed=_int(data, "seed", self.seed, 0),
-                           count=count, index=_int(data, "index", 0, 0, count - 1))
+        count = parse_int(data, "count", self.count, 1, MAX_COUNT)
+        return IdentityRef(BUILTIN, seed=parse_int(data, "seed", self.seed, 0),
+                           count=count, index=parse_int(data, "index", 0, 0, count - 1))
 
     def _builtin_inputs(self, seed: int, count: int):
         key = (seed, count)
@@ -314,7 +252,6 @@ class Studio:
 
     def methods(self) -> list:
         """What the page needs to build its knobs, one dict per method."""
-        import generators
         from generators.registry import describe
 
         out = []
@@ -332,7 +269,6 @@ class Studio:
     def given_params(self, ref: IdentityRef, method: str, params) -> tuple:
         """Parameters for caricaturize: the page's values (blank = default), the
         build's automatic seed, validated; returns (given, resolved, auto_seed)."""
-        import generators
         from stimuli.methods import takes_seed
 
         if params is None:
@@ -356,10 +292,8 @@ class Studio:
             return None
         if not isinstance(data, dict):
             raise BadInput(f"expression must be an object {{name, strength}}, got {data!r}")
-        try:
-            from generators.expressions import NEUTRAL, canonical_expression, check_strength
-        except ImportError as exc:
-            raise BadInput(f"expressions are not available ({exc})") from None
+        from generators.expressions import NEUTRAL, canonical_expression, check_strength
+
         name = canonical_expression(data.get("name", NEUTRAL))
         strength = check_strength(data.get("strength", 1.0))
         return None if name == NEUTRAL or strength == 0 else (name, strength)
@@ -371,7 +305,6 @@ class Studio:
         afterwards (``generators.expressions.express``, a preview: the
         stimulus build has no expression setting).
         """
-        import generators
 
         if expression is not None:
             plain = self.caricature(ref, method, params)
@@ -452,8 +385,7 @@ class Studio:
         the offending triangles: ``flipped``, ``self_intersecting`` (triangle
         indices), ``moved_fixed`` (vertex indices).  Slow (self-intersection
         search): the page asks for them after the mesh."""
-        import generators
-        from generators import quality
+        from generators.quality import self_intersecting_pairs
 
         result = self.caricature(ref, method, params, expression)
         key = (ref.key, method, _canonical(result.values), expression)
@@ -467,8 +399,7 @@ class Studio:
         with self._flags_lock:
             flags = generators.quality_flags(original, result.vertices, face_set=fs,
                                              expect_fixed=self.expect_fixed(method, result.values), **extra)
-            pairs_of = getattr(quality, "self_intersecting_pairs", None)
-            pairs = pairs_of(result.vertices, faces) if pairs_of is not None else np.zeros((0, 2), int)
+            pairs = self_intersecting_pairs(result.vertices, faces)
         fast = self.fast_flags(ref, method, result)
         out = jsonable(flags)
         out.update({"flipped": fast["flipped"].tolist(), "moved_fixed": fast["moved_fixed"].tolist(),
@@ -480,7 +411,6 @@ class Studio:
     def warm_up(self, methods=None) -> dict:
         """Load the face set and build every method's model once (first calls
         take seconds); returns {method: error or None}."""
-        import generators
 
         ref = self.parse_identity({"kind": self.source})
         report = {}
@@ -491,27 +421,6 @@ class Studio:
             except BadInput as exc:
                 report[m] = str(exc)
         return report
-
-
-def quality_limits() -> dict:
-    """The thresholds behind ``quality_flags``'s ``ok`` (the page colours the flags with them)."""
-    from generators import quality
-
-    names = {"flipped_area_fraction": "MAX_FLIPPED_AREA_FRACTION",
-             "flipped_fraction": "MAX_FLIPPED_FRACTION",
-             "new_self_intersections_per_triangle": "MAX_NEW_SELF_INTERSECTIONS",
-             "scale_drift": "MAX_SCALE_DRIFT", "log_area_ratio_spread": "MAX_LOG_AREA_SPREAD",
-             "fixed_tolerance": "FIXED_TOLERANCE"}
-    return {key: float(getattr(quality, name)) for key, name in names.items() if hasattr(quality, name)}
-
-
-def _folder(path, option: str):
-    if path is None:
-        return None
-    p = Path(path).expanduser().resolve()
-    if not p.is_dir():
-        raise BadInput(f"{option} {str(path)!r}: no such folder")
-    return p
 
 
 def _canonical(values: dict) -> str:

@@ -9,7 +9,7 @@ import numpy as np
 from tqdm import tqdm
 
 from caristudy_common.paths import cache_dir
-from generators.faces import builtin, sampling
+from generators.faces import face_model, sampling
 from generators.faces.faceset import FaceSet
 
 POPULATION_SIZE = 1000
@@ -24,10 +24,10 @@ CARICATURE_DESCRIPTION = (
 
 
 def _coarse_cached(kind: str, n: int, seed: int, make) -> np.ndarray:
-    path = cache_dir("faces") / f"{kind}_v{builtin.MODEL_VERSION}_n{n}_s{seed}.npy"
+    path = cache_dir("faces") / f"{kind}_v{face_model.MODEL_VERSION}_n{n}_s{seed}.npy"
     if path.exists():
         return np.load(path)
-    model = builtin.load_face_model()
+    model = face_model.load_face_model()
     identities = make(model)
     coarse = np.stack([sampling.procrustes_align(sampling.coarse_vertices(i, model), model.template)
                        for i in tqdm(identities, desc=f"building {kind}", unit="face",
@@ -39,7 +39,7 @@ def _coarse_cached(kind: str, n: int, seed: int, make) -> np.ndarray:
 
 
 def builtin_caricatures(n: int = CARICATURE_SET_SIZE, seed: int = CARICATURE_SEED) -> FaceSet:
-    model = builtin.load_face_model()
+    model = face_model.load_face_model()
     coarse = _coarse_cached("caricatures", n, seed,
                             lambda m: sampling.sample_caricatures(m, n, seed)[0])
     return FaceSet(model.fine(coarse), model.faces, model.regions, model.border,
@@ -49,13 +49,13 @@ def builtin_caricatures(n: int = CARICATURE_SET_SIZE, seed: int = CARICATURE_SEE
 def builtin_population(n: int = POPULATION_SIZE, seed: int = POPULATION_SEED,
                        caricatures: int = CARICATURE_SET_SIZE) -> FaceSet:
     """The population the statistics come from, with the caricature set attached."""
-    model = builtin.load_face_model()
+    model = face_model.load_face_model()
     coarse = _coarse_cached("population", n, seed, lambda m: sampling.sample_identities(m, n, seed))
     car = builtin_caricatures(caricatures) if caricatures else None
     return FaceSet(model.fine(coarse), model.faces, model.regions, model.border,
                    tuple(f"face{i:04d}" for i in range(n)), car,
                    description=f"built-in population of {n} identities sampled from anny "
-                               f"{builtin.anny_data.ANNY_VERSION} (seed {seed})")
+                               f"{face_model.anny_data.ANNY_VERSION} (seed {seed})")
 
 
 @lru_cache(maxsize=1)
@@ -73,7 +73,7 @@ def study_faces(n: int = 12, seed: int = STUDY_SEED):
     vertices : (n, v, 3) float64
     identities : list of sampling.Identity
     """
-    model = builtin.load_face_model()
+    model = face_model.load_face_model()
     identities = sampling.study_identities(model, seed=seed, n=n)
     vertices = sampling.identity_vertices(identities, model)
     names = [f"id{i + 1:02d}" for i in range(n)]
