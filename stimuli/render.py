@@ -59,6 +59,8 @@ LIGHTS = (
 )
 AMBIENT = 0.03
 _LIVE_RENDERERS = 0  # open renderers of this process (they share one EGL display)
+SHEET_LABEL_HEIGHT = 18      # px of a contact sheet's column-label strip
+SHEET_ROW_LABEL_WIDTH = 72   # px of its row-label strip
 
 
 RENDER_STYLES = ("shaded", "sketch")
@@ -383,10 +385,13 @@ def _look_rotation(direction_to_light: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, z])
 
 
-def contact_sheet(images, labels=None, columns: int | None = None, cell: int = 256):
+def contact_sheet(images, labels=None, columns: int | None = None, cell: int = 256, *,
+                  row_labels=None, column_labels=None):
     """Tile images (H, W, 3 uint8) into one PIL image, each with an optional label.
 
     A ``None`` image leaves a red-framed gap (a stimulus that was not produced).
+    ``column_labels`` head the columns (a strip above the first row) and
+    ``row_labels`` name the rows (a strip left of the first column).
     """
     from PIL import Image, ImageDraw
 
@@ -394,12 +399,18 @@ def contact_sheet(images, labels=None, columns: int | None = None, cell: int = 2
     columns = columns or min(len(images), 6)
     rows = int(np.ceil(len(images) / columns))
     label_h = 18 if labels else 0
+    top = SHEET_LABEL_HEIGHT if column_labels else 0
+    left = SHEET_ROW_LABEL_WIDTH if row_labels else 0
     background = tuple(int(round(c * 255)) for c in BACKGROUND_RGB)
-    sheet = Image.new("RGB", (columns * cell, rows * (cell + label_h)), "white")
+    sheet = Image.new("RGB", (left + columns * cell, top + rows * (cell + label_h)), "white")
     draw = ImageDraw.Draw(sheet)
+    for c, text in enumerate(column_labels or ()):
+        draw.text((left + c * cell + 4, 2), str(text), fill="black")
+    for r, text in enumerate(row_labels or ()):
+        draw.text((4, top + r * (cell + label_h) + label_h + cell // 2 - 6), str(text), fill="black")
     for i, img in enumerate(images):
         r, c = divmod(i, columns)
-        x, y = c * cell, r * (cell + label_h)
+        x, y = left + c * cell, top + r * (cell + label_h)
         if img is None:
             draw.rectangle([x + 2, y + label_h + 2, x + cell - 3, y + label_h + cell - 3],
                            fill=background, outline=(200, 60, 60))

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from generators.photo import load_correspondence
-from generators.photo.correspondence import DATA_FILE, project_render_camera, vertex_mirror
+from generators.photo.correspondence import DATA_FILE, vertex_mirror
 from tests.photo.conftest import needs_mediapipe
 
 # well-known left/right pairs and midline points of MediaPipe's face mesh
@@ -62,21 +62,15 @@ def test_vertex_mirror_map(face_set):
 @needs_mediapipe
 def test_detector_on_a_render_of_the_mean_face_agrees_with_the_stored_data(corr, face_set):
     """Render the mean face (not one of the stored views), detect, compare with the projection."""
-    from stimuli.cartoon import Cartoon
-    from stimuli.render import Framing, Renderer, RenderSettings, yaw_matrix
-
     from generators.photo import detect_landmarks
-    from generators.photo.correspondence import _paint_holes
+    from generators.photo.correspondence import paint_holes
+    from stimuli.landmark_views import render_landmark_views
 
-    mean, yaw = face_set.stats.mean, 8.0
-    settings = RenderSettings(size=512, cartoon=Cartoon.off())
-    framing = Framing.of(mean, yaw=yaw)
-    with Renderer(settings=settings) as renderer:
-        image = renderer.render(mean, face_set.faces, yaw=yaw, framing=framing)
-    _paint_holes(image, settings.background)
+    mean = face_set.stats.mean
+    [(image, camera, background)] = render_landmark_views(mean, face_set.faces, [(8.0, 0.0)], 512)
+    paint_holes(image, background)
     detected = detect_landmarks(image).points
-    camera_space = (corr.points(mean, face_set.faces) - framing.centre) @ yaw_matrix(yaw).T
-    expected = project_render_camera(camera_space, framing, settings.size)
+    expected = camera.project(corr.points(mean, face_set.faces))
     err = np.linalg.norm(detected - expected, axis=1)
     reliable = corr.weights > 0.3
     face_width = np.ptp(expected[:, 0])

@@ -1,11 +1,11 @@
-"""The moment-based sketch renderer (stimuli.sketch)."""
+"""Moment-based strokes in 2D (stimuli.strokes): moments, windows, painting, image sketches."""
 import numpy as np
 import pytest
 from scipy import ndimage
 
 from caristudy_common.errors import BadInput
-from stimuli import sketch
-from stimuli.sketch import SketchStyle
+from stimuli import strokes
+from stimuli.strokes import SketchStyle
 
 
 def rectangle_image(size, centre, length, width, theta, supersample=16):
@@ -23,7 +23,7 @@ def rectangle_image(size, centre, length, width, theta, supersample=16):
 @pytest.mark.parametrize("theta", [0.0, 0.6, 1.2, -0.9, np.pi / 2 - 0.05])
 def test_moments_recover_a_rectangle(theta):
     img = rectangle_image(96, (47.3, 40.8), 40.0, 9.0, theta)
-    shape = sketch.equivalent_rectangle(img)
+    shape = strokes.equivalent_rectangle(img)
     assert shape.xc == pytest.approx(47.3, abs=0.04)
     assert shape.yc == pytest.approx(40.8, abs=0.04)
     assert shape.height == pytest.approx(40.0, rel=0.01)
@@ -37,19 +37,19 @@ def test_moments_recover_a_rectangle(theta):
 def test_moments_of_a_pixel_block_and_of_nothing():
     img = np.zeros((20, 30))
     img[5:9, 3:23] = 1.0                                  # 20 x 4 pixels
-    shape = sketch.equivalent_rectangle(img, origin=(100.0, 200.0))
+    shape = strokes.equivalent_rectangle(img, origin=(100.0, 200.0))
     assert (shape.xc, shape.yc) == pytest.approx((112.5, 206.5))
     # discrete pixels: variance (n^2 - 1) / 12 per axis
     assert shape.height == pytest.approx(np.sqrt(20**2 - 1))
     assert shape.width == pytest.approx(np.sqrt(4**2 - 1))
     assert shape.theta == pytest.approx(0.0, abs=1e-12)
-    assert sketch.equivalent_rectangle(np.zeros((8, 8))) is None
+    assert strokes.equivalent_rectangle(np.zeros((8, 8))) is None
 
 
 def test_geometric_moments_are_eq_7():
     rng = np.random.default_rng(0)
     img = rng.random((7, 11))
-    g = sketch.geometric_moments(img)
+    g = strokes.geometric_moments(img)
     ys, xs = np.mgrid[:7, :11]
     for p in range(3):
         for q in range(3):
@@ -69,9 +69,9 @@ def line_path(size=96):
 def test_large_strokes_follow_the_path():
     path = np.zeros((64, 64))
     path[30, 2:62] = 1.0                                    # horizontal line, 60 px
-    strokes = sketch.large_strokes(path, 8)
-    assert len(strokes) == 8
-    for s in strokes:
+    shapes = strokes.large_strokes(path, 8)
+    assert len(shapes) == 8
+    for s in shapes:
         assert s.yc == pytest.approx(30.0)
         assert abs(np.sin(s.theta)) < 1e-9
         assert 5.0 <= s.height <= 8.0
@@ -79,14 +79,14 @@ def test_large_strokes_follow_the_path():
     path = np.zeros((8, 8))
     path[1, :] = 1.0
     path[6, :] = 1.0
-    assert len(sketch.large_strokes(path, 8)) == 2
+    assert len(strokes.large_strokes(path, 8)) == 2
 
 
 def test_sketch_is_deterministic_by_seed():
     path = line_path()
-    a = sketch.sketch_from_paths(path, seed=3)
-    b = sketch.sketch_from_paths(path, seed=3)
-    c = sketch.sketch_from_paths(path, seed=4)
+    a = strokes.sketch_from_paths(path, seed=3)
+    b = strokes.sketch_from_paths(path, seed=3)
+    c = strokes.sketch_from_paths(path, seed=4)
     assert a.dtype == np.uint8 and a.shape == (96, 96, 3)
     assert np.array_equal(a, b)
     assert not np.array_equal(a, c)
@@ -95,40 +95,27 @@ def test_sketch_is_deterministic_by_seed():
 def test_strokes_are_drawn_only_near_the_path():
     path = line_path()
     style = SketchStyle(extra_rate=0.6)
-    out = sketch.sketch_from_paths(path, seed=1, style=style)
+    out = strokes.sketch_from_paths(path, seed=1, style=style)
     dark = out[..., 0] < 250
-    distance = ndimage.distance_transform_edt(path <= sketch.PATH_THRESHOLD)
+    distance = ndimage.distance_transform_edt(path <= strokes.PATH_THRESHOLD)
     assert dark.sum() > 300                                  # it drew something
-    assert distance[dark].max() <= sketch.stroke_reach(style)
+    assert distance[dark].max() <= strokes.stroke_reach(style)
     # and the path itself is inked
     on = path > 0.5
     assert np.mean(out[..., 0][on] < 160) > 0.9
     # an empty path leaves a white canvas
-    assert np.all(sketch.sketch_from_paths(np.zeros((32, 32)), seed=0) == 255)
+    assert np.all(strokes.sketch_from_paths(np.zeros((32, 32)), seed=0) == 255)
 
 
 def test_small_strokes_sit_at_their_locations_near_the_path():
     path = line_path()
     rng = np.random.default_rng(5)
-    locs = sketch.stroke_locations(path, rng, 0.5, 4.0)
-    distance = ndimage.distance_transform_edt(path <= sketch.PATH_THRESHOLD)
+    locs = strokes.stroke_locations(path, rng, 0.5, 4.0)
+    distance = ndimage.distance_transform_edt(path <= strokes.PATH_THRESHOLD)
     assert len(locs) > 100
     assert distance[np.rint(locs[:, 1]).astype(int), np.rint(locs[:, 0]).astype(int)].max() <= 4.0 + 1.0
-    small = sketch.small_strokes(path, locs, 8)
+    small = strokes.small_strokes(path, locs, 8)
     assert small and all((s.xc, s.yc) in {tuple(p) for p in locs} for s in small)
-
-
-def test_zbuffer_keeps_the_nearest_triangle():
-    x = np.array([10.0, 50.0, 10.0, 5.0, 60.0, 5.0])
-    y = np.array([10.0, 10.0, 50.0, 5.0, 5.0, 60.0])
-    depth = np.array([2.0, 2.0, 2.0, 5.0, 5.0, 5.0])
-    faces = np.array([[0, 1, 2], [3, 4, 5]])
-    zb = sketch.zbuffer(x, y, depth, faces, 64)
-    assert zb[20, 20] == pytest.approx(2.0)   # both cover it: the nearer wins
-    assert zb[6, 50] == pytest.approx(5.0)    # only the far one
-    assert np.isinf(zb[60, 60])
-    # pixel centres on or inside the right triangle with 55 px legs: 56 * 57 / 2
-    assert np.isfinite(zb).sum() == 56 * 57 // 2
 
 
 def test_style_validation():
@@ -139,4 +126,4 @@ def test_style_validation():
     with pytest.raises(BadInput, match="unknown sketch option"):
         SketchStyle().with_(colour=3)
     with pytest.raises(BadInput, match="RGB image"):
-        sketch.sketch_image(np.zeros((10, 10)), seed=0)
+        strokes.sketch_image(np.zeros((10, 10)), seed=0)

@@ -1,33 +1,27 @@
-"""Animation export, sheets and the click commands."""
+"""Animation export, sheets and the click commands (stimuli.animation)."""
 import numpy as np
 import pytest
 from click.testing import CliRunner
 from PIL import Image
 
-from caristudy_common.errors import BadInput
-from generators.expressions import animation
-from generators.expressions import express
 from caristudy.commands.expressions import animate_command, expressions, sheet_command
+from caristudy_common.errors import BadInput
 from generators.faces import load_face_model, study_faces
+from stimuli import animation
+
+
+@pytest.fixture(scope="module", autouse=True)
+def single_threaded_blas():
+    """Expressions are small matrix products: one BLAS thread is fastest on a shared machine."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 @pytest.fixture(scope="module")
 def face():
     return study_faces(1)[1][0], load_face_model().faces
-
-
-def test_frames_sweep_the_strength(face):
-    v, _ = face
-    ts, frames = animation.expression_frames(v, "smile", t_max=1.5, n_frames=7)
-    np.testing.assert_allclose(ts, np.linspace(0, 1.5, 7))
-    assert np.array_equal(frames[0], v)
-    np.testing.assert_allclose(frames[-1], express(v, "happy", 1.5))
-    step = [np.abs(b - a).max() for a, b in zip(frames, frames[1:])]
-    assert np.allclose(step, step[0])          # even steps: the map is linear in t
-    with pytest.raises(BadInput, match="frames"):
-        animation.strengths(1.5, 1)
-    with pytest.raises(BadInput, match="above 0"):
-        animation.strengths(0.0, 5)
 
 
 def test_gif_holds_every_frame(tmp_path):
@@ -81,3 +75,13 @@ def test_commands(tmp_path):
     assert isinstance(result.exception, BadInput)
     result = runner.invoke(animate_command, ["--expression", "sad", "--identity", "id99", "--out", str(out)])
     assert isinstance(result.exception, BadInput) and "id99" in str(result.exception)
+
+
+def test_expression_sheet_has_a_row_per_expression(face):
+    pytest.importorskip("pyrender")
+    v, f = face
+    sheet = animation.expression_sheet(v, f, strengths=(1.0,), expressions=("happy", "sad"), size=48)
+    # neutral + one strength per row, a row-label strip on the left, a column-label strip on top
+    assert sheet.size == (72 + 2 * 48, 18 + 2 * 48)
+    with pytest.raises(BadInput, match="style"):
+        animation.expression_sheet(v, f, strengths=(1.0,), expressions=("happy",), style="oil", size=48)

@@ -3,13 +3,24 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from generators.camera import CENTRED
 from generators.expressions import express
 from generators.faces import load_face_model, study_faces
-from stimuli import sketch
-from stimuli.render import Framing
-from stimuli.sketch import SketchStyle
+from stimuli import feature_lines, strokes
+from stimuli.render import Framing, render_camera
+from stimuli.strokes import SketchStyle
 
 SIZE = 256
+
+
+@pytest.fixture(scope="module", autouse=True)
+def single_threaded_blas():
+    """The expression matrices are small (7.6k x 160): one BLAS thread is fastest, and
+    several threads thrash on a shared two-core machine."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -26,13 +37,13 @@ def framing(face):
 def test_mesh_sketch_is_deterministic_and_stays_on_the_feature_lines(face, framing):
     v, f = face
     style = SketchStyle(image_edges=False)
-    a = sketch.sketch_mesh(v, f, seed=7, framing=framing, size=SIZE, style=style)
-    b = sketch.sketch_mesh(v, f, seed=7, framing=framing, size=SIZE, style=style)
-    c = sketch.sketch_mesh(v, f, seed=8, framing=framing, size=SIZE, style=style)
+    a = feature_lines.sketch_mesh(v, f, seed=7, framing=framing, size=SIZE, style=style)
+    b = feature_lines.sketch_mesh(v, f, seed=7, framing=framing, size=SIZE, style=style)
+    c = feature_lines.sketch_mesh(v, f, seed=8, framing=framing, size=SIZE, style=style)
     assert a.shape == (SIZE, SIZE, 3) and a.dtype == np.uint8
     assert np.array_equal(a, b) and not np.array_equal(a, c)
-    lines = sketch.mesh_feature_lines(v, f, framing=framing, size=SIZE)
-    on = lines.main > sketch.PATH_THRESHOLD
+    lines = feature_lines.mesh_feature_lines(v, f, framing=framing, size=SIZE)
+    on = lines.main > strokes.PATH_THRESHOLD
     assert on.sum() > 500
     pupils = np.zeros_like(on)
     for eye in lines.eyes:
@@ -40,7 +51,7 @@ def test_mesh_sketch_is_deterministic_and_stays_on_the_feature_lines(face, frami
         pupils |= ndimage.binary_dilation(eye, iterations=2)
     dark = (a[..., 0] < 250) & ~pupils
     distance = ndimage.distance_transform_edt(~on)
-    assert distance[dark].max() <= sketch.stroke_reach(style.scaled(SIZE))
+    assert distance[dark].max() <= strokes.stroke_reach(style.scaled(SIZE))
     # the pupils are filled: the middle of each eye opening is black
     for eye in lines.eyes:
         ys, xs = np.nonzero(eye)
@@ -49,8 +60,8 @@ def test_mesh_sketch_is_deterministic_and_stays_on_the_feature_lines(face, frami
 
 def test_feature_lines_include_the_openings_and_contour(face, framing):
     v, f = face
-    lines = sketch.mesh_feature_lines(v, f, framing=framing, size=SIZE)
-    on = lines.main > sketch.PATH_THRESHOLD
+    lines = feature_lines.mesh_feature_lines(v, f, framing=framing, size=SIZE)
+    on = lines.main > strokes.PATH_THRESHOLD
     # the outline of the face's coverage is (almost all) a feature line
     outline = lines.coverage & ~ndimage.binary_erosion(lines.coverage)
     near_line = ndimage.binary_dilation(on, iterations=2)
@@ -68,10 +79,9 @@ def test_hidden_lines_are_removed():
     v = np.vstack([front, back])
     f = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 6], [4, 6, 7]])
     framing = Framing((0.0, 0.0, 0.25), 1.5)
-    lines = sketch.mesh_feature_lines(v, f, yaw=0.0, framing=framing, size=128)
-    cam = sketch.Camera.of(framing, 0.0, 128)
-    px, py, _ = cam.project(v)
-    on = lines.main > sketch.PATH_THRESHOLD
+    lines = feature_lines.mesh_feature_lines(v, f, yaw=0.0, framing=framing, size=128)
+    px, py = render_camera(framing, 0.0, 128).project(v, CENTRED).T
+    on = lines.main > strokes.PATH_THRESHOLD
     # the back square's top edge, inside the front square, is hidden ...
     y_top = int(round(py[6]))
     x_in = slice(int(px[0]) + 4, int(px[1]) - 4)
@@ -83,8 +93,8 @@ def test_hidden_lines_are_removed():
 
 def test_brows_ride_on_the_expression(face):
     v, f = face
-    curves = sketch.brow_curves(v, f)
-    assert len(curves) == 2 * sketch.BROW_CURVES
+    curves = feature_lines.brow_curves(v, f)
+    assert len(curves) == 2 * feature_lines.BROW_CURVES
 
     def brow_height(x):
         return np.mean([np.einsum("mk,mkd->md", bary, x[f[idx]])[:, 1].mean() for idx, bary in curves])
@@ -102,9 +112,9 @@ def test_render_sketch_matches_the_renderer(face, framing):
     v, f = face
     with Renderer(size=SIZE) as renderer:
         shaded = renderer.render(v, f, yaw=30.0, framing=framing)
-        drawn = sketch.render_sketch(renderer, v, f, seed=0, yaw=30.0, framing=framing)
-    fg = sketch.foreground_mask(shaded)
-    lines = sketch.mesh_feature_lines(v, f, framing=framing, size=SIZE)
+        drawn = feature_lines.render_sketch(renderer, v, f, seed=0, yaw=30.0, framing=framing)
+    fg = strokes.foreground_mask(shaded)
+    lines = feature_lines.mesh_feature_lines(v, f, framing=framing, size=SIZE)
     iou = (fg & lines.coverage).sum() / (fg | lines.coverage).sum()
     assert iou > 0.98
     assert drawn.shape == shaded.shape
@@ -112,11 +122,24 @@ def test_render_sketch_matches_the_renderer(face, framing):
     dark = drawn[..., 0] < 250
     assert not (dark & ~ndimage.binary_dilation(fg, iterations=6)).any()
     # the image-edge variant works on the same render
-    img = sketch.sketch_image(shaded, seed=0)
-    edges = np.maximum(*sketch.image_feature_lines(shaded)) > sketch.PATH_THRESHOLD
+    img = strokes.sketch_image(shaded, seed=0)
+    edges = np.maximum(*strokes.image_feature_lines(shaded)) > strokes.PATH_THRESHOLD
     style = SketchStyle().scaled(SIZE)
     reach = ndimage.distance_transform_edt(~edges)
     holes = np.zeros_like(fg)
-    for o in sketch.opening_masks(fg):
+    for o in strokes.opening_masks(fg):
         holes |= ndimage.binary_dilation(o, iterations=2)
-    assert reach[(img[..., 0] < 250) & ~holes].max() <= sketch.stroke_reach(style)
+    assert reach[(img[..., 0] < 250) & ~holes].max() <= strokes.stroke_reach(style)
+
+
+def test_zbuffer_keeps_the_nearest_triangle():
+    x = np.array([10.0, 50.0, 10.0, 5.0, 60.0, 5.0])
+    y = np.array([10.0, 10.0, 50.0, 5.0, 5.0, 60.0])
+    depth = np.array([2.0, 2.0, 2.0, 5.0, 5.0, 5.0])
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    zb = feature_lines.zbuffer(x, y, depth, faces, 64)
+    assert zb[20, 20] == pytest.approx(2.0)   # both cover it: the nearer wins
+    assert zb[6, 50] == pytest.approx(5.0)    # only the far one
+    assert np.isinf(zb[60, 60])
+    # pixel centres on or inside the right triangle with 55 px legs: 56 * 57 / 2
+    assert np.isfinite(zb).sum() == 56 * 57 // 2
