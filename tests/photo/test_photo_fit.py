@@ -112,7 +112,7 @@ def test_pose_is_recovered_from_renders_of_a_known_face(face_set):
     from generators.faces import load_face_model
     from generators.faces.sampling import identity_vertices, sample_identities
     from generators.photo import detect_landmarks, fit_landmarks, landmark_model
-    from generators.photo.correspondence import _paint_holes
+    from generators.photo.correspondence import paint_holes
 
     model = load_face_model()
     truth = identity_vertices(sample_identities(model, 1, seed=777), model)[0]
@@ -121,7 +121,7 @@ def test_pose_is_recovered_from_renders_of_a_known_face(face_set):
     with Renderer(settings=settings) as renderer:
         for yaw in (-30.0, 30.0):
             image = renderer.render(truth, face_set.faces, yaw=yaw, color=(0.8, 0.65, 0.55))
-            _paint_holes(image, settings.background)
+            paint_holes(image, settings.background)
             fit = fit_landmarks(detect_landmarks(image), lm_model)
             assert fit.camera.angles_deg["yaw"] == pytest.approx(yaw, abs=4.0)
             assert abs(fit.camera.angles_deg["pitch"]) < 6.0
