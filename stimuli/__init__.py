@@ -10,6 +10,11 @@ build_set, BuildReport              -- build / update a set: images, meshes, man
 check_set, read_manifest            -- verify a set folder (stimuli.manifest)
 turntable_frames, save_turntable    -- yaw-sweep previews (stimuli.preview)
 
+Modules not re-exported here: stimuli.strokes (2D moment-based strokes),
+stimuli.feature_lines (3D feature lines and mesh sketches), stimuli.animation
+(expression animations and sheets), stimuli.landmark_views (renders for the
+photo pipeline's landmark correspondence), stimuli.studio (the tuning studio).
+
 Importing this package does not start OpenGL; a ``Renderer`` does.
 """
 from stimuli.build import BuildReport, build_set

@@ -159,16 +159,17 @@ class Studio:
 
     def _builtin_inputs(self, seed: int, count: int):
         key = (seed, count)
-        if key not in self._inputs:
-            from generators.faces import load_face_model, study_faces
+        with self._lock:   # request threads share the samples
+            if key not in self._inputs:
+                from generators.faces import load_face_model, study_faces
 
-            names, vertices, _ = study_faces(n=count, seed=seed)
-            # keep a few samples, not hundreds of MB: a 1,000-identity sample is 180 MB
-            while self._inputs and sum(k[1] for k in self._inputs) + count > MAX_CACHED_IDENTITIES:
-                self._inputs.pop(next(iter(self._inputs)))
-            self._inputs[key] = (list(names), np.asarray(vertices, np.float64),
-                                 np.asarray(load_face_model().faces, np.int64))
-        return self._inputs[key]
+                names, vertices, _ = study_faces(n=count, seed=seed)
+                # keep a few samples, not hundreds of MB: a 1,000-identity sample is 180 MB
+                while self._inputs and sum(k[1] for k in self._inputs) + count > MAX_CACHED_IDENTITIES:
+                    self._inputs.pop(next(iter(self._inputs)))
+                self._inputs[key] = (list(names), np.asarray(vertices, np.float64),
+                                     np.asarray(load_face_model().faces, np.int64))
+            return self._inputs[key]
 
     def identities(self, seed: int | None = None, count: int | None = None) -> list:
         """``[{"identity": {...}, "name", "label"}]`` of the current face source."""

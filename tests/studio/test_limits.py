@@ -1,5 +1,4 @@
 """The page colours quality flags with the thresholds ``quality_flags`` judges with."""
-import numpy as np
 import pytest
 
 from generators import quality
