@@ -1,6 +1,8 @@
 """Rendering: pixels of real renders of the built-in faces."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -170,3 +172,19 @@ def test_bad_cartoon_strengths_raise_badinput():
         Cartoon(contrast=-1)
     with pytest.raises(BadInput, match="blur"):
         Cartoon(blur="a lot")
+
+
+def test_importing_the_renderer_sets_no_environment_and_the_first_renderer_picks_egl():
+    """PYOPENGL_PLATFORM is set where a renderer is created, not as a side effect of an import."""
+    import subprocess
+    import sys
+
+    code = ("import os, stimuli.render as r\n"
+            "before = os.environ.get('PYOPENGL_PLATFORM')\n"
+            "with r.Renderer(16):\n"
+            "    pass\n"
+            "print(before, os.environ.get('PYOPENGL_PLATFORM'))\n")
+    env = {k: v for k, v in os.environ.items() if k != "PYOPENGL_PLATFORM"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["None", "egl"]
