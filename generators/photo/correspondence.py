@@ -4,11 +4,13 @@ Found once, by running the landmark detector on renders of the population's
 mean face from several views (yaw x pitch), casting each detected landmark's
 pixel ray through the render's camera onto the mesh, and combining the hits
 of all views.  The renders come from the caller (a :data:`RenderViews`
-callable; the stimuli package's ``stimuli.landmark_views.render_landmark_views``
-is the one the command line passes): the generators render nothing.  MediaPipe's landmarks come in left/right mirror pairs (found
-here by matching the detector's landmarks on the frontal render to their
-reflections), so each pair is made exactly mirror-symmetric.  A landmark whose hits wander between views (the face
-contour slides along the silhouette as the head turns) gets a small weight.
+callable; ``stimuli.landmark_views.render_landmark_views`` is the one the
+command line passes): the generators render nothing.  MediaPipe's landmarks
+come in left/right mirror pairs (found here by matching the detector's
+landmarks on the frontal render to their reflections), so each pair is made
+exactly mirror-symmetric.  A landmark whose hits wander between views (the
+face contour slides along the silhouette as the head turns) gets a small
+weight.
 
 The result for the built-in face set is stored as data
 (``data/mediapipe_landmarks.npz``) so fitting needs neither the renderer nor

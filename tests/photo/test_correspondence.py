@@ -75,3 +75,34 @@ def test_detector_on_a_render_of_the_mean_face_agrees_with_the_stored_data(corr,
     reliable = corr.weights > 0.3
     face_width = np.ptp(expected[:, 0])
     assert np.median(err[reliable]) < 0.01 * face_width  # ~3 px on a ~300 px face
+
+
+@needs_mediapipe
+def test_building_from_the_stimuli_renders_reproduces_the_stored_data(corr, face_set):
+    """The generators render nothing: the renders come in as ``render_views`` (here the stimuli's)."""
+    from generators.photo.correspondence import build_correspondence
+    from stimuli.landmark_views import render_landmark_views
+
+    mean, faces = face_set.stats.mean, face_set.faces
+    built = build_correspondence(mean, faces, render_landmark_views, topology_key=face_set.topology_key)
+    assert np.array_equal(built.mirror, corr.mirror)
+    moved = np.linalg.norm(built.points(mean, faces) - corr.points(mean, faces), axis=1)
+    used = corr.weights > 0
+    # the stored file came from an earlier build; the renders and the detector vary by a few
+    # hundredths of a millimetre between runs
+    assert np.median(moved[used]) < 5e-5 and moved[used].max() < 1e-3      # metres
+    np.testing.assert_allclose(built.weights, corr.weights, atol=0.05)
+
+
+def test_a_new_topology_without_a_renderer_is_refused(face_set, tmp_path, monkeypatch):
+    """Without stored data and without ``render_views`` the message says what is missing."""
+    from dataclasses import replace
+
+    from caristudy_common.errors import BadInput
+    from generators.photo import correspondence
+
+    monkeypatch.setenv("CARISTUDY_CACHE", str(tmp_path))
+    other = replace(face_set, faces=face_set.faces[:, ::-1].copy(), caricatures=None, _stats={})  # flipped winding
+    assert other.topology_key != face_set.topology_key
+    with pytest.raises(BadInput, match="render_views"):
+        correspondence.load_correspondence(other)
