@@ -12,6 +12,12 @@ Antialiasing: pyrender resolves a 4x multisampled framebuffer (Mesa's llvmpipe
 supports it); ``RenderSettings.supersample`` adds supersampling on top.
 Cartoonization (see :mod:`stimuli.cartoon`) is applied to every image unless
 the settings turn it off.
+
+OpenGL platform: PyOpenGL reads ``PYOPENGL_PLATFORM`` once, when it is first
+imported.  Creating the first :class:`Renderer` sets it to ``egl`` (Mesa's
+software EGL, no display; pyrender pins PyOpenGL 3.1.0, which works with it)
+unless it is already set, just before pyrender and OpenGL are imported;
+importing this module changes no environment.
 """
 from __future__ import annotations
 
@@ -20,11 +26,12 @@ from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 
+from generators.camera import Camera
+from generators.operators import vertex_normals
 from stimuli import cartoon as cartoon_mod
 from stimuli.cartoon import Cartoon
 
-# pyrender pins PyOpenGL 3.1.0, which works with Mesa's software EGL.
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+OPENGL_PLATFORM = "egl"   # PYOPENGL_PLATFORM set by the first Renderer unless already set
 
 STUDY_YAW_DEG = 30.0
 FRONTAL_YAW_DEG = 0.0
@@ -52,6 +59,8 @@ LIGHTS = (
 )
 AMBIENT = 0.03
 _LIVE_RENDERERS = 0  # open renderers of this process (they share one EGL display)
+SHEET_LABEL_HEIGHT = 18      # px of a contact sheet's column-label strip
+SHEET_ROW_LABEL_WIDTH = 72   # px of its row-label strip
 
 
 RENDER_STYLES = ("shaded", "sketch")
@@ -67,7 +76,7 @@ class RenderSettings:
     background : sRGB floats of the background
     skin : sRGB floats of the material of untextured meshes
     cartoon : :class:`stimuli.cartoon.Cartoon` strengths (``Cartoon.off()`` to disable)
-    style : "shaded" (the paper's look) or "sketch" (Obaid et al.'s strokes, stimuli.sketch)
+    style : "shaded" (the paper's look) or "sketch" (Obaid et al.'s strokes, stimuli.strokes and stimuli.feature_lines)
     """
 
     size: int = DEFAULT_SIZE
@@ -195,15 +204,19 @@ def srgb_to_linear(c):
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (smooth shading)."""
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(length > 0, length, 1.0)
+def render_camera(framing: Framing, yaw: float, size: int) -> Camera:
+    """The pinhole camera of a ``size`` px render at ``yaw`` with ``framing``.
+
+    It maps a mesh's model points to the image's pixels as :class:`Renderer`
+    draws them (``Camera.project``: ``generators.camera.CONTINUOUS`` pixels).
+    """
+    return Camera.looking_at(framing.centre, yaw_matrix(yaw), framing.camera_distance(), size,
+                             FIELD_OF_VIEW_DEG)
+
+
+def _use_opengl_platform() -> None:
+    """Pick Mesa's EGL for PyOpenGL before it is first imported (it reads the variable once)."""
+    os.environ.setdefault("PYOPENGL_PLATFORM", OPENGL_PLATFORM)
 
 
 class Renderer:
@@ -216,6 +229,7 @@ class Renderer:
     """
 
     def __init__(self, size: int | None = None, settings: RenderSettings | None = None):
+        _use_opengl_platform()
         import pyrender
 
         settings = settings or RenderSettings()
@@ -371,10 +385,13 @@ def _look_rotation(direction_to_light: np.ndarray) -> np.ndarray:
     return np.column_stack([x, y, z])
 
 
-def contact_sheet(images, labels=None, columns: int | None = None, cell: int = 256):
+def contact_sheet(images, labels=None, columns: int | None = None, cell: int = 256, *,
+                  row_labels=None, column_labels=None):
     """Tile images (H, W, 3 uint8) into one PIL image, each with an optional label.
 
     A ``None`` image leaves a red-framed gap (a stimulus that was not produced).
+    ``column_labels`` head the columns (a strip above the first row) and
+    ``row_labels`` name the rows (a strip left of the first column).
     """
     from PIL import Image, ImageDraw
 
@@ -382,12 +399,18 @@ def contact_sheet(images, labels=None, columns: int | None = None, cell: int = 2
     columns = columns or min(len(images), 6)
     rows = int(np.ceil(len(images) / columns))
     label_h = 18 if labels else 0
+    top = SHEET_LABEL_HEIGHT if column_labels else 0
+    left = SHEET_ROW_LABEL_WIDTH if row_labels else 0
     background = tuple(int(round(c * 255)) for c in BACKGROUND_RGB)
-    sheet = Image.new("RGB", (columns * cell, rows * (cell + label_h)), "white")
+    sheet = Image.new("RGB", (left + columns * cell, top + rows * (cell + label_h)), "white")
     draw = ImageDraw.Draw(sheet)
+    for c, text in enumerate(column_labels or ()):
+        draw.text((left + c * cell + 4, 2), str(text), fill="black")
+    for r, text in enumerate(row_labels or ()):
+        draw.text((4, top + r * (cell + label_h) + label_h + cell // 2 - 6), str(text), fill="black")
     for i, img in enumerate(images):
         r, c = divmod(i, columns)
-        x, y = c * cell, r * (cell + label_h)
+        x, y = left + c * cell, top + r * (cell + label_h)
         if img is None:
             draw.rectangle([x + 2, y + label_h + 2, x + cell - 3, y + label_h + cell - 3],
                            fill=background, outline=(200, 60, 60))
