@@ -38,7 +38,7 @@ from tqdm import tqdm
 
 from generators import operators as op
 
-MAX_FACTOR = 6.0           # largest factor f accepted (the geo knob times its gain, see geo.py)
+MAX_FACTOR = 10.0          # largest factor f accepted (Table 1's largest is 8)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from generators.faces import REGION_NAMES
 from generators.params import Param
 from generators.proportion import DEFAULT_K, ProportionModel, fit_proportion_model
 
-MODEL_VERSION = "4"           # bump when the fitted model changes
+MODEL_VERSION = "5"           # bump when the fitted model changes
 GEO_REGIONS = (*REGION_NAMES, "full")   # eyes, nose, mouth, rest, full face
 MAX_PROPORTION = 3.0
 # The regions' soft weights are smoothed (one implicit diffusion step of this
@@ -35,14 +35,17 @@ MAX_PROPORTION = 3.0
 # PCAs and kNN deformations: a regional deformation of a caricature (a big
 # nose) otherwise leaves a step where the region's weight falls off.
 REGION_SMOOTHING = 0.075
-# Table 1's curvature factors were tuned on the paper's data (LSFM samples).
-# On the built-in population the same factors fold the surface (the full-face
-# 8 of geo2 crumples the eyelids, nostrils and lips of most study faces,
-# 1-2 % of the area flipped); this gain maps a knob value f to the factor
-# f * gain used in t' = t * max(f * gain * sigma, 1), so that geo2 stays a
-# strong but clean curvature caricature.  The knobs keep Table 1's values.
-CURVATURE_GAIN = 0.35
-MAX_CURVATURE = 16.0          # largest curvature knob (the fitted model covers knob x gain <= MAX_FACTOR)
+# The curvature knobs enter the paper's formula as they are, t' = t *
+# max(gain * f * sigma, 1), with gain = 1 by default.  With Table 1's values
+# this folds the eyelids, nostrils and lips of the built-in faces (geo2: 1-13 %
+# of the area flipped): the built-in population is synthetic and low-rank
+# (95 % of its standardized gradient variance in 74 components), so the
+# components that f = 8 amplifies hold ~97 % of a study face's gradient
+# deviation, which grows 3-6x.  docs/generators.md ("geo: why Table 1 folds
+# this mesh") shows it and what was ruled out.  ``curvature_gain`` < 1 is an
+# explicit, documented way to tame it.
+MAX_CURVATURE = MAX_FACTOR    # largest curvature knob (the fit keeps sigma >= 1 / MAX_FACTOR)
+DEFAULT_GAIN = 1.0
 
 # Table 1 of the paper, exactly
 PRESETS = {
@@ -71,7 +74,8 @@ def geo_params(defaults: dict | None = None) -> tuple:
         where = "the full face" if r == "full" else f"the {r} region"
         name = knob("curvature", r)
         out.append(Param(name, defaults.get(name, 0.0), 0.0, MAX_CURVATURE,
-                         help=f"curvature (gradient-PCA EDFM) factor for {where}; <= {1 / CURVATURE_GAIN:.3g} has no effect"))
+                         help=f"curvature (gradient-PCA EDFM) factor f for {where}: scores "
+                              "t * max(f * sigma, 1); <= 1 has no effect"))
     for r in GEO_REGIONS:
         where = "the full face" if r == "full" else f"the {r} region"
         name = knob("proportion", r)
@@ -79,6 +83,9 @@ def geo_params(defaults: dict | None = None) -> tuple:
                          help=f"proportion (kNN caricature deformation) amount for {where}"))
     out.append(Param("k", defaults.get("k", DEFAULT_K), 1, None, kind=int,
                      help="neighbours of the kNN regressor (cosine metric)"))
+    out.append(Param("curvature_gain", defaults.get("curvature_gain", DEFAULT_GAIN), 0.0, 1.0,
+                     help="not in the paper, 1 = the paper's formula: every curvature knob f "
+                          "acts as gain * f"))
     return tuple(out)
 
 
@@ -100,7 +107,8 @@ class GeoModel:
         self.shifts = reconstruction_shifts(curvature, self.solver)
 
     def caricaturize(self, vertices, params: dict) -> np.ndarray:
-        curv = {r: CURVATURE_GAIN * params[knob("curvature", r)] for r in GEO_REGIONS}
+        gain = float(params.get("curvature_gain", DEFAULT_GAIN))
+        curv = {r: gain * params[knob("curvature", r)] for r in GEO_REGIONS}
         prop = {r: params[knob("proportion", r)] for r in GEO_REGIONS}
 
         def edit(aligned):

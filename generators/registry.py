@@ -137,8 +137,12 @@ def caricaturize(method: str, vertices, *, face_set=None, faces=None, preset: st
     if method == "edfm":
         return edfm_module.edfm(v, face_set.faces, model=_edfm_model(face_set), **values)
     if method == "sela":
-        return sela_module.sela(v, face_set.faces, gamma=values["gamma"], beta=values["beta"],
-                                reference=face_set.stats.mean, operators=_sela_operators(face_set))
+        if values["metric"] == "input":     # the paper's form: the input's own operators
+            operators = sela_module.SelaOperators(v, face_set.faces, face_set.border)
+        else:
+            operators = _sela_operators(face_set)
+        return sela_module.sela(v, face_set.faces, reference=face_set.stats.mean,
+                                operators=operators, **sela_module.options(values))
     if method == "deep":
         return np.asarray(_deep().caricaturize(v, face_set=face_set, **values), dtype=np.float64)
     return geo_module.geo_model(face_set).caricaturize(v, values)
@@ -158,12 +162,11 @@ def _sela_any_mesh(vertices, faces, values) -> np.ndarray:
                        "the face set's topology")
     faces = np.asarray(faces, np.int64)
     validate_mesh(vertices, faces, "input mesh")
-    fixed = op.boundary_vertices(faces)
-    if fixed.size == 0:
-        fixed = np.array([0])
+    fixed = sela_module.default_fixed(faces)
+    # another topology has no mean face: the input's own operators (both metrics)
     operators = op.cached(("sela", op.array_key(faces), op.array_key(vertices), op.array_key(fixed)),
                           lambda: sela_module.SelaOperators(vertices, faces, fixed))
-    return sela_module.sela(vertices, faces, gamma=values["gamma"], operators=operators)
+    return sela_module.sela(vertices, faces, operators=operators, **sela_module.options(values))
 
 
 _EDFM: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()

@@ -8,40 +8,50 @@ field by a Poisson solve with fixed vertices::
     x     = argmin  sum_f A_f |grad_f x - s_f grad_f x0|^2,   x_B = x0_B
     i.e.  L_UU x_U = (D (s * G x0))_U - L_UB x_B
 
-Choices made on top of the paper (DESIGN.md, "Facts measured"):
+By default this is the paper's formula, with these choices where the paper
+leaves something open (docs/generators.md, "Fidelity", lists each):
 
-- Scale: curvature is measured on the mesh normalised to unit total area
-  (``K * area``, dimensionless), which makes the method invariant to uniform
-  scaling.  |K| is floored at 1 there (a sphere whose radius is the square
-  root of the face's area, flatter than any facial feature), so ``log|K| >= 0``
-  everywhere and ``s_f > 1`` exactly where ``gamma_f > 0``.
-- Curvature: angle defect over barycentric area, averaged over a
-  neighbourhood of ~5 mm (``SMOOTHING_LENGTH`` relative to sqrt(area); one
-  implicit heat-diffusion step, factorized once like the Poisson system) to
-  remove the spikes at lip corners and eyelid margins; boundary vertices
-  (where the angle defect means nothing) are left out of the averages; face
-  values are the mean of their corners, clipped at the ``CLIP_PERCENTILE``
-  percentile.
-- The scale field is divided by its area-weighted mean, so the surface is
-  not inflated as a whole (the face "balloons" otherwise).
+- Gaussian curvature: the angle defect of each interior vertex over its
+  barycentric area, averaged onto the faces (mean of a face's interior
+  corners).  The angle defect means nothing at a boundary vertex, so boundary
+  corners are left out; a face with no interior corner keeps its gradient
+  (``s_f = 1``; with ``smoothing`` every face has a value): all its vertices are then fixed, so it only matters on a mesh
+  whose fixed set is not its boundary.
+- Units: curvature is measured on the mesh scaled to unit total area
+  (``K * area``, dimensionless), so the result does not depend on the input's
+  units (a mesh in millimetres and in metres get the same caricature).
+- ``|K|`` is clamped at ``TINY_CURVATURE`` only to keep ``0 ** negative``
+  finite when ``beta`` makes an exponent negative.
 - Reference variant (``beta``): areas are compared after normalising both
-  meshes to unit total area, ``a_f = A_f / sum A``, so only the distribution of
-  area matters, not the input's size.  **Sign convention:** ``beta > 0``
-  exaggerates the difference from the reference (triangles larger than in the
-  reference grow, smaller ones shrink), as in the paper.  The public C++ port
-  (ycjungSubhuman/computational-caricaturization) negates beta because its
-  |K| values are below 1 in its units, which flips the effect of a positive
-  exponent; with |K| floored at 1 the sign means the same everywhere.
-  ``gamma`` and ``beta`` combine (``gamma_f = gamma + beta * log ratio``).
+  meshes to unit total area, ``a_f = A_f / sum A``.  **Sign convention:**
+  ``beta > 0`` exaggerates the difference from the reference where
+  ``|K| > 1``; the public C++ port (ycjungSubhuman/computational-caricaturization)
+  negates beta.  ``gamma`` and ``beta`` combine (``gamma_f = gamma + beta *
+  log ratio``).
 - Fixed vertices: the caller's (the face set's four boundary loops and the
-  nostril pits); by default every boundary vertex, or vertex 0 on a closed
-  mesh.  Freeing the eye loops pulls the eyes open.
-- Metric: the cotangent weights, gradients and curvature smoothing can come
-  from a ``metric`` geometry of the same topology rather than the input.  The
-  per-face target is the same either way (triangle f scaled by s_f); only the
-  weighting of the least-squares fit differs.  The registry uses the face
-  set's mean face, so one factorization serves every face of that topology;
-  without a metric the input's own geometry is used (the paper's form).
+  nostril pits, as the paper's Sela keeps "the eyes, the nostrils, the inner
+  lips and the contour"); by default every boundary vertex, or vertex 0 on a
+  closed mesh.
+- Metric: with ``metric="mean"`` (the registry's default for the face set's
+  topology) the cotangent weights of the least-squares fit come from the
+  face set's mean face, so one factorization serves every face; the per-face
+  target (triangle f scaled by s_f) and the curvature are the input's.
+  ``metric="input"`` is the paper's form (the input's own operators, one
+  factorization per face).
+
+Four regularisations, each off by default (they were on in earlier versions
+and remove the failures the study paper reports for Sela: interpenetrating
+features, inflated nose, lips and chin):
+
+- ``smoothing`` (length / sqrt(area), e.g. 0.025 ~ 5 mm): the curvature is
+  averaged over a neighbourhood by one implicit heat-diffusion step of both
+  measures (angle defect and area), which removes the spikes at lip corners
+  and eyelid margins;
+- ``clip_percentile`` (< 100): ``|K|`` clipped at that percentile of the faces;
+- ``curvature_floor`` (> 0): ``|K| * area`` floored there (1: a sphere whose
+  radius is sqrt(area), flatter than any facial feature), so ``s_f >= 1``;
+- ``normalize``: ``s`` divided by its area-weighted mean, so the surface is
+  not inflated as a whole.
 """
 from __future__ import annotations
 
@@ -55,9 +65,11 @@ from generators.params import Param
 DEFAULT_GAMMA = 0.3
 MAX_GAMMA = 0.5        # 0.6 folds the built-in faces (thousands of flipped triangles)
 MAX_ABS_BETA = 0.5
-SMOOTHING_LENGTH = 0.025  # curvature smoothing length / sqrt(total area) (~5 mm on a face)
-CLIP_PERCENTILE = 95.0
-CURVATURE_FLOOR = 1.0  # |K| * area below this counts as flat
+MAX_SMOOTHING = 0.2    # smoothing length / sqrt(area)
+TINY_CURVATURE = 1e-12  # |K| * area clamp: keeps 0 ** (negative exponent) finite
+# the values the regularisations had when they were on by default
+SUGGESTED = {"smoothing": 0.025, "clip_percentile": 95.0, "curvature_floor": 1.0, "normalize": True}
+METRICS = ("mean", "input")
 
 PARAMS = (
     Param("gamma", DEFAULT_GAMMA, 0.0, MAX_GAMMA,
@@ -65,14 +77,26 @@ PARAMS = (
     Param("beta", 0.0, -MAX_ABS_BETA, MAX_ABS_BETA,
           help="reference variant: exponent += beta * log(area / mean face's area); "
                ">0 exaggerates the difference from the mean face"),
+    Param("smoothing", 0.0, 0.0, MAX_SMOOTHING,
+          help="regularisation, off at 0: average the curvature over this length / sqrt(area) "
+               "(0.025 ~ 5 mm on a face)"),
+    Param("clip_percentile", 100.0, 50.0, 100.0,
+          help="regularisation, off at 100: clip |K| at this percentile of the faces"),
+    Param("curvature_floor", 0.0, 0.0, 100.0,
+          help="regularisation, off at 0: floor of |K| * area (1 makes every scale >= 1)"),
+    Param("normalize", False, kind=bool,
+          help="regularisation, off by default: divide the scale field by its area-weighted mean"),
+    Param("metric", "mean", kind=str, choices=METRICS,
+          help="geometry of the least-squares weights: the face set's mean face (one "
+               "factorization per topology) or the input itself (the paper's form, slower)"),
 )
 
 
 class SelaOperators:
     """What Sela needs from one (metric) geometry, built once: the Poisson
-    solver with the fixed vertices, the factorized curvature smoother, the
-    face-weighted Laplacian that assembles the right-hand side, and the
-    corner bookkeeping of the curvature measures.
+    solver with the fixed vertices, the face-weighted Laplacian that assembles
+    the right-hand side, the corner bookkeeping of the curvature measures, and
+    (on first use, per length) the factorized curvature smoother.
 
     The method is ``(D G) x = D (s * G x0)`` with the gradient ``G`` and
     divergence ``D`` of :mod:`generators.operators`; ``weighted.matrix(s)``
@@ -82,18 +106,20 @@ class SelaOperators:
 
     def __init__(self, metric, faces, fixed):
         metric = np.asarray(metric, float)
+        self.metric = metric
         self.faces = np.asarray(faces, np.int64)
         self.corners_t = np.ascontiguousarray(self.faces.T)          # (3, f)
         n, nf = len(metric), len(self.faces)
         self.weighted = op.WeightedLaplacian(metric, self.faces)
-        laplacian = self.weighted.matrix(np.ones(nf))
-        self.solver = op.ConstrainedSolver(laplacian, fixed)
-        self.smoother = op.ConstrainedSolver(smoothing_matrix(metric, self.faces, laplacian), [])
+        self.laplacian = self.weighted.matrix(np.ones(nf))
+        self.solver = op.ConstrainedSolver(self.laplacian, fixed)
+        self._smoothers = {}
         self.interior = np.ones(n, dtype=bool)
         self.interior[op.boundary_vertices(self.faces)] = False
         # the curvature measures of the interior vertices (boundary rows
         # empty): corner angles -> angle sums (n, 3f), triangle areas ->
-        # barycentric vertex areas (n, f); and the face mean of vertex values (f, n)
+        # barycentric vertex areas (n, f); and the face mean of the interior
+        # corners' values (f, n)
         corner_ids = self.corners_t.ravel()
         corner_faces = np.tile(np.arange(nf), 3)
         inside = self.interior[corner_ids]
@@ -102,46 +128,70 @@ class SelaOperators:
                                        shape=(n, 3 * nf))
         self.area_share = sp.csr_matrix((np.full(inside.sum(), 1.0 / 3.0),
                                          (corner_ids[inside], corner_faces[inside])), shape=(n, nf))
-        self.face_mean = sp.csr_matrix((np.full(3 * nf, 1.0 / 3.0), (corner_faces, corner_ids)),
-                                       shape=(nf, n))
+        count = np.bincount(corner_faces[inside], minlength=nf)
+        self.no_interior = count == 0
+        self.face_mean_interior = sp.csr_matrix(((1.0 / np.maximum(count, 1))[corner_faces[inside]],
+                                                 (corner_faces[inside], corner_ids[inside])),
+                                                shape=(nf, n))
+        # after smoothing every vertex carries a diffused value: all corners count
+        self.face_mean_all = sp.csr_matrix((np.full(3 * nf, 1.0 / 3.0), (corner_faces, corner_ids)),
+                                           shape=(nf, n))
+
+    def smoother(self, length: float) -> op.ConstrainedSolver:
+        """The factorized diffusion step of ``length`` (relative to sqrt(area))."""
+        solver = self._smoothers.get(length)
+        if solver is None:
+            solver = self._smoothers[length] = op.ConstrainedSolver(
+                smoothing_matrix(self.metric, self.faces, self.laplacian, length), [])
+        return solver
 
 
-def smoothing_matrix(vertices, faces, laplacian) -> sp.csr_matrix:
+def smoothing_matrix(vertices, faces, laplacian, length) -> sp.csr_matrix:
     """``M + t L``: one implicit heat-diffusion step of length
-    ``sqrt(t) = SMOOTHING_LENGTH * sqrt(area)`` (M: lumped vertex areas)."""
+    ``sqrt(t) = length * sqrt(area)`` (M: lumped vertex areas)."""
     area = op.face_areas(vertices, faces)
-    t = (SMOOTHING_LENGTH ** 2) * area.sum()
+    t = (length ** 2) * area.sum()
     return (sp.diags(op.vertex_areas(vertices, faces)) + t * laplacian).tocsr()
 
 
-def face_curvature(angles_t, area, operators: SelaOperators) -> np.ndarray:
-    """|K| per face on the unit-area mesh: smoothed angle defect, face mean of
-    its corners, clipped to [CURVATURE_FLOOR, CLIP_PERCENTILE percentile].
+def face_curvature(angles_t, area, operators: SelaOperators, *, smoothing: float = 0.0,
+                   clip_percentile: float = 100.0, curvature_floor: float = 0.0) -> np.ndarray:
+    """|K| per face (f,) on the unit-area mesh.
 
-    Smoothing diffuses the angle defect and the vertex areas (both measures)
-    of the interior vertices and takes their ratio, a local area-weighted
-    average of the curvature that leaves the boundary out.  ``angles_t``
-    (3, f) and ``area`` (f,) are the mesh's corner angles
-    (:func:`operators.corner_angles_t`) and triangle areas.
+    Vertex curvature is the angle defect over the barycentric area of the
+    interior vertices; with ``smoothing > 0`` both measures are diffused
+    first (a local area-weighted average that leaves the boundary out).
+    Face values are the mean of their interior corners (0 where there is
+    none; after smoothing, of all three corners, the boundary ones holding
+    diffused interior values), then clipped to ``[max(curvature_floor, TINY_CURVATURE),
+    percentile]``.  ``angles_t`` (3, f) and ``area`` (f,) are the mesh's
+    corner angles (:func:`operators.corner_angles_t`) and triangle areas.
     """
     measures = np.empty((len(operators.interior), 2))
     np.subtract(2.0 * np.pi * operators.interior, operators.angle_sum @ angles_t.ravel(),
                 out=measures[:, 0])                                   # angle defect
     measures[:, 1] = operators.area_share @ area                     # vertex area
-    total_defect, total_area = operators.smoother.solve(measures, np.zeros((0, 2))).T
-    # where hardly any interior area diffused to (tiny meshes), count as flat
-    k_vertex = np.divide(total_defect, total_area, out=np.zeros(len(total_area)),
-                         where=total_area > 1e-12 * np.abs(total_area).max())
-    k_face = np.abs(operators.face_mean @ k_vertex) * area.sum()
-    high = max(np.percentile(k_face, CLIP_PERCENTILE), CURVATURE_FLOOR)
-    return np.clip(k_face, CURVATURE_FLOOR, high)
+    if smoothing > 0:
+        measures = operators.smoother(float(smoothing)).solve(measures, np.zeros((0, 2)))
+    defect, vertex_area = measures.T
+    # boundary vertices (no area of their own, nothing diffused to them) count as flat
+    k_vertex = np.divide(defect, vertex_area, out=np.zeros(len(vertex_area)),
+                         where=vertex_area > 1e-12 * np.abs(vertex_area).max())
+    face_mean = operators.face_mean_all if smoothing > 0 else operators.face_mean_interior
+    k_face = np.abs(face_mean @ k_vertex) * area.sum()
+    high = np.percentile(k_face, clip_percentile) if clip_percentile < 100 else np.inf
+    low = max(float(curvature_floor), TINY_CURVATURE)
+    return np.clip(k_face, low, max(high, low))
 
 
-def scale_field(vertices, faces, operators, gamma, beta=0.0, reference=None) -> np.ndarray:
-    """Per-face gradient scale s (f,), area-weighted mean 1."""
+def scale_field(vertices, faces, operators, gamma, beta=0.0, reference=None, *,
+                smoothing=0.0, clip_percentile=100.0, curvature_floor=0.0,
+                normalize=False) -> np.ndarray:
+    """Per-face gradient scale s (f,) (area-weighted mean 1 when ``normalize``)."""
     angles_t, double_area = op.corner_angles_t(vertices, operators.corners_t)
     area = 0.5 * double_area
-    k = face_curvature(angles_t, area, operators)
+    k = face_curvature(angles_t, area, operators, smoothing=smoothing,
+                       clip_percentile=clip_percentile, curvature_floor=curvature_floor)
     exponent = float(gamma)
     if beta:
         if reference is None:
@@ -149,21 +199,30 @@ def scale_field(vertices, faces, operators, gamma, beta=0.0, reference=None) -> 
         ref_area = op.face_areas(reference, faces)
         exponent = gamma + beta * np.log((area / area.sum()) / (ref_area / ref_area.sum()))
     s = k ** exponent
-    return s / (np.dot(area, s) / area.sum())
+    if not smoothing:
+        s[operators.no_interior] = 1.0      # no curvature known there: keep the gradient
+    if normalize:
+        s /= np.dot(area, s) / area.sum()
+    return s
 
 
 def sela(vertices, faces, *, gamma: float = DEFAULT_GAMMA, beta: float = 0.0, fixed=None,
-         reference=None, operators: SelaOperators | None = None) -> np.ndarray:
+         reference=None, operators: SelaOperators | None = None, smoothing: float = 0.0,
+         clip_percentile: float = 100.0, curvature_floor: float = 0.0,
+         normalize: bool = False) -> np.ndarray:
     """Sela et al.'s caricature of one mesh.
 
     Parameters
     ----------
     vertices : (n, 3) input surface; faces : (f, 3) its triangles
     gamma, beta : exponents (see the module docstring for conventions)
-    fixed : vertex ids kept in place (default: the boundary, or vertex 0)
+    fixed : vertex ids kept in place (default: the boundary, or vertex 0);
+        ignored when ``operators`` is given (they hold the fixed set)
     reference : (n, 3) reference shape for ``beta`` (same topology)
     operators : precomputed :class:`SelaOperators` of a metric geometry of
-        this topology (default: built from the input itself)
+        this topology (default: built from the input itself, the paper's form)
+    smoothing, clip_percentile, curvature_floor, normalize : the optional
+        regularisations of the module docstring (all off by default)
 
     Returns
     -------
@@ -174,13 +233,23 @@ def sela(vertices, faces, *, gamma: float = DEFAULT_GAMMA, beta: float = 0.0, fi
     if gamma == 0 and beta == 0:
         return x0.copy()
     if operators is None:
-        if fixed is None:
-            fixed = op.boundary_vertices(faces)
-            if fixed.size == 0:
-                fixed = np.array([0])
-        operators = SelaOperators(x0, faces, fixed)
-    s = scale_field(x0, faces, operators, gamma, beta, reference)
+        operators = SelaOperators(x0, faces, default_fixed(faces) if fixed is None else fixed)
+    s = scale_field(x0, faces, operators, gamma, beta, reference, smoothing=smoothing,
+                    clip_percentile=clip_percentile, curvature_floor=curvature_floor,
+                    normalize=normalize)
     # D (s * G x0): the divergence of the scaled gradient field
     rhs = operators.weighted.matrix(s) @ x0
     solver = operators.solver
     return solver.solve(rhs, x0[solver.fixed])
+
+
+def default_fixed(faces) -> np.ndarray:
+    """The boundary vertices of ``faces``, or vertex 0 on a closed mesh."""
+    fixed = op.boundary_vertices(faces)
+    return fixed if fixed.size else np.array([0])
+
+
+def options(values: dict) -> dict:
+    """The keyword arguments of :func:`sela` for resolved parameter values."""
+    return {k: values[k] for k in ("gamma", "beta", "smoothing", "clip_percentile",
+                                   "curvature_floor", "normalize")}

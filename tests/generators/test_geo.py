@@ -43,6 +43,58 @@ def test_presets_are_table_1(face_set, faces_of_study, model):
     assert resolve_params("geo1", {"curvature_full": "2"})["curvature_full"] == 2.0
 
 
+def test_curvature_factor_is_the_papers_formula(face_set, faces_of_study, model):
+    """t' = t * max(f * sigma, 1) with f the knob itself: f = 1 changes no
+    score (the input back), f = 2 doubles the first component's score; the
+    gain multiplies f and defaults to 1."""
+    x = faces_of_study[1][1]
+    np.testing.assert_allclose(caricaturize("geo", x, face_set=face_set, curvature_full=1.0), x,
+                               atol=1e-9)
+    two = caricaturize("geo", x, face_set=face_set, curvature_full=2.0)
+    assert np.abs(two - x).max() > 1e-4
+    # the score changes of f = 2: (2 sigma - 1) t on the components with sigma > 1/2
+    from generators.alignment import fit_rigid
+    aligned = fit_rigid(x, face_set.stats.mean).apply(x)
+    terms = model.curvature.coefficients(aligned, {"full": 2.0})
+    (rows, dt), = terms
+    j = model.curvature.names.index("full")
+    lo = model.curvature.starts[j]
+    sigma = model.curvature.sigma[lo:rows.stop]
+    assert rows.start == lo and np.all(sigma > 0.5) and model.curvature.sigma[rows.stop] <= 0.5
+    t = model.curvature.project[rows] @ aligned.ravel().astype(np.float32) - model.curvature.offset[rows]
+    np.testing.assert_allclose(dt, (2.0 * sigma - 1.0) * t, rtol=1e-5, atol=1e-6 * np.abs(t).max())
+    assert np.isclose(dt[0], t[0], rtol=1e-5)           # first component: t' = 2 t
+    # the gain is explicit and neutral by default
+    np.testing.assert_array_equal(two, caricaturize("geo", x, face_set=face_set, curvature_full=2.0,
+                                                    curvature_gain=1.0))
+    np.testing.assert_allclose(caricaturize("geo", x, face_set=face_set, curvature_full=4.0,
+                                            curvature_gain=0.5), two, atol=1e-12)
+    assert resolve_params("geo2")["curvature_gain"] == 1.0
+
+
+def test_curvature_factor_via_the_command_line(face_set, faces_of_study, tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    from generators.faces import read_mesh, write_mesh
+
+    src = tmp_path / "in.ply"
+    write_mesh(src, faces_of_study[1][3], face_set.faces)
+    out = {}
+    for f in ("1", "2"):
+        dst = tmp_path / f"out{f}.ply"
+        run = subprocess.run([sys.executable, "-m", "caristudy.cli", "generate", "--method", "geo",
+                              "--set", f"curvature_full={f}", "--input", str(src), "--output", str(dst)],
+                             capture_output=True, text=True, timeout=300)
+        assert run.returncode == 0, run.stderr
+        assert json.loads(run.stdout)["params"]["curvature_full"] == float(f)
+        out[f] = read_mesh(dst)[0]
+    x = read_mesh(src)[0]
+    assert np.abs(out["1"] - x).max() < 1e-9
+    assert np.abs(out["2"] - x).max() > 1e-4
+
+
 def test_all_knobs_zero_return_the_input(face_set, faces_of_study, model):
     x = faces_of_study[1][1]
     np.testing.assert_allclose(caricaturize("geo", x, face_set=face_set), x, atol=1e-9)
@@ -66,7 +118,7 @@ def test_curvature_module_keeps_fixed_vertices_and_is_equivariant(face_set, face
 
 def test_distinctiveness_grows_with_both_modules(face_set, faces_of_study, model):
     for x in faces_of_study[1][:3]:
-        for name, values in (("curvature_full", (0, 4, 8, 12)), ("proportion_full", (0, 0.5, 1, 2))):
+        for name, values in (("curvature_full", (0, 2, 4, 8)), ("proportion_full", (0, 0.5, 1, 2))):
             d = [distinctiveness(caricaturize("geo", x, face_set=face_set, **{name: v}), face_set)
                  for v in values]
             m = [e["mahalanobis"] for e in d]
@@ -143,11 +195,14 @@ def test_bad_knobs_are_refused(face_set, faces_of_study):
         caricaturize("geo1", x, face_set=face_set, curvature_chin=1)
     with pytest.raises(BadInput, match="k="):
         caricaturize("geo", x, face_set=face_set, proportion_full=1, k=5000)
-    assert len([p for p in method_params("geo") if p.name != "k"]) == 2 * len(GEO_REGIONS) == 10
+    knobs = [p for p in method_params("geo") if p.name not in ("k", "curvature_gain")]
+    assert len(knobs) == 2 * len(GEO_REGIONS) == 10
+    with pytest.raises(BadInput, match="curvature_gain"):
+        caricaturize("geo", x, face_set=face_set, curvature_gain=1.5)
     # the largest knob stays within the components the fit kept
     from generators.curvature_pca import MAX_FACTOR
-    from generators.geo import CURVATURE_GAIN, MAX_CURVATURE
-    assert MAX_CURVATURE * CURVATURE_GAIN <= MAX_FACTOR
+    from generators.geo import MAX_CURVATURE
+    assert MAX_CURVATURE <= MAX_FACTOR
 
 
 def test_precomputed_reconstruction_equals_the_back_substitution(faces_of_study, model):

@@ -62,16 +62,21 @@ def test_flags_see_a_broken_result(face_set, faces_of_study):
     assert grown["log_area_ratio_spread"] < 1e-9   # uniform growth spreads nothing
 
 
-def test_sela_folds_at_high_gamma_and_is_clean_at_the_default(face_set, faces_of_study):
-    """The DESIGN note: gamma ~0.3 clear, ~0.6 folds (thousands of flipped
-    triangles); the accepted range stops at 0.5."""
-    from generators.sela import sela
+def test_sela_folds_at_high_gamma_and_is_clean_when_regularised(face_set, faces_of_study):
+    """The DESIGN note: gamma ~0.3 clear (with the regularisations), ~0.6 folds
+    (thousands of flipped triangles); the paper's plain formula at 0.3 is
+    flagged (it inflates the face and folds ~3 % of its area)."""
+    from generators.sela import SUGGESTED, sela
     from generators.registry import _sela_operators
 
     x = faces_of_study[1][1]
     ops = _sela_operators(face_set)
-    clean = quality_flags(x, caricaturize("sela", x, face_set=face_set), face_set, expect_fixed=True)
-    folded = quality_flags(x, sela(x, face_set.faces, gamma=0.8, operators=ops), face_set)
+    clean = quality_flags(x, caricaturize("sela", x, face_set=face_set, **SUGGESTED), face_set,
+                          expect_fixed=True)
+    plain = quality_flags(x, caricaturize("sela", x, face_set=face_set), face_set, expect_fixed=True)
+    assert not plain["ok"] and plain["flipped_area_fraction"] > 0.01
+    folded = quality_flags(x, sela(x, face_set.faces, gamma=0.8, operators=ops, **SUGGESTED),
+                           face_set)
     assert clean["ok"] and clean["flipped_triangles"] < 0.01 * len(face_set.faces)
     assert folded["flipped_triangles"] > 1000 and not folded["ok"]
 

@@ -6,6 +6,7 @@ import trimesh
 
 from caristudy_common.errors import BadInput
 from generators import caricaturize
+from generators import operators as op
 from generators import sela as sela_module
 from generators.quality import distinctiveness
 from generators.sela import sela
@@ -13,10 +14,13 @@ from generators.sela import sela
 from .conftest import bumpy_grid, random_rotation
 
 
-def dense_sela(x0, faces, gamma, beta=0.0, reference=None):
+def dense_sela(x0, faces, gamma, beta=0.0, reference=None, *, smoothing=0.0, clip_percentile=100.0,
+               curvature_floor=0.0, normalize=False, fixed=None):
     """Sela with dense matrices and per-triangle loops, written from the
     formulas (gradient through the metric tensor J (J^T J)^-1, angles by
-    arccos), independently of generators.operators."""
+    arccos), independently of generators.operators.  With the defaults it is
+    Sela et al.'s formula: s_f = |K_f|^gamma_f, K_f the mean over the face's
+    interior corners of angle defect / barycentric area, on the unit-area mesh."""
     n, nf = len(x0), len(faces)
 
     def grad_and_area(x):
@@ -48,22 +52,34 @@ def dense_sela(x0, faces, gamma, beta=0.0, reference=None):
     boundary = sorted({i for e, c in edge_count.items() if c == 1 for i in e})
     interior = np.ones(n, bool)
     interior[boundary] = False
-    H = np.diag(varea) + sela_module.SMOOTHING_LENGTH ** 2 * area.sum() * L
-    kv = np.linalg.solve(H, defect * interior) / np.linalg.solve(H, varea * interior)
-    kf = np.abs(kv[faces].mean(axis=1)) * area.sum()
-    high = max(np.percentile(kf, sela_module.CLIP_PERCENTILE), sela_module.CURVATURE_FLOOR)
-    kf = np.clip(kf, sela_module.CURVATURE_FLOOR, high)
+    if smoothing:
+        H = np.diag(varea) + smoothing ** 2 * area.sum() * L
+        kv = np.linalg.solve(H, defect * interior) / np.linalg.solve(H, varea * interior)
+        kf = np.abs(kv[faces].mean(axis=1)) * area.sum()
+    else:
+        kf = np.zeros(nf)
+        for t, tri in enumerate(faces):
+            inner = [v for v in tri if interior[v]]
+            if inner:
+                kf[t] = abs(np.mean([defect[v] / varea[v] for v in inner])) * area.sum()
+    high = np.percentile(kf, clip_percentile) if clip_percentile < 100 else np.inf
+    low = max(curvature_floor, sela_module.TINY_CURVATURE)
+    kf = np.clip(kf, low, max(high, low))
     exponent = np.full(nf, gamma)
     if beta:
         _, ref_area = grad_and_area(reference)
         exponent += beta * np.log((area / area.sum()) / (ref_area / ref_area.sum()))
     s = kf ** exponent
-    s /= (area @ s) / area.sum()
+    if not smoothing:
+        s[[not any(interior[v] for v in tri) for tri in faces]] = 1.0
+    if normalize:
+        s /= (area @ s) / area.sum()
     field = (G @ x0) * np.repeat(s, 3)[:, None]
     b = G.T @ (A3[:, None] * field)
-    free = np.flatnonzero(interior)
+    fixed = boundary if fixed is None else sorted(fixed)
+    free = np.setdiff1d(np.arange(n), fixed)
     x = x0.copy()
-    x[free] = np.linalg.solve(L[np.ix_(free, free)], b[free] - L[np.ix_(free, boundary)] @ x0[boundary])
+    x[free] = np.linalg.solve(L[np.ix_(free, free)], b[free] - L[np.ix_(free, fixed)] @ x0[fixed])
     return x, s
 
 
@@ -81,6 +97,85 @@ def test_reference_variant_matches_dense_reference():
     ref = ref * np.array([1.0, 1.0, 0.6])
     expected, _ = dense_sela(v, f, 0.1, beta=0.3, reference=ref)
     np.testing.assert_allclose(sela(v, f, gamma=0.1, beta=0.3, reference=ref), expected, atol=1e-8)
+    # with every regularisation on as well
+    kw = dict(sela_module.SUGGESTED, curvature_floor=30.0)
+    expected, _ = dense_sela(v, f, 0.1, beta=0.3, reference=ref, **kw)
+    np.testing.assert_allclose(sela(v, f, gamma=0.1, beta=0.3, reference=ref, **kw), expected,
+                               atol=1e-8)
+
+
+def test_default_is_the_papers_formula_by_direct_computation():
+    """Off = Sela et al.'s s_f = |K_f|^gamma on the unit-area mesh, computed
+    here directly from angle defects, with no smoothing, clip, floor or
+    normalisation; and the parameters' defaults are these."""
+    from generators.registry import method_params
+
+    defaults = {p.name: p.default for p in method_params("sela")}
+    assert defaults == {"gamma": 0.3, "beta": 0.0, "smoothing": 0.0, "clip_percentile": 100.0,
+                        "curvature_floor": 0.0, "normalize": False, "metric": "mean"}
+    v, f = bumpy_grid(7, seed=2)
+    ops = sela_module.SelaOperators(v, f, op.boundary_vertices(f))
+    gamma = 0.3
+    s = sela_module.scale_field(v, f, ops, gamma)
+    area = op.face_areas(v, f)
+    angles = op.corner_angles(v, f)
+    inner = np.ones(len(v), bool)
+    inner[op.boundary_vertices(f)] = False
+    for t in (0, 17, 40, len(f) - 1):          # a few triangles, by hand
+        ks = []
+        for c, vert in enumerate(f[t]):
+            if inner[vert]:
+                at = np.flatnonzero((f == vert).any(axis=1))
+                defect = 2 * np.pi - sum(angles[a][list(f[a]).index(vert)] for a in at)
+                ks.append(defect / (area[at].sum() / 3))
+        expected = abs(np.mean(ks)) ** gamma * area.sum() ** gamma if ks else 1.0
+        assert np.isclose(s[t], expected, rtol=1e-12), t
+    # unnormalised: the mean scale is not 1 (Sela's field is not rescaled)
+    assert abs(area @ s / area.sum() - 1) > 0.05
+
+
+@pytest.mark.parametrize("option, value", [("smoothing", 0.1), ("clip_percentile", 80.0),
+                                           ("curvature_floor", 30.0), ("normalize", True)])
+def test_each_regularisation_matches_the_reference_and_changes_the_result(option, value):
+    v, f = bumpy_grid()
+    off, _ = dense_sela(v, f, 0.35)
+    on, s_on = dense_sela(v, f, 0.35, **{option: value})
+    np.testing.assert_allclose(sela(v, f, gamma=0.35, **{option: value}), on, atol=1e-8)
+    assert np.abs(on - off).max() > 1e-3, option
+
+
+def test_registry_options_differ_from_the_default(face_set, faces_of_study):
+    """Every regularisation, switched on through the registry, changes the
+    built-in face; each is off by default (the default equals all of them off)."""
+    x = faces_of_study[1][5]
+    paper = caricaturize("sela", x, face_set=face_set)
+    np.testing.assert_array_equal(paper, caricaturize("sela", x, face_set=face_set, smoothing=0.0,
+                                                      clip_percentile=100.0, curvature_floor=0.0,
+                                                      normalize=False))
+    for option, value in sela_module.SUGGESTED.items():
+        on = caricaturize("sela", x, face_set=face_set, **{option: value})
+        assert np.sqrt(np.mean(np.sum((on - paper) ** 2, axis=1))) > 2e-4, option
+    # the metric of the paper's form: the input's own operators
+    own = caricaturize("sela", x, face_set=face_set, metric="input")
+    ops = sela_module.SelaOperators(x, face_set.faces, face_set.border)
+    np.testing.assert_allclose(own, sela(x, face_set.faces, operators=ops), atol=1e-12)
+    assert np.abs(own - paper).max() > 1e-4
+
+
+def test_quality_flags_report_the_papers_failure_modes(face_set, faces_of_study):
+    """Sela's formula at the default gamma inflates and folds the built-in
+    faces (the study paper: inflated nose, lips and chin, interpenetrating
+    features); the flags say so.  With all four regularisations on it is clean."""
+    from generators.quality import quality_flags
+
+    x = faces_of_study[1][5]
+    paper = quality_flags(x, caricaturize("sela", x, face_set=face_set), face_set, expect_fixed=True)
+    assert not paper["ok"]
+    assert paper["self_intersections"] > paper["self_intersections_original"] + 300
+    assert paper["scale_drift"] > 0.05
+    tamed = quality_flags(x, caricaturize("sela", x, face_set=face_set, **sela_module.SUGGESTED),
+                          face_set, expect_fixed=True)
+    assert tamed["ok"] and tamed["scale_drift"] < paper["scale_drift"]
 
 
 def test_neutral_parameters_return_the_input(face_set, faces_of_study):
@@ -117,11 +212,15 @@ def test_distinctiveness_grows_with_gamma_and_beta(face_set, faces_of_study):
         assert np.all(np.diff(d) > 0), d
 
 
-def test_negative_beta_moves_towards_the_mean(face_set, faces_of_study):
+def test_negative_beta_moves_towards_the_mean_with_the_floor(face_set, faces_of_study):
+    """beta's sign means "towards / away from the reference" only where
+    |K| * area > 1 (log |K| > 0); the paper's formula has |K| below 1 on flat
+    parts, where the sign flips, and the unnormalised field inflates the face
+    whatever the sign.  With the regularisations (floor 1, normalised) it holds."""
     x = faces_of_study[1][1]
     before = distinctiveness(x, face_set)["distance_from_mean"]
-    after = distinctiveness(caricaturize("sela", x, face_set=face_set, gamma=0, beta=-0.3),
-                            face_set)["distance_from_mean"]
+    after = distinctiveness(caricaturize("sela", x, face_set=face_set, gamma=0, beta=-0.3,
+                                         **sela_module.SUGGESTED), face_set)["distance_from_mean"]
     assert after < before
 
 
