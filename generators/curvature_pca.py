@@ -20,7 +20,7 @@ back-substitution:
 - Everything linear is folded into the vertex domain once: the scores are
   ``t = P x - p0`` and the change of the right-hand side is ``Q (t' - t)``
   with ``P = (E^T (w W / sd))^T`` and ``Q = E^T (sd W)``, stored as float32
-  (~160 by 3 x 7,664 on the default mesh).  The reconstruction of each
+  (~270 by 3 x 7,664 on the default mesh).  The reconstruction of each
   component's ``Q`` is solved once too (:func:`reconstruction_shifts`).
 
 The residual of the input outside the PCA subspace is kept (the paper

@@ -1,6 +1,7 @@
 """The paper's rule-based, user-controlled method (section 3): curvature
 exaggeration (gradient-PCA EDFM) followed by proportion exaggeration (kNN
-into the caricature set), each weighted per region: 10 knobs.
+into the caricature set), each weighted per region: 10 knobs (and
+``curvature_gain``, not in the paper, 1 by default).
 
 ``geo1`` and ``geo2`` are the two presets of Table 1 used in the study.
 
@@ -67,7 +68,8 @@ def preset_values(name: str) -> dict:
 
 
 def geo_params(defaults: dict | None = None) -> tuple:
-    """The 10 knobs and k, with ``defaults`` overriding the zero defaults."""
+    """The 10 knobs, k and the curvature gain, with ``defaults`` overriding
+    the zero defaults."""
     defaults = defaults or {}
     out = []
     for r in GEO_REGIONS:

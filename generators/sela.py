@@ -76,7 +76,7 @@ PARAMS = (
           help="exponent of |Gaussian curvature| scaling the gradients (0 = the input)"),
     Param("beta", 0.0, -MAX_ABS_BETA, MAX_ABS_BETA,
           help="reference variant: exponent += beta * log(area / mean face's area); "
-               ">0 exaggerates the difference from the mean face"),
+               ">0 exaggerates the difference from the mean face where |K| * area > 1"),
     Param("smoothing", 0.0, 0.0, MAX_SMOOTHING,
           help="regularisation, off at 0: average the curvature over this length / sqrt(area) "
                "(0.025 ~ 5 mm on a face)"),
