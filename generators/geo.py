@@ -38,7 +38,7 @@ MAX_PROPORTION = 3.0
 REGION_SMOOTHING = 0.075
 # The curvature knobs enter the paper's formula as they are, t' = t *
 # max(gain * f * sigma, 1), with gain = 1 by default.  With Table 1's values
-# this folds the eyelids, nostrils and lips of the built-in faces (geo2: 1-13 %
+# this folds the eyelids, nostrils and lips of the built-in faces (geo2: 1.6-14 %
 # of the area flipped): the built-in population is synthetic and low-rank
 # (95 % of its standardized gradient variance in 74 components), so the
 # components that f = 8 amplifies hold ~97 % of a study face's gradient
