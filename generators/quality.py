@@ -30,7 +30,7 @@ from generators.alignment import fit_rigid
 
 # Thresholds of "ok", set from the study faces: the closed lips, eyelids and
 # nostril pits are made of small triangles that any exaggeration folds or
-# pushes into each other a little (Sela at gamma 0.3: <= 0.1 % of the area
+# pushes into each other a little (regularised Sela at gamma 0.3: <= 0.1 % of the area
 # flipped, 100-400 new crossing pairs at the lips), while visible folds start
 # near 1 % of the area (Sela at gamma 0.6: thousands of flipped triangles).
 MAX_FLIPPED_AREA_FRACTION = 0.01     # of the surface, in flipped triangles
