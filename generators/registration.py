@@ -1,0 +1,586 @@
+"""Register any face scan to the face set's topology (pure functions on arrays).
+
+The paper brought every scan into one topology by "automatic facial
+landmarking and geometry fitting" (section 3.1).  Here a scan in any
+topology and any unit (metres, millimetres, ...) is fitted with the face
+set's template, so that the registered face is a member of the face set:
+
+1. **Landmarks.**  A frontal view of the scan is rendered (the caller passes
+   the renderer, :data:`RenderFrontal`: generators do not import the
+   renderer), MediaPipe places its 468 landmarks on it
+   (:func:`generators.photo.landmarks.detect_landmarks`) and each landmark's
+   pixel ray is cast onto the scan.  The template's landmarks are the stored
+   MediaPipe correspondence of the face set
+   (:mod:`generators.photo.correspondence`).  A scan that shows no face in
+   any of :data:`ORIENTATIONS` is refused.
+2. **Similarity.**  A weighted, outlier-trimmed similarity transform maps the
+   template's landmarks onto the scan's; its scale gives the scan's unit
+   (snapped to a known unit when it lies within :data:`UNIT_TOLERANCE`).  The
+   scan is brought into the template's frame in metres.
+3. **PCA fit.**  Shape coefficients of the face set's principal components
+   (and a global size) are fitted to the landmarks and to point-to-plane
+   closest-point pairs, with a Gaussian prior (ridge on ``a_k / sigma_k``).
+4. **Non-rigid ICP.**  A smooth displacement field (membrane energy on the
+   mesh graph, decreasing stiffness) pulls the PCA fit onto the scan.  Only
+   the template's vertices look for partners on the scan, and pairs that are
+   far, whose normals disagree or that land on the scan's open border are
+   dropped, so hair, ears, a neck or holes do not pull the mask: where the
+   scan has no data the displacement relaxes to the PCA fit (the prior).
+
+The result is in the face set's frame and in metres; scan colours are
+transferred by nearest surface point.  Every step is deterministic.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import scipy.sparse as sp
+
+from caristudy_common.errors import BadInput
+
+# ---- tolerances and parameters (all in one place) ------------------------
+MIN_SCAN_VERTICES = 300          # fewer vertices cannot resolve a face's features
+MIN_SCAN_TRIANGLES = 300
+MIN_LANDMARK_HITS = 150          # landmark rays that must hit the scan (of 468)
+LANDMARK_TRIM = 2.5              # landmarks beyond this x median residual are dropped (MAD-like)
+LANDMARK_ROUNDS = 3              # rounds of the trimmed similarity
+MAX_LANDMARK_RESIDUAL = 0.03     # median landmark residual / template size above this: not a face
+MAX_FIT_DISTANCE = 0.02          # median scan -> registered distance / extent above this: refused
+UNITS = {"metres": 1.0, "decimetres": 10.0, "centimetres": 100.0, "millimetres": 1000.0,
+         "inches": 1.0 / 0.0254}  # scan units per metre
+UNIT_TOLERANCE = 0.3             # |log(scale / unit)| below this snaps the scale to the unit
+PCA_COMPONENTS = 120             # of the face set's ~200
+PCA_PRIOR = 1e-6                 # ridge weight on (a_k / sigma_k)^2, in m^2 of residual per unit score
+PCA_ITERATIONS = 6
+SIZE_SD = 0.1                    # prior spread of the global size factor around the unit's scale
+LANDMARK_WEIGHT = 4.0            # a landmark counts as this many surface pairs (per landmark)
+PAIR_MAX_DISTANCE = 0.01         # m: farther closest-point pairs are not used
+PAIR_MIN_NORMAL_DOT = 0.5        # pairs whose normals disagree more are not used
+POINT_TO_POINT = 0.1             # weight of the tangential (point-to-point) part against point-to-plane
+STIFFNESS = (30.0, 10.0, 3.0, 1.0, 0.3)   # membrane weights, relative to the mean pair weight
+ICP_STEPS_PER_STIFFNESS = 2
+CG_TOLERANCE = 1e-6              # relative residual of each displacement solve
+CG_MAX_ITERATIONS = 500
+DISPLACEMENT_DAMPING = 1e-4      # keeps the displacement system definite where nothing pulls
+COLOUR_MISSING = (200, 170, 150)  # colour of vertices with no scan colour nearby (never used when colours exist)
+
+
+@dataclass(frozen=True)
+class PinholeCamera:
+    """A square perspective camera at ``centre + (0, 0, distance)`` looking down -z.
+
+    centre : (3,) float, the point at the image centre, in the rendered mesh's coordinates
+    distance : float, camera distance from ``centre``
+    fov_deg : float, vertical (= horizontal) field of view
+    size : int, image width = height in px
+    """
+
+    centre: tuple
+    distance: float
+    fov_deg: float
+    size: int
+
+    def rays(self, pixels: np.ndarray) -> tuple:
+        """Rays (origins (k, 3), unit directions (k, 3)) through continuous pixel
+        coordinates (k, 2) (x right, y down, pixel centres at integer + 0.5)."""
+        px = np.asarray(pixels, float)
+        tan_half = np.tan(np.radians(self.fov_deg) / 2.0)
+        x_ndc = 2.0 * px[:, 0] / self.size - 1.0
+        y_ndc = 1.0 - 2.0 * px[:, 1] / self.size
+        d = np.column_stack([x_ndc * tan_half, y_ndc * tan_half, -np.ones(len(px))])
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        origin = np.asarray(self.centre, float) + [0.0, 0.0, self.distance]
+        return np.tile(origin, (len(px), 1)), d
+
+
+#: ``render(vertices (n, 3), faces (f, 3), vertex_colors (n, 3) uint8 or None)
+#: -> (image (s, s, 3) uint8, PinholeCamera)``: a frontal view (looking down -z,
+#: +y up) of the whole mesh.
+RenderFrontal = Callable[[np.ndarray, np.ndarray, "np.ndarray | None"], tuple]
+
+# Rotations tried, in order, until the render shows a face: the convention
+# (facing +z, +y up) first, then the other ways a scanner may export a head.
+ORIENTATIONS = {
+    "facing +z": np.eye(3),
+    "facing -z": np.diag([-1.0, 1.0, -1.0]),
+    "facing +x": np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]]),
+    "facing -x": np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]),
+    "facing +y (z up)": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),
+    "facing -y (z up)": np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]]),
+}
+
+
+@dataclass(frozen=True)
+class Template:
+    """What a scan is fitted with: the face set's mean and statistics.
+
+    mean : (n, 3) float64, metres, +x the character's left, +y up, facing +z
+    faces : (f, 3) int64
+    components : (c, 3n) float64, orthonormal principal directions
+    sigmas : (c,) float64, standard deviations along them
+    landmark_matrix : (468, n) sparse, template landmarks = matrix @ vertices
+    landmark_weights : (468,) float64 in [0, 1]
+    border : (b,) int64, the face set's fixed vertices
+    """
+
+    mean: np.ndarray
+    faces: np.ndarray
+    components: np.ndarray
+    sigmas: np.ndarray
+    landmark_matrix: object
+    landmark_weights: np.ndarray
+    border: np.ndarray
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.mean)
+
+    @property
+    def size(self) -> float:
+        """Diagonal of the mean's bounding box (m)."""
+        return float(np.linalg.norm(self.mean.max(axis=0) - self.mean.min(axis=0)))
+
+    def membrane(self) -> sp.csr_matrix:
+        """(n, n) graph Laplacian of the template's edges (membrane energy of a displacement)."""
+        if "membrane" not in self._cache:
+            f = self.faces
+            e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+            n = self.n_vertices
+            adj = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+            adj = (adj + adj.T).tocsr()
+            self._cache["membrane"] = (sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj).tocsr()
+        return self._cache["membrane"]
+
+
+def template_from_face_set(face_set, correspondence, n_components: int = PCA_COMPONENTS) -> Template:
+    """The :class:`Template` of a face set and its MediaPipe correspondence
+    (:func:`generators.photo.correspondence.load_correspondence`)."""
+    stats = face_set.stats
+    k = min(int(n_components), len(stats.eigenvalues))
+    return Template(mean=np.asarray(stats.mean, float), faces=np.asarray(face_set.faces, np.int64),
+                    components=np.asarray(stats.components[:k], float),
+                    sigmas=np.sqrt(np.asarray(stats.eigenvalues[:k], float)),
+                    landmark_matrix=correspondence.vertex_weights(np.asarray(face_set.faces)),
+                    landmark_weights=np.asarray(correspondence.weights, float),
+                    border=np.asarray(face_set.border, np.int64))
+
+
+@dataclass(frozen=True)
+class Registration:
+    """One registered scan.
+
+    vertices : (n, 3) float64, the template's topology, metres, the face set's frame
+    colors : (n, 3) uint8 or None, the scan's colours at the nearest surface points
+    units : str, the scan's detected unit ("millimetres", ... or "unknown")
+    scale : float, scan units per metre (the unit's, or the measured one when unknown)
+    orientation : str, which of ORIENTATIONS showed the face
+    to_template : (4, 4) float64, scan coordinates -> registered frame (similarity)
+    scan_landmarks : (468, 3) float64, back-projected landmarks in scan coordinates (NaN: missed)
+    landmark_error : float, weighted median |registered landmark - scan landmark|, scan units
+    median_distance, p95_distance : float, scan -> registered surface distance, scan units
+    extent : float, the scan's bounding-box diagonal, scan units
+    coverage : float, fraction of scan vertices whose nearest registered point is inside the mask
+    distances : (m,) float64, per scan vertex (NaN outside the mask), scan units
+    """
+
+    vertices: np.ndarray
+    colors: np.ndarray | None
+    units: str
+    scale: float
+    orientation: str
+    to_template: np.ndarray
+    scan_landmarks: np.ndarray
+    landmark_error: float
+    median_distance: float
+    p95_distance: float
+    extent: float
+    coverage: float
+    distances: np.ndarray
+
+    def summary(self) -> dict:
+        """JSON-ready figures (distances also as fractions of the scan's extent)."""
+        return {"units": self.units, "scale_per_metre": round(self.scale, 6),
+                "orientation": self.orientation,
+                "median_distance": self.median_distance, "p95_distance": self.p95_distance,
+                "median_distance_fraction": self.median_distance / self.extent,
+                "p95_distance_fraction": self.p95_distance / self.extent,
+                "landmark_error": self.landmark_error, "extent": self.extent,
+                "coverage": self.coverage}
+
+
+# ---- validation ------------------------------------------------------------
+
+def check_scan(vertices, faces, name: str = "scan") -> tuple:
+    """Validate a scan; returns (vertices float64 (m, 3), faces int64 (t, 3)).
+
+    Raises
+    ------
+    BadInput naming ``name`` for too few vertices or triangles, non-finite
+    coordinates, bad indices or a flat/degenerate mesh.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise BadInput(f"{name}: expected vertices (m, 3) and triangles (t, 3), got {v.shape} and {f.shape}")
+    if len(v) < MIN_SCAN_VERTICES or len(f) < MIN_SCAN_TRIANGLES:
+        raise BadInput(f"{name}: far too few vertices to be a face scan ({len(v)} vertices, "
+                       f"{len(f)} triangles; at least {MIN_SCAN_VERTICES} and {MIN_SCAN_TRIANGLES} needed)")
+    if not np.isfinite(v).all():
+        raise BadInput(f"{name}: vertex {int(np.flatnonzero(~np.isfinite(v).all(axis=1))[0])} "
+                       "has a non-finite coordinate")
+    if f.min() < 0 or f.max() >= len(v):
+        raise BadInput(f"{name}: a triangle references a vertex that does not exist")
+    extent = np.ptp(v, axis=0)
+    if np.sort(extent)[0] <= 1e-6 * extent.max():
+        raise BadInput(f"{name}: the mesh is flat (extent {extent.tolist()}), not a face scan")
+    return v, f
+
+
+# ---- geometry helpers --------------------------------------------------------
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(n, 3) area-weighted unit vertex normals."""
+    tri = vertices[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n = np.zeros_like(vertices)
+    for k in range(3):
+        np.add.at(n, faces[:, k], fn)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.where(length > 0, length, 1.0)
+
+
+def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(n,) bool: vertices on an open edge."""
+    e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    uniq, counts = np.unique(e, axis=0, return_counts=True)
+    mask = np.zeros(n_vertices, bool)
+    mask[uniq[counts == 1].ravel()] = True
+    return mask
+
+
+def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple:
+    """Weighted similarity (s, R, t) minimising sum w |s R source + t - target|^2 (det R = +1)."""
+    w = weights / weights.sum()
+    mu_s, mu_t = w @ source, w @ target
+    xs, xt = source - mu_s, target - mu_t
+    u, d, vt = np.linalg.svd((w[:, None] * xt).T @ xs)
+    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
+    rot = u @ sign @ vt
+    s = float(np.trace(np.diag(d) @ sign) / (w * (xs ** 2).sum(axis=1)).sum())
+    return s, rot, mu_t - s * rot @ mu_s
+
+
+def closest_points(mesh, points: np.ndarray) -> tuple:
+    """Closest surface points (k, 3), distances (k,) and triangle ids (k,) on a trimesh."""
+    import trimesh
+
+    closest, distance, tri = trimesh.proximity.closest_point(mesh, points)
+    return closest, distance, tri
+
+
+def surface_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> tuple:
+    """Distance of each point to a mesh surface and whether its nearest vertex is on the mesh's
+    open border (the point then lies outside the surface, not on it).
+
+    Exact point-to-triangle distances over the triangles around the ``k``
+    nearest vertices (a KD-tree narrows the search; far faster than a
+    bounding-box tree for the ~10k points of a scan).
+
+    Returns
+    -------
+    distance : (k,) float64;  outside : (k,) bool
+    """
+    from scipy.spatial import cKDTree
+
+    import trimesh
+
+    pts = np.asarray(points, float)
+    _, near = cKDTree(vertices).query(pts, k=6)
+    # vertex -> incident triangles, padded
+    vf = trimesh.Trimesh(vertices, faces, process=False).vertex_faces  # (n, maxdeg), -1 padded
+    cand = vf[near].reshape(len(pts), -1)
+    valid = cand >= 0
+    cand = np.where(valid, cand, 0)
+    tri = vertices[faces[cand]]                               # (k, c, 3, 3)
+    q = np.broadcast_to(pts[:, None, :], tri.shape[:2] + (3,)).reshape(-1, 3)
+    cp = trimesh.triangles.closest_point(tri.reshape(-1, 3, 3), q).reshape(tri.shape[:2] + (3,))
+    d = np.linalg.norm(cp - pts[:, None, :], axis=2)
+    d = np.where(valid, d, np.inf).min(axis=1)
+    border = boundary_vertex_mask(faces, len(vertices))
+    return d, border[near[:, 0]]
+
+
+# ---- landmarks ----------------------------------------------------------------
+
+def scan_landmarks(vertices, faces, render: RenderFrontal, *, vertex_colors=None,
+                   name: str = "scan") -> tuple:
+    """MediaPipe's 468 landmarks on the scan's surface.
+
+    Returns
+    -------
+    points : (468, 3) float64, scan coordinates, NaN where the ray missed the scan
+    orientation : str, the key of :data:`ORIENTATIONS` that showed the face
+
+    Raises
+    ------
+    BadInput naming ``name`` if no orientation's render shows a face, or too
+    few landmark rays hit the scan.
+    """
+    import trimesh
+
+    from generators.photo.landmarks import detect_landmarks
+
+    v, f = check_scan(vertices, faces, name)
+    centre = (v.max(axis=0) + v.min(axis=0)) / 2.0
+    causes = []
+    for orientation, rot in ORIENTATIONS.items():
+        turned = (v - centre) @ rot.T
+        image, camera = render(turned, f, vertex_colors)
+        try:
+            lm = detect_landmarks(image, what=f"{name} ({orientation} render)")
+        except BadInput as exc:
+            causes.append(str(exc).split(": ", 1)[-1])
+            continue
+        origins, directions = camera.rays(lm.points)
+        mesh = trimesh.Trimesh(turned, f, process=False)
+        loc, ray_idx, _ = mesh.ray.intersects_location(origins, directions, multiple_hits=False)
+        points = np.full((len(lm.points), 3), np.nan)
+        points[ray_idx] = loc @ rot + centre   # back to scan coordinates
+        hits = int(np.isfinite(points[:, 0]).sum())
+        if hits < MIN_LANDMARK_HITS:
+            causes.append(f"only {hits} of {len(points)} landmarks fell on the surface")
+            continue
+        return points, orientation
+    raise BadInput(f"{name}: not a face: no face found on renders of the scan from "
+                   f"{len(ORIENTATIONS)} directions ({'; '.join(sorted(set(causes)))})")
+
+
+def similarity_to_template(scan_points: np.ndarray, template: Template, *, name: str = "scan") -> tuple:
+    """Trimmed weighted similarity from template landmarks to scan landmarks.
+
+    Returns
+    -------
+    s, R, t : similarity with ``s R template + t ~ scan`` (scan units)
+    used : (468,) bool, landmarks kept
+    residual : float, weighted median residual / (s * template size)
+
+    Raises
+    ------
+    BadInput if the landmarks do not fit a face shape (not a face).
+    """
+    tpl = template.landmark_matrix @ template.mean
+    ok = np.isfinite(scan_points[:, 0]) & (template.landmark_weights > 0)
+    w = np.where(ok, template.landmark_weights, 0.0)
+    target = np.where(ok[:, None], scan_points, 0.0)
+    used = ok.copy()
+    for _ in range(LANDMARK_ROUNDS):
+        s, rot, t = umeyama(tpl[used], target[used], w[used])
+        res = np.linalg.norm(s * tpl @ rot.T + t - target, axis=1)
+        med = np.median(res[used])
+        used = ok & (res <= LANDMARK_TRIM * max(med, 1e-12 * s))
+    s, rot, t = umeyama(tpl[used], target[used], w[used])
+    res = np.linalg.norm(s * tpl @ rot.T + t - target, axis=1)
+    relative = float(np.median(res[used]) / (s * template.size))
+    if relative > MAX_LANDMARK_RESIDUAL or used.sum() < MIN_LANDMARK_HITS // 2:
+        raise BadInput(f"{name}: not a face: its landmarks do not fit a face's shape (median "
+                       f"residual {relative:.1%} of the face's size, at most "
+                       f"{MAX_LANDMARK_RESIDUAL:.0%} allowed)")
+    return s, rot, t, used, relative
+
+
+def detect_units(scale: float) -> tuple:
+    """(name, scale): the known unit of ``scale`` scan units per metre, or ("unknown", scale)."""
+    for unit, per_metre in UNITS.items():
+        if abs(np.log(scale / per_metre)) < UNIT_TOLERANCE:
+            return unit, per_metre
+    return "unknown", float(scale)
+
+
+# ---- fitting --------------------------------------------------------------------
+
+def _pairs(model_v, model_n, tree, scan_v, scan_n, scan_border):
+    """Closest scan vertex of each model vertex, kept if near, facing alike and not on the scan's border."""
+    dist, idx = tree.query(model_v)
+    keep = (dist < PAIR_MAX_DISTANCE) & ((model_n * scan_n[idx]).sum(axis=1) > PAIR_MIN_NORMAL_DOT)
+    keep &= ~scan_border[idx]
+    return idx, keep
+
+
+def fit_pca(scan_v, scan_n, scan_border, tree, lm_target, lm_weight, template: Template,
+            iterations: int = PCA_ITERATIONS) -> np.ndarray:
+    """Shape coefficients (and size) of the template fitted to the scan (template frame, metres).
+
+    Minimises, over ``x = (a, c, r)`` with ``v = mean + B a + c (mean - centroid) + R r``
+(``R``: translations and small rotations):
+    point-to-plane + POINT_TO_POINT point-to-point distances of kept pairs,
+    LANDMARK_WEIGHT x landmark distances, and PCA_PRIOR |a / sigma|^2.
+
+    Returns (n, 3) float64 vertices.
+    """
+    mean = template.mean
+    n = len(mean)
+    centred = mean - mean.mean(axis=0)
+    # shape modes, size, and the six (linearised) rigid motions the landmark alignment left over
+    rigid = [np.tile(np.eye(3)[d], (n, 1)).ravel() for d in range(3)]
+    rigid += [np.cross(np.eye(3)[d], centred).ravel() for d in range(3)]
+    basis = np.column_stack([template.components.T, centred.ravel()] + rigid)    # (3n, k+7)
+    prior = np.concatenate([1.0 / template.sigmas ** 2, [1.0 / SIZE_SD ** 2], np.zeros(6)]) * PCA_PRIOR
+    lm = template.landmark_matrix
+    lm_basis = np.stack([lm @ basis[d::3] for d in range(3)], axis=1)  # (468, 3, p)
+    lm_mean = lm @ mean
+    # the landmark and point-to-point normal equations are assembled once; each
+    # iteration removes the rows of the vertices whose pairs were dropped
+    wl = LANDMARK_WEIGHT * lm_weight
+    lm_gram = np.einsum("l,ldp,ldq->pq", wl, lm_basis, lm_basis)
+    lm_rhs = np.einsum("l,ldp,ld->p", wl, lm_basis, lm_target - lm_mean)
+    b3 = basis.reshape(n, 3, -1)
+    full_gram = basis.T @ basis
+    v = mean
+    for _ in range(iterations):
+        nrm = vertex_normals(v, template.faces)
+        idx, keep = _pairs(v, nrm, tree, scan_v, scan_n, scan_border)
+        k, drop = np.flatnonzero(keep), np.flatnonzero(~keep)
+        p, nn = scan_v[idx[k]], scan_n[idx[k]]
+        r0 = p - mean[k]                                             # want basis x = r0
+        plane = np.einsum("kd,kdp->kp", nn, b3[k])
+        dropped = b3[drop].reshape(-1, basis.shape[1])
+        gram = (plane.T @ plane + POINT_TO_POINT * (full_gram - dropped.T @ dropped)
+                + lm_gram + np.diag(prior))
+        rhs = (plane.T @ (nn * r0).sum(axis=1)
+               + POINT_TO_POINT * np.einsum("kdp,kd->p", b3[k], r0) + lm_rhs)
+        x = np.linalg.solve(gram, rhs)
+        v = mean + (basis @ x).reshape(n, 3)
+    return v
+
+
+def fit_nonrigid(v0, scan_v, scan_n, scan_border, tree, lm_target, lm_weight, template: Template,
+                 stiffness=STIFFNESS, steps: int = ICP_STEPS_PER_STIFFNESS) -> np.ndarray:
+    """Non-rigid ICP: a smooth displacement of ``v0`` (n, 3) onto the scan; returns (n, 3).
+
+    Each step solves, for the displacement ``d`` (3n unknowns, one sparse
+    system), point-to-plane + POINT_TO_POINT point-to-point terms of the kept
+    pairs, the landmarks, ``stiffness`` x membrane energy of ``d`` and a tiny
+    damping, so that unmatched vertices follow their neighbours and relax to
+    ``v0`` (the PCA fit) far from any data.
+    """
+    from scipy.sparse.linalg import cg
+
+    n = len(v0)
+    lap = sp.kron(template.membrane(), sp.eye(3), format="csr")
+    lm3 = sp.kron(template.landmark_matrix, sp.eye(3), format="csr")     # (3*468, 3n)
+    wl = np.repeat(LANDMARK_WEIGHT * lm_weight, 3)
+    lm_normal = (lm3.T @ sp.diags(wl) @ lm3).tocsr()
+    lm_target_flat = lm_target.ravel()
+    d = np.zeros(3 * n)
+    for alpha in stiffness:
+        for _ in range(steps):
+            v = v0 + d.reshape(n, 3)
+            nrm = vertex_normals(v, template.faces)
+            idx, keep = _pairs(v, nrm, tree, scan_v, scan_n, scan_border)
+            nn = np.where(keep[:, None], scan_n[idx], 0.0)
+            w_pt = np.where(keep, POINT_TO_POINT, 0.0)
+            # per-vertex 3x3 blocks: n n^T + w_pt I
+            blocks = nn[:, :, None] * nn[:, None, :] + w_pt[:, None, None] * np.eye(3)
+            r = scan_v[idx] - v0                                        # target for d
+            rhs_v = np.einsum("kij,kj->ki", blocks, np.where(keep[:, None], r, 0.0)).ravel()
+            rows = np.repeat(np.arange(3 * n).reshape(n, 3), 3, axis=1).ravel()
+            cols = np.tile(np.arange(3 * n).reshape(n, 3), (1, 3)).ravel()
+            data_mat = sp.csr_matrix((blocks.ravel(), (rows, cols)), shape=(3 * n, 3 * n))
+            scale = max(float(keep.mean()), 1e-3)
+            system = (data_mat + lm_normal + (alpha * scale) * lap
+                      + DISPLACEMENT_DAMPING * sp.eye(3 * n)).tocsr()
+            rhs = rhs_v + lm3.T @ (wl * (lm_target_flat - lm3 @ v0.ravel()))
+            # SPD system: conjugate gradients warm-started from the last step
+            # (a few ms; a direct sparse factorisation takes ~1 s here)
+            precond = sp.diags(1.0 / system.diagonal())
+            d, _ = cg(system, rhs, x0=d, rtol=CG_TOLERANCE, maxiter=CG_MAX_ITERATIONS, M=precond)
+    return v0 + d.reshape(n, 3)
+
+
+def transfer_colors(points: np.ndarray, scan_v: np.ndarray, scan_f: np.ndarray,
+                    colors: np.ndarray) -> np.ndarray:
+    """Colours (k, 3) uint8 at the scan's surface points nearest ``points`` (barycentric blend)."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(scan_v, scan_f, process=False)
+    closest, _, tri = closest_points(mesh, points)
+    bary = trimesh.triangles.points_to_barycentric(scan_v[scan_f[tri]], closest)
+    bary = np.clip(bary, 0.0, None)
+    bary /= np.where(bary.sum(axis=1, keepdims=True) > 0, bary.sum(axis=1, keepdims=True), 1.0)
+    c = np.asarray(colors, float)[:, :3][scan_f[tri]]
+    return np.clip(np.rint(np.einsum("kj,kjd->kd", bary, c)), 0, 255).astype(np.uint8)
+
+
+def register_scan(vertices, faces, template: Template, render: RenderFrontal, *,
+                  vertex_colors=None, name: str = "scan") -> Registration:
+    """Register one scan to the template's topology.
+
+    Parameters
+    ----------
+    vertices : (m, 3) float, faces : (t, 3) int, the scan in any unit and topology
+    template : Template of the face set (:func:`template_from_face_set`)
+    render : RenderFrontal, draws a frontal view for the landmark detector
+    vertex_colors : (m, 3) uint8 or None, kept on the registered face
+    name : str, used in error messages (the scan's file name)
+
+    Raises
+    ------
+    BadInput naming ``name`` if the scan is not a face, far too small, or
+    cannot be brought within MAX_FIT_DISTANCE of its surface.
+    """
+    from scipy.spatial import cKDTree
+
+    scan_v, scan_f = check_scan(vertices, faces, name)
+    colors = None
+    if vertex_colors is not None:
+        colors = np.asarray(vertex_colors)
+        if colors.shape[0] != len(scan_v) or colors.ndim != 2 or colors.shape[1] < 3:
+            raise BadInput(f"{name}: vertex colours have shape {colors.shape}, expected ({len(scan_v)}, 3)")
+        colors = colors[:, :3] if colors.dtype == np.uint8 else \
+            np.clip(np.rint(colors[:, :3] * (255.0 if colors.dtype.kind == "f" else 1.0)), 0, 255).astype(np.uint8)
+    lm_scan, orientation = scan_landmarks(scan_v, scan_f, render, vertex_colors=colors, name=name)
+    s, rot, t, used, _ = similarity_to_template(lm_scan, template, name=name)
+    units, unit_scale = detect_units(s)
+    # scan -> template frame: rotation and translation of the similarity, the unit's scale
+    # (the face keeps its own size; the PCA fit's size term absorbs the rest)
+    lm_centre = (template.landmark_matrix @ template.mean)[used].mean(axis=0)
+    scan_centre = lm_scan[used].mean(axis=0)
+    to_tpl = np.eye(4)
+    to_tpl[:3, :3] = rot.T / unit_scale
+    to_tpl[:3, 3] = lm_centre - rot.T @ scan_centre / unit_scale
+    sv = scan_v @ to_tpl[:3, :3].T + to_tpl[:3, 3]
+    lm_target = np.where(used[:, None], lm_scan @ to_tpl[:3, :3].T + to_tpl[:3, 3], 0.0)
+    lm_weight = np.where(used, template.landmark_weights, 0.0)
+    sn = vertex_normals(sv, scan_f)
+    border = boundary_vertex_mask(scan_f, len(sv))
+    tree = cKDTree(sv)
+    v_pca = fit_pca(sv, sn, border, tree, lm_target, lm_weight, template)
+    v_reg = fit_nonrigid(v_pca, sv, sn, border, tree, lm_target, lm_weight, template)
+
+    dist_m, outside = surface_distances(sv, v_reg, template.faces)
+    inside = ~outside
+    if inside.sum() < MIN_SCAN_VERTICES // 2:
+        raise BadInput(f"{name}: cannot be registered: the fitted face covers only "
+                       f"{int(inside.sum())} of its {len(sv)} vertices")
+    dist = np.where(inside, dist_m * unit_scale, np.nan)
+    extent = float(np.linalg.norm(np.ptp(scan_v, axis=0)))
+    median = float(np.nanmedian(dist))
+    if median > MAX_FIT_DISTANCE * extent:
+        raise BadInput(f"{name}: cannot be registered: the fitted face lies {median / extent:.1%} of "
+                       f"the scan's size from it (at most {MAX_FIT_DISTANCE:.0%} allowed)")
+    lm_reg = template.landmark_matrix @ v_reg
+    lm_err = np.linalg.norm(lm_reg - lm_target, axis=1)[used] * unit_scale
+    order = np.argsort(lm_err)
+    cw = np.cumsum(lm_weight[used][order])
+    landmark_error = float(lm_err[order][np.searchsorted(cw, cw[-1] / 2.0)])
+    reg_colors = None
+    if colors is not None:
+        reg_colors = transfer_colors(v_reg, sv, scan_f, colors)
+    return Registration(vertices=v_reg, colors=reg_colors, units=units, scale=float(unit_scale),
+                        orientation=orientation, to_template=to_tpl, scan_landmarks=lm_scan,
+                        landmark_error=landmark_error, median_distance=median,
+                        p95_distance=float(np.nanpercentile(dist, 95)), extent=extent,
+                        coverage=float(inside.mean()), distances=dist)
