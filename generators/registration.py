@@ -37,6 +37,7 @@ from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
+from threadpoolctl import threadpool_limits
 
 from caristudy_common.errors import BadInput
 
@@ -57,6 +58,7 @@ PCA_ITERATIONS = 6
 SIZE_SD = 0.1                    # prior spread of the global size factor around the unit's scale
 LANDMARK_WEIGHT = 4.0            # a landmark counts as this many surface pairs (per landmark)
 PAIR_MAX_DISTANCE = 0.01         # m: farther closest-point pairs are not used
+PAIR_MAX_TANGENTIAL = 1.5       # x the scan's mean edge length: farther sideways, a pair is off the scan's edge
 PAIR_MIN_NORMAL_DOT = 0.5        # pairs whose normals disagree more are not used
 POINT_TO_POINT = 0.1             # weight of the tangential (point-to-point) part against point-to-plane
 STIFFNESS = (30.0, 10.0, 3.0, 1.0, 0.3)   # membrane weights, relative to the mean pair weight
@@ -208,7 +210,8 @@ class Registration:
                 "median_distance_fraction": self.median_distance / self.extent,
                 "p95_distance_fraction": self.p95_distance / self.extent,
                 "landmark_error": self.landmark_error, "extent": self.extent,
-                "coverage": self.coverage}
+                "coverage": self.coverage,
+                "scan_to_registered": np.round(self.to_template, 12).tolist()}
 
 
 # ---- validation ------------------------------------------------------------
@@ -342,7 +345,7 @@ def scan_landmarks(vertices, faces, render: RenderFrontal, *, vertex_colors=None
         try:
             lm = detect_landmarks(image, what=f"{name} ({orientation} render)")
         except BadInput as exc:
-            causes.append(str(exc).split(": ", 1)[-1])
+            causes.append(str(exc).split(": ", 1)[-1].replace("photo", "render"))
             continue
         origins, directions = camera.rays(lm.points)
         mesh = trimesh.Trimesh(turned, f, process=False)
@@ -401,15 +404,45 @@ def detect_units(scale: float) -> tuple:
 
 # ---- fitting --------------------------------------------------------------------
 
-def _pairs(model_v, model_n, tree, scan_v, scan_n, scan_border):
-    """Closest scan vertex of each model vertex, kept if near, facing alike and not on the scan's border."""
-    dist, idx = tree.query(model_v)
-    keep = (dist < PAIR_MAX_DISTANCE) & ((model_n * scan_n[idx]).sum(axis=1) > PAIR_MIN_NORMAL_DOT)
-    keep &= ~scan_border[idx]
+@dataclass(frozen=True)
+class ScanSurface:
+    """A scan prepared for closest-point queries (template frame, metres).
+
+    vertices, normals : (m, 3) float64;  border : (m,) bool, on an open edge
+    tree : scipy.spatial.cKDTree of the vertices;  spacing : float, mean edge length
+    """
+
+    vertices: np.ndarray
+    normals: np.ndarray
+    border: np.ndarray
+    tree: object
+    spacing: float
+
+    @classmethod
+    def of(cls, vertices: np.ndarray, faces: np.ndarray) -> "ScanSurface":
+        from scipy.spatial import cKDTree
+
+        e = vertices[faces] - vertices[np.roll(faces, 1, axis=1)]
+        return cls(vertices, vertex_normals(vertices, faces), boundary_vertex_mask(faces, len(vertices)),
+                   cKDTree(vertices), float(np.linalg.norm(e, axis=2).mean()))
+
+
+def _pairs(model_v, model_n, scan: ScanSurface):
+    """Closest scan vertex of each model vertex, kept if near, facing alike, not on
+    the scan's border, and not off to the side of it: a model vertex beyond the
+    scan's edge finds its nearest vertex on the edge, sideways (tangentially)
+    by more than the scan's vertex spacing; pulling it there would fold the
+    mask onto the scan's border."""
+    dist, idx = scan.tree.query(model_v)
+    sn = scan.normals[idx]
+    offset = scan.vertices[idx] - model_v
+    tangential = np.linalg.norm(offset - sn * (offset * sn).sum(axis=1, keepdims=True), axis=1)
+    keep = (dist < PAIR_MAX_DISTANCE) & ((model_n * sn).sum(axis=1) > PAIR_MIN_NORMAL_DOT)
+    keep &= ~scan.border[idx] & (tangential < PAIR_MAX_TANGENTIAL * scan.spacing)
     return idx, keep
 
 
-def fit_pca(scan_v, scan_n, scan_border, tree, lm_target, lm_weight, template: Template,
+def fit_pca(scan: ScanSurface, lm_target, lm_weight, template: Template,
             iterations: int = PCA_ITERATIONS) -> np.ndarray:
     """Shape coefficients (and size) of the template fitted to the scan (template frame, metres).
 
@@ -436,27 +469,27 @@ def fit_pca(scan_v, scan_n, scan_border, tree, lm_target, lm_weight, template: T
     wl = LANDMARK_WEIGHT * lm_weight
     lm_gram = np.einsum("l,ldp,ldq->pq", wl, lm_basis, lm_basis)
     lm_rhs = np.einsum("l,ldp,ld->p", wl, lm_basis, lm_target - lm_mean)
-    b3 = basis.reshape(n, 3, -1)
+    per_axis = [np.ascontiguousarray(basis[d::3]) for d in range(3)]   # (n, p) each
     full_gram = basis.T @ basis
     v = mean
     for _ in range(iterations):
         nrm = vertex_normals(v, template.faces)
-        idx, keep = _pairs(v, nrm, tree, scan_v, scan_n, scan_border)
+        idx, keep = _pairs(v, nrm, scan)
         k, drop = np.flatnonzero(keep), np.flatnonzero(~keep)
-        p, nn = scan_v[idx[k]], scan_n[idx[k]]
-        r0 = p - mean[k]                                             # want basis x = r0
-        plane = np.einsum("kd,kdp->kp", nn, b3[k])
-        dropped = b3[drop].reshape(-1, basis.shape[1])
+        nn, r0 = scan.normals[idx[k]], scan.vertices[idx[k]] - mean[k]            # want basis x = r0
+        rows = [b[k] for b in per_axis]
+        plane = rows[0] * nn[:, :1] + rows[1] * nn[:, 1:2] + rows[2] * nn[:, 2:]
+        dropped = np.concatenate([b[drop] for b in per_axis])
         gram = (plane.T @ plane + POINT_TO_POINT * (full_gram - dropped.T @ dropped)
                 + lm_gram + np.diag(prior))
         rhs = (plane.T @ (nn * r0).sum(axis=1)
-               + POINT_TO_POINT * np.einsum("kdp,kd->p", b3[k], r0) + lm_rhs)
+               + POINT_TO_POINT * sum(rows[d].T @ r0[:, d] for d in range(3)) + lm_rhs)
         x = np.linalg.solve(gram, rhs)
         v = mean + (basis @ x).reshape(n, 3)
     return v
 
 
-def fit_nonrigid(v0, scan_v, scan_n, scan_border, tree, lm_target, lm_weight, template: Template,
+def fit_nonrigid(v0, scan: ScanSurface, lm_target, lm_weight, template: Template,
                  stiffness=STIFFNESS, steps: int = ICP_STEPS_PER_STIFFNESS) -> np.ndarray:
     """Non-rigid ICP: a smooth displacement of ``v0`` (n, 3) onto the scan; returns (n, 3).
 
@@ -479,12 +512,12 @@ def fit_nonrigid(v0, scan_v, scan_n, scan_border, tree, lm_target, lm_weight, te
         for _ in range(steps):
             v = v0 + d.reshape(n, 3)
             nrm = vertex_normals(v, template.faces)
-            idx, keep = _pairs(v, nrm, tree, scan_v, scan_n, scan_border)
-            nn = np.where(keep[:, None], scan_n[idx], 0.0)
+            idx, keep = _pairs(v, nrm, scan)
+            nn = np.where(keep[:, None], scan.normals[idx], 0.0)
             w_pt = np.where(keep, POINT_TO_POINT, 0.0)
             # per-vertex 3x3 blocks: n n^T + w_pt I
             blocks = nn[:, :, None] * nn[:, None, :] + w_pt[:, None, None] * np.eye(3)
-            r = scan_v[idx] - v0                                        # target for d
+            r = scan.vertices[idx] - v0                                        # target for d
             rhs_v = np.einsum("kij,kj->ki", blocks, np.where(keep[:, None], r, 0.0)).ravel()
             rows = np.repeat(np.arange(3 * n).reshape(n, 3), 3, axis=1).ravel()
             cols = np.tile(np.arange(3 * n).reshape(n, 3), (1, 3)).ravel()
@@ -531,7 +564,6 @@ def register_scan(vertices, faces, template: Template, render: RenderFrontal, *,
     BadInput naming ``name`` if the scan is not a face, far too small, or
     cannot be brought within MAX_FIT_DISTANCE of its surface.
     """
-    from scipy.spatial import cKDTree
 
     scan_v, scan_f = check_scan(vertices, faces, name)
     colors = None
@@ -554,11 +586,12 @@ def register_scan(vertices, faces, template: Template, render: RenderFrontal, *,
     sv = scan_v @ to_tpl[:3, :3].T + to_tpl[:3, 3]
     lm_target = np.where(used[:, None], lm_scan @ to_tpl[:3, :3].T + to_tpl[:3, 3], 0.0)
     lm_weight = np.where(used, template.landmark_weights, 0.0)
-    sn = vertex_normals(sv, scan_f)
-    border = boundary_vertex_mask(scan_f, len(sv))
-    tree = cKDTree(sv)
-    v_pca = fit_pca(sv, sn, border, tree, lm_target, lm_weight, template)
-    v_reg = fit_nonrigid(v_pca, sv, sn, border, tree, lm_target, lm_weight, template)
+    surface = ScanSurface.of(sv, scan_f)
+    # vector-sized BLAS calls: threads only add synchronisation (and spin badly
+    # on shared cores: 10x slower measured), so the fit runs on one
+    with threadpool_limits(1, user_api="blas"):
+        v_pca = fit_pca(surface, lm_target, lm_weight, template)
+        v_reg = fit_nonrigid(v_pca, surface, lm_target, lm_weight, template)
 
     dist_m, outside = surface_distances(sv, v_reg, template.faces)
     inside = ~outside
@@ -584,3 +617,36 @@ def register_scan(vertices, faces, template: Template, render: RenderFrontal, *,
                         landmark_error=landmark_error, median_distance=median,
                         p95_distance=float(np.nanpercentile(dist, 95)), extent=extent,
                         coverage=float(inside.mean()), distances=dist)
+
+
+def synthetic_scan(vertices, faces, *, cut_fraction: float = 0.15, target_vertices: int = 10000,
+                   scale: float = 1000.0) -> tuple:
+    """A scan made from a face of the face set, for checking registration.
+
+    The top ``cut_fraction`` of the face's height (the forehead) is cut off,
+    the rest is subdivided once and decimated (fast_simplification) to about
+    ``target_vertices`` vertices -- another topology -- and scaled by ``scale``
+    (1000: millimetres).
+
+    Parameters
+    ----------
+    vertices : (n, 3) float, faces : (f, 3) int, a face in metres
+
+    Returns
+    -------
+    vertices : (m, 3) float64, faces : (t, 3) int64
+    """
+    import fast_simplification
+    import trimesh
+
+    from generators.faces.mask import clean_manifold
+
+    v = np.asarray(vertices, float)
+    f = np.asarray(faces, np.int64)
+    top = v[:, 1].max() - cut_fraction * np.ptp(v[:, 1])
+    kept = clean_manifold(f[(v[f][:, :, 1] < top).all(axis=1)], len(v))
+    used, local = np.unique(kept, return_inverse=True)
+    fine_v, fine_f = trimesh.remesh.subdivide(v[used], local.reshape(-1, 3))
+    reduction = float(np.clip(1.0 - target_vertices / len(fine_v), 0.0, 0.99))
+    out_v, out_f = fast_simplification.simplify(fine_v.astype(np.float32), fine_f.astype(np.int32), reduction)
+    return out_v.astype(np.float64) * scale, out_f.astype(np.int64)
