@@ -54,11 +54,15 @@ UNITS = {"metres": 1.0, "decimetres": 10.0, "centimetres": 100.0, "millimetres":
 UNIT_TOLERANCE = 0.3             # |log(scale / unit)| below this snaps the scale to the unit
 PCA_COMPONENTS = 120             # of the face set's ~200
 PCA_PRIOR = 1e-6                 # ridge weight on (a_k / sigma_k)^2, in m^2 of residual per unit score
-PCA_ITERATIONS = 6
-SIZE_SD = 0.1                    # prior spread of the global size factor around the unit's scale
-LANDMARK_WEIGHT = 4.0            # a landmark counts as this many surface pairs (per landmark)
+# A landmark counts as this many surface pairs, per PCA iteration: MediaPipe's
+# landmarks bring the template into the scan's basin, but they sit a few mm
+# apart on different faces, so the surface takes over (full weight throughout
+# slid the mask by ~2 mm and bent the extrapolated forehead by ~2 cm).
+PCA_LANDMARK_WEIGHTS = (4.0, 4.0, 1.0, 0.3, 0.1, 0.1)
+ICP_LANDMARK_WEIGHT = 0.1
 PAIR_MAX_DISTANCE = 0.01         # m: farther closest-point pairs are not used
 PAIR_MAX_TANGENTIAL = 1.5       # x the scan's mean edge length: farther sideways, a pair is off the scan's edge
+REVERSE_WEIGHT = 1.0             # scan -> model pairs against model -> scan pairs (keeps the fit from sliding)
 PAIR_MIN_NORMAL_DOT = 0.5        # pairs whose normals disagree more are not used
 POINT_TO_POINT = 0.1             # weight of the tangential (point-to-point) part against point-to-plane
 STIFFNESS = (30.0, 10.0, 3.0, 1.0, 0.3)   # membrane weights, relative to the mean pair weight
@@ -264,6 +268,15 @@ def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     return mask
 
 
+def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple:
+    """Weighted rotation and translation (R, t) minimising sum w |R source + t - target|^2."""
+    w = weights / weights.sum()
+    mu_s, mu_t = w @ source, w @ target
+    u, _, vt = np.linalg.svd((w[:, None] * (target - mu_t)).T @ (source - mu_s))
+    rot = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0]) @ vt
+    return rot, mu_t - rot @ mu_s
+
+
 def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple:
     """Weighted similarity (s, R, t) minimising sum w |s R source + t - target|^2 (det R = +1)."""
     w = weights / weights.sum()
@@ -427,6 +440,14 @@ class ScanSurface:
                    cKDTree(vertices), float(np.linalg.norm(e, axis=2).mean()))
 
 
+    def moved(self, rotation: np.ndarray, translation: np.ndarray) -> "ScanSurface":
+        """The surface after ``x -> rotation x + translation``."""
+        from scipy.spatial import cKDTree
+
+        v = self.vertices @ rotation.T + translation
+        return ScanSurface(v, self.normals @ rotation.T, self.border, cKDTree(v), self.spacing)
+
+
 def _pairs(model_v, model_n, scan: ScanSurface):
     """Closest scan vertex of each model vertex, kept if near, facing alike, not on
     the scan's border, and not off to the side of it: a model vertex beyond the
@@ -442,51 +463,93 @@ def _pairs(model_v, model_n, scan: ScanSurface):
     return idx, keep
 
 
+def _reverse_pairs(model_v, model_n, model_border, scan: ScanSurface):
+    """Nearest model vertex of each scan vertex, with the same tests as :func:`_pairs`
+    (the model's own open border excluded: scan parts beyond the mask, such
+    as a neck, ears or hair, find their nearest model vertex there).
+
+    Returns (scan indices (k,), model indices (k,), weight per pair): the
+    weights balance the two directions by their vertex counts."""
+    from scipy.spatial import cKDTree
+
+    dist, idx = cKDTree(model_v).query(scan.vertices)
+    mn = model_n[idx]
+    offset = scan.vertices - model_v[idx]
+    tangential = np.linalg.norm(offset - mn * (offset * mn).sum(axis=1, keepdims=True), axis=1)
+    keep = (dist < PAIR_MAX_DISTANCE) & ((mn * scan.normals).sum(axis=1) > PAIR_MIN_NORMAL_DOT)
+    keep &= ~model_border[idx] & ~scan.border & (tangential < PAIR_MAX_TANGENTIAL * scan.spacing)
+    j = np.flatnonzero(keep)
+    return j, idx[j], REVERSE_WEIGHT * len(model_v) / max(len(scan.vertices), 1)
+
+
 def fit_pca(scan: ScanSurface, lm_target, lm_weight, template: Template,
-            iterations: int = PCA_ITERATIONS) -> np.ndarray:
-    """Shape coefficients (and size) of the template fitted to the scan (template frame, metres).
+            landmark_weights=None) -> tuple:
+    """The template's shape coefficients fitted to the scan (template frame, metres).
 
-    Minimises, over ``x = (a, c, r)`` with ``v = mean + B a + c (mean - centroid) + R r``
-(``R``: translations and small rotations):
-    point-to-plane + POINT_TO_POINT point-to-point distances of kept pairs,
-    LANDMARK_WEIGHT x landmark distances, and PCA_PRIOR |a / sigma|^2.
+    Minimises, over the scores ``a`` of ``v = mean + B a``, one linear solve
+    per entry of ``landmark_weights`` (pairs found anew each time):
+    point-to-plane (both directions) + POINT_TO_POINT point-to-point
+    distances of the kept pairs, the entry x landmark distances, and
+    PCA_PRIOR |a / sigma|^2.  The population's faces are aligned without
+    scale, so size is one of the shape modes; free rigid or size terms were
+    tried and let the unseen forehead swing by centimetres.
 
-    Returns (n, 3) float64 vertices.
+    After each solve the scan is rigidly re-aligned onto the fit.
+
+    Returns
+    -------
+    vertices : (n, 3) float64
+    scan : ScanSurface, the scan re-aligned;  lm_target : (468, 3), likewise
+    transform : (4, 4) float64, the re-alignment (applied after the input frame)
     """
+    landmark_weights = PCA_LANDMARK_WEIGHTS if landmark_weights is None else landmark_weights
     mean = template.mean
     n = len(mean)
-    centred = mean - mean.mean(axis=0)
-    # shape modes, size, and the six (linearised) rigid motions the landmark alignment left over
-    rigid = [np.tile(np.eye(3)[d], (n, 1)).ravel() for d in range(3)]
-    rigid += [np.cross(np.eye(3)[d], centred).ravel() for d in range(3)]
-    basis = np.column_stack([template.components.T, centred.ravel()] + rigid)    # (3n, k+7)
-    prior = np.concatenate([1.0 / template.sigmas ** 2, [1.0 / SIZE_SD ** 2], np.zeros(6)]) * PCA_PRIOR
+    basis = np.ascontiguousarray(template.components.T)
+    prior = 1.0 / template.sigmas ** 2 * PCA_PRIOR
     lm = template.landmark_matrix
     lm_basis = np.stack([lm @ basis[d::3] for d in range(3)], axis=1)  # (468, 3, p)
     lm_mean = lm @ mean
     # the landmark and point-to-point normal equations are assembled once; each
     # iteration removes the rows of the vertices whose pairs were dropped
-    wl = LANDMARK_WEIGHT * lm_weight
-    lm_gram = np.einsum("l,ldp,ldq->pq", wl, lm_basis, lm_basis)
-    lm_rhs = np.einsum("l,ldp,ld->p", wl, lm_basis, lm_target - lm_mean)
+    lm_gram = np.einsum("l,ldp,ldq->pq", lm_weight, lm_basis, lm_basis)
     per_axis = [np.ascontiguousarray(basis[d::3]) for d in range(3)]   # (n, p) each
     full_gram = basis.T @ basis
+    model_border = boundary_vertex_mask(template.faces, n)
+    lm_model = template.landmark_matrix
+    transform = np.eye(4)
     v = mean
-    for _ in range(iterations):
+    for lm_w in landmark_weights:
         nrm = vertex_normals(v, template.faces)
         idx, keep = _pairs(v, nrm, scan)
+        sj, mi, wr = _reverse_pairs(v, nrm, model_border, scan)
+        rn, rr = scan.normals[sj], scan.vertices[sj] - mean[mi]
+        rev = sum(per_axis[d][mi] * rn[:, d:d + 1] for d in range(3))
         k, drop = np.flatnonzero(keep), np.flatnonzero(~keep)
         nn, r0 = scan.normals[idx[k]], scan.vertices[idx[k]] - mean[k]            # want basis x = r0
         rows = [b[k] for b in per_axis]
         plane = rows[0] * nn[:, :1] + rows[1] * nn[:, 1:2] + rows[2] * nn[:, 2:]
         dropped = np.concatenate([b[drop] for b in per_axis])
         gram = (plane.T @ plane + POINT_TO_POINT * (full_gram - dropped.T @ dropped)
-                + lm_gram + np.diag(prior))
-        rhs = (plane.T @ (nn * r0).sum(axis=1)
-               + POINT_TO_POINT * sum(rows[d].T @ r0[:, d] for d in range(3)) + lm_rhs)
+                + wr * rev.T @ rev + lm_w * lm_gram + np.diag(prior))
+        lm_rhs = np.einsum("l,ldp,ld->p", lm_weight, lm_basis, lm_target - lm_mean)
+        rhs = (plane.T @ (nn * r0).sum(axis=1) + wr * rev.T @ (rn * rr).sum(axis=1)
+               + POINT_TO_POINT * sum(rows[d].T @ r0[:, d] for d in range(3)) + lm_w * lm_rhs)
         x = np.linalg.solve(gram, rhs)
         v = mean + (basis @ x).reshape(n, 3)
-    return v
+        # the shape modes hold no rigid motion: re-align the scan onto the fit
+        # (weighted Kabsch over the pairs and landmarks), else a degree of
+        # pitch left by the landmarks is taken up as shape
+        src = np.concatenate([scan.vertices[idx[k]], lm_target])
+        dst = np.concatenate([v[k], lm_model @ v])
+        w = np.concatenate([np.ones(len(k)), lm_w * lm_weight])
+        rot, t = kabsch(src, dst, w)
+        scan = scan.moved(rot, t)
+        lm_target = lm_target @ rot.T + t
+        moved = np.eye(4)
+        moved[:3, :3], moved[:3, 3] = rot, t
+        transform = moved @ transform
+    return v, scan, lm_target, transform
 
 
 def fit_nonrigid(v0, scan: ScanSurface, lm_target, lm_weight, template: Template,
@@ -504,10 +567,11 @@ def fit_nonrigid(v0, scan: ScanSurface, lm_target, lm_weight, template: Template
     n = len(v0)
     lap = sp.kron(template.membrane(), sp.eye(3), format="csr")
     lm3 = sp.kron(template.landmark_matrix, sp.eye(3), format="csr")     # (3*468, 3n)
-    wl = np.repeat(LANDMARK_WEIGHT * lm_weight, 3)
+    wl = np.repeat(ICP_LANDMARK_WEIGHT * lm_weight, 3)
     lm_normal = (lm3.T @ sp.diags(wl) @ lm3).tocsr()
     lm_target_flat = lm_target.ravel()
     d = np.zeros(3 * n)
+    model_border = boundary_vertex_mask(template.faces, n)
     for alpha in stiffness:
         for _ in range(steps):
             v = v0 + d.reshape(n, 3)
@@ -518,7 +582,13 @@ def fit_nonrigid(v0, scan: ScanSurface, lm_target, lm_weight, template: Template
             # per-vertex 3x3 blocks: n n^T + w_pt I
             blocks = nn[:, :, None] * nn[:, None, :] + w_pt[:, None, None] * np.eye(3)
             r = scan.vertices[idx] - v0                                        # target for d
-            rhs_v = np.einsum("kij,kj->ki", blocks, np.where(keep[:, None], r, 0.0)).ravel()
+            rhs_v = np.einsum("kij,kj->ki", blocks, np.where(keep[:, None], r, 0.0))
+            # scan -> model pairs: point-to-plane on the scan's normal at the model vertex
+            sj, mi, wr = _reverse_pairs(v, nrm, model_border, scan)
+            rn = scan.normals[sj]
+            np.add.at(blocks, mi, wr * rn[:, :, None] * rn[:, None, :])
+            np.add.at(rhs_v, mi, wr * rn * ((scan.vertices[sj] - v0[mi]) * rn).sum(axis=1, keepdims=True))
+            rhs_v = rhs_v.ravel()
             rows = np.repeat(np.arange(3 * n).reshape(n, 3), 3, axis=1).ravel()
             cols = np.tile(np.arange(3 * n).reshape(n, 3), (1, 3)).ravel()
             data_mat = sp.csr_matrix((blocks.ravel(), (rows, cols)), shape=(3 * n, 3 * n))
@@ -590,7 +660,9 @@ def register_scan(vertices, faces, template: Template, render: RenderFrontal, *,
     # vector-sized BLAS calls: threads only add synchronisation (and spin badly
     # on shared cores: 10x slower measured), so the fit runs on one
     with threadpool_limits(1, user_api="blas"):
-        v_pca = fit_pca(surface, lm_target, lm_weight, template)
+        v_pca, surface, lm_target, realign = fit_pca(surface, lm_target, lm_weight, template)
+        to_tpl = realign @ to_tpl
+        sv = surface.vertices
         v_reg = fit_nonrigid(v_pca, surface, lm_target, lm_weight, template)
 
     dist_m, outside = surface_distances(sv, v_reg, template.faces)

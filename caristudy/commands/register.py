@@ -22,7 +22,7 @@ from caristudy_common.paths import writable_folder
 
 LANDMARK_RENDER_SIZE = 512   # px: the landmark detector's view of the scan
 SHEET_CELL = 256             # px per contact-sheet cell
-HEAT_RANGE_FRACTION = 0.01   # heat map saturates at this fraction of the scan's extent
+HEAT_RANGE_FRACTION = 0.005  # heat map saturates at this fraction of the scan's extent (the acceptance figure)
 REPORT_NAME = "registration.json"
 SHEET_NAME = "registration.png"
 
@@ -128,10 +128,10 @@ def register_folder(folder, out, *, progress=None) -> dict:
 
 
 def heat_colors(distance: np.ndarray, limit: float) -> np.ndarray:
-    """(m, 3) uint8: blue (0) -> red (>= limit); grey where NaN (outside the mask)."""
+    """(m, 3) uint8: white (0) -> yellow -> red (>= limit); blue-grey where NaN (outside the mask)."""
     t = np.clip(np.nan_to_num(distance, nan=0.0) / limit, 0.0, 1.0)
-    c = np.column_stack([t, 1.0 - np.abs(2.0 * t - 1.0), 1.0 - t])
-    c = np.where(np.isnan(distance)[:, None], 0.6, c)
+    c = np.column_stack([np.ones_like(t), np.clip(1.0 - t, 0.0, 1.0) ** 0.5, np.clip(1.0 - 2.0 * t, 0.0, 1.0)])
+    c = np.where(np.isnan(distance)[:, None], [0.55, 0.6, 0.7], c)
     return np.rint(c * 255).astype(np.uint8)
 
 
@@ -149,8 +149,8 @@ def contact_sheet(scans, results, faces, names):
             images += [renderer.render(sv, f, framing=framing, vertex_colors=colors),
                        renderer.render(reg.vertices, faces, framing=framing, vertex_colors=reg.colors),
                        renderer.render(sv, f, framing=framing, vertex_colors=heat)]
-            labels += [f"{name}: scan", f"registered (median {reg.median_distance / reg.extent:.2%})",
-                       f"distance, red >= {HEAT_RANGE_FRACTION:.0%} of size"]
+            labels += [f"{name}: scan", f"registered (median {reg.median_distance / reg.extent:.3%})",
+                       f"distance: white 0, red >= {HEAT_RANGE_FRACTION:.1%} of size"]
     return tile(images, labels, columns=3, cell=SHEET_CELL)
 
 
@@ -169,7 +169,7 @@ def register(folder, out):
     refused (exit 2, naming the file).
     """
     def show(name, row):
-        click.echo(json.dumps({"face": name, **row}))
+        click.echo(json.dumps({"face": name, **{k: v for k, v in row.items() if k != "scan_to_registered"}}))
 
     report = register_folder(folder, out, progress=show)
     click.echo(f"registered {len(report)} scans into {out} ({SHEET_NAME}, {REPORT_NAME})")
