@@ -17,15 +17,18 @@ set's template, so that the registered face is a member of the face set:
    template's landmarks onto the scan's; its scale gives the scan's unit
    (snapped to a known unit when it lies within :data:`UNIT_TOLERANCE`).  The
    scan is brought into the template's frame in metres.
-3. **PCA fit.**  Shape coefficients of the face set's principal components
-   (and a global size) are fitted to the landmarks and to point-to-plane
-   closest-point pairs, with a Gaussian prior (ridge on ``a_k / sigma_k``).
+3. **PCA fit.**  Scores of the face set's principal components are fitted
+   to the landmarks (their weight fading out over the iterations) and to
+   closest-point pairs in both directions (point-to-plane plus a little
+   point-to-point), with a Gaussian prior (ridge on ``a_k / sigma_k``); the
+   scan is rigidly re-aligned onto the fit after each solve.
 4. **Non-rigid ICP.**  A smooth displacement field (membrane energy on the
-   mesh graph, decreasing stiffness) pulls the PCA fit onto the scan.  Only
-   the template's vertices look for partners on the scan, and pairs that are
-   far, whose normals disagree or that land on the scan's open border are
-   dropped, so hair, ears, a neck or holes do not pull the mask: where the
-   scan has no data the displacement relaxes to the PCA fit (the prior).
+   mesh graph, decreasing stiffness) pulls the PCA fit onto the scan.
+   Pairs that are far, whose normals disagree, that land on the scan's open
+   border or off to its side are dropped, and scan vertices whose nearest
+   template vertex is on the mask's border pull nothing, so hair, ears, a
+   neck or holes do not pull the mask: where the scan has no data the
+   displacement relaxes to the PCA fit (the prior).
 
 The result is in the face set's frame and in metres; scan colours are
 transferred by nearest surface point.  Every step is deterministic.
@@ -53,7 +56,7 @@ UNITS = {"metres": 1.0, "decimetres": 10.0, "centimetres": 100.0, "millimetres":
          "inches": 1.0 / 0.0254}  # scan units per metre
 UNIT_TOLERANCE = 0.3             # |log(scale / unit)| below this snaps the scale to the unit
 PCA_COMPONENTS = 120             # of the face set's ~200
-PCA_PRIOR = 1e-6                 # ridge weight on (a_k / sigma_k)^2, in m^2 of residual per unit score
+PCA_PRIOR = 1e-6                 # m^2: a residual's noise variance, the ridge weight on (a_k / sigma_k)^2
 # A landmark counts as this many surface pairs, per PCA iteration: MediaPipe's
 # landmarks bring the template into the scan's basin, but they sit a few mm
 # apart on different faces, so the surface takes over (full weight throughout
@@ -70,7 +73,6 @@ ICP_STEPS_PER_STIFFNESS = 2
 CG_TOLERANCE = 1e-6              # relative residual of each displacement solve
 CG_MAX_ITERATIONS = 500
 DISPLACEMENT_DAMPING = 1e-4      # keeps the displacement system definite where nothing pulls
-COLOUR_MISSING = (200, 170, 150)  # colour of vertices with no scan colour nearby (never used when colours exist)
 
 
 @dataclass(frozen=True)
