@@ -105,6 +105,13 @@ def register_folder(folder, out, *, progress=None) -> dict:
     out = writable_folder(out)
     if out.resolve() == folder.resolve():
         raise BadInput(f"--out {out}: must differ from the scan folder")
+    # the output is loaded as a face set (every mesh in it): other meshes would join it
+    stale = sorted(p.name for p in out.iterdir()
+                   if p.suffix.lower() in MESH_SUFFIXES and not (p.suffix == ".ply" and p.stem in stems))
+    if stale:
+        raise BadInput(f"--out {out}: already holds other meshes ({', '.join(stale[:3])}"
+                       f"{', ...' if len(stale) > 3 else ''}), which would join the registered face set; "
+                       "use an empty folder")
     face_set, template = builtin_template()
     report, scans, results = {}, [], []
     with FrontalRenderer() as render:

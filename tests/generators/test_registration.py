@@ -121,6 +121,19 @@ def test_a_sphere_is_refused_naming_the_file(tmp_path):
     assert "ball.obj" in str(result.exception) and "not a face" in str(result.exception)
 
 
+def test_an_output_folder_with_other_meshes_is_refused(tmp_path):
+    import trimesh
+
+    from caristudy.commands.register import register
+
+    (tmp_path / "scans").mkdir()
+    trimesh.creation.icosphere(subdivisions=4).export(tmp_path / "scans" / "a.obj")
+    (tmp_path / "out").mkdir()
+    trimesh.creation.icosphere(subdivisions=1).export(tmp_path / "out" / "old.ply")
+    result = CliRunner().invoke(register, [str(tmp_path / "scans"), "--out", str(tmp_path / "out")])
+    assert isinstance(result.exception, BadInput) and "old.ply" in str(result.exception)
+
+
 def test_far_too_few_vertices_are_refused():
     import trimesh
 
