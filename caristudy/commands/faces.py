@@ -94,3 +94,7 @@ def _contact_sheet(vertices, faces, names, size):
 # `caristudy faces from-photo` lives with the photo pipeline (MediaPipe is imported only when it runs)
 from caristudy.commands.photo import from_photo  # noqa: E402
 faces.add_command(from_photo)
+
+# `caristudy faces register` brings scans of any topology into the built-in one
+from caristudy.commands.register import register  # noqa: E402
+faces.add_command(register)
