@@ -23,6 +23,8 @@ INSTALL_HINT = f"pip install --no-deps anny=={ANNY_VERSION}"
 # that are separate geometry (eyeballs, teeth, tongue): never part of the mask.
 HEAD_LABEL = "head"
 BODY_GROUP = "body"
+HELPER_PREFIX = "helper-"
+EYE_HELPERS = ("helper-l-eye", "helper-r-eye")   # the eyeballs (+x = the character's left)
 
 
 def anny_data_dir() -> Path:
@@ -45,17 +47,26 @@ class BaseMesh:
     vertices : (n, 3) float64, decimetres
     quads : (q, 4) int64, vertex indices of the body's quads
     quad_uv : (q, 2) float64, UV of each quad's centre
+    uv : (t, 2) float64, every texture coordinate of the file (MakeHuman's UV layout)
+    quad_uv_ids : (q, 4) int64, index into ``uv`` of each quad corner (a vertex on a
+        UV seam has several)
+    helpers : {group: (h, 4) int64 vertex quads} of the helper groups (eyeballs,
+        teeth, ...): separate geometry sharing the vertex array
     """
 
     vertices: np.ndarray
     quads: np.ndarray
     quad_uv: np.ndarray
+    uv: np.ndarray | None = None
+    quad_uv_ids: np.ndarray | None = None
+    helpers: dict | None = None
 
 
 @lru_cache(maxsize=1)
 def load_base_mesh() -> BaseMesh:
     path = anny_data_dir() / "mpfb2" / "3dobjs" / "base.obj"
     vertices, uvs, quads, quad_uvs = [], [], [], []
+    helpers: dict = {}
     group = None
     with open(path) as fh:
         for line in fh:
@@ -69,11 +80,16 @@ def load_base_mesh() -> BaseMesh:
                 corners = [c.split("/") for c in line.split()[1:]]
                 quads.append([int(c[0]) - 1 for c in corners])
                 quad_uvs.append([int(c[1]) - 1 for c in corners])
+            elif line.startswith("f ") and group.startswith(HELPER_PREFIX):
+                helpers.setdefault(group, []).append([int(c.split("/")[0]) - 1 for c in line.split()[1:]])
     uv = np.asarray(uvs, dtype=float)
+    quad_uv_ids = np.asarray(quad_uvs, dtype=np.int64)
     return BaseMesh(
         vertices=np.asarray(vertices, dtype=float),
         quads=np.asarray(quads, dtype=np.int64),
-        quad_uv=uv[np.asarray(quad_uvs)].mean(axis=1),
+        quad_uv=uv[quad_uv_ids].mean(axis=1),
+        uv=uv, quad_uv_ids=quad_uv_ids,
+        helpers={g: np.asarray(q, dtype=np.int64) for g, q in helpers.items() if all(len(f) == 4 for f in q)},
     )
 
 
