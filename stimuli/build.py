@@ -168,7 +168,7 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     workers = workers or min(os.cpu_count() or 1, DEFAULT_MAX_WORKERS)
     if workers < 1:
         raise BadInput(f"--workers must be at least 1, got {workers}")
-    names, inputs, triangles, sources, colors, face_set_spec, face_set_key = _identities(config)
+    names, inputs, triangles, sources, looks, face_set_spec, face_set_key = _identities(config)
     versions = code_versions()
     settings = config.render
     render_dict = settings.as_dict()
@@ -177,7 +177,7 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     for sub in (mf.IMAGES_DIR, mf.MESHES_DIR):
         (out / sub).mkdir(exist_ok=True)
 
-    color_keys = [None if c is None else hashlib.sha256(c.tobytes()).hexdigest() for c in colors]
+    color_keys = [_look_key(look) for look in looks]
     cells = _plan(config, names, inputs, sources, versions, face_set_key)
     by_identity: dict = {}
     for c in cells:
@@ -248,7 +248,7 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
                         bar.update(1)
                     else:
                         pending[pool.submit(worker.render, c.identity, c.method, c.vertices,
-                                            framing, colors[c.index])] = ("render", c)
+                                            framing, looks[c.index])] = ("render", c)
 
         schedule_ready()
         while pending:
@@ -296,17 +296,28 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
 # -- planning -----------------------------------------------------------------
 
 def _identities(config: BuildConfig):
-    """names, input vertices (n, v, 3), triangles, sources, per-identity vertex
-    colours (or None), face set spec for the workers, face set key."""
+    """names, input vertices (n, v, 3), triangles, sources, per-identity looks
+    (albedo and iris, see :func:`_look_key`), face set spec for the workers, face set key."""
+    textured = config.render.albedo == "textured"
     if config.faces is None:
         from generators.faces import load_face_model, study_faces
+        from generators.faces.eyes import iris_color
 
-        names, vertices, _ = study_faces(n=config.identities, seed=config.seed)
+        names, vertices, identities = study_faces(n=config.identities, seed=config.seed)
         triangles = load_face_model().faces
         sources = [f"built-in study identity {i + 1} (seed {config.seed})" for i in range(len(names))]
         spec, key = _population_spec(config, triangles, len(vertices[0]))
-        colors = [None] * len(names)  # one skin material
-        return names, np.asarray(vertices, float), np.asarray(triangles), sources, colors, spec, key
+        looks = []
+        for i, ident in enumerate(identities):
+            seed = _look_seed(config.seed, i)
+            look = {"iris": iris_color(ident.race, seed)}
+            if textured:
+                from generators.faces.albedo import identity_texture, mask_uv
+
+                look.update(texture=identity_texture(vertices[i], triangles, ident.race, ident.gender, seed),
+                            uv=mask_uv())
+            looks.append(look)
+        return names, np.asarray(vertices, float), np.asarray(triangles), sources, looks, spec, key
     from generators.faces import FaceSet
     from generators.faces.meshio import MESH_SUFFIXES
 
@@ -318,25 +329,52 @@ def _identities(config: BuildConfig):
     files = sorted(p for p in config.faces.iterdir() if p.suffix.lower() in MESH_SUFFIXES)[:n]
     names = [f"id{i + 1:02d}" for i in range(n)]
     sources = [str(f) for f in files]
-    colors = [_vertex_colors(f, fs.n_vertices) for f in files]
+    looks = [_mesh_look(f, fs.n_vertices) for f in files]
     spec, key = _population_spec(config, fs.faces, fs.n_vertices)
-    return names, fs.vertices[:n], np.asarray(fs.faces), sources, colors, spec, key
+    return names, fs.vertices[:n], np.asarray(fs.faces), sources, looks, spec, key
 
 
-def _vertex_colors(path: Path, n_vertices: int):
-    """(n, 3) uint8 vertex colours of a mesh file, or None when it has none.
+def _look_seed(seed: int, index: int) -> int:
+    """Seed of an identity's texture and iris (differs between identities and set seeds)."""
+    return int(seed) * 100_003 + index
 
-    A caricature keeps its input's vertex order, so the input's colours
-    (blurred by the cartoonization) colour every caricature of the identity.
+
+def _look_key(look: dict) -> str:
+    """Content hash of a look: ``vertex_colors`` (n, 3) uint8, ``texture`` (h, w, 3) uint8
+    with ``uv`` (n, 2), ``iris`` sRGB (any may be absent)."""
+    h = hashlib.sha256()
+    for name in ("vertex_colors", "texture", "uv", "iris"):
+        value = look.get(name)
+        h.update(name.encode())
+        if value is not None:
+            h.update(np.ascontiguousarray(value).tobytes())
+    return h.hexdigest()
+
+
+def _mesh_look(path: Path, n_vertices: int) -> dict:
+    """The albedo a mesh file carries: vertex colours, or a texture image with per-vertex UVs.
+
+    A caricature keeps its input's vertex order, so the input's colours or
+    texture (blurred by the cartoonization) colour every caricature of the identity.
+    A texture whose UVs do not give one coordinate per vertex (a UV seam splits
+    vertices) cannot follow the shared topology and is not used.
     """
     import trimesh
 
     mesh = trimesh.load(path, process=False, maintain_order=True, force="mesh")
     visual = getattr(mesh, "visual", None)
-    if getattr(visual, "kind", None) != "vertex":
-        return None
-    colors = np.asarray(visual.vertex_colors)[:, :3]
-    return colors.astype(np.uint8) if len(colors) == n_vertices else None
+    kind = getattr(visual, "kind", None)
+    if kind == "vertex":
+        colors = np.asarray(visual.vertex_colors)[:, :3]
+        return {"vertex_colors": colors.astype(np.uint8)} if len(colors) == n_vertices else {}
+    if kind == "texture":
+        uv = getattr(visual, "uv", None)
+        image = getattr(getattr(visual, "material", None), "image", None)
+        if image is None:
+            image = getattr(getattr(visual, "material", None), "baseColorTexture", None)
+        if uv is not None and image is not None and len(uv) == n_vertices:
+            return {"texture": np.asarray(image.convert("RGB")), "uv": np.asarray(uv, np.float64)}
+    return {}
 
 
 def _population_spec(config: BuildConfig, triangles, n_vertices):
@@ -525,6 +563,8 @@ def _salt(out: Path) -> str:
 
 # the stimuli modules that decide an image's pixels (part of the image cache key)
 RENDER_CODE = ("render.py", "cartoon.py", "strokes.py", "feature_lines.py")
+# and the generators' module that places the eyeballs (textures enter the key by content)
+RENDER_GENERATOR_CODE = ("faces/eyes.py",)
 
 
 @lru_cache(maxsize=1)
@@ -541,7 +581,8 @@ def code_versions() -> dict:
 
     gen_files = [p for p in (_PACKAGE_ROOT / "generators").rglob("*")
                  if p.is_file() and "__pycache__" not in p.parts and p.suffix in (".py", ".json", ".npz", ".gz")]
-    render_files = [_PACKAGE_ROOT / "stimuli" / name for name in RENDER_CODE]
+    render_files = [_PACKAGE_ROOT / "stimuli" / name for name in RENDER_CODE] + \
+        [_PACKAGE_ROOT / "generators" / name for name in RENDER_GENERATOR_CODE]
     gen, ren = digest(gen_files), digest(render_files)
     return {"generators": gen, "render": ren, "code_version": f"{__version__}+g{gen[:8]}.r{ren[:8]}"}
 

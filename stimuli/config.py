@@ -17,6 +17,8 @@ yaw = 30.0                 # degrees about the vertical axis (paper section 5.2)
 supersample = 1            # extra supersampling on top of the 4x MSAA
 background = [0.94, 0.94, 0.94]
 style = "shaded"           # or "sketch": Obaid et al.'s moment-based strokes (stimuli/strokes.py)
+albedo = "textured"        # per-identity textured masks (the paper's); "flat" = one skin colour
+eyes = false               # true: eyeballs behind the openings (beyond the paper, see docs/stimuli.md)
 
 [build.cartoon]            # paper section 3; `cartoon = false` turns it off
 blur = 0.012               # albedo blur sigma / bounding-box diagonal (textured or coloured meshes)
@@ -41,7 +43,7 @@ DEFAULT_IDENTITIES = 12
 MAX_IDENTITIES = 1000
 DEFAULT_METHODS = CONTRACT_METHODS
 BUILD_KEYS = {"identities", "seed", "faces", "population", "caricatures", "methods", "size", "yaw",
-              "supersample", "background", "skin", "cartoon", "params", "style"}
+              "supersample", "background", "skin", "cartoon", "params", "style", "albedo", "eyes"}
 CARTOON_KEYS = {"blur", "contrast"}
 
 
@@ -154,7 +156,9 @@ def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=No
         background=tuple(typed_value(build, "background", list, where, list(defaults.background))),
         skin=tuple(typed_value(build, "skin", list, where, list(defaults.skin))),
         cartoon=cartoon,
-        style=typed_value(build, "style", str, where, defaults.style))
+        style=typed_value(build, "style", str, where, defaults.style),
+        albedo=typed_value(build, "albedo", str, where, defaults.albedo),
+        eyes=typed_value(build, "eyes", bool, where, defaults.eyes))
     return BuildConfig(identities=n, seed=typed_value(build, "seed", int, where, 0), faces=faces,
                        population=folder("population"), caricatures=folder("caricatures"),
                        methods=methods, params={m: dict(v) for m, v in params.items()},

@@ -47,6 +47,7 @@ BACKGROUND_RGB = (0.94, 0.94, 0.94)
 FIELD_OF_VIEW_DEG = 25.0
 FRAME_MARGIN = 1.08  # padding around the group's silhouette: a grown caricature is never cropped
 ROUGHNESS = 0.65
+EYE_ROUGHNESS = 0.3   # a moist eye has a tighter highlight than skin
 # Fixed lights in camera coordinates: (direction towards the light, intensity).
 # The key comes from the upper right-front, the side the 30 degree view turns
 # the face to, so the front of the face is lit and the broad cheek falls into
@@ -64,6 +65,7 @@ SHEET_ROW_LABEL_WIDTH = 72   # px of its row-label strip
 
 
 RENDER_STYLES = ("shaded", "sketch")
+ALBEDO_STYLES = ("textured", "flat")   # per-identity texture (built-in faces) or one skin colour
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,9 @@ class RenderSettings:
     skin : sRGB floats of the material of untextured meshes
     cartoon : :class:`stimuli.cartoon.Cartoon` strengths (``Cartoon.off()`` to disable)
     style : "shaded" (the paper's look) or "sketch" (Obaid et al.'s strokes, stimuli.strokes and stimuli.feature_lines)
+    albedo : "textured" (the built-in faces' per-identity textures, the paper's textured
+        masks) or "flat" (one ``skin`` colour); meshes with their own colours keep them
+    eyes : draw eyeballs behind the eye openings (generators.faces.eyes; not in the paper)
     """
 
     size: int = DEFAULT_SIZE
@@ -86,9 +91,17 @@ class RenderSettings:
     skin: tuple = SKIN_RGB
     cartoon: Cartoon = field(default_factory=Cartoon)
     style: str = "shaded"
+    albedo: str = "textured"
+    eyes: bool = False
 
     def __post_init__(self):
         from caristudy_common.errors import BadInput
+
+        if self.albedo not in ALBEDO_STYLES:
+            raise BadInput(f"albedo must be one of {', '.join(ALBEDO_STYLES)}, got {self.albedo!r}")
+        if not isinstance(self.eyes, (bool, np.bool_)):
+            raise BadInput(f"eyes must be true or false, got {self.eyes!r}")
+        object.__setattr__(self, "eyes", bool(self.eyes))
 
         if self.style not in RENDER_STYLES:
             raise BadInput(f"render style must be one of {', '.join(RENDER_STYLES)}, got {self.style!r}")
@@ -279,7 +292,7 @@ class Renderer:
 
     def render(self, vertices, faces, *, yaw: float | None = None, framing: Framing | None = None,
                color=None, vertex_colors=None, texture=None, uv=None,
-               cartoon: Cartoon | None = None) -> np.ndarray:
+               cartoon: Cartoon | None = None, eyes: bool | None = None, iris=None) -> np.ndarray:
         """Render one mesh; returns a (size, size, 3) uint8 RGB image.
 
         Parameters
@@ -291,6 +304,9 @@ class Renderer:
         vertex_colors : (n, 3) or (n, 4) sRGB albedo (uint8 or floats in [0, 1])
         texture, uv : (h, w, 3) sRGB albedo image and (n, 2) texture coordinates
         cartoon : Cartoon strengths, default ``settings.cartoon``
+        eyes : draw eyeballs behind the eye openings (default ``settings.eyes``); the mask
+            needs two eye openings and a mouth opening (``generators.faces.eyes``)
+        iris : sRGB iris colour of the eyeballs (default dark brown)
         """
         pyrender = self._pyrender
         s = self.settings
@@ -334,12 +350,30 @@ class Renderer:
         self._scene.set_pose(self._camera, pose)
         self._camera.camera.znear = max(distance - framing.radius * 4.0, distance / 100.0)
         self._camera.camera.zfar = distance + framing.radius * 4.0
-        node = self._scene.add(pyrender.Mesh([primitive]))
+        primitives = [primitive]
+        if s.eyes if eyes is None else eyes:
+            primitives.append(self._eyeball_primitive(vertices, faces, framing, yaw, iris))
+        node = self._scene.add(pyrender.Mesh(primitives))
         try:
             color_img, _ = self._renderer.render(self._scene, flags=pyrender.RenderFlags.RGBA)
         finally:
             self._scene.remove_node(node)
         return _finish(color_img, s, cartoon)
+
+
+    def _eyeball_primitive(self, vertices, faces, framing, yaw, iris):
+        from generators.faces.eyes import DARK_IRIS, eyeballs
+
+        pyrender = self._pyrender
+        ev, ef, ec = eyeballs(vertices, faces, iris=DARK_IRIS if iris is None else iris)
+        rotated = (ev - np.asarray(framing.centre)) @ yaw_matrix(yaw).T
+        colors = np.column_stack([srgb_to_linear(ec), np.ones(len(ec))]).astype(np.float32)
+        material = pyrender.MetallicRoughnessMaterial(
+            baseColorFactor=(1.0, 1.0, 1.0, 1.0), metallicFactor=0.0, roughnessFactor=EYE_ROUGHNESS)
+        return pyrender.Primitive(
+            positions=rotated.astype(np.float32), normals=vertex_normals(rotated, ef).astype(np.float32),
+            indices=ef.astype(np.uint32), color_0=colors, material=material,
+            mode=pyrender.constants.GLTF.TRIANGLES)
 
 
 def _finish(rgba: np.ndarray, settings: RenderSettings, cartoon: Cartoon) -> np.ndarray:

@@ -87,8 +87,12 @@ def generate(method: str, vertices, params: dict) -> dict:
                 "error": f"{type(exc).__name__}: {exc} (at {Path(last.filename).name}:{last.lineno})"}
 
 
-def render(identity: str, method: str, vertices, framing, vertex_colors=None) -> dict:
+def render(identity: str, method: str, vertices, framing, look=None) -> dict:
     """Render one stimulus and write it under its blinded name.
+
+    ``look`` is the identity's albedo and iris (``vertex_colors``, or ``texture``
+    with ``uv``, and ``iris``; see ``stimuli.build._look_key``): every image of an
+    identity shares it, since caricatures keep the topology.
 
     Returns ``{"image_id", "file", "image_sha256"}``; the id is a keyed hash
     of the image, its identity and method, so that it reveals nothing without
@@ -108,8 +112,11 @@ def render(identity: str, method: str, vertices, framing, vertex_colors=None) ->
         seed = int.from_bytes(hashlib.sha256(f"{identity}/{method}".encode()).digest()[:4], "little")
         image = render_sketch(_STATE["renderer"], vertices, _STATE["faces"], seed=seed, framing=framing)
     else:
+        look = look or {}
         image = _STATE["renderer"].render(vertices, _STATE["faces"], framing=framing,
-                                          vertex_colors=vertex_colors)
+                                          vertex_colors=look.get("vertex_colors"),
+                                          texture=look.get("texture"), uv=look.get("uv"),
+                                          iris=look.get("iris"))
     rendered = _clock()
     buf = io.BytesIO()
     Image.fromarray(image).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
