@@ -7,7 +7,8 @@ are the ones kept), from:
 
 - **skin tone**: MakeHuman's three ethnic diffuse colours (its
   ``EthnicSkinBlender``: African, Asian, Caucasian) mixed by the identity's
-  ethnic proportions, as MakeHuman does;
+  ethnic proportions, as MakeHuman does, then a seeded individual shift (a
+  few percent lighter or darker, redder or yellower);
 - **structure**: anny's greyscale subsurface map (``textures/sss.png``),
   standardised over the face: where it is bright (lips, nose, cheeks,
   eyelids) the skin is a little redder and lighter, where it is dark (brow
@@ -63,6 +64,8 @@ SSS_CLIP = 2.5                     # standard deviations
 NOISE_SCALES_TEXELS = (10.0, 40.0)
 NOISE_LIGHTNESS = 0.025
 NOISE_REDNESS = 0.02
+INDIVIDUAL_LIGHTNESS_SD = 0.06    # people of one ethnic mix differ in tone too (seeded, per identity)
+INDIVIDUAL_REDNESS_SD = 0.03
 NOISE_COARSENING = 2.5             # noise is drawn on a grid this many times finer than its sigma
 # brow band, in units of the eye opening's width (measured from its centre)
 BROW_MEDIAL, BROW_LATERAL = 0.55, 0.65    # how far it reaches towards the nose / the temple
@@ -270,7 +273,8 @@ def identity_texture(vertices: np.ndarray, faces: np.ndarray, race, gender: floa
     maps = albedo_maps()
     rng = np.random.default_rng([seed, 17])
     t = TEXTURE_SIZE
-    skin = skin_tone(race)
+    skin = skin_tone(race) * (1 + INDIVIDUAL_LIGHTNESS_SD * rng.standard_normal())
+    skin = np.clip(skin * (1 + INDIVIDUAL_REDNESS_SD * rng.standard_normal() * np.array([1.0, -0.3, -0.6])), 0, 1)
     hair = hair_tone(race, rng)
     arch = rng.uniform(*BROW_ARCH)
     density = rng.uniform(*BROW_DENSITY)
