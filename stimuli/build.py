@@ -301,22 +301,13 @@ def _identities(config: BuildConfig):
     textured = config.render.albedo == "textured"
     if config.faces is None:
         from generators.faces import load_face_model, study_faces
-        from generators.faces.eyes import iris_color
 
         names, vertices, identities = study_faces(n=config.identities, seed=config.seed)
         triangles = load_face_model().faces
         sources = [f"built-in study identity {i + 1} (seed {config.seed})" for i in range(len(names))]
         spec, key = _population_spec(config, triangles, len(vertices[0]))
-        looks = []
-        for i, ident in enumerate(identities):
-            seed = _look_seed(config.seed, i)
-            look = {"iris": iris_color(ident.race, seed)}
-            if textured:
-                from generators.faces.albedo import identity_texture, mask_uv
-
-                look.update(texture=identity_texture(vertices[i], triangles, ident.race, ident.gender, seed),
-                            uv=mask_uv())
-            looks.append(look)
+        looks = [builtin_look(vertices[i], triangles, ident, _look_seed(config.seed, i), textured=textured)
+                 for i, ident in enumerate(identities)]
         return names, np.asarray(vertices, float), np.asarray(triangles), sources, looks, spec, key
     from generators.faces import FaceSet
     from generators.faces.meshio import MESH_SUFFIXES
@@ -332,6 +323,26 @@ def _identities(config: BuildConfig):
     looks = [_mesh_look(f, fs.n_vertices) for f in files]
     spec, key = _population_spec(config, fs.faces, fs.n_vertices)
     return names, fs.vertices[:n], np.asarray(fs.faces), sources, looks, spec, key
+
+
+def builtin_look(vertices, triangles, identity, seed: int, *, textured: bool = True) -> dict:
+    """The look of a built-in identity: its albedo texture (unless flat) and iris colour.
+
+    Parameters
+    ----------
+    vertices : (n, 3) the identity's mask; triangles : the built-in triangles
+    identity : generators.faces.sampling.Identity (ethnic mix and gender)
+    seed : :func:`_look_seed` of the set's seed and the identity's index
+    """
+    from generators.faces.eyes import iris_color
+
+    look = {"iris": iris_color(identity.race, seed)}
+    if textured:
+        from generators.faces.albedo import identity_texture, mask_uv
+
+        look.update(texture=identity_texture(vertices, triangles, identity.race, identity.gender, seed),
+                    uv=mask_uv())
+    return look
 
 
 def _look_seed(seed: int, index: int) -> int:

@@ -9,8 +9,9 @@ less realistic and more graphic; it applies both to every image of the study.
   as diffusion over the mesh graph for vertex colours and as an image blur of
   the texture (converted with the mesh's texel density).
 - Every image gets an S-shaped contrast curve on the shaded face (never on the
-  background): untextured meshes, such as the built-in set with its single
-  skin material, only get this step.
+  background).  The built-in faces are textured (``generators.faces.albedo``),
+  so both steps apply to them; with ``albedo = "flat"`` (one skin colour) only
+  the contrast step does.
 """
 from __future__ import annotations
 

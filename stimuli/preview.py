@@ -28,11 +28,22 @@ TURNTABLE_SWEEP_DEG = 60.0
 TURNTABLE_FPS = 12
 
 
-def load_inputs(inputs, *, method=None, params=None, seed: int = 0):
-    """Meshes for previews: ``[(label, vertices)]`` and the shared triangles.
+class PreviewMesh(tuple):
+    """``(label, vertices)`` with the identity's ``look`` (albedo and iris, or None) attached."""
+
+    def __new__(cls, label, vertices, look=None):
+        obj = super().__new__(cls, (label, vertices))
+        obj.look = look
+        return obj
+
+
+def load_inputs(inputs, *, method=None, params=None, seed: int = 0, textured: bool = True):
+    """Meshes for previews: ``[(label, vertices)]`` (:class:`PreviewMesh`) and the shared triangles.
 
     ``inputs`` are mesh paths or built-in identity ids; with ``method`` each is
-    caricatured first (``generators.caricaturize``).
+    caricatured first (``generators.caricaturize``).  Built-in identities carry
+    the look their stimuli have (texture unless ``textured`` is false, iris); a
+    mesh file carries its vertex colours or texture, if any.
     """
     if not inputs:
         raise BadInput("give at least one mesh file or identity id (id01 ...)")
@@ -47,26 +58,32 @@ def load_inputs(inputs, *, method=None, params=None, seed: int = 0):
                 index = max(int(IDENTITY_ID.match(str(i)).group(1)) for i in inputs if IDENTITY_ID.match(str(i)))
                 if not 1 <= index <= MAX_IDENTITIES:
                     raise BadInput(f"{item}: built-in identities are id01 ... id{MAX_IDENTITIES}")
-                names, vertices, _ = study_faces(n=index, seed=seed)
-                builtin = (dict(zip(names, vertices)), load_face_model().faces)
+                names, vertices, identities = study_faces(n=index, seed=seed)
+                builtin = ({n: (v, ident, i) for i, (n, v, ident) in enumerate(zip(names, vertices, identities))},
+                           load_face_model().faces)
             if item not in builtin[0]:
                 raise BadInput(f"{item}: not a built-in identity (id01 ... id{len(builtin[0]):02d})")
-            v, f = builtin[0][item], builtin[1]
+            (v, ident, i), f = builtin[0][item], builtin[1]
+            from stimuli.build import _look_seed, builtin_look
+
+            look = builtin_look(v, f, ident, _look_seed(seed, i), textured=textured)
         else:
             from generators.faces import read_mesh
+            from stimuli.build import _mesh_look
 
             v, f = read_mesh(item)
+            look = _mesh_look(Path(item), len(v))
         if triangles is not None and not np.array_equal(f, triangles):
             raise BadInput(f"{item}: its triangles differ from the first input's (previews share one topology)")
         triangles = np.asarray(f)
-        meshes.append((Path(str(item)).stem, np.asarray(v, float)))
+        meshes.append(PreviewMesh(Path(str(item)).stem, np.asarray(v, float), look))
     if method:
         from generators import caricaturize
         from stimuli.methods import resolve_params
 
         p = resolve_params(method, dict(params or {}))
-        meshes = [(f"{label} {method}", np.asarray(caricaturize(method, v, **p), float))
-                  for label, v in meshes]
+        meshes = [PreviewMesh(f"{m[0]} {method}", np.asarray(caricaturize(method, m[1], **p), float),
+                              m.look) for m in meshes]
     return meshes, triangles
 
 
@@ -83,10 +100,17 @@ def render_views(meshes, triangles, *, views=("study",), settings: RenderSetting
     with Renderer(settings=settings) as renderer:
         for view in views:
             yaw = settings.yaw if VIEWS[view] is None else VIEWS[view]
-            framing = Framing.of(*(v for _, v in meshes), yaw=yaw)
-            for label, v in meshes:
-                out.append((f"{label} {view}", renderer.render(v, triangles, yaw=yaw, framing=framing)))
+            framing = Framing.of(*(m[1] for m in meshes), yaw=yaw)
+            for m in meshes:
+                out.append((f"{m[0]} {view}", renderer.render(m[1], triangles, yaw=yaw, framing=framing,
+                                                              **_look_args(getattr(m, "look", None)))))
     return out
+
+
+def _look_args(look) -> dict:
+    """Renderer.render keywords of a look (see ``stimuli.build.builtin_look``)."""
+    look = look or {}
+    return {k: look.get(k) for k in ("vertex_colors", "texture", "uv", "iris")}
 
 
 def save_views(images, path) -> Path:
@@ -107,8 +131,11 @@ def save_views(images, path) -> Path:
 
 
 def turntable_frames(vertices, triangles, *, frames: int = TURNTABLE_FRAMES,
-                     sweep: float = TURNTABLE_SWEEP_DEG, settings: RenderSettings | None = None):
+                     sweep: float = TURNTABLE_SWEEP_DEG, settings: RenderSettings | None = None,
+                     look: dict | None = None):
     """Images of a yaw sweep from -sweep to +sweep and back (a seamless loop).
+
+    ``look`` is the mesh's albedo and iris (``PreviewMesh.look``); without it the mesh is flat.
 
     The framing is fitted over every yaw of the sweep, so the face keeps its
     size and never leaves the frame.
@@ -122,7 +149,8 @@ def turntable_frames(vertices, triangles, *, frames: int = TURNTABLE_FRAMES,
     yaws = np.concatenate([forward, forward[-2:0:-1]])[:frames]
     framing = Framing.of(vertices, yaws=yaws)
     with Renderer(settings=settings or RenderSettings()) as renderer:
-        return [renderer.render(vertices, triangles, yaw=float(a), framing=framing) for a in yaws]
+        return [renderer.render(vertices, triangles, yaw=float(a), framing=framing, **_look_args(look))
+                for a in yaws]
 
 
 def save_turntable(frames, path, fps: int = TURNTABLE_FPS) -> Path:

@@ -132,5 +132,5 @@ def turntable(input_mesh, out, frames, sweep, fps, size, method, assignments, no
 
     meshes, triangles = load_inputs([input_mesh], method=method, params=_params(assignments))
     images = turntable_frames(meshes[0][1], triangles, frames=frames, sweep=sweep,
-                              settings=_settings(size, no_cartoon))
+                              settings=_settings(size, no_cartoon), look=getattr(meshes[0], "look", None))
     click.echo(f"wrote {save_turntable(images, out, fps=fps)} ({len(images)} frames)")
