@@ -169,6 +169,8 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     if workers < 1:
         raise BadInput(f"--workers must be at least 1, got {workers}")
     names, inputs, triangles, sources, looks, face_set_spec, face_set_key = _identities(config)
+    if config.render.eyes and config.render.style == "shaded":
+        _check_eye_openings(inputs[0], triangles, config.source)
     versions = code_versions()
     settings = config.render
     render_dict = settings.as_dict()
@@ -323,6 +325,16 @@ def _identities(config: BuildConfig):
     looks = [_mesh_look(f, fs.n_vertices) for f in files]
     spec, key = _population_spec(config, fs.faces, fs.n_vertices)
     return names, fs.vertices[:n], np.asarray(fs.faces), sources, looks, spec, key
+
+
+def _check_eye_openings(vertices, triangles, where: str) -> None:
+    """``eyes = true`` needs two eye openings and a mouth opening in the masks."""
+    from generators.faces.eyes import eyeballs
+
+    try:
+        eyeballs(vertices, triangles)
+    except BadInput as exc:
+        raise BadInput(f"{where}: eyes = true, but the faces cannot hold eyes: {exc}") from None
 
 
 def builtin_look(vertices, triangles, identity, seed: int, *, textured: bool = True) -> dict:

@@ -199,7 +199,8 @@ def openings(faces: np.ndarray, vertices: np.ndarray):
     loops = _loops_of(hashlib.sha1(np.ascontiguousarray(faces, np.int64).tobytes()).hexdigest(), faces)
     if len(loops) < 4:
         from caristudy_common.errors import BadInput
-        raise BadInput(f"the mask has {len(loops) - 1} openings; eyes and mouth need 3")
+        raise BadInput(f"the mask has {len(loops) - 1} inner boundary loops; the eyes and the "
+                       "mouth need 3 openings")
     inner = sorted(loops[1:4], key=lambda l: vertices[l, 1].mean())
     eyes = sorted(inner[1:], key=lambda l: vertices[l, 0].mean(), reverse=True)
     return loops[0], eyes, inner[0]

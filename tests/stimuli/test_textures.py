@@ -3,6 +3,7 @@ differ between identities, the flat option, eyes as an option, user textures kep
 from __future__ import annotations
 
 import csv
+import json
 
 import numpy as np
 import pytest
@@ -110,3 +111,17 @@ def test_a_user_obj_texture_is_kept(tmp_path):
     assert not build_set(cfg, tmp_path / "set", workers=1, progress=False).failures
     px = face_pixels(_originals(tmp_path / "set")[0])
     assert np.median(px[:, 1]) > 1.5 * np.median(px[:, 0])   # green, not skin
+
+
+def test_eyes_on_faces_without_openings_are_refused(tmp_path):
+    import trimesh
+
+    folder = tmp_path / "blobs"
+    folder.mkdir()
+    for i in range(2):
+        trimesh.creation.icosphere(subdivisions=2, radius=0.1 + 0.01 * i).export(folder / f"b{i}.ply")
+    # region weights given, so the face set loads; it has no openings for eyes
+    (folder / "faceset.json").write_text(json.dumps({"regions": [[0, 0, 0, 1]] * 162, "border": []}))
+    cfg = config_from_dict({"methods": [], "size": 64, "faces": str(folder), "eyes": True})
+    with pytest.raises(BadInput, match="eyes = true"):
+        build_set(cfg, tmp_path / "set", workers=1, progress=False)
