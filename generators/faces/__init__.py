@@ -10,6 +10,8 @@ builtin_population, builtin_caricatures
 study_faces(n=12, seed=0)       -- the study's identities: names, vertices, parameters
 load_face_model()               -- the linear anny mask model behind them
 read_mesh, write_mesh           -- PLY/OBJ without vertex reordering
+albedo.identity_texture, albedo.mask_uv -- per-identity albedo textures of the built-in mask
+eyes.eyeballs                   -- eyeballs placed behind a mask's eye openings
 """
 from generators.faces.face_model import REGION_NAMES, load_face_model
 from generators.faces.builtin_sets import builtin_caricatures, builtin_population, default_face_set, study_faces
