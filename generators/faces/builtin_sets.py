@@ -9,7 +9,7 @@ import numpy as np
 from tqdm import tqdm
 
 from caristudy_common.paths import cache_dir
-from generators.faces import face_model, sampling
+from generators.faces import albedo, face_model, sampling
 from generators.faces.faceset import FaceSet
 
 POPULATION_SIZE = 1000
@@ -43,7 +43,8 @@ def builtin_caricatures(n: int = CARICATURE_SET_SIZE, seed: int = CARICATURE_SEE
     coarse = _coarse_cached("caricatures", n, seed,
                             lambda m: sampling.sample_caricatures(m, n, seed)[0])
     return FaceSet(model.fine(coarse), model.faces, model.regions, model.border,
-                   tuple(f"caricature{i:04d}" for i in range(n)), description=CARICATURE_DESCRIPTION)
+                   tuple(f"caricature{i:04d}" for i in range(n)), description=CARICATURE_DESCRIPTION,
+                   uv=albedo.mask_uv())
 
 
 def builtin_population(n: int = POPULATION_SIZE, seed: int = POPULATION_SEED,
@@ -55,7 +56,8 @@ def builtin_population(n: int = POPULATION_SIZE, seed: int = POPULATION_SEED,
     return FaceSet(model.fine(coarse), model.faces, model.regions, model.border,
                    tuple(f"face{i:04d}" for i in range(n)), car,
                    description=f"built-in population of {n} identities sampled from anny "
-                               f"{face_model.anny_data.ANNY_VERSION} (seed {seed})")
+                               f"{face_model.anny_data.ANNY_VERSION} (seed {seed})",
+                   uv=albedo.mask_uv())
 
 
 @lru_cache(maxsize=1)

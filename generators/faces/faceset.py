@@ -84,6 +84,8 @@ class FaceSet:
     names : tuple of m str
     caricatures : FaceSet or None, a caricature set in the same topology
     description : str, where the set comes from
+    uv : (n, 2) float64 or None, texture coordinates shared by every member (the
+        built-in sets: MakeHuman's UV layout, see ``generators.faces.albedo``)
     """
 
     vertices: np.ndarray
@@ -93,6 +95,7 @@ class FaceSet:
     names: tuple = ()
     caricatures: "FaceSet | None" = None
     description: str = ""
+    uv: np.ndarray | None = None
     _stats: dict = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self):
@@ -105,6 +108,8 @@ class FaceSet:
         border = np.asarray(self.border)
         if border.size and (border.min() < 0 or border.max() >= n):
             raise BadInput(f"border indices must lie in [0, {n}), got {border.min()}..{border.max()}")
+        if self.uv is not None and np.shape(self.uv) != (n, 2):
+            raise BadInput(f"texture coordinates must have shape ({n}, 2), got {np.shape(self.uv)}")
         if not self.names:
             object.__setattr__(self, "names", tuple(f"face{i:04d}" for i in range(m)))
         if self.caricatures is not None:
@@ -148,7 +153,7 @@ class FaceSet:
 
     def with_caricatures(self, caricatures: "FaceSet") -> "FaceSet":
         return FaceSet(self.vertices, self.faces, self.regions, self.border, self.names,
-                       caricatures, self.description)
+                       caricatures, self.description, self.uv)
 
     @classmethod
     def from_folder(cls, path, *, caricatures=None, description: str | None = None) -> "FaceSet":

@@ -99,3 +99,15 @@ def test_iris_is_dark_for_african_and_asian_mixes():
     assert eyes.iris_color([0, 1, 0], 5) == pytest.approx(eyes.DARK_IRIS)
     lights = {eyes.iris_color([0, 0, 1], s) for s in range(20)}
     assert len(lights) > 1
+
+
+def test_builtin_face_sets_carry_the_mask_uv():
+    from caristudy_common.errors import BadInput
+    from generators.faces import FaceSet, default_face_set
+
+    fs = default_face_set()
+    np.testing.assert_array_equal(fs.uv, albedo.mask_uv())
+    np.testing.assert_array_equal(fs.caricatures.uv, fs.uv)
+    assert fs.with_caricatures(fs.caricatures).uv is fs.uv
+    with pytest.raises(BadInput, match="texture coordinates"):
+        FaceSet(fs.vertices[:2], fs.faces, fs.regions, fs.border, uv=fs.uv[:10])
