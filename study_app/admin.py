@@ -28,7 +28,7 @@ from .db import read_transaction, write_transaction
 from .export import TABLES, load_tables
 from .models import (answers, likert_values, login_failures, participants, rank_values,
                      trial_items, trials)
-from .service import utcnow
+from .protocol import utcnow
 
 bp = Blueprint("admin", __name__, url_prefix="/admin")
 SESSION_HOURS = 8
@@ -82,10 +82,10 @@ def login():
     error = None
     status = 200
     if request.method == "POST":
-        engine = _state().engine
+        db = _state().db
         address = (request.remote_addr or "?")[:64]
         since = utcnow() - timedelta(seconds=LOGIN_WINDOW_S)
-        with read_transaction(engine) as conn:
+        with read_transaction(db) as conn:
             failures = conn.execute(select(func.count()).select_from(login_failures).where(
                 login_failures.c.address == address, login_failures.c.at >= since)).scalar_one()
         if failures >= LOGIN_MAX_FAILURES:
@@ -98,12 +98,12 @@ def login():
             session["admin"] = True
             session["admin_at"] = utcnow().timestamp()
             csrf_token()
-            with write_transaction(engine) as conn:
+            with write_transaction(db) as conn:
                 conn.execute(delete(login_failures).where(login_failures.c.address == address))
             # only local paths, never an open redirect
             return redirect(nxt if nxt.startswith("/admin") else url_for("admin.dashboard"))
         else:
-            with write_transaction(engine) as conn:
+            with write_transaction(db) as conn:
                 conn.execute(insert(login_failures).values(address=address, at=utcnow()))
             error = "Wrong password." if hashed else "No admin password is set."
             status = 401
@@ -116,11 +116,11 @@ def logout():
     return redirect(url_for("admin.login"))
 
 
-def study_summary(engine, study) -> dict:
+def study_summary(db, study) -> dict:
     """Counts by status, dropped, median duration and per-page median times."""
     p = participants.c
     now = utcnow()
-    with read_transaction(engine) as conn:
+    with read_transaction(db) as conn:
         rows = conn.execute(select(p.status, p.started_at, p.completed_at, p.last_seen_at,
                                    p.flags).where(p.study == study.slug)).all()
         timing = conn.execute(
@@ -152,8 +152,8 @@ def study_summary(engine, study) -> dict:
 @bp.get("/")
 @login_required
 def dashboard():
-    engine = _state().engine
-    summaries = [study_summary(engine, s) for s in _state().studies.values()]
+    db = _state().db
+    summaries = [study_summary(db, s) for s in _state().studies.values()]
     return render_template("admin/dashboard.html", summaries=summaries, tables=TABLES)
 
 
@@ -161,7 +161,7 @@ def dashboard():
 @login_required
 def participant_list(slug):
     study = _study_or_404(slug)
-    with read_transaction(_state().engine) as conn:
+    with read_transaction(_state().db) as conn:
         rows = conn.execute(select(participants).where(participants.c.study == slug)
                             .order_by(participants.c.seq)).all()
     return render_template("admin/participants.html", study=study, rows=rows, now=utcnow(),
@@ -172,7 +172,7 @@ def participant_list(slug):
 @login_required
 def participant_detail(slug, public_id):
     study = _study_or_404(slug)
-    with read_transaction(_state().engine) as conn:
+    with read_transaction(_state().db) as conn:
         p = conn.execute(select(participants).where(participants.c.study == slug,
                                                     participants.c.public_id == public_id)).first()
         if p is None:
@@ -217,7 +217,7 @@ def set_status(slug, public_id):
     if new not in (COMPLETED, EXCLUDED):
         abort(400, f"status must be {COMPLETED} or {EXCLUDED}, got {new!r}")
     reason = (request.form.get("reason") or "").strip()[:200]
-    with write_transaction(_state().engine) as conn:
+    with write_transaction(_state().db) as conn:
         p = conn.execute(select(participants).where(participants.c.study == slug,
                                                     participants.c.public_id == public_id)).first()
         if p is None:
@@ -253,7 +253,7 @@ def download(name):
     slug = request.args.get("study") or None
     if slug is not None:
         _study_or_404(slug)
-    table = load_tables(_state().engine, include_all=request.args.get("all") == "1",
+    table = load_tables(_state().db, include_all=request.args.get("all") == "1",
                         study=slug)[name]
     buf = io.StringIO()
     table.to_csv(buf, index=False)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import gc
 import os
 import secrets
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from flask import Flask, Response, jsonify, render_template, request
@@ -28,9 +28,10 @@ from caristudy_common.errors import BadInput
 
 from .constants import (ADMIN_PASSWORD_ENV, ADMIN_PASSWORD_HASH_ENV, DATABASE_URL_ENV,
                         MAX_BODY_BYTES, MIGRATE_ENV, SECURE_COOKIES_ENV, STIMULI_ENV, STUDY_ENV)
-from .db import check_schema, make_engine, read_transaction, upgrade, write_transaction
+from .db import Database, check_schema, read_transaction, upgrade, write_transaction
+from .layout import LayoutCache
 from .models import settings
-from .service import ProtocolError
+from .protocol import ProtocolError
 from .study import Study, load_study
 
 SECRET_SETTING = "secret_key"
@@ -39,11 +40,19 @@ PASSWORD_SETTING = "admin_password_hash"
 
 @dataclass
 class AppState:
-    """What the blueprints need, kept in ``app.extensions["caristudy"]``."""
+    """What the blueprints need and every resource the app holds, kept in
+    ``app.extensions["caristudy"]``: the database (engine, SQLite write
+    lock, checkpoint thread, kept connections) and the layout cache.
+    ``close()`` (also :func:`close_app`) releases them."""
 
-    engine: object
+    db: Database
     studies: dict
     admin_hash_override: str | None = None
+    layouts: LayoutCache = field(default_factory=LayoutCache)
+
+    @property
+    def engine(self):
+        return self.db.engine
 
     def study(self, slug: str) -> Study | None:
         return self.studies.get(slug)
@@ -51,33 +60,45 @@ class AppState:
     def admin_hash(self) -> str | None:
         if self.admin_hash_override:
             return self.admin_hash_override
-        return get_setting(self.engine, PASSWORD_SETTING)
+        return get_setting(self.db, PASSWORD_SETTING)
+
+    def close(self) -> None:
+        self.layouts.clear()
+        self.db.close()
 
 
-def get_setting(engine, key: str) -> str | None:
-    with read_transaction(engine) as conn:
+def close_app(app: Flask) -> None:
+    """Release what :func:`create_app` opened (threads, files, connections)."""
+    state = app.extensions.get("caristudy")
+    if state is not None:
+        state.close()
+
+
+def get_setting(db, key: str) -> str | None:
+    """``db``: a :class:`~study_app.db.Database` or an engine."""
+    with read_transaction(db) as conn:
         return conn.execute(select(settings.c.value).where(settings.c.key == key)).scalar()
 
 
-def set_setting(engine, key: str, value: str) -> None:
-    with write_transaction(engine) as conn:
+def set_setting(db, key: str, value: str) -> None:
+    with write_transaction(db) as conn:
         if conn.execute(select(settings.c.key).where(settings.c.key == key)).first():
             conn.execute(settings.update().where(settings.c.key == key).values(value=value))
         else:
             conn.execute(insert(settings).values(key=key, value=value))
 
 
-def _shared_secret(engine) -> str:
+def _shared_secret(db) -> str:
     """One secret key for all server processes, kept in the database."""
-    value = get_setting(engine, SECRET_SETTING)
+    value = get_setting(db, SECRET_SETTING)
     if value:
         return value
     try:
-        with write_transaction(engine) as conn:
+        with write_transaction(db) as conn:
             conn.execute(insert(settings).values(key=SECRET_SETTING, value=secrets.token_hex(32)))
     except IntegrityError:
         pass  # another worker created it first
-    return get_setting(engine, SECRET_SETTING)
+    return get_setting(db, SECRET_SETTING)
 
 
 _FLAG_ENVS = (("SESSION_COOKIE_SECURE", SECURE_COOKIES_ENV), ("MIGRATE", MIGRATE_ENV))
@@ -197,21 +218,25 @@ def create_app(config: dict | None = None) -> Flask:
     app.json.sort_keys = False
     app.config.update({k: v for k, v in config.items()
                        if k not in ("STUDIES", "DATABASE_URL", "STIMULI")})
-    engine = make_engine(config.get("DATABASE_URL") or "study.db",
-                         sqlite_synchronous=config.get("SQLITE_SYNCHRONOUS", "NORMAL"))
-    if config.get("MIGRATE", True):
-        upgrade(engine)
-    else:
-        check_schema(engine)
-    studies = load_studies(config.get("STUDIES"), config.get("STIMULI"))
-    if not app.config.get("SECRET_KEY"):
-        app.config["SECRET_KEY"] = _shared_secret(engine)
+    db = Database.open(config.get("DATABASE_URL") or "study.db",
+                       sqlite_synchronous=config.get("SQLITE_SYNCHRONOUS", "NORMAL"))
+    try:
+        if config.get("MIGRATE", True):
+            upgrade(db.engine)
+        else:
+            check_schema(db.engine)
+        studies = load_studies(config.get("STUDIES"), config.get("STIMULI"))
+        if not app.config.get("SECRET_KEY"):
+            app.config["SECRET_KEY"] = _shared_secret(db)
+    except BaseException:
+        db.close()
+        raise
     override = config.get("ADMIN_PASSWORD_HASH") or os.environ.get(ADMIN_PASSWORD_HASH_ENV)
     if not override and os.environ.get(ADMIN_PASSWORD_ENV):
         from werkzeug.security import generate_password_hash
 
         override = generate_password_hash(os.environ[ADMIN_PASSWORD_ENV])
-    app.extensions["caristudy"] = AppState(engine=engine, studies=studies,
+    app.extensions["caristudy"] = AppState(db=db, studies=studies,
                                            admin_hash_override=override or None)
 
     from . import admin, participant

@@ -104,7 +104,8 @@ class _WriteLock:
     contention a writer sleeps long after the lock is free; ``flock`` hands
     the lock over at once.  One lock file next to the database serves all
     threads and processes; where ``fcntl`` is missing the busy handler stays.
-    Each process that writes also runs a :class:`_Checkpointer`.
+    Owned by a :class:`Database`, with its :class:`_Checkpointer`; ``close()``
+    closes the file descriptor and stops the checkpoint thread.
     """
 
     def __init__(self, path: str):
@@ -135,6 +136,13 @@ class _WriteLock:
             self.thread_lock.release()
         self.checkpointer.wrote()
 
+    def close(self) -> None:
+        self.checkpointer.stop()
+        with self.thread_lock:
+            if self.fd is not None and self.pid == os.getpid():
+                os.close(self.fd)
+            self.fd = self.pid = None
+
 
 class _Checkpointer:
     """WAL checkpoints of one SQLite file in a background thread.
@@ -145,8 +153,9 @@ class _Checkpointer:
     p99).  This thread runs ``PRAGMA wal_checkpoint(PASSIVE)`` every
     ``SQLITE_CHECKPOINT_INTERVAL_S`` instead, on its own connection, beside
     the writers; it ends after ``SQLITE_CHECKPOINT_IDLE_S`` without writes
-    (the next write starts it again), and if it cannot run, writers fall
-    back to checkpointing themselves past ``SQLITE_WAL_AUTOCHECKPOINT_PAGES``.
+    (the next write starts it again) or at ``stop()``, and if it cannot run,
+    writers fall back to checkpointing themselves past
+    ``SQLITE_WAL_AUTOCHECKPOINT_PAGES``.
     """
 
     def __init__(self, path: str):
@@ -156,17 +165,28 @@ class _Checkpointer:
         self.pid = None
         self.writes = 0
         self.last_write = 0.0
+        self.stopping = threading.Event()
 
     def wrote(self) -> None:
         self.writes += 1
         self.last_write = time.monotonic()
         if self.thread is None or self.pid != os.getpid():
             with self.lock:
+                if self.stopping.is_set():
+                    return
                 if self.thread is None or self.pid != os.getpid():  # none yet, or forked
                     self.pid = os.getpid()
                     self.thread = threading.Thread(target=self._run, daemon=True,
                                                    name=f"wal-checkpoint {self.path}")
                     self.thread.start()
+
+    def stop(self, timeout: float = SQLITE_BUSY_TIMEOUT_S) -> None:
+        """End the thread (after a last checkpoint) and start no other."""
+        with self.lock:
+            self.stopping.set()
+            thread = self.thread if self.pid == os.getpid() else None
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout)
 
     def _run(self) -> None:
         me = threading.current_thread()
@@ -179,38 +199,23 @@ class _Checkpointer:
             return  # left dead, not restarted: the writers' own checkpoints take over
         try:
             while True:
-                time.sleep(SQLITE_CHECKPOINT_INTERVAL_S)
+                stopping = self.stopping.wait(SQLITE_CHECKPOINT_INTERVAL_S)
                 with self.lock:
-                    if time.monotonic() - self.last_write > SQLITE_CHECKPOINT_IDLE_S:
-                        if self.thread is me:
-                            self.thread = None
-                        return
+                    idle = time.monotonic() - self.last_write > SQLITE_CHECKPOINT_IDLE_S
+                    if (idle or stopping) and self.thread is me:
+                        self.thread = None
                 if self.writes != done:
                     done = self.writes
                     try:
                         con.execute("PRAGMA wal_checkpoint(PASSIVE)")
                     except sqlite3.OperationalError:
                         pass  # busy (another process's checkpoint): the next round
+                if idle or stopping:
+                    return
         except sqlite3.Error:
             return  # left dead, as above
         finally:
             con.close()
-
-
-_WRITE_LOCKS: dict = {}
-
-
-def _write_lock(engine: Engine):
-    if engine.dialect.name != "sqlite":
-        return contextlib.nullcontext()
-    path = engine.url.database
-    lock = _WRITE_LOCKS.get(path)
-    if lock is None:
-        lock = _WRITE_LOCKS.setdefault(path, _WriteLock(path))
-    return lock
-
-
-_KEPT_LOCK = threading.Lock()
 
 
 class _KeptConnections:
@@ -221,28 +226,14 @@ class _KeptConnections:
     40 us, as much as an answer's own statements: a server thread instead
     keeps its connection between transactions.  An idle SQLite connection
     holds no lock and cannot go stale.  Connections of threads that ended are
-    closed when a new thread registers.  Kept on the engine itself (not in a
-    weak mapping, whose values would keep the engine alive), so they go when
-    the engine does.
+    closed when a new thread registers; ``close()`` closes them all.
     """
 
-    def __init__(self, engine: Engine, inherited=None):
+    def __init__(self, engine: Engine):
         self.engines = {False: engine, True: engine.execution_options(**{_IMMEDIATE: True})}
         self.by_thread: dict = {}
         self.lock = threading.Lock()
         self.pid = os.getpid()
-        # a forked child never touches (nor closes) its parent's connections
-        self.inherited = inherited
-
-    @staticmethod
-    def of(engine: Engine) -> "_KeptConnections":
-        kept = engine.__dict__.get("_caristudy_kept")
-        if kept is None or kept.pid != os.getpid():
-            with _KEPT_LOCK:
-                kept = engine.__dict__.get("_caristudy_kept")
-                if kept is None or kept.pid != os.getpid():
-                    kept = engine.__dict__["_caristudy_kept"] = _KeptConnections(engine, kept)
-        return kept
 
     def get(self, immediate: bool):
         """The thread's connection, or None when it is busy (a nested transaction)."""
@@ -269,13 +260,76 @@ class _KeptConnections:
                     del self.by_thread[key]
         conn.close()
 
+    def close(self) -> None:
+        with self.lock:
+            kept, self.by_thread = list(self.by_thread.values()), {}
+        if self.pid != os.getpid():
+            return  # a forked child never touches (nor closes) its parent's connections
+        for _, conn in kept:
+            conn.close()
+
+
+class Database:
+    """An engine and what a process keeps for it: for SQLite the write lock,
+    the checkpoint thread and the connections kept per thread.
+
+    The app owns one (``app.extensions["caristudy"].db``); ``close()`` stops
+    the checkpoint thread, closes the lock file and the kept connections and
+    disposes of the engine's pool.  A forked process builds its own kept
+    connections and lock descriptor on first use.
+    """
+
+    def __init__(self, engine: Engine):
+        self.engine = engine
+        self.sqlite = engine.dialect.name == "sqlite"
+        self.write_lock = _WriteLock(engine.url.database) if self.sqlite else None
+        self._kept = _KeptConnections(engine) if self.sqlite else None
+        self._kept_lock = threading.Lock()
+        self.closed = False
+
+    @classmethod
+    def open(cls, db, *, sqlite_synchronous: str = "NORMAL") -> "Database":
+        return cls(make_engine(db, sqlite_synchronous=sqlite_synchronous))
+
+    def kept(self) -> "_KeptConnections | None":
+        kept = self._kept
+        if kept is not None and kept.pid != os.getpid():
+            with self._kept_lock:
+                if self._kept.pid != os.getpid():  # forked: the parent's stay untouched
+                    self._kept = _KeptConnections(self.engine)
+                kept = self._kept
+        return kept
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        if self.write_lock is not None:
+            self.write_lock.close()
+        if self._kept is not None:
+            self._kept.close()
+        self.engine.dispose()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _engine_of(target) -> Engine:
+    return target.engine if isinstance(target, Database) else target
+
 
 @contextlib.contextmanager
-def _transaction(engine: Engine, immediate: bool):
-    kept = _KeptConnections.of(engine) if engine.dialect.name == "sqlite" else None
+def _transaction(target, immediate: bool):
+    kept = target.kept() if isinstance(target, Database) else None
     conn = kept.get(immediate) if kept is not None else None
-    if conn is None:  # PostgreSQL, or nested in another transaction of this thread: the pool
-        with (kept.engines[immediate] if kept else engine).connect() as conn, conn.begin():
+    if conn is None:  # PostgreSQL, a bare engine, or nested in another transaction: the pool
+        engine = _engine_of(target)
+        if immediate and engine.dialect.name == "sqlite":
+            engine = engine.execution_options(**{_IMMEDIATE: True})
+        with engine.connect() as conn, conn.begin():
             yield conn
         return
     try:
@@ -289,16 +343,23 @@ def _transaction(engine: Engine, immediate: bool):
 
 
 @contextlib.contextmanager
-def write_transaction(engine: Engine):
+def write_transaction(target):
     """A connection in a write transaction (``BEGIN IMMEDIATE`` on SQLite, after
-    taking the write lock), committed on success and rolled back on any exception."""
-    with _write_lock(engine), _transaction(engine, immediate=True) as conn:
+    taking the write lock), committed on success and rolled back on any exception.
+
+    ``target`` is a :class:`Database` (kept connections, write lock,
+    background checkpoints) or a bare engine (a one-off command: a pooled
+    connection; SQLite's busy handler queues it behind the servers' writers).
+    """
+    lock = target.write_lock if isinstance(target, Database) else None
+    with (lock or contextlib.nullcontext()), _transaction(target, immediate=True) as conn:
         yield conn
 
 
 @contextlib.contextmanager
-def read_transaction(engine: Engine):
-    with _transaction(engine, immediate=False) as conn:
+def read_transaction(target):
+    """A connection in a read transaction; ``target`` as for :func:`write_transaction`."""
+    with _transaction(target, immediate=False) as conn:
         yield conn
 
 

@@ -19,7 +19,7 @@ from caristudy_common import contract
 from caristudy_common.errors import BadInput
 
 from .constants import ATTENTION_STATEMENT, COMPLETED, LIKERT, RANKING
-from .db import check_schema, make_engine, read_transaction
+from .db import Database, check_schema, make_engine, read_transaction
 from .models import answers, likert_values, participants, rank_values, trial_items, trials
 
 RANKING_COLUMNS = list(contract.RANKINGS_COLUMNS)
@@ -37,8 +37,8 @@ def _iso(value):
         "%Y-%m-%dT%H:%M:%SZ")
 
 
-def _engine(db) -> Engine:
-    if isinstance(db, Engine):
+def _engine(db):
+    if isinstance(db, (Engine, Database)):
         return db
     engine = make_engine(db)
     check_schema(engine)
@@ -50,7 +50,7 @@ def load_tables(db, include_all: bool = False, study: str | None = None) -> dict
 
     Parameters
     ----------
-    db : SQLAlchemy URL, SQLite file path or Engine.
+    db : SQLAlchemy URL, SQLite file path, Engine or :class:`~study_app.db.Database`.
     include_all : also participants who are in progress, withdrawn or excluded.
     study : only this study slug (default: every study in the database).
 

@@ -11,9 +11,9 @@ from __future__ import annotations
 from flask import (Blueprint, abort, current_app, g, jsonify, make_response, redirect,
                    render_template, request, send_file, url_for)
 
-from . import service
+from . import protocol
 from .constants import GENDERS, LIKERT_LABELS, RECRUITER_PARAMS
-from .service import ProtocolError
+from .protocol import ProtocolError
 
 bp = Blueprint("participant", __name__, url_prefix="/s/<slug>")
 api = Blueprint("api", __name__, url_prefix="/s/<slug>/api")
@@ -78,7 +78,7 @@ def landing():
     token = request.cookies.get(_cookie_name())
     if token:
         try:
-            service.state(_state().engine, g.study, token)
+            protocol.state(_state(), g.study, token)
             return redirect(url_for(".run"))
         except ProtocolError:
             pass  # stale cookie: start afresh
@@ -93,7 +93,7 @@ def consent():
         # nothing is stored for a participant who declines
         return render_template("declined.html", study=g.study)
     try:
-        result = service.enrol(_state().engine, g.study, params,
+        result = protocol.enrol(_state(), g.study, params,
                                request.headers.get("User-Agent", ""))
     except ProtocolError as exc:
         return render_template("error.html", code=exc.status, message=exc.message), exc.status
@@ -112,14 +112,14 @@ def run():
 def done():
     token = request.cookies.get(_cookie_name())
     try:
-        st = service.state(_state().engine, g.study, token)
+        st = protocol.state(_state(), g.study, token)
     except ProtocolError:
         return redirect(url_for(".landing"))
     if st["phase"] == "withdrawn":
         return render_template("withdrawn.html", study=g.study)
     if st["phase"] != "done":
         return redirect(url_for(".run"))
-    info = service.completion(_state().engine, g.study, token)
+    info = protocol.completion(_state(), g.study, token)
     return render_template("debrief.html", study=g.study, info=info)
 
 
@@ -145,35 +145,35 @@ def api_enrol():
     params = data.get("params") or {}
     if not isinstance(params, dict):
         raise ProtocolError(400, "'params' must be an object of recruiter query parameters")
-    result = service.enrol(_state().engine, g.study, params,
+    result = protocol.enrol(_state(), g.study, params,
                            request.headers.get("User-Agent", ""), _image_url())
     return _set_token(make_response(jsonify(result), 201), result["token"])
 
 
 @api.get("/state")
 def api_state():
-    return jsonify(service.state(_state().engine, g.study, _token(), _image_url()))
+    return jsonify(protocol.state(_state(), g.study, _token(), _image_url()))
 
 
 @api.post("/demographics")
 def api_demographics():
-    result = service.demographics(_state().engine, g.study, _token(), _body())
-    result["next"] = service.state(_state().engine, g.study, _token(), _image_url())
+    result = protocol.demographics(_state(), g.study, _token(), _body())
+    result["next"] = protocol.state(_state(), g.study, _token(), _image_url())
     return jsonify(result), 201 if result["status"] == "stored" else 200
 
 
 @api.post("/answers")
 def api_answer():
     token = _token()
-    result = service.submit(_state().engine, g.study, token, _body(), _image_url())
+    result = protocol.submit(_state(), g.study, token, _body(), _image_url())
     return jsonify(result), 201 if result["status"] == "stored" else 200
 
 
 @api.post("/withdraw")
 def api_withdraw():
-    return jsonify(service.withdraw(_state().engine, g.study, _token()))
+    return jsonify(protocol.withdraw(_state(), g.study, _token()))
 
 
 @api.get("/completion")
 def api_completion():
-    return jsonify(service.completion(_state().engine, g.study, _token()))
+    return jsonify(protocol.completion(_state(), g.study, _token()))

@@ -1,11 +1,5 @@
 """The `caristudy` entry point: help works, bad usage exits 2."""
-import subprocess
-import sys
-
-
-def run(*args):
-    return subprocess.run([sys.executable, "-m", "caristudy.cli", *args],
-                          capture_output=True, text=True)
+from tests.helpers import run_cli as run
 
 
 def test_help_lists_itself():

@@ -8,9 +8,7 @@ import json
 import os
 import re
 import signal
-import socket
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -18,18 +16,12 @@ import pandas as pd
 import pytest
 import requests
 
+from tests.helpers import CLI, free_port
 from tests.study_app.test_browser import ARGS, CHROMIUM, Journey, consent_and_demographics, run_pages
 
-CLI = [sys.executable, "-m", "caristudy.cli"]
 SIZE = "160"
 pytestmark = [pytest.mark.slow, pytest.mark.browser,
               pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs /usr/bin/chromium")]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class DemoJourney(Journey):

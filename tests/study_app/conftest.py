@@ -6,6 +6,7 @@ import textwrap
 import pytest
 
 from study_app import create_app
+from study_app.app import close_app
 
 from .stimuli_factory import build_set
 
@@ -60,9 +61,23 @@ def db_path(tmp_path):
 
 
 @pytest.fixture
-def app(study_file, db_path):
-    return create_app({"DATABASE_URL": str(db_path), "STUDIES": [study_file],
-                       "TESTING": True, "SESSION_COOKIE_SECURE": False})
+def make_app():
+    """``create_app`` whose apps are closed (threads, files, connections) after the test."""
+    made = []
+
+    def make(config):
+        made.append(create_app(config))
+        return made[-1]
+
+    yield make
+    for app in made:
+        close_app(app)
+
+
+@pytest.fixture
+def app(study_file, db_path, make_app):
+    return make_app({"DATABASE_URL": str(db_path), "STUDIES": [study_file],
+                     "TESTING": True, "SESSION_COOKIE_SECURE": False})
 
 
 @pytest.fixture
@@ -83,7 +98,7 @@ def postgres_server():
     import tempfile
     from pathlib import Path
 
-    from .live import free_port
+    from tests.helpers import free_port
 
     if not Path(PG_BIN, "initdb").exists():
         pytest.skip(f"PostgreSQL binaries not found in {PG_BIN} (apt-get install postgresql)")

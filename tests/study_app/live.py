@@ -3,27 +3,21 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
-import sys
 import time
 import urllib.request
 from pathlib import Path
 
+from tests.helpers import CLI, free_port
+
 ROOT = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class LiveServer:
     def __init__(self, study, db, port=None, workers=2, threads=1, env=None):
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.cmd = [sys.executable, "-m", "caristudy.cli", "serve", "--study", str(study),
+        self.cmd = CLI + ["serve", "--study", str(study),
                     "--db", str(db), "--port", str(self.port), "--workers", str(workers),
                     "--threads", str(threads)]
         self.env = dict(os.environ, **(env or {}))

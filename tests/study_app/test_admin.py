@@ -3,14 +3,13 @@ from __future__ import annotations
 
 import io
 import re
-import subprocess
-import sys
 
 import pandas as pd
 import pytest
 from werkzeug.security import generate_password_hash
 
-from study_app import create_app, load_tables
+from study_app import load_tables
+from tests.helpers import run_cli
 
 from .helpers import Participant
 
@@ -18,9 +17,9 @@ PASSWORD = "s3cret-enough"
 
 
 @pytest.fixture
-def admin_app(study_file, db_path):
-    return create_app({"DATABASE_URL": str(db_path), "STUDIES": [study_file],
-                       "ADMIN_PASSWORD_HASH": generate_password_hash(PASSWORD)})
+def admin_app(study_file, db_path, make_app):
+    return make_app({"DATABASE_URL": str(db_path), "STUDIES": [study_file],
+                     "ADMIN_PASSWORD_HASH": generate_password_hash(PASSWORD)})
 
 
 def csrf_of(response):
@@ -98,12 +97,11 @@ def test_dashboard_participant_view_and_downloads(admin_app, db_path):
     assert len(load_tables(str(db_path))["rankings"]) == 60
 
 
-def test_set_password_command(study_file, db_path):
-    r = subprocess.run([sys.executable, "-m", "caristudy.cli", "admin", "set-password",
-                        "--db", str(db_path), "--password-stdin"], input="another-password\n",
-                       capture_output=True, text=True)
+def test_set_password_command(study_file, db_path, make_app):
+    r = run_cli("admin", "set-password", "--db", db_path, "--password-stdin",
+                input="another-password\n")
     assert r.returncode == 0, r.stderr
-    app = create_app({"DATABASE_URL": str(db_path), "STUDIES": [study_file]})
+    app = make_app({"DATABASE_URL": str(db_path), "STUDIES": [study_file]})
     c = app.test_client()
     assert login(c, "another-password").status_code == 302
     assert c.get("/admin/").status_code == 200

@@ -7,7 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from study_app import create_app, load_tables
+from study_app import load_tables
 from study_app.constants import METHODS
 
 from .conftest import write_study
@@ -270,10 +270,10 @@ def test_consent_form_sets_cookie_and_second_visit_resumes(client, db_path):
     assert table_counts(db_path)["participants"] == 1
 
 
-def test_second_visit_refused_when_configured(tmp_path, stimulus_dir):
+def test_second_visit_refused_when_configured(tmp_path, stimulus_dir, make_app):
     f = write_study(tmp_path, stimulus_dir, extra='repeat_visits = "refuse"')
-    app = create_app({"DATABASE_URL": str(tmp_path / "r.db"), "STUDIES": [f],
-                      "SESSION_COOKIE_SECURE": False})
+    app = make_app({"DATABASE_URL": str(tmp_path / "r.db"), "STUDIES": [f],
+                    "SESSION_COOKIE_SECURE": False})
     c = app.test_client()
     assert c.post("/s/pilot/api/participants", json={"consent": True, "params": {"workerId": "W1"}}).status_code == 201
     r = c.post("/s/pilot/api/participants", json={"consent": True, "params": {"workerId": "W1"}})
@@ -320,12 +320,12 @@ def test_images_are_blinded(client, stimulus_dir):
     assert client.get("/s/pilot/img/doesnotexist").status_code == 404
 
 
-def test_completion_code_and_redirect(tmp_path, stimulus_dir):
+def test_completion_code_and_redirect(tmp_path, stimulus_dir, make_app):
     f = write_study(tmp_path, stimulus_dir, attention=False, extra=(
         'completion_code = "C0DE42"\n'
         'redirect_url = "https://app.prolific.com/submissions/complete?cc={code}"'))
-    app = create_app({"DATABASE_URL": str(tmp_path / "c.db"), "STUDIES": [f],
-                      "SESSION_COOKIE_SECURE": False})
+    app = make_app({"DATABASE_URL": str(tmp_path / "c.db"), "STUDIES": [f],
+                    "SESSION_COOKIE_SECURE": False})
     c = app.test_client()
     p = Participant(c)
     p.complete()
@@ -371,11 +371,11 @@ def test_concurrent_copies_of_one_answer_store_one_row(app, db_path):
     assert table_counts(db_path)["answers"] == 1
 
 
-def test_two_studies_side_by_side(tmp_path, stimulus_dir):
+def test_two_studies_side_by_side(tmp_path, stimulus_dir, make_app):
     a = write_study(tmp_path, stimulus_dir, slug="pilot")
     b = write_study(tmp_path, stimulus_dir, slug="second", attention=False)
     db = tmp_path / "two.db"
-    app = create_app({"DATABASE_URL": str(db), "STUDIES": [a, b], "SESSION_COOKIE_SECURE": False})
+    app = make_app({"DATABASE_URL": str(db), "STUDIES": [a, b], "SESSION_COOKIE_SECURE": False})
     c = app.test_client()
     assert c.get("/api/studies").get_json() == {"studies": ["pilot", "second"]}
     p = Participant(app.test_client(), slug="pilot")

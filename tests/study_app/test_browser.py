@@ -14,6 +14,7 @@ from pathlib import Path
 import pytest
 
 from study_app import create_app, load_tables
+from study_app.app import close_app
 
 from .conftest import write_study
 from .stimuli_factory import manifest_methods
@@ -44,6 +45,7 @@ def server(tmp_path_factory, stimulus_dir):
     yield {"url": f"http://127.0.0.1:{httpd.server_port}", "db": db, "stimuli": stimulus_dir}
     httpd.shutdown()
     thread.join(5)
+    close_app(app)
 
 
 @pytest.fixture(scope="module")

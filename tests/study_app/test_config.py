@@ -16,6 +16,7 @@ from alembic.runtime.migration import MigrationContext
 from caristudy_common.errors import BadInput
 from study_app import load_stimulus_set, load_study, make_engine, upgrade
 from study_app.models import Base
+from tests.helpers import run_cli
 
 from .conftest import write_study
 from .helpers import Participant
@@ -24,8 +25,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def caristudy(*args, input=None):
-    return subprocess.run([sys.executable, "-m", "caristudy.cli", *args], capture_output=True,
-                          text=True, input=input, cwd=ROOT)
+    return run_cli(*args, input=input, cwd=ROOT)
 
 
 def test_example_study_file_parses(stimulus_dir):

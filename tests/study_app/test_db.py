@@ -14,13 +14,13 @@ from study_app import db
 
 @pytest.fixture
 def database(tmp_path, monkeypatch):
-    """(path, engine) of a fresh study database whose checkpoints run every 50 ms."""
+    """(path, Database) of a fresh study database whose checkpoints run every 50 ms."""
     monkeypatch.setattr(db, "SQLITE_CHECKPOINT_INTERVAL_S", 0.05)
     path = tmp_path / "study.db"
-    engine = db.make_engine(path)
-    db.upgrade(engine)
-    yield path, engine
-    engine.dispose()
+    database = db.Database.open(path)
+    db.upgrade(database.engine)
+    yield path, database
+    database.close()
 
 
 def _write_rows(engine, n, start=0):
@@ -57,7 +57,7 @@ def test_writes_reach_the_database_file_through_the_background_checkpoint(databa
     # far below the writers' own threshold: only the background thread checkpoints
     assert db.SQLITE_WAL_AUTOCHECKPOINT_PAGES > 100
     assert _wait(lambda: _rows_in_main_file(path, tmp_path) == 30, timeout=10)
-    with engine.connect() as conn:
+    with engine.engine.connect() as conn:
         assert conn.exec_driver_sql("pragma wal_autocheckpoint").scalar() == \
             db.SQLITE_WAL_AUTOCHECKPOINT_PAGES
 
@@ -66,7 +66,7 @@ def test_the_checkpoint_thread_stops_when_idle_and_restarts_with_the_next_write(
         database, tmp_path, monkeypatch):
     monkeypatch.setattr(db, "SQLITE_CHECKPOINT_IDLE_S", 0.2)
     path, engine = database
-    checkpointer = db._write_lock(engine).checkpointer
+    checkpointer = engine.write_lock.checkpointer
     _write_rows(engine, 1)
     first = checkpointer.thread
     assert first is not None and first.is_alive()
@@ -79,9 +79,9 @@ def test_the_checkpoint_thread_stops_when_idle_and_restarts_with_the_next_write(
 
 def test_the_checkpoint_thread_never_recreates_a_removed_database(database, tmp_path):
     path, engine = database
-    checkpointer = db._write_lock(engine).checkpointer
+    checkpointer = engine.write_lock.checkpointer
     _write_rows(engine, 1)
-    engine.dispose()
+    engine.engine.dispose()
     for suffix in ("", "-wal", "-shm"):
         (tmp_path / f"study.db{suffix}").unlink(missing_ok=True)
     checkpointer.thread = None
@@ -143,3 +143,38 @@ def test_connections_of_threads_that_ended_are_closed(database):
     second.start()
     second.join()
     assert seen[0].closed and not seen[1].closed
+
+
+# ------------------------------------------------------- owned and closed
+def test_close_stops_the_checkpoint_thread_and_closes_the_lock_file_and_connections(tmp_path):
+    import os
+
+    database = db.Database.open(tmp_path / "study.db")
+    db.upgrade(database.engine)
+    with db.write_transaction(database) as conn:
+        kept = conn
+    thread = database.write_lock.checkpointer.thread
+    fd = database.write_lock.fd
+    assert thread.is_alive() and not kept.closed
+    os.fstat(fd)  # open
+    database.close()
+    assert not thread.is_alive()
+    assert kept.closed
+    with pytest.raises(OSError):
+        os.fstat(fd)
+    assert database.engine.pool.checkedout() == 0
+
+
+def test_two_databases_on_one_file_share_nothing_in_process(tmp_path):
+    first, second = db.Database.open(tmp_path / "a.db"), db.Database.open(tmp_path / "a.db")
+    try:
+        assert first.write_lock is not second.write_lock
+        db.upgrade(first.engine)
+        with db.write_transaction(first) as conn:
+            conn.exec_driver_sql("INSERT INTO settings (key, value) VALUES ('a', '1')")
+        first.close()
+        with db.read_transaction(second) as conn:  # unaffected by the other's close
+            assert conn.exec_driver_sql("SELECT value FROM settings WHERE key = 'a'").scalar() == "1"
+    finally:
+        first.close()
+        second.close()

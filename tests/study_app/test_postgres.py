@@ -9,7 +9,7 @@ from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from sqlalchemy import text
 
-from study_app import create_app, load_tables, make_engine
+from study_app import load_tables, make_engine
 from study_app.models import Base
 from caristudy.simulator import run
 
@@ -20,9 +20,9 @@ pytestmark = pytest.mark.postgres
 
 
 @pytest.fixture
-def pg_app(study_file, postgres_url):
-    return create_app({"DATABASE_URL": postgres_url, "STUDIES": [study_file],
-                       "SESSION_COOKIE_SECURE": False})
+def pg_app(study_file, postgres_url, make_app):
+    return make_app({"DATABASE_URL": postgres_url, "STUDIES": [study_file],
+                     "SESSION_COOKIE_SECURE": False})
 
 
 def test_schema_and_full_study(pg_app, postgres_url):

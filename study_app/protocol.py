@@ -1,6 +1,10 @@
-"""The participant protocol on the database, independent of HTTP.
+"""The participant protocol on the database, independent of HTTP: enrol,
+state, answers, demographics, withdrawal, completion.
 
-Every function takes an engine and a :class:`~study_app.study.Study`; errors
+Every function takes the app's resources ``res`` (an object with ``db``, a
+:class:`~study_app.db.Database`, and ``layouts``, a
+:class:`~study_app.layout.LayoutCache`: the app's
+:class:`~study_app.app.AppState`) and a :class:`~study_app.study.Study`; errors
 a client can cause raise :class:`ProtocolError` with an HTTP status and a
 message naming the problem, after rolling back (no stored data changes).
 Each answer is committed in its own short transaction before it is
@@ -8,19 +12,13 @@ acknowledged.
 """
 from __future__ import annotations
 
-import functools
 import hashlib
 import re
 import secrets
-import threading
-import weakref
-from collections import OrderedDict
-from dataclasses import dataclass
 from datetime import datetime, timezone
 from types import SimpleNamespace
 
-from sqlalchemy import select, text, update
-from sqlalchemy.engine import Engine
+from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
 
 from .constants import (AGE_MAX, AGE_MIN, ATTENTION_STATEMENT, CODE_ALPHABET, CODE_LENGTH,
@@ -28,8 +26,10 @@ from .constants import (AGE_MAX, AGE_MIN, ATTENTION_STATEMENT, CODE_ALPHABET, CO
                         LIKERT, LIKERT_MAX, LIKERT_MIN, MAX_PARAM_LENGTH, MAX_RT_MS,
                         PRACTICE, RANKING, RECRUITER_PARAMS, REPEAT, SUBMISSION_ID_MAX,
                         TOKEN_BYTES, WITHDRAWN)
+from . import raw_sql as sql
 from .db import read_transaction, write_transaction
 from .design import plan_participant
+from .layout import Layout, plan_layout
 from .models import answers, likert_values, participants, rank_values, trials
 from .quality import assess
 from .study import Study
@@ -37,7 +37,6 @@ from .study import Study
 SUBMISSION_RE = re.compile(r"^[A-Za-z0-9_-]{8,%d}$" % SUBMISSION_ID_MAX)
 RANKING_KINDS = (PRACTICE, RANKING, REPEAT)
 _SEQ_RETRIES = 20
-LAYOUT_CACHE_SIZE = 20000
 
 
 class ProtocolError(Exception):
@@ -82,7 +81,7 @@ def recruiter_fields(params) -> dict:
 
 
 # --------------------------------------------------------------------- enrol
-def enrol(engine: Engine, study: Study, params=None, user_agent: str = "",
+def enrol(res, study: Study, params=None, user_agent: str = "",
           image_url=None) -> dict:
     """Create a participant who consented (or resume one by external id).
 
@@ -95,8 +94,8 @@ def enrol(engine: Engine, study: Study, params=None, user_agent: str = "",
     external = fields.get("external_id")
     for _ in range(_SEQ_RETRIES):
         try:
-            with write_transaction(engine) as conn:
-                row = (_SQL_BY_EXTERNAL.execute(conn, {"s": study.slug, "e": external}).fetchone()
+            with write_transaction(res.db) as conn:
+                row = (sql.BY_EXTERNAL.execute(conn, {"s": study.slug, "e": external}).fetchone()
                        if external else None)
                 resumed = row is not None
                 if resumed:
@@ -108,14 +107,14 @@ def enrol(engine: Engine, study: Study, params=None, user_agent: str = "",
                     conn.execute(update(participants).where(participants.c.id == row_id)
                                  .values(token_hash=token_hash(token), last_seen_at=utcnow()))
                 else:
-                    seq = _SQL_NEXT_SEQ.execute(conn, {"s": study.slug}).fetchone()[0]
+                    seq = sql.NEXT_SEQ.execute(conn, {"s": study.slug}).fetchone()[0]
                     pid, ids, plan = _insert_participant(conn, study, seq, token, fields,
                                                          user_agent)
             if resumed:
                 return {"token": token, "participant": public_id, "resumed": True,
-                        "next": state(engine, study, token, image_url)}
-            layout = _plan_layout(ids, plan)  # after the commit: off the write lock
-            _cache(engine).put(pid, layout)
+                        "next": state(res, study, token, image_url)}
+            layout = plan_layout(ids, plan)  # after the commit: off the write lock
+            res.layouts.put(pid, layout)
             # a new participant's state is known without reading it back
             p = SimpleNamespace(public_id=_public_id(study, seq), status=IN_PROGRESS, progress=0,
                                 n_trials=len(layout.trials), completed_at=None,
@@ -133,7 +132,7 @@ def _public_id(study: Study, seq: int) -> str:
 
 def _insert_participant(conn, study, seq, token, fields, user_agent):
     plan = plan_participant(study, seq)
-    now = _db_time(conn, utcnow())
+    now = sql.db_time(conn, utcnow())
     row = dict(study=study.slug, seq=seq, public_id=_public_id(study, seq),
                token_hash=token_hash(token), status=IN_PROGRESS, started_at=now,
                last_seen_at=now, demographics_done=not study.demographics, progress=0,
@@ -141,188 +140,28 @@ def _insert_participant(conn, study, seq, token, fields, user_agent):
                user_agent=(user_agent or "")[:256], flags="", excluded_reason="", **fields)
     # raw DB-API statements: this runs under the write lock, and SQLAlchemy's
     # per-row work on the ~100 trial and item rows was most of an enrolment
-    pid = _insert_sql("participants", tuple(row), returning="id").execute(conn, row).fetchone()[0]
-    _SQL_TRIAL.executemany(conn, [
+    pid = sql.insert_sql("participants", tuple(row), returning="id").execute(conn, row).fetchone()[0]
+    sql.TRIAL.executemany(conn, [
         (pid, i, t.kind, t.number, t.identity, t.method, t.repeat_of, t.attention)
         for i, t in enumerate(plan.trials)])
-    ids = [r[0] for r in _SQL_TRIAL_IDS.execute(conn, {"p": pid}).fetchall()]
+    ids = [r[0] for r in sql.TRIAL_IDS.execute(conn, {"p": pid}).fetchall()]
     if len(ids) != len(plan.trials):
         raise RuntimeError(f"participant {pid}: {len(ids)} trial rows, {len(plan.trials)} planned")
-    _SQL_ITEM.executemany(conn, [
+    sql.ITEM.executemany(conn, [
         (tid, pos, img.image_id, img.identity, img.method)
         for tid, t in zip(ids, plan.trials) for pos, img in t.items])
     return pid, ids, plan
 
 
-def _plan_layout(ids, plan) -> "Layout":
-    return _make_layout(
-        [(tid, i, t.kind, t.attention) for i, (tid, t) in enumerate(zip(ids, plan.trials))],
-        {tid: {pos: img.image_id for pos, img in t.items} for tid, t in zip(ids, plan.trials)})
-
-
 # --------------------------------------------------------------------- state
-@dataclass(frozen=True)
-class TrialInfo:
-    id: int
-    idx: int
-    kind: str
-    attention: bool
-    part: int
-    number: int
-    of: int
-    reference: str | None  # image id of the reference face (ranking kinds)
-    images: tuple  # image ids at positions 1..n
-
-
-@dataclass(frozen=True)
-class Layout:
-    """A participant's pages in order; immutable once enrolled, so cached per process."""
-
-    trials: tuple
-    by_id: dict
-
-
-class LayoutCache:
-    """Process-local LRU cache of :class:`Layout` by participant id."""
-
-    def __init__(self, size: int = LAYOUT_CACHE_SIZE):
-        self.size = size
-        self.data: OrderedDict = OrderedDict()
-        self.lock = threading.Lock()
-
-    def get(self, conn, participant_id: int) -> Layout:
-        with self.lock:
-            layout = self.data.get(participant_id)
-            if layout is not None:
-                self.data.move_to_end(participant_id)
-                return layout
-        layout = _load_layout(conn, participant_id)
-        self.put(participant_id, layout)
-        return layout
-
-    def put(self, participant_id: int, layout: Layout) -> None:
-        with self.lock:
-            self.data[participant_id] = layout
-            while len(self.data) > self.size:
-                self.data.popitem(last=False)
-
-
-_CACHES: "weakref.WeakKeyDictionary[Engine, LayoutCache]" = weakref.WeakKeyDictionary()
-
-
-def _cache(engine) -> LayoutCache:
-    cache = _CACHES.get(engine)
-    if cache is None:
-        cache = _CACHES.setdefault(engine, LayoutCache())
-    return cache
-
-
-_PART_OF_KIND = {PRACTICE: 0, RANKING: 1, REPEAT: 1, LIKERT: 2}
-
-
-def _make_layout(rows, items) -> Layout:
-    """rows: (id, idx, kind, attention) in idx order; items: trial id -> {position: image id}."""
-    parts = [_PART_OF_KIND[r[2]] for r in rows]
-    totals = {part: parts.count(part) for part in set(parts)}
-    seen = dict.fromkeys(totals, 0)
-    out = []
-    for (tid, idx, kind, attention), part in zip(rows, parts):
-        seen[part] += 1
-        its = items.get(tid, {})
-        out.append(TrialInfo(tid, idx, kind, bool(attention), part, seen[part], totals[part],
-                             its.get(0), tuple(its[k] for k in sorted(its) if k > 0)))
-    return Layout(trials=tuple(out), by_id={t.id: t for t in out})
-
-
-def _load_layout(conn, participant_id: int) -> Layout:
-    rows = conn.execute(_SQL_TRIALS, {"p": participant_id}).all()
-    items: dict = {}
-    for tid, pos, image_id in conn.execute(_SQL_ITEMS, {"p": participant_id}):
-        items.setdefault(tid, {})[pos] = image_id
-    return _make_layout([tuple(r) for r in rows], items)
-
-
-class _Sql:
-    """A hot-path statement run on the raw DB-API cursor, in the dialect's
-    parameter style: SQLAlchemy's per-statement overhead is most of an answer's
-    server time otherwise."""
-
-    def __init__(self, sql: str):
-        self.sqlite = sql  # ":name" (dict rows) or "?" (tuple rows, cheaper to bind in bulk)
-        self.pyformat = re.sub(r":(\w+)", r"%(\1)s", sql).replace("?", "%s")
-
-    def cursor(self, conn):
-        cur = conn.connection.dbapi_connection.cursor()
-        return cur, (self.sqlite if conn.dialect.name == "sqlite" else self.pyformat)
-
-    def execute(self, conn, params):
-        cur, sql = self.cursor(conn)
-        cur.execute(sql, params)
-        return cur
-
-    def executemany(self, conn, rows):
-        cur, sql = self.cursor(conn)
-        cur.executemany(sql, rows)
-        return cur
-
-
-@functools.lru_cache(maxsize=64)
-def _insert_sql(table: str, columns: tuple, returning: str | None = None) -> _Sql:
-    sql = (f"INSERT INTO {table} ({', '.join(columns)}) "
-           f"VALUES ({', '.join(':' + c for c in columns)})")
-    return _Sql(sql + (f" RETURNING {returning}" if returning else ""))
-
-
-def _db_time(conn, value: datetime):
-    # the text format SQLAlchemy's SQLite DateTime reads back
-    return value.isoformat(" ", "microseconds") if conn.dialect.name == "sqlite" else value
-
-
-_P_COLUMNS = ("id", "study", "public_id", "status", "progress", "n_trials", "demographics_done",
-              "completed_at", "age", "gender", "completion_code")
-_SQL_PARTICIPANT = _Sql(f"SELECT {', '.join(_P_COLUMNS)} FROM participants WHERE token_hash = :h")
-_SQL_PARTICIPANT_LOCK = _Sql(_SQL_PARTICIPANT.sqlite + " FOR UPDATE")
-_SQL_TRIALS = text("SELECT id, idx, kind, attention FROM trials WHERE participant_id = :p "
-                   "ORDER BY idx")
-_SQL_ITEMS = text("SELECT i.trial_id, i.position, i.image_id FROM trial_items i "
-                  "JOIN trials t ON t.id = i.trial_id WHERE t.participant_id = :p")
-_SQL_ANSWER = _Sql("INSERT INTO answers (trial_id, participant_id, submission_id, rt_ms, "
-                   "received_at) VALUES (:t, :p, :s, :rt, :now) RETURNING id")
-_SQL_RANK = _Sql("INSERT INTO rank_values (answer_id, position, rank) VALUES (:a, :k, :v)")
-_SQL_LIKERT = _Sql("INSERT INTO likert_values (answer_id, statement, score) VALUES (:a, :k, :v)")
-_SQL_BY_EXTERNAL = _Sql("SELECT id, public_id FROM participants "
-                        "WHERE study = :s AND external_id = :e")
-_SQL_NEXT_SEQ = _Sql("SELECT COALESCE(MAX(seq) + 1, 0) FROM participants WHERE study = :s")
-_SQL_TRIAL = _Sql("INSERT INTO trials (participant_id, idx, kind, number, identity, method, "
-                  "repeat_of, attention) VALUES (?, ?, ?, ?, ?, ?, ?, ?)")
-_SQL_TRIAL_IDS = _Sql("SELECT id FROM trials WHERE participant_id = :p ORDER BY idx")
-_SQL_ITEM = _Sql("INSERT INTO trial_items (trial_id, position, image_id, identity, method) "
-                 "VALUES (?, ?, ?, ?, ?)")
-_SQL_FINISH_RANKS = _Sql(
-    "SELECT t.idx, t.kind, t.repeat_of, a.rt_ms, i.method, r.rank FROM trials t "
-    "JOIN answers a ON a.trial_id = t.id JOIN rank_values r ON r.answer_id = a.id "
-    "JOIN trial_items i ON i.trial_id = t.id AND i.position = r.position "
-    "WHERE t.participant_id = :p AND t.kind IN (:k1, :k2)")
-_SQL_FINISH_LIKERT = _Sql("SELECT l.statement, l.score FROM likert_values l "
-                          "JOIN answers a ON a.id = l.answer_id WHERE a.participant_id = :p")
-_SQL_DEMOGRAPHICS = _Sql("UPDATE participants SET age = :age, gender = :gender, "
-                         "demographics_done = :done, last_seen_at = :now WHERE id = :id")
-_SQL_COMPLETE = _Sql("UPDATE participants SET progress = :new, last_seen_at = :now, "
-                     "status = :status, completed_at = :now, completion_code = :code, "
-                     "attention_passed = :attention, retest_tau = :tau, flags = :flags, "
-                     "excluded_reason = :reason WHERE id = :id AND progress = :old")
-_SQL_PROGRESS = _Sql("UPDATE participants SET progress = :new, last_seen_at = :now "
-                     "WHERE id = :id AND progress = :old")
-
-
 def _participant(conn, study: Study, token: str | None, *, lock=False):
     if not token:
         raise ProtocolError(401, "no participant token: start the study from its first page")
-    query = _SQL_PARTICIPANT_LOCK if lock and conn.dialect.name != "sqlite" else _SQL_PARTICIPANT
+    query = sql.PARTICIPANT_LOCK if lock and conn.dialect.name != "sqlite" else sql.PARTICIPANT
     row = query.execute(conn, {"h": token_hash(token)}).fetchone()
     if row is None:
         raise ProtocolError(401, "unknown participant token")
-    p = SimpleNamespace(**dict(zip(_P_COLUMNS, row)))
+    p = SimpleNamespace(**dict(zip(sql.PARTICIPANT_COLUMNS, row)))
     if p.study != study.slug:
         raise ProtocolError(403, f"this participant token belongs to another study, "
                                  f"not {study.slug!r}")
@@ -344,11 +183,11 @@ def _phase(p, trial=None) -> str:
     return {PRACTICE: "practice", RANKING: "ranking", REPEAT: "ranking", LIKERT: "likert"}[trial.kind]
 
 
-def state(engine: Engine, study: Study, token: str | None, image_url=None) -> dict:
+def state(res, study: Study, token: str | None, image_url=None) -> dict:
     """Where the participant stands, and the current trial's layout (no methods)."""
-    with read_transaction(engine) as conn:
+    with read_transaction(res.db) as conn:
         p = _participant(conn, study, token)
-        layout = _cache(engine).get(conn, p.id)
+        layout = res.layouts.get(conn, p.id)
     return _state(study, p, layout, image_url)
 
 
@@ -457,7 +296,7 @@ def _stored_values(conn, trial, answer_id):
     return {k: v for k, v in rows}
 
 
-def submit(engine: Engine, study: Study, token: str | None, payload, image_url=None) -> dict:
+def submit(res, study: Study, token: str | None, payload, image_url=None) -> dict:
     """Store one answer.
 
     Returns ``{"status": "stored"|"duplicate", "trial_id", "completed", "next"}``
@@ -467,13 +306,13 @@ def submit(engine: Engine, study: Study, token: str | None, payload, image_url=N
     with 409 and the first answer is kept.
     """
     ans = parse_answer(payload)
-    cache = _cache(engine)
+    cache = res.layouts
     try:
-        with write_transaction(engine) as conn:
+        with write_transaction(res.db) as conn:
             result, p, layout = _submit(conn, study, token, ans, cache)
-    except (IntegrityError, engine.dialect.dbapi.IntegrityError):
+    except (IntegrityError, res.db.engine.dialect.dbapi.IntegrityError):
         # a concurrent copy of this submission won the race: answer as for a retry
-        with read_transaction(engine) as conn:
+        with read_transaction(res.db) as conn:
             p = _participant(conn, study, token)
             layout = cache.get(conn, p.id)
             trial = _trial_of(conn, p, layout, ans["trial_id"])
@@ -525,20 +364,20 @@ def _submit(conn, study, token, ans, cache):
                                  f"(answer trial {current} first)", current_trial=current)
     values = _validate_values(study, trial, len(trial.images), ans)
     now = utcnow()
-    answer_id = _SQL_ANSWER.execute(conn, {"t": trial.id, "p": p.id, "s": ans["submission_id"],
+    answer_id = sql.ANSWER.execute(conn, {"t": trial.id, "p": p.id, "s": ans["submission_id"],
                                            "rt": ans["rt_ms"],
-                                           "now": _db_time(conn, now)}).fetchone()[0]
-    (_SQL_RANK if trial.kind in RANKING_KINDS else _SQL_LIKERT).executemany(
+                                           "now": sql.db_time(conn, now)}).fetchone()[0]
+    (sql.RANK if trial.kind in RANKING_KINDS else sql.LIKERT).executemany(
         conn, [{"a": answer_id, "k": k, "v": v} for k, v in values.items()])
     done = p.progress + 1 == p.n_trials
     if done:
         changes = _finish(conn, study, p)
-        moved = _SQL_COMPLETE.execute(conn, dict(
-            changes, new=p.progress + 1, now=_db_time(conn, now), id=p.id,
+        moved = sql.COMPLETE.execute(conn, dict(
+            changes, new=p.progress + 1, now=sql.db_time(conn, now), id=p.id,
             old=p.progress)).rowcount
         p.status, p.completed_at = changes["status"], now
     else:
-        moved = _SQL_PROGRESS.execute(conn, {"new": p.progress + 1, "now": _db_time(conn, now),
+        moved = sql.PROGRESS.execute(conn, {"new": p.progress + 1, "now": sql.db_time(conn, now),
                                              "id": p.id, "old": p.progress}).rowcount
     if moved != 1:
         raise IntegrityError("progress moved concurrently", None, None)
@@ -548,8 +387,8 @@ def _submit(conn, study, token, ans, cache):
 
 def _finish(conn, study, p) -> dict:
     """Quality checks and exclusion rules once the last answer is in: the
-    columns of :data:`_SQL_COMPLETE`."""
-    rank_rows = _SQL_FINISH_RANKS.execute(conn, {"p": p.id, "k1": RANKING,
+    columns of :data:`sql.COMPLETE`."""
+    rank_rows = sql.FINISH_RANKS.execute(conn, {"p": p.id, "k1": RANKING,
                                                  "k2": REPEAT}).fetchall()
     rts = {idx: rt for idx, kind, _, rt, _, _ in rank_rows if kind == RANKING}
     by_idx: dict = {}
@@ -560,7 +399,7 @@ def _finish(conn, study, p) -> dict:
             repeat_idx, repeat_of = idx, of
     first = by_idx.get(repeat_of) if repeat_of is not None else None
     second = by_idx.get(repeat_idx) if repeat_of is not None else None
-    lik = _SQL_FINISH_LIKERT.execute(conn, {"p": p.id}).fetchall()
+    lik = sql.FINISH_LIKERT.execute(conn, {"p": p.id}).fetchall()
     scores = [s for st, s in lik if st != ATTENTION_STATEMENT]
     att = [s for st, s in lik if st == ATTENTION_STATEMENT]
     q = assess(study, ranking_rts=list(rts.values()), likert_scores=scores,
@@ -572,7 +411,7 @@ def _finish(conn, study, p) -> dict:
 
 
 # ------------------------------------------------------------ other steps
-def demographics(engine: Engine, study: Study, token: str | None, payload) -> dict:
+def demographics(res, study: Study, token: str | None, payload) -> dict:
     """Store the optional age and gender (both may be null: the participant skipped)."""
     if not isinstance(payload, dict):
         raise ProtocolError(400, "the body must be a JSON object")
@@ -588,7 +427,7 @@ def demographics(engine: Engine, study: Study, token: str | None, payload) -> di
     if gender is not None and gender not in GENDERS:
         raise ProtocolError(422, f"'gender' must be one of {', '.join(GENDERS)} or null, "
                                  f"got {gender!r}")
-    with write_transaction(engine) as conn:
+    with write_transaction(res.db) as conn:
         p = _participant(conn, study, token, lock=True)
         if p.demographics_done:
             if (p.age, p.gender) == (age, gender):
@@ -596,13 +435,13 @@ def demographics(engine: Engine, study: Study, token: str | None, payload) -> di
             raise ProtocolError(409, "demographics were already answered; the first answer is kept")
         if p.status != IN_PROGRESS:
             raise ProtocolError(409, f"participant has status {p.status}")
-        _SQL_DEMOGRAPHICS.execute(conn, {"age": age, "gender": gender, "done": True,
-                                         "now": _db_time(conn, utcnow()), "id": p.id})
+        sql.DEMOGRAPHICS.execute(conn, {"age": age, "gender": gender, "done": True,
+                                         "now": sql.db_time(conn, utcnow()), "id": p.id})
     return {"status": "stored"}
 
 
-def withdraw(engine: Engine, study: Study, token: str | None) -> dict:
-    with write_transaction(engine) as conn:
+def withdraw(res, study: Study, token: str | None) -> dict:
+    with write_transaction(res.db) as conn:
         p = _participant(conn, study, token, lock=True)
         if p.status == WITHDRAWN:
             return {"status": "duplicate"}
@@ -613,9 +452,9 @@ def withdraw(engine: Engine, study: Study, token: str | None) -> dict:
     return {"status": "withdrawn"}
 
 
-def completion(engine: Engine, study: Study, token: str | None) -> dict:
+def completion(res, study: Study, token: str | None) -> dict:
     """The completion code and redirect, only once every answer is stored."""
-    with read_transaction(engine) as conn:
+    with read_transaction(res.db) as conn:
         p = _participant(conn, study, token)
     if p.status not in (COMPLETED, EXCLUDED):
         raise ProtocolError(409, f"the study is not finished: {p.progress} of {p.n_trials} "
