@@ -10,7 +10,6 @@ without TLS).
 from __future__ import annotations
 
 import hmac
-import io
 import secrets
 from datetime import timedelta
 from functools import wraps
@@ -25,7 +24,7 @@ from .constants import (COMPLETED, DROPPED_AFTER_S, EXCLUDED, IN_PROGRESS, LIKER
                         LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, METHODS, RANKING, REFERENCE,
                         STATUSES)
 from .db import read_transaction, write_transaction
-from .export import TABLES, load_tables
+from .export import TABLES, load_tables, to_csv
 from .models import (answers, likert_values, login_failures, participants, rank_values,
                      trial_items, trials)
 from .protocol import utcnow
@@ -53,7 +52,8 @@ def _inject():
 def _check_csrf():
     if request.method == "POST":
         sent = request.form.get("csrf", "")
-        if not sent or not hmac.compare_digest(sent, session.get("csrf", "")):
+        # bytes: compare_digest refuses str with non-ASCII characters (TypeError)
+        if not sent or not hmac.compare_digest(sent.encode(), session.get("csrf", "").encode()):
             abort(400, "The form has expired or did not come from this site (CSRF check). "
                        "Reload the page and try again.")
 
@@ -255,7 +255,5 @@ def download(name):
         _study_or_404(slug)
     table = load_tables(_state().db, include_all=request.args.get("all") == "1",
                         study=slug)[name]
-    buf = io.StringIO()
-    table.to_csv(buf, index=False)
-    return Response(buf.getvalue(), mimetype="text/csv", headers={
+    return Response(to_csv(table), mimetype="text/csv", headers={
         "Content-Disposition": f"attachment; filename={name}.csv"})

@@ -33,7 +33,11 @@ RECRUITER_PARAMS = {
 }
 #: Which of them identify a person (one participation per id).
 EXTERNAL_ID_PARAMS = ("PROLIFIC_PID", "workerId")
-MAX_PARAM_LENGTH = 128
+MAX_PARAM_LENGTH = 100  # with "PROLIFIC_PID:" it fits external_id (128)
+#: The characters of a recruiter id (Prolific: 24 hex digits; MTurk: upper-case
+#: letters and digits; the simulator: letters, digits, - and _).  Anything
+#: else is refused at the door: it never reaches the CSVs a spreadsheet opens.
+RECRUITER_ID_PATTERN = r"[A-Za-z0-9_-]{1,%d}" % MAX_PARAM_LENGTH
 
 #: Gender options of the optional demographics form.
 GENDERS = ("female", "male", "non-binary", "other", "prefer not to say")

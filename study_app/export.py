@@ -121,6 +121,37 @@ def load_tables(db, include_all: bool = False, study: str | None = None) -> dict
     return {"rankings": rankings, "likert": likert, "participants": people_df}
 
 
+#: First characters that make a spreadsheet read a cell as a formula (OWASP
+#: "CSV injection"); such cells are written with a leading single quote.
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
+def _neutral(value):
+    if not isinstance(value, str):
+        return value
+    if value.startswith(FORMULA_STARTS):
+        value = "'" + value
+    # a bare CR is not quoted by the csv writer (Python 3.11) and splits the row
+    return value.replace("\r\n", "\n").replace("\r", "\n") if "\r" in value else value
+
+
+def csv_safe(table: pd.DataFrame) -> pd.DataFrame:
+    """``table`` with every text cell a spreadsheet would run as a formula
+    prefixed by ``'`` (numbers, negative ones included, are left alone), and
+    carriage returns inside cells written as line feeds (which are quoted)."""
+    out = table.copy()
+    for column in out.columns:
+        if out[column].dtype == object or pd.api.types.is_string_dtype(out[column]):
+            out[column] = out[column].map(_neutral)
+    return out
+
+
+def to_csv(table: pd.DataFrame, target=None):
+    """Write ``table`` as CSV (to a path or buffer; a string when ``target`` is None),
+    neutralised by :func:`csv_safe`: every CSV the study app writes goes through here."""
+    return csv_safe(table).to_csv(target, index=False)
+
+
 def write_csvs(tables: dict, out) -> dict:
     """Write ``tables`` (from :func:`load_tables`) as ``<name>.csv`` in ``out``."""
     out = Path(out)
@@ -128,7 +159,7 @@ def write_csvs(tables: dict, out) -> dict:
     paths = {}
     for name in TABLES:
         paths[name] = out / f"{name}.csv"
-        tables[name].to_csv(paths[name], index=False)
+        to_csv(tables[name], paths[name])
     return paths
 
 

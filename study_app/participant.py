@@ -66,7 +66,10 @@ def _image_url():
 
 
 def _body():
-    data = request.get_json(silent=True, cache=False)
+    try:
+        data = request.get_json(silent=True, cache=False)
+    except RecursionError:  # nesting deeper than the parser's stack (16 KiB of "[")
+        raise ProtocolError(400, "the body is nested too deeply") from None
     if data is None:
         raise ProtocolError(400, "the body is not valid JSON (Content-Type: application/json)")
     return data

@@ -24,7 +24,7 @@ from sqlalchemy.exc import IntegrityError
 from .constants import (AGE_MAX, AGE_MIN, ATTENTION_STATEMENT, CODE_ALPHABET, CODE_LENGTH,
                         COMPLETED, EXCLUDED, EXTERNAL_ID_PARAMS, GENDERS, IN_PROGRESS,
                         LIKERT, LIKERT_MAX, LIKERT_MIN, MAX_PARAM_LENGTH, MAX_RT_MS,
-                        PRACTICE, RANKING, RECRUITER_PARAMS, REPEAT, SUBMISSION_ID_MAX,
+                        PRACTICE, RANKING, RECRUITER_ID_PATTERN, RECRUITER_PARAMS, REPEAT, SUBMISSION_ID_MAX,
                         TOKEN_BYTES, WITHDRAWN)
 from . import raw_sql as sql
 from .db import read_transaction, write_transaction
@@ -34,7 +34,7 @@ from .models import answers, likert_values, participants, rank_values, trials
 from .quality import assess
 from .study import Study
 
-SUBMISSION_RE = re.compile(r"^[A-Za-z0-9_-]{8,%d}$" % SUBMISSION_ID_MAX)
+SUBMISSION_RE = re.compile(r"[A-Za-z0-9_-]{8,%d}" % SUBMISSION_ID_MAX)
 RANKING_KINDS = (PRACTICE, RANKING, REPEAT)
 _SEQ_RETRIES = 20
 
@@ -63,15 +63,27 @@ def new_code(study: Study) -> str:
     return "".join(secrets.choice(CODE_ALPHABET) for _ in range(CODE_LENGTH))
 
 
+_RECRUITER_ID = re.compile(RECRUITER_ID_PATTERN)
+
+
 def recruiter_fields(params) -> dict:
-    """Participant columns from recruiter query parameters (Prolific, MTurk)."""
+    """Participant columns from recruiter query parameters (Prolific, MTurk).
+
+    Each value must be 1-128 letters, digits, ``-`` or ``_``
+    (:data:`~study_app.constants.RECRUITER_ID_PATTERN`); others are refused
+    with 400, so no formula or control character is ever stored."""
     out = {}
     for param, column in RECRUITER_PARAMS.items():
-        value = (params.get(param) or "").strip()
-        if value:
-            if len(value) > MAX_PARAM_LENGTH or not value.isprintable():
-                raise ProtocolError(400, f"query parameter {param} is too long or not printable")
-            out[column] = value
+        value = params.get(param)
+        if value is None or value == "":
+            continue
+        if not isinstance(value, str):
+            raise ProtocolError(400, f"parameter {param} must be a string, "
+                                     f"got {type(value).__name__}")
+        if not _RECRUITER_ID.fullmatch(value):  # no stripping: a real id has no spaces
+            raise ProtocolError(400, f"parameter {param} must be 1-{MAX_PARAM_LENGTH} "
+                                     "letters, digits, - or _")
+        out[column] = value
     for param in EXTERNAL_ID_PARAMS:
         column = RECRUITER_PARAMS[param]
         if column in out:
@@ -245,7 +257,7 @@ def parse_answer(payload) -> dict:
         raise ProtocolError(400, f"unknown field(s): {', '.join(unknown)}")
     trial_id = _check_int(payload, "trial_id", 1, 2**62)
     sub = payload["submission_id"]
-    if not isinstance(sub, str) or not SUBMISSION_RE.match(sub):
+    if not isinstance(sub, str) or not SUBMISSION_RE.fullmatch(sub):
         raise ProtocolError(400, f"submission_id must be 8-{SUBMISSION_ID_MAX} characters "
                                  "of letters, digits, - or _")
     rt = _check_int(payload, "rt_ms", 0, MAX_RT_MS)

@@ -57,6 +57,26 @@ def test_idempotency_and_refusals(pg_app, postgres_url):
     assert ranks == [5, 4, 3, 2, 1]
 
 
+def test_ids_the_database_would_refuse_are_a_4xx_before_it(pg_app, postgres_url):
+    """#20: a trailing newline passed the submission id regex (``$``), and an
+    external id over 128 characters raised DataError: both were 500s."""
+    c = pg_app.test_client()
+    p = Participant(c)
+    p.demographics()
+    body = p.answer_body(p.state())
+    r = p.post("answers", dict(body, submission_id=body["submission_id"] + "\n"))
+    assert r.status_code == 400 and "submission_id" in r.get_json()["error"]
+    for n in (101, 128, 129, 200):
+        r = c.post("/s/pilot/api/participants",
+                   json={"consent": True, "params": {"PROLIFIC_PID": "a" * n}})
+        assert r.status_code == 400 and "PROLIFIC_PID" in r.get_json()["error"], n
+    longest = Participant(c, params={"PROLIFIC_PID": "a" * 100, "workerId": "w" * 100})
+    assert longest.public_id
+    with make_engine(postgres_url).connect() as conn:
+        assert conn.execute(text("select count(*) from answers")).scalar() == 0
+        assert conn.execute(text("select count(*) from participants")).scalar() == 2
+
+
 def test_concurrent_copies_of_one_answer_store_one_row(pg_app, postgres_url):
     p = Participant(pg_app.test_client())
     p.demographics()
