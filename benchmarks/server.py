@@ -106,7 +106,8 @@ def make_stimuli(folder: Path, n=12):
 
 def serve_cmd(study, db, port, workers, threads):
     return [sys.executable, "-m", "caristudy.cli", "serve", "--study", str(study), "--db",
-            str(db), "--port", str(port), "--workers", str(workers), "--threads", str(threads)]
+            str(db), "--port", str(port), "--workers", str(workers), "--threads", str(threads),
+            "--insecure-cookies", "--enrol-limit", "0"]
 
 
 def start(cmd, url, env=None):

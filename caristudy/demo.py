@@ -114,8 +114,8 @@ def _write_study(out: Path, methods: list) -> Path:
 def _admin_password(instance: Path, db: Path) -> str:
     from werkzeug.security import generate_password_hash
 
-    from study_app.app import PASSWORD_SETTING, set_setting
     from study_app.db import make_engine, upgrade
+    from study_app.settings import set_admin_password_hash
 
     pw_file = instance / PASSWORD_FILE
     if pw_file.exists():
@@ -126,7 +126,7 @@ def _admin_password(instance: Path, db: Path) -> str:
         pw_file.chmod(0o600)
     engine = make_engine(str(db))
     upgrade(engine)
-    set_setting(engine, PASSWORD_SETTING, generate_password_hash(password))
+    set_admin_password_hash(engine, generate_password_hash(password))
     engine.dispose()
     return password
 
@@ -144,9 +144,11 @@ def _free_port(port: int) -> int:
 
 def _start_server(study_file: Path, db: Path, port: int, instance: Path) -> subprocess.Popen:
     log = open(instance / "server.log", "ab")
+    # plain http on 127.0.0.1 (so no Secure cookies), and the simulated
+    # participants all come from this one address (so no enrolment limit)
     cmd = [sys.executable, "-m", "caristudy.cli", "serve", "--study", str(study_file),
            "--db", str(db), "--host", "127.0.0.1", "--port", str(port), "--workers", "2",
-           "--threads", "4"]
+           "--threads", "4", "--insecure-cookies", "--enrol-limit", "0"]
     return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ),
                             start_new_session=True)
 

@@ -2,14 +2,18 @@
 
 Behind one password (a werkzeug scrypt hash, set with ``caristudy admin
 set-password`` or ``CARISTUDY_ADMIN_PASSWORD[_HASH]``; there is no default).
-Failed logins are rate-limited per client address in the database (shared by
-all server processes); every form carries a CSRF token; the session cookie is
-HttpOnly, SameSite=Strict and Secure (unless the server runs on loopback
-without TLS).
+Failed logins are counted per client address in the database (shared by
+all server processes) and slowed by a back-off; every form carries a CSRF
+token; the session cookie is HttpOnly, SameSite=Strict and Secure (unless
+the server is started with --insecure-cookies) and is valid only for the
+current session generation and password (logout and a new password end
+every session).
 """
 from __future__ import annotations
 
+import hashlib
 import hmac
+import math
 import secrets
 from datetime import timedelta
 from functools import wraps
@@ -21,12 +25,14 @@ from sqlalchemy import delete, func, insert, select, update
 from werkzeug.security import check_password_hash
 
 from .constants import (COMPLETED, DROPPED_AFTER_S, EXCLUDED, IN_PROGRESS, LIKERT,
-                        LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, METHODS, RANKING, REFERENCE,
+                        LOGIN_BACKOFF_MAX_S, LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, METHODS,
+                        RANKING, REFERENCE,
                         STATUSES)
 from .db import read_transaction, write_transaction
 from .export import TABLES, load_tables, to_csv
-from .models import (answers, likert_values, login_failures, participants, rank_values,
-                     trial_items, trials)
+from .models import (answers, likert_values, login_failures, participant_tokens, participants,
+                     rank_values, trial_items, trials)
+from .settings import GENERATION_SETTING, get_setting, revoke_admin_sessions
 from .protocol import utcnow
 
 bp = Blueprint("admin", __name__, url_prefix="/admin")
@@ -63,7 +69,10 @@ def login_required(view):
     def wrapper(*args, **kwargs):
         at = session.get("admin_at")
         if not session.get("admin") or at is None or (
-                utcnow().timestamp() - at > SESSION_HOURS * 3600):
+                utcnow().timestamp() - at > SESSION_HOURS * 3600) or (
+                session.get("admin_gen") != session_generation(_state().db,
+                                                               _state().admin_hash())):
+            session.clear()
             return redirect(url_for("admin.login", next=request.path))
         return view(*args, **kwargs)
     return wrapper
@@ -76,42 +85,74 @@ def _study_or_404(slug):
     return study
 
 
+def _reserve_attempt(db, address: str) -> float:
+    """Count this login attempt as a failure until it succeeds, in one write
+    transaction with the check (so parallel attempts cannot all pass), after
+    pruning the address's old rows.  Returns 0, or the seconds to wait
+    (nothing is recorded then)."""
+    now = utcnow()
+    f = login_failures.c
+    with write_transaction(db) as conn:
+        conn.execute(delete(login_failures).where(
+            f.address == address, f.at < now - timedelta(seconds=LOGIN_WINDOW_S)))
+        failures, last = conn.execute(select(func.count(), func.max(f.at))
+                                      .where(f.address == address)).one()
+        if failures >= LOGIN_MAX_FAILURES:
+            backoff = min(2.0 ** (failures - LOGIN_MAX_FAILURES), LOGIN_BACKOFF_MAX_S)
+            wait = backoff - (now - last).total_seconds()
+            if wait > 0:
+                return wait
+        conn.execute(insert(login_failures).values(address=address, at=now))
+        if secrets.randbelow(100) == 0:  # other addresses' old rows, now and then
+            conn.execute(delete(login_failures).where(
+                f.at < now - timedelta(seconds=LOGIN_WINDOW_S)))
+    return 0.0
+
+
 @bp.route("/login", methods=["GET", "POST"])
 def login():
     hashed = _state().admin_hash()
     error = None
     status = 200
+    headers = {}
     if request.method == "POST":
         db = _state().db
         address = (request.remote_addr or "?")[:64]
-        since = utcnow() - timedelta(seconds=LOGIN_WINDOW_S)
-        with read_transaction(db) as conn:
-            failures = conn.execute(select(func.count()).select_from(login_failures).where(
-                login_failures.c.address == address, login_failures.c.at >= since)).scalar_one()
-        if failures >= LOGIN_MAX_FAILURES:
+        wait = _reserve_attempt(db, address)
+        if wait:
+            seconds = max(1, math.ceil(wait))
             error = (f"Too many failed logins from this address; try again in "
-                     f"{LOGIN_WINDOW_S // 60} minutes.")
-            status = 429
+                     f"{seconds} seconds.")
+            status, headers = 429, {"Retry-After": str(seconds)}
         elif hashed and check_password_hash(hashed, request.form.get("password", "")):
             nxt = request.args.get("next") or ""
             session.clear()
             session["admin"] = True
             session["admin_at"] = utcnow().timestamp()
+            session["admin_gen"] = session_generation(db, hashed)
             csrf_token()
             with write_transaction(db) as conn:
                 conn.execute(delete(login_failures).where(login_failures.c.address == address))
             # only local paths, never an open redirect
             return redirect(nxt if nxt.startswith("/admin") else url_for("admin.dashboard"))
         else:
-            with write_transaction(db) as conn:
-                conn.execute(insert(login_failures).values(address=address, at=utcnow()))
             error = "Wrong password." if hashed else "No admin password is set."
             status = 401
-    return render_template("admin/login.html", error=error, no_password=not hashed), status
+    return render_template("admin/login.html", error=error, no_password=not hashed), status, headers
+
+
+def session_generation(db, hashed: str | None) -> str:
+    """What an admin session must match to stay valid: the generation counter
+    kept in the database (logout bumps it) and the password hash (a new
+    password ends every session).  Stateless cookies alone survive both."""
+    gen = get_setting(db, GENERATION_SETTING) or "0"
+    return f"{gen}:{hashlib.sha256((hashed or '').encode()).hexdigest()[:16]}"
 
 
 @bp.post("/logout")
 def logout():
+    if session.get("admin"):
+        revoke_admin_sessions(_state().db)
     session.clear()
     return redirect(url_for("admin.login"))
 
@@ -164,8 +205,13 @@ def participant_list(slug):
     with read_transaction(_state().db) as conn:
         rows = conn.execute(select(participants).where(participants.c.study == slug)
                             .order_by(participants.c.seq)).all()
+        resumes = dict(conn.execute(
+            select(participant_tokens.c.participant_id, func.count())
+            .join(participants, participants.c.id == participant_tokens.c.participant_id)
+            .where(participants.c.study == slug)
+            .group_by(participant_tokens.c.participant_id)).all())
     return render_template("admin/participants.html", study=study, rows=rows, now=utcnow(),
-                           dropped_after=DROPPED_AFTER_S)
+                           dropped_after=DROPPED_AFTER_S, resumes=resumes)
 
 
 @bp.get("/<slug>/participants/<public_id>")
@@ -183,6 +229,9 @@ def participant_detail(slug, public_id):
                              .where(trials.c.participant_id == p.id)
                              .order_by(trial_items.c.position)).all()
         arows = conn.execute(select(answers).where(answers.c.participant_id == p.id)).all()
+        resumes = conn.execute(select(participant_tokens)
+                               .where(participant_tokens.c.participant_id == p.id)
+                               .order_by(participant_tokens.c.id)).all()
         ranks = conn.execute(select(rank_values).join(answers, answers.c.id == rank_values.c.answer_id)
                              .where(answers.c.participant_id == p.id)).all()
         scores = conn.execute(select(likert_values)
@@ -206,7 +255,7 @@ def participant_detail(slug, public_id):
                       "ranks": rank_of.get(a.id, {}) if a else {},
                       "scores": score_of.get(a.id, {}) if a else {}})
     return render_template("admin/participant.html", study=study, p=p, pages=pages,
-                           reference=REFERENCE)
+                           reference=REFERENCE, resumes=resumes)
 
 
 @bp.post("/<slug>/participants/<public_id>/status")

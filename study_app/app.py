@@ -27,15 +27,17 @@ from werkzeug.exceptions import HTTPException
 from caristudy_common.errors import BadInput
 
 from .constants import (ADMIN_PASSWORD_ENV, ADMIN_PASSWORD_HASH_ENV, DATABASE_URL_ENV,
-                        MAX_BODY_BYTES, MIGRATE_ENV, SECURE_COOKIES_ENV, STIMULI_ENV, STUDY_ENV)
+                        ENROL_LIMIT, ENROL_LIMIT_ENV, ENROL_WINDOW_S, MAX_BODY_BYTES,
+                        MIGRATE_ENV, SECURE_COOKIES_ENV, SQLITE_SYNCHRONOUS_ENV, STIMULI_ENV,
+                        STUDY_ENV, TRUSTED_PROXIES_ENV)
 from .db import Database, check_schema, read_transaction, upgrade, write_transaction
 from .layout import LayoutCache
 from .models import settings
 from .protocol import ProtocolError
+from .settings import (PASSWORD_SETTING, SECRET_SETTING, get_setting,  # noqa: F401 (re-exported)
+                       set_admin_password_hash, set_setting)
 from .study import Study, load_study
 
-SECRET_SETTING = "secret_key"
-PASSWORD_SETTING = "admin_password_hash"
 
 
 @dataclass
@@ -49,6 +51,8 @@ class AppState:
     studies: dict
     admin_hash_override: str | None = None
     layouts: LayoutCache = field(default_factory=LayoutCache)
+    enrol_limit: int = ENROL_LIMIT
+    enrol_window_s: float = ENROL_WINDOW_S
 
     @property
     def engine(self):
@@ -74,20 +78,6 @@ def close_app(app: Flask) -> None:
         state.close()
 
 
-def get_setting(db, key: str) -> str | None:
-    """``db``: a :class:`~study_app.db.Database` or an engine."""
-    with read_transaction(db) as conn:
-        return conn.execute(select(settings.c.value).where(settings.c.key == key)).scalar()
-
-
-def set_setting(db, key: str, value: str) -> None:
-    with write_transaction(db) as conn:
-        if conn.execute(select(settings.c.key).where(settings.c.key == key)).first():
-            conn.execute(settings.update().where(settings.c.key == key).values(value=value))
-        else:
-            conn.execute(insert(settings).values(key=key, value=value))
-
-
 def _shared_secret(db) -> str:
     """One secret key for all server processes, kept in the database."""
     value = get_setting(db, SECRET_SETTING)
@@ -102,6 +92,8 @@ def _shared_secret(db) -> str:
 
 
 _FLAG_ENVS = (("SESSION_COOKIE_SECURE", SECURE_COOKIES_ENV), ("MIGRATE", MIGRATE_ENV))
+_VALUE_ENVS = (("ENROL_LIMIT", ENROL_LIMIT_ENV), ("TRUSTED_PROXIES", TRUSTED_PROXIES_ENV),
+               ("SQLITE_SYNCHRONOUS", SQLITE_SYNCHRONOUS_ENV))
 
 
 def _config_from_env() -> dict:
@@ -111,7 +103,21 @@ def _config_from_env() -> dict:
     for key, env in _FLAG_ENVS:
         if os.environ.get(env):
             config[key] = os.environ[env] not in ("0", "false", "no", "off")
+    for key, env in _VALUE_ENVS:
+        if os.environ.get(env):
+            config[key] = os.environ[env]
     return config
+
+
+def _int_setting(config: dict, key: str, default: int) -> int:
+    value = config.get(key, default)
+    try:
+        value = int(value)
+    except (TypeError, ValueError):
+        raise BadInput(f"{key} must be a whole number, got {value!r}") from None
+    if value < 0:
+        raise BadInput(f"{key} must be 0 or more, got {value}")
+    return value
 
 
 def config_environment(database_url: str, studies, stimuli=None, **flags) -> dict:
@@ -119,7 +125,8 @@ def config_environment(database_url: str, studies, stimuli=None, **flags) -> dic
     app of this configuration: what a WSGI server's workers read.
 
     ``studies`` are study-file paths; ``flags`` are ``SESSION_COOKIE_SECURE``
-    and ``MIGRATE`` (booleans).  Paths are made absolute.
+    and ``MIGRATE`` (booleans), ``ENROL_LIMIT``, ``TRUSTED_PROXIES`` and
+    ``SQLITE_SYNCHRONOUS``.  Paths are made absolute.
     """
     env = {DATABASE_URL_ENV: database_url,
            STUDY_ENV: os.pathsep.join(str(Path(p).resolve()) for p in studies)}
@@ -128,6 +135,9 @@ def config_environment(database_url: str, studies, stimuli=None, **flags) -> dic
     for key, name in _FLAG_ENVS:
         if key in flags:
             env[name] = "1" if flags[key] else "0"
+    for key, name in _VALUE_ENVS:
+        if flags.get(key) is not None:
+            env[name] = str(flags[key])
     return env
 
 
@@ -148,24 +158,46 @@ def load_studies(entries, stimuli=None) -> dict:
     return out
 
 
+#: The pages load scripts and styles from /static only (no inline script nor
+#: event handler); a few admin elements carry inline style attributes.
+CONTENT_SECURITY_POLICY = ("default-src 'self'; script-src 'self'; style-src 'self' "
+                           "'unsafe-inline'; img-src 'self' data:; object-src 'none'; "
+                           "base-uri 'none'; frame-ancestors 'none'; form-action 'self'")
 SECURITY_HEADERS = (("X-Content-Type-Options", "nosniff"), ("Referrer-Policy", "same-origin"),
-                    ("X-Frame-Options", "DENY"))
+                    ("X-Frame-Options", "DENY"),
+                    ("Content-Security-Policy", CONTENT_SECURITY_POLICY))
+HSTS = ("Strict-Transport-Security", "max-age=31536000")
+NO_STORE = ("Cache-Control", "no-store")
+
+
+def _private(path: str) -> bool:
+    """Admin pages, CSV downloads and every API reply: never kept by a cache."""
+    return path.startswith("/admin") or path.startswith("/api/") or "/api/" in path
 
 
 class StudyResponse(Response):
     """Flask's response with two changes for the server's sake.
 
-    * The security headers every reply carries are added to the WSGI header
-      list in one pass (``Headers.setdefault`` scans the headers per call).
+    * The security headers every reply carries (and ``Cache-Control:
+      no-store`` on the admin pages, downloads and the API) are added to the
+      WSGI header list in one pass (``Headers.setdefault`` scans the headers
+      per call).  ``create_app`` subclasses it with the app's header set
+      (HSTS when cookies are Secure, i.e. the site is served over HTTPS).
     * A body already in memory (JSON, rendered pages) goes to the WSGI server
       as a one-item list, which Granian sends in one call; an iterator makes it
       call back into Python for every chunk.  Files and streams are unchanged.
     """
 
+    security_headers = SECURITY_HEADERS
+
     def __call__(self, environ, start_response):
         app_iter, status, headers = self.get_wsgi_response(environ)
         present = {name.lower() for name, _ in headers}
-        headers.extend(h for h in SECURITY_HEADERS if h[0].lower() not in present)
+        headers.extend(h for h in self.security_headers if h[0].lower() not in present)
+        if _private(environ.get("PATH_INFO", "")):
+            if "cache-control" in present:
+                headers[:] = [h for h in headers if h[0].lower() != "cache-control"]
+            headers.append(NO_STORE)
         start_response(status, headers)
         return app_iter
 
@@ -203,13 +235,22 @@ def create_app(config: dict | None = None) -> Flask:
         ``DATABASE_URL`` (URL or SQLite path), ``STUDIES`` (Study objects or
         TOML paths), ``STIMULI`` (stimulus folder replacing the study's),
         ``MIGRATE`` (upgrade the schema at start, default True),
-        ``ADMIN_PASSWORD_HASH``, ``SESSION_COOKIE_SECURE`` (default True),
-        ``SQLITE_SYNCHRONOUS`` and any Flask setting.  Read from the
-        environment when omitted.
+        ``ADMIN_PASSWORD_HASH``, ``SESSION_COOKIE_SECURE`` (default True:
+        the participant and admin cookies are Secure and replies carry
+        HSTS), ``TRUSTED_PROXIES`` (how many reverse proxies set
+        X-Forwarded-*; default 0, the headers are ignored), ``ENROL_LIMIT``
+        and ``ENROL_WINDOW_S`` (enrolments per client address; 0: no
+        limit), ``SQLITE_SYNCHRONOUS`` and any Flask setting.  Read from
+        the environment when omitted.
     """
     config = dict(_config_from_env() if config is None else config)
+    enrol_limit = _int_setting(config, "ENROL_LIMIT", ENROL_LIMIT)
+    try:
+        enrol_window_s = float(config.get("ENROL_WINDOW_S", ENROL_WINDOW_S))
+    except (TypeError, ValueError):
+        raise BadInput(f"ENROL_WINDOW_S must be a number, got {config['ENROL_WINDOW_S']!r}") from None
+    proxies = _int_setting(config, "TRUSTED_PROXIES", 0)
     app = Flask(__name__)
-    app.response_class = StudyResponse
     app.session_interface = _LazySessionInterface()
     app.config.update(
         MAX_CONTENT_LENGTH=MAX_BODY_BYTES, SESSION_COOKIE_HTTPONLY=True,
@@ -218,6 +259,13 @@ def create_app(config: dict | None = None) -> Flask:
     app.json.sort_keys = False
     app.config.update({k: v for k, v in config.items()
                        if k not in ("STUDIES", "DATABASE_URL", "STIMULI")})
+    headers = SECURITY_HEADERS + ((HSTS,) if app.config["SESSION_COOKIE_SECURE"] else ())
+    app.response_class = type("StudyResponse", (StudyResponse,), {"security_headers": headers})
+    if proxies:
+        from werkzeug.middleware.proxy_fix import ProxyFix
+
+        # the client address, scheme and host as the last `proxies` proxies saw them
+        app.wsgi_app = ProxyFix(app.wsgi_app, x_for=proxies, x_proto=proxies, x_host=proxies)
     db = Database.open(config.get("DATABASE_URL") or "study.db",
                        sqlite_synchronous=config.get("SQLITE_SYNCHRONOUS", "NORMAL"))
     try:
@@ -236,8 +284,9 @@ def create_app(config: dict | None = None) -> Flask:
         from werkzeug.security import generate_password_hash
 
         override = generate_password_hash(os.environ[ADMIN_PASSWORD_ENV])
-    app.extensions["caristudy"] = AppState(db=db, studies=studies,
-                                           admin_hash_override=override or None)
+    app.extensions["caristudy"] = AppState(
+        db=db, studies=studies, admin_hash_override=override or None,
+        enrol_limit=enrol_limit, enrol_window_s=enrol_window_s)
 
     from . import admin, participant
 

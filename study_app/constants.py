@@ -60,9 +60,18 @@ CODE_LENGTH = 8
 #: A participant in progress without activity for this long counts as dropped.
 DROPPED_AFTER_S = 30 * 60
 
-#: Admin login rate limit: at most this many failures per address per window.
+#: Enrolments (and resumes) per client address per window; 0 turns the limit off.
+ENROL_LIMIT = 50
+ENROL_WINDOW_S = 10 * 60
+ENROL_LIMIT_ENV = "CARISTUDY_ENROL_LIMIT"
+
+#: Admin login rate limit, per client address: this many failures within the
+#: window pass at once; after them each attempt waits for a back-off that
+#: doubles per failure up to LOGIN_BACKOFF_MAX_S (a delay, never a lock: an
+#: attacker sharing the admin's address delays the admin by at most that).
 LOGIN_MAX_FAILURES = 5
 LOGIN_WINDOW_S = 5 * 60
+LOGIN_BACKOFF_MAX_S = 60
 ADMIN_PASSWORD_ENV = "CARISTUDY_ADMIN_PASSWORD"
 ADMIN_PASSWORD_HASH_ENV = "CARISTUDY_ADMIN_PASSWORD_HASH"
 DATABASE_URL_ENV = "DATABASE_URL"
@@ -70,6 +79,10 @@ STUDY_ENV = "CARISTUDY_STUDY"
 STIMULI_ENV = "CARISTUDY_STIMULI"
 SECURE_COOKIES_ENV = "CARISTUDY_SECURE_COOKIES"   # "0" turns the Secure flag off
 MIGRATE_ENV = "CARISTUDY_MIGRATE"                 # "0": check the schema instead of upgrading
+#: how many reverse proxies in front of the server set X-Forwarded-For/-Proto/-Host
+#: (werkzeug's ProxyFix); default 0: the headers are ignored, never trusted
+TRUSTED_PROXIES_ENV = "CARISTUDY_TRUSTED_PROXIES"
+SQLITE_SYNCHRONOUS_ENV = "CARISTUDY_SQLITE_SYNCHRONOUS"   # NORMAL (default), FULL, EXTRA
 MIN_PASSWORD_LENGTH = 8
 
 #: SQLite: how long a writer waits for the lock before failing.

@@ -134,7 +134,36 @@ class LoginFailure(Base):
     at: Mapped[datetime] = mapped_column(DateTime)
 
 
+class ParticipantToken(Base):
+    """A further credential of a participant: one per resume from a new client.
+
+    The first token's hash stays in ``participants.token_hash``, so that
+    browser is never locked out when the same recruiter id enrols again
+    elsewhere; every resume adds a row here (shown on the admin pages)."""
+
+    __tablename__ = "participant_tokens"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(DateTime)
+    user_agent: Mapped[str | None] = mapped_column(String(256), nullable=True)
+
+
+class Enrolment(Base):
+    """When and from which client address a participant was enrolled (or
+    resumed), for the per-address enrolment limit; old rows are pruned."""
+
+    __tablename__ = "enrolments"
+    __table_args__ = (Index("ix_enrolments_addr_at", "address", "at"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    address: Mapped[str] = mapped_column(String(64))
+    at: Mapped[datetime] = mapped_column(DateTime)
+
+
 participants = Participant.__table__
+participant_tokens = ParticipantToken.__table__
+enrolments = Enrolment.__table__
 trials = Trial.__table__
 trial_items = TrialItem.__table__
 answers = Answer.__table__

@@ -97,7 +97,8 @@ def consent():
         return render_template("declined.html", study=g.study)
     try:
         result = protocol.enrol(_state(), g.study, params,
-                               request.headers.get("User-Agent", ""))
+                                request.headers.get("User-Agent", ""),
+                                address=request.remote_addr)
     except ProtocolError as exc:
         return render_template("error.html", code=exc.status, message=exc.message), exc.status
     return _set_token(redirect(url_for(".run")), result["token"])
@@ -148,8 +149,8 @@ def api_enrol():
     params = data.get("params") or {}
     if not isinstance(params, dict):
         raise ProtocolError(400, "'params' must be an object of recruiter query parameters")
-    result = protocol.enrol(_state(), g.study, params,
-                           request.headers.get("User-Agent", ""), _image_url())
+    result = protocol.enrol(_state(), g.study, params, request.headers.get("User-Agent", ""),
+                            _image_url(), address=request.remote_addr)
     return _set_token(make_response(jsonify(result), 201), result["token"])
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import hashlib
 import re
 import secrets
-from datetime import datetime, timezone
+from datetime import datetime, timedelta, timezone
 from types import SimpleNamespace
 
 from sqlalchemy import select, update
@@ -37,6 +37,7 @@ from .study import Study
 SUBMISSION_RE = re.compile(r"[A-Za-z0-9_-]{8,%d}" % SUBMISSION_ID_MAX)
 RANKING_KINDS = (PRACTICE, RANKING, REPEAT)
 _SEQ_RETRIES = 20
+_PRUNE_ALL_ONE_IN = 200
 
 
 class ProtocolError(Exception):
@@ -94,19 +95,28 @@ def recruiter_fields(params) -> dict:
 
 # --------------------------------------------------------------------- enrol
 def enrol(res, study: Study, params=None, user_agent: str = "",
-          image_url=None) -> dict:
+          image_url=None, address: str | None = None) -> dict:
     """Create a participant who consented (or resume one by external id).
 
     Returns ``{"token", "participant", "resumed", "next"}``; ``next`` is the
     participant's state, as :func:`state` gives it.  The token is the
-    participant's only credential; only its hash is stored.
+    participant's only credential; only its hash is stored.  A resume (the
+    same recruiter id again, from another client) gets a token of its own,
+    recorded in ``participant_tokens``: the earlier tokens keep working.
+
+    ``address`` is the client's; more than ``res.enrol_limit`` enrolments
+    from one address within ``res.enrol_window_s`` are refused with 429
+    (``enrol_limit`` 0: no limit).
     """
     fields = recruiter_fields(params or {})
     token = secrets.token_urlsafe(TOKEN_BYTES)
     external = fields.get("external_id")
+    limit = getattr(res, "enrol_limit", 0)
     for _ in range(_SEQ_RETRIES):
         try:
             with write_transaction(res.db) as conn:
+                if limit and address is not None:
+                    _count_enrolment(conn, address[:64], limit, res.enrol_window_s)
                 row = (sql.BY_EXTERNAL.execute(conn, {"s": study.slug, "e": external}).fetchone()
                        if external else None)
                 resumed = row is not None
@@ -115,9 +125,10 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
                     if study.repeat_visits == "refuse":
                         raise ProtocolError(409, f"{external.split(':')[0]} "
                                                  "has already taken part in this study")
-                    # a second visit resumes: the new token replaces the old one
-                    conn.execute(update(participants).where(participants.c.id == row_id)
-                                 .values(token_hash=token_hash(token), last_seen_at=utcnow()))
+                    now = sql.db_time(conn, utcnow())
+                    sql.ADD_TOKEN.execute(conn, {"p": row_id, "h": token_hash(token), "now": now,
+                                                 "ua": (user_agent or "")[:256]})
+                    sql.SEEN.execute(conn, {"id": row_id, "now": now})
                 else:
                     seq = sql.NEXT_SEQ.execute(conn, {"s": study.slug}).fetchone()[0]
                     pid, ids, plan = _insert_participant(conn, study, seq, token, fields,
@@ -136,6 +147,21 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
         except IntegrityError:
             continue  # a concurrent enrolment took this seq (PostgreSQL): take the next
     raise ProtocolError(503, "could not enrol: too many concurrent enrolments, try again")
+
+
+def _count_enrolment(conn, address: str, limit: int, window_s: float) -> None:
+    """Refuse (429) the enrolment past ``limit`` from ``address`` in the window, or
+    record it; in the enrolment's own write transaction, so concurrent ones
+    from one address are counted one after the other."""
+    now = utcnow()
+    since = sql.db_time(conn, now - timedelta(seconds=window_s))
+    sql.PRUNE_ENROLMENTS.execute(conn, {"a": address, "since": since})
+    if sql.COUNT_ENROLMENTS.execute(conn, {"a": address}).fetchone()[0] >= limit:
+        raise ProtocolError(429, f"too many enrolments from this address ({limit} per "
+                                 f"{window_s / 60:g} minutes); try again later")
+    sql.ADD_ENROLMENT.execute(conn, {"a": address, "now": sql.db_time(conn, now)})
+    if secrets.randbelow(_PRUNE_ALL_ONE_IN) == 0:  # other addresses' old rows, now and then
+        sql.PRUNE_ALL_ENROLMENTS.execute(conn, {"since": since})
 
 
 def _public_id(study: Study, seq: int) -> str:
@@ -169,8 +195,13 @@ def _insert_participant(conn, study, seq, token, fields, user_agent):
 def _participant(conn, study: Study, token: str | None, *, lock=False):
     if not token:
         raise ProtocolError(401, "no participant token: start the study from its first page")
-    query = sql.PARTICIPANT_LOCK if lock and conn.dialect.name != "sqlite" else sql.PARTICIPANT
-    row = query.execute(conn, {"h": token_hash(token)}).fetchone()
+    pg_lock = lock and conn.dialect.name != "sqlite"
+    query = sql.PARTICIPANT_LOCK if pg_lock else sql.PARTICIPANT
+    hashed = token_hash(token)
+    row = query.execute(conn, {"h": hashed}).fetchone()
+    if row is None:  # a token of a resume from another client
+        query = sql.PARTICIPANT_BY_TOKEN_LOCK if pg_lock else sql.PARTICIPANT_BY_TOKEN
+        row = query.execute(conn, {"h": hashed}).fetchone()
     if row is None:
         raise ProtocolError(401, "unknown participant token")
     p = SimpleNamespace(**dict(zip(sql.PARTICIPANT_COLUMNS, row)))

@@ -56,6 +56,17 @@ PARTICIPANT_COLUMNS = ("id", "study", "public_id", "status", "progress", "n_tria
 PARTICIPANT = RawSql(f"SELECT {', '.join(PARTICIPANT_COLUMNS)} FROM participants "
                      "WHERE token_hash = :h")
 PARTICIPANT_LOCK = RawSql(PARTICIPANT.sqlite + " FOR UPDATE")
+PARTICIPANT_BY_TOKEN = RawSql(
+    f"SELECT {', '.join('p.' + c for c in PARTICIPANT_COLUMNS)} FROM participants p "
+    "JOIN participant_tokens t ON t.participant_id = p.id WHERE t.token_hash = :h")
+PARTICIPANT_BY_TOKEN_LOCK = RawSql(PARTICIPANT_BY_TOKEN.sqlite + " FOR UPDATE OF p")
+ADD_TOKEN = RawSql("INSERT INTO participant_tokens (participant_id, token_hash, created_at, "
+                   "user_agent) VALUES (:p, :h, :now, :ua)")
+SEEN = RawSql("UPDATE participants SET last_seen_at = :now WHERE id = :id")
+PRUNE_ENROLMENTS = RawSql("DELETE FROM enrolments WHERE address = :a AND at < :since")
+PRUNE_ALL_ENROLMENTS = RawSql("DELETE FROM enrolments WHERE at < :since")
+COUNT_ENROLMENTS = RawSql("SELECT count(*) FROM enrolments WHERE address = :a")
+ADD_ENROLMENT = RawSql("INSERT INTO enrolments (address, at) VALUES (:a, :now)")
 TRIALS = text("SELECT id, idx, kind, attention FROM trials WHERE participant_id = :p "
               "ORDER BY idx")
 ITEMS = text("SELECT i.trial_id, i.position, i.image_id FROM trial_items i "

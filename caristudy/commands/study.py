@@ -1,7 +1,6 @@
 """``caristudy serve``, ``caristudy admin ...`` and ``caristudy export``."""
 from __future__ import annotations
 
-import ipaddress
 import os
 import socket
 import sys
@@ -10,7 +9,8 @@ import click
 
 from caristudy_common.errors import BadInput
 
-from study_app.constants import DATABASE_URL_ENV, MIN_PASSWORD_LENGTH
+from study_app.constants import (DATABASE_URL_ENV, ENROL_LIMIT, ENROL_LIMIT_ENV, ENROL_WINDOW_S,
+                                 MIN_PASSWORD_LENGTH, SQLITE_SYNCHRONOUS_ENV, TRUSTED_PROXIES_ENV)
 
 # Granian runs the WSGI app on blocking threads: with one per worker a request
 # never waits for another's Python code (the GIL), and on two cores two
@@ -23,13 +23,20 @@ def _db(db):
     return db or os.environ.get(DATABASE_URL_ENV) or "study.db"
 
 
-def _loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
+def _env_int(value, env: str, default: int) -> int:
+    """An option's value, else the environment variable's, else ``default``."""
+    if value is not None:
+        return value
+    text = os.environ.get(env, "").strip()
+    if not text:
+        return default
     try:
-        return ipaddress.ip_address(host).is_loopback
+        number = int(text)
     except ValueError:
-        return False
+        raise BadInput(f"${env} must be a whole number, got {text!r}") from None
+    if number < 0:
+        raise BadInput(f"${env} must be 0 or more, got {number}")
+    return number
 
 
 def _check_port(host: str, port: int) -> None:
@@ -54,13 +61,26 @@ def _check_port(host: str, port: int) -> None:
               help="server worker processes")
 @click.option("--threads", default=SERVE_THREADS, show_default=True, type=click.IntRange(1, 64),
               help="threads per worker running the app (Granian's blocking threads)")
-@click.option("--secure-cookies/--insecure-cookies", default=None,
-              help="Secure flag on cookies (default: on, except on a loopback address, "
-                   "where the site is reached over plain http)")
+@click.option("--secure-cookies/--insecure-cookies", default=True, show_default=True,
+              help="Secure flag on the cookies, and HSTS: the site is reached over HTTPS "
+                   "(directly or through a TLS proxy). --insecure-cookies for plain-http "
+                   "local use only")
+@click.option("--trusted-proxies", default=None, type=click.IntRange(0, 10),
+              help="how many reverse proxies in front set X-Forwarded-For/-Proto/-Host "
+                   f"(default: ${TRUSTED_PROXIES_ENV} or 0: the headers are ignored)")
+@click.option("--enrol-limit", default=None, type=click.IntRange(0, 10**6),
+              help=f"enrolments per client address per {ENROL_WINDOW_S // 60} minutes "
+                   f"(default: ${ENROL_LIMIT_ENV} or {ENROL_LIMIT}; 0: no limit)")
+@click.option("--sqlite-synchronous", default=None,
+              type=click.Choice(["NORMAL", "FULL", "EXTRA"], case_sensitive=False),
+              help="SQLite durability: NORMAL survives a server crash, FULL also a power "
+                   f"cut (default: ${SQLITE_SYNCHRONOUS_ENV} or NORMAL)")
 @click.option("--dev", is_flag=True, help="Flask's single-process development server instead of Granian")
-def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, dev):
+def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, trusted_proxies,
+          enrol_limit, sqlite_synchronous, dev):
     """Run the study server (Granian, a WSGI server with its HTTP layer in
-    Rust) for one or more study files."""
+    Rust) for one or more study files.  SIGINT, SIGTERM and SIGHUP stop it
+    and its workers."""
     from study_app.app import load_studies
     from study_app.db import make_engine, upgrade
 
@@ -70,9 +90,13 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, de
     upgrade(engine)
     engine.dispose()
     _check_port(host, port)
-    secure = (not _loopback(host)) if secure_cookies is None else secure_cookies
+    secure = secure_cookies
+    values = {"TRUSTED_PROXIES": _env_int(trusted_proxies, TRUSTED_PROXIES_ENV, 0),
+              "ENROL_LIMIT": _env_int(enrol_limit, ENROL_LIMIT_ENV, ENROL_LIMIT),
+              "SQLITE_SYNCHRONOUS": (sqlite_synchronous or os.environ.get(SQLITE_SYNCHRONOUS_ENV)
+                                     or "NORMAL").upper()}
     config = {"DATABASE_URL": url, "STUDIES": list(loaded.values()), "MIGRATE": False,
-              "SESSION_COOKIE_SECURE": secure}
+              "SESSION_COOKIE_SECURE": secure, **values}
     for slug, study in loaded.items():
         click.echo(f"study {study.title!r}: http://{host}:{port}/s/{slug}/ "
                    f"({len(study.stimuli.images)} images from {study.stimuli.root})")
@@ -86,7 +110,7 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, de
     from study_app.db import database_url
 
     os.environ.update(config_environment(database_url(url), studies, stimuli, MIGRATE=False,
-                                         SESSION_COOKIE_SECURE=secure))
+                                         SESSION_COOKIE_SECURE=secure, **values))
     from granian import Granian
     from granian.constants import Interfaces, RuntimeModes
 
@@ -108,8 +132,8 @@ def set_password(db, password_stdin):
     """Set the password of the admin pages (stored as a scrypt hash)."""
     from werkzeug.security import generate_password_hash
 
-    from study_app.app import PASSWORD_SETTING, set_setting
     from study_app.db import make_engine, upgrade
+    from study_app.settings import set_admin_password_hash
 
     if password_stdin:
         password = sys.stdin.readline().rstrip("\r\n")
@@ -120,8 +144,10 @@ def set_password(db, password_stdin):
         raise BadInput(f"the password must have at least {MIN_PASSWORD_LENGTH} characters")
     engine = make_engine(_db(db))
     upgrade(engine)
-    set_setting(engine, PASSWORD_SETTING, generate_password_hash(password))
-    click.echo("admin password set; running servers pick it up at the next login")
+    set_admin_password_hash(engine, generate_password_hash(password))
+    engine.dispose()
+    click.echo("admin password set; running servers pick it up at once "
+               "(sessions of the old password end)")
 
 
 @admin.command("migrate")

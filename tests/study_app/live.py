@@ -14,12 +14,13 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 class LiveServer:
-    def __init__(self, study, db, port=None, workers=2, threads=1, env=None):
+    def __init__(self, study, db, port=None, workers=2, threads=1, env=None, args=()):
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
-        self.cmd = CLI + ["serve", "--study", str(study),
-                    "--db", str(db), "--port", str(self.port), "--workers", str(workers),
-                    "--threads", str(threads)]
+        # plain http on loopback, and many simulated participants from one address
+        self.cmd = CLI + ["serve", "--study", str(study), "--db", str(db), "--port",
+                          str(self.port), "--workers", str(workers), "--threads", str(threads),
+                          "--insecure-cookies", "--enrol-limit", "0", *args]
         self.env = dict(os.environ, **(env or {}))
         self.proc = None
 

@@ -215,3 +215,234 @@ def test_random_requests_to_every_route_never_give_a_5xx_nor_change_a_row(
     assert r.status_code < 500, (method, path, headers, body, r.status_code, r.data[:300])
     if r.status_code >= 400:
         assert table_counts(db_path) == before, (method, path, body, r.status_code)
+
+
+# ---------------------------------------------- lock-out by a known id
+def test_a_resume_elsewhere_never_locks_the_first_browser_out_and_is_shown(admin_app, db_path):
+    first = Participant(admin_app.test_client(), params={"PROLIFIC_PID": "known1"})
+    first.demographics()
+    st = first.answer(first.state())
+    # someone else (or the same person on a phone) enrols with the same id
+    second_client = admin_app.test_client()
+    r = second_client.post("/s/pilot/api/participants",
+                           json={"consent": True, "params": {"PROLIFIC_PID": "known1"}},
+                           headers={"User-Agent": "PhoneBrowser/1.0"})
+    assert r.status_code == 201 and r.get_json()["resumed"] is True
+    second_token = r.get_json()["token"]
+    assert second_token != first.token
+    # the first browser goes on where it was, and so does the second
+    assert first.state() == st
+    st = first.answer(st)
+    again = second_client.get("/s/pilot/api/state", headers={"X-Participant-Token": second_token})
+    assert again.status_code == 200 and again.get_json() == st
+    # a third resume: all three tokens work
+    third = admin_app.test_client().post(
+        "/s/pilot/api/participants", json={"consent": True, "params": {"PROLIFIC_PID": "known1"}})
+    assert third.status_code == 201
+    for token in (first.token, second_token, third.get_json()["token"]):
+        got = admin_app.test_client().get("/s/pilot/api/state",
+                                          headers={"X-Participant-Token": token})
+        assert got.status_code == 200 and got.get_json()["participant"] == first.public_id
+    assert table_counts(db_path)["participants"] == 1
+    # the admin sees the resumes
+    c = admin_app.test_client()
+    assert login(c).status_code == 302
+    listing = c.get("/admin/pilot/participants").get_data(as_text=True)
+    assert "resumed 2" in listing
+    detail = c.get(f"/admin/pilot/participants/{first.public_id}").get_data(as_text=True)
+    assert "Resumed from another client 2 times" in detail and "PhoneBrowser/1.0" in detail
+
+
+# ------------------------------------------------ enrolment throttle
+def test_enrolments_are_throttled_per_client_address(study_file, db_path, make_app):
+    import time
+
+    app = make_app({"DATABASE_URL": str(db_path), "STUDIES": [study_file],
+                    "SESSION_COOKIE_SECURE": False, "ENROL_LIMIT": 3, "ENROL_WINDOW_S": 1.0})
+    here = app.test_client()
+    for _ in range(3):
+        Participant(here)
+    r = here.post("/s/pilot/api/participants", json={"consent": True})
+    assert r.status_code == 429 and "too many enrolments" in r.get_json()["error"]
+    page = here.post("/s/pilot/consent", data={"choice": "agree"})
+    assert page.status_code == 429 and b"too many enrolments" in page.data
+    elsewhere = app.test_client()
+    r = elsewhere.post("/s/pilot/api/participants", json={"consent": True},
+                       environ_base={"REMOTE_ADDR": "192.0.2.7"})
+    assert r.status_code == 201
+    assert table_counts(db_path)["participants"] == 4
+    time.sleep(1.1)  # the window has passed: old rows are pruned and count no more
+    Participant(here)
+    with sqlite3.connect(db_path) as con:
+        assert con.execute("SELECT count(*) FROM enrolments WHERE address = '127.0.0.1'"
+                           ).fetchone()[0] == 1
+    with pytest.raises(Exception, match="ENROL_LIMIT"):
+        make_app({"DATABASE_URL": str(db_path), "STUDIES": [study_file], "ENROL_LIMIT": "x"})
+
+
+# ------------------------------------------------------ behind a TLS proxy
+def test_secure_by_default_csp_hsts_and_no_store(study_file, db_path, make_app):
+    app = make_app({"DATABASE_URL": str(db_path), "STUDIES": [study_file],
+                    "ADMIN_PASSWORD_HASH": generate_password_hash(PASSWORD)})
+    c = app.test_client()
+    r = c.post("/s/pilot/api/participants", json={"consent": True})
+    assert "Secure" in r.headers["Set-Cookie"]
+    for path in ("/s/pilot/", "/s/pilot/api/state", "/admin/login", "/api/studies"):
+        got = c.get(path)
+        csp = got.headers["Content-Security-Policy"]
+        assert "script-src 'self'" in csp and "'unsafe-inline'" not in csp.split("script-src")[1].split(";")[0]
+        assert got.headers["Strict-Transport-Security"].startswith("max-age=")
+    for path in ("/s/pilot/api/state", "/api/studies", "/admin/login", "/admin/"):
+        assert c.get(path).headers["Cache-Control"] == "no-store", path
+    assert login(c).status_code == 302
+    for path in ("/admin/", "/admin/export/participants.csv", "/admin/pilot/participants"):
+        got = c.get(path)
+        assert got.status_code == 200 and got.headers.getlist("Cache-Control") == ["no-store"], path
+    assert "no-store" not in c.get("/s/pilot/").headers.get("Cache-Control", "")
+    plain = make_app({"DATABASE_URL": str(db_path), "STUDIES": [study_file],
+                      "SESSION_COOKIE_SECURE": False})
+    r = plain.test_client().post("/s/pilot/api/participants", json={"consent": True})
+    assert "Secure" not in r.headers["Set-Cookie"]
+    assert "Strict-Transport-Security" not in r.headers
+
+
+def test_no_inline_scripts_or_event_handlers_in_the_templates():
+    import re
+    from pathlib import Path
+
+    folder = Path(__file__).resolve().parents[2] / "study_app" / "templates"
+    for path in folder.rglob("*.html"):
+        text = path.read_text()
+        for tag in re.findall(r"<script\b[^>]*>", text):
+            assert "src=" in tag, (path, tag)
+        assert not re.search(r"<script\b[^>]*>\s*[^<\s]", text), path
+        assert not re.search(r"\son[a-z]+\s*=", text), path
+        assert "javascript:" not in text, path
+
+
+def test_forwarded_headers_count_only_behind_a_configured_proxy(study_file, db_path, make_app):
+    def enrol_from(app, forwarded, n):
+        c = app.test_client()
+        return [c.post("/s/pilot/api/participants", json={"consent": True},
+                       headers={"X-Forwarded-For": forwarded, "X-Forwarded-Proto": "https"},
+                       environ_base={"REMOTE_ADDR": "10.0.0.1"}).status_code for _ in range(n)]
+
+    direct = make_app({"DATABASE_URL": str(db_path), "STUDIES": [study_file],
+                       "ENROL_LIMIT": 2})
+    # not trusted: a forged X-Forwarded-For does not get around the limit
+    assert enrol_from(direct, "198.51.100.1", 1) + enrol_from(direct, "198.51.100.2", 2) == \
+        [201, 201, 429]
+    proxied = make_app({"DATABASE_URL": str(tmp_db(db_path)), "STUDIES": [study_file],
+                        "ENROL_LIMIT": 2, "TRUSTED_PROXIES": 1})
+    # behind one proxy: the client address it forwards is the one counted
+    assert enrol_from(proxied, "198.51.100.1", 3) == [201, 201, 429]
+    assert enrol_from(proxied, "198.51.100.2", 1) == [201]
+    seen = proxied.test_client().get("/s/pilot/", headers={"X-Forwarded-Proto": "https"},
+                                     base_url="http://study.example")
+    assert seen.status_code == 200
+
+
+def tmp_db(db_path):
+    return db_path.with_name("proxied.db")
+
+
+def test_serve_options_reach_the_workers(tmp_path, study_file):
+    """`caristudy serve` hands its settings to the workers through the environment."""
+    import os
+
+    from study_app.app import close_app, config_environment, create_app
+
+    env = config_environment(f"sqlite:///{tmp_path / 'w.db'}", [study_file],
+                             SESSION_COOKIE_SECURE=True, TRUSTED_PROXIES=2, ENROL_LIMIT=7,
+                             SQLITE_SYNCHRONOUS="FULL")
+    old = dict(os.environ)
+    os.environ.update(env)
+    try:
+        app = create_app()
+    finally:
+        os.environ.clear()
+        os.environ.update(old)
+    try:
+        state = app.extensions["caristudy"]
+        assert state.enrol_limit == 7 and app.config["SESSION_COOKIE_SECURE"] is True
+        assert type(app.wsgi_app).__name__ == "ProxyFix" and app.wsgi_app.x_for == 2
+        with state.db.engine.connect() as conn:
+            assert conn.exec_driver_sql("PRAGMA synchronous").scalar() == 2  # FULL
+    finally:
+        close_app(app)
+    r = run_cli("serve", "--help")
+    for option in ("--insecure-cookies", "--trusted-proxies", "--enrol-limit",
+                   "--sqlite-synchronous"):
+        assert option in r.stdout
+
+
+# --------------------------------------------------------- admin logins
+def test_failed_logins_are_counted_atomically_pruned_and_never_lock_out_another_address(
+        admin_app, db_path):
+    import threading
+    import time
+    from datetime import datetime, timedelta
+
+    attacker = admin_app.test_client()
+    attacker.get("/admin/login")
+    csrf = csrf_of(attacker.get("/admin/login"))
+    codes = []
+
+    def guess():
+        codes.append(attacker.post("/admin/login", data={"csrf": csrf, "password": "wrong"},
+                                   environ_base={"REMOTE_ADDR": "203.0.113.9"}).status_code)
+
+    threads = [threading.Thread(target=guess) for _ in range(12)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert codes.count(401) == 5 and codes.count(429) == 7  # no more than 5 guesses got through
+    with sqlite3.connect(db_path) as con:
+        assert con.execute("SELECT count(*) FROM login_failures").fetchone()[0] == 5
+    r = attacker.post("/admin/login", data={"csrf": csrf, "password": PASSWORD},
+                      environ_base={"REMOTE_ADDR": "203.0.113.9"})
+    assert r.status_code == 429 and int(r.headers["Retry-After"]) >= 1
+    # the real admin elsewhere is not affected
+    admin = admin_app.test_client()
+    assert login(admin).status_code == 302
+    # after the back-off the attacker's address may try again (one guess), then waits longer
+    time.sleep(1.1)
+    assert attacker.post("/admin/login", data={"csrf": csrf, "password": "wrong"},
+                         environ_base={"REMOTE_ADDR": "203.0.113.9"}).status_code == 401
+    r = attacker.post("/admin/login", data={"csrf": csrf, "password": "wrong"},
+                      environ_base={"REMOTE_ADDR": "203.0.113.9"})
+    assert r.status_code == 429 and int(r.headers["Retry-After"]) == 2
+    # rows older than the window are pruned
+    with sqlite3.connect(db_path) as con:
+        old = (datetime.utcnow() - timedelta(hours=2)).isoformat(" ")
+        con.execute("UPDATE login_failures SET at = ?", (old,))
+    assert attacker.post("/admin/login", data={"csrf": csrf, "password": "wrong"},
+                         environ_base={"REMOTE_ADDR": "203.0.113.9"}).status_code == 401
+    with sqlite3.connect(db_path) as con:
+        assert con.execute("SELECT count(*) FROM login_failures").fetchone()[0] == 1
+
+
+def test_admin_sessions_end_at_logout_and_password_change(study_file, db_path, make_app):
+    app = make_app({"DATABASE_URL": str(db_path), "STUDIES": [study_file],
+                    "SESSION_COOKIE_SECURE": False})
+    r = run_cli("admin", "set-password", "--db", db_path, "--password-stdin",
+                input=PASSWORD + "\n")
+    assert r.returncode == 0, r.stderr
+    c = app.test_client()
+    assert login(c).status_code == 302
+    stolen = c.get_cookie("caristudy_admin").value  # a copy of the session cookie
+    other = app.test_client()
+    other.set_cookie("caristudy_admin", stolen)
+    assert other.get("/admin/").status_code == 200
+    page = c.get("/admin/")
+    assert c.post("/admin/logout", data={"csrf": csrf_of(page)}).status_code == 302
+    assert other.get("/admin/").status_code == 302  # the copy died with the logout
+    # a new password ends the sessions of the old one
+    assert login(c).status_code == 302
+    assert c.get("/admin/").status_code == 200
+    r = run_cli("admin", "set-password", "--db", db_path, "--password-stdin",
+                input="a-new-password\n")
+    assert r.returncode == 0, r.stderr
+    assert c.get("/admin/").status_code == 302
+    assert login(c, "a-new-password").status_code == 302

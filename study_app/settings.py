@@ -1,0 +1,53 @@
+"""Settings shared by every server process, kept in the ``settings`` table:
+the session secret, the admin password hash and the admin session generation."""
+from __future__ import annotations
+
+from sqlalchemy import insert, select, update
+
+from .db import read_transaction, write_transaction
+from .models import settings
+
+SECRET_SETTING = "secret_key"
+PASSWORD_SETTING = "admin_password_hash"
+#: bumped by a logout or a password change: every admin session signed for an
+#: older generation is refused
+GENERATION_SETTING = "admin_session_generation"
+
+
+def get_setting(db, key: str) -> str | None:
+    """``db``: a :class:`~study_app.db.Database` or an engine."""
+    with read_transaction(db) as conn:
+        return conn.execute(select(settings.c.value).where(settings.c.key == key)).scalar()
+
+
+def set_setting(db, key: str, value: str) -> None:
+    with write_transaction(db) as conn:
+        _put(conn, key, value)
+
+
+def _put(conn, key: str, value: str) -> None:
+    if conn.execute(select(settings.c.key).where(settings.c.key == key)).first():
+        conn.execute(settings.update().where(settings.c.key == key).values(value=value))
+    else:
+        conn.execute(insert(settings).values(key=key, value=value))
+
+
+def revoke_admin_sessions(db, conn=None) -> None:
+    """End every admin session (logout, password change), in all server processes."""
+    if conn is None:
+        with write_transaction(db) as conn:
+            return revoke_admin_sessions(db, conn)
+    s = settings.c
+    row = conn.execute(select(s.value).where(s.key == GENERATION_SETTING)).first()
+    if row is None:
+        conn.execute(insert(settings).values(key=GENERATION_SETTING, value="1"))
+    else:
+        conn.execute(update(settings).where(s.key == GENERATION_SETTING)
+                     .values(value=str(int(row[0]) + 1)))
+
+
+def set_admin_password_hash(db, hashed: str) -> None:
+    """Store a new admin password hash and end the sessions of the old one."""
+    with write_transaction(db) as conn:
+        _put(conn, PASSWORD_SETTING, hashed)
+        revoke_admin_sessions(db, conn)
