@@ -13,6 +13,7 @@ Granian)::
 from __future__ import annotations
 
 import gc
+import hashlib
 import os
 import secrets
 from dataclasses import dataclass, field
@@ -53,6 +54,7 @@ class AppState:
     layouts: LayoutCache = field(default_factory=LayoutCache)
     enrol_limit: int = ENROL_LIMIT
     enrol_window_s: float = ENROL_WINDOW_S
+    etags: dict = field(default_factory=dict)
 
     @property
     def engine(self):
@@ -66,8 +68,16 @@ class AppState:
             return self.admin_hash_override
         return get_setting(self.db, PASSWORD_SETTING)
 
+    def image_etag(self, image_id: str, data: bytes) -> str:
+        """The ETag of a stimulus image: a hash of its bytes (computed once)."""
+        etag = self.etags.get(image_id)
+        if etag is None:
+            etag = self.etags[image_id] = hashlib.sha256(data).hexdigest()[:32]
+        return etag
+
     def close(self) -> None:
         self.layouts.clear()
+        self.etags.clear()
         self.db.close()
 
 

@@ -8,8 +8,10 @@ a cookie (browsers) or the ``X-Participant-Token`` header (scripts).
 """
 from __future__ import annotations
 
-from flask import (Blueprint, abort, current_app, g, jsonify, make_response, redirect,
-                   render_template, request, send_file, url_for)
+from pathlib import Path
+
+from flask import (Blueprint, Response, abort, current_app, g, jsonify, make_response, redirect,
+                   render_template, request, url_for)
 
 from . import protocol
 from .constants import GENDERS, LIKERT_LABELS, RECRUITER_PARAMS
@@ -132,11 +134,15 @@ def image(image_id):
     img = g.study.stimuli.images.get(image_id)
     if img is None:
         abort(404, "no such image")
-    # the file name is never sent: only the blinded id is visible
-    response = send_file(img.path, mimetype=img.mimetype, max_age=3600, conditional=True,
-                         etag=True)
-    response.headers.pop("Content-Disposition", None)
-    return response
+    # only the blinded id and the bytes are visible: no file name, and no
+    # Last-Modified or mtime-based ETag, which could differ by method (the
+    # methods' images are written at different times)
+    data = Path(img.path).read_bytes()
+    response = Response(data, mimetype=img.mimetype)
+    response.set_etag(_state().image_etag(image_id, data))
+    response.cache_control.max_age = 3600
+    response.cache_control.public = True
+    return response.make_conditional(request)
 
 
 # ---------------------------------------------------------------------- API

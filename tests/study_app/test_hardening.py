@@ -446,3 +446,36 @@ def test_admin_sessions_end_at_logout_and_password_change(study_file, db_path, m
     assert r.returncode == 0, r.stderr
     assert c.get("/admin/").status_code == 302
     assert login(c, "a-new-password").status_code == 302
+
+
+# ------------------------------------------------ uniform image metadata
+def test_image_metadata_does_not_depend_on_the_method(client, stimulus_dir, tmp_path):
+    """Files of one method written later must not show it: no Last-Modified,
+    an ETag from the bytes alone, the same header names on every image."""
+    import hashlib
+    import os
+
+    from study_app.stimulus_set import load_stimulus_set
+
+    images = load_stimulus_set(stimulus_dir).images
+    by_method = {}
+    for image_id, img in images.items():
+        by_method.setdefault(img.method, image_id)
+    # one method's files as if rendered a day later
+    later = [img.path for img in images.values() if img.method == "geo2"]
+    for path in later:
+        st = os.stat(path)
+        os.utime(path, (st.st_atime, st.st_mtime + 86400))
+    names = set()
+    for method, image_id in by_method.items():
+        r = client.get(f"/s/pilot/img/{image_id}")
+        assert r.status_code == 200
+        assert "Last-Modified" not in r.headers
+        data = images[image_id].path.read_bytes() if hasattr(images[image_id].path, "read_bytes") \
+            else open(images[image_id].path, "rb").read()
+        assert r.headers["ETag"] == '"%s"' % hashlib.sha256(data).hexdigest()[:32]
+        assert "Content-Disposition" not in r.headers
+        names.add(tuple(sorted(k for k in r.headers.keys() if k != "Content-Length")))
+        again = client.get(f"/s/pilot/img/{image_id}", headers={"If-None-Match": r.headers["ETag"]})
+        assert again.status_code == 304 and not again.data
+    assert len(names) == 1
