@@ -32,6 +32,29 @@ SUBCOMMANDS: dict[str, str] = {
     "demo": "caristudy.demo:demo",
 }
 
+# name -> the command's short help (the first sentence of its docstring), so
+# that `caristudy --help` lists the commands without importing them: their
+# modules pull in NumPy, trimesh, Flask... (~2 s).  tests/test_cli.py checks
+# that these match the commands.
+SHORT_HELP: dict[str, str] = {
+    "admin": "Administration: the admin password and the database schema.",
+    "analyze": "Reproduce the paper's section 5.4 statistics from a study's answers.",
+    "deep": "The deep method (StarGAN v2 on meshes with SpiralNet++ convolutions).",
+    "demo": "Build the default stimulus set and start the study (optionally simulate N "
+            "participants).",
+    "export": "Write rankings.csv, likert.csv and participants.csv.",
+    "expressions": "Expressive caricatures: Facial Deformation Tables (Obaid et al.",
+    "faces": "Face sets: sample built-in identities, validate your own meshes.",
+    "generate": "Caricature one mesh (or a face photo) with method M; prints the quality "
+                "flags as JSON.",
+    "power": "Power of the average-rank Friedman test, by simulating studies.",
+    "serve": "Run the study server (Granian, a WSGI server with its HTTP layer in Rust) for "
+             "one or more study files.",
+    "simulate": "Simulated participants answering from a preference model.",
+    "stimuli": "Stimulus images: build the study's blinded set, check it, preview renders.",
+    "studio": "Tune the caricature methods on any identity in the browser.",
+}
+
 
 def _available(target: str) -> bool:
     module = target.split(":")[0]
@@ -41,11 +64,33 @@ def _available(target: str) -> bool:
         return False
 
 
+def _shorten(text: str, limit: int) -> str:
+    """``text`` cut at a word to fit ``limit`` characters, with "..." as click does."""
+    if len(text) <= limit:
+        return text
+    words, out = text.split(), ""
+    for word in words:
+        if len(out) + len(word) + (1 if out else 0) + 3 > limit:
+            break
+        out = f"{out} {word}" if out else word
+    return out + "..."
+
+
 class LazyGroup(click.Group):
     """A group whose subcommands are imported on first use."""
 
     def list_commands(self, ctx):
         return sorted(name for name, target in SUBCOMMANDS.items() if _available(target))
+
+    def format_commands(self, ctx, formatter):
+        """The command list from :data:`SHORT_HELP`, laid out as click does."""
+        names = self.list_commands(ctx)
+        if not names:
+            return
+        limit = formatter.width - 6 - max(len(n) for n in names)
+        rows = [(n, _shorten(SHORT_HELP.get(n, ""), limit)) for n in names]
+        with formatter.section("Commands"):
+            formatter.write_dl(rows)
 
     def get_command(self, ctx, name):
         target = SUBCOMMANDS.get(name)
