@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 import secrets
+import signal
 import socket
 import subprocess
 import sys
@@ -22,6 +23,8 @@ import click
 
 from caristudy_common.errors import BadInput
 from caristudy_common.paths import repo_root
+
+from .processes import Stopped, start_child, stop_child, stop_on_signals
 
 SERVER_START_TIMEOUT_S = 90
 PASSWORD_FILE = "admin_password.txt"
@@ -43,6 +46,16 @@ PASSWORD_FILE = "admin_password.txt"
 @click.option("--workers", default=None, type=int, help="Stimulus build worker processes.")
 def demo(out, port, size, n_simulated, prefer, exit_after, workers):
     """Build the default stimulus set and start the study (optionally simulate N participants)."""
+    # SIGINT (even if inherited as ignored), SIGTERM and SIGHUP stop the demo
+    # and its server, within SHUTDOWN_TIMEOUT_S
+    with stop_on_signals():
+        try:
+            _demo(out, port, size, n_simulated, prefer, exit_after, workers)
+        except Stopped as exc:
+            click.echo(f"\nstopped ({exc})")
+
+
+def _demo(out, port, size, n_simulated, prefer, exit_after, workers):
     out = Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     instance = out / "instance"
@@ -57,6 +70,7 @@ def demo(out, port, size, n_simulated, prefer, exit_after, workers):
     port = _free_port(port)
     server = _start_server(study_file, db, port, instance)
     base = f"http://127.0.0.1:{port}"
+    stop_with = signal.SIGTERM
     try:
         _wait_until_up(f"{base}/s/{slug}/", server, instance)
         click.echo("")
@@ -68,12 +82,17 @@ def demo(out, port, size, n_simulated, prefer, exit_after, workers):
         if exit_after:
             return
         click.echo("")
-        click.echo("The study is running. Press Ctrl+C to stop the server.")
+        click.echo("The study is running. Press Ctrl+C to stop the server.", nl=True)
+        sys.stdout.flush()
         server.wait()
-    except KeyboardInterrupt:
+        raise RuntimeError(f"the study server exited (code {server.returncode}); "
+                           f"see {instance / 'server.log'}")
+    except Stopped as exc:
+        stop_with = exc.signum  # forwarded: the server handles all three
         click.echo("\nstopping the server")
+        raise
     finally:
-        _stop(server)
+        stop_child(server, stop_with)
 
 
 def _build_stimuli(folder: Path, size: int, workers) -> list:
@@ -143,14 +162,14 @@ def _free_port(port: int) -> int:
 
 
 def _start_server(study_file: Path, db: Path, port: int, instance: Path) -> subprocess.Popen:
-    log = open(instance / "server.log", "ab")
+    """``caristudy serve`` in a process group of its own, stopped when the demo is."""
     # plain http on 127.0.0.1 (so no Secure cookies), and the simulated
     # participants all come from this one address (so no enrolment limit)
     cmd = [sys.executable, "-m", "caristudy.cli", "serve", "--study", str(study_file),
            "--db", str(db), "--host", "127.0.0.1", "--port", str(port), "--workers", "2",
            "--threads", "4", "--insecure-cookies", "--enrol-limit", "0"]
-    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ),
-                            start_new_session=True)
+    with open(instance / "server.log", "ab") as log:
+        return start_child(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
 
 
 def _wait_until_up(url: str, server: subprocess.Popen, instance: Path) -> None:
@@ -189,10 +208,3 @@ def _simulate_and_analyse(url: str, n: int, prefer, out: Path, db: Path, slug: s
     click.echo(f"report: {results / 'report' / 'report.html'}  (statistics: {results / 'report' / 'stats.json'})")
 
 
-def _stop(server: subprocess.Popen) -> None:
-    if server.poll() is None:
-        server.terminate()
-        try:
-            server.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            server.kill()

@@ -9,6 +9,7 @@ runs here too; `make bench` runs the benchmarks (not tests).
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
@@ -21,6 +22,7 @@ from pathlib import Path
 import pytest
 import requests
 
+from tests.helpers import alive, descendants, port_open
 from tests.study_app.conftest import postgres_server, postgres_url  # noqa: F401 (fixtures)
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -28,6 +30,7 @@ README = ROOT / "README.md"
 NOT_RUN_HERE = {"make test", "make demo", "make bench"}
 SERVER_TIMEOUT_S = 900
 COMMAND_TIMEOUT_S = 900
+STOP_TIMEOUT_S = 30
 
 pytestmark = pytest.mark.slow
 
@@ -63,7 +66,21 @@ def _server_url(line: str):
     return None
 
 
+def _port_of(line: str):
+    m = re.search(r"--port (\d+)", line)
+    if m:
+        return int(m.group(1))
+    return {"caristudy serve": 8000, "caristudy studio": 5077, "caristudy demo": 8000}.get(
+        " ".join(line.split()[:2]))
+
+
 def _run_server(line, cwd, env, marker):
+    """Start a server line, wait until it answers, then stop it and everything
+    it started (SIGINT to its process group, SIGKILL after STOP_TIMEOUT_S);
+    the port must be free before and after, so no earlier server can stand in."""
+    port = _port_of(line)
+    if port and not line.startswith("caristudy demo"):  # demo takes the next free port
+        assert not port_open(port), f"port {port} is taken before {line!r} starts"
     proc = subprocess.Popen(["bash", "-c", f"exec {line}"], cwd=cwd, env=env, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
     output = []
@@ -84,13 +101,24 @@ def _run_server(line, cwd, env, marker):
                     return
         raise AssertionError(f"{line!r} did not come up:\n{''.join(output)}")
     finally:
+        below = descendants(proc.pid) | {proc.pid}
         os.killpg(proc.pid, signal.SIGINT)
         try:
-            proc.wait(timeout=30)
+            proc.wait(timeout=STOP_TIMEOUT_S)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
-        if marker.startswith("http"):
-            proc.stdout.close()
+            proc.wait()
+        proc.stdout.close()
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        while any(alive(pid) for pid in below) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        left = [pid for pid in below if alive(pid)]
+        for pid in left:  # never leave them running, but fail
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        assert not left, f"{line!r} left processes {left} running after SIGINT"
+        if port and not line.startswith("caristudy demo"):
+            assert not port_open(port), f"{line!r} still serves port {port} after it stopped"
 
 
 def test_every_readme_command_runs(tmp_path, postgres_url):  # noqa: F811

@@ -9,6 +9,8 @@ import click
 
 from caristudy_common.errors import BadInput
 
+from ..processes import SHUTDOWN_TIMEOUT_S, Stopped, stop_on_signals
+
 from study_app.constants import (DATABASE_URL_ENV, ENROL_LIMIT, ENROL_LIMIT_ENV, ENROL_WINDOW_S,
                                  MIN_PASSWORD_LENGTH, SQLITE_SYNCHRONOUS_ENV, TRUSTED_PROXIES_ENV)
 
@@ -104,7 +106,12 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, tr
     from study_app.app import config_environment, create_app
 
     if dev:
-        create_app(config).run(host=host, port=port, threaded=True)
+        app = create_app(config)
+        with stop_on_signals():
+            try:
+                app.run(host=host, port=port, threaded=True)
+            except Stopped as exc:
+                click.echo(f"stopped ({exc})")
         return
     # the workers build the same app with serve_app() (create_app()) from the environment
     from study_app.db import database_url
@@ -114,10 +121,15 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, tr
     from granian import Granian
     from granian.constants import Interfaces, RuntimeModes
 
-    Granian("study_app.app:serve_app", factory=True, interface=Interfaces.WSGI, address=host,
-            port=port, workers=workers, blocking_threads=threads,
-            runtime_mode=RuntimeModes.st, respawn_failed_workers=True,
-            log_access=False).serve()
+    server = Granian("study_app.app:serve_app", factory=True, interface=Interfaces.WSGI,
+                     address=host, port=port, workers=workers, blocking_threads=threads,
+                     runtime_mode=RuntimeModes.st, respawn_failed_workers=True,
+                     log_access=False, workers_kill_timeout=int(SHUTDOWN_TIMEOUT_S))
+    # Granian stops on SIGINT and SIGTERM (its own handlers, installed even when
+    # SIGINT was inherited as ignored) and kills workers that do not stop in
+    # time; SIGHUP would respawn the workers: here it stops the server too
+    server.signal_handler_reload = server.signal_handler_interrupt
+    server.serve()
 
 
 @click.group()

@@ -1,7 +1,13 @@
 """The whole pipeline as a new user runs it: `caristudy demo` on the built-in
 data (small images), one participant in a real browser, simulated ones over
 HTTP, then export and analysis; the report's counts must equal the number of
-participants who finished.  A second run reuses the cached stimuli."""
+participants who finished.  A second run reuses the cached stimuli.  The
+demo stops with its server on SIGINT (also when SIGINT was inherited as
+ignored), SIGTERM and SIGHUP.
+
+``python -m tests.pipeline.test_demo --loop 20 [--out DIR]`` runs the
+shutdown check 20 times in a row for each signal and start mode (#20).
+"""
 from __future__ import annotations
 
 import json
@@ -16,7 +22,7 @@ import pandas as pd
 import pytest
 import requests
 
-from tests.helpers import CLI, free_port
+from tests.helpers import CLI, alive, descendants, free_port, port_open
 from tests.study_app.test_browser import ARGS, CHROMIUM, Journey, consent_and_demographics, run_pages
 
 SIZE = "160"
@@ -114,3 +120,90 @@ def test_second_run_reuses_the_stimuli_and_simulates(demo_dir):
     report = re.search(r"report: (\S+report\.html)", r.stdout).group(1)
     stats = json.loads((Path(report).parent / "stats.json").read_text())
     assert stats["n_participants"] == 3 + 4  # the earlier run's participants are still in the database
+
+
+# ------------------------------------------------------------------ shutdown
+STOP_CASES = [(signal.SIGINT, False), (signal.SIGINT, True), (signal.SIGTERM, True),
+              (signal.SIGHUP, False)]
+DEMO_STOP_S = 20  # the demo's bound is 10 s for its server; a loaded machine gets more
+EXIT_GRACE_S = 3
+
+
+def _cmdline(pid):
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            return f.read().replace(b"\0", b" ").decode(errors="replace")[:200]
+    except OSError:
+        return "?"
+
+
+def _ignore_sigint():
+    # what a non-interactive shell does for a command started with `&`
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def demo_stops_cleanly(demo_dir, signum, sigint_ignored, to_group=False):
+    """Start the demo (stimuli cached), send ``signum`` once it serves, and
+    check that it exits 0 within DEMO_STOP_S leaving no process behind."""
+    port = free_port()
+    proc = subprocess.Popen(CLI + ["demo", "--out", str(demo_dir), "--size", SIZE, "--port", str(port)],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True,
+                            preexec_fn=_ignore_sigint if sigint_ignored else None)
+    try:
+        read_until_links(proc)
+        below = descendants(proc.pid)
+        assert below and port_open(port), "the demo's server is not running"
+        if to_group:
+            os.killpg(proc.pid, signum)
+        else:
+            proc.send_signal(signum)
+        code = proc.wait(timeout=DEMO_STOP_S)
+        out = proc.stdout.read()
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+        proc.stdout.close()
+    assert code == 0, (signum, sigint_ignored, code, out)
+    # helpers that end when the demo's pipes close (multiprocessing's resource
+    # tracker) get a moment; a server or worker would keep running
+    deadline = time.monotonic() + EXIT_GRACE_S
+    while any(alive(pid) for pid in below) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = [(pid, _cmdline(pid)) for pid in below if alive(pid)]
+    assert not left, f"processes left after {signal.Signals(signum).name}: {left}"
+    assert not port_open(port)
+
+
+@pytest.mark.parametrize("signum,sigint_ignored", STOP_CASES,
+                         ids=["SIGINT", "SIGINT-ignored-at-start", "SIGTERM", "SIGHUP"])
+def test_demo_stops_with_its_server_on_every_stop_signal(demo_dir, signum, sigint_ignored):
+    demo_stops_cleanly(demo_dir, signum, sigint_ignored)
+
+
+def test_demo_stops_when_its_process_group_is_signalled(demo_dir):
+    for _ in range(2):
+        demo_stops_cleanly(demo_dir, signal.SIGINT, True, to_group=True)
+
+
+def _loop(argv=None):
+    import argparse
+    import tempfile
+
+    parser = argparse.ArgumentParser(description="the demo shutdown check, N times per case")
+    parser.add_argument("--loop", type=int, default=20)
+    parser.add_argument("--out", default=None, help="demo folder (stimuli are built once)")
+    args = parser.parse_args(argv)
+    folder = Path(args.out or tempfile.mkdtemp(prefix="caristudy-demo-loop-")) / "demo"
+    for signum, ignored in STOP_CASES:
+        name = signal.Signals(signum).name + (" (SIGINT ignored at start)" if ignored else "")
+        start = time.monotonic()
+        for i in range(args.loop):
+            demo_stops_cleanly(folder, signum, ignored, to_group=bool(i % 2))
+        print(f"{name}: {args.loop} clean stops in a row, {time.monotonic() - start:.0f} s",
+              flush=True)
+
+
+if __name__ == "__main__":
+    _loop()
