@@ -21,7 +21,7 @@ from pathlib import Path
 
 from flask import Flask, Response, jsonify, render_template, request
 from flask.sessions import SecureCookieSessionInterface
-from sqlalchemy import insert, select
+from sqlalchemy import insert
 from sqlalchemy.exc import IntegrityError
 from werkzeug.exceptions import HTTPException
 
@@ -31,11 +31,12 @@ from .constants import (ADMIN_PASSWORD_ENV, ADMIN_PASSWORD_HASH_ENV, DATABASE_UR
                         ENROL_LIMIT, ENROL_LIMIT_ENV, ENROL_WINDOW_S, MAX_BODY_BYTES,
                         MIGRATE_ENV, SECURE_COOKIES_ENV, SQLITE_SYNCHRONOUS_ENV, STIMULI_ENV,
                         STUDY_ENV, TRUSTED_PROXIES_ENV)
-from .db import Database, check_schema, read_transaction, upgrade, write_transaction
+from .db import Database, check_schema, upgrade, write_transaction
 from .layout import LayoutCache
 from .models import settings
 from .protocol import ProtocolError
-from .settings import (PASSWORD_SETTING, SECRET_SETTING, get_setting,  # noqa: F401 (re-exported)
+# re-exported: callers import the settings helpers from the app module too
+from .settings import (PASSWORD_SETTING, SECRET_SETTING, get_setting,  # noqa: F401
                        set_admin_password_hash, set_setting)
 from .study import Study, load_study
 
@@ -68,11 +69,12 @@ class AppState:
             return self.admin_hash_override
         return get_setting(self.db, PASSWORD_SETTING)
 
-    def image_etag(self, image_id: str, data: bytes) -> str:
-        """The ETag of a stimulus image: a hash of its bytes (computed once)."""
+    def image_etag(self, image_id: str, path) -> str:
+        """The ETag of a stimulus image: a hash of its bytes (read once)."""
         etag = self.etags.get(image_id)
         if etag is None:
-            etag = self.etags[image_id] = hashlib.sha256(data).hexdigest()[:32]
+            with open(path, "rb") as f:
+                etag = self.etags[image_id] = hashlib.file_digest(f, "sha256").hexdigest()[:32]
         return etag
 
     def close(self) -> None:

@@ -8,10 +8,8 @@ a cookie (browsers) or the ``X-Participant-Token`` header (scripts).
 """
 from __future__ import annotations
 
-from pathlib import Path
-
-from flask import (Blueprint, Response, abort, current_app, g, jsonify, make_response, redirect,
-                   render_template, request, url_for)
+from flask import (Blueprint, abort, current_app, g, jsonify, make_response, redirect,
+                   render_template, request, send_file, url_for)
 
 from . import protocol
 from .constants import GENDERS, LIKERT_LABELS, RECRUITER_PARAMS
@@ -137,12 +135,14 @@ def image(image_id):
     # only the blinded id and the bytes are visible: no file name, and no
     # Last-Modified or mtime-based ETag, which could differ by method (the
     # methods' images are written at different times)
-    data = Path(img.path).read_bytes()
-    response = Response(data, mimetype=img.mimetype)
-    response.set_etag(_state().image_etag(image_id, data))
-    response.cache_control.max_age = 3600
-    response.cache_control.public = True
-    return response.make_conditional(request)
+    etag = _state().image_etag(image_id, img.path)
+    response = send_file(img.path, mimetype=img.mimetype, max_age=3600, conditional=False,
+                         etag=False)
+    response.headers.pop("Last-Modified", None)
+    response.headers.pop("Content-Disposition", None)
+    response.set_etag(etag)
+    return response.make_conditional(request, accept_ranges=True,
+                                     complete_length=response.content_length)
 
 
 # ---------------------------------------------------------------------- API
