@@ -7,6 +7,7 @@ import csv
 import io
 import json
 import sqlite3
+from pathlib import Path
 from urllib.parse import urlencode
 
 import pandas as pd
@@ -307,8 +308,8 @@ def test_secure_by_default_csp_hsts_and_no_store(study_file, db_path, make_app):
 
 
 def test_no_inline_scripts_or_event_handlers_in_the_templates():
+    """What lets the CSP say script-src 'self' (a guard: it held before too)."""
     import re
-    from pathlib import Path
 
     folder = Path(__file__).resolve().parents[2] / "study_app" / "templates"
     for path in folder.rglob("*.html"):
@@ -332,7 +333,7 @@ def test_forwarded_headers_count_only_behind_a_configured_proxy(study_file, db_p
     # not trusted: a forged X-Forwarded-For does not get around the limit
     assert enrol_from(direct, "198.51.100.1", 1) + enrol_from(direct, "198.51.100.2", 2) == \
         [201, 201, 429]
-    proxied = make_app({"DATABASE_URL": str(tmp_db(db_path)), "STUDIES": [study_file],
+    proxied = make_app({"DATABASE_URL": str(db_path.with_name("proxied.db")), "STUDIES": [study_file],
                         "ENROL_LIMIT": 2, "TRUSTED_PROXIES": 1})
     # behind one proxy: the client address it forwards is the one counted
     assert enrol_from(proxied, "198.51.100.1", 3) == [201, 201, 429]
@@ -340,10 +341,6 @@ def test_forwarded_headers_count_only_behind_a_configured_proxy(study_file, db_p
     seen = proxied.test_client().get("/s/pilot/", headers={"X-Forwarded-Proto": "https"},
                                      base_url="http://study.example")
     assert seen.status_code == 200
-
-
-def tmp_db(db_path):
-    return db_path.with_name("proxied.db")
 
 
 def test_serve_options_reach_the_workers(tmp_path, study_file):
@@ -471,8 +468,7 @@ def test_image_metadata_does_not_depend_on_the_method(client, stimulus_dir, tmp_
         r = client.get(f"/s/pilot/img/{image_id}")
         assert r.status_code == 200
         assert "Last-Modified" not in r.headers
-        data = images[image_id].path.read_bytes() if hasattr(images[image_id].path, "read_bytes") \
-            else open(images[image_id].path, "rb").read()
+        data = Path(images[image_id].path).read_bytes()
         assert r.headers["ETag"] == '"%s"' % hashlib.sha256(data).hexdigest()[:32]
         assert "Content-Disposition" not in r.headers
         names.add(tuple(sorted(k for k in r.headers.keys() if k != "Content-Length")))
