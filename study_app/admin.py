@@ -25,7 +25,7 @@ from sqlalchemy import delete, func, insert, select, update
 from werkzeug.security import check_password_hash
 
 from .constants import (COMPLETED, DROPPED_AFTER_S, EXCLUDED, IN_PROGRESS, LIKERT,
-                        LOGIN_BACKOFF_MAX_S, LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, METHODS,
+                        LOGIN_BACKOFF_BASE_S, LOGIN_BACKOFF_MAX_S, LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, METHODS,
                         RANKING, REFERENCE,
                         STATUSES)
 from .db import read_transaction, write_transaction
@@ -98,7 +98,8 @@ def _reserve_attempt(db, address: str) -> float:
         failures, last = conn.execute(select(func.count(), func.max(f.at))
                                       .where(f.address == address)).one()
         if failures >= LOGIN_MAX_FAILURES:
-            backoff = min(2.0 ** (failures - LOGIN_MAX_FAILURES), LOGIN_BACKOFF_MAX_S)
+            backoff = min(LOGIN_BACKOFF_BASE_S * 2.0 ** (failures - LOGIN_MAX_FAILURES),
+                          LOGIN_BACKOFF_MAX_S)
             wait = backoff - (now - last).total_seconds()
             if wait > 0:
                 return wait

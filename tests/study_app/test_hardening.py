@@ -375,10 +375,21 @@ def test_serve_options_reach_the_workers(tmp_path, study_file):
 
 # --------------------------------------------------------- admin logins
 def test_failed_logins_are_counted_atomically_pruned_and_never_lock_out_another_address(
-        admin_app, db_path):
+        admin_app, db_path, monkeypatch):
     import threading
-    import time
     from datetime import datetime, timedelta
+
+    from study_app import admin as admin_module
+
+    # a back-off far longer than this test, so that its timing cannot matter
+    monkeypatch.setattr(admin_module, "LOGIN_BACKOFF_BASE_S", 20.0)
+
+    def age_failures(seconds):
+        with sqlite3.connect(db_path) as con:
+            for rowid, at in con.execute("SELECT id, at FROM login_failures").fetchall():
+                then = datetime.fromisoformat(at) - timedelta(seconds=seconds)
+                con.execute("UPDATE login_failures SET at = ? WHERE id = ?",
+                            (then.isoformat(" "), rowid))
 
     attacker = admin_app.test_client()
     attacker.get("/admin/login")
@@ -399,21 +410,19 @@ def test_failed_logins_are_counted_atomically_pruned_and_never_lock_out_another_
         assert con.execute("SELECT count(*) FROM login_failures").fetchone()[0] == 5
     r = attacker.post("/admin/login", data={"csrf": csrf, "password": PASSWORD},
                       environ_base={"REMOTE_ADDR": "203.0.113.9"})
-    assert r.status_code == 429 and int(r.headers["Retry-After"]) >= 1
+    assert r.status_code == 429 and 15 <= int(r.headers["Retry-After"]) <= 20
     # the real admin elsewhere is not affected
     admin = admin_app.test_client()
     assert login(admin).status_code == 302
     # after the back-off the attacker's address may try again (one guess), then waits longer
-    time.sleep(1.1)
+    age_failures(21)
     assert attacker.post("/admin/login", data={"csrf": csrf, "password": "wrong"},
                          environ_base={"REMOTE_ADDR": "203.0.113.9"}).status_code == 401
     r = attacker.post("/admin/login", data={"csrf": csrf, "password": "wrong"},
                       environ_base={"REMOTE_ADDR": "203.0.113.9"})
-    assert r.status_code == 429 and int(r.headers["Retry-After"]) == 2
+    assert r.status_code == 429 and 35 <= int(r.headers["Retry-After"]) <= 40
     # rows older than the window are pruned
-    with sqlite3.connect(db_path) as con:
-        old = (datetime.utcnow() - timedelta(hours=2)).isoformat(" ")
-        con.execute("UPDATE login_failures SET at = ?", (old,))
+    age_failures(2 * 3600)
     assert attacker.post("/admin/login", data={"csrf": csrf, "password": "wrong"},
                          environ_base={"REMOTE_ADDR": "203.0.113.9"}).status_code == 401
     with sqlite3.connect(db_path) as con:
