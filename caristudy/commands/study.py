@@ -9,7 +9,7 @@ import click
 
 from caristudy_common.errors import BadInput
 
-from ..processes import SHUTDOWN_TIMEOUT_S, Stopped, stop_on_signals
+from ..processes import SHUTDOWN_TIMEOUT_S, STOP_SIGNALS
 
 from study_app.constants import (DATABASE_URL_ENV, ENROL_LIMIT, ENROL_LIMIT_ENV, ENROL_WINDOW_S,
                                  MIN_PASSWORD_LENGTH, SQLITE_SYNCHRONOUS_ENV, TRUSTED_PROXIES_ENV)
@@ -106,12 +106,7 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, tr
     from study_app.app import config_environment, create_app
 
     if dev:
-        app = create_app(config)
-        with stop_on_signals():
-            try:
-                app.run(host=host, port=port, threaded=True)
-            except Stopped as exc:
-                click.echo(f"stopped ({exc})")
+        _serve_dev(create_app(config), host, port)
         return
     # the workers build the same app with serve_app() (create_app()) from the environment
     from study_app.db import database_url
@@ -130,6 +125,34 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, tr
     # time; SIGHUP would respawn the workers: here it stops the server too
     server.signal_handler_reload = server.signal_handler_interrupt
     server.serve()
+
+
+def _serve_dev(app, host: str, port: int) -> None:
+    """Werkzeug's development server until SIGINT, SIGTERM or SIGHUP, which
+    shut it down from another thread (serve_forever's own way to end)."""
+    import signal
+    import threading
+
+    from werkzeug.serving import make_server
+
+    server = make_server(host, port, app, threaded=True)
+    got = []
+
+    def stop(signum, _frame):
+        if not got:
+            got.append(signal.Signals(signum).name)
+            threading.Thread(target=server.shutdown, daemon=True).start()
+
+    old = {s: signal.signal(s, stop) for s in STOP_SIGNALS}
+    try:
+        click.echo(f" * development server on http://{host}:{port} (Ctrl+C to stop)")
+        server.serve_forever()
+    finally:
+        server.server_close()
+        for s, h in old.items():
+            signal.signal(s, h)
+        app.extensions["caristudy"].close()
+    click.echo(f"stopped ({got[0] if got else 'server ended'})")
 
 
 @click.group()

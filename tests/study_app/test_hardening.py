@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import os
 import sqlite3
 from pathlib import Path
 from urllib.parse import urlencode
@@ -484,3 +485,44 @@ def test_image_metadata_does_not_depend_on_the_method(client, stimulus_dir, tmp_
         again = client.get(f"/s/pilot/img/{image_id}", headers={"If-None-Match": r.headers["ETag"]})
         assert again.status_code == 304 and not again.data
     assert len(names) == 1
+
+
+# ------------------------------------------- serve stops on every signal
+def _ignore_sigint():
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # as a background job of a script
+
+
+@pytest.mark.parametrize("signame,dev", [("SIGINT", False), ("SIGTERM", False),
+                                         ("SIGHUP", False), ("SIGTERM", True), ("SIGHUP", True)])
+def test_serve_stops_with_its_workers_on_every_stop_signal(study_file, tmp_path, signame, dev):
+    import signal
+    import subprocess
+    import time
+
+    from tests.helpers import CLI, alive, descendants, free_port, port_open
+
+    port = free_port()
+    proc = subprocess.Popen(CLI + ["serve", "--study", str(study_file), "--db",
+                                   str(tmp_path / "s.db"), "--port", str(port),
+                                   "--insecure-cookies"] + (["--dev"] if dev else []),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True, preexec_fn=_ignore_sigint)
+    try:
+        deadline = time.monotonic() + 60
+        while not port_open(port):
+            assert proc.poll() is None and time.monotonic() < deadline, "serve did not start"
+            time.sleep(0.1)
+        below = descendants(proc.pid) | {proc.pid}
+        proc.send_signal(getattr(signal, signame))
+        assert proc.wait(timeout=20) == 0
+        deadline = time.monotonic() + 5
+        while any(alive(pid) for pid in below) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not [pid for pid in below if alive(pid)]
+        assert not port_open(port)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
