@@ -1,8 +1,6 @@
 """The registry (`caricaturize`, METHODS, parameters, presets) and the
 `caristudy generate` command."""
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -11,6 +9,7 @@ import trimesh
 from caristudy_common.errors import BadInput
 from generators import METHODS, STUDY_METHODS, caricaturize, method_params, method_presets, registry
 from generators.faces import read_mesh, write_mesh
+from tests.helpers import run_cli
 
 
 def test_method_ids_are_the_contract():
@@ -55,11 +54,6 @@ def test_deep_without_its_module_is_bad_input(face_set, faces_of_study, monkeypa
         caricaturize("deep", faces_of_study[1][0], face_set=face_set)
     with pytest.raises(BadInput, match="deep model is not available"):
         method_params("deep")
-
-
-def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "caristudy.cli", *args],
-                          capture_output=True, text=True, timeout=300)
 
 
 @pytest.fixture(scope="module")

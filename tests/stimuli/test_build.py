@@ -3,9 +3,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +13,7 @@ from stimuli.build import build_set
 from stimuli.config import load_config
 from stimuli.manifest import CONTRACT_COLUMNS, check_set, read_manifest
 from stimuli.methods import ALL_METHODS
+from tests.helpers import run_cli
 
 SIZE = 64
 ROOT = Path(__file__).resolve().parents[2]
@@ -214,9 +212,7 @@ def test_other_study_keys_are_not_checked_and_study_methods_are_the_default(tmp_
 
 
 def _cli(*args):
-    env = {**os.environ, "PYOPENGL_PLATFORM": "egl"}
-    return subprocess.run([sys.executable, "-m", "caristudy.cli", *args], capture_output=True,
-                          text=True, env=env, cwd=ROOT, timeout=120)
+    return run_cli(*args, cwd=ROOT, timeout=120)
 
 
 def test_cli_bad_input_exits_2_with_one_line(tmp_path):
