@@ -34,7 +34,7 @@ SUBCOMMANDS: dict[str, str] = {
 
 # name -> the command's short help (the first sentence of its docstring), so
 # that `caristudy --help` lists the commands without importing them: their
-# modules pull in NumPy, trimesh, Flask... (~2 s).  tests/test_cli.py checks
+# modules pull in NumPy, trimesh, Flask... (~2 s).  tests/caristudy/test_cli.py checks
 # that these match the commands.
 SHORT_HELP: dict[str, str] = {
     "admin": "Administration: the admin password and the database schema.",

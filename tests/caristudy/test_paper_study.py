@@ -16,7 +16,7 @@ from tests.analysis.conftest import run_cli
 from tests.study_app.helpers import Participant
 from tests.study_app.stimuli_factory import build_set, manifest_methods
 
-PAPER = Path(__file__).resolve().parent.parent / "examples" / "paper.toml"
+PAPER = Path(__file__).resolve().parents[2] / "examples" / "paper.toml"
 METHODS = {"edfm", "sela", "geo1", "geo2", "deep"}
 # Table 1 of the paper.
 TABLE_1 = {

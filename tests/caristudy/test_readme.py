@@ -25,7 +25,7 @@ import requests
 from tests.helpers import alive, descendants, port_open
 from tests.study_app.conftest import postgres_server, postgres_url  # noqa: F401 (fixtures)
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 README = ROOT / "README.md"
 NOT_RUN_HERE = {"make test", "make demo", "make bench"}
 SERVER_TIMEOUT_S = 900

@@ -5,7 +5,7 @@ participants who finished.  A second run reuses the cached stimuli.  The
 demo stops with its server on SIGINT (also when SIGINT was inherited as
 ignored), SIGTERM and SIGHUP.
 
-``python -m tests.pipeline.test_demo --loop 20 [--out DIR]`` runs the
+``python -m tests.caristudy.test_demo --loop 20 [--out DIR]`` runs the
 shutdown check 20 times in a row for each signal and start mode (#20).
 """
 from __future__ import annotations
