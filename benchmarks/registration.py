@@ -34,7 +34,7 @@ def main(argv=None):
     args = parser.parse_args(argv)
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-    from caristudy.commands.register import FrontalRenderer, builtin_template
+    from stimuli.registration import FrontalRenderer, builtin_template
     from generators import registration as reg
     from generators.alignment import fit_rigid
     from generators.faces import load_face_model, sampling

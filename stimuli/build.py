@@ -25,6 +25,7 @@ import json
 import multiprocessing
 import os
 import secrets
+import shutil
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -35,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from caristudy_common.errors import BadInput
-from caristudy_common.paths import writable_folder
+from caristudy_common.paths import cache_dir, writable_folder
 from stimuli import manifest as mf
 from stimuli import worker
 from stimuli.config import BuildConfig
@@ -314,17 +315,43 @@ def _identities(config: BuildConfig):
     from generators.faces import FaceSet
     from generators.faces.meshio import MESH_SUFFIXES
 
-    fs = FaceSet.from_folder(config.faces)
+    folder = _registered(config.faces) if config.register else config.faces
+    fs = FaceSet.from_folder(folder)
     n = len(fs) if config.identities is None else config.identities
     if n > len(fs):
         raise BadInput(f"{config.source}: identities = {n} but {config.faces} holds {len(fs)} meshes")
     # FaceSet.from_folder reads the same files in the same (sorted) order
-    files = sorted(p for p in config.faces.iterdir() if p.suffix.lower() in MESH_SUFFIXES)[:n]
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)[:n]
     names = [f"id{i + 1:02d}" for i in range(n)]
     sources = [str(f) for f in files]
+    if config.register:
+        scans = {p.stem: p for p in config.faces.iterdir() if p.suffix.lower() in MESH_SUFFIXES}
+        sources = [f"{scans[f.stem]} registered to the built-in topology" for f in files]
     looks = [_mesh_look(f, fs.n_vertices) for f in files]
     spec, key = _population_spec(config, fs.faces, fs.n_vertices)
     return names, fs.vertices[:n], np.asarray(fs.faces), sources, looks, spec, key
+
+
+def _registered(scans: Path) -> Path:
+    """The scans of ``scans`` registered to the built-in topology, cached by the folder's content.
+
+    The registration runs once per content of the folder (a few seconds per
+    scan); its face set, report and contact sheet stay in the cache, written
+    to a temporary folder first so a build stopped half-way leaves no partial set.
+    """
+    from stimuli.registration import register_folder
+
+    target = cache_dir("registered") / _folder_digest(scans)[:24]
+    if (target / "faceset.json").is_file():
+        return target
+    partial = target.with_name(target.name + f".partial-{os.getpid()}")
+    shutil.rmtree(partial, ignore_errors=True)
+    register_folder(scans, partial)
+    try:
+        partial.rename(target)
+    except OSError:   # another build registered the same folder meanwhile
+        shutil.rmtree(partial, ignore_errors=True)
+    return target
 
 
 def _check_eye_openings(vertices, triangles, where: str) -> None:

@@ -9,6 +9,7 @@ for ``[build].methods``, since those are the images the study needs.
 identities = 12            # built-in study identities (4 female, 8 male)
 seed = 0                   # identity sampling seed; stochastic methods get seed + identity index
 # faces = "my_faces"       # a folder of OBJ/PLY meshes (one topology) instead of the built-in ones
+# register = true          # scans of any topology/unit: fit the built-in template to each first
 # population = "pop"       # face set the generators use (default: built-in, or `faces` if its topology differs)
 # caricatures = "cars"     # caricature set for geo1/geo2/deep (same topology as the population)
 methods = ["edfm", "sela", "geo1", "geo2", "deep"]   # "original" is always rendered
@@ -43,7 +44,8 @@ DEFAULT_IDENTITIES = 12
 MAX_IDENTITIES = 1000
 DEFAULT_METHODS = CONTRACT_METHODS
 BUILD_KEYS = {"identities", "seed", "faces", "population", "caricatures", "methods", "size", "yaw",
-              "supersample", "background", "skin", "cartoon", "params", "style", "albedo", "eyes"}
+              "supersample", "background", "skin", "cartoon", "params", "style", "albedo", "eyes",
+              "register"}
 CARTOON_KEYS = {"blur", "contrast"}
 
 
@@ -54,6 +56,8 @@ class BuildConfig:
     identities : int, number of identities (built-in ones, or the first of ``faces``)
     seed : int, identity sampling seed; a stochastic method gets ``seed + identity index``
     faces, population, caricatures : Path or None, user folders (see the module docstring)
+    register : bool, register ``faces`` (scans of any topology and unit) to the built-in
+        topology first, so every method applies (``caristudy faces register``)
     methods : tuple of method ids (without ``original``, which is always built)
     params : {method: {name: value}} given per method
     render : RenderSettings
@@ -65,6 +69,7 @@ class BuildConfig:
     faces: Path | None = None
     population: Path | None = None
     caricatures: Path | None = None
+    register: bool = False
     methods: tuple = DEFAULT_METHODS
     params: dict = field(default_factory=dict)
     render: RenderSettings = field(default_factory=RenderSettings)
@@ -159,7 +164,10 @@ def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=No
         style=typed_value(build, "style", str, where, defaults.style),
         albedo=typed_value(build, "albedo", str, where, defaults.albedo),
         eyes=typed_value(build, "eyes", bool, where, defaults.eyes))
+    register = typed_value(build, "register", bool, where, False)
+    if register and faces is None:
+        raise BadInput(f"{where}: register = true needs faces = \"DIR\" (the scans to register)")
     return BuildConfig(identities=n, seed=typed_value(build, "seed", int, where, 0), faces=faces,
                        population=folder("population"), caricatures=folder("caricatures"),
-                       methods=methods, params={m: dict(v) for m, v in params.items()},
+                       register=register, methods=methods, params={m: dict(v) for m, v in params.items()},
                        render=render, source=where)

@@ -67,7 +67,7 @@ def test_registered_folder_is_a_face_set_in_the_builtin_topology(registered, fac
 
 
 def test_registered_faces_lie_on_their_scans_and_nearest_their_own(registered, scan_folder):
-    from caristudy.commands.register import read_scan
+    from stimuli.registration import read_scan
     from generators.faces import read_mesh
 
     out, output = registered
@@ -168,3 +168,30 @@ def test_camera_rays_pass_through_their_pixels():
     # the top-left corner's ray leaves at half the field of view in x and y
     tan_half = np.tan(np.radians(12.5))
     assert np.allclose(directions[1] / -directions[1, 2], [-tan_half, tan_half, -1.0])
+
+
+def test_a_build_with_register_true_gets_all_five_methods(scan_folder, tmp_path):
+    """`[build] faces = SCANS, register = true`: the scans, in their own topology and in
+    millimetres, get every method, and the manifest says they were registered."""
+    from stimuli.build import build_set
+    from stimuli.config import load_config
+    from stimuli.manifest import read_manifest
+
+    study = tmp_path / "study.toml"
+    study.write_text(f'[build]\nfaces = "{scan_folder}"\nregister = true\nidentities = 2\n'
+                     'size = 64\n[build.params.geo1]\ncurvature_gain = 0.25\n'
+                     '[build.params.geo2]\ncurvature_gain = 0.25\n', encoding="utf-8")
+    report = build_set(load_config(study), tmp_path / "set", workers=1, progress=False)
+    assert not report.failures, report.summary()
+    rows = read_manifest(tmp_path / "set")
+    assert {r["method"] for r in rows} == {"original", "edfm", "sela", "geo1", "geo2", "deep"}
+    assert all("registered to the built-in topology" in r["source"] for r in rows)
+
+
+def test_register_needs_faces(tmp_path):
+    from stimuli.config import load_config
+
+    study = tmp_path / "study.toml"
+    study.write_text("[build]\nregister = true\n", encoding="utf-8")
+    with pytest.raises(BadInput, match="register = true needs faces"):
+        load_config(study)
