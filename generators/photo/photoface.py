@@ -80,7 +80,7 @@ def _texturing_for(face_set) -> MeshTexturing:
 
 def face_from_photo(image, *, texture_style: str = "natural", face_set=None,
                     focal_px: float | None = None, shape_prior: float = fit_mod.SHAPE_PRIOR,
-                    render_views=None) -> PhotoFace:
+                    render_views=None, name: str | None = None) -> PhotoFace:
     """Fit a face of the face set (default: the built-in one) to the one face in a photo.
 
     Parameters
@@ -93,6 +93,7 @@ def face_from_photo(image, *, texture_style: str = "natural", face_set=None,
     render_views : renders the face set's mean face when its topology has no landmark
         correspondence yet (``generators.photo.correspondence.RenderViews``, e.g.
         ``stimuli.landmark_views.render_landmark_views``); the built-in face set needs none
+    name : how error messages call an image given as an array (default "photo")
 
     Raises
     ------
@@ -106,7 +107,7 @@ def face_from_photo(image, *, texture_style: str = "natural", face_set=None,
         what = str(image)
         img = load_photo(image)
     else:
-        what = "photo"
+        what = name or "photo"
         img = check_photo(image, what)
     if face_set is None:
         from generators.faces import default_face_set

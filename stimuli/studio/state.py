@@ -80,6 +80,7 @@ class Studio:
         self._folder_set = None
         self._generator_set = "unset"
         self._uploads: dict = OrderedDict()
+        self._upload_colors: dict = {}   # upload name -> (n, 3) float sRGB of a face fitted to a photo
         self._results = LRUCache(RESULT_CACHE_SIZE)
         self._flags = LRUCache(FLAGS_CACHE_SIZE)
         self._normals = LRUCache(FLAGS_CACHE_SIZE)   # face normals of the originals
@@ -185,7 +186,8 @@ class Studio:
                        "label": f"{n} (seed {ref.seed}, {ref.count} identities)"}
                       for i, n in enumerate(names)]
         listed += [{"identity": IdentityRef(UPLOAD, name=n).as_dict(), "name": n,
-                    "label": f"{n} (uploaded)"} for n in self._uploads]
+                    "label": f"{n} ({'from a photo' if n in self._upload_colors else 'uploaded'})",
+                    "textured": n in self._upload_colors} for n in self._uploads]
         return listed
 
     def original(self, ref: IdentityRef):
@@ -214,15 +216,52 @@ class Studio:
             path.write_bytes(data)
             vertices, faces = read_mesh(path)
         validate_mesh(vertices, faces, filename)
+        return self._store_upload(stem, vertices, faces)
+
+    def _store_upload(self, stem: str, vertices, faces, colors=None) -> IdentityRef:
         with self._lock:
             name = stem
             k = 2
             while name in self._uploads:
                 name, k = f"{stem}-{k}", k + 1
             self._uploads[name] = (np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
+            if colors is not None:
+                self._upload_colors[name] = np.asarray(colors, np.float64)
             while len(self._uploads) > MAX_UPLOADS:
-                self._uploads.popitem(last=False)
+                old, _ = self._uploads.popitem(last=False)
+                self._upload_colors.pop(old, None)
         return IdentityRef(UPLOAD, name=name)
+
+    def add_photo(self, filename: str, data: bytes, texture_style: str = "natural") -> tuple:
+        """Fit a textured face of the built-in face set to an uploaded portrait.
+
+        Returns ``(IdentityRef, summary dict)``; BadInput names the problem (not
+        an image, no face, several faces, a face too small, MediaPipe missing).
+        """
+        import io
+
+        from PIL import Image, ImageOps, UnidentifiedImageError
+
+        from generators.photo import face_from_photo
+
+        if self.faces_dir is not None:
+            raise BadInput("photos are fitted in the built-in face set; this studio shows a --faces folder")
+        label = filename or "photo"
+        try:
+            with Image.open(io.BytesIO(data)) as im:
+                image = np.asarray(ImageOps.exif_transpose(im).convert("RGB"))
+        except (UnidentifiedImageError, OSError) as exc:
+            raise BadInput(f"{label}: not a readable image ({exc})") from None
+        face = face_from_photo(image, texture_style=texture_style, name=label)
+        face_summary = face.summary()
+        face_summary.pop("coefficients", None)
+        stem = "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in Path(label).stem)[:40] or "photo"
+        ref = self._store_upload(f"photo-{stem}", face.vertices, face.faces, face.colors)
+        return ref, face_summary
+
+    def colors(self, ref: IdentityRef):
+        """(n, 3) sRGB colours of a face fitted to a photo, or None."""
+        return self._upload_colors.get(ref.name) if ref.kind == UPLOAD else None
 
     # -- topology ------------------------------------------------------------
 

@@ -110,6 +110,10 @@ def mesh():
               "seconds": result.seconds, "digest": digest(result.vertices),
               "topology": studio.topology_key(faces), "n_vertices": int(len(result.vertices))}
     arrays = {"positions": (result.vertices.ravel(), "float32")}
+    colors = studio.colors(ref)
+    if colors is not None:   # a face fitted to a photo: its texture follows the vertices
+        header["textured"] = True
+        arrays["colors"] = (colors.ravel(), "float32")
     if method != ORIGINAL:
         fast = studio.fast_flags(ref, method, result)
         header["fast_flags"] = {"flipped_triangles": int(len(fast["flipped"])),
@@ -153,6 +157,22 @@ def upload():
         raise BadInput("send the mesh as the form field 'mesh' (a .ply or .obj file)")
     ref = studio.add_upload(file.filename, file.read())
     return jsonify({"identity": ref.as_dict(), "identities": studio.identities()})
+
+
+@bp.post("/api/upload-photo")
+def upload_photo():
+    """A portrait -> a textured face of the built-in face set (``generators.photo``).
+
+    Form field ``photo`` (any image PIL reads); optional ``texture_style``.
+    400 with the cause for no face, several faces, a face too small, an unreadable file.
+    """
+    studio = _state().studio
+    file = request.files.get("photo")
+    if file is None:
+        raise BadInput("send the portrait as the form field 'photo' (an image file)")
+    style = request.form.get("texture_style", "natural")
+    ref, summary = studio.add_photo(file.filename, file.read(), texture_style=style)
+    return jsonify({"identity": ref.as_dict(), "identities": studio.identities(), "fit": summary})
 
 
 @bp.get("/api/presets")

@@ -147,6 +147,47 @@ def test_upload_a_mesh(client, study_faces, tmp_path):
     assert bad.status_code == 400 and "upload a .ply or .obj mesh" in bad.json["error"]
 
 
+def _png(array) -> bytes:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(array).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def test_upload_a_photo(client):
+    """A portrait becomes a textured face whose caricatures keep the texture; bad photos get a 400 naming why."""
+    pytest.importorskip("mediapipe", reason="photos need the photo extra (MediaPipe)")
+    from PIL import Image
+    from skimage import data
+
+    from generators.photo import face_from_photo
+
+    portrait = data.astronaut()
+    r = client.post("/api/upload-photo", data={"photo": (io.BytesIO(_png(portrait)), "eileen.png")},
+                    content_type="multipart/form-data")
+    assert r.status_code == 200, r.json
+    ref = r.json["identity"]
+    assert ref == {"kind": "upload", "name": "photo-eileen"}
+    assert r.json["fit"]["reprojection_error_px"] < 2.0
+    face = face_from_photo(portrait)
+    header, arrays = decode(mesh(client, "edfm", {"factor": 1.5}, **ref).data)
+    assert header["textured"]
+    np.testing.assert_array_equal(arrays["colors"], face.colors.astype(np.float32).ravel())
+    np.testing.assert_array_equal(arrays["positions"], generators.caricaturize(
+        "edfm", face.vertices, factor=1.5).astype(np.float32).ravel())
+
+    two = np.ascontiguousarray(np.concatenate([portrait, portrait[:, ::-1]], axis=1))
+    for body, message in [(_png(data.coffee()), "no face found in the photo"),
+                          (_png(two), "2 faces found"),
+                          (_png(np.asarray(Image.fromarray(portrait).resize((154, 154), Image.LANCZOS))), "the face is too small"),
+                          (b"not an image", "eileen.jpg: not a readable image")]:
+        bad = client.post("/api/upload-photo", data={"photo": (io.BytesIO(body), "eileen.jpg")},
+                          content_type="multipart/form-data")
+        assert bad.status_code == 400 and message in bad.json["error"], (message, bad.json)
+    assert client.post("/api/upload-photo", data={}, content_type="multipart/form-data").status_code == 400
+
+
 def test_preset_files(tmp_path):
     table = build_table(methods=["original", "sela", "geo1"], params={"sela": {"gamma": 0.2}},
                         seed=3, identities=2, base={"size": 64, "seed": 9, "params": {"x": {}}})

@@ -325,3 +325,50 @@ def test_expression_preview(page, study_faces):
     page.select_option("#expression", "neutral")
     page.evaluate("window.studio.whenIdle()")
     np.testing.assert_array_equal(shown_positions(page), caricature.astype(np.float32).ravel())
+
+
+def test_portrait_photo_becomes_a_textured_face_to_caricature(page, live, tmp_path):
+    """Upload a portrait, see the textured fitted face, tune a method on it, save the preset."""
+    pytest.importorskip("mediapipe", reason="photos need the photo extra (MediaPipe)")
+    from PIL import Image
+    from skimage import data
+
+    from generators.photo import face_from_photo
+
+    photo = tmp_path / "astronaut.png"
+    Image.fromarray(data.astronaut()).save(photo)
+    page.set_input_files("#upload-photo", str(photo))
+    page.wait_for_function("window.studio.state().identity.kind === 'upload'")
+    page.evaluate("window.studio.whenIdle()")
+    assert page.evaluate("window.studio.state().identity") == {"kind": "upload", "name": "photo-astronaut"}
+    assert "photo-astronaut (from a photo)" in page.locator("#identity").inner_text()
+    assert "landmark error" in page.locator("#photo-fit").inner_text()
+    face = face_from_photo(str(photo))
+    np.testing.assert_array_equal(shown_positions(page, "original"), face.vertices.astype(np.float32).ravel())
+    assert page.evaluate("window.studio.textured('original')") and page.evaluate("window.studio.textured()")
+    shown_colours = np.asarray(page.evaluate("window.studio.textureColors()"), np.float32)
+    np.testing.assert_array_equal(shown_colours, face.colors.astype(np.float32).ravel())
+    # the texture is the photo's: lips redder than the face's mean
+    assert shown_colours.reshape(-1, 3).std(axis=0).min() > 0.02
+    shot(page, "photo")
+
+    choose(page, "geo1")                              # tune a method on the photo's face
+    type_value(page, "curvature_full", 5)
+    given = page.evaluate("window.studio.shown().given")
+    assert given["curvature_full"] == 5
+    np.testing.assert_array_equal(shown_positions(page), expected("geo1", face.vertices, given))
+    assert page.evaluate("window.studio.textured()")  # the caricature keeps the texture
+
+    page.fill("#preset-name", "from_photo")
+    for box in page.locator("#save-methods input").all():
+        box.set_checked(box.get_attribute("value") == "geo1")
+    page.click("#save")
+    page.wait_for_selector("#saved:not([hidden])")
+    build = tomllib.loads((live.presets_dir / "from_photo.toml").read_text())["build"]
+    assert build["methods"] == ["geo1"] and build["params"]["geo1"] == given
+
+    # a photo without a face is refused with its cause, and the page keeps working
+    coffee = tmp_path / "coffee.png"
+    Image.fromarray(data.coffee()).save(coffee)
+    page.set_input_files("#upload-photo", str(coffee))
+    page.wait_for_function("window.studio.error().includes('no face found in the photo')")

@@ -213,6 +213,7 @@ class MultiView {
     cell.positions = cell.geometry.getAttribute('position').array;
     cell.mesh.visible = true;
     cell.info = extras.info || null;
+    cell.textureColors = extras.colors && extras.colors.length === positions.length ? extras.colors : null;
     cell.error = null;
     this.setOffending(cell, extras.flipped, extras.crossing, extras.pinned);
     this.applyRegions(cell);
@@ -269,11 +270,21 @@ class MultiView {
     const regions = this.topology && this.topology.regions;
     const material = cell.mesh.material;
     if (!this.regions || !regions || !cell.positions) {
+      if (cell.textureColors && cell.positions) {
+        // a face fitted to a photo: its sRGB texture, in three.js's linear working space
+        const c = cell.textureColors, lin = new Float32Array(c.length);
+        for (let i = 0; i < c.length; i++) lin[i] = c[i] <= 0.04045 ? c[i] / 12.92 : ((c[i] + 0.055) / 1.055) ** 2.4;
+        cell.geometry.setAttribute('color', new THREE.BufferAttribute(lin, 3));
+        cell.colourKind = 'texture';
+        material.vertexColors = true; material.color = new THREE.Color(1, 1, 1); material.needsUpdate = true;
+        return;
+      }
       if (material.vertexColors) { material.vertexColors = false; material.color = SKIN; material.needsUpdate = true; }
       return;
     }
     const n = cell.positions.length / 3;
-    if (!cell.geometry.getAttribute('color') || cell.geometry.getAttribute('color').count !== n) {
+    if (!cell.geometry.getAttribute('color') || cell.geometry.getAttribute('color').count !== n || cell.colourKind !== 'regions') {
+      cell.colourKind = 'regions';
       const colours = new Float32Array(3 * n);
       for (let v = 0; v < n; v++) {
         for (let r = 0; r < 4; r++) {
@@ -436,7 +447,7 @@ class Studio {
     const msg = await this.fetchMesh({ identity: this.identity, method: 'original', params: {} });
     this.original = msg;
     await this.ensureTopology(msg.header.topology);
-    for (const id of ['original']) if (this.view.cell(id)) this.view.setMesh(id, msg.arrays.positions, { info: msg.header });
+    for (const id of ['original']) if (this.view.cell(id)) this.view.setMesh(id, msg.arrays.positions, { colors: msg.arrays.colors, info: msg.header });
     this.shownKey = null;
     await this.refreshAll();
   }
@@ -687,7 +698,7 @@ class Studio {
     this.fastFlags = msg.header.fast_flags;
     this.fullFlags = null;
     if (this.view.cell('result')) {
-      this.view.setMesh('result', msg.arrays.positions, { info: msg.header,
+      this.view.setMesh('result', msg.arrays.positions, { colors: msg.arrays.colors, info: msg.header,
         flipped: Array.from(msg.arrays.flipped || []),
         pinned: msg.header.fast_flags && msg.header.fast_flags.expect_fixed ? Array.from(msg.arrays.moved_fixed || []) : [] });
       this.view.setLabel(this.view.cell('result'), `<b>${msg.header.method}</b>${exprLabel(msg.header)} ${this.flagBadge(msg.header.fast_flags)}`);
@@ -818,11 +829,11 @@ class Studio {
   setModeCells() {
     if (this.mode === 'compare') {
       this.view.setCells([{ id: 'original', title: '<b>original</b>' }, { id: 'result', title: '<b>result</b>' }]);
-      if (this.original) this.view.setMesh('original', this.original.arrays.positions, { info: this.original.header });
+      if (this.original) this.view.setMesh('original', this.original.arrays.positions, { colors: this.original.arrays.colors, info: this.original.header });
     } else if (this.mode === 'methods') {
       this.view.setCells([{ id: 'original', title: '<b>original</b>' },
         ...STUDY_METHODS_ORDER.filter((m) => this.methods[m]).map((m) => ({ id: `m:${m}`, title: `<b>${m}</b>`, method: m }))]);
-      if (this.original) this.view.setMesh('original', this.original.arrays.positions, { info: this.original.header });
+      if (this.original) this.view.setMesh('original', this.original.arrays.positions, { colors: this.original.arrays.colors, info: this.original.header });
     } else {
       const n = Math.min(Number($('#grid-count').value), this.identities.length);
       this.view.setCells(this.identities.slice(0, n).map((it, i) => ({ id: `i:${i}`, title: `<b>${it.name}</b>`, identityIndex: i })));
@@ -832,7 +843,7 @@ class Studio {
   async refreshAll() {
     if (this.mode === 'compare') {
       if (this.original && this.view.cell('original') && !this.view.cell('original').positions) {
-        this.view.setMesh('original', this.original.arrays.positions, { info: this.original.header });
+        this.view.setMesh('original', this.original.arrays.positions, { colors: this.original.arrays.colors, info: this.original.header });
       }
       try { await this.requestRefresh(performance.now()); } catch (_) { /* shown on the page */ }
       if (!this.view.userMoved) this.view.view(this.view.currentYaw ?? this.settings.study_yaw);
@@ -878,7 +889,7 @@ class Studio {
       try {
         const msg = await this.fetchMesh(body);
         await this.ensureTopology(msg.header.topology);
-        this.view.setMesh(cell.id, msg.arrays.positions, { info: msg.header, flipped: Array.from(msg.arrays.flipped || []),
+        this.view.setMesh(cell.id, msg.arrays.positions, { colors: msg.arrays.colors, info: msg.header, flipped: Array.from(msg.arrays.flipped || []),
           pinned: msg.header.fast_flags.expect_fixed ? Array.from(msg.arrays.moved_fixed || []) : [] });
         this.view.setLabel(cell, `<b>${name}</b>${this.mode === 'identities' ? ` · ${body.method}` : ''}${exprLabel(msg.header)} ${this.flagBadge(msg.header.fast_flags)}`);
         cell.key = key;
@@ -949,6 +960,7 @@ class Studio {
       })()));
     }
     $('#upload').addEventListener('change', (e) => this.track(this.upload(e.target.files[0])));
+    $('#upload-photo').addEventListener('change', (e) => this.track(this.uploadPhoto(e.target.files[0])));
     $('#preset').addEventListener('change', (e) => { this.applyPreset(e.target.value); e.target.value = ''; });
     $('#reset').addEventListener('click', () => this.resetDefaults());
     $('#expression').addEventListener('change', (e) => this.setExpression(e.target.value, null));
@@ -980,6 +992,25 @@ class Studio {
       await this.selectIdentity(i);
       this.view.view(this.settings.study_yaw);
     } catch (exc) { this.showError(exc.message); }
+  }
+
+  async uploadPhoto(file) {
+    if (!file) return;
+    const form = new FormData();
+    form.append('photo', file);
+    $('#photo-fit').textContent = 'fitting the face to the photo...';
+    try {
+      const out = await (await request('api/upload-photo', { method: 'POST', body: form })).json();
+      this.identities = out.identities;
+      $('#identity').replaceChildren(...this.identities.map((it, i) => new Option(it.label, String(i))));
+      const i = this.identities.findIndex((it) => it.identity.kind === 'upload' && it.identity.name === out.identity.name);
+      const cam = out.fit.camera || {};
+      $('#photo-fit').textContent = `fitted: landmark error ${out.fit.reprojection_error_px.toFixed(2)} px, ` +
+        `face ${out.fit.face_width_px.toFixed(0)} px wide, yaw ${Number(cam.yaw_deg || 0).toFixed(1)}°, ` +
+        `${Math.round(100 * out.fit.observed_fraction)} % of the texture from the photo`;
+      await this.selectIdentity(i);
+      this.view.view(this.settings.study_yaw);
+    } catch (exc) { $('#photo-fit').textContent = ''; this.showError(exc.message); }
   }
 
   whenIdle() {
@@ -1018,6 +1049,8 @@ window.studio = {
   setExpression: (name, strength) => studio.setExpression(name, strength),
   whenIdle: () => studio.whenIdle(),
   positions: (cell = 'result') => { const c = studio.view.cell(cell); return c && c.positions ? Array.from(c.positions) : null; },
+  textured: (cell = 'result') => { const c = studio.view.cell(cell); return !!(c && c.textureColors && c.mesh.material.vertexColors); },
+  textureColors: (cell = 'result') => { const c = studio.view.cell(cell); return c && c.textureColors ? Array.from(c.textureColors) : null; },
   shown: (cell = 'result') => { const c = studio.view.cell(cell); return c && c.positions ? c.info : null; },
   cells: () => studio.view.cells.map((c) => ({ id: c.id, method: c.info ? c.info.method : null,
     identity: c.info ? c.info.identity : null, given: c.info ? c.info.given : null,

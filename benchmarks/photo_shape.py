@@ -1,0 +1,171 @@
+"""Held-out shape recovery from photos: RMS error of the fitted face against the mean face's.
+
+Identities not in the population the face set's PCA was built from (sampled
+from the same anny model with other seeds) are rendered as photos by the
+study renderer (no cartoonization): yaw within +-25 degrees, three lights
+(the renderer's own, plus a directional light from the left or from above,
+baked into the albedo), image sizes 256 to 1024 px, plain-shaded or textured
+(the texture is the one taken from skimage's astronaut photo, carried by the
+shared topology).  Each render goes through MediaPipe and the from-photo fit;
+the recovered shape is compared with the true one after a similarity
+(Umeyama: rotation, translation, scale) alignment, and so is the population
+mean.  Prints the per-identity medians and the median ratio.
+
+    python benchmarks/photo_shape.py [--identities 20] [--views 3]
+
+The evaluated identities (seed ``EVAL_SEED``) are separate from those the
+shape regressor was calibrated on (``generators/photo/calibrate.py``,
+``CALIBRATION_SEED``) and from the population (seed 1).
+"""
+import argparse
+import time
+
+import numpy as np
+
+EVAL_SEED = 20260
+YAWS = (-25.0, 25.0)
+SIZES = (256, 512, 768, 1024)
+# direction towards the light in the face's frame (None: only the renderer's fixed lights)
+LIGHTS = {"front": None, "left": (-0.8, 0.2, 0.55), "top": (0.0, 0.85, 0.5)}
+SKIN = (0.80, 0.64, 0.54)
+
+
+def similarity_rms(source: np.ndarray, target: np.ndarray) -> float:
+    """RMS distance (same units as the inputs) after the best similarity of source onto target."""
+    mu_s, mu_t = source.mean(axis=0), target.mean(axis=0)
+    xs, xt = source - mu_s, target - mu_t
+    u, d, vt = np.linalg.svd(xt.T @ xs)
+    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
+    rot = u @ sign @ vt
+    s = np.trace(np.diag(d) @ sign) / (xs**2).sum()
+    return float(np.sqrt((((s * xs @ rot.T) - xt) ** 2).sum(axis=1).mean()))
+
+
+def held_out_identities(n: int, seed: int) -> np.ndarray:
+    """(n, v, 3) vertices of identities sampled with ``seed`` (not the population's)."""
+    from generators.faces import load_face_model
+    from generators.faces.sampling import identity_vertices, sample_identities
+
+    model = load_face_model()
+    return identity_vertices(sample_identities(model, n, seed=seed), model)
+
+
+def lit_colors(vertices, faces, base, light) -> np.ndarray:
+    """(n, 3) albedo with a directional light baked in (``light`` None: unchanged)."""
+    from generators.operators import vertex_normals
+
+    base = np.broadcast_to(np.asarray(base, float), vertices.shape)
+    if light is None:
+        return np.array(base)
+    normals = vertex_normals(vertices, faces)
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    l = np.asarray(light, float) / np.linalg.norm(light)
+    shade = 0.45 + 0.75 * np.clip(normals @ l, 0.0, None)
+    return np.clip(base * shade[:, None], 0.0, 1.0)
+
+
+def render_photos(truths, faces, views_per_identity: int, seed: int, textures=None):
+    """Render each identity ``views_per_identity`` times at random yaw / light / size.
+
+    Returns list of dicts: identity index, image, yaw, light, size, variant.
+    """
+    from generators.photo.correspondence import paint_holes
+    from stimuli.cartoon import Cartoon
+    from stimuli.render import Renderer, RenderSettings
+
+    rng = np.random.default_rng(seed)
+    out = []
+    renderers = {}
+    try:
+        for i, truth in enumerate(truths):
+            for v in range(views_per_identity):
+                size = int(rng.choice(SIZES))
+                yaw = float(rng.uniform(*YAWS))
+                light = str(rng.choice(list(LIGHTS)))
+                textured = textures is not None and (i + v) % 2 == 1
+                base = textures if textured else SKIN
+                if size not in renderers:
+                    renderers[size] = Renderer(settings=RenderSettings(size=size, cartoon=Cartoon.off()))
+                    renderers[size].__enter__()
+                r = renderers[size]
+                image = r.render(truth, faces, yaw=yaw, vertex_colors=lit_colors(truth, faces, base, LIGHTS[light]))
+                paint_holes(image, r.settings.background)
+                out.append({"identity": i, "image": image, "yaw": yaw, "light": light, "size": size,
+                            "variant": "textured" if textured else "plain"})
+    finally:
+        for r in renderers.values():
+            r.__exit__(None, None, None)
+    return out
+
+
+def astronaut_texture():
+    """(n, 3) natural per-vertex colours of the face fitted to skimage's astronaut (None without MediaPipe)."""
+    from skimage import data
+
+    from generators.photo import face_from_photo
+
+    return face_from_photo(np.ascontiguousarray(data.astronaut())).natural_colors
+
+
+def evaluate(photos, truths, mean, fit_fn) -> dict:
+    """Run ``fit_fn(image) -> vertices`` on each photo; per-photo RMS (mm) of the fit and of the mean."""
+    rows = []
+    for p in photos:
+        truth = truths[p["identity"]]
+        t0 = time.perf_counter()
+        verts = fit_fn(p["image"])
+        dt = time.perf_counter() - t0
+        rows.append({**{k: p[k] for k in ("identity", "yaw", "light", "size", "variant")},
+                     "fit_mm": 1e3 * similarity_rms(verts, truth), "mean_mm": 1e3 * similarity_rms(mean, truth),
+                     "seconds": dt})
+    return rows
+
+
+def summarise(rows, label: str) -> float:
+    ids = sorted({r["identity"] for r in rows})
+    fit = np.array([np.median([r["fit_mm"] for r in rows if r["identity"] == i]) for i in ids])
+    mean = np.array([np.median([r["mean_mm"] for r in rows if r["identity"] == i]) for i in ids])
+    ratio = float(np.median(fit) / np.median(mean))
+    print(f"{label}: {len(ids)} identities, {len(rows)} photos; median RMS fit {np.median(fit):.2f} mm, "
+          f"mean face {np.median(mean):.2f} mm -> ratio {ratio:.2f}; fit beats the mean on "
+          f"{int((fit < mean).sum())}/{len(ids)} identities")
+    for key in ("variant", "light", "size"):
+        for value in sorted({r[key] for r in rows}):
+            sel = [r for r in rows if r[key] == value]
+            print(f"    {key}={value}: {len(sel)} photos, median fit {np.median([r['fit_mm'] for r in sel]):.2f} mm"
+                  f" / mean {np.median([r['mean_mm'] for r in sel]):.2f} mm")
+    return ratio
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--identities", type=int, default=20)
+    parser.add_argument("--views", type=int, default=3, help="photos per identity")
+    parser.add_argument("--seed", type=int, default=EVAL_SEED)
+    parser.add_argument("--no-texture", action="store_true", help="plain-shaded renders only")
+    args = parser.parse_args(argv)
+
+    from generators.faces import default_face_set
+    from generators.photo import detect_landmarks, fit_landmarks, landmark_model
+
+    face_set = default_face_set()
+    model = landmark_model(face_set)
+    truths = held_out_identities(args.identities, args.seed)
+    texture = None if args.no_texture else astronaut_texture()
+    photos = render_photos(truths, face_set.faces, args.views, args.seed, texture)
+    mean = face_set.stats.mean
+
+    def landmark_only(image):
+        return fit_landmarks(detect_landmarks(image), model, shape_regressor=None).vertices
+
+    def calibrated(image):
+        return fit_landmarks(detect_landmarks(image), model).vertices
+
+    summarise(evaluate(photos, truths, mean, landmark_only), "landmark fit, PCA prior only")
+    rows = evaluate(photos, truths, mean, calibrated)
+    ratio = summarise(rows, "landmark fit + calibrated shape regressor (default)")
+    print(f"median ratio to the mean face: {ratio:.2f} (target <= 0.5: {'met' if ratio <= 0.5 else 'NOT met'})")
+
+
+if __name__ == "__main__":
+    main()
