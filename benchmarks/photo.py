@@ -58,7 +58,19 @@ def main(argv=None):
     print(f"photo -> textured caricature, median of {args.runs} runs (astronaut, 512 x 512 px):")
     for name, times in stages.items():
         print(f"  {name:>10}: {np.median(times):.3f} s   (min {np.min(times):.3f}, max {np.max(times):.3f})")
-    total = float(np.median(stages["total"]))
+    # the whole public call, as a user makes it: face_from_photo (landmarks, fit with the
+    # calibrated shape regressor, texture, style) and the caricature
+    from generators.photo import face_from_photo
+
+    whole = []
+    for _ in range(args.runs):
+        t0 = time.perf_counter()
+        face = face_from_photo(image, texture_style="orange", face_set=face_set)
+        caricaturize(args.method, face.vertices, face_set=face_set)
+        whole.append(time.perf_counter() - t0)
+    print(f"  face_from_photo + {args.method} (one call each): median {np.median(whole):.3f} s "
+          f"(min {np.min(whole):.3f}, max {np.max(whole):.3f})")
+    total = max(float(np.median(stages["total"])), float(np.median(whole)))
     print(f"target < {TARGET_S} s: {'met' if total < TARGET_S else 'NOT met'} ({total:.3f} s); "
           f"reprojection error {fit.reprojection_error_px:.2f} px, {fit.iterations} iterations")
 

@@ -14,15 +14,26 @@ mean.  Prints the per-identity medians and the median ratio.
     python benchmarks/photo_shape.py [--identities 20] [--views 3]
 
 The evaluated identities (seed ``EVAL_SEED``) are separate from those the
-shape regressor was calibrated on (``generators/photo/calibrate.py``,
-``CALIBRATION_SEED``) and from the population (seed 1).
+shape regressor was calibrated on (``generators/photo/calibrate.py``;
+``CALIBRATION_SEED``, rebuilt with ``--calibrate``) and from the population (seed 1).
 """
 import argparse
+import pathlib
+import sys
 import time
 
 import numpy as np
 
+# run as a script, this folder comes first on sys.path, where benchmarks/generators.py
+# would shadow the generators package
+_HERE = pathlib.Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if pathlib.Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
+
 EVAL_SEED = 20260
+CALIBRATION_SEED = 31337
+CALIBRATION_IDENTITIES = 240
+CALIBRATION_VIEWS = 2
 YAWS = (-25.0, 25.0)
 SIZES = (256, 512, 768, 1024)
 # direction towards the light in the face's frame (None: only the renderer's fixed lights)
@@ -104,7 +115,8 @@ def astronaut_texture():
 
     from generators.photo import face_from_photo
 
-    return face_from_photo(np.ascontiguousarray(data.astronaut())).natural_colors
+    # the geometric fit's face, so that the texture does not depend on the stored regressor
+    return face_from_photo(np.ascontiguousarray(data.astronaut()), shape_regressor=None).natural_colors
 
 
 def evaluate(photos, truths, mean, fit_fn) -> dict:
@@ -137,13 +149,49 @@ def summarise(rows, label: str) -> float:
     return ratio
 
 
+def calibrate():
+    """Render the calibration identities, detect, fit (no regressor), train and store the regressor."""
+    from caristudy_common.errors import BadInput
+    from generators.faces import default_face_set
+    from generators.photo import detect_landmarks, fit_landmarks, landmark_model
+    from generators.photo.calibrate import DATA_FILE, model_key, shape_features, train_shape_regressor
+
+    t0 = time.perf_counter()
+    face_set = default_face_set()
+    model = landmark_model(face_set)
+    truths = held_out_identities(CALIBRATION_IDENTITIES, CALIBRATION_SEED)
+    photos = render_photos(truths, face_set.faces, CALIBRATION_VIEWS, CALIBRATION_SEED, astronaut_texture())
+    true_a, *_ = np.linalg.lstsq(model.basis, (truths - model.mean).reshape(len(truths), -1).T, rcond=None)
+    x, y, g = [], [], []
+    for p in photos:
+        try:
+            lm = detect_landmarks(p["image"])
+        except BadInput as exc:      # a render the detector misses is left out (and said)
+            print(f"  left out (identity {p['identity']}, {p['size']} px, yaw {p['yaw']:.0f}): {exc}")
+            continue
+        fit = fit_landmarks(lm, model, shape_regressor=None)
+        x.append(shape_features(lm.points, lm.depth, fit.coefficients, model))
+        y.append(true_a[:, p["identity"]])
+        g.append(p["identity"])
+    reg = train_shape_regressor(np.array(x), np.array(y), np.array(g), model.basis, model_key(model))
+    reg.save(DATA_FILE)
+    print(f"calibrated on {reg.n_train} renders of {reg.n_identities} identities in "
+          f"{time.perf_counter() - t0:.0f} s: ridge weight {reg.alpha} (cross-validated vertex RMS "
+          f"{1e3 * reg.cv_rms_m:.2f} mm) -> {DATA_FILE}")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--identities", type=int, default=20)
     parser.add_argument("--views", type=int, default=3, help="photos per identity")
     parser.add_argument("--seed", type=int, default=EVAL_SEED)
     parser.add_argument("--no-texture", action="store_true", help="plain-shaded renders only")
+    parser.add_argument("--calibrate", action="store_true",
+                        help="rebuild generators/photo/data/shape_regressor.npz from renders of "
+                             f"{CALIBRATION_IDENTITIES} other identities (seed {CALIBRATION_SEED}), then evaluate")
     args = parser.parse_args(argv)
+    if args.calibrate:
+        calibrate()
 
     from generators.faces import default_face_set
     from generators.photo import detect_landmarks, fit_landmarks, landmark_model

@@ -163,7 +163,7 @@ def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tupl
 def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
                   shape_prior: float = SHAPE_PRIOR, depth_weight: float = DEPTH_WEIGHT,
                   focal_px: float | None = None, estimate_focal: bool = False,
-                  n_components: int | None = None) -> Fit:
+                  n_components: int | None = None, shape_regressor="default") -> Fit:
     """Fit identity coefficients and a camera to one face's landmarks.
 
     Parameters
@@ -177,6 +177,10 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
     estimate_focal : refine the focal length too (weakly determined by a face's landmarks:
         on renders of known faces it changed neither the shapes nor the poses)
     n_components : fit only the first components (default: all of the model's)
+    shape_regressor : "default" (the stored :mod:`generators.photo.calibrate` regressor when it
+        belongs to ``model``), None (the geometric fit's shape), or a ``ShapeRegressor``: the
+        shape is then the regressor's estimate from the detection and the fit, and the pose
+        is refitted to it
     """
     model = model or landmark_model()
     if np.shape(landmarks.points) != (N_LANDMARKS, 2) or not np.isfinite(landmarks.points).all():
@@ -218,6 +222,14 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
             t = np.clip((facing - FAR_SIDE_FACING[0]) / (FAR_SIDE_FACING[1] - FAR_SIDE_FACING[0]), 0.0, 1.0)
             problem.weights = w * (t * t * (3 - 2 * t))
         state, iterations = problem.solve(start)
+        regressor = _regressor(shape_regressor, model)
+        if regressor is not None and n_components is None:
+            from generators.photo.calibrate import shape_features
+
+            a = regressor.predict(shape_features(landmarks.points, landmarks.depth, state.a, model))
+            state, more = problem.solve(_State(rot=state.rot, t=state.t, log_f=state.log_f, z0=state.z0, a=a),
+                                        shape_frozen=True)
+            iterations += more
         vertices = model.vertices(state.a)
     f = float(np.exp(state.log_f) * unit)
     camera = Camera(rotation=state.rot, translation=state.t.copy(), focal_px=f, principal=principal,
@@ -225,6 +237,22 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
     errors = np.linalg.norm(camera.project(model.landmarks(state.a)) - landmarks.points, axis=1)
     return Fit(vertices=vertices, coefficients=state.a, camera=camera, errors_px=errors,
                reprojection_error_px=float((w * errors).sum() / w.sum()), iterations=iterations)
+
+
+def _regressor(choice, model):
+    from generators.photo import calibrate
+
+    if choice is None:
+        return None
+    if isinstance(choice, str):
+        if choice != "default":
+            raise BadInput(f"shape_regressor must be 'default', None or a ShapeRegressor, got {choice!r}")
+        return calibrate.default_regressor(model)
+    if not isinstance(choice, calibrate.ShapeRegressor):
+        raise BadInput(f"shape_regressor must be 'default', None or a ShapeRegressor, got {type(choice).__name__}")
+    if choice.topology_key != calibrate.model_key(model):
+        raise BadInput("the shape regressor was calibrated for another face set or number of components")
+    return choice
 
 
 @dataclass
@@ -304,9 +332,10 @@ class _Problem:
         jac[..., 8:] = np.matmul(dpred, dp_shape)
         return jac
 
-    def frozen(self) -> list:
-        """Parameters kept at their start: a known focal length, the unused depth offset."""
-        return ([6] if self.fixed_focal else []) + ([7] if self.depth_weight == 0 else [])
+    def frozen(self, shape_frozen: bool = False) -> list:
+        """Parameters kept at their start: a known focal length, the unused depth offset (the shape)."""
+        return (([6] if self.fixed_focal else []) + ([7] if self.depth_weight == 0 else [])
+                + (list(range(8, 8 + self.lb.shape[-1])) if shape_frozen else []))
 
     def step(self, st: _State, delta) -> _State:
         from scipy.spatial.transform import Rotation
@@ -316,7 +345,7 @@ class _Problem:
         return _State(rot=st.rot @ Rotation.from_rotvec(delta[:3]).as_matrix(), t=t,
                       log_f=st.log_f + delta[6], z0=st.z0 + delta[7], a=st.a + delta[8:])
 
-    def solve(self, st: _State) -> tuple:
+    def solve(self, st: _State, shape_frozen: bool = False) -> tuple:
         """Levenberg-Marquardt with iteratively reweighted (soft L1) landmark weights."""
         k = self.lb.shape[-1]
         coord_w = np.array([1.0, 1.0, self.depth_weight])
@@ -334,7 +363,7 @@ class _Problem:
             h[6, 6] += self.focal_prior
             g[8:] += self.shape_prior * st.a
             h[8:, 8:] += self.shape_prior * np.eye(k)
-            for frozen in self.frozen():
+            for frozen in self.frozen(shape_frozen):
                 h[frozen, :] = h[:, frozen] = 0.0
                 h[frozen, frozen], g[frozen] = 1.0, 0.0
             accepted = False
