@@ -34,6 +34,9 @@ EVAL_SEED = 20260
 CALIBRATION_SEED = 31337
 CALIBRATION_IDENTITIES = 240
 CALIBRATION_VIEWS = 2
+TUNE_SEED = 999            # identities the refit's prior weight is chosen on (neither set above)
+TUNE_IDENTITIES = 10
+TUNE_PRIORS = (0.03, 0.1, 0.3, 1.0)
 YAWS = (-25.0, 25.0)
 SIZES = (256, 512, 768, 1024)
 # direction towards the light in the face's frame (None: only the renderer's fixed lights)
@@ -180,6 +183,24 @@ def calibrate():
           f"{1e3 * reg.cv_rms_m:.2f} mm) -> {DATA_FILE}")
 
 
+def tune(views: int):
+    """Median ratio to the mean face and reprojection for each candidate REGRESSOR_PRIOR."""
+    from generators.faces import default_face_set
+    from generators.photo import detect_landmarks, fit_landmarks, landmark_model
+
+    face_set = default_face_set()
+    model = landmark_model(face_set)
+    truths = held_out_identities(TUNE_IDENTITIES, TUNE_SEED)
+    photos = render_photos(truths, face_set.faces, views, TUNE_SEED, astronaut_texture())
+    detected = [(p, detect_landmarks(p["image"])) for p in photos]
+    for prior in TUNE_PRIORS:
+        fits = [(p, fit_landmarks(lm, model, regressor_prior=prior)) for p, lm in detected]
+        fit = np.median([similarity_rms(f.vertices, truths[p["identity"]]) for p, f in fits])
+        mean = np.median([similarity_rms(face_set.stats.mean, truths[p["identity"]]) for p, _ in fits])
+        reproj = np.median([f.reprojection_error_px for _, f in fits])
+        print(f"tune: regressor_prior={prior}: ratio {fit / mean:.3f}, median reprojection {reproj:.2f} px")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--identities", type=int, default=20)
@@ -189,9 +210,13 @@ def main(argv=None):
     parser.add_argument("--calibrate", action="store_true",
                         help="rebuild generators/photo/data/shape_regressor.npz from renders of "
                              f"{CALIBRATION_IDENTITIES} other identities (seed {CALIBRATION_SEED}), then evaluate")
+    parser.add_argument("--tune", action="store_true",
+                        help=f"scan the refit's prior weight on {TUNE_IDENTITIES} other identities (seed {TUNE_SEED})")
     args = parser.parse_args(argv)
     if args.calibrate:
         calibrate()
+    if args.tune:
+        tune(args.views)
 
     from generators.faces import default_face_set
     from generators.photo import detect_landmarks, fit_landmarks, landmark_model

@@ -53,6 +53,7 @@ ROBUST_SCALE = 0.02        # soft-L1 knee, in face-size units (~2 % of the face)
 MAX_ITERATIONS = 50
 FAR_SIDE_FACING = (0.0, 0.4)   # landmark weight fades in over this cosine between its normal and the camera
 MAX_STEP_HALVINGS = 10
+REGRESSOR_PRIOR = 0.3      # weight of |a - a_regressed|^2 in the refit (chosen by benchmarks/photo_shape.py --tune)
 
 
 @dataclass(frozen=True)
@@ -163,7 +164,8 @@ def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tupl
 def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
                   shape_prior: float = SHAPE_PRIOR, depth_weight: float = DEPTH_WEIGHT,
                   focal_px: float | None = None, estimate_focal: bool = False,
-                  n_components: int | None = None, shape_regressor="default") -> Fit:
+                  n_components: int | None = None, shape_regressor="default",
+                  regressor_prior: float = REGRESSOR_PRIOR) -> Fit:
     """Fit identity coefficients and a camera to one face's landmarks.
 
     Parameters
@@ -179,8 +181,10 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
     n_components : fit only the first components (default: all of the model's)
     shape_regressor : "default" (the stored :mod:`generators.photo.calibrate` regressor when it
         belongs to ``model``), None (the geometric fit's shape), or a ``ShapeRegressor``: the
-        shape is then the regressor's estimate from the detection and the fit, and the pose
-        is refitted to it
+        shape and translation are then refitted with the prior centred on the regressor's
+        estimate from the detection and the fit (weight ``regressor_prior``); the rotation stays
+        the geometric fit's
+    regressor_prior : weight of ``|a - a_regressed|^2`` in that refit
     """
     model = model or landmark_model()
     if np.shape(landmarks.points) != (N_LANDMARKS, 2) or not np.isfinite(landmarks.points).all():
@@ -227,8 +231,14 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
             from generators.photo.calibrate import shape_features
 
             a = regressor.predict(shape_features(landmarks.points, landmarks.depth, state.a, model))
+            # the regressor's shape becomes the prior's centre and shape and translation are
+            # refitted: the landmarks keep the face on the photo, the prior keeps the calibrated
+            # shape.  The rotation stays the geometric fit's: refitting it too biased the yaw
+            # of renders at +-30 degrees (beyond the calibration's +-25) by 6 degrees
+            problem.prior_mean = a
+            problem.shape_prior = regressor_prior
             state, more = problem.solve(_State(rot=state.rot, t=state.t, log_f=state.log_f, z0=state.z0, a=a),
-                                        shape_frozen=True)
+                                        keep_rotation=True)
             iterations += more
         vertices = model.vertices(state.a)
     f = float(np.exp(state.log_f) * unit)
@@ -277,6 +287,7 @@ class _Problem:
     log_f0: float
     focal_prior: float
     fixed_focal: bool
+    prior_mean: np.ndarray | float = 0.0   # the shape prior's centre (the regressor's shape)
 
     def initial_state(self) -> _State:
         # similarity on MediaPipe's 3D landmarks: obs ~ s R x + t (s: face units per metre)
@@ -301,7 +312,8 @@ class _Problem:
         per = np.sqrt((r[:, :2] ** 2).sum(axis=1) + self.depth_weight * r[:, 2] ** 2)
         z = np.sqrt(1.0 + (per / ROBUST_SCALE) ** 2)
         data = (self.weights * 2.0 * ROBUST_SCALE**2 * (z - 1.0)).sum()
-        prior = self.shape_prior * (st.a @ st.a) + self.focal_prior * (st.log_f - self.log_f0) ** 2
+        da = st.a - self.prior_mean
+        prior = self.shape_prior * (da @ da) + self.focal_prior * (st.log_f - self.log_f0) ** 2
         return data + prior, r, 1.0 / z
 
     def jacobian(self, st: _State, x, p, depth, pred):
@@ -332,10 +344,11 @@ class _Problem:
         jac[..., 8:] = np.matmul(dpred, dp_shape)
         return jac
 
-    def frozen(self, shape_frozen: bool = False) -> list:
-        """Parameters kept at their start: a known focal length, the unused depth offset (the shape)."""
+    def frozen(self, keep_rotation: bool = False) -> list:
+        """Parameters kept at their start: a known focal length, the unused depth offset
+        (and, when asked, the rotation)."""
         return (([6] if self.fixed_focal else []) + ([7] if self.depth_weight == 0 else [])
-                + (list(range(8, 8 + self.lb.shape[-1])) if shape_frozen else []))
+                + ([0, 1, 2] if keep_rotation else []))
 
     def step(self, st: _State, delta) -> _State:
         from scipy.spatial.transform import Rotation
@@ -345,7 +358,7 @@ class _Problem:
         return _State(rot=st.rot @ Rotation.from_rotvec(delta[:3]).as_matrix(), t=t,
                       log_f=st.log_f + delta[6], z0=st.z0 + delta[7], a=st.a + delta[8:])
 
-    def solve(self, st: _State, shape_frozen: bool = False) -> tuple:
+    def solve(self, st: _State, keep_rotation: bool = False) -> tuple:
         """Levenberg-Marquardt with iteratively reweighted (soft L1) landmark weights."""
         k = self.lb.shape[-1]
         coord_w = np.array([1.0, 1.0, self.depth_weight])
@@ -361,9 +374,9 @@ class _Problem:
             g = jw.T @ r.ravel()
             g[6] += self.focal_prior * (st.log_f - self.log_f0)
             h[6, 6] += self.focal_prior
-            g[8:] += self.shape_prior * st.a
+            g[8:] += self.shape_prior * (st.a - self.prior_mean)
             h[8:, 8:] += self.shape_prior * np.eye(k)
-            for frozen in self.frozen(shape_frozen):
+            for frozen in self.frozen(keep_rotation):
                 h[frozen, :] = h[:, frozen] = 0.0
                 h[frozen, frozen], g[frozen] = 1.0, 0.0
             accepted = False

@@ -56,12 +56,13 @@ def test_analytic_jacobian_matches_finite_differences(model):
 
 @pytest.mark.parametrize("yaw, pitch, roll", [(0, 0, 0), (30, -8, 5), (-30, 10, -4)])
 def test_known_pose_and_shape_are_recovered(model, yaw, pitch, roll):
-    """Exact landmarks (0.3 px noise) and a weak prior: pose and shape come back."""
+    """Exact landmarks (0.3 px noise) and a weak prior: pose and shape come back (the geometric
+    fit alone: the shape regressor is calibrated on MediaPipe's detections, not exact landmarks)."""
     truth = np.zeros(model.n_components)
     truth[:12] = np.random.default_rng(2).normal(0, 1.2, 12)
     camera = _camera(model, yaw, pitch, roll)
     lm = _landmarks(model, truth, camera, noise_px=0.3)
-    fit = fit_landmarks(lm, model, focal_px=camera.focal_px, shape_prior=1e-5)
+    fit = fit_landmarks(lm, model, focal_px=camera.focal_px, shape_prior=1e-5, shape_regressor=None)
     angles = fit.camera.angles_deg
     assert angles["yaw"] == pytest.approx(yaw, abs=1.0)
     assert angles["pitch"] == pytest.approx(pitch, abs=1.0)
@@ -75,7 +76,7 @@ def test_known_pose_and_shape_are_recovered(model, yaw, pitch, roll):
     assert np.corrcoef(fit.coefficients[:12], truth[:12])[0, 1] > 0.8
     # the default prior, sized for MediaPipe's noise, trades shape detail for stability
     # (some components barely move landmarks, or move them like a change of distance)
-    default = fit_landmarks(lm, model, focal_px=camera.focal_px)
+    default = fit_landmarks(lm, model, focal_px=camera.focal_px, shape_regressor=None)
     assert default.camera.angles_deg["yaw"] == pytest.approx(yaw, abs=3.0)
     assert rms(default.vertices) < 0.9 * rms(model.mean)
 
@@ -88,8 +89,8 @@ def test_mirrored_landmarks_give_the_mirrored_pose(model):
     flipped = dataclasses.replace(lm, points=np.column_stack([IMAGE[1] - lm.points[mirror, 0],
                                                               lm.points[mirror, 1]]),
                                   depth=lm.depth[mirror])
-    a = fit_landmarks(lm, model).camera.angles_deg
-    b = fit_landmarks(flipped, model).camera.angles_deg
+    a = fit_landmarks(lm, model, shape_regressor=None).camera.angles_deg
+    b = fit_landmarks(flipped, model, shape_regressor=None).camera.angles_deg
     assert b["yaw"] == pytest.approx(-a["yaw"], abs=1.0)
     assert b["roll"] == pytest.approx(-a["roll"], abs=1.0)
     assert b["pitch"] == pytest.approx(a["pitch"], abs=1.0)
