@@ -9,9 +9,17 @@ of the whole, against the 0.5 s target (3D-CariNet: 0.23 s on a GPU).
     python benchmarks/photo.py [--runs 20] [--method edfm]
 """
 import argparse
+import pathlib
+import sys
 import time
 
 import numpy as np
+
+# run as a script, this folder comes first on sys.path, where benchmarks/generators.py
+# would shadow the generators package
+_HERE = pathlib.Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if pathlib.Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
 
 TARGET_S = 0.5
 
