@@ -157,11 +157,13 @@ def calibrate():
     from caristudy_common.errors import BadInput
     from generators.faces import default_face_set
     from generators.photo import detect_landmarks, fit_landmarks, landmark_model
-    from generators.photo.calibrate import DATA_FILE, model_key, shape_features, train_shape_regressor
+    from generators.photo.calibrate import (DATA_FILE, MirrorMaps, model_key, shape_features,
+                                            train_shape_regressor)
 
     t0 = time.perf_counter()
     face_set = default_face_set()
     model = landmark_model(face_set)
+    maps = MirrorMaps.of(model)
     truths = held_out_identities(CALIBRATION_IDENTITIES, CALIBRATION_SEED)
     photos = render_photos(truths, face_set.faces, CALIBRATION_VIEWS, CALIBRATION_SEED, astronaut_texture())
     true_a, *_ = np.linalg.lstsq(model.basis, (truths - model.mean).reshape(len(truths), -1).T, rcond=None)
@@ -176,9 +178,13 @@ def calibrate():
         x.append(shape_features(lm.points, lm.depth, fit.coefficients, model))
         y.append(true_a[:, p["identity"]])
         g.append(p["identity"])
+        # and as the mirrored photo would give it (same identity group: same fold)
+        x.append(shape_features(*maps.detection(lm.points, lm.depth, fit.coefficients, p["size"]), model))
+        y.append(maps.coefficients(true_a[:, p["identity"]]))
+        g.append(p["identity"])
     reg = train_shape_regressor(np.array(x), np.array(y), np.array(g), model.basis, model_key(model))
     reg.save(DATA_FILE)
-    print(f"calibrated on {reg.n_train} renders of {reg.n_identities} identities in "
+    print(f"calibrated on {reg.n_train} samples (renders and their mirror images) of {reg.n_identities} identities in "
           f"{time.perf_counter() - t0:.0f} s: ridge weight {reg.alpha} (cross-validated vertex RMS "
           f"{1e3 * reg.cv_rms_m:.2f} mm) -> {DATA_FILE}")
 

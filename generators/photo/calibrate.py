@@ -13,8 +13,11 @@ the fit, and estimate the linear minimum-mean-square-error map from
 - the geometric fit's standardised PCA coefficients (K),
 
 to the true identity's coefficients (ridge regression on standardised
-features; its weight is chosen by cross-validation over identities).  The fit
-then uses the regressor's shape and refits the pose to it.
+features; its weight is chosen by cross-validation over identities).  Every
+training render also enters mirrored (the mirrored detection, the mirrored
+true face), and a prediction is averaged with the mirrored prediction of the
+mirrored detection, so a mirrored photo gives the mirrored face.  The fit
+then centres its shape prior on the regressor's shape and refits.
 
 The training renders come from the caller (``benchmarks/photo_shape.py
 --calibrate``): the generators render nothing.  The result for the built-in
@@ -47,6 +50,58 @@ def shape_features(points: np.ndarray, depth: np.ndarray, coefficients: np.ndarr
     s, rot, t = umeyama(obs, model.landmark_mean, np.ones(len(obs)))
     aligned = s * obs @ rot.T + t - model.landmark_mean
     return np.concatenate([aligned.ravel(), np.asarray(coefficients, float)])
+
+
+@dataclass(frozen=True, eq=False)
+class MirrorMaps:
+    """How a mirror image (x -> -x) acts on the landmarks and on the PCA coefficients.
+
+    landmarks : (468,) index of each landmark's mirror partner
+    matrix, offset : the mirrored face of coefficients a has coefficients ``matrix @ a + offset``
+    (least squares in the basis; the population is nearly symmetric, so nearly exact)
+    """
+
+    landmarks: np.ndarray
+    matrix: np.ndarray
+    offset: np.ndarray
+
+    @classmethod
+    def of(cls, model) -> "MirrorMaps":
+        cached = model.__dict__.get("_mirror_maps")
+        if cached is None:
+            from generators.photo.correspondence import vertex_mirror
+
+            mean = model.mean
+            idx = vertex_mirror(mean)
+            centre = float(np.median(mean[:, 0]))
+            n, k = len(mean), model.n_components
+            basis = model.basis.reshape(n, 3, k)
+            mirrored = basis[idx] * np.array([-1.0, 1.0, 1.0])[None, :, None]
+            mean_m = mean[idx] * [-1.0, 1.0, 1.0] + [2 * centre, 0.0, 0.0]
+            sol, *_ = np.linalg.lstsq(model.basis, np.column_stack([mirrored.reshape(3 * n, k),
+                                                                   (mean_m - mean).ravel()]), rcond=None)
+            cached = cls(landmarks=np.asarray(model.correspondence.mirror, np.int64), matrix=sol[:, :k],
+                         offset=sol[:, k])
+            object.__setattr__(model, "_mirror_maps", cached)
+        return cached
+
+    def detection(self, points, depth, coefficients, image_width: float) -> tuple:
+        """The detection and fit a mirrored photo would give: points (468, 2), depth, coefficients."""
+        m = self.landmarks
+        pts = np.column_stack([image_width - points[m, 0], points[m, 1]])
+        return pts, np.asarray(depth, float)[m], self.coefficients(coefficients)
+
+    def coefficients(self, a) -> np.ndarray:
+        return self.matrix @ np.asarray(a, float) + self.offset
+
+
+def predict_shape(regressor, points, depth, coefficients, image_width: float, model) -> np.ndarray:
+    """The regressor's coefficients, averaged with those of the mirrored detection mirrored back
+    (so that a mirrored photo gives the mirrored face)."""
+    maps = MirrorMaps.of(model)
+    direct = regressor.predict(shape_features(points, depth, coefficients, model))
+    mirrored = regressor.predict(shape_features(*maps.detection(points, depth, coefficients, image_width), model))
+    return 0.5 * (direct + maps.coefficients(mirrored))
 
 
 @dataclass(frozen=True, eq=False)

@@ -228,9 +228,9 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
         state, iterations = problem.solve(start)
         regressor = _regressor(shape_regressor, model)
         if regressor is not None and n_components is None:
-            from generators.photo.calibrate import shape_features
+            from generators.photo.calibrate import predict_shape
 
-            a = regressor.predict(shape_features(landmarks.points, landmarks.depth, state.a, model))
+            a = predict_shape(regressor, landmarks.points, landmarks.depth, state.a, float(w_img), model)
             # the regressor's shape becomes the prior's centre and shape and translation are
             # refitted: the landmarks keep the face on the photo, the prior keeps the calibrated
             # shape.  The rotation stays the geometric fit's: refitting it too biased the yaw

@@ -28,7 +28,7 @@ def test_fit_is_a_member_of_the_face_set(astronaut_face, face_set):
 
 
 def test_landmark_reprojection_error_is_small(astronaut_face):
-    """Measured: 1.80 px (reliability-weighted mean), median 1.65 px, on a face 95 px wide (the
+    """Measured: 1.90 px (reliability-weighted mean), median 1.84 px, on a face 95 px wide (the
     geometric fit alone: 1.19 / 0.86 px; the calibrated shape follows the landmarks less tightly)."""
     f = astronaut_face
     assert f.landmarks.face_width_px == pytest.approx(95, abs=10)
@@ -92,9 +92,9 @@ def test_mirrored_photo_gives_the_mirrored_face(astronaut_face, mirrored_face, f
     rms = lambda d: float(np.sqrt((d**2).sum(axis=1).mean()))
     identity = rms(a.vertices - face_set.stats.mean)   # how far the fit moved from the mean
     assert identity > 1e-3
-    # (measured 0.32: the calibrated regressor is not exactly mirror-symmetric; the geometric
+    # (measured 0.20: the fits of the two photos differ, the regressor itself is symmetric; the geometric
     # fit alone gives 0.12)
-    assert rms(b_mirrored - a.vertices) < 0.4 * identity
+    assert rms(b_mirrored - a.vertices) < 0.3 * identity
     # roll changes sign, pitch does not (measured: roll -2.9 / +1.5, pitch 5.6 / 6.3, yaw 0.5 / -3.9 degrees)
     ra, rb = a.camera.angles_deg, b.camera.angles_deg
     assert ra["roll"] < 0 < rb["roll"]

@@ -93,3 +93,22 @@ def test_bad_regressor_choice_is_refused(face_set):
                    box=np.array([100, 100, 200, 200.0]), score=1.0, image_size=(300, 300))
     with pytest.raises(BadInput, match="shape_regressor must be"):
         fit_landmarks(lm, landmark_model(face_set), shape_regressor="mine")
+
+
+def test_regressed_shape_of_a_mirrored_detection_is_mirrored(face_set):
+    """The prediction is averaged with the mirrored prediction of the mirrored detection."""
+    from generators.photo import landmark_model
+    from generators.photo.calibrate import MirrorMaps, default_regressor, predict_shape
+
+    model = landmark_model(face_set)
+    reg = default_regressor(model)
+    maps = MirrorMaps.of(model)
+    rng = np.random.default_rng(5)
+    pts = model.landmark_mean[:, :2] * [4000, -4000] + [400, 300] + rng.normal(0, 1.0, (468, 2))
+    depth = -4000 * model.landmark_mean[:, 2]
+    a = rng.normal(0, 0.5, model.n_components)
+    direct = predict_shape(reg, pts, depth, a, 800.0, model)
+    mirrored = predict_shape(reg, *maps.detection(pts, depth, a, 800.0), 800.0, model)
+    scale = np.abs(direct).max()
+    # exact up to how far the coefficient mirror is from an involution (0.3 % of a coefficient)
+    assert np.abs(maps.coefficients(mirrored) - direct).max() < 0.02 * max(scale, 1.0)
