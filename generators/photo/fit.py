@@ -53,7 +53,7 @@ ROBUST_SCALE = 0.02        # soft-L1 knee, in face-size units (~2 % of the face)
 MAX_ITERATIONS = 50
 FAR_SIDE_FACING = (0.0, 0.4)   # landmark weight fades in over this cosine between its normal and the camera
 MAX_STEP_HALVINGS = 10
-REGRESSOR_PRIOR = 0.3      # weight of |a - a_regressed|^2 in the refit (chosen by benchmarks/photo_shape.py --tune)
+REGRESSOR_PRIOR = 1.0      # weight of |a - a_regressed|^2 in the refit (chosen by benchmarks/photo_shape.py --tune)
 
 
 @dataclass(frozen=True)

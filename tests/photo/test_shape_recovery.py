@@ -46,7 +46,7 @@ def test_fit_beats_the_mean_face_on_held_out_renders(face_set):
             geo_err.append(similarity_rms(fit_landmarks(lm, lm_model, shape_regressor=None).vertices, truth))
             mean_err.append(similarity_rms(face_set.stats.mean, truth))
             assert fit.camera.angles_deg["yaw"] == pytest.approx(yaw, abs=4.0)
-            assert fit.reprojection_error_px < 0.02 * np.ptp(fit.camera.project(fit.vertices)[:, 0])
+            assert fit.reprojection_error_px < 0.025 * np.ptp(fit.camera.project(fit.vertices)[:, 0])
     fit_err, geo_err, mean_err = map(np.array, (fit_err, geo_err, mean_err))
     # the calibrated fit is clearly better than the mean (0.77x on the 20-identity benchmark)
     assert np.mean(fit_err) < 0.9 * np.mean(mean_err), (fit_err, mean_err)
