@@ -26,6 +26,14 @@ log(f / f0)^2`` when the focal length is estimated).  The pose starts from a sim
 landmarks, which handles +-30 degrees of yaw without a search; a damped
 Gauss-Newton (Levenberg-Marquardt) iteration with analytic derivatives
 refines everything at once.
+
+The landmarks carry less shape than the fit could use (MediaPipe's network
+has its own shape prior), so by default a regressor calibrated on renders of
+other identities (:mod:`generators.photo.calibrate`) estimates the shape from
+the detection and this fit, and a second solve refits shape and translation
+with the prior centred on that estimate (``REGRESSOR_PRIOR``), keeping the
+rotation: 0.77x the mean face's error on held-out renders against 0.95x for
+the geometric fit alone (``benchmarks/photo_shape.py``).
 """
 from __future__ import annotations
 
