@@ -59,6 +59,11 @@ def declared(method, name):
     return next(p for p in generators.method_params(method) if p.name == name)
 
 
+def defaults(method) -> dict:
+    """Every declared parameter of ``method`` at its default (what the page sends untouched)."""
+    return {p.name: p.default for p in generators.method_params(method)}
+
+
 def expected(method, vertices, given) -> np.ndarray:
     return generators.caricaturize(method, vertices, **given).astype(np.float32).ravel()
 
@@ -71,7 +76,7 @@ def test_moving_a_knob_shows_what_caricaturize_returns(page, study_faces):
     default = declared("sela", "gamma").default
     press(page, "gamma", times=2)                     # two steps of the slider
     given = page.evaluate("window.studio.shown().given")
-    assert set(given) == {"gamma", "beta"} and default < given["gamma"] < default + 0.05
+    assert set(given) == set(defaults("sela")) and default < given["gamma"] < default + 0.05
     assert float(knob(page, "gamma", "number").input_value()) == given["gamma"]
     after = shown_positions(page)
     assert np.abs(after - before).max() > 1e-4
@@ -146,7 +151,7 @@ def test_saved_preset_builds_the_stimuli_that_were_tuned(page, live, tmp_path):
     shot(page, "preset")
     build = tomllib.loads(path.read_text())["build"]
     assert build["seed"] == 0 and build["identities"] == 1 and build["methods"] == ["sela", "geo1"]
-    assert build["params"]["sela"] == {"gamma": 0.2, "beta": declared("sela", "beta").default}
+    assert build["params"]["sela"] == {**defaults("sela"), "gamma": 0.2}
     assert build["params"]["geo1"] == geo1_given
 
     config = load_config(path, size=32)
@@ -177,7 +182,7 @@ def test_grids_show_every_method_and_several_identities(page, study_faces):
     page.evaluate("window.studio.whenIdle()")
     cells = {c["id"]: c for c in page.evaluate("window.studio.cells()")}
     assert list(cells) == ["original", "m:edfm", "m:sela", "m:geo1", "m:geo2", "m:deep"]
-    assert cells["m:sela"]["given"] == {"gamma": 0.25, "beta": declared("sela", "beta").default}
+    assert cells["m:sela"]["given"] == {**defaults("sela"), "gamma": 0.25}
     for m in ("edfm", "sela", "geo1", "geo2"):
         c = cells[f"m:{m}"]
         assert c["method"] == m and c["error"] is None
