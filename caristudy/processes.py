@@ -100,3 +100,30 @@ def stop_child(proc: subprocess.Popen, signum: int = signal.SIGTERM,
         with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
+
+
+def serve_until_stopped(server) -> str | None:
+    """Run a werkzeug server (``make_server``) until SIGINT, SIGTERM or SIGHUP.
+
+    The signal shuts it down from another thread (``serve_forever``'s own way
+    to end: raising inside the handler could hang at exit); the listening
+    socket is closed either way.  Returns the signal's name, or None when the
+    server ended by itself.
+    """
+    import threading
+
+    got = []
+
+    def stop(signum, _frame):
+        if not got:
+            got.append(signal.Signals(signum).name)
+            threading.Thread(target=server.shutdown, daemon=True).start()
+
+    old = {s: signal.signal(s, stop) for s in STOP_SIGNALS}
+    try:
+        server.serve_forever()
+    finally:
+        server.server_close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    return got[0] if got else None

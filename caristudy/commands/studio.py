@@ -53,9 +53,7 @@ def studio(faces, population, caricatures, config_path, seed, identities, preset
     if not no_warm_up:
         click.echo("building the face set and every method's model in the background "
                    "(the first result may take a few seconds)")
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.server_close()
+    from caristudy.processes import serve_until_stopped
+
+    got = serve_until_stopped(server)   # SIGINT, SIGTERM or SIGHUP, also when SIGINT was ignored
+    click.echo(f"studio stopped ({got or 'server ended'})")

@@ -9,7 +9,7 @@ import click
 
 from caristudy_common.errors import BadInput
 
-from ..processes import SHUTDOWN_TIMEOUT_S, STOP_SIGNALS
+from caristudy.processes import SHUTDOWN_TIMEOUT_S
 
 from study_app.constants import (DATABASE_URL_ENV, ENROL_LIMIT, ENROL_LIMIT_ENV, ENROL_WINDOW_S,
                                  MIN_PASSWORD_LENGTH, SQLITE_SYNCHRONOUS_ENV, TRUSTED_PROXIES_ENV)
@@ -128,31 +128,18 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, tr
 
 
 def _serve_dev(app, host: str, port: int) -> None:
-    """Werkzeug's development server until SIGINT, SIGTERM or SIGHUP, which
-    shut it down from another thread (serve_forever's own way to end)."""
-    import signal
-    import threading
-
+    """Werkzeug's development server until SIGINT, SIGTERM or SIGHUP."""
     from werkzeug.serving import make_server
 
+    from caristudy.processes import serve_until_stopped
+
     server = make_server(host, port, app, threaded=True)
-    got = []
-
-    def stop(signum, _frame):
-        if not got:
-            got.append(signal.Signals(signum).name)
-            threading.Thread(target=server.shutdown, daemon=True).start()
-
-    old = {s: signal.signal(s, stop) for s in STOP_SIGNALS}
     try:
         click.echo(f" * development server on http://{host}:{port} (Ctrl+C to stop)")
-        server.serve_forever()
+        got = serve_until_stopped(server)
     finally:
-        server.server_close()
-        for s, h in old.items():
-            signal.signal(s, h)
         app.extensions["caristudy"].close()
-    click.echo(f"stopped ({got[0] if got else 'server ended'})")
+    click.echo(f"stopped ({got or 'server ended'})")
 
 
 @click.group()
