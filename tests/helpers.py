@@ -8,6 +8,10 @@ import sys
 
 #: `caristudy` as a new process of this interpreter, with the tree on sys.path first
 CLI = [sys.executable, "-m", "caristudy.cli"]
+#: Debian's chromium, which every browser test drives through Playwright
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
 
 
 def run_cli(*args, timeout=300, **kwargs) -> subprocess.CompletedProcess:

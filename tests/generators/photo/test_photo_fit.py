@@ -5,7 +5,7 @@ import pytest
 from caristudy_common.errors import BadInput
 from generators.faces.faceset import boundary_loops
 from generators.photo.correspondence import vertex_mirror
-from tests.photo.conftest import needs_mediapipe
+from tests.generators.photo.conftest import needs_mediapipe
 
 pytestmark = needs_mediapipe
 

@@ -4,7 +4,7 @@ import pytest
 
 from caristudy_common.errors import BadInput
 from generators.photo import TEXTURE_STYLES, apply_style
-from tests.photo.conftest import needs_mediapipe
+from tests.generators.photo.conftest import needs_mediapipe
 
 
 def test_styles_are_colour_transforms():
@@ -81,10 +81,20 @@ def test_textured_face_renders_with_the_study_renderer(astronaut_face):
     assert (image[face][:, 1] > image[face][:, 0]).mean() > 0.9  # green skin
 
 
-@pytest.mark.skipif(__import__("generators.photo", fromlist=["x"]).mediapipe_available(),
-                    reason="MediaPipe is installed; this checks the message without it")
 def test_without_mediapipe_the_photo_extra_is_named():
-    from generators.photo import face_from_photo
+    """A machine without MediaPipe: the error names the extra to install.  Run in a
+    fresh interpreter where ``import mediapipe`` fails, as it does when it is not installed."""
+    import subprocess
+    import sys
 
-    with pytest.raises(BadInput, match=r"caricature-study\[photo\]"):
-        face_from_photo(np.zeros((64, 64, 3), np.uint8))
+    code = ("import sys; sys.modules['mediapipe'] = None\n"
+            "import numpy as np\n"
+            "from caristudy_common.errors import BadInput\n"
+            "from generators.photo import face_from_photo\n"
+            "try:\n"
+            "    face_from_photo(np.zeros((64, 64, 3), np.uint8))\n"
+            "except BadInput as exc:\n"
+            "    print(exc)\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "caricature-study[photo]" in out.stdout, out.stdout

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from caristudy.cli import main
-from tests.photo.conftest import needs_mediapipe
+from tests.generators.photo.conftest import needs_mediapipe
 
 pytestmark = needs_mediapipe
 

@@ -4,7 +4,7 @@ import pytest
 
 from generators.photo import load_correspondence
 from generators.photo.correspondence import DATA_FILE, vertex_mirror
-from tests.photo.conftest import needs_mediapipe
+from tests.generators.photo.conftest import needs_mediapipe
 
 # well-known left/right pairs and midline points of MediaPipe's face mesh
 # (eye outer corners, mouth corners, face-oval sides, temples; nose tip, chin, forehead)

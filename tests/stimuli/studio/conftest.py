@@ -13,9 +13,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-CHROMIUM = "/usr/bin/chromium"
-ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run"]
 WARM_METHODS = ("edfm", "sela", "geo1", "geo2")
 SHOTS = os.environ.get("CARISTUDY_SCREENSHOTS")
 
@@ -64,18 +61,9 @@ def study_faces():
     return names, np.asarray(vertices)
 
 
-@pytest.fixture(scope="session")
-def browser(playwright_instance):
-    if not Path(CHROMIUM).exists():
-        pytest.skip("needs /usr/bin/chromium")
-    b = playwright_instance.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
-    yield b
-    b.close()
-
-
 @pytest.fixture
-def page(browser, live):
-    context = browser.new_context(viewport={"width": 1400, "height": 860})
+def page(chromium, live):
+    context = chromium.new_context(viewport={"width": 1400, "height": 860})
     pg = context.new_page()
     pg.set_default_timeout(30000)
     problems = []
