@@ -1,4 +1,4 @@
-"""Admin pages: progress, participants, stimulus preview, downloads.
+"""Admin pages: progress, participants, flagged stimuli, stimulus preview, downloads.
 
 Behind one password (a werkzeug scrypt hash, set with ``caristudy admin
 set-password`` or ``CARISTUDY_ADMIN_PASSWORD[_HASH]``; there is no default).
@@ -33,6 +33,7 @@ from .export import TABLES, load_tables, to_csv
 from .models import (answers, likert_values, login_failures, participant_tokens, participants,
                      rank_values, trial_items, trials)
 from .settings import GENERATION_SETTING, get_setting, revoke_admin_sessions
+from .participant import send_image
 from .protocol import utcnow
 
 bp = Blueprint("admin", __name__, url_prefix="/admin")
@@ -188,7 +189,19 @@ def study_summary(db, study) -> dict:
                   per_page.items(), key=lambda kv: (kv[0][0] != RANKING, kv[0][1]))]
     return {"study": study, "started": len(rows), "counts": counts, "dropped": dropped,
             "median_duration_min": median(durations) / 60 if durations else None,
-            "flags": flags, "pages": pages}
+            "flags": flags, "pages": pages, "flagged_images": flagged_images(study)}
+
+
+def flagged_images(study) -> list:
+    """The stimulus set's flagged images of the study's identities and methods:
+    dicts with identity, method, image_id, why (the quality figures) and
+    shown (whether participants see it, under the study's ``flagged`` key)."""
+    used = set(study.methods) | {REFERENCE}
+    left_out = dict(study.left_out)
+    return [{"identity": img.identity, "method": img.method, "image_id": img.image_id,
+             "why": img.flag_reason(), "shown": img.image_id not in study.hidden,
+             "identity_left_out": left_out.get(img.identity)}
+            for img in study.stimuli.flagged if img.method in used]
 
 
 @bp.get("/")
@@ -292,7 +305,19 @@ def stimuli(slug):
     methods = (REFERENCE,) + tuple(m for m in METHODS if m in study.methods)
     grid = [(ident, [study.stimuli.by_cell.get((ident, m)) for m in methods])
             for ident in study.stimuli.identities]
-    return render_template("admin/stimuli.html", study=study, methods=methods, grid=grid)
+    return render_template("admin/stimuli.html", study=study, methods=methods, grid=grid,
+                           flagged=flagged_images(study))
+
+
+@bp.get("/<slug>/img/<image_id>")
+@login_required
+def image(slug, image_id):
+    """Any image of the set, hidden (flagged) ones included: the preview's."""
+    study = _study_or_404(slug)
+    img = study.stimuli.images.get(image_id)
+    if img is None:
+        abort(404, "no such image")
+    return send_image(img)
 
 
 @bp.get("/export/<name>.csv")

@@ -43,6 +43,20 @@ RECRUITER_ID_PATTERN = r"[A-Za-z0-9_-]{1,%d}" % MAX_PARAM_LENGTH
 GENDERS = ("female", "male", "non-binary", "other", "prefer not to say")
 AGE_MIN, AGE_MAX = 18, 120
 
+#: ``status`` values of a stimulus manifest row (stimuli/manifest.py writes them):
+#: a flagged image tripped the quality flags, a failed one was not produced.
+STATUS_OK, STATUS_FLAGGED, STATUS_FAILED = "ok", "flagged", "failed"
+#: What a study does with flagged images (study-file key ``flagged``): leave
+#: them out of the trials, show them, or leave out every identity that has one.
+FLAGGED_OMIT, FLAGGED_SERVE, FLAGGED_DROP_IDENTITY = "omit", "serve", "drop-identity"
+FLAGGED_CHOICES = (FLAGGED_OMIT, FLAGGED_SERVE, FLAGGED_DROP_IDENTITY)
+#: A ranking trial needs at least this many caricatures (with "omit", an
+#: identity with fewer unflagged ones is left out).
+MIN_RANKED = 2
+#: How positions (Part 1) and the method order (Part 2) are randomized per participant.
+COUNTERBALANCED, RANDOM = "counterbalanced", "random"
+ORDERINGS = (COUNTERBALANCED, RANDOM)
+
 #: Image files a stimulus set may use.
 IMAGE_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg",
                ".webp": "image/webp"}

@@ -16,6 +16,18 @@ sequence number ``seq`` in that study:
 * the optional repeated trial (test-retest) repeats one of the first half of
   the trials later in Part 1 with another row of the square; the optional
   instructed-response item goes on one seeded Likert page.
+
+With ``positions = "random"`` each ranking trial (practice and repeat
+included) instead shows the methods in a seeded random order, drawn
+independently per trial, and with ``likert_order = "random"`` the Part 2
+method order is a seeded random permutation (the paper's protocol).  These
+draws come from streams of their own, so the identity order, the Likert image
+order and the attention draws are the same in either setting.
+
+Images the study hides (flagged ones, see :attr:`Study.hidden`) are left out
+after the order is chosen: a trial keeps the square's (or the random) order
+of the methods it shows, at positions 1..k, and a Likert page shows only the
+method's shown caricatures (a page with none is left out).
 """
 from __future__ import annotations
 
@@ -24,7 +36,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .constants import LIKERT, PRACTICE, RANKING, REFERENCE, REPEAT
+from .constants import LIKERT, PRACTICE, RANDOM, RANKING, REFERENCE, REPEAT
 from .study import Study
 
 
@@ -74,10 +86,16 @@ def participant_seed(study: Study, seq: int) -> int:
     return int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
+#: Sub-streams of a participant's seed for the "random" orderings (kept apart
+#: from the main stream so that switching them leaves every other draw alone).
+POSITIONS_STREAM, LIKERT_ORDER_STREAM = 1, 2
+
+
 def plan_participant(study: Study, seq: int) -> Plan:
     """The full trial sequence of participant number ``seq`` (0-based) of ``study``."""
     seed = participant_seed(study, seq)
     rng = np.random.default_rng(seed)
+    positions_rng = np.random.default_rng([seed, POSITIONS_STREAM])
     methods = list(study.methods)
     square = williams_square(len(methods))
     latin_row = seq % len(square)
@@ -86,16 +104,19 @@ def plan_participant(study: Study, seq: int) -> Plan:
     stim = study.stimuli
 
     def ranking_items(identity: str, row: int) -> list:
-        items = [(0, stim.image(identity, REFERENCE))]
-        for pos, symbol in enumerate(square[row % len(square)], start=1):
-            items.append((pos, stim.image(identity, symbol_to_method[symbol])))
-        return items
+        if study.positions == RANDOM:
+            order = [methods[i] for i in positions_rng.permutation(len(methods))]
+        else:
+            order = [symbol_to_method[symbol] for symbol in square[row % len(square)]]
+        order = [m for m in order if study.shown(identity, m)]
+        return [(0, stim.image(identity, REFERENCE))] + [
+            (pos, stim.image(identity, m)) for pos, m in enumerate(order, start=1)]
 
     trials: list[TrialPlan] = []
     if study.practice:
         ident = study.practice_identity
         if ident is None:
-            spare = [i for i in stim.complete_identities((REFERENCE, *methods)) if i not in chosen]
+            spare = [i for i in study.eligible if i not in chosen]
             ident = spare[rng.integers(len(spare))] if spare else chosen[rng.integers(len(chosen))]
         trials.append(TrialPlan(PRACTICE, 0, ident, None,
                                 ranking_items(ident, int(rng.integers(len(square))))))
@@ -111,12 +132,22 @@ def plan_participant(study: Study, seq: int) -> Plan:
             REPEAT, n + 1, chosen[source], None,
             ranking_items(chosen[source], latin_row + n + len(square) // 2),
             repeat_of=first_ranking + source))
-    order_square = williams_square(len(methods))
+    if study.likert_order == RANDOM:
+        page_order = np.random.default_rng([seed, LIKERT_ORDER_STREAM]).permutation(len(methods))
+    else:
+        order_square = williams_square(len(methods))
+        page_order = order_square[seq % len(order_square)]
     attention_page = int(rng.integers(len(methods))) if study.attention.instructed_item else -1
-    for page, symbol in enumerate(order_square[seq % len(order_square)]):
-        method = methods[symbol]
+    pages = []
+    for page, symbol in enumerate(page_order):
+        method = methods[int(symbol)]
         idents = [chosen[i] for i in rng.permutation(len(chosen))]
+        pages.append((page, method, [i for i in idents if study.shown(i, method)]))
+    shown_pages = [pg for pg in pages if pg[2]]
+    if attention_page >= 0 and not any(page == attention_page for page, _, _ in shown_pages):
+        attention_page = shown_pages[0][0]  # its page shows nothing: the first page shown gets it
+    for number, (page, method, idents) in enumerate(shown_pages, start=1):
         items = [(pos, stim.image(ident, method)) for pos, ident in enumerate(idents, start=1)]
-        trials.append(TrialPlan(LIKERT, page + 1, None, method, items,
+        trials.append(TrialPlan(LIKERT, number, None, method, items,
                                 attention=page == attention_page))
     return Plan(seed=seed, latin_row=latin_row, trials=trials)

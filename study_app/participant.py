@@ -130,8 +130,14 @@ def done():
 @bp.get("/img/<image_id>")
 def image(image_id):
     img = g.study.stimuli.images.get(image_id)
-    if img is None:
+    if img is None or image_id in g.study.hidden:  # a hidden (flagged) image is never served
         abort(404, "no such image")
+    return send_image(img)
+
+
+def send_image(img):
+    """The image's bytes under its blinded id (also the admin's preview)."""
+    image_id = img.image_id
     # only the blinded id and the bytes are visible: no file name, and no
     # Last-Modified or mtime-based ETag, which could differ by method (the
     # methods' images are written at different times)

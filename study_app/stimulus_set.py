@@ -1,20 +1,25 @@
 """A stimulus set: a folder with ``manifest.csv`` and the images it names.
 
 The manifest has at least the columns ``image_id, identity, method, file``
-(``file`` relative to the folder); other columns (parameters, seeds, quality
-flags, hashes) are kept but not used here.  Images are served by ``image_id``,
-which says nothing about the method.
+(``file`` relative to the folder).  Of the others, ``status`` (``ok``,
+``flagged``, ``failed``; empty counts as ``ok``) and ``quality`` (the quality
+figures, JSON) are read: a failed row is skipped, a flagged image is kept and
+marked, and the study decides whether participants see it (``flagged`` key of
+the study file).  Images are served by ``image_id``, which says nothing about
+the method.
 """
 from __future__ import annotations
 
 import csv
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
 
 from caristudy_common.errors import BadInput
 
-from .constants import ALL_METHODS, IMAGE_TYPES, MANIFEST, MANIFEST_COLUMNS
+from .constants import (ALL_METHODS, IMAGE_TYPES, MANIFEST, MANIFEST_COLUMNS,
+                        STATUS_FAILED, STATUS_FLAGGED, STATUS_OK)
 
 
 @dataclass(frozen=True)
@@ -25,10 +30,34 @@ class Image:
     identity: str
     method: str
     path: Path
+    status: str = STATUS_OK
+    quality: str = ""  # the manifest's quality cell (JSON), as written
 
     @property
     def mimetype(self) -> str:
         return IMAGE_TYPES[self.path.suffix.lower()]
+
+    @property
+    def flagged(self) -> bool:
+        return self.status == STATUS_FLAGGED
+
+    def flag_reason(self) -> str:
+        """What tripped, for the admin: the ``tripped`` list of the quality
+        figures when the build records one, else their scalar figures (the
+        thresholds live with the generators, which the study app does not import)."""
+        try:
+            q = json.loads(self.quality) if self.quality else {}
+        except ValueError:
+            return f"unreadable quality cell {self.quality[:60]!r}"
+        if not isinstance(q, dict):
+            return f"unreadable quality cell {self.quality[:60]!r}"
+        tripped = q.get("tripped")
+        if isinstance(tripped, list) and tripped:
+            return ", ".join(map(str, tripped))
+        parts = [f"{k} {v:.3g}" if isinstance(v, float) else f"{k} {v}"
+                 for k, v in q.items()
+                 if k != "ok" and isinstance(v, (int, float)) and not isinstance(v, bool)]
+        return ", ".join(parts) or "no quality figures recorded"
 
 
 @dataclass(frozen=True)
@@ -43,15 +72,19 @@ class StimulusSet:
     def identities(self) -> list[str]:
         return sorted({img.identity for img in self.images.values()})
 
+    @property
+    def flagged(self) -> list[Image]:
+        """The images whose quality flags tripped, by identity then method."""
+        order = {m: i for i, m in enumerate(ALL_METHODS)}
+        return sorted((img for img in self.images.values() if img.flagged),
+                      key=lambda img: (img.identity, order[img.method]))
+
     def image(self, identity: str, method: str) -> Image:
         return self.by_cell[(identity, method)]
 
     def complete_identities(self, methods: Sequence[str]) -> list[str]:
         """Identities that have an image for every one of ``methods``."""
         return [i for i in self.identities if all((i, m) in self.by_cell for m in methods)]
-
-
-FAILED_STATUS = "failed"  # manifest status of an image the build could not produce
 
 
 def load_stimulus_set(folder) -> StimulusSet:
@@ -83,8 +116,12 @@ def load_stimulus_set(folder) -> StimulusSet:
     by_cell: dict[tuple, Image] = {}
     for line, row in enumerate(rows, start=2):
         where = f"{manifest} line {line}"
-        if (row.get("status") or "").strip() == FAILED_STATUS:
+        status = (row.get("status") or "").strip() or STATUS_OK
+        if status == STATUS_FAILED:
             continue  # the build could not produce this image; it names it in its report
+        if status not in (STATUS_OK, STATUS_FLAGGED):
+            raise BadInput(f"{where}: status {status!r} is not one of "
+                           f"{STATUS_OK}, {STATUS_FLAGGED}, {STATUS_FAILED}")
         image_id, identity, method, file = (
             (row.get(c) or "").strip() for c in MANIFEST_COLUMNS)
         if not image_id or not identity or not method or not file:
@@ -105,7 +142,8 @@ def load_stimulus_set(folder) -> StimulusSet:
             raise BadInput(f"{where}: duplicate image_id {image_id!r}")
         if (identity, method) in by_cell:
             raise BadInput(f"{where}: second image for identity {identity!r}, method {method!r}")
-        img = Image(image_id, identity, method, path)
+        img = Image(image_id, identity, method, path, status,
+                    (row.get("quality") or "").strip())
         images[image_id] = img
         by_cell[(identity, method)] = img
     return StimulusSet(root=root, images=images, by_cell=by_cell)

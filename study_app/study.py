@@ -13,7 +13,9 @@ from pathlib import Path
 from caristudy_common.errors import BadInput
 from caristudy_common.tomlfile import check_keys, read_toml, typed_value
 
-from .constants import (LIKERT_MAX, LIKERT_MIN, METHODS, REFERENCE, STATEMENTS)
+from .constants import (COUNTERBALANCED, FLAGGED_CHOICES, FLAGGED_DROP_IDENTITY, FLAGGED_OMIT,
+                        FLAGGED_SERVE, LIKERT_MAX, LIKERT_MIN, METHODS, MIN_RANKED,
+                        ORDERINGS, REFERENCE, STATEMENTS)
 from .stimulus_set import StimulusSet, load_stimulus_set
 
 SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9-]{0,39}$")
@@ -75,17 +77,41 @@ class Study:
     redirect_url: str = ""
     attention: Attention = field(default_factory=Attention)
     exclusion: Exclusion = field(default_factory=Exclusion)
+    flagged: str = FLAGGED_OMIT
+    positions: str = COUNTERBALANCED
+    likert_order: str = COUNTERBALANCED
+    #: identities that have every image and may be shown (Part 1 pool, practice spares)
+    eligible: tuple = ()
+    #: (identity, why) of identities left out because of flagged images
+    left_out: tuple = ()
+    #: image ids no participant is shown (flagged ones unless ``flagged = "serve"``,
+    #: every image of a left-out identity); the image URL refuses them
+    hidden: frozenset = frozenset()
     source: str = ""
 
     @property
     def statement_ids(self) -> list[str]:
         return [s for s, _ in self.statements]
 
+    def shown(self, identity: str, method: str) -> bool:
+        """Whether participants see the image of (identity, method)."""
+        img = self.stimuli.by_cell.get((identity, method))
+        return img is not None and img.image_id not in self.hidden
+
+    def shown_methods(self, identity: str) -> list[str]:
+        """The study's methods whose caricature of ``identity`` participants see."""
+        return [m for m in self.methods if self.shown(identity, m)]
+
+    @property
+    def max_items(self) -> int:
+        """Caricatures on a ranking page at most (fewer where images are left out)."""
+        return len(self.methods)
+
 
 _TOP_KEYS = {"slug", "title", "description", "stimuli", "methods", "trials", "identities",
              "demographics", "practice", "practice_identity", "seed", "repeat_visits",
              "completion_code", "redirect_url", "consent", "debrief", "statements", "attention",
-             "exclusion",
+             "exclusion", "flagged", "positions", "likert_order",
              # owned by `caristudy stimuli build` (stimuli/config.py checks it)
              "build"}
 
@@ -129,16 +155,30 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>") -> S
                        f"{', '.join(METHODS)}, got {list(methods)}")
     needed = (REFERENCE,) + methods
     complete = stimulus_set.complete_identities(needed)
+    flagged = _choice(data, "flagged", FLAGGED_CHOICES, FLAGGED_OMIT, where)
+    positions = _choice(data, "positions", ORDERINGS, COUNTERBALANCED, where)
+    likert_order = _choice(data, "likert_order", ORDERINGS, COUNTERBALANCED, where)
+    left_out = dict(_left_out(stimulus_set, complete, methods, flagged))
+    eligible = [i for i in complete if i not in left_out]
+    hidden = frozenset() if flagged == FLAGGED_SERVE else frozenset(
+        img.image_id for img in stimulus_set.images.values()
+        if img.flagged or img.identity in left_out)
     identities = tuple(typed_value(data, "identities", list, where, []))
     for ident in identities:
         if ident not in complete:
             raise BadInput(f"{where}: identity {ident!r} lacks images for some of "
                            f"{', '.join(needed)} in {stimulus_set.root}")
-    pool = list(identities) or complete
+        if ident in left_out:
+            raise BadInput(f"{where}: identity {ident!r} is left out with "
+                           f"flagged = {flagged!r}: {left_out[ident]}")
+    pool = list(identities) or eligible
     trials = typed_value(data, "trials", int, where, len(pool))
     if not 1 <= trials <= len(pool):
+        dropped = (f" ({len(left_out)} more left out for flagged images, flagged = {flagged!r})"
+                   if left_out else "")
         raise BadInput(f"{where}: 'trials' is {trials} but {len(pool)} identities have "
-                       f"images for all of {', '.join(needed)} in {stimulus_set.root}")
+                       f"images for all of {', '.join(needed)} in {stimulus_set.root}"
+                       f"{dropped}")
 
     consent = data.get("consent", {})
     if not isinstance(consent, dict):
@@ -189,6 +229,9 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>") -> S
     if practice_identity is not None and practice_identity not in complete:
         raise BadInput(f"{where}: practice_identity {practice_identity!r} lacks images "
                        f"for some of {', '.join(needed)}")
+    if practice_identity in left_out:
+        raise BadInput(f"{where}: practice_identity {practice_identity!r} is left out with "
+                       f"flagged = {flagged!r}: {left_out[practice_identity]}")
     repeat_visits = typed_value(data, "repeat_visits", str, where, "resume")
     if repeat_visits not in REPEAT_VISITS:
         raise BadInput(f"{where}: repeat_visits must be one of {', '.join(REPEAT_VISITS)}")
@@ -208,4 +251,32 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>") -> S
         practice=typed_value(data, "practice", bool, where, True),
         practice_identity=practice_identity, seed=seed, repeat_visits=repeat_visits,
         completion_code=typed_value(data, "completion_code", str, where, ""),
-        redirect_url=redirect, attention=attention, exclusion=exclusion, source=source)
+        redirect_url=redirect, attention=attention, exclusion=exclusion,
+        flagged=flagged, positions=positions, likert_order=likert_order,
+        eligible=tuple(eligible), left_out=tuple(left_out.items()), hidden=hidden,
+        source=source)
+
+
+def _choice(data, key, choices, default, where) -> str:
+    value = typed_value(data, key, str, where, default)
+    if value not in choices:
+        raise BadInput(f"{where}: {key} must be one of {', '.join(map(repr, choices))}, "
+                       f"got {value!r}")
+    return value
+
+
+def _left_out(stimulus_set: StimulusSet, complete, methods, flagged: str):
+    """(identity, why) of the complete identities that flagged images keep out of the study."""
+    if flagged == FLAGGED_SERVE:
+        return
+    for ident in complete:
+        bad = [m for m in (REFERENCE, *methods) if stimulus_set.image(ident, m).flagged]
+        if not bad:
+            continue
+        if flagged == FLAGGED_DROP_IDENTITY:
+            yield ident, f"flagged image(s) of {', '.join(bad)}"
+        elif REFERENCE in bad:
+            yield ident, "its original face is flagged"
+        elif len(methods) - len(bad) < MIN_RANKED:
+            yield ident, (f"only {len(methods) - len(bad)} unflagged caricature(s) "
+                          f"(flagged: {', '.join(bad)}); a ranking needs {MIN_RANKED}")

@@ -34,8 +34,19 @@ def face(identity: int, method: str, size: int = 160) -> Image.Image:
     return img
 
 
-def build_set(folder, n_identities: int = 12, methods=METHODS, size: int = 160) -> Path:
-    """Write ``n_identities`` x ``methods`` PNGs and a manifest.csv with blinded names."""
+#: the quality cell of a flagged row (figures as the build writes them)
+FLAGGED_QUALITY = ('{"flipped_area_fraction":0.034,"flipped_triangles":812,"ok":false,'
+                   '"scale_drift":0.02,"self_intersections":95}')
+
+
+def build_set(folder, n_identities: int = 12, methods=METHODS, size: int = 160,
+              flagged=()) -> Path:
+    """Write ``n_identities`` x ``methods`` PNGs and a manifest.csv with blinded names.
+
+    ``flagged``: (identity, method) cells whose row gets ``status = flagged``
+    (the others ``ok``), as `caristudy stimuli build` marks a caricature that
+    tripped the quality flags."""
+    flagged = set(flagged)
     folder = Path(folder)
     (folder / "images").mkdir(parents=True, exist_ok=True)
     rows = []
@@ -45,8 +56,10 @@ def build_set(folder, n_identities: int = 12, methods=METHODS, size: int = 160) 
             image_id = hashlib.sha1(f"{ident}/{m}".encode()).hexdigest()[:8]
             rel = f"images/{image_id}.png"
             face(i, m, size).save(folder / rel)
+            bad = (ident, m) in flagged
             rows.append({"image_id": image_id, "identity": ident, "method": m, "file": rel,
-                         "seed": i, "quality": "ok"})
+                         "seed": i, "status": "flagged" if bad else "ok",
+                         "quality": FLAGGED_QUALITY if bad else '{"ok":true}'})
     with (folder / "manifest.csv").open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
         writer.writeheader()

@@ -77,7 +77,10 @@ def _rewrite_manifest(folder, fn):
 
 @pytest.mark.parametrize("change, words", [
     (lambda rows: ([{k: v for k, v in r.items() if k != "method"} for r in rows],
-                   ["image_id", "identity", "file", "seed", "quality"]), "lacks the column"),
+                   ["image_id", "identity", "file", "seed", "status", "quality"]),
+     "lacks the column"),
+    (lambda rows: ([dict(r, status="meh") if i == 2 else r for i, r in enumerate(rows)],
+                   list(rows[0])), "status 'meh' is not one of"),
     (lambda rows: ([dict(r, method="cubism") if i == 3 else r for i, r in enumerate(rows)],
                    list(rows[0])), "unknown method 'cubism'"),
     (lambda rows: ([dict(r, file="images/none.png") if i == 0 else r for i, r in enumerate(rows)],
