@@ -111,3 +111,80 @@ def test_retest_tau_matches_scipy():
         first = dict(zip("abcde", a.tolist()))
         second = dict(zip("abcde", b.tolist()))
         assert retest_tau(first, second) == pytest.approx(kendalltau(a, b).statistic)
+
+
+def _layout(plan):
+    return [(t.kind, t.identity, t.method, [(pos, i.image_id) for pos, i in t.items])
+            for t in plan.trials]
+
+
+def test_random_positions_are_seeded_differ_between_participants_and_use_every_position(
+        tmp_path, stimulus_dir):
+    from .conftest import write_study
+    study = load_study(write_study(tmp_path, stimulus_dir, extra='positions = "random"'))
+    assert study.positions == "random"
+    assert _layout(plan_participant(study, 3)) == _layout(plan_participant(study, 3))
+    orders, counts = set(), Counter()
+    for seq in range(10):
+        plan = plan_participant(study, seq)
+        ranking = [t for t in plan.trials if t.kind in (RANKING, REPEAT)]
+        for t in ranking:
+            assert sorted(img.method for _, img in t.items[1:]) == sorted(METHODS)
+            assert [pos for pos, _ in t.items] == list(range(6))
+        per_trial = [tuple(img.method for _, img in t.items[1:]) for t in ranking]
+        orders.add(tuple(per_trial))
+        counts.update((pos, img.method) for t in ranking for pos, img in t.items if pos)
+    assert len(orders) == 10                          # every participant's positions differ
+    assert len(counts) == 25                          # every method at every position
+    # the square's balance is gone: not every cell is hit equally often over 130 trials
+    assert len(set(counts.values())) > 1
+    # only the positions change: the identity order and the Likert pages stay
+    (tmp_path / "base").mkdir()
+    base = load_study(write_study(tmp_path / "base", stimulus_dir))
+    assert base.positions == "counterbalanced"
+    a, b = plan_participant(study, 0), plan_participant(base, 0)
+    assert [t.identity for t in a.trials] == [t.identity for t in b.trials]
+    assert [_layout_likert(t) for t in a.trials if t.kind == LIKERT] == \
+           [_layout_likert(t) for t in b.trials if t.kind == LIKERT]
+
+
+def _layout_likert(t):
+    return t.method, [i.image_id for _, i in t.items], t.attention
+
+
+def test_random_likert_order_is_seeded_and_differs_between_participants(tmp_path, stimulus_dir):
+    from .conftest import write_study
+    study = load_study(write_study(tmp_path, stimulus_dir, extra='likert_order = "random"'))
+    orders, first = [], Counter()
+    for seq in range(40):
+        plan = plan_participant(study, seq)
+        order = tuple(t.method for t in plan.trials if t.kind == LIKERT)
+        assert sorted(order) == sorted(METHODS)
+        assert order == tuple(t.method for t in plan_participant(study, seq).trials
+                              if t.kind == LIKERT)
+        orders.append(order)
+        first[order[0]] += 1
+    assert len(set(orders)) > 30 and len(first) == 5   # 120 orders; every method first sometimes
+    # not the Williams rows: with 40 participants those repeat every 10
+    assert orders[:10] != orders[10:20]
+
+
+def test_counterbalanced_is_the_default_and_unchanged(tmp_path, stimulus_dir):
+    from .conftest import write_study
+    default = load_study(write_study(tmp_path, stimulus_dir))
+    (tmp_path / "explicit").mkdir()
+    explicit = load_study(write_study(
+        tmp_path / "explicit", stimulus_dir,
+        extra='positions = "counterbalanced"\nlikert_order = "counterbalanced"'))
+    for seq in range(12):
+        assert _layout(plan_participant(default, seq)) == _layout(plan_participant(explicit, seq))
+
+
+@pytest.mark.parametrize("key", ["positions", "likert_order"])
+def test_bad_ordering_is_refused(tmp_path, stimulus_dir, key):
+    from caristudy_common.errors import BadInput
+
+    from .conftest import write_study
+    with pytest.raises(BadInput, match=f"{key} must be one of 'counterbalanced', 'random', "
+                                       "got 'shuffled'"):
+        load_study(write_study(tmp_path, stimulus_dir, extra=f'{key} = "shuffled"'))
