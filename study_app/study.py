@@ -107,6 +107,11 @@ class Study:
         """Caricatures on a ranking page at most (fewer where images are left out)."""
         return len(self.methods)
 
+    @property
+    def fewer_items(self) -> bool:
+        """Whether some ranking page shows fewer than :attr:`max_items` caricatures."""
+        return any(len(self.shown_methods(i)) < self.max_items for i in self.eligible)
+
 
 _TOP_KEYS = {"slug", "title", "description", "stimuli", "methods", "trials", "identities",
              "demographics", "practice", "practice_identity", "seed", "repeat_visits",

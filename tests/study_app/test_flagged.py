@@ -57,6 +57,13 @@ def _run(app, n, images):
     return pages
 
 
+def _instructions(app):
+    client = app.test_client()
+    client.set_cookie("caristudy_pilot", "any")  # the page itself needs no valid token
+    html = client.get("/s/pilot/run").get_data(as_text=True)
+    return html[html.index('id="instructions"'):html.index('id="ranking"')]
+
+
 def _login(client):
     page = client.get("/admin/login").get_data(as_text=True)
     csrf = re.search(r'name="csrf" value="([^"]+)"', page).group(1)
@@ -101,6 +108,7 @@ def test_by_default_a_flagged_image_reaches_no_participant(tmp_path, flagged_dir
     stim = client.get("/admin/pilot/stimuli").get_data(as_text=True)
     assert "flagged, not shown" in stim
     assert client.get(f"/admin/pilot/img/{flagged_id}").status_code == 200
+    assert "some faces have fewer" in _instructions(app)
 
 
 def test_a_ranking_trial_with_fewer_items_takes_only_their_ranks(tmp_path, flagged_dir, make_app):
@@ -145,6 +153,7 @@ def test_drop_identity_leaves_the_identity_out(tmp_path, flagged_dir, flagged_id
     assert all(len(cells) == 6 for kind, cells, _ in pages if kind != "likert")
     assert all(len(cells) == 11 for kind, cells, _ in pages if kind == "likert")
     assert app.test_client().get(f"/s/pilot/img/{flagged_id}").status_code == 404
+    assert "fewer" not in _instructions(app) and "worst (5)" in _instructions(app)
     with pytest.raises(BadInput, match="'id03' is left out with flagged = 'drop-identity'"):
         load_study(write_study(tmp_path, flagged_dir,
                                extra=extra + '\nidentities = ["id01", "id03"]\n'))
