@@ -29,8 +29,7 @@ pytestmark = [pytest.mark.browser,
 sync_api = pytest.importorskip("playwright.sync_api", reason="needs the playwright package")
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory, stimulus_dir):
+def _serve(tmp_path_factory, stimulus_dir):
     from werkzeug.security import generate_password_hash
     from werkzeug.serving import make_server
 
@@ -46,6 +45,23 @@ def server(tmp_path_factory, stimulus_dir):
     httpd.shutdown()
     thread.join(5)
     close_app(app)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory, stimulus_dir):
+    yield from _serve(tmp_path_factory, stimulus_dir)
+
+
+#: the flagged image of flagged_server's set: its trials rank 4 caricatures
+FLAGGED_CELL = ("id03", "sela")
+
+
+@pytest.fixture(scope="module")
+def flagged_server(tmp_path_factory):
+    from .stimuli_factory import build_set
+    stimuli = build_set(tmp_path_factory.mktemp("flagged_set"), flagged=[FLAGGED_CELL])
+    for info in _serve(tmp_path_factory, stimuli):
+        yield dict(info, flagged=True)
 
 
 @pytest.fixture(scope="module")
@@ -126,9 +142,16 @@ class Journey:
 
     def likert_method(self):
         srcs = self.page.locator("#likert-grid img").evaluate_all("els => els.map(e => e.getAttribute('src'))")
-        methods = {self.lookup[s.rsplit("/", 1)[1]][1] for s in srcs}
-        assert len(methods) == 1 and len(srcs) == 12
+        cells = {self.lookup[s.rsplit("/", 1)[1]] for s in srcs}
+        methods = {m for _, m in cells}
+        assert len(methods) == 1 and len(srcs) == 12 - self.left_out(methods)
         return methods.pop()
+
+    def left_out(self, methods) -> int:
+        """Images of a Likert page left out (flagged; flagged_server's set only)."""
+        return sum(1 for (ident, m) in self.lookup.values()
+                   if m in methods and (ident, m) == FLAGGED_CELL
+                   and self.server.get("flagged"))
 
     def likert_choice(self, method, sid):
         return 2 if sid == "attention" else ("edfm sela geo1 geo2 deep".split().index(method)
@@ -384,3 +407,35 @@ def test_admin_dashboard(page, server):
     shot(page, "8_admin_participants")
     page.goto(f"{server['url']}/admin/pilot/stimuli")
     assert page.locator(".stim-grid img").count() == 72
+
+
+@pytest.mark.parametrize("how", ["keyboard", "drag"])
+def test_trials_with_a_flagged_image_rank_four(page, flagged_server, how):
+    """The flagged image is left out: its identity's trials show 4 caricatures
+    (A-D, ranks 1-4), and the answers are exported as given."""
+    j = Journey(page, flagged_server)
+    pid = f"flag{how}"
+    consent_and_demographics(j, pid, keyboard=how == "keyboard")
+    page.wait_for_selector("#instructions:not([hidden])")
+    four = 0
+    while True:
+        page.wait_for_selector("#ranking:not([hidden]), #likert:not([hidden]), .debrief")
+        if page.locator(".debrief").count():
+            break
+        if page.locator("#ranking").is_visible():
+            identity, layout = j.layout()
+            methods = sorted(m for _, m in layout.values())
+            if identity == FLAGGED_CELL[0]:
+                four += 1
+                assert methods == ["deep", "edfm", "geo1", "geo2"]
+                assert page.locator("#slots .slot-drop").count() == 4
+                assert sorted(letter for letter, _ in layout.values()) == list("ABCD")
+                assert "worst (4)" in page.inner_text("#ranking-task")
+            else:
+                assert len(methods) == 5
+        if run_pages(j, how, stop_after=1) == 0:
+            break
+    assert four >= 1
+    assert FLAGGED_CELL[1] not in j.rankings[FLAGGED_CELL[0]]
+    row = check_exported(j, participant_id(flagged_server, f"PROLIFIC_PID:{pid}"))
+    assert row.status == "completed"
