@@ -34,3 +34,7 @@ CI_LEVEL = 0.95
 # Output folders beside stats.json and report.html.
 FIGURES_DIR = "figures"
 TABLES_DIR = "tables"
+
+# A ranking trial from which the study app left flagged images out ranks fewer
+# methods; fewer than this is no ranking.
+MIN_TRIAL_METHODS = 2

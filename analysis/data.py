@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 
 from analysis.constants import (CSV_COLUMNS, LIKERT_FILE, LIKERT_MAX, LIKERT_MIN, METHODS,
+                                MIN_TRIAL_METHODS,
                                 PARTICIPANTS_FILE, RANKINGS_FILE, STATEMENTS, STATUSES,
                                 TABLE_FILES)
 from caristudy_common.errors import BadInput
@@ -38,6 +39,9 @@ class StudyData:
         Methods present, in the paper's order.
     source : str
         Where the data came from (for the report).
+    partial_trials : int
+        Ranking trials that ranked fewer than every method (the study app left
+        flagged images out of them); they are not in ``rankings``.
     """
 
     rankings: pd.DataFrame
@@ -45,6 +49,7 @@ class StudyData:
     participants: pd.DataFrame
     methods: tuple
     source: str = ""
+    partial_trials: int = 0
 
     @property
     def identities(self) -> list:
@@ -220,8 +225,15 @@ def validate(tables: dict, source: str = "") -> StudyData:
         raise BadInput(f"{w}: only {len(methods)} method(s) ranked ({', '.join(methods)}); "
                        f"the analysis needs at least 3")
     k = len(methods)
+    partial_trials = 0
     if len(rk):
         _check_trials(rk, k, w)
+        # The rank statistics compare methods within complete blocks: a trial from
+        # which flagged images were left out ranks fewer methods and is set aside.
+        size = rk.groupby(["participant", "trial"], sort=False, observed=True)["method"].transform("size")
+        partial = (size < k).to_numpy()
+        partial_trials = int(rk[partial].groupby(["participant", "trial"], observed=True).ngroups)
+        rk = rk[~partial]
 
     # likert.csv
     w = where(LIKERT_FILE)
@@ -234,7 +246,7 @@ def validate(tables: dict, source: str = "") -> StudyData:
     _check_duplicates(lk, ["participant", "method", "statement"], w, "answer")
 
     return StudyData(rankings=rk, likert=lk, participants=pp, methods=methods,
-                     source=str(source))
+                     source=str(source), partial_trials=partial_trials)
 
 
 def _check_unknown_participants(df, known, where):
@@ -246,26 +258,31 @@ def _check_unknown_participants(df, known, where):
 
 
 def _check_trials(rk: pd.DataFrame, k: int, where: str):
-    """Each (participant, trial) ranks every method once with ranks 1..k, one identity."""
+    """Each (participant, trial) ranks its methods once with ranks 1..n, one identity.
+
+    n is every method (k), or fewer when the study app left flagged images out
+    of the trial (``flagged = "omit"``); at least 2.
+    """
     g = rk.groupby(["participant", "trial"], sort=False, observed=True)
     size = g["method"].transform("size")
-    bad = size != k
+    bad = (size < MIN_TRIAL_METHODS) | (size > k)
     if bad.any():
         i = bad.to_numpy().nonzero()[0][0]
         row = rk.iloc[i]
         _fail(where, rk.index[i], f"trial {row['trial']} of participant {row['participant']!r} "
                                   f"ranks {size.iloc[i]} methods, expected {k} "
-                                  f"(one row per method)")
-    out = (rk["rank"] < 1) | (rk["rank"] > k)
+                                  f"(one row per method; at least {MIN_TRIAL_METHODS} when "
+                                  f"flagged images were left out)")
+    out = (rk["rank"] < 1) | (rk["rank"] > size)
     if out.any():
         i = out.to_numpy().nonzero()[0][0]
-        _fail(where, rk.index[i], f"rank {rk['rank'].iloc[i]} is outside 1..{k}")
+        _fail(where, rk.index[i], f"rank {rk['rank'].iloc[i]} is outside 1..{size.iloc[i]}")
     dup = rk.duplicated(["participant", "trial", "rank"])
     if dup.any():
         i = dup.to_numpy().nonzero()[0][0]
         row = rk.iloc[i]
         _fail(where, rk.index[i], f"ranks of trial {row['trial']} of participant "
-                                  f"{row['participant']!r} are not a permutation of 1..{k} "
+                                  f"{row['participant']!r} are not a permutation of 1..{size.iloc[i]} "
                                   f"(rank {row['rank']} given twice)")
     n_ident = g["identity"].transform("nunique")
     bad = n_ident != 1

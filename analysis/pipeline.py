@@ -330,6 +330,11 @@ def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
         stats["extras"] = {key: ex[key] for key in ("plackett_luce", "position_bias", "agreement",
                                                     "likert", "top_k_kendall_w",
                                                     "per_participant_top1")}
+        stats["partial_trials"] = data.partial_trials
+        if data.partial_trials:
+            notes.append(f"{data.partial_trials} ranking trial(s) ranked fewer than every method "
+                         "(the study app left flagged images out of them) and are left out of "
+                         "the rank statistics, which compare methods within complete trials")
         stats["notes"] = notes
         stats = jsonable(stats)
     return AnalysisResult(stats=stats, tables=run.tables, notes=notes, timings=timings,

@@ -156,3 +156,31 @@ def test_several_studies_need_a_choice(tables, tmp_path):
                   "--study", "a")
     assert res.returncode == 0, res.stderr
     assert "7 participants analysed" in res.stdout
+
+
+def _leave_out(tables, identity, method):
+    """As the study app's flagged = "omit": ``method`` is missing from every trial of
+    ``identity``, whose other methods are ranked 1..4 in their original order."""
+    rk = tables["rankings"]
+    rk = rk[~((rk["identity"] == identity) & (rk["method"] == method))].copy()
+    trial = rk["identity"] == identity
+    rk.loc[trial, "rank"] = rk[trial].groupby("participant")["rank"].rank(method="first").astype(int)
+    tables["rankings"] = rk.reset_index(drop=True)
+    return tables
+
+
+def test_trials_with_a_flagged_image_left_out_are_set_aside(tables):
+    n = tables["participants"]["participant"].nunique()
+    data = validate(_leave_out(tables, "id03", "sela"))
+    assert data.partial_trials == n
+    assert "id03" not in set(data.rankings["identity"]) and len(data.identities) == 11
+    result = run_analysis(data)
+    assert result.stats["partial_trials"] == n and len(result.stats["by_identity"]) == 11
+    assert any("flagged images" in note for note in result.stats["notes"])
+
+
+def test_a_trial_ranking_one_method_is_refused(tables, tmp_path):
+    for m in ("edfm", "sela", "geo1", "geo2"):
+        tables = _leave_out(tables, "id03", m)
+    msg = error_of(tables, tmp_path)
+    assert "ranks 1 methods, expected 5" in msg and "at least 2" in msg

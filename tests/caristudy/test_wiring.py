@@ -18,10 +18,10 @@ from tests.study_app.helpers import Participant
 from tests.study_app.stimuli_factory import build_set
 
 
-@pytest.fixture(scope="module")
-def study_db(tmp_path_factory):
-    root = tmp_path_factory.mktemp("db")
-    stimuli = build_set(root / "stimuli")
+def _fill(root, flagged=()):
+    """A study database of 5 completed participants (and one who stopped), answered
+    through the study app's API, on a stimulus set with ``flagged`` (identity, method) cells."""
+    stimuli = build_set(root / "stimuli", flagged=list(flagged))
     study = write_study(root, stimuli, attention=False)
     db = root / "study.db"
     app = create_app({"DATABASE_URL": str(db), "STUDIES": [study], "TESTING": True,
@@ -33,8 +33,24 @@ def study_db(tmp_path_factory):
                                      scorer=lambda t: {s["id"]: int(rng.integers(1, 6))
                                                        for s in t["statements"]})
     Participant(client)  # one who consented and stopped: not completed
-    app.extensions["caristudy"].engine.dispose()
+    app.extensions["caristudy"].close()
     return db
+
+
+@pytest.fixture(scope="module")
+def study_db(tmp_path_factory):
+    return _fill(tmp_path_factory.mktemp("db"))
+
+
+def test_a_study_with_a_flagged_image_left_out_is_analysed(tmp_path):
+    """flagged = "omit" (the default): that identity's trials rank 4 methods; the
+    analysis sets them aside and says so."""
+    db = _fill(tmp_path / "flagged", flagged=[("id03", "sela")])
+    res = run_cli("analyze", "--db", db, "--out", tmp_path / "report", "--no-figures")
+    assert res.returncode == 0, res.stderr
+    stats = json.loads((tmp_path / "report" / "stats.json").read_text())
+    assert stats["n_participants"] == 5 and stats["partial_trials"] == 5
+    assert "id03" not in stats["by_identity"] and len(stats["by_identity"]) == 11
 
 
 def test_analyze_db_equals_analyze_of_the_export(study_db, tmp_path):
