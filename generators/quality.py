@@ -15,6 +15,7 @@
   distance to the population mean after rigid alignment, metres) and
   ``mahalanobis`` (norm of the PCA scores in units of their standard
   deviations); None for a mesh outside the face set's topology;
+- ``tripped``: the names of the checks below that failed (empty when ``ok``);
 - ``ok``: at most ``MAX_FLIPPED_AREA_FRACTION`` of the area flipped, at most
   ``MAX_NEW_SELF_INTERSECTIONS`` new crossing pairs per triangle,
   ``|scale_drift| <= MAX_SCALE_DRIFT``, spread ``<= MAX_LOG_AREA_SPREAD``, and
@@ -85,13 +86,15 @@ def quality_flags(original, result, face_set=None, *, faces=None, expect_fixed: 
         "distinctiveness_before": distinctiveness(x0, face_set) if own else None,
         "distinctiveness_after": distinctiveness(x1, face_set) if own else None,
     }
-    flags["ok"] = bool(
-        flipped_area <= MAX_FLIPPED_AREA_FRACTION
-        and crossings <= crossings0 + MAX_NEW_SELF_INTERSECTIONS * len(f)
-        and abs(flags["scale_drift"]) <= MAX_SCALE_DRIFT
-        and spread <= MAX_LOG_AREA_SPREAD
-        and (not expect_fixed or fixed_move <= FIXED_TOLERANCE)
-        and np.isfinite(x1).all())
+    # which thresholds of "ok" the result trips, named by the flag they read
+    checks = {"flipped_area_fraction": flipped_area > MAX_FLIPPED_AREA_FRACTION,
+              "self_intersections": crossings > crossings0 + MAX_NEW_SELF_INTERSECTIONS * len(f),
+              "scale_drift": abs(flags["scale_drift"]) > MAX_SCALE_DRIFT,
+              "log_area_ratio_spread": spread > MAX_LOG_AREA_SPREAD,
+              "fixed_vertex_movement": expect_fixed and fixed_move > FIXED_TOLERANCE,
+              "finite": not np.isfinite(x1).all()}
+    flags["tripped"] = [name for name, bad in checks.items() if bad]
+    flags["ok"] = not flags["tripped"]
     return flags
 
 

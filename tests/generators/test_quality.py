@@ -40,7 +40,7 @@ def test_flags_of_an_unchanged_face(face_set, faces_of_study):
     assert flags["scale_drift"] == 0 and flags["log_area_ratio_spread"] == 0
     assert flags["self_intersections"] == flags["self_intersections_original"]
     assert flags["distinctiveness_before"] == flags["distinctiveness_after"]
-    assert flags["ok"] is True
+    assert flags["ok"] is True and flags["tripped"] == []
 
 
 def test_flags_see_a_broken_result(face_set, faces_of_study):
@@ -49,7 +49,7 @@ def test_flags_see_a_broken_result(face_set, faces_of_study):
     broken[face_set.border[:5], 2] += 0.01        # fixed vertices moved by 1 cm
     flags = quality_flags(x, broken, face_set, expect_fixed=True)
     assert np.isclose(flags["fixed_vertex_movement"], 0.01)
-    assert flags["ok"] is False
+    assert flags["ok"] is False and flags["tripped"] == ["fixed_vertex_movement"]
     # mirrored in z, a triangle with normal (a, b, c) gets (-a, -b, c): turned
     # over exactly where c^2 < a^2 + b^2
     from generators.operators import face_normals_areas
@@ -59,6 +59,7 @@ def test_flags_see_a_broken_result(face_set, faces_of_study):
     assert quality_flags(x, x * [1, 1, -1], face_set)["flipped_triangles"] == sideways
     grown = quality_flags(x, 1.5 * x, face_set)
     assert np.isclose(grown["scale_drift"], 0.5) and grown["ok"] is False
+    assert grown["tripped"] == ["scale_drift"]
     assert grown["log_area_ratio_spread"] < 1e-9   # uniform growth spreads nothing
 
 
