@@ -23,7 +23,8 @@ import pytest
 import requests
 
 from tests.helpers import CLI, alive, descendants, free_port, port_open
-from tests.study_app.test_browser import ARGS, CHROMIUM, Journey, consent_and_demographics, run_pages
+from tests.helpers import CHROMIUM
+from tests.study_app.test_browser import Journey, consent_and_demographics, run_pages
 
 SIZE = "160"
 pytestmark = [pytest.mark.slow, pytest.mark.browser,
@@ -55,7 +56,7 @@ def demo_dir(tmp_path_factory):
     return tmp_path_factory.mktemp("demo") / "demo"
 
 
-def test_demo_serves_the_study_and_the_report_counts_finishers(demo_dir, tmp_path, playwright_instance):
+def test_demo_serves_the_study_and_the_report_counts_finishers(demo_dir, tmp_path, chromium):
     port = free_port()
     proc = subprocess.Popen(CLI + ["demo", "--out", str(demo_dir), "--size", SIZE, "--port", str(port)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -70,8 +71,8 @@ def test_demo_serves_the_study_and_the_report_counts_finishers(demo_dir, tmp_pat
         db = demo_dir / "instance" / "study.db"
         server = {"link": link, "db": db, "stimuli": demo_dir / "stimuli",
                   "url": link.rsplit("/s/", 1)[0]}
-        browser = playwright_instance.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
-        page = browser.new_context(viewport={"width": 1280, "height": 900}).new_page()
+        context = chromium.new_context(viewport={"width": 1280, "height": 900})
+        page = context.new_page()
         page.set_default_timeout(20000)
         j = DemoJourney(page, server)
         consent_and_demographics(j, "browser1")
@@ -83,7 +84,7 @@ def test_demo_serves_the_study_and_the_report_counts_finishers(demo_dir, tmp_pat
         page.click("button[type=submit]")
         page.wait_for_load_state()
         assert "login" not in page.url
-        browser.close()
+        context.close()
 
         # two simulated participants through the live server
         r = subprocess.run(CLI + ["simulate", "--url", link, "--participants", "2", "--seed", "3"],

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 
-from .test_browser import (ARGS, CHROMIUM, Journey, browser, check_exported,  # noqa: F401
+from .test_browser import (Journey, check_exported,  # noqa: F401
                            participant_id, server, shot)
 
 pytestmark = [pytest.mark.browser]
@@ -17,8 +17,8 @@ WIDTH, HEIGHT = 390, 844
 
 
 @pytest.fixture
-def phone(browser):  # noqa: F811
-    context = browser.new_context(viewport={"width": WIDTH, "height": HEIGHT}, has_touch=True,
+def phone(chromium):
+    context = chromium.new_context(viewport={"width": WIDTH, "height": HEIGHT}, has_touch=True,
                                   is_mobile=True, device_scale_factor=3)
     page = context.new_page()
     page.set_default_timeout(15000)
