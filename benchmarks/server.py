@@ -104,10 +104,13 @@ def make_stimuli(folder: Path, n=12):
     (folder / "manifest.csv").write_text("\n".join(lines) + "\n")
 
 
+SERVE_ARGS = []  # --serve-args
+
+
 def serve_cmd(study, db, port, workers, threads):
     return [sys.executable, "-m", "caristudy.cli", "serve", "--study", str(study), "--db",
             str(db), "--port", str(port), "--workers", str(workers), "--threads", str(threads),
-            "--insecure-cookies", "--enrol-limit", "0"]
+            "--insecure-cookies", "--enrol-limit", "0", *SERVE_ARGS]
 
 
 def start(cmd, url, env=None):
@@ -212,10 +215,21 @@ def main():
     ap.add_argument("--rounds", type=int, default=3,
                     help="steady-load rounds, each followed at once by the bare endpoint's")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--browsers", type=int, default=0,
+                    help="participants of the browser-shaped open-loop load (0: none)")
+    ap.add_argument("--arrival-rate", type=float, default=40.0, help="arrivals per second")
+    ap.add_argument("--think", default="5-15", help="seconds of thinking per page, MIN-MAX")
+    ap.add_argument("--only-browsers", action="store_true",
+                    help="only the browser-shaped load, not the saturation rounds")
+    ap.add_argument("--serve-args", default="", help="more options of caristudy serve")
     args = ap.parse_args()
+    import shlex
+
     import numpy as np
 
-    from caristudy.simulator import run
+    from caristudy.simulator import parse_think, run
+
+    SERVE_ARGS.extend(shlex.split(args.serve_args))
 
     tmp = Path(tempfile.mkdtemp(prefix="caristudy-bench-"))
     make_stimuli(tmp / "stimuli")
@@ -226,7 +240,12 @@ def main():
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     print(f"server: Granian, {args.workers} worker(s) x {args.threads} thread(s), SQLite WAL "
-          f"({db}); {os.cpu_count()} CPU cores; {args.concurrency} concurrent participants")
+          f"({db}); {os.cpu_count()} CPU cores; {args.concurrency} concurrent participants; "
+          f"serve options: {' '.join(SERVE_ARGS) or '(defaults)'}")
+    if args.only_browsers:
+        if args.browsers < 1:
+            raise SystemExit("--only-browsers needs --browsers N")
+        return browsers(args, study, db, port, url, parse_think(args.think), run)
 
     # 1. steady load, each round followed at once by the bare endpoint under the
     # same client and load: the machine's speed drifts, so the ratio's two halves
@@ -288,6 +307,41 @@ def main():
           and not errors and not result["errors"])
     print("\nintegrity                " + ("OK: every acknowledged answer stored exactly once"
                                            if ok else "FAILED"))
+    if args.browsers > 0:
+        ok = browsers(args, study, tmp / "browsers.db", free_port(), None,
+                      parse_think(args.think), run) == 0 and ok
+    return 0 if ok else 1
+
+
+def browsers(args, study, db, port, url, think, run):
+    """The open-loop, browser-shaped load on a fresh server and database."""
+    url = f"http://127.0.0.1:{port}"
+    n, rate = args.browsers, args.arrival_rate
+    print(f"\n== {n} participants like people in browsers: open loop, {rate:g} arrivals/s "
+          f"(Poisson), one keep-alive connection each, {think[0]:g}-{think[1]:g} s of "
+          f"thinking per page")
+    proc = start(serve_cmd(study, db, port, args.workers, args.threads), url)
+    try:
+        s = run(url + "/s/bench/", participants=n, arrival_rate=rate, think=think,
+                seed=args.seed + 2000, retry_for=600)
+    finally:
+        stop(proc)
+    check = check_db(db, s["acknowledged"])
+    lat, ans = s["request_latency_ms"], s["latency_ms"]
+    print(f"participants completed   {s['completed']}/{n} in {s['wall_s']:.0f} s")
+    print(f"connections at once      {s['connections_max']} (most open at one time)")
+    print(f"requests                 {s['requests']} ({s['requests'] / s['wall_s']:.0f}/s), "
+          f"answers {s['answers_acknowledged']} ({s['answers_per_s']:.0f}/s)")
+    print(f"request latency p50/p99  {lat['p50']:.1f} ms / {lat['p99']:.1f} ms "
+          f"(max {lat['max']:.0f} ms)")
+    print(f"answer latency p50/p99   {ans['p50']:.1f} ms / {ans['p99']:.1f} ms "
+          f"(max {ans['max']:.0f} ms)")
+    print(f"client retries           {s['retries']}")
+    print(f"errors                   {len(s['errors'])} {s['errors'][:3]}")
+    print(f"lost / duplicated        {check['lost']} / {check['duplicated']}  "
+          f"(stored rows {check['stored']})")
+    ok = not s["errors"] and check["lost"] == check["duplicated"] == 0 and s["completed"] == n
+    print("browsers                 " + ("OK" if ok else "FAILED"))
     return 0 if ok else 1
 
 

@@ -8,6 +8,13 @@ its client submission id across retries; network errors, 5xx and 429 are
 retried with back-off for up to ``retry_for`` seconds (long enough to ride
 out a server restart), a 409 makes the participant re-read its state.
 
+Two load shapes: closed loop (``concurrency`` participants at a time, each
+starting when another ends, no pause between pages: the saturation
+throughput) and open loop (``arrival_rate``: people arrive at random, Poisson,
+whether or not the server keeps up, and ``think`` seconds pass before each
+page is answered, as with people in browsers: thousands of mostly idle
+keep-alive connections at once).
+
 The server never says which method an image shows; to apply a non-uniform
 preference model pass ``stimuli`` (the folder whose manifest.csv maps image
 ids to methods).
@@ -73,11 +80,13 @@ class Client:
     http.client's header parsing), CPU the server it measures then lacked.
     """
 
-    def __init__(self, host, port, retry_for, latencies):
+    def __init__(self, host, port, retry_for, latencies, all_latencies=None, connections=None):
         self.host, self.port, self.retry_for = host, port, retry_for
         self.reader = self.writer = None
         self.token = None
         self.latencies = latencies
+        self.all_latencies = all_latencies
+        self.connections = connections  # shared {"open": n, "max": n}, or None
         self.retries = 0
         self._host_header = f"Host: {host}:{port}\r\n".encode()
 
@@ -95,6 +104,10 @@ class Client:
     async def _exchange(self, raw):
         if self.writer is None:
             self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+            if self.connections is not None:
+                c = self.connections
+                c["open"] += 1
+                c["max"] = max(c["max"], c["open"])
         self.writer.write(raw)
         res = _Response()
         while not res.complete:
@@ -109,6 +122,8 @@ class Client:
     def _drop(self):
         if self.writer is not None:
             self.writer.close()
+            if self.connections is not None:
+                self.connections["open"] -= 1
         self.reader = self.writer = None
 
     async def request(self, method, path, body=None, timed=False):
@@ -117,14 +132,17 @@ class Client:
         delay = 0.05
         data = None if body is None else json.dumps(body).encode()
         raw = self._encode(method, path, data)
+        # the latency a person sees: from the first try to the answer, retries included
+        t0 = time.perf_counter()
         while True:
             try:
-                t0 = time.perf_counter()
                 status, payload = await _with_timeout(self._exchange(raw), REQUEST_TIMEOUT_S)
                 elapsed = time.perf_counter() - t0
                 if status not in RETRY_STATUSES:
                     if timed:
                         self.latencies.append(elapsed)
+                    if self.all_latencies is not None:
+                        self.all_latencies.append(elapsed)
                     return status, (json.loads(payload) if payload else None)
             except (OSError, asyncio.TimeoutError, httptools.HttpParserError):
                 self._drop()
@@ -153,11 +171,20 @@ def _resolve(url: str):
 
 async def _participant(i, ctx):
     rng = np.random.default_rng([ctx["seed"], i])
+    # its own stream: the answers do not depend on whether people think
+    think_rng = np.random.default_rng([ctx["seed"], i, 1])
+    think = ctx["think"]
     model, methods_of = ctx["model"], ctx["methods_of"]
-    client = Client(ctx["host"], ctx["port"], ctx["retry_for"], ctx["latencies"])
+    client = Client(ctx["host"], ctx["port"], ctx["retry_for"], ctx["latencies"],
+                    ctx["all_latencies"], ctx["connections"])
+
+    async def pause():
+        if think is not None:
+            await asyncio.sleep(float(think_rng.uniform(*think)))
     base = ctx["base"]
     acked, stats = [], {"duplicates": 0, "conflicts": 0, "completed": False, "code": None}
     try:
+        await pause()  # reading the consent page
         status, body = await client.request("POST", f"{base}/api/participants", {
             "consent": True, "params": {"PROLIFIC_PID": f"sim-{ctx['seed']}-{i}",
                                         "SESSION_ID": uuid.uuid4().hex[:12]}})
@@ -177,6 +204,7 @@ async def _participant(i, ctx):
             if phase == "demographics":
                 answer = {"age": int(rng.integers(18, 64)),
                           "gender": str(GENDERS[rng.integers(len(GENDERS))])}
+                await pause()
                 status, st = await client.request("POST", f"{base}/api/demographics", answer)
                 if status == 409:
                     status, st = await client.request("GET", f"{base}/api/state")
@@ -208,6 +236,7 @@ async def _participant(i, ctx):
                     order = rng.permutation(len(positions))
                     body["ranks"] = [int(r) + 1 for r in order]
                 remembered.update(zip(urls, body["ranks"]))
+            await pause()
             status, reply = await client.request("POST", f"{base}/api/answers", body, timed=True)
             if status in (200, 201):
                 if reply["status"] == "duplicate":
@@ -252,6 +281,24 @@ async def _probe(host, port, path, retry_for):
         client.close()
 
 
+async def _arrive_all(participants, rate, ctx, bar):
+    """Open loop: participant ``i`` starts at its arrival time (a Poisson
+    process of ``rate`` per second), however many are still in the study."""
+    gaps = np.random.default_rng([ctx["seed"], participants, 2]).exponential(1 / rate, participants)
+    arrivals = np.cumsum(gaps) - gaps[0]
+    start = time.monotonic()
+    results = [None] * participants
+
+    async def one(i):
+        await asyncio.sleep(max(0.0, start + arrivals[i] - time.monotonic()))
+        results[i] = await _participant(i, ctx)
+        if bar:
+            bar.update()
+
+    await asyncio.gather(*(one(i) for i in range(participants)))
+    return results
+
+
 async def _run_all(participants, concurrency, ctx, bar):
     """Participants 0..n-1, at most ``concurrency`` at a time, results in order."""
     results = [None] * participants
@@ -267,9 +314,32 @@ async def _run_all(participants, concurrency, ctx, bar):
     return results
 
 
+def _raise_fd_limit(needed: int) -> None:
+    """One socket per participant: lift the soft open-file limit to the hard one."""
+    import resource
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft != resource.RLIM_INFINITY and soft < needed + 64:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (hard if hard != resource.RLIM_INFINITY
+                                                    else needed + 64, hard))
+
+
+def parse_think(text: str):
+    """``"MIN-MAX"`` (seconds) -> ``(min, max)``; BadInput names a bad value."""
+    lo, sep, hi = str(text).partition("-")
+    try:
+        pair = (float(lo), float(hi if sep else lo))
+    except ValueError:
+        raise BadInput(f"think time {text!r} must be MIN-MAX seconds, e.g. 1.5-4.5") from None
+    if not (0 <= pair[0] <= pair[1] < float("inf")):
+        raise BadInput(f"think time {text!r} must be 0 <= MIN <= MAX seconds")
+    return pair
+
+
 def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, model=None,
         stimuli=None, retry_for: float = 60.0, instructed_answer: int = 2,
-        progress: bool = False) -> dict:
+        progress: bool = False, arrival_rate: float | None = None,
+        think: tuple[float, float] | None = None) -> dict:
     """Drive ``participants`` simulated people through the study at ``url``.
 
     Parameters
@@ -282,6 +352,10 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
     stimuli : stimulus folder, needed for a non-uniform model (see module doc).
     retry_for : seconds a request is retried while the server is unreachable.
     instructed_answer : what the simulated people answer to the instructed item.
+    arrival_rate : people arriving per second (open loop, Poisson); then
+        ``concurrency`` is ignored: nobody waits for anybody.  None: closed loop.
+    think : ``(min, max)`` seconds drawn uniformly before each page is
+        answered (and before consenting); None: no pause.
 
     Returns
     -------
@@ -289,14 +363,20 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
     ``duplicates`` (retries acknowledged without a new row), ``conflicts``,
     ``errors`` (list of messages), ``retries``, ``wall_s``,
     ``answers_per_s``, ``latency_ms`` (p50, p90, p99, max of the answer
-    endpoint) and ``acknowledged`` (participant, trial_id, submission_id of
-    every acknowledged answer).
+    endpoint; from the first try to the answer, retries included),
+    ``request_latency_ms`` (the same over every request), ``connections_max``
+    (connections open at once, at most) and ``acknowledged`` (participant,
+    trial_id, submission_id of every acknowledged answer).
     """
     from analysis.preference import PreferenceModel
 
     if participants < 1 or concurrency < 1:
         raise BadInput(f"participants and concurrency must be >= 1, got {participants}, "
                        f"{concurrency}")
+    if arrival_rate is not None and not 0 < arrival_rate < float("inf"):
+        raise BadInput(f"arrival rate must be > 0 people per second, got {arrival_rate}")
+    if think is not None:
+        think = parse_think("-".join(map(str, think)))
     parts = _resolve(url)
     model = model or PreferenceModel.uniform()
     methods_of = _manifest_methods(stimuli) if stimuli is not None else None
@@ -314,7 +394,9 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
         path = f"{path}/s/{slugs[0]}"
     ctx = {"host": parts.hostname, "port": parts.port or 80, "base": path, "seed": seed,
            "model": model, "methods_of": methods_of, "retry_for": retry_for,
-           "latencies": [], "instructed": instructed_answer}
+           "latencies": [], "all_latencies": [], "connections": {"open": 0, "max": 0},
+           "instructed": instructed_answer, "think": think}
+    _raise_fd_limit(participants if arrival_rate is not None else concurrency)
     t0 = time.perf_counter()
     bar = None
     if progress:
@@ -322,13 +404,23 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
 
         bar = tqdm(total=participants, desc="participants", unit="p")
     try:
-        results = _run_async(_run_all(participants, concurrency, ctx, bar))
+        results = _run_async(_arrive_all(participants, arrival_rate, ctx, bar)
+                             if arrival_rate is not None
+                             else _run_all(participants, concurrency, ctx, bar))
     finally:
         if bar:
             bar.close()
     wall = time.perf_counter() - t0
-    lat = np.array(ctx["latencies"]) * 1000
     acked = [a for r in results for a in r["acked"]]
+
+    def quantiles(seconds):
+        lat = np.array(seconds) * 1000
+        if not lat.size:
+            return {}
+        return ({q: round(float(np.percentile(lat, p)), 2)
+                 for q, p in (("p50", 50), ("p90", 90), ("p99", 99))}
+                | {"max": round(float(lat.max()), 2)})
+
     return {
         "participants": participants,
         "completed": sum(r["completed"] for r in results),
@@ -339,9 +431,10 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
         "retries": sum(r["retries"] for r in results),
         "wall_s": round(wall, 3),
         "answers_per_s": round(len(acked) / wall, 1) if wall > 0 else None,
-        "latency_ms": ({q: round(float(np.percentile(lat, p)), 2)
-                        for q, p in (("p50", 50), ("p90", 90), ("p99", 99))}
-                       | {"max": round(float(lat.max()), 2)}) if lat.size else {},
+        "latency_ms": quantiles(ctx["latencies"]),
+        "request_latency_ms": quantiles(ctx["all_latencies"]),
+        "requests": len(ctx["all_latencies"]),
+        "connections_max": ctx["connections"]["max"],
         "codes": [r["code"] for r in results if r["code"]],
         "acknowledged": acked,
     }

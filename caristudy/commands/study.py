@@ -18,6 +18,18 @@ from study_app.constants import (DATABASE_URL_ENV, ENROL_LIMIT, ENROL_LIMIT_ENV,
 # never waits for another's Python code (the GIL), and on two cores two
 # workers x 1 thread served the most answers per second (benchmarks/server.py)
 SERVE_THREADS = 1
+# Connections the server holds open at once, all workers together.  Granian's
+# defaults (backlog 1,024, backpressure = backlog / workers) cap the
+# *connections* a worker serves, idle keep-alive ones included: past ~1,000
+# participants in browsers, newcomers waited in the accept queue for minutes
+# (p99 21 s at 1,500, 322 s at 3,000).  An idle connection costs a worker a
+# few kB and no CPU (docs/deployment.md measures 3,000 at once), so the cap is
+# the open-file limit's business, not the request queue's.
+SERVE_MAX_CONNECTIONS = 16384
+# the listen() queue of connections not yet accepted (the kernel caps it at
+# net.core.somaxconn): a burst of arrivals waits there, not refused
+SERVE_BACKLOG = 4096
+FD_SPARE = 256  # open files a worker needs besides its connections (database, images, logs)
 DB_HELP = "SQLAlchemy URL or SQLite file path (default: $DATABASE_URL or study.db)"
 
 
@@ -63,6 +75,13 @@ def _check_port(host: str, port: int) -> None:
               help="server worker processes")
 @click.option("--threads", default=SERVE_THREADS, show_default=True, type=click.IntRange(1, 64),
               help="threads per worker running the app (Granian's blocking threads)")
+@click.option("--max-connections", default=SERVE_MAX_CONNECTIONS, show_default=True,
+              type=click.IntRange(16, 10**6),
+              help="connections held open at once, all workers together (idle keep-alive "
+                   "ones included); the open-file limit is raised to fit")
+@click.option("--backlog", default=SERVE_BACKLOG, show_default=True,
+              type=click.IntRange(128, 65535),
+              help="connections waiting to be accepted (capped by net.core.somaxconn)")
 @click.option("--secure-cookies/--insecure-cookies", default=True, show_default=True,
               help="Secure flag on the cookies, and HSTS: the site is reached over HTTPS "
                    "(directly or through a TLS proxy). --insecure-cookies for plain-http "
@@ -78,8 +97,8 @@ def _check_port(host: str, port: int) -> None:
               help="SQLite durability: NORMAL survives a server crash, FULL also a power "
                    f"cut (default: ${SQLITE_SYNCHRONOUS_ENV} or NORMAL)")
 @click.option("--dev", is_flag=True, help="Flask's single-process development server instead of Granian")
-def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, trusted_proxies,
-          enrol_limit, sqlite_synchronous, dev):
+def serve(studies, db, host, port, stimuli, workers, threads, max_connections, backlog,
+          secure_cookies, trusted_proxies, enrol_limit, sqlite_synchronous, dev):
     """Run the study server (Granian, a WSGI server with its HTTP layer in
     Rust) for one or more study files.  SIGINT, SIGTERM and SIGHUP stop it
     and its workers."""
@@ -116,15 +135,36 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, tr
     from granian import Granian
     from granian.constants import Interfaces, RuntimeModes
 
+    per_worker = _connection_budget(max_connections, workers)
+    # backpressure: in Granian 2.8 the connections a worker serves at once
     server = Granian("study_app.app:serve_app", factory=True, interface=Interfaces.WSGI,
                      address=host, port=port, workers=workers, blocking_threads=threads,
                      runtime_mode=RuntimeModes.st, respawn_failed_workers=True,
+                     backlog=backlog, backpressure=per_worker,
                      log_access=False, workers_kill_timeout=int(SHUTDOWN_TIMEOUT_S))
     # Granian stops on SIGINT and SIGTERM (its own handlers, installed even when
     # SIGINT was inherited as ignored) and kills workers that do not stop in
     # time; SIGHUP would respawn the workers: here it stops the server too
     server.signal_handler_reload = server.signal_handler_interrupt
     server.serve()
+
+
+def _connection_budget(max_connections: int, workers: int) -> int:
+    """Connections per worker; lifts the soft open-file limit (inherited by
+    the workers) to hold them, and says so when the hard limit is lower."""
+    import resource
+
+    per_worker = -(-max_connections // workers)
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    want = per_worker + FD_SPARE
+    if soft != resource.RLIM_INFINITY and soft < want:
+        new = want if hard == resource.RLIM_INFINITY else min(want, hard)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (new, hard))
+        if new < want:
+            per_worker = max(16, new - FD_SPARE)
+            click.echo(f"open-file limit {hard} (ulimit -Hn): at most {per_worker} connections "
+                       f"per worker", err=True)
+    return per_worker
 
 
 def _serve_dev(app, host: str, port: int) -> None:
