@@ -144,7 +144,7 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
                                 demographics_done=not study.demographics)
             return {"token": token, "participant": p.public_id, "resumed": False,
                     "next": _state(study, p, layout, image_url)}
-        except IntegrityError:
+        except (IntegrityError, res.db.engine.dialect.dbapi.IntegrityError):
             continue  # a concurrent enrolment took this seq (PostgreSQL): take the next
     raise ProtocolError(503, "could not enrol: too many concurrent enrolments, try again")
 

@@ -144,6 +144,9 @@ def test_nginx_two_app_servers_one_postgres_survive_a_killed_server(
     after = log[before + 2 * n:]
     assert len(after) > n and all(u.split(", ")[-1] == alive for _, u in after)
     assert all(status < 500 for status, _ in after)
+    # nor did an app server fail a request (concurrent enrolments on two
+    # servers raced for a participant number: psycopg's IntegrityError was a 500)
+    assert [status for status, _ in log if status == 500] == []
     # the participants waiting on the killed server were sent on: its address
     # then another in one request's upstream list
     assert any(u.startswith(dead + ", ") for _, u in log[before:])
