@@ -8,8 +8,9 @@ cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
 # Debian packages: Mesa's software EGL for offscreen rendering, Chromium for the
-# browser tests, PostgreSQL for the storage tests.
-DEB_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libglx-mesa0 chromium postgresql"
+# browser tests, PostgreSQL for the storage tests, nginx for the deployment test
+# (deploy/nginx.conf).
+DEB_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libglx-mesa0 chromium postgresql nginx-light"
 
 missing=()
 for pkg in $DEB_PACKAGES; do

@@ -274,6 +274,12 @@ def _paper_power(alpha, target, out, as_json):
 @click.option("--participants", type=int, required=True, help="Number of simulated participants.")
 @click.option("--concurrency", type=int, default=8, show_default=True,
               help="Participants in flight at once (--url only).")
+@click.option("--arrival-rate", type=float, default=None,
+              help="Open loop (--url only): participants arrive at this many per second "
+                   "(Poisson), however many are in flight; --concurrency is then unused.")
+@click.option("--think", default=None, metavar="MIN-MAX",
+              help="Seconds each participant thinks before answering a page, drawn "
+                   "uniformly (--url only), e.g. 1.5-4.5.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--prefer", help="Planted preference: this method is preferred ...")
 @click.option("--strength", type=float, default=2.0, show_default=True,
@@ -284,8 +290,8 @@ def _paper_power(alpha, target, out, as_json):
 @click.option("--stimuli", type=click.Path(file_okay=False, path_type=Path),
               help="--url with a preference: the stimulus folder whose manifest.csv tells "
                    "which method each image shows (the server never does).")
-def simulate(url, out, participants, concurrency, seed, prefer, strength, model_file,
-             participant_sd, stimuli):
+def simulate(url, out, participants, concurrency, arrival_rate, think, seed, prefer, strength,
+             model_file, participant_sd, stimuli):
     """Simulated participants answering from a preference model.
 
     With --out, writes rankings.csv, likert.csv and participants.csv exactly as
@@ -305,10 +311,13 @@ def simulate(url, out, participants, concurrency, seed, prefer, strength, model_
     model = _model(prefer, strength, model_file, participant_sd)
     if stimuli is not None and url is None:
         raise BadInput("--stimuli goes with --url (with --out the simulator knows the methods)")
+    if url is None and (arrival_rate is not None or think is not None):
+        raise BadInput("--arrival-rate and --think go with --url")
     if url is not None:
-        from caristudy.simulator import run
+        from caristudy.simulator import parse_think, run
         summary = run(url, participants=participants, concurrency=concurrency, seed=seed,
-                      model=model, stimuli=stimuli, progress=True)
+                      model=model, stimuli=stimuli, progress=True, arrival_rate=arrival_rate,
+                      think=None if think is None else parse_think(think))
         click.echo(json.dumps(summary, indent=1, default=str))
         return
     from analysis.synthetic import simulate_tables, write_tables

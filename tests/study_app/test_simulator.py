@@ -88,3 +88,55 @@ def test_runs_from_inside_a_running_event_loop(live):
     thread.start()
     thread.join(60)
     assert summary["errors"] == [] and summary["completed"] == 2
+
+
+def test_open_loop_with_think_time_keeps_one_connection_per_participant(live, db_path):
+    t0 = time.monotonic()
+    summary = run(live.url + "/s/pilot/", participants=6, arrival_rate=30, think=(0.03, 0.06),
+                  seed=11)
+    wall = time.monotonic() - t0
+    assert summary["errors"] == [] and summary["completed"] == 6
+    assert sorted(stored(db_path)) == sorted(summary["acknowledged"])
+    # 21 pauses of >= 30 ms each (consent, demographics, 19 pages) per participant
+    assert wall > 21 * 0.03
+    assert 2 <= summary["connections_max"] <= 6  # one keep-alive connection each, at most
+    assert summary["requests"] >= 6 * 22 and summary["request_latency_ms"]["p99"] > 0
+    with pytest.raises(BadInput, match="MIN-MAX"):
+        run(live.url, participants=1, arrival_rate=1, think=("a", 2))
+    with pytest.raises(BadInput, match="arrival rate"):
+        run(live.url, participants=1, arrival_rate=0)
+
+
+def test_idle_keep_alive_connections_do_not_lock_newcomers_out(study_file, db_path):
+    """#19: Granian's defaults capped the connections a worker serves at
+    backlog / workers (1,024 with one worker), idle keep-alive ones included:
+    the next participant got no answer (this test fails with ``--backlog 1024
+    --max-connections 1024``).  ``caristudy serve``'s defaults hold them all."""
+    server = LiveServer(study_file, db_path, workers=1).start()
+    request = f"GET /api/studies HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n\r\n".encode()
+
+    async def hold_then_ask(n):
+        conns = []
+        try:
+            for _ in range(n):  # open, one request each, then left idle (a person reading)
+                reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
+                writer.write(request)
+                conns.append((reader, writer))
+            for reader, _ in conns:
+                assert (await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 20)).startswith(
+                    b"HTTP/1.1 200")
+            t0 = time.monotonic()
+            reader, writer = await asyncio.open_connection("127.0.0.1", server.port)
+            conns.append((reader, writer))
+            writer.write(request)
+            head = await asyncio.wait_for(reader.readuntil(b"\r\n\r\n"), 10)
+            return head, time.monotonic() - t0
+        finally:
+            for _, writer in conns:
+                writer.close()
+
+    try:
+        head, seconds = asyncio.run(hold_then_ask(1100))
+    finally:
+        server.stop()
+    assert head.startswith(b"HTTP/1.1 200") and seconds < 5
