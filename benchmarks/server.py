@@ -336,6 +336,9 @@ def browsers(args, study, db, port, url, think, run):
           f"(max {lat['max']:.0f} ms)")
     print(f"answer latency p50/p99   {ans['p50']:.1f} ms / {ans['p99']:.1f} ms "
           f"(max {ans['max']:.0f} ms)")
+    lag = s["client_lag_ms"]
+    print(f"client loop lag p99/max  {lag['p99']:.1f} ms / {lag['max']:.0f} ms (the client's own "
+          "delay, inside the latencies above)")
     print(f"client retries           {s['retries']}")
     print(f"errors                   {len(s['errors'])} {s['errors'][:3]}")
     print(f"lost / duplicated        {check['lost']} / {check['duplicated']}  "

@@ -281,6 +281,28 @@ async def _probe(host, port, path, retry_for):
         client.close()
 
 
+LAG_TICK_S = 0.01
+
+
+async def _watch_lag(lags, stop):
+    """How late the client's own event loop wakes up (GC pauses, CPU taken by
+    other processes): latency the client adds to what it measures."""
+    while not stop.is_set():
+        t0 = time.perf_counter()
+        await asyncio.sleep(LAG_TICK_S)
+        lags.append(max(0.0, time.perf_counter() - t0 - LAG_TICK_S))
+
+
+async def _with_lag_watch(coro, lags):
+    stop = asyncio.Event()
+    watch = asyncio.ensure_future(_watch_lag(lags, stop))
+    try:
+        return await coro
+    finally:
+        stop.set()
+        await watch
+
+
 async def _arrive_all(participants, rate, ctx, bar):
     """Open loop: participant ``i`` starts at its arrival time (a Poisson
     process of ``rate`` per second), however many are still in the study."""
@@ -364,7 +386,9 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
     ``errors`` (list of messages), ``retries``, ``wall_s``,
     ``answers_per_s``, ``latency_ms`` (p50, p90, p99, max of the answer
     endpoint; from the first try to the answer, retries included),
-    ``request_latency_ms`` (the same over every request), ``connections_max``
+    ``request_latency_ms`` (the same over every request), ``client_lag_ms``
+    (how late the client's event loop woke up: latency of its own in the
+    figures), ``connections_max``
     (connections open at once, at most) and ``acknowledged`` (participant,
     trial_id, submission_id of every acknowledged answer).
     """
@@ -404,9 +428,10 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
 
         bar = tqdm(total=participants, desc="participants", unit="p")
     try:
-        results = _run_async(_arrive_all(participants, arrival_rate, ctx, bar)
-                             if arrival_rate is not None
-                             else _run_all(participants, concurrency, ctx, bar))
+        lags = ctx["client_lags"] = []
+        results = _run_async(_with_lag_watch(
+            _arrive_all(participants, arrival_rate, ctx, bar) if arrival_rate is not None
+            else _run_all(participants, concurrency, ctx, bar), lags))
     finally:
         if bar:
             bar.close()
@@ -435,6 +460,7 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
         "request_latency_ms": quantiles(ctx["all_latencies"]),
         "requests": len(ctx["all_latencies"]),
         "connections_max": ctx["connections"]["max"],
+        "client_lag_ms": quantiles(ctx["client_lags"]),
         "codes": [r["code"] for r in results if r["code"]],
         "acknowledged": acked,
     }
