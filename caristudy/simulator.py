@@ -22,6 +22,8 @@ ids to methods).
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import gc
 import json
 import time
 import uuid
@@ -293,6 +295,34 @@ async def _watch_lag(lags, stop):
         lags.append(max(0.0, time.perf_counter() - t0 - LAG_TICK_S))
 
 
+@contextlib.contextmanager
+def _no_full_collections(pauses):
+    """No automatic full (oldest-generation) garbage collection while the
+    participants run; the young generations are collected as usual.
+
+    Thousands of participants keep ~10^6 objects alive (their state, every
+    acknowledged answer), and a full collection walks them all: the client's
+    event loop stood still for up to 1.6 s in the 3,000-participant run, a
+    delay it then counted in the server's latency.  ``pauses`` gets the
+    duration of every collection (seconds) that happens anyway."""
+    started = []
+
+    def timing(phase, info):
+        if phase == "start":
+            started.append(time.perf_counter())
+        elif started:
+            pauses.append(time.perf_counter() - started.pop())
+
+    old = gc.get_threshold()
+    gc.callbacks.append(timing)
+    gc.set_threshold(old[0], old[1], 10 ** 9)
+    try:
+        yield
+    finally:
+        gc.set_threshold(*old)
+        gc.callbacks.remove(timing)
+
+
 async def _with_lag_watch(coro, lags):
     stop = asyncio.Event()
     watch = asyncio.ensure_future(_watch_lag(lags, stop))
@@ -429,9 +459,10 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
         bar = tqdm(total=participants, desc="participants", unit="p")
     try:
         lags = ctx["client_lags"] = []
-        results = _run_async(_with_lag_watch(
-            _arrive_all(participants, arrival_rate, ctx, bar) if arrival_rate is not None
-            else _run_all(participants, concurrency, ctx, bar), lags))
+        with _no_full_collections(ctx.setdefault("gc_pauses", [])):
+            results = _run_async(_with_lag_watch(
+                _arrive_all(participants, arrival_rate, ctx, bar) if arrival_rate is not None
+                else _run_all(participants, concurrency, ctx, bar), lags))
     finally:
         if bar:
             bar.close()
@@ -461,6 +492,7 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
         "requests": len(ctx["all_latencies"]),
         "connections_max": ctx["connections"]["max"],
         "client_lag_ms": quantiles(ctx["client_lags"]),
+        "client_gc_max_ms": round(1000 * max(ctx["gc_pauses"], default=0.0), 2),
         "codes": [r["code"] for r in results if r["code"]],
         "acknowledged": acked,
     }
