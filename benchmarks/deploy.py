@@ -104,8 +104,8 @@ def main():
     print(f"{os.cpu_count()} CPU cores; PostgreSQL 15 (fsync on); app servers of "
           f"{args.workers} worker(s) each; closed loop, {args.concurrency} participants at "
           f"a time, {args.participants} per round, through nginx")
-    print("servers  answers/s  per server  p50 / p99 ms   CPU s per 1000 answers: "
-          "app  PostgreSQL  nginx   PostgreSQL share")
+    print("servers  answers/s  per server   p50 / p99 ms   CPU s per 1000 answers: "
+          "app / PostgreSQL / nginx   PostgreSQL's share of the CPU")
     try:
         for k in args.servers:
             name = f"b{k}_{int(time.time())}"
@@ -136,9 +136,9 @@ def main():
             total = sum(used.values())
             lat = s["latency_ms"]
             print(f"{k:7d}  {s['answers_per_s']:9.0f}  {s['answers_per_s'] / k:10.0f}  "
-                  f"{lat['p50']:5.1f} / {lat['p99']:5.1f}   {'':>23}{used['app'] / n:4.1f}  "
-                  f"{used['pg'] / n:10.1f}  {used['nginx'] / n:5.1f}   "
-                  f"{100 * used['pg'] / total:15.0f} %")
+                  f"{lat['p50']:6.1f} / {lat['p99']:5.1f}   {used['app'] / n:27.1f} / "
+                  f"{used['pg'] / n:.1f} / {used['nginx'] / n:.1f}   "
+                  f"{100 * used['pg'] / total:5.0f} %")
     finally:
         subprocess.run(pg_stop, capture_output=True)
         shutil.rmtree(pg_dir, ignore_errors=True)
