@@ -338,7 +338,7 @@ def browsers(args, study, db, port, url, think, run):
           f"(max {ans['max']:.0f} ms)")
     lag = s["client_lag_ms"]
     print(f"client loop lag p99/max  {lag['p99']:.1f} ms / {lag['max']:.0f} ms (the client's own "
-          f"delay, inside the latencies above; longest GC pause {s['client_gc_max_ms']:.0f} ms)")
+          f"delay, inside the latencies above; longest GC pause by generation {s['client_gc_max_ms']} ms)")
     print(f"client retries           {s['retries']}")
     print(f"errors                   {len(s['errors'])} {s['errors'][:3]}")
     print(f"lost / duplicated        {check['lost']} / {check['duplicated']}  "

@@ -300,18 +300,18 @@ def _no_full_collections(pauses):
     """No automatic full (oldest-generation) garbage collection while the
     participants run; the young generations are collected as usual.
 
-    Thousands of participants keep ~10^6 objects alive (their state, every
+    Thousands of participants keep many objects alive (their state, every
     acknowledged answer), and a full collection walks them all: the client's
-    event loop stood still for up to 1.6 s in the 3,000-participant run, a
-    delay it then counted in the server's latency.  ``pauses`` gets the
-    duration of every collection (seconds) that happens anyway."""
+    event loop stood still for up to 1.6 s in a 3,000-participant run, a
+    delay it then counted in the server's latency.  ``pauses`` gets
+    ``(generation, seconds)`` of every collection that happens anyway."""
     started = []
 
     def timing(phase, info):
         if phase == "start":
             started.append(time.perf_counter())
         elif started:
-            pauses.append(time.perf_counter() - started.pop())
+            pauses.append((info["generation"], time.perf_counter() - started.pop()))
 
     old = gc.get_threshold()
     gc.callbacks.append(timing)
@@ -492,7 +492,8 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
         "requests": len(ctx["all_latencies"]),
         "connections_max": ctx["connections"]["max"],
         "client_lag_ms": quantiles(ctx["client_lags"]),
-        "client_gc_max_ms": round(1000 * max(ctx["gc_pauses"], default=0.0), 2),
+        "client_gc_max_ms": {g: round(1000 * max((t for gen, t in ctx["gc_pauses"] if gen == g),
+                                                 default=0.0), 2) for g in range(3)},
         "codes": [r["code"] for r in results if r["code"]],
         "acknowledged": acked,
     }
