@@ -57,7 +57,17 @@ def test_the_check_finds_an_orphan():
         time.sleep(0.05)
 
 
+def _own_resource_tracker(pid: int, cmd: str) -> bool:
+    """multiprocessing's resource tracker of this very process: started once by the
+    first process pool (the stimulus builds) and ended when this interpreter exits."""
+    from tests.helpers import _stat
+
+    st = _stat(pid)
+    return "multiprocessing.resource_tracker" in cmd and st is not None and st[1] == os.getpid()
+
+
 def test_no_process_started_by_the_tests_is_still_running():
     left = [(pid, cmd[:160]) for pid, cmd in _marked_processes()
-            if not any(p in cmd for p in SESSION_FIXTURE_PROGRAMS)]
+            if not any(p in cmd for p in SESSION_FIXTURE_PROGRAMS)
+            and not _own_resource_tracker(pid, cmd)]
     assert not left, f"processes started by the tests are still running: {left}"

@@ -77,7 +77,9 @@ def test_generate_writes_the_caricature_and_prints_flags(face_file, face_set, fa
     v, f = read_mesh(out)
     np.testing.assert_array_equal(f, face_set.faces)
     expected = caricaturize("geo1", faces_of_study[1][1], face_set=face_set, k=30)
-    np.testing.assert_allclose(v, expected, atol=1e-12)   # PLY keeps float64
+    # PLY keeps float64; the kNN proportion step sums in float32 through BLAS, whose
+    # rounding follows the thread count of the process (1e-9 m seen between two)
+    np.testing.assert_allclose(v, expected, atol=1e-8)
     assert flags["distinctiveness_after"]["mahalanobis"] > flags["distinctiveness_before"]["mahalanobis"]
 
 

@@ -12,7 +12,7 @@ import pytest
 from analysis.preference import PreferenceModel
 from caristudy_common.errors import BadInput
 from study_app import load_tables
-from caristudy.simulator import run
+from caristudy.simulator import _run_async, run
 
 from .live import LiveServer
 
@@ -136,7 +136,8 @@ def test_idle_keep_alive_connections_do_not_lock_newcomers_out(study_file, db_pa
                 writer.close()
 
     try:
-        head, seconds = asyncio.run(hold_then_ask(1100))
+        # the simulator's runner: a thread of its own when Playwright's loop runs here
+        head, seconds = _run_async(hold_then_ask(1100))
     finally:
         server.stop()
     assert head.startswith(b"HTTP/1.1 200") and seconds < 5
