@@ -1,9 +1,17 @@
-"""Deep method on CPU: inference time per face (median over warm calls, with a
-reference style and with a sampled style) and training iterations per second
-(built-in data, default batch size), for 1 and 2 torch threads.
+"""Deep method on CPU: how much it exaggerates, inference time per face (median
+over warm calls, with a reference style and with a sampled style) and training
+iterations per second (built-in data, default batch size), for 1 and 2 torch threads.
 
-Target: inference under 100 ms per face on the default (7,664-vertex) mesh.
-Usage: .venv/bin/python benchmarks/deep.py [--repeats N] [--train-iterations N]
+Exaggeration: on held-out identities (``sample_identities(seed=1234)``, not in
+the training population), the median RMS displacement of the raw output
+(``smoothing=0``, sampled training-caricature style) from its input, against
+the median displacement of the built-in stand-in caricatures from their source
+faces; with the held-out domain classifier's caricature fraction, the identity
+check and the roughness of both displacements.
+
+Targets: displacement ratio >= 0.8, >= 90 % classified caricature, every output
+nearest its own input; inference under 100 ms per face on the 7,664-vertex mesh.
+Usage: .venv/bin/python benchmarks/deep.py [--identities N] [--pairs N] [--repeats N] [--train-iterations N]
 """
 import argparse
 import pathlib
@@ -23,6 +31,38 @@ from generators.deep.train import TrainConfig, Trainer  # noqa: E402
 from generators.faces import default_face_set, study_faces  # noqa: E402
 
 TARGET_MS = 100.0
+TARGET_RATIO = 0.8
+TARGET_CARICATURE = 0.9
+
+
+def exaggeration(face_set, n_identities, n_pairs, smoothing):
+    import numpy as np
+
+    from generators.deep.evaluate import (DomainClassifier, caricature_pairs, displacements_mm,
+                                          identity_kept, roughness)
+    from generators.deep.model import load_model
+    from generators.faces import load_face_model
+    from generators.faces.sampling import identity_vertices, sample_identities
+
+    model = load_model()
+    sources, cars = caricature_pairs(n_pairs)
+    car_disp = displacements_mm(sources, cars)
+    inputs = identity_vertices(sample_identities(load_face_model(), n_identities, 1234), load_face_model())
+    outputs = np.stack([caricaturize(v, face_set=face_set, seed=1234 + i, smoothing=smoothing)
+                        for i, v in enumerate(inputs)])
+    disp = displacements_mm(inputs, outputs)
+    clf = DomainClassifier.fit(face_set.vertices, face_set.caricatures.vertices)
+    frac = float((clf.decision(outputs) > 0).mean())
+    kept = float(identity_kept(inputs, outputs).mean())
+    work_faces = model.transfer.work_faces
+    ratio = np.median(disp) / np.median(car_disp)
+    ok = ratio >= TARGET_RATIO and frac >= TARGET_CARICATURE and kept == 1.0
+    print(f"exaggeration (smoothing={smoothing:g}): deep median {np.median(disp):.2f} mm over {n_identities} "
+          f"held-out identities, caricature set median {np.median(car_disp):.2f} mm over {n_pairs} pairs, "
+          f"ratio {ratio:.2f} (target >= {TARGET_RATIO}); classified caricature {100 * frac:.0f} % "
+          f"(target >= {100 * TARGET_CARICATURE:.0f} %); identity kept {100 * kept:.0f} %; roughness deep "
+          f"{np.median(roughness(outputs - inputs, model.transfer, work_faces)):.3f}, caricature set "
+          f"{np.median(roughness(cars - sources, model.transfer, work_faces)):.3f}: {'ok' if ok else 'MISSED'}")
 
 
 def inference_ms(face_set, faces, repeats, **params):
@@ -49,10 +89,15 @@ def training_its(face_set, iterations):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--identities", type=int, default=8, help="held-out identities for the exaggeration")
+    ap.add_argument("--pairs", type=int, default=1000, help="caricature-source pairs of the built-in set")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--train-iterations", type=int, default=20)
     args = ap.parse_args()
+    torch.set_num_threads(1)
     fs = default_face_set()
+    for smoothing in (0.0, 1.0):
+        exaggeration(fs, args.identities, args.pairs, smoothing)
     _, faces, _ = study_faces()
     ref = fs.caricatures.vertices[0]
     # inference always runs on one torch thread (generators.deep.model.INFERENCE_THREADS)

@@ -91,8 +91,10 @@ def deep():
               help="CPU threads for torch")
 @click.option("--config", "config_sets", multiple=True, metavar="NAME=VALUE",
               help="any TrainConfig field, e.g. --config lambda_cyc=2 --config lr=5e-4 (new runs only)")
+@click.option("--init-from", "init_from", default=None, type=click.Path(file_okay=False),
+              help="new run only: start from the weights of the checkpoint in this model folder (fine-tuning)")
 def train(out_dir, iterations, seed, faces_dir, caricatures_dir, resume, batch_size, checkpoint_every, threads,
-          config_sets):
+          config_sets, init_from):
     """Train (or resume training of) a deep model; deterministic under --seed."""
     from dataclasses import replace
 
@@ -108,8 +110,9 @@ def train(out_dir, iterations, seed, faces_dir, caricatures_dir, resume, batch_s
     overrides = parse_config(config_sets)
     if resume:
         trainer = Trainer.resume(out, *args, iterations=iterations)
-        if batch_size or checkpoint_every or overrides:
-            click.echo("note: --batch-size / --checkpoint-every / --config are taken from the checkpoint", err=True)
+        if batch_size or checkpoint_every or overrides or init_from:
+            click.echo("note: --batch-size / --checkpoint-every / --config / --init-from are taken from "
+                       "the checkpoint", err=True)
     else:
         if (out / CHECKPOINT_NAME).exists():
             raise BadInput(f"{out}: already holds a checkpoint; use --resume or another --out")
@@ -120,7 +123,12 @@ def train(out_dir, iterations, seed, faces_dir, caricatures_dir, resume, batch_s
             config = replace(config, batch_size=batch_size)
         if checkpoint_every:
             config = replace(config, checkpoint_every=checkpoint_every)
-        trainer = Trainer(*args, seed=seed, config=config)
+        if init_from is None:
+            trainer = Trainer(*args, seed=seed, config=config)
+        elif Path(init_from).resolve() == out.resolve():
+            raise BadInput(f"--init-from {init_from}: must be another folder than --out")
+        else:
+            trainer = Trainer.warm_started(init_from, *args, seed=seed, config=config)
     click.echo(f"training on {len(face_set)} faces and {len(face_set.caricatures)} caricatures, "
                f"work mesh {trainer.hierarchy.sizes[0]} vertices, hierarchy {trainer.hierarchy.sizes}, "
                f"from iteration {trainer.iteration} to {trainer.config.iterations}", err=True)

@@ -255,3 +255,28 @@ def cached_hierarchy(vertices: np.ndarray, faces: np.ndarray, topology_key: str,
     np.savez_compressed(tmp, **h.to_arrays())
     tmp.replace(path)
     return h
+
+
+def uniform_laplacian(faces: np.ndarray, n_vertices: int) -> tuple:
+    """Umbrella operator ``(L d)_i = d_i - mean_{j in N(i)} d_j`` as fixed-width gather arrays.
+
+    Returns
+    -------
+    index : (n, max_degree) int64, neighbours of each vertex (padded with the vertex itself)
+    weight : (n, max_degree) float64, 1 / degree for a neighbour, 0 for padding
+    """
+    f = np.asarray(faces, np.int64)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = np.unique(np.sort(np.concatenate([e, e[:, ::-1]]), axis=1), axis=0)
+    e = np.concatenate([e, e[:, ::-1]])
+    order = np.lexsort((e[:, 1], e[:, 0]))
+    e = e[order]
+    deg = np.bincount(e[:, 0], minlength=n_vertices)
+    width = max(int(deg.max()), 1)
+    index = np.repeat(np.arange(n_vertices)[:, None], width, axis=1)
+    weight = np.zeros((n_vertices, width))
+    starts = np.concatenate([[0], np.cumsum(deg)[:-1]])
+    slot = np.arange(len(e)) - starts[e[:, 0]]
+    index[e[:, 0], slot] = e[:, 1]
+    weight[e[:, 0], slot] = 1.0 / deg[e[:, 0]]
+    return index, weight

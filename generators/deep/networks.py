@@ -35,6 +35,10 @@ class NetConfig:
     latent_dim: int = 8
     mapping_hidden: int = 64
     n_domains: int = len(DOMAINS)
+    # exaggeration path: displacement += gain(style, content) * x, where x is the input's
+    # (normalised) deviation from the mean mesh; without it the instance-normalised content
+    # code cannot tell how far a face lies from the mean, so it cannot scale its change with it
+    input_gain: bool = True
 
     def as_dict(self) -> dict:
         d = asdict(self)
@@ -45,6 +49,7 @@ class NetConfig:
     def from_dict(cls, d: dict) -> "NetConfig":
         d = dict(d)
         d["channels"] = tuple(d["channels"])
+        d.setdefault("input_gain", False)  # models saved before the gain path existed
         return cls(**d)
 
 
@@ -150,6 +155,10 @@ class Generator(nn.Module):
         self.out = SpiralConv(ch[0], 3, spiral_length)
         with torch.no_grad():  # start close to the identity map (small displacements)
             self.out.linear.weight.mul_(OUT_INIT_GAIN)
+        if cfg.input_gain:
+            self.gain = SpiralConv(ch[0], 1, spiral_length)
+            with torch.no_grad():  # gain 0 at the start: the identity map, as before
+                self.gain.linear.weight.zero_()
 
     def forward(self, x: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
         depth = self.cfg.content_level
@@ -158,7 +167,10 @@ class Generator(nn.Module):
         for l in reversed(range(depth)):
             h = self.ops.up(h, l)
             h = F.leaky_relu(self.dec_norms[l](self.dec_convs[l](h, self.ops.spiral(l)), s), LEAK)
-        return x + self.out(h, self.ops.spiral(0))
+        out = x + self.out(h, self.ops.spiral(0))
+        if self.cfg.input_gain:
+            out = out + self.gain(h, self.ops.spiral(0)) * x
+        return out
 
 
 class _Trunk(nn.Module):

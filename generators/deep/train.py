@@ -11,7 +11,10 @@ Losses (weights in :class:`TrainConfig`):
 - style reconstruction ``|s - E_y(G(x, s))|``;
 - diversity ``-|G(x, s1) - G(x, s2)|`` (weight decays linearly to 0);
 - cycle ``|x - G(G(x, s), E_y(x))|`` (paper's L_cyc);
-- reconstruction ``|x - G(x, E_y(x))|`` (paper's L_r).
+- reconstruction ``|x - G(x, E_y(x))|`` (paper's L_r);
+- smoothness ``|L (G(x, s) - x)|`` with the umbrella Laplacian L of the work
+  mesh, on every translated mesh (not in the paper: without it the generator
+  fools the discriminator partly with small ripples).
 
 Coordinates are normalised (per-vertex mean, one global scale) before they
 reach the networks; the statistics are saved with the weights.  Everything
@@ -33,7 +36,7 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from caristudy_common.errors import BadInput
-from generators.deep.mesh_ops import cached_hierarchy
+from generators.deep.mesh_ops import Hierarchy, cached_hierarchy, uniform_laplacian
 from generators.deep.networks import DOMAINS, NetConfig, Networks
 from generators.deep.transfer import transfer_for
 
@@ -43,7 +46,7 @@ LOSS_CSV = "losses.csv"
 LOSS_PNG = "losses.png"
 INFO_NAME = "info.json"
 FORMAT_VERSION = 1
-LOSS_NAMES = ("d_real", "d_fake", "d_r1", "g_adv", "g_sty", "g_ds", "g_cyc", "g_rec")
+LOSS_NAMES = ("d_real", "d_fake", "d_r1", "g_adv", "g_sty", "g_ds", "g_cyc", "g_rec", "g_smooth")
 FACE, CARICATURE = DOMAINS.index("face"), DOMAINS.index("caricature")
 
 
@@ -66,6 +69,7 @@ class TrainConfig:
     lambda_cyc: float = 1.0
     lambda_rec: float = 1.0
     lambda_r1: float = 1.0
+    lambda_smooth: float = 0.0    # Laplacian of the generated displacement (0 = the paper's objective)
     checkpoint_every: int = 250
 
 
@@ -102,10 +106,11 @@ class Trainer:
     seed : int
     config : TrainConfig
     net_config : NetConfig
+    hierarchy : Hierarchy or None, default the cached one for this topology
     """
 
     def __init__(self, faces, caricatures, faces_topology, topology_key: str, *, seed: int = 0,
-                 config: TrainConfig = TrainConfig(), net_config: NetConfig = NetConfig()):
+                 config: TrainConfig = TrainConfig(), net_config: NetConfig = NetConfig(), hierarchy=None):
         faces = np.asarray(faces, np.float64)
         caricatures = np.asarray(caricatures, np.float64)
         if faces.ndim != 3 or caricatures.ndim != 3 or faces.shape[1:] != caricatures.shape[1:]:
@@ -119,9 +124,14 @@ class Trainer:
         self.transfer = transfer_for(faces_topology, self.n_vertices, topology_key)
         work = [self.transfer.down(faces), self.transfer.down(caricatures)]
         self.mean, self.scale = normalisation(np.concatenate(work))
-        self.hierarchy = cached_hierarchy(self.mean, self.transfer.work_faces,
-                                          f"{topology_key}-work{self.mean.shape[0]}")
+        # a checkpoint brings its own hierarchy (the cached one may have been rebuilt since)
+        self.hierarchy = hierarchy if hierarchy is not None else cached_hierarchy(
+            self.mean, self.transfer.work_faces, f"{topology_key}-work{self.mean.shape[0]}")
         self.data = [torch.as_tensor((w - self.mean) / self.scale, dtype=torch.float32) for w in work]
+        lap_index, lap_weight = uniform_laplacian(self.hierarchy.faces[0], self.hierarchy.sizes[0])
+        self.lap_index = torch.as_tensor(lap_index)
+        self.lap_weight = torch.as_tensor(lap_weight, dtype=torch.float32)
+        self.init_from = None     # warm start: where the initial weights came from
         set_determinism(self.seed)
         self.nets = Networks(self.hierarchy, net_config)
         self.ema = {name: copy.deepcopy(getattr(self.nets, name)).requires_grad_(False)
@@ -163,6 +173,12 @@ class Trainer:
         z2 = torch.randn(b, self.net_config.latent_dim, generator=g)
         return x, y_org, y_trg, ref, ref2, z, z2
 
+    def laplacian(self, d: torch.Tensor) -> torch.Tensor:
+        """Umbrella Laplacian of (b, k, 3) per-vertex vectors on the work mesh."""
+        idx = self.lap_index
+        g = d.index_select(1, idx.reshape(-1)).reshape(d.shape[0], idx.shape[0], idx.shape[1], 3)
+        return d - (g * self.lap_weight[None, :, :, None]).sum(dim=2)
+
     def step(self) -> dict:
         """One discriminator and one generator update; returns the losses."""
         c, n = self.config, self.nets
@@ -197,11 +213,14 @@ class Trainer:
         g_adv = F.softplus(-n.discriminator(fake, y_trg)).mean()
         g_sty = (s_trg - n.style_encoder(fake, y_trg)).abs().mean()
         g_ds = (fake - fake2).abs().mean()
-        g_cyc = (x - n.generator(fake, s_org)).abs().mean()
+        cyc = n.generator(fake, s_org)
+        g_cyc = (x - cyc).abs().mean()
         g_rec = (x - rec).abs().mean()
+        g_smooth = (self.laplacian(fake - x).abs().mean() + self.laplacian(fake2 - x).abs().mean()
+                    + self.laplacian(cyc - fake).abs().mean()) / 3
         lambda_ds = c.lambda_ds * max(0.0, 1.0 - self.iteration / max(c.iterations, 1))
         g_loss = (c.lambda_adv * g_adv + c.lambda_sty * g_sty - lambda_ds * g_ds
-                  + c.lambda_cyc * g_cyc + c.lambda_rec * g_rec)
+                  + c.lambda_cyc * g_cyc + c.lambda_rec * g_rec + c.lambda_smooth * g_smooth)
         for name in ("generator", "mapping", "style_encoder"):
             self.opt[name].zero_grad(set_to_none=True)
         self.opt["discriminator"].zero_grad(set_to_none=True)
@@ -210,7 +229,7 @@ class Trainer:
             self.opt[name].step()
         self._update_ema()
         self.iteration += 1
-        losses = dict(zip(LOSS_NAMES, (float(v.detach()) for v in (d_real, d_fake, d_r1, g_adv, g_sty, g_ds, g_cyc, g_rec))))
+        losses = dict(zip(LOSS_NAMES, (float(v.detach()) for v in (d_real, d_fake, d_r1, g_adv, g_sty, g_ds, g_cyc, g_rec, g_smooth))))
         self.log.append({"iteration": self.iteration, **losses})
         return losses
 
@@ -256,6 +275,7 @@ class Trainer:
             "scale": self.scale,
             "hierarchy": _tensor_dict(self.hierarchy.to_arrays()),
             "transfer": _tensor_dict(self.transfer.to_arrays()),
+            "init_from": json.dumps(self.init_from),
         }
 
     def save_checkpoint(self, out_dir) -> Path:
@@ -293,7 +313,8 @@ class Trainer:
         if iterations is not None:
             config = replace(config, iterations=int(iterations))
         self = cls(faces, caricatures, faces_topology, topology_key, seed=state["seed"],
-                   config=config, net_config=NetConfig.from_dict(state["net_config"]))
+                   config=config, net_config=NetConfig.from_dict(state["net_config"]),
+                   hierarchy=Hierarchy.from_arrays(_numpy_dict(state["hierarchy"])))
         self.nets.load_state_dict(state["nets"])
         for k, v in self.ema.items():
             v.load_state_dict(state["ema"][k])
@@ -304,7 +325,53 @@ class Trainer:
         self.iteration = int(state["iteration"])
         self.elapsed = float(state["elapsed"])
         self.cpu_seconds = float(state["cpu_seconds"])
-        self.log = [dict(zip(("iteration",) + LOSS_NAMES, row)) for row in state["log"]]
+        # checkpoints older than a loss column have NaN there
+        self.log = [{**dict.fromkeys(LOSS_NAMES, float("nan")), **dict(zip(("iteration",) + LOSS_NAMES, row))}
+                    for row in state["log"]]
+        self.init_from = json.loads(state.get("init_from", "null"))
+        return self
+
+    @classmethod
+    def warm_started(cls, source_dir, faces, caricatures, faces_topology, topology_key: str, *, seed: int = 0,
+                     config: TrainConfig = TrainConfig(), net_config: NetConfig = NetConfig()) -> "Trainer":
+        """A new run that starts from the weights of another run's checkpoint (fine-tuning).
+
+        Networks, moving averages and mesh hierarchy come from the source;
+        parameters the source lacks (the generator's gain head, added later)
+        start at gain 0, i.e. the source's behaviour.  Optimisers, random state,
+        iteration counter and log start afresh, under this run's config and seed.
+        """
+        path = Path(source_dir) / CHECKPOINT_NAME
+        if not path.is_file():
+            raise BadInput(f"{path}: no checkpoint to start from")
+        state = torch.load(path, weights_only=True)
+        if state.get("format_version") != FORMAT_VERSION or state["topology_key"] != topology_key:
+            raise BadInput(f"{path}: not a format-{FORMAT_VERSION} checkpoint of topology {topology_key}")
+        self = cls(faces, caricatures, faces_topology, topology_key, seed=seed, config=config,
+                   net_config=net_config, hierarchy=Hierarchy.from_arrays(_numpy_dict(state["hierarchy"])))
+        if not np.allclose(state["mean"].numpy(), self.mean) or not np.isclose(state["scale"], self.scale):
+            raise BadInput(f"{path}: was trained on other data (normalisation differs)")
+        src_cfg = NetConfig.from_dict(state["net_config"])
+        if replace(src_cfg, input_gain=self.net_config.input_gain) != self.net_config:
+            raise BadInput(f"{path}: network sizes {src_cfg} differ from {self.net_config}")
+
+        def load(module, sd, prefix=""):
+            missing, unexpected = module.load_state_dict(sd, strict=False)
+            extra = [k for k in missing if not k.startswith(prefix + "gain.")]
+            if extra or unexpected:
+                raise BadInput(f"{path}: weights do not fit ({extra + unexpected})")
+
+        load(self.nets, state["nets"], "generator.")
+        for k, v in self.ema.items():
+            load(v, state["ema"][k])
+        if self.net_config.input_gain and not src_cfg.input_gain:
+            for g in (self.nets.generator, self.ema["generator"]):  # start at gain 0 (source behaviour)
+                with torch.no_grad():
+                    g.gain.linear.weight.zero_()
+                    g.gain.linear.bias.zero_()
+        prior = json.loads(state.get("init_from", "null"))
+        self.init_from = {"checkpoint": str(path), "iterations": int(state["iteration"]),
+                          "seed": int(state["seed"]), "train_config": state["train_config"], "init_from": prior}
         return self
 
     @torch.no_grad()
@@ -334,7 +401,8 @@ class Trainer:
                 "n_vertices": self.n_vertices, "work_vertices": int(self.mean.shape[0]),
                 "hierarchy": list(self.hierarchy.sizes), "topology_key": self.topology_key,
                 "torch": torch.__version__, "threads": torch.get_num_threads(),
-                "train_config": asdict(self.config), "net_config": self.net_config.as_dict()}
+                "train_config": asdict(self.config), "net_config": self.net_config.as_dict(),
+                "init_from": self.init_from}
         (out / INFO_NAME).write_text(json.dumps(info, indent=2) + "\n")
         return path
 
@@ -361,7 +429,7 @@ def plot_losses(log: list, path) -> None:
     window = max(1, min(50, len(log) // 20))
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, names, title in ((axes[0], ("d_real", "d_fake", "g_adv", "d_r1"), "adversarial"),
-                             (axes[1], ("g_cyc", "g_rec", "g_sty", "g_ds"), "cycle / reconstruction / style")):
+                             (axes[1], ("g_cyc", "g_rec", "g_sty", "g_ds", "g_smooth"), "cycle / reconstruction / style")):
         for name in names:
             v = np.array([r[name] for r in log])
             smooth = np.convolve(v, np.ones(window) / window, mode="valid")

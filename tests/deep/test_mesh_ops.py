@@ -121,3 +121,21 @@ def test_subdivision_transfer_is_exact_on_builtin_faces(model):
     # an unknown topology works on its own vertices
     other = transfer_for(fs.faces[:-1], fs.n_vertices, "other")
     assert other.subdivision is None and np.array_equal(other.down(fine), fine)
+
+
+def test_uniform_laplacian_is_the_umbrella_operator(model):
+    import scipy.sparse as sp
+
+    from generators.deep.mesh_ops import uniform_laplacian
+
+    faces, n = model.coarse_faces, len(model.template)
+    idx, w = uniform_laplacian(faces, n)
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    adj = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    adj = ((adj + adj.T) > 0).astype(float)
+    lap = sp.identity(n) - sp.diags(1 / np.asarray(adj.sum(1)).ravel()) @ adj
+    d = np.random.default_rng(0).normal(size=(n, 3))
+    assert np.allclose(d - (d[idx] * w[:, :, None]).sum(1), lap @ d)
+    assert np.allclose(w.sum(1), 1.0)
+    # constant and linear fields have no Laplacian on a flat patch; the operator kills constants
+    assert np.allclose((np.ones((n, 3))[idx] * w[:, :, None]).sum(1), 1.0)

@@ -7,6 +7,7 @@ import torch
 from click.testing import CliRunner
 
 from caristudy.commands.deep import deep
+from caristudy_common.errors import BadInput
 from generators.deep.train import CHECKPOINT_NAME, LOSS_CSV, LOSS_PNG, MODEL_NAME, TrainConfig, Trainer
 from generators.faces import default_face_set, write_mesh
 
@@ -124,3 +125,42 @@ def test_cli_trains_from_folders_and_resumes(tmp_path):
     assert cfg["lambda_cyc"] == 2.5 and cfg["cross_domain"] is False
     bad = runner.invoke(deep, args + ["--config", "lambda_nothing=1"])
     assert bad.exit_code != 0 and "lambda_nothing" in str(bad.exception)
+
+
+def test_warm_start_adds_the_gain_head_and_keeps_the_source_behaviour(data, tmp_path):
+    from generators.deep.networks import NetConfig
+
+    src = Trainer(*data, seed=1, config=TrainConfig(iterations=2, batch_size=4),
+                  net_config=NetConfig(input_gain=False))
+    src.train(out_dir=tmp_path / "src", progress=False)
+    warm = Trainer.warm_started(tmp_path / "src", *data, seed=2,
+                                config=TrainConfig(iterations=3, batch_size=4, lambda_smooth=5.0))
+    assert warm.net_config.input_gain and warm.iteration == 0 and warm.log == []
+    assert warm.init_from["iterations"] == 2 and warm.init_from["seed"] == 1
+    x = warm.data[0][:3]
+    s = torch.randn(3, warm.net_config.style_dim, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        assert torch.allclose(warm.ema["generator"](x, s), src.ema["generator"](x, s), atol=1e-6)
+        assert torch.allclose(warm.nets.generator(x, s), src.nets.generator(x, s), atol=1e-6)
+    warm.train(out_dir=tmp_path / "warm", progress=False)
+    assert np.isfinite(warm.log[-1]["g_smooth"])
+    info = json.loads((tmp_path / "warm" / "info.json").read_text())
+    assert info["init_from"]["iterations"] == 2 and info["train_config"]["lambda_smooth"] == 5.0
+    # the warm-started run resumes like any other
+    again = Trainer.resume(tmp_path / "warm", *data)
+    assert _same(_state(again), _state(warm)) and again.init_from == warm.init_from
+    with pytest.raises(BadInput, match="no checkpoint"):
+        Trainer.warm_started(tmp_path / "nowhere", *data)
+
+
+def test_smoothness_term_removes_ripples_from_the_displacement(data):
+    # a generator whose output layer is scaled up makes rough displacements; the
+    # Laplacian term (alone, large) must make them smoother within a few steps
+    trainer = Trainer(*data, seed=0, config=TrainConfig(
+        iterations=15, batch_size=4, lambda_adv=0.0, lambda_sty=0.0, lambda_ds=0.0, lambda_cyc=0.0,
+        lambda_rec=0.0, lambda_smooth=1.0))
+    with torch.no_grad():
+        trainer.nets.generator.out.linear.weight.mul_(30.0)
+    trainer.train(progress=False)
+    first, last = trainer.log[0]["g_smooth"], trainer.log[-1]["g_smooth"]
+    assert last < 0.5 * first, (first, last)
