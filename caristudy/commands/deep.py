@@ -143,11 +143,15 @@ def train(out_dir, iterations, seed, faces_dir, caricatures_dir, resume, batch_s
 @click.option("--n", "n_faces", default=40, show_default=True, type=click.IntRange(2))
 @click.option("--seed", default=1234, show_default=True, type=int,
               help="seed of the held-out identities (the built-in population uses seed 1)")
-def evaluate(model_dir, n_faces, seed):
-    """Domain and identity figures for held-out built-in identities (JSON)."""
+@click.option("--smoothing", default=0.0, show_default=True, type=click.FloatRange(0, 20),
+              help="displacement smoothing (the method's `smoothing` parameter)")
+@click.option("--pairs", default=100, show_default=True, type=click.IntRange(1, 1000),
+              help="caricature-source pairs of the built-in set to measure its displacement on")
+def evaluate(model_dir, n_faces, seed, smoothing, pairs):
+    """Domain, identity and displacement figures for held-out built-in identities (JSON)."""
     import numpy as np
 
-    from generators.deep.evaluate import DomainClassifier, summary
+    from generators.deep.evaluate import DomainClassifier, caricature_pairs, displacements_mm, roughness, summary
     from generators.deep.model import load_model
     from generators.faces import default_face_set, load_face_model
     from generators.faces.sampling import identity_vertices, sample_identities
@@ -161,10 +165,18 @@ def evaluate(model_dir, n_faces, seed):
     out = {}
     for source in ("dataset", "latent"):
         start = time.perf_counter()
-        outputs = np.stack([model.translate(v, model.sample_style(seed + i, source=source))
+        outputs = np.stack([model.translate(v, model.sample_style(seed + i, source=source), smoothing=smoothing)
                             for i, v in enumerate(inputs)])
+        ms = 1000 * (time.perf_counter() - start) / n_faces
         out[source] = summary(clf, inputs, outputs)
-        out[source]["ms_per_face"] = 1000 * (time.perf_counter() - start) / n_faces
+        out[source]["median_roughness"] = float(np.median(roughness(outputs - inputs, model.transfer,
+                                                                    model.transfer.work_faces)))
+        out[source]["ms_per_face"] = ms
+    sources, cars = caricature_pairs(pairs)
+    out["caricature_set"] = {"pairs": pairs,
+                             "median_displacement_mm": float(np.median(displacements_mm(sources, cars))),
+                             "median_roughness": float(np.median(roughness(cars - sources, model.transfer,
+                                                                           model.transfer.work_faces)))}
     click.echo(json.dumps(out, indent=2))
 
 

@@ -14,7 +14,11 @@ Losses (weights in :class:`TrainConfig`):
 - reconstruction ``|x - G(x, E_y(x))|`` (paper's L_r);
 - smoothness ``|L (G(x, s) - x)|`` with the umbrella Laplacian L of the work
   mesh, on every translated mesh (not in the paper: without it the generator
-  fools the discriminator partly with small ripples).
+  fools the discriminator partly with small ripples);
+- spread ``|mean_b r(G(x, s)) - R_y|`` per target domain y, where r is a mesh's
+  RMS distance from the face domain's mean and R_y its average over domain y's
+  training meshes (not in the paper: a moment-matching term; without it the
+  translations stay much closer to the face domain than the caricatures lie).
 
 Coordinates are normalised (per-vertex mean, one global scale) before they
 reach the networks; the statistics are saved with the weights.  Everything
@@ -46,7 +50,7 @@ LOSS_CSV = "losses.csv"
 LOSS_PNG = "losses.png"
 INFO_NAME = "info.json"
 FORMAT_VERSION = 1
-LOSS_NAMES = ("d_real", "d_fake", "d_r1", "g_adv", "g_sty", "g_ds", "g_cyc", "g_rec", "g_smooth")
+LOSS_NAMES = ("d_real", "d_fake", "d_r1", "g_adv", "g_sty", "g_ds", "g_cyc", "g_rec", "g_smooth", "g_spread")
 FACE, CARICATURE = DOMAINS.index("face"), DOMAINS.index("caricature")
 
 
@@ -70,6 +74,7 @@ class TrainConfig:
     lambda_rec: float = 1.0
     lambda_r1: float = 1.0
     lambda_smooth: float = 0.0    # Laplacian of the generated displacement (0 = the paper's objective)
+    lambda_spread: float = 0.0    # distance-from-the-face-mean moment matching (0 = the paper's objective)
     checkpoint_every: int = 250
 
 
@@ -132,6 +137,8 @@ class Trainer:
         self.lap_index = torch.as_tensor(lap_index)
         self.lap_weight = torch.as_tensor(lap_weight, dtype=torch.float32)
         self.init_from = None     # warm start: where the initial weights came from
+        self.face_centre = self.data[FACE].mean(dim=0)
+        self.spread = torch.stack([self._radius(d).mean() for d in self.data])   # R_y per domain
         set_determinism(self.seed)
         self.nets = Networks(self.hierarchy, net_config)
         self.ema = {name: copy.deepcopy(getattr(self.nets, name)).requires_grad_(False)
@@ -179,6 +186,19 @@ class Trainer:
         g = d.index_select(1, idx.reshape(-1)).reshape(d.shape[0], idx.shape[0], idx.shape[1], 3)
         return d - (g * self.lap_weight[None, :, :, None]).sum(dim=2)
 
+    def _radius(self, m: torch.Tensor) -> torch.Tensor:
+        """(b,) RMS distance of (b, k, 3) normalised meshes from the face domain's mean."""
+        return (m - self.face_centre).pow(2).sum(-1).mean(-1).clamp_min(1e-12).sqrt()
+
+    def _spread_loss(self, fake: torch.Tensor, y_trg: torch.Tensor) -> torch.Tensor:
+        r = self._radius(fake)
+        total = fake.new_zeros(())
+        for d in (0, 1):
+            sel = y_trg == d
+            if bool(sel.any()):
+                total = total + (r[sel].mean() - self.spread[d]).abs()
+        return total
+
     def step(self) -> dict:
         """One discriminator and one generator update; returns the losses."""
         c, n = self.config, self.nets
@@ -218,9 +238,11 @@ class Trainer:
         g_rec = (x - rec).abs().mean()
         g_smooth = (self.laplacian(fake - x).abs().mean() + self.laplacian(fake2 - x).abs().mean()
                     + self.laplacian(cyc - fake).abs().mean()) / 3
+        g_spread = (self._spread_loss(fake, y_trg) + self._spread_loss(fake2, y_trg)) / 2
         lambda_ds = c.lambda_ds * max(0.0, 1.0 - self.iteration / max(c.iterations, 1))
         g_loss = (c.lambda_adv * g_adv + c.lambda_sty * g_sty - lambda_ds * g_ds
-                  + c.lambda_cyc * g_cyc + c.lambda_rec * g_rec + c.lambda_smooth * g_smooth)
+                  + c.lambda_cyc * g_cyc + c.lambda_rec * g_rec + c.lambda_smooth * g_smooth
+                  + c.lambda_spread * g_spread)
         for name in ("generator", "mapping", "style_encoder"):
             self.opt[name].zero_grad(set_to_none=True)
         self.opt["discriminator"].zero_grad(set_to_none=True)
@@ -229,7 +251,7 @@ class Trainer:
             self.opt[name].step()
         self._update_ema()
         self.iteration += 1
-        losses = dict(zip(LOSS_NAMES, (float(v.detach()) for v in (d_real, d_fake, d_r1, g_adv, g_sty, g_ds, g_cyc, g_rec, g_smooth))))
+        losses = dict(zip(LOSS_NAMES, (float(v.detach()) for v in (d_real, d_fake, d_r1, g_adv, g_sty, g_ds, g_cyc, g_rec, g_smooth, g_spread))))
         self.log.append({"iteration": self.iteration, **losses})
         return losses
 
@@ -429,7 +451,7 @@ def plot_losses(log: list, path) -> None:
     window = max(1, min(50, len(log) // 20))
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, names, title in ((axes[0], ("d_real", "d_fake", "g_adv", "d_r1"), "adversarial"),
-                             (axes[1], ("g_cyc", "g_rec", "g_sty", "g_ds", "g_smooth"), "cycle / reconstruction / style")):
+                             (axes[1], ("g_cyc", "g_rec", "g_sty", "g_ds", "g_smooth", "g_spread"), "cycle / reconstruction / style")):
         for name in names:
             v = np.array([r[name] for r in log])
             smooth = np.convolve(v, np.ones(window) / window, mode="valid")

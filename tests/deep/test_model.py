@@ -95,22 +95,35 @@ def test_output_keeps_topology_and_is_deterministic(model, face_set, held_out):
     assert np.allclose(half, (v + out) / 2, atol=1e-9)
 
 
-def test_smoothing_removes_bumps_and_keeps_the_large_scale_change(face_set, held_out, classifier):
-    from generators.quality import quality_flags
+def test_outputs_exaggerate_like_the_caricature_set_without_ripples(model, face_set, held_out, classifier):
+    """Issue #16 item 3: the raw output (no smoothing) moves as far from its input as the
+    stand-in caricatures lie from their sources, and is no rougher than they are."""
+    from generators.deep.evaluate import caricature_pairs, displacements_mm, roughness
 
+    sources, cars = caricature_pairs(100)
+    outputs = np.stack([caricaturize(v, face_set=face_set, seed=i) for i, v in enumerate(held_out)])
+    disp, car_disp = displacements_mm(held_out, outputs), displacements_mm(sources, cars)
+    # measured on the committed model: see docs/deep.md (Measured)
+    assert np.median(disp) >= 0.8 * np.median(car_disp), (np.median(disp), np.median(car_disp))
+    s = summary(classifier, held_out, outputs)
+    assert s["outputs_caricature_fraction"] >= 0.9, s
+    assert s["identity_kept_fraction"] == 1.0, s
+    rough = roughness(outputs - held_out, model.transfer, model.transfer.work_faces)
+    car_rough = roughness(cars - sources, model.transfer, model.transfer.work_faces)
+    assert np.median(rough) <= np.median(car_rough), (np.median(rough), np.median(car_rough))
+
+
+def test_smoothing_keeps_the_large_scale_change(face_set, held_out, classifier):
     raw = np.stack([caricaturize(v, face_set=face_set, seed=i) for i, v in enumerate(held_out[:8])])
     smooth = np.stack([caricaturize(v, face_set=face_set, seed=i, smoothing=1.0)
                        for i, v in enumerate(held_out[:8])])
-    flips = [np.mean([quality_flags(v, o, face_set)["flipped_triangles"] for v, o in zip(held_out[:8], out)])
-             for out in (raw, smooth)]
-    assert flips[1] < 0.5 * flips[0], flips              # measured: 73 -> 15 per face
     s = summary(classifier, held_out[:8], smooth)
-    assert s["outputs_mean_decision"] > s["inputs_mean_decision"] + 0.8, s   # measured: +1.4
+    assert s["outputs_mean_decision"] > s["inputs_mean_decision"] + 0.8, s
     assert s["identity_kept_fraction"] == 1.0, s
-    # the displacement keeps most of its size
+    # the raw displacement is already smooth: smoothing keeps most of it
     d_raw = np.sqrt(((raw - held_out[:8]) ** 2).sum(-1).mean(-1))
     d_smooth = np.sqrt(((smooth - held_out[:8]) ** 2).sum(-1).mean(-1))
-    assert (d_smooth > 0.6 * d_raw).all() and (d_smooth < d_raw).all()
+    assert (d_smooth > 0.75 * d_raw).all() and (d_smooth < d_raw).all()
 
 
 def test_rigid_motion_of_the_input_moves_the_output_alike(face_set, held_out):
@@ -205,3 +218,12 @@ def test_sheet_command_renders_identities_by_styles(tmp_path):
         assert (np.abs(cell.astype(int) - cell[0, 0].astype(int)).sum(-1) > 30).mean() > 0.1
     bad = CliRunner().invoke(deep, ["sheet", "--out", str(out), "--styles", "a,b"])
     assert bad.exit_code != 0 and "--styles" in str(bad.exception)
+
+
+def test_caricature_pairs_redraw_the_built_in_set(face_set):
+    from generators.deep.evaluate import caricature_pairs, displacements_mm
+
+    sources, cars = caricature_pairs(4)
+    assert np.abs(cars - face_set.caricatures.vertices[:4]).max() < 1e-12
+    d = displacements_mm(sources, cars)
+    assert d.shape == (4,) and (d > 0.5).all() and (d < 20).all()

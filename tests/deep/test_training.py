@@ -164,3 +164,34 @@ def test_smoothness_term_removes_ripples_from_the_displacement(data):
     trainer.train(progress=False)
     first, last = trainer.log[0]["g_smooth"], trainer.log[-1]["g_smooth"]
     assert last < 0.5 * first, (first, last)
+
+
+def test_cli_fine_tunes_from_another_model_folder(tmp_path):
+    fs = default_face_set()
+    for kind, meshes in (("faces", fs.vertices[:4]), ("caricatures", fs.caricatures.vertices[:4])):
+        for i, v in enumerate(meshes):
+            write_mesh(tmp_path / kind / f"{kind}{i}.ply", v, fs.faces)
+    base = ["train", "--faces", str(tmp_path / "faces"), "--caricatures", str(tmp_path / "caricatures"),
+            "--batch-size", "2", "--threads", "1", "--iterations", "1"]
+    runner = CliRunner()
+    assert runner.invoke(deep, base + ["--out", str(tmp_path / "a")]).exit_code == 0
+    result = runner.invoke(deep, base + ["--out", str(tmp_path / "b"), "--init-from", str(tmp_path / "a"),
+                                         "--config", "lambda_spread=2"])
+    assert result.exit_code == 0, result.output
+    info = json.loads((tmp_path / "b" / "info.json").read_text())
+    assert info["init_from"]["iterations"] == 1 and info["train_config"]["lambda_spread"] == 2.0
+    same = runner.invoke(deep, base + ["--out", str(tmp_path / "c"), "--init-from", str(tmp_path / "c")])
+    assert same.exit_code != 0
+
+
+def test_spread_term_measures_the_distance_gap_to_the_target_domain(data):
+    trainer = Trainer(*data, seed=0, config=TrainConfig(
+        iterations=10, batch_size=4, lambda_spread=1.0))
+    faces, cars = trainer.data
+    car, face = torch.ones(len(faces), dtype=torch.long), torch.zeros(len(cars), dtype=torch.long)
+    assert trainer.spread[1] > trainer.spread[0]   # caricatures lie farther from the face mean
+    # each domain matches its own spread; faces pushed outward from the face mean come nearer
+    assert float(trainer._spread_loss(cars, car)) < 1e-5 and float(trainer._spread_loss(faces, face)) < 1e-5
+    centre = trainer.face_centre
+    gaps = [float(trainer._spread_loss(centre + k * (faces - centre), car)) for k in (1.0, 1.2, 1.4)]
+    assert gaps[0] > gaps[1] > gaps[2], gaps
