@@ -35,7 +35,7 @@ TARGET_RATIO = 0.8
 TARGET_CARICATURE = 0.9
 
 
-def exaggeration(face_set, n_identities, n_pairs, smoothing):
+def exaggeration(face_set, n_identities, n_pairs, smoothings):
     import numpy as np
 
     from generators.deep.evaluate import (DomainClassifier, caricature_pairs, displacements_mm,
@@ -48,10 +48,20 @@ def exaggeration(face_set, n_identities, n_pairs, smoothing):
     sources, cars = caricature_pairs(n_pairs)
     car_disp = displacements_mm(sources, cars)
     inputs = identity_vertices(sample_identities(load_face_model(), n_identities, 1234), load_face_model())
+    clf = DomainClassifier.fit(face_set.vertices, face_set.caricatures.vertices)
+    for smoothing in smoothings:
+        _exaggeration_row(face_set, model, clf, inputs, sources, cars, car_disp, smoothing)
+
+
+def _exaggeration_row(face_set, model, clf, inputs, sources, cars, car_disp, smoothing):
+    import numpy as np
+
+    from generators.deep.evaluate import displacements_mm, identity_kept, roughness
+
+    n_identities, n_pairs = len(inputs), len(cars)
     outputs = np.stack([caricaturize(v, face_set=face_set, seed=1234 + i, smoothing=smoothing)
                         for i, v in enumerate(inputs)])
     disp = displacements_mm(inputs, outputs)
-    clf = DomainClassifier.fit(face_set.vertices, face_set.caricatures.vertices)
     frac = float((clf.decision(outputs) > 0).mean())
     kept = float(identity_kept(inputs, outputs).mean())
     work_faces = model.transfer.work_faces
@@ -96,8 +106,7 @@ def main():
     args = ap.parse_args()
     torch.set_num_threads(1)
     fs = default_face_set()
-    for smoothing in (0.0, 1.0):
-        exaggeration(fs, args.identities, args.pairs, smoothing)
+    exaggeration(fs, args.identities, args.pairs, (0.0, 1.0))
     _, faces, _ = study_faces()
     ref = fs.caricatures.vertices[0]
     # inference always runs on one torch thread (generators.deep.model.INFERENCE_THREADS)

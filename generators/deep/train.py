@@ -73,8 +73,8 @@ class TrainConfig:
     lambda_cyc: float = 1.0
     lambda_rec: float = 1.0
     lambda_r1: float = 1.0
-    lambda_smooth: float = 0.0    # Laplacian of the generated displacement (0 = the paper's objective)
-    lambda_spread: float = 0.0    # distance-from-the-face-mean moment matching (0 = the paper's objective)
+    lambda_smooth: float = 10.0   # Laplacian of the generated displacement (0 = the paper's objective)
+    lambda_spread: float = 5.0    # distance-from-the-face-mean moment matching (0 = the paper's objective)
     checkpoint_every: int = 250
 
 

@@ -158,7 +158,7 @@ def test_smoothness_term_removes_ripples_from_the_displacement(data):
     # Laplacian term (alone, large) must make them smoother within a few steps
     trainer = Trainer(*data, seed=0, config=TrainConfig(
         iterations=15, batch_size=4, lambda_adv=0.0, lambda_sty=0.0, lambda_ds=0.0, lambda_cyc=0.0,
-        lambda_rec=0.0, lambda_smooth=1.0))
+        lambda_rec=0.0, lambda_smooth=1.0, lambda_spread=0.0))
     with torch.no_grad():
         trainer.nets.generator.out.linear.weight.mul_(30.0)
     trainer.train(progress=False)
