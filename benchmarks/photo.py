@@ -9,9 +9,17 @@ of the whole, against the 0.5 s target (3D-CariNet: 0.23 s on a GPU).
     python benchmarks/photo.py [--runs 20] [--method edfm]
 """
 import argparse
+import pathlib
+import sys
 import time
 
 import numpy as np
+
+# run as a script, this folder comes first on sys.path, where benchmarks/generators.py
+# would shadow the generators package
+_HERE = pathlib.Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if pathlib.Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
 
 TARGET_S = 0.5
 
@@ -58,7 +66,19 @@ def main(argv=None):
     print(f"photo -> textured caricature, median of {args.runs} runs (astronaut, 512 x 512 px):")
     for name, times in stages.items():
         print(f"  {name:>10}: {np.median(times):.3f} s   (min {np.min(times):.3f}, max {np.max(times):.3f})")
-    total = float(np.median(stages["total"]))
+    # the whole public call, as a user makes it: face_from_photo (landmarks, fit with the
+    # calibrated shape regressor, texture, style) and the caricature
+    from generators.photo import face_from_photo
+
+    whole = []
+    for _ in range(args.runs):
+        t0 = time.perf_counter()
+        face = face_from_photo(image, texture_style="orange", face_set=face_set)
+        caricaturize(args.method, face.vertices, face_set=face_set)
+        whole.append(time.perf_counter() - t0)
+    print(f"  face_from_photo + {args.method} (one call each): median {np.median(whole):.3f} s "
+          f"(min {np.min(whole):.3f}, max {np.max(whole):.3f})")
+    total = max(float(np.median(stages["total"])), float(np.median(whole)))
     print(f"target < {TARGET_S} s: {'met' if total < TARGET_S else 'NOT met'} ({total:.3f} s); "
           f"reprojection error {fit.reprojection_error_px:.2f} px, {fit.iterations} iterations")
 

@@ -9,6 +9,7 @@ for ``[build].methods``, since those are the images the study needs.
 identities = 12            # built-in study identities (4 female, 8 male)
 seed = 0                   # identity sampling seed; stochastic methods get seed + identity index
 # faces = "my_faces"       # a folder of OBJ/PLY meshes (one topology) instead of the built-in ones
+# register = true          # scans of any topology/unit: fit the built-in template to each first
 # population = "pop"       # face set the generators use (default: built-in, or `faces` if its topology differs)
 # caricatures = "cars"     # caricature set for geo1/geo2/deep (same topology as the population)
 methods = ["edfm", "sela", "geo1", "geo2", "deep"]   # "original" is always rendered
@@ -17,6 +18,8 @@ yaw = 30.0                 # degrees about the vertical axis (paper section 5.2)
 supersample = 1            # extra supersampling on top of the 4x MSAA
 background = [0.94, 0.94, 0.94]
 style = "shaded"           # or "sketch": Obaid et al.'s moment-based strokes (stimuli/strokes.py)
+albedo = "textured"        # per-identity textured masks (the paper's); "flat" = one skin colour
+eyes = false               # true: eyeballs behind the openings (beyond the paper, see docs/stimuli.md)
 
 [build.cartoon]            # paper section 3; `cartoon = false` turns it off
 blur = 0.012               # albedo blur sigma / bounding-box diagonal (textured or coloured meshes)
@@ -41,7 +44,8 @@ DEFAULT_IDENTITIES = 12
 MAX_IDENTITIES = 1000
 DEFAULT_METHODS = CONTRACT_METHODS
 BUILD_KEYS = {"identities", "seed", "faces", "population", "caricatures", "methods", "size", "yaw",
-              "supersample", "background", "skin", "cartoon", "params", "style"}
+              "supersample", "background", "skin", "cartoon", "params", "style", "albedo", "eyes",
+              "register"}
 CARTOON_KEYS = {"blur", "contrast"}
 
 
@@ -52,6 +56,8 @@ class BuildConfig:
     identities : int, number of identities (built-in ones, or the first of ``faces``)
     seed : int, identity sampling seed; a stochastic method gets ``seed + identity index``
     faces, population, caricatures : Path or None, user folders (see the module docstring)
+    register : bool, register ``faces`` (scans of any topology and unit) to the built-in
+        topology first, so every method applies (``caristudy faces register``)
     methods : tuple of method ids (without ``original``, which is always built)
     params : {method: {name: value}} given per method
     render : RenderSettings
@@ -63,6 +69,7 @@ class BuildConfig:
     faces: Path | None = None
     population: Path | None = None
     caricatures: Path | None = None
+    register: bool = False
     methods: tuple = DEFAULT_METHODS
     params: dict = field(default_factory=dict)
     render: RenderSettings = field(default_factory=RenderSettings)
@@ -154,8 +161,13 @@ def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=No
         background=tuple(typed_value(build, "background", list, where, list(defaults.background))),
         skin=tuple(typed_value(build, "skin", list, where, list(defaults.skin))),
         cartoon=cartoon,
-        style=typed_value(build, "style", str, where, defaults.style))
+        style=typed_value(build, "style", str, where, defaults.style),
+        albedo=typed_value(build, "albedo", str, where, defaults.albedo),
+        eyes=typed_value(build, "eyes", bool, where, defaults.eyes))
+    register = typed_value(build, "register", bool, where, False)
+    if register and faces is None:
+        raise BadInput(f"{where}: register = true needs faces = \"DIR\" (the scans to register)")
     return BuildConfig(identities=n, seed=typed_value(build, "seed", int, where, 0), faces=faces,
                        population=folder("population"), caricatures=folder("caricatures"),
-                       methods=methods, params={m: dict(v) for m, v in params.items()},
+                       register=register, methods=methods, params={m: dict(v) for m, v in params.items()},
                        render=render, source=where)

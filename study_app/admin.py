@@ -1,16 +1,19 @@
-"""Admin pages: progress, participants, stimulus preview, downloads.
+"""Admin pages: progress, participants, flagged stimuli, stimulus preview, downloads.
 
 Behind one password (a werkzeug scrypt hash, set with ``caristudy admin
 set-password`` or ``CARISTUDY_ADMIN_PASSWORD[_HASH]``; there is no default).
-Failed logins are rate-limited per client address in the database (shared by
-all server processes); every form carries a CSRF token; the session cookie is
-HttpOnly, SameSite=Strict and Secure (unless the server runs on loopback
-without TLS).
+Failed logins are counted per client address in the database (shared by
+all server processes) and slowed by a back-off; every form carries a CSRF
+token; the session cookie is HttpOnly, SameSite=Strict and Secure (unless
+the server is started with --insecure-cookies) and is valid only for the
+current session generation and password (logout and a new password end
+every session).
 """
 from __future__ import annotations
 
+import hashlib
 import hmac
-import io
+import math
 import secrets
 from datetime import timedelta
 from functools import wraps
@@ -22,13 +25,16 @@ from sqlalchemy import delete, func, insert, select, update
 from werkzeug.security import check_password_hash
 
 from .constants import (COMPLETED, DROPPED_AFTER_S, EXCLUDED, IN_PROGRESS, LIKERT,
-                        LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, METHODS, RANKING, REFERENCE,
+                        LOGIN_BACKOFF_BASE_S, LOGIN_BACKOFF_MAX_S, LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, METHODS,
+                        RANKING, REFERENCE,
                         STATUSES)
 from .db import read_transaction, write_transaction
-from .export import TABLES, load_tables
-from .models import (answers, likert_values, login_failures, participants, rank_values,
-                     trial_items, trials)
-from .service import utcnow
+from .export import TABLES, load_tables, to_csv
+from .models import (answers, likert_values, login_failures, participant_tokens, participants,
+                     rank_values, trial_items, trials)
+from .settings import GENERATION_SETTING, get_setting, revoke_admin_sessions
+from .participant import send_image
+from .protocol import utcnow
 
 bp = Blueprint("admin", __name__, url_prefix="/admin")
 SESSION_HOURS = 8
@@ -53,7 +59,8 @@ def _inject():
 def _check_csrf():
     if request.method == "POST":
         sent = request.form.get("csrf", "")
-        if not sent or not hmac.compare_digest(sent, session.get("csrf", "")):
+        # bytes: compare_digest refuses str with non-ASCII characters (TypeError)
+        if not sent or not hmac.compare_digest(sent.encode(), session.get("csrf", "").encode()):
             abort(400, "The form has expired or did not come from this site (CSRF check). "
                        "Reload the page and try again.")
 
@@ -63,7 +70,10 @@ def login_required(view):
     def wrapper(*args, **kwargs):
         at = session.get("admin_at")
         if not session.get("admin") or at is None or (
-                utcnow().timestamp() - at > SESSION_HOURS * 3600):
+                utcnow().timestamp() - at > SESSION_HOURS * 3600) or (
+                session.get("admin_gen") != session_generation(_state().db,
+                                                               _state().admin_hash())):
+            session.clear()
             return redirect(url_for("admin.login", next=request.path))
         return view(*args, **kwargs)
     return wrapper
@@ -76,51 +86,84 @@ def _study_or_404(slug):
     return study
 
 
+def _reserve_attempt(db, address: str) -> float:
+    """Count this login attempt as a failure until it succeeds, in one write
+    transaction with the check (so parallel attempts cannot all pass), after
+    pruning the address's old rows.  Returns 0, or the seconds to wait
+    (nothing is recorded then)."""
+    now = utcnow()
+    f = login_failures.c
+    with write_transaction(db) as conn:
+        conn.execute(delete(login_failures).where(
+            f.address == address, f.at < now - timedelta(seconds=LOGIN_WINDOW_S)))
+        failures, last = conn.execute(select(func.count(), func.max(f.at))
+                                      .where(f.address == address)).one()
+        if failures >= LOGIN_MAX_FAILURES:
+            backoff = min(LOGIN_BACKOFF_BASE_S * 2.0 ** (failures - LOGIN_MAX_FAILURES),
+                          LOGIN_BACKOFF_MAX_S)
+            wait = backoff - (now - last).total_seconds()
+            if wait > 0:
+                return wait
+        conn.execute(insert(login_failures).values(address=address, at=now))
+        if secrets.randbelow(100) == 0:  # other addresses' old rows, now and then
+            conn.execute(delete(login_failures).where(
+                f.at < now - timedelta(seconds=LOGIN_WINDOW_S)))
+    return 0.0
+
+
 @bp.route("/login", methods=["GET", "POST"])
 def login():
     hashed = _state().admin_hash()
     error = None
     status = 200
+    headers = {}
     if request.method == "POST":
-        engine = _state().engine
+        db = _state().db
         address = (request.remote_addr or "?")[:64]
-        since = utcnow() - timedelta(seconds=LOGIN_WINDOW_S)
-        with read_transaction(engine) as conn:
-            failures = conn.execute(select(func.count()).select_from(login_failures).where(
-                login_failures.c.address == address, login_failures.c.at >= since)).scalar_one()
-        if failures >= LOGIN_MAX_FAILURES:
+        wait = _reserve_attempt(db, address)
+        if wait:
+            seconds = max(1, math.ceil(wait))
             error = (f"Too many failed logins from this address; try again in "
-                     f"{LOGIN_WINDOW_S // 60} minutes.")
-            status = 429
+                     f"{seconds} seconds.")
+            status, headers = 429, {"Retry-After": str(seconds)}
         elif hashed and check_password_hash(hashed, request.form.get("password", "")):
             nxt = request.args.get("next") or ""
             session.clear()
             session["admin"] = True
             session["admin_at"] = utcnow().timestamp()
+            session["admin_gen"] = session_generation(db, hashed)
             csrf_token()
-            with write_transaction(engine) as conn:
+            with write_transaction(db) as conn:
                 conn.execute(delete(login_failures).where(login_failures.c.address == address))
             # only local paths, never an open redirect
             return redirect(nxt if nxt.startswith("/admin") else url_for("admin.dashboard"))
         else:
-            with write_transaction(engine) as conn:
-                conn.execute(insert(login_failures).values(address=address, at=utcnow()))
             error = "Wrong password." if hashed else "No admin password is set."
             status = 401
-    return render_template("admin/login.html", error=error, no_password=not hashed), status
+    return render_template("admin/login.html", error=error, no_password=not hashed), status, headers
+
+
+def session_generation(db, hashed: str | None) -> str:
+    """What an admin session must match to stay valid: the generation counter
+    kept in the database (logout bumps it) and the password hash (a new
+    password ends every session).  Stateless cookies alone survive both."""
+    gen = get_setting(db, GENERATION_SETTING) or "0"
+    return f"{gen}:{hashlib.sha256((hashed or '').encode()).hexdigest()[:16]}"
 
 
 @bp.post("/logout")
 def logout():
+    if session.get("admin"):
+        revoke_admin_sessions(_state().db)
     session.clear()
     return redirect(url_for("admin.login"))
 
 
-def study_summary(engine, study) -> dict:
+def study_summary(db, study) -> dict:
     """Counts by status, dropped, median duration and per-page median times."""
     p = participants.c
     now = utcnow()
-    with read_transaction(engine) as conn:
+    with read_transaction(db) as conn:
         rows = conn.execute(select(p.status, p.started_at, p.completed_at, p.last_seen_at,
                                    p.flags).where(p.study == study.slug)).all()
         timing = conn.execute(
@@ -146,14 +189,26 @@ def study_summary(engine, study) -> dict:
                   per_page.items(), key=lambda kv: (kv[0][0] != RANKING, kv[0][1]))]
     return {"study": study, "started": len(rows), "counts": counts, "dropped": dropped,
             "median_duration_min": median(durations) / 60 if durations else None,
-            "flags": flags, "pages": pages}
+            "flags": flags, "pages": pages, "flagged_images": flagged_images(study)}
+
+
+def flagged_images(study) -> list:
+    """The stimulus set's flagged images of the study's identities and methods:
+    dicts with identity, method, image_id, why (the quality figures) and
+    shown (whether participants see it, under the study's ``flagged`` key)."""
+    used = set(study.methods) | {REFERENCE}
+    left_out = dict(study.left_out)
+    return [{"identity": img.identity, "method": img.method, "image_id": img.image_id,
+             "why": img.flag_reason(), "shown": img.image_id not in study.hidden,
+             "identity_left_out": left_out.get(img.identity)}
+            for img in study.stimuli.flagged if img.method in used]
 
 
 @bp.get("/")
 @login_required
 def dashboard():
-    engine = _state().engine
-    summaries = [study_summary(engine, s) for s in _state().studies.values()]
+    db = _state().db
+    summaries = [study_summary(db, s) for s in _state().studies.values()]
     return render_template("admin/dashboard.html", summaries=summaries, tables=TABLES)
 
 
@@ -161,18 +216,23 @@ def dashboard():
 @login_required
 def participant_list(slug):
     study = _study_or_404(slug)
-    with read_transaction(_state().engine) as conn:
+    with read_transaction(_state().db) as conn:
         rows = conn.execute(select(participants).where(participants.c.study == slug)
                             .order_by(participants.c.seq)).all()
+        resumes = dict(conn.execute(
+            select(participant_tokens.c.participant_id, func.count())
+            .join(participants, participants.c.id == participant_tokens.c.participant_id)
+            .where(participants.c.study == slug)
+            .group_by(participant_tokens.c.participant_id)).all())
     return render_template("admin/participants.html", study=study, rows=rows, now=utcnow(),
-                           dropped_after=DROPPED_AFTER_S)
+                           dropped_after=DROPPED_AFTER_S, resumes=resumes)
 
 
 @bp.get("/<slug>/participants/<public_id>")
 @login_required
 def participant_detail(slug, public_id):
     study = _study_or_404(slug)
-    with read_transaction(_state().engine) as conn:
+    with read_transaction(_state().db) as conn:
         p = conn.execute(select(participants).where(participants.c.study == slug,
                                                     participants.c.public_id == public_id)).first()
         if p is None:
@@ -183,6 +243,9 @@ def participant_detail(slug, public_id):
                              .where(trials.c.participant_id == p.id)
                              .order_by(trial_items.c.position)).all()
         arows = conn.execute(select(answers).where(answers.c.participant_id == p.id)).all()
+        resumes = conn.execute(select(participant_tokens)
+                               .where(participant_tokens.c.participant_id == p.id)
+                               .order_by(participant_tokens.c.id)).all()
         ranks = conn.execute(select(rank_values).join(answers, answers.c.id == rank_values.c.answer_id)
                              .where(answers.c.participant_id == p.id)).all()
         scores = conn.execute(select(likert_values)
@@ -206,7 +269,7 @@ def participant_detail(slug, public_id):
                       "ranks": rank_of.get(a.id, {}) if a else {},
                       "scores": score_of.get(a.id, {}) if a else {}})
     return render_template("admin/participant.html", study=study, p=p, pages=pages,
-                           reference=REFERENCE)
+                           reference=REFERENCE, resumes=resumes)
 
 
 @bp.post("/<slug>/participants/<public_id>/status")
@@ -217,7 +280,7 @@ def set_status(slug, public_id):
     if new not in (COMPLETED, EXCLUDED):
         abort(400, f"status must be {COMPLETED} or {EXCLUDED}, got {new!r}")
     reason = (request.form.get("reason") or "").strip()[:200]
-    with write_transaction(_state().engine) as conn:
+    with write_transaction(_state().db) as conn:
         p = conn.execute(select(participants).where(participants.c.study == slug,
                                                     participants.c.public_id == public_id)).first()
         if p is None:
@@ -242,7 +305,19 @@ def stimuli(slug):
     methods = (REFERENCE,) + tuple(m for m in METHODS if m in study.methods)
     grid = [(ident, [study.stimuli.by_cell.get((ident, m)) for m in methods])
             for ident in study.stimuli.identities]
-    return render_template("admin/stimuli.html", study=study, methods=methods, grid=grid)
+    return render_template("admin/stimuli.html", study=study, methods=methods, grid=grid,
+                           flagged=flagged_images(study))
+
+
+@bp.get("/<slug>/img/<image_id>")
+@login_required
+def image(slug, image_id):
+    """Any image of the set, hidden (flagged) ones included: the preview's."""
+    study = _study_or_404(slug)
+    img = study.stimuli.images.get(image_id)
+    if img is None:
+        abort(404, "no such image")
+    return send_image(img)
 
 
 @bp.get("/export/<name>.csv")
@@ -253,9 +328,7 @@ def download(name):
     slug = request.args.get("study") or None
     if slug is not None:
         _study_or_404(slug)
-    table = load_tables(_state().engine, include_all=request.args.get("all") == "1",
+    table = load_tables(_state().db, include_all=request.args.get("all") == "1",
                         study=slug)[name]
-    buf = io.StringIO()
-    table.to_csv(buf, index=False)
-    return Response(buf.getvalue(), mimetype="text/csv", headers={
+    return Response(to_csv(table), mimetype="text/csv", headers={
         "Content-Disposition": f"attachment; filename={name}.csv"})

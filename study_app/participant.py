@@ -11,9 +11,9 @@ from __future__ import annotations
 from flask import (Blueprint, abort, current_app, g, jsonify, make_response, redirect,
                    render_template, request, send_file, url_for)
 
-from . import service
+from . import protocol
 from .constants import GENDERS, LIKERT_LABELS, RECRUITER_PARAMS
-from .service import ProtocolError
+from .protocol import ProtocolError
 
 bp = Blueprint("participant", __name__, url_prefix="/s/<slug>")
 api = Blueprint("api", __name__, url_prefix="/s/<slug>/api")
@@ -66,7 +66,10 @@ def _image_url():
 
 
 def _body():
-    data = request.get_json(silent=True, cache=False)
+    try:
+        data = request.get_json(silent=True, cache=False)
+    except RecursionError:  # nesting deeper than the parser's stack (16 KiB of "[")
+        raise ProtocolError(400, "the body is nested too deeply") from None
     if data is None:
         raise ProtocolError(400, "the body is not valid JSON (Content-Type: application/json)")
     return data
@@ -78,7 +81,7 @@ def landing():
     token = request.cookies.get(_cookie_name())
     if token:
         try:
-            service.state(_state().engine, g.study, token)
+            protocol.state(_state(), g.study, token)
             return redirect(url_for(".run"))
         except ProtocolError:
             pass  # stale cookie: start afresh
@@ -93,8 +96,9 @@ def consent():
         # nothing is stored for a participant who declines
         return render_template("declined.html", study=g.study)
     try:
-        result = service.enrol(_state().engine, g.study, params,
-                               request.headers.get("User-Agent", ""))
+        result = protocol.enrol(_state(), g.study, params,
+                                request.headers.get("User-Agent", ""),
+                                address=request.remote_addr)
     except ProtocolError as exc:
         return render_template("error.html", code=exc.status, message=exc.message), exc.status
     return _set_token(redirect(url_for(".run")), result["token"])
@@ -112,27 +116,39 @@ def run():
 def done():
     token = request.cookies.get(_cookie_name())
     try:
-        st = service.state(_state().engine, g.study, token)
+        st = protocol.state(_state(), g.study, token)
     except ProtocolError:
         return redirect(url_for(".landing"))
     if st["phase"] == "withdrawn":
         return render_template("withdrawn.html", study=g.study)
     if st["phase"] != "done":
         return redirect(url_for(".run"))
-    info = service.completion(_state().engine, g.study, token)
+    info = protocol.completion(_state(), g.study, token)
     return render_template("debrief.html", study=g.study, info=info)
 
 
 @bp.get("/img/<image_id>")
 def image(image_id):
     img = g.study.stimuli.images.get(image_id)
-    if img is None:
+    if img is None or image_id in g.study.hidden:  # a hidden (flagged) image is never served
         abort(404, "no such image")
-    # the file name is never sent: only the blinded id is visible
-    response = send_file(img.path, mimetype=img.mimetype, max_age=3600, conditional=True,
-                         etag=True)
+    return send_image(img)
+
+
+def send_image(img):
+    """The image's bytes under its blinded id (also the admin's preview)."""
+    image_id = img.image_id
+    # only the blinded id and the bytes are visible: no file name, and no
+    # Last-Modified or mtime-based ETag, which could differ by method (the
+    # methods' images are written at different times)
+    etag = _state().image_etag(image_id, img.path)
+    response = send_file(img.path, mimetype=img.mimetype, max_age=3600, conditional=False,
+                         etag=False)
+    response.headers.pop("Last-Modified", None)
     response.headers.pop("Content-Disposition", None)
-    return response
+    response.set_etag(etag)
+    return response.make_conditional(request, accept_ranges=True,
+                                     complete_length=response.content_length)
 
 
 # ---------------------------------------------------------------------- API
@@ -145,35 +161,35 @@ def api_enrol():
     params = data.get("params") or {}
     if not isinstance(params, dict):
         raise ProtocolError(400, "'params' must be an object of recruiter query parameters")
-    result = service.enrol(_state().engine, g.study, params,
-                           request.headers.get("User-Agent", ""), _image_url())
+    result = protocol.enrol(_state(), g.study, params, request.headers.get("User-Agent", ""),
+                            _image_url(), address=request.remote_addr)
     return _set_token(make_response(jsonify(result), 201), result["token"])
 
 
 @api.get("/state")
 def api_state():
-    return jsonify(service.state(_state().engine, g.study, _token(), _image_url()))
+    return jsonify(protocol.state(_state(), g.study, _token(), _image_url()))
 
 
 @api.post("/demographics")
 def api_demographics():
-    result = service.demographics(_state().engine, g.study, _token(), _body())
-    result["next"] = service.state(_state().engine, g.study, _token(), _image_url())
+    result = protocol.demographics(_state(), g.study, _token(), _body())
+    result["next"] = protocol.state(_state(), g.study, _token(), _image_url())
     return jsonify(result), 201 if result["status"] == "stored" else 200
 
 
 @api.post("/answers")
 def api_answer():
     token = _token()
-    result = service.submit(_state().engine, g.study, token, _body(), _image_url())
+    result = protocol.submit(_state(), g.study, token, _body(), _image_url())
     return jsonify(result), 201 if result["status"] == "stored" else 200
 
 
 @api.post("/withdraw")
 def api_withdraw():
-    return jsonify(service.withdraw(_state().engine, g.study, _token()))
+    return jsonify(protocol.withdraw(_state(), g.study, _token()))
 
 
 @api.get("/completion")
 def api_completion():
-    return jsonify(service.completion(_state().engine, g.study, _token()))
+    return jsonify(protocol.completion(_state(), g.study, _token()))

@@ -1,7 +1,6 @@
 """``caristudy serve``, ``caristudy admin ...`` and ``caristudy export``."""
 from __future__ import annotations
 
-import ipaddress
 import os
 import socket
 import sys
@@ -10,12 +9,27 @@ import click
 
 from caristudy_common.errors import BadInput
 
-from study_app.constants import DATABASE_URL_ENV, MIN_PASSWORD_LENGTH
+from caristudy.processes import SHUTDOWN_TIMEOUT_S
+
+from study_app.constants import (DATABASE_URL_ENV, ENROL_LIMIT, ENROL_LIMIT_ENV, ENROL_WINDOW_S,
+                                 MIN_PASSWORD_LENGTH, SQLITE_SYNCHRONOUS_ENV, TRUSTED_PROXIES_ENV)
 
 # Granian runs the WSGI app on blocking threads: with one per worker a request
 # never waits for another's Python code (the GIL), and on two cores two
 # workers x 1 thread served the most answers per second (benchmarks/server.py)
 SERVE_THREADS = 1
+# Connections the server holds open at once, all workers together.  Granian's
+# defaults (backlog 1,024, backpressure = backlog / workers) cap the
+# *connections* a worker serves, idle keep-alive ones included: past ~1,000
+# participants in browsers, newcomers waited in the accept queue for minutes
+# (p99 21 s at 1,500, 322 s at 3,000).  An idle connection costs a worker a
+# few kB and no CPU (docs/deployment.md measures 3,000 at once), so the cap is
+# the open-file limit's business, not the request queue's.
+SERVE_MAX_CONNECTIONS = 16384
+# the listen() queue of connections not yet accepted (the kernel caps it at
+# net.core.somaxconn): a burst of arrivals waits there, not refused
+SERVE_BACKLOG = 4096
+FD_SPARE = 256  # open files a worker needs besides its connections (database, images, logs)
 DB_HELP = "SQLAlchemy URL or SQLite file path (default: $DATABASE_URL or study.db)"
 
 
@@ -23,13 +37,20 @@ def _db(db):
     return db or os.environ.get(DATABASE_URL_ENV) or "study.db"
 
 
-def _loopback(host: str) -> bool:
-    if host == "localhost":
-        return True
+def _env_int(value, env: str, default: int) -> int:
+    """An option's value, else the environment variable's, else ``default``."""
+    if value is not None:
+        return value
+    text = os.environ.get(env, "").strip()
+    if not text:
+        return default
     try:
-        return ipaddress.ip_address(host).is_loopback
+        number = int(text)
     except ValueError:
-        return False
+        raise BadInput(f"${env} must be a whole number, got {text!r}") from None
+    if number < 0:
+        raise BadInput(f"${env} must be 0 or more, got {number}")
+    return number
 
 
 def _check_port(host: str, port: int) -> None:
@@ -54,13 +75,33 @@ def _check_port(host: str, port: int) -> None:
               help="server worker processes")
 @click.option("--threads", default=SERVE_THREADS, show_default=True, type=click.IntRange(1, 64),
               help="threads per worker running the app (Granian's blocking threads)")
-@click.option("--secure-cookies/--insecure-cookies", default=None,
-              help="Secure flag on cookies (default: on, except on a loopback address, "
-                   "where the site is reached over plain http)")
+@click.option("--max-connections", default=SERVE_MAX_CONNECTIONS, show_default=True,
+              type=click.IntRange(16, 10**6),
+              help="connections held open at once, all workers together (idle keep-alive "
+                   "ones included); the open-file limit is raised to fit")
+@click.option("--backlog", default=SERVE_BACKLOG, show_default=True,
+              type=click.IntRange(128, 65535),
+              help="connections waiting to be accepted (capped by net.core.somaxconn)")
+@click.option("--secure-cookies/--insecure-cookies", default=True, show_default=True,
+              help="Secure flag on the cookies, and HSTS: the site is reached over HTTPS "
+                   "(directly or through a TLS proxy). --insecure-cookies for plain-http "
+                   "local use only")
+@click.option("--trusted-proxies", default=None, type=click.IntRange(0, 10),
+              help="how many reverse proxies in front set X-Forwarded-For/-Proto/-Host "
+                   f"(default: ${TRUSTED_PROXIES_ENV} or 0: the headers are ignored)")
+@click.option("--enrol-limit", default=None, type=click.IntRange(0, 10**6),
+              help=f"enrolments per client address per {ENROL_WINDOW_S // 60} minutes "
+                   f"(default: ${ENROL_LIMIT_ENV} or {ENROL_LIMIT}; 0: no limit)")
+@click.option("--sqlite-synchronous", default=None,
+              type=click.Choice(["NORMAL", "FULL", "EXTRA"], case_sensitive=False),
+              help="SQLite durability: NORMAL survives a server crash, FULL also a power "
+                   f"cut (default: ${SQLITE_SYNCHRONOUS_ENV} or NORMAL)")
 @click.option("--dev", is_flag=True, help="Flask's single-process development server instead of Granian")
-def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, dev):
+def serve(studies, db, host, port, stimuli, workers, threads, max_connections, backlog,
+          secure_cookies, trusted_proxies, enrol_limit, sqlite_synchronous, dev):
     """Run the study server (Granian, a WSGI server with its HTTP layer in
-    Rust) for one or more study files."""
+    Rust) for one or more study files.  SIGINT, SIGTERM and SIGHUP stop it
+    and its workers."""
     from study_app.app import load_studies
     from study_app.db import make_engine, upgrade
 
@@ -70,9 +111,13 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, de
     upgrade(engine)
     engine.dispose()
     _check_port(host, port)
-    secure = (not _loopback(host)) if secure_cookies is None else secure_cookies
+    secure = secure_cookies
+    values = {"TRUSTED_PROXIES": _env_int(trusted_proxies, TRUSTED_PROXIES_ENV, 0),
+              "ENROL_LIMIT": _env_int(enrol_limit, ENROL_LIMIT_ENV, ENROL_LIMIT),
+              "SQLITE_SYNCHRONOUS": (sqlite_synchronous or os.environ.get(SQLITE_SYNCHRONOUS_ENV)
+                                     or "NORMAL").upper()}
     config = {"DATABASE_URL": url, "STUDIES": list(loaded.values()), "MIGRATE": False,
-              "SESSION_COOKIE_SECURE": secure}
+              "SESSION_COOKIE_SECURE": secure, **values}
     for slug, study in loaded.items():
         click.echo(f"study {study.title!r}: http://{host}:{port}/s/{slug}/ "
                    f"({len(study.stimuli.images)} images from {study.stimuli.root})")
@@ -80,20 +125,61 @@ def serve(studies, db, host, port, stimuli, workers, threads, secure_cookies, de
     from study_app.app import config_environment, create_app
 
     if dev:
-        create_app(config).run(host=host, port=port, threaded=True)
+        _serve_dev(create_app(config), host, port)
         return
     # the workers build the same app with serve_app() (create_app()) from the environment
     from study_app.db import database_url
 
     os.environ.update(config_environment(database_url(url), studies, stimuli, MIGRATE=False,
-                                         SESSION_COOKIE_SECURE=secure))
+                                         SESSION_COOKIE_SECURE=secure, **values))
     from granian import Granian
     from granian.constants import Interfaces, RuntimeModes
 
-    Granian("study_app.app:serve_app", factory=True, interface=Interfaces.WSGI, address=host,
-            port=port, workers=workers, blocking_threads=threads,
-            runtime_mode=RuntimeModes.st, respawn_failed_workers=True,
-            log_access=False).serve()
+    per_worker = _connection_budget(max_connections, workers)
+    # backpressure: in Granian 2.8 the connections a worker serves at once
+    server = Granian("study_app.app:serve_app", factory=True, interface=Interfaces.WSGI,
+                     address=host, port=port, workers=workers, blocking_threads=threads,
+                     runtime_mode=RuntimeModes.st, respawn_failed_workers=True,
+                     backlog=backlog, backpressure=per_worker,
+                     log_access=False, workers_kill_timeout=int(SHUTDOWN_TIMEOUT_S))
+    # Granian stops on SIGINT and SIGTERM (its own handlers, installed even when
+    # SIGINT was inherited as ignored) and kills workers that do not stop in
+    # time; SIGHUP would respawn the workers: here it stops the server too
+    server.signal_handler_reload = server.signal_handler_interrupt
+    server.serve()
+
+
+def _connection_budget(max_connections: int, workers: int) -> int:
+    """Connections per worker; lifts the soft open-file limit (inherited by
+    the workers) to hold them, and says so when the hard limit is lower."""
+    import resource
+
+    per_worker = -(-max_connections // workers)
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    want = per_worker + FD_SPARE
+    if soft != resource.RLIM_INFINITY and soft < want:
+        new = want if hard == resource.RLIM_INFINITY else min(want, hard)
+        resource.setrlimit(resource.RLIMIT_NOFILE, (new, hard))
+        if new < want:
+            per_worker = max(16, new - FD_SPARE)
+            click.echo(f"open-file limit {hard} (ulimit -Hn): at most {per_worker} connections "
+                       f"per worker", err=True)
+    return per_worker
+
+
+def _serve_dev(app, host: str, port: int) -> None:
+    """Werkzeug's development server until SIGINT, SIGTERM or SIGHUP."""
+    from werkzeug.serving import make_server
+
+    from caristudy.processes import serve_until_stopped
+
+    server = make_server(host, port, app, threaded=True)
+    try:
+        click.echo(f" * development server on http://{host}:{port} (Ctrl+C to stop)")
+        got = serve_until_stopped(server)
+    finally:
+        app.extensions["caristudy"].close()
+    click.echo(f"stopped ({got or 'server ended'})")
 
 
 @click.group()
@@ -108,8 +194,8 @@ def set_password(db, password_stdin):
     """Set the password of the admin pages (stored as a scrypt hash)."""
     from werkzeug.security import generate_password_hash
 
-    from study_app.app import PASSWORD_SETTING, set_setting
     from study_app.db import make_engine, upgrade
+    from study_app.settings import set_admin_password_hash
 
     if password_stdin:
         password = sys.stdin.readline().rstrip("\r\n")
@@ -120,8 +206,10 @@ def set_password(db, password_stdin):
         raise BadInput(f"the password must have at least {MIN_PASSWORD_LENGTH} characters")
     engine = make_engine(_db(db))
     upgrade(engine)
-    set_setting(engine, PASSWORD_SETTING, generate_password_hash(password))
-    click.echo("admin password set; running servers pick it up at the next login")
+    set_admin_password_hash(engine, generate_password_hash(password))
+    engine.dispose()
+    click.echo("admin password set; running servers pick it up at once "
+               "(sessions of the old password end)")
 
 
 @admin.command("migrate")

@@ -16,6 +16,7 @@ from alembic.runtime.migration import MigrationContext
 from caristudy_common.errors import BadInput
 from study_app import load_stimulus_set, load_study, make_engine, upgrade
 from study_app.models import Base
+from tests.helpers import run_cli
 
 from .conftest import write_study
 from .helpers import Participant
@@ -24,8 +25,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def caristudy(*args, input=None):
-    return subprocess.run([sys.executable, "-m", "caristudy.cli", *args], capture_output=True,
-                          text=True, input=input, cwd=ROOT)
+    return run_cli(*args, input=input, cwd=ROOT)
 
 
 def test_example_study_file_parses(stimulus_dir):
@@ -77,7 +77,10 @@ def _rewrite_manifest(folder, fn):
 
 @pytest.mark.parametrize("change, words", [
     (lambda rows: ([{k: v for k, v in r.items() if k != "method"} for r in rows],
-                   ["image_id", "identity", "file", "seed", "quality"]), "lacks the column"),
+                   ["image_id", "identity", "file", "seed", "status", "quality"]),
+     "lacks the column"),
+    (lambda rows: ([dict(r, status="meh") if i == 2 else r for i, r in enumerate(rows)],
+                   list(rows[0])), "status 'meh' is not one of"),
     (lambda rows: ([dict(r, method="cubism") if i == 3 else r for i, r in enumerate(rows)],
                    list(rows[0])), "unknown method 'cubism'"),
     (lambda rows: ([dict(r, file="images/none.png") if i == 0 else r for i, r in enumerate(rows)],

@@ -59,6 +59,11 @@ def declared(method, name):
     return next(p for p in generators.method_params(method) if p.name == name)
 
 
+def defaults(method) -> dict:
+    """Every declared parameter of ``method`` at its default (what the page sends untouched)."""
+    return {p.name: p.default for p in generators.method_params(method)}
+
+
 def expected(method, vertices, given) -> np.ndarray:
     return generators.caricaturize(method, vertices, **given).astype(np.float32).ravel()
 
@@ -71,7 +76,7 @@ def test_moving_a_knob_shows_what_caricaturize_returns(page, study_faces):
     default = declared("sela", "gamma").default
     press(page, "gamma", times=2)                     # two steps of the slider
     given = page.evaluate("window.studio.shown().given")
-    assert set(given) == {"gamma", "beta"} and default < given["gamma"] < default + 0.05
+    assert set(given) == set(defaults("sela")) and default < given["gamma"] < default + 0.05
     assert float(knob(page, "gamma", "number").input_value()) == given["gamma"]
     after = shown_positions(page)
     assert np.abs(after - before).max() > 1e-4
@@ -146,7 +151,7 @@ def test_saved_preset_builds_the_stimuli_that_were_tuned(page, live, tmp_path):
     shot(page, "preset")
     build = tomllib.loads(path.read_text())["build"]
     assert build["seed"] == 0 and build["identities"] == 1 and build["methods"] == ["sela", "geo1"]
-    assert build["params"]["sela"] == {"gamma": 0.2, "beta": declared("sela", "beta").default}
+    assert build["params"]["sela"] == {**defaults("sela"), "gamma": 0.2}
     assert build["params"]["geo1"] == geo1_given
 
     config = load_config(path, size=32)
@@ -177,7 +182,7 @@ def test_grids_show_every_method_and_several_identities(page, study_faces):
     page.evaluate("window.studio.whenIdle()")
     cells = {c["id"]: c for c in page.evaluate("window.studio.cells()")}
     assert list(cells) == ["original", "m:edfm", "m:sela", "m:geo1", "m:geo2", "m:deep"]
-    assert cells["m:sela"]["given"] == {"gamma": 0.25, "beta": declared("sela", "beta").default}
+    assert cells["m:sela"]["given"] == {**defaults("sela"), "gamma": 0.25}
     for m in ("edfm", "sela", "geo1", "geo2"):
         c = cells[f"m:{m}"]
         assert c["method"] == m and c["error"] is None
@@ -325,3 +330,50 @@ def test_expression_preview(page, study_faces):
     page.select_option("#expression", "neutral")
     page.evaluate("window.studio.whenIdle()")
     np.testing.assert_array_equal(shown_positions(page), caricature.astype(np.float32).ravel())
+
+
+def test_portrait_photo_becomes_a_textured_face_to_caricature(page, live, tmp_path):
+    """Upload a portrait, see the textured fitted face, tune a method on it, save the preset."""
+    pytest.importorskip("mediapipe", reason="photos need the photo extra (MediaPipe)")
+    from PIL import Image
+    from skimage import data
+
+    from generators.photo import face_from_photo
+
+    photo = tmp_path / "astronaut.png"
+    Image.fromarray(data.astronaut()).save(photo)
+    page.set_input_files("#upload-photo", str(photo))
+    page.wait_for_function("window.studio.state().identity.kind === 'upload'")
+    page.evaluate("window.studio.whenIdle()")
+    assert page.evaluate("window.studio.state().identity") == {"kind": "upload", "name": "photo-astronaut"}
+    assert "photo-astronaut (from a photo)" in page.locator("#identity").inner_text()
+    assert "landmark error" in page.locator("#photo-fit").inner_text()
+    face = face_from_photo(str(photo))
+    np.testing.assert_array_equal(shown_positions(page, "original"), face.vertices.astype(np.float32).ravel())
+    assert page.evaluate("window.studio.textured('original')") and page.evaluate("window.studio.textured()")
+    shown_colours = np.asarray(page.evaluate("window.studio.textureColors()"), np.float32)
+    np.testing.assert_array_equal(shown_colours, face.colors.astype(np.float32).ravel())
+    # the texture is the photo's: lips redder than the face's mean
+    assert shown_colours.reshape(-1, 3).std(axis=0).min() > 0.02
+    shot(page, "photo")
+
+    choose(page, "geo1")                              # tune a method on the photo's face
+    type_value(page, "curvature_full", 5)
+    given = page.evaluate("window.studio.shown().given")
+    assert given["curvature_full"] == 5
+    np.testing.assert_array_equal(shown_positions(page), expected("geo1", face.vertices, given))
+    assert page.evaluate("window.studio.textured()")  # the caricature keeps the texture
+
+    page.fill("#preset-name", "from_photo")
+    for box in page.locator("#save-methods input").all():
+        box.set_checked(box.get_attribute("value") == "geo1")
+    page.click("#save")
+    page.wait_for_selector("#saved:not([hidden])")
+    build = tomllib.loads((live.presets_dir / "from_photo.toml").read_text())["build"]
+    assert build["methods"] == ["geo1"] and build["params"]["geo1"] == given
+
+    # a photo without a face is refused with its cause, and the page keeps working
+    coffee = tmp_path / "coffee.png"
+    Image.fromarray(data.coffee()).save(coffee)
+    page.set_input_files("#upload-photo", str(coffee))
+    page.wait_for_function("window.studio.error().includes('no face found in the photo')")

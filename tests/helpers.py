@@ -1,0 +1,70 @@
+"""Helpers shared by the test areas: the `caristudy` command as a process and
+free loopback ports.  (Fixtures stay in the conftest files.)"""
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+
+#: `caristudy` as a new process of this interpreter, with the tree on sys.path first
+CLI = [sys.executable, "-m", "caristudy.cli"]
+#: Debian's chromium, which every browser test drives through Playwright
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+
+
+def run_cli(*args, timeout=300, **kwargs) -> subprocess.CompletedProcess:
+    """Run `caristudy ARGS` as a user would: a new process, its real exit code
+    and text output (``kwargs`` go to :func:`subprocess.run`, e.g. ``input``)."""
+    return subprocess.run(CLI + [str(a) for a in args], capture_output=True, text=True,
+                          timeout=timeout, **kwargs)
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now (the OS picks it)."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ------------------------------------------------------------ processes
+def _stat(pid: int):
+    """(state, ppid) of a process from /proc, or None when it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return None
+    return fields[0], int(fields[1])
+
+
+def alive(pid: int) -> bool:
+    """True while ``pid`` runs (a zombie, exited but not reaped, does not count)."""
+    st = _stat(pid)
+    return st is not None and st[0] not in ("Z", "X")
+
+
+def descendants(pid: int) -> set:
+    """Every live process below ``pid`` (children, their children, ...)."""
+    import os
+
+    parents = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            st = _stat(int(name))
+            if st is not None and st[0] not in ("Z", "X"):
+                parents.setdefault(st[1], []).append(int(name))
+    out, todo = set(), [pid]
+    while todo:
+        for child in parents.get(todo.pop(), []):
+            if child not in out:
+                out.add(child)
+                todo.append(child)
+    return out
+
+
+def port_open(port: int, host: str = "127.0.0.1") -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        return s.connect_ex((host, port)) == 0
