@@ -91,8 +91,10 @@ def deep():
               help="CPU threads for torch")
 @click.option("--config", "config_sets", multiple=True, metavar="NAME=VALUE",
               help="any TrainConfig field, e.g. --config lambda_cyc=2 --config lr=5e-4 (new runs only)")
+@click.option("--init-from", "init_from", default=None, type=click.Path(file_okay=False),
+              help="new run only: start from the weights of the checkpoint in this model folder (fine-tuning)")
 def train(out_dir, iterations, seed, faces_dir, caricatures_dir, resume, batch_size, checkpoint_every, threads,
-          config_sets):
+          config_sets, init_from):
     """Train (or resume training of) a deep model; deterministic under --seed."""
     from dataclasses import replace
 
@@ -108,8 +110,9 @@ def train(out_dir, iterations, seed, faces_dir, caricatures_dir, resume, batch_s
     overrides = parse_config(config_sets)
     if resume:
         trainer = Trainer.resume(out, *args, iterations=iterations)
-        if batch_size or checkpoint_every or overrides:
-            click.echo("note: --batch-size / --checkpoint-every / --config are taken from the checkpoint", err=True)
+        if batch_size or checkpoint_every or overrides or init_from:
+            click.echo("note: --batch-size / --checkpoint-every / --config / --init-from are taken from "
+                       "the checkpoint", err=True)
     else:
         if (out / CHECKPOINT_NAME).exists():
             raise BadInput(f"{out}: already holds a checkpoint; use --resume or another --out")
@@ -120,7 +123,12 @@ def train(out_dir, iterations, seed, faces_dir, caricatures_dir, resume, batch_s
             config = replace(config, batch_size=batch_size)
         if checkpoint_every:
             config = replace(config, checkpoint_every=checkpoint_every)
-        trainer = Trainer(*args, seed=seed, config=config)
+        if init_from is None:
+            trainer = Trainer(*args, seed=seed, config=config)
+        elif Path(init_from).resolve() == out.resolve():
+            raise BadInput(f"--init-from {init_from}: must be another folder than --out")
+        else:
+            trainer = Trainer.warm_started(init_from, *args, seed=seed, config=config)
     click.echo(f"training on {len(face_set)} faces and {len(face_set.caricatures)} caricatures, "
                f"work mesh {trainer.hierarchy.sizes[0]} vertices, hierarchy {trainer.hierarchy.sizes}, "
                f"from iteration {trainer.iteration} to {trainer.config.iterations}", err=True)
@@ -135,11 +143,15 @@ def train(out_dir, iterations, seed, faces_dir, caricatures_dir, resume, batch_s
 @click.option("--n", "n_faces", default=40, show_default=True, type=click.IntRange(2))
 @click.option("--seed", default=1234, show_default=True, type=int,
               help="seed of the held-out identities (the built-in population uses seed 1)")
-def evaluate(model_dir, n_faces, seed):
-    """Domain and identity figures for held-out built-in identities (JSON)."""
+@click.option("--smoothing", default=0.0, show_default=True, type=click.FloatRange(0, 20),
+              help="displacement smoothing (the method's `smoothing` parameter)")
+@click.option("--pairs", default=100, show_default=True, type=click.IntRange(1, 1000),
+              help="caricature-source pairs of the built-in set to measure its displacement on")
+def evaluate(model_dir, n_faces, seed, smoothing, pairs):
+    """Domain, identity and displacement figures for held-out built-in identities (JSON)."""
     import numpy as np
 
-    from generators.deep.evaluate import DomainClassifier, summary
+    from generators.deep.evaluate import DomainClassifier, caricature_pairs, displacements_mm, roughness, summary
     from generators.deep.model import load_model
     from generators.faces import default_face_set, load_face_model
     from generators.faces.sampling import identity_vertices, sample_identities
@@ -153,10 +165,18 @@ def evaluate(model_dir, n_faces, seed):
     out = {}
     for source in ("dataset", "latent"):
         start = time.perf_counter()
-        outputs = np.stack([model.translate(v, model.sample_style(seed + i, source=source))
+        outputs = np.stack([model.translate(v, model.sample_style(seed + i, source=source), smoothing=smoothing)
                             for i, v in enumerate(inputs)])
+        ms = 1000 * (time.perf_counter() - start) / n_faces
         out[source] = summary(clf, inputs, outputs)
-        out[source]["ms_per_face"] = 1000 * (time.perf_counter() - start) / n_faces
+        out[source]["median_roughness"] = float(np.median(roughness(outputs - inputs, model.transfer,
+                                                                    model.transfer.work_faces)))
+        out[source]["ms_per_face"] = ms
+    sources, cars = caricature_pairs(pairs)
+    out["caricature_set"] = {"pairs": pairs,
+                             "median_displacement_mm": float(np.median(displacements_mm(sources, cars))),
+                             "median_roughness": float(np.median(roughness(cars - sources, model.transfer,
+                                                                           model.transfer.work_faces)))}
     click.echo(json.dumps(out, indent=2))
 
 

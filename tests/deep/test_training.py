@@ -7,6 +7,7 @@ import torch
 from click.testing import CliRunner
 
 from caristudy.commands.deep import deep
+from caristudy_common.errors import BadInput
 from generators.deep.train import CHECKPOINT_NAME, LOSS_CSV, LOSS_PNG, MODEL_NAME, TrainConfig, Trainer
 from generators.faces import default_face_set, write_mesh
 
@@ -124,3 +125,73 @@ def test_cli_trains_from_folders_and_resumes(tmp_path):
     assert cfg["lambda_cyc"] == 2.5 and cfg["cross_domain"] is False
     bad = runner.invoke(deep, args + ["--config", "lambda_nothing=1"])
     assert bad.exit_code != 0 and "lambda_nothing" in str(bad.exception)
+
+
+def test_warm_start_adds_the_gain_head_and_keeps_the_source_behaviour(data, tmp_path):
+    from generators.deep.networks import NetConfig
+
+    src = Trainer(*data, seed=1, config=TrainConfig(iterations=2, batch_size=4),
+                  net_config=NetConfig(input_gain=False))
+    src.train(out_dir=tmp_path / "src", progress=False)
+    warm = Trainer.warm_started(tmp_path / "src", *data, seed=2,
+                                config=TrainConfig(iterations=3, batch_size=4, lambda_smooth=5.0))
+    assert warm.net_config.input_gain and warm.iteration == 0 and warm.log == []
+    assert warm.init_from["iterations"] == 2 and warm.init_from["seed"] == 1
+    x = warm.data[0][:3]
+    s = torch.randn(3, warm.net_config.style_dim, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        assert torch.allclose(warm.ema["generator"](x, s), src.ema["generator"](x, s), atol=1e-6)
+        assert torch.allclose(warm.nets.generator(x, s), src.nets.generator(x, s), atol=1e-6)
+    warm.train(out_dir=tmp_path / "warm", progress=False)
+    assert np.isfinite(warm.log[-1]["g_smooth"])
+    info = json.loads((tmp_path / "warm" / "info.json").read_text())
+    assert info["init_from"]["iterations"] == 2 and info["train_config"]["lambda_smooth"] == 5.0
+    # the warm-started run resumes like any other
+    again = Trainer.resume(tmp_path / "warm", *data)
+    assert _same(_state(again), _state(warm)) and again.init_from == warm.init_from
+    with pytest.raises(BadInput, match="no checkpoint"):
+        Trainer.warm_started(tmp_path / "nowhere", *data)
+
+
+def test_smoothness_term_removes_ripples_from_the_displacement(data):
+    # a generator whose output layer is scaled up makes rough displacements; the
+    # Laplacian term (alone, large) must make them smoother within a few steps
+    trainer = Trainer(*data, seed=0, config=TrainConfig(
+        iterations=15, batch_size=4, lambda_adv=0.0, lambda_sty=0.0, lambda_ds=0.0, lambda_cyc=0.0,
+        lambda_rec=0.0, lambda_smooth=1.0, lambda_spread=0.0))
+    with torch.no_grad():
+        trainer.nets.generator.out.linear.weight.mul_(30.0)
+    trainer.train(progress=False)
+    first, last = trainer.log[0]["g_smooth"], trainer.log[-1]["g_smooth"]
+    assert last < 0.5 * first, (first, last)
+
+
+def test_cli_fine_tunes_from_another_model_folder(tmp_path):
+    fs = default_face_set()
+    for kind, meshes in (("faces", fs.vertices[:4]), ("caricatures", fs.caricatures.vertices[:4])):
+        for i, v in enumerate(meshes):
+            write_mesh(tmp_path / kind / f"{kind}{i}.ply", v, fs.faces)
+    base = ["train", "--faces", str(tmp_path / "faces"), "--caricatures", str(tmp_path / "caricatures"),
+            "--batch-size", "2", "--threads", "1", "--iterations", "1"]
+    runner = CliRunner()
+    assert runner.invoke(deep, base + ["--out", str(tmp_path / "a")]).exit_code == 0
+    result = runner.invoke(deep, base + ["--out", str(tmp_path / "b"), "--init-from", str(tmp_path / "a"),
+                                         "--config", "lambda_spread=2"])
+    assert result.exit_code == 0, result.output
+    info = json.loads((tmp_path / "b" / "info.json").read_text())
+    assert info["init_from"]["iterations"] == 1 and info["train_config"]["lambda_spread"] == 2.0
+    same = runner.invoke(deep, base + ["--out", str(tmp_path / "c"), "--init-from", str(tmp_path / "c")])
+    assert same.exit_code != 0
+
+
+def test_spread_term_measures_the_distance_gap_to_the_target_domain(data):
+    trainer = Trainer(*data, seed=0, config=TrainConfig(
+        iterations=10, batch_size=4, lambda_spread=1.0))
+    faces, cars = trainer.data
+    car, face = torch.ones(len(faces), dtype=torch.long), torch.zeros(len(cars), dtype=torch.long)
+    assert trainer.spread[1] > trainer.spread[0]   # caricatures lie farther from the face mean
+    # each domain matches its own spread; faces pushed outward from the face mean come nearer
+    assert float(trainer._spread_loss(cars, car)) < 1e-5 and float(trainer._spread_loss(faces, face)) < 1e-5
+    centre = trainer.face_centre
+    gaps = [float(trainer._spread_loss(centre + k * (faces - centre), car)) for k in (1.0, 1.2, 1.4)]
+    assert gaps[0] > gaps[1] > gaps[2], gaps
