@@ -14,14 +14,6 @@ from generators.faces import default_face_set, write_mesh
 TINY = 12
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)  # with other jobs on the 2 cores, more threads only spin
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def data():
     fs = default_face_set()

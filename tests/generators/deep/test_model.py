@@ -18,14 +18,6 @@ HELD_OUT_SEED = 2024     # the built-in population is seed 1, the caricature set
 N_HELD_OUT = 24
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def face_set():
     return default_face_set()
