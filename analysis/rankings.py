@@ -147,6 +147,24 @@ def top_k_counts(cube: RankCube, k: int) -> pd.DataFrame:
 
 # --------------------------------------------------------------------------- 5.4.3
 
+def _friedman_per_participant(x: np.ndarray, min_blocks: int):
+    """chi2, p and the number of complete blocks of a Friedman test per participant.
+
+    ``x`` is (participants, blocks, methods); a block with a NaN is left out of
+    its participant's test, and a participant with fewer than ``min_blocks``
+    complete blocks gets NaN.
+    """
+    if np.isfinite(x).all():
+        chi2, p = friedman_batch(x)
+        return chi2, p, np.full(len(x), x.shape[1])
+    chi2, p, n = [], [], []
+    for xi in x:
+        xi = xi[np.isfinite(xi).all(axis=1)]
+        c, q = friedman_batch(xi) if len(xi) >= max(min_blocks, 1) else (np.nan, np.nan)
+        chi2.append(float(c)), p.append(float(q)), n.append(len(xi))
+    return np.asarray(chi2), np.asarray(p), np.asarray(n)
+
+
 def per_participant(cube: RankCube, alpha: float = ALPHA) -> pd.DataFrame:
     """Friedman test of each participant's ranks, identities as blocks.
 
@@ -159,16 +177,7 @@ def per_participant(cube: RankCube, alpha: float = ALPHA) -> pd.DataFrame:
     """
     k = len(cube.methods)
     x = cube.ranks
-    if np.isfinite(x).all():
-        chi2, p = friedman_batch(x)
-        n = np.full(len(x), x.shape[1])
-    else:
-        chi2, p, n = [], [], []
-        for xi in x:
-            xi = xi[np.isfinite(xi).all(axis=1)]
-            c, q = friedman_batch(xi) if len(xi) >= 2 else (np.nan, np.nan)
-            chi2.append(float(c)), p.append(float(q)), n.append(len(xi))
-        chi2, p, n = map(np.asarray, (chi2, p, n))
+    chi2, p, n = _friedman_per_participant(x, min_blocks=2)
     best = np.asarray(cube.methods, dtype=object)[np.nanargmin(np.nanmean(x, axis=1), axis=1)]
     return pd.DataFrame({"participant": cube.participants, "chi2": chi2, "df": k - 1, "p": p,
                          "kendall_w": kendall_w(chi2, n, k), "n_blocks": n,
@@ -207,17 +216,8 @@ def per_participant_top1(cube: RankCube, alpha: float = ALPHA) -> pd.DataFrame:
     """
     k = len(cube.methods)
     x = top1_indicator(cube)
-    if np.isfinite(x).all():
-        chi2, p = friedman_batch(x)
-        n = np.full(len(x), x.shape[1])
-    else:
-        chi2, p, n = [], [], []
-        for xi in x:
-            xi = xi[np.isfinite(xi).all(axis=1)]
-            # R's friedman.test takes a single block too; no block at all: undefined.
-            c, q = friedman_batch(xi) if len(xi) else (np.nan, np.nan)
-            chi2.append(float(c)), p.append(float(q)), n.append(len(xi))
-        chi2, p, n = map(np.asarray, (chi2, p, n))
+    # R's friedman.test takes a single block too; no block at all: undefined.
+    chi2, p, n = _friedman_per_participant(x, min_blocks=1)
     counts = np.nansum(x, axis=1)                       # participants x methods
     above = counts > (n / k)[:, None]
     names = np.asarray(cube.methods, dtype=object)

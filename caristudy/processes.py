@@ -102,28 +102,39 @@ def stop_child(proc: subprocess.Popen, signum: int = signal.SIGTERM,
     proc.wait()
 
 
-def serve_until_stopped(server) -> str | None:
-    """Run a werkzeug server (``make_server``) until SIGINT, SIGTERM or SIGHUP.
+def serve_until_stopped(make_server, on_ready=None) -> str | None:
+    """Create a werkzeug server with ``make_server()`` and run it until SIGINT,
+    SIGTERM or SIGHUP.
 
-    The signal shuts it down from another thread (``serve_forever``'s own way
-    to end: raising inside the handler could hang at exit); the listening
-    socket is closed either way.  Returns the signal's name, or None when the
-    server ended by itself.
+    The handlers are installed before the server binds its port, so a signal
+    that arrives as soon as the port answers still stops it cleanly.  The signal
+    shuts the server down from another thread (``serve_forever``'s own way to
+    end: raising inside the handler could hang at exit); the listening socket is
+    closed either way.  ``on_ready(server)`` runs once it listens (e.g. to print
+    its address).  Returns the signal's name, or None when the server ended by itself.
     """
     import threading
 
-    got = []
+    got, servers = [], []
 
     def stop(signum, _frame):
         if not got:
             got.append(signal.Signals(signum).name)
-            threading.Thread(target=server.shutdown, daemon=True).start()
+            for server in servers:
+                threading.Thread(target=server.shutdown, daemon=True).start()
 
     old = {s: signal.signal(s, stop) for s in STOP_SIGNALS}
     try:
-        server.serve_forever()
+        server = make_server()
+        servers.append(server)
+        try:
+            if on_ready is not None:
+                on_ready(server)
+            if not got:
+                server.serve_forever()
+        finally:
+            server.server_close()
     finally:
-        server.server_close()
         for s, h in old.items():
             signal.signal(s, h)
     return got[0] if got else None

@@ -313,7 +313,7 @@ def _identities(config: BuildConfig):
                  for i, ident in enumerate(identities)]
         return names, np.asarray(vertices, float), np.asarray(triangles), sources, looks, spec, key
     from generators.faces import FaceSet
-    from generators.faces.meshio import MESH_SUFFIXES
+    from generators.faces.meshio import MESH_SUFFIXES, mesh_files
 
     folder = _registered(config.faces) if config.register else config.faces
     fs = FaceSet.from_folder(folder)
@@ -321,7 +321,7 @@ def _identities(config: BuildConfig):
     if n > len(fs):
         raise BadInput(f"{config.source}: identities = {n} but {config.faces} holds {len(fs)} meshes")
     # FaceSet.from_folder reads the same files in the same (sorted) order
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)[:n]
+    files = mesh_files(folder)[:n]
     names = [f"id{i + 1:02d}" for i in range(n)]
     sources = [str(f) for f in files]
     if config.register:

@@ -89,15 +89,11 @@ def read_scan(path: Path) -> tuple:
 def register_folder(folder, out, *, progress=None) -> dict:
     """Register every scan of ``folder`` into ``out``; returns the report (also written as JSON)."""
     from generators.faces.faceset import SIDECAR_NAME
-    from generators.faces.meshio import MESH_SUFFIXES, write_mesh
+    from generators.faces.meshio import MESH_SUFFIXES, mesh_files, write_mesh
     from generators.registration import register_scan
 
     folder = Path(folder)
-    if not folder.is_dir():
-        raise BadInput(f"{folder}: not a folder")
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
-    if not files:
-        raise BadInput(f"{folder}: no .ply or .obj meshes in this folder")
+    files = mesh_files(folder)
     stems = [p.stem for p in files]
     if len(set(stems)) != len(stems):
         dup = next(s for s in stems if stems.count(s) > 1)

@@ -45,15 +45,20 @@ def studio(faces, population, caricatures, config_path, seed, identities, preset
     app = create_app({"FACES": faces, "POPULATION": population, "CARICATURES": caricatures,
                       "CONFIG": config_path, "SEED": seed, "IDENTITIES": identities,
                       "PRESETS_DIR": presets_dir, "WARM_UP": not no_warm_up})
-    try:
-        server = make_server(host, port, app, threaded=True)
-    except OSError as exc:
-        raise BadInput(f"cannot listen on {host}:{port} ({exc.strerror or exc})") from None
-    click.echo(f"caricature studio on http://{host}:{server.server_port}/  (Ctrl+C stops it)")
-    if not no_warm_up:
-        click.echo("building the face set and every method's model in the background "
-                   "(the first result may take a few seconds)")
     from caristudy.processes import serve_until_stopped
 
-    got = serve_until_stopped(server)   # SIGINT, SIGTERM or SIGHUP, also when SIGINT was ignored
+    def listen():
+        try:
+            return make_server(host, port, app, threaded=True)
+        except OSError as exc:
+            raise BadInput(f"cannot listen on {host}:{port} ({exc.strerror or exc})") from None
+
+    def ready(server):
+        click.echo(f"caricature studio on http://{host}:{server.server_port}/  (Ctrl+C stops it)")
+        if not no_warm_up:
+            click.echo("building the face set and every method's model in the background "
+                       "(the first result may take a few seconds)")
+
+    # SIGINT (also when inherited as ignored), SIGTERM or SIGHUP, handled from before the port opens
+    got = serve_until_stopped(listen, on_ready=ready)
     click.echo(f"studio stopped ({got or 'server ended'})")

@@ -173,10 +173,10 @@ def _serve_dev(app, host: str, port: int) -> None:
 
     from caristudy.processes import serve_until_stopped
 
-    server = make_server(host, port, app, threaded=True)
     try:
-        click.echo(f" * development server on http://{host}:{port} (Ctrl+C to stop)")
-        got = serve_until_stopped(server)
+        got = serve_until_stopped(
+            lambda: make_server(host, port, app, threaded=True),
+            on_ready=lambda _: click.echo(f" * development server on http://{host}:{port} (Ctrl+C to stop)"))
     finally:
         app.extensions["caristudy"].close()
     click.echo(f"stopped ({got or 'server ended'})")

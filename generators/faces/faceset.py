@@ -20,7 +20,7 @@ import numpy as np
 from caristudy_common.errors import BadInput
 from caristudy_common.paths import cache_dir
 from generators.faces.face_model import REGION_NAMES, boundary_vertices
-from generators.faces.meshio import MESH_SUFFIXES, read_mesh
+from generators.faces.meshio import mesh_files, read_mesh
 
 SIDECAR_NAME = "faceset.json"
 DEGENERATE_AREA_RATIO = 1e-10   # triangle area / mean area below this is degenerate
@@ -170,11 +170,7 @@ class FaceSet:
         BadInput naming the first offending file and its problem.
         """
         folder = Path(path)
-        if not folder.is_dir():
-            raise BadInput(f"{folder}: not a folder")
-        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
-        if not files:
-            raise BadInput(f"{folder}: no .ply or .obj meshes in this folder")
+        files = mesh_files(folder)
         first_v, faces = read_mesh(files[0])
         validate_mesh(first_v, faces, files[0])
         verts = [first_v]

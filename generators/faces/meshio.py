@@ -10,6 +10,22 @@ from caristudy_common.errors import BadInput
 MESH_SUFFIXES = (".ply", ".obj")
 
 
+def mesh_files(folder) -> list:
+    """The OBJ/PLY files of a folder, sorted by name.
+
+    Raises
+    ------
+    BadInput when ``folder`` is not a folder or holds no mesh.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise BadInput(f"{folder}: not a folder")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+    if not files:
+        raise BadInput(f"{folder}: no .ply or .obj meshes in this folder")
+    return files
+
+
 def read_mesh(path) -> tuple:
     """Read a triangle mesh, keeping the file's vertex order.
 
