@@ -68,3 +68,22 @@ def port_open(port: int, host: str = "127.0.0.1") -> bool:
     with socket.socket() as s:
         s.settimeout(0.5)
         return s.connect_ex((host, port)) == 0
+
+
+def ignore_sigint():
+    """``preexec_fn`` of a child started as a background job of a script: SIGINT
+    inherited as ignored (Python then installs no KeyboardInterrupt handler)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def wait_for_port(proc, port: int, timeout: float, what: str) -> None:
+    """Wait until ``proc`` (a Popen) listens on ``port``; fail naming ``what`` if it
+    exits first or the time runs out."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while not port_open(port):
+        assert proc.poll() is None and time.monotonic() < deadline, f"{what} did not start"
+        time.sleep(0.1)

@@ -23,7 +23,7 @@ import pytest
 import requests
 
 from tests.helpers import CLI, alive, descendants, free_port, port_open
-from tests.helpers import CHROMIUM
+from tests.helpers import CHROMIUM, ignore_sigint
 from tests.study_app.test_browser import Journey, consent_and_demographics, run_pages
 
 SIZE = "160"
@@ -138,11 +138,6 @@ def _cmdline(pid):
         return "?"
 
 
-def _ignore_sigint():
-    # what a non-interactive shell does for a command started with `&`
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def demo_stops_cleanly(demo_dir, signum, sigint_ignored, to_group=False):
     """Start the demo (stimuli cached), send ``signum`` once it serves, and
     check that it exits 0 within DEMO_STOP_S leaving no process behind."""
@@ -150,7 +145,7 @@ def demo_stops_cleanly(demo_dir, signum, sigint_ignored, to_group=False):
     proc = subprocess.Popen(CLI + ["demo", "--out", str(demo_dir), "--size", SIZE, "--port", str(port)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True,
-                            preexec_fn=_ignore_sigint if sigint_ignored else None)
+                            preexec_fn=ignore_sigint if sigint_ignored else None)
     try:
         read_until_links(proc)
         below = descendants(proc.pid)

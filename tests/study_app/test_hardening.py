@@ -488,12 +488,6 @@ def test_image_metadata_does_not_depend_on_the_method(client, stimulus_dir, tmp_
 
 
 # ------------------------------------------- serve stops on every signal
-def _ignore_sigint():
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # as a background job of a script
-
-
 @pytest.mark.parametrize("signame,dev", [("SIGINT", False), ("SIGTERM", False),
                                          ("SIGHUP", False), ("SIGTERM", True), ("SIGHUP", True)])
 def test_serve_stops_with_its_workers_on_every_stop_signal(study_file, tmp_path, signame, dev):
@@ -501,19 +495,16 @@ def test_serve_stops_with_its_workers_on_every_stop_signal(study_file, tmp_path,
     import subprocess
     import time
 
-    from tests.helpers import CLI, alive, descendants, free_port, port_open
+    from tests.helpers import CLI, alive, descendants, free_port, ignore_sigint, port_open, wait_for_port
 
     port = free_port()
     proc = subprocess.Popen(CLI + ["serve", "--study", str(study_file), "--db",
                                    str(tmp_path / "s.db"), "--port", str(port),
                                    "--insecure-cookies"] + (["--dev"] if dev else []),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                            start_new_session=True, preexec_fn=_ignore_sigint)
+                            start_new_session=True, preexec_fn=ignore_sigint)
     try:
-        deadline = time.monotonic() + 60
-        while not port_open(port):
-            assert proc.poll() is None and time.monotonic() < deadline, "serve did not start"
-            time.sleep(0.1)
+        wait_for_port(proc, port, 60, "serve")
         below = descendants(proc.pid) | {proc.pid}
         proc.send_signal(getattr(signal, signame))
         assert proc.wait(timeout=20) == 0
