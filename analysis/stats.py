@@ -2,7 +2,10 @@
 
 Friedman (R ``friedman.test``, ties-corrected), Kendall's W, the Wilcoxon
 signed-rank test as R's ``wilcox.test(a, b, paired = TRUE)`` computes it, Holm's
-correction and the one-way repeated-measures ANOVA (pingouin).
+correction (statsmodels) and the one-way repeated-measures ANOVA with Mauchly's
+test and the Greenhouse-Geisser correction (written here with numpy and scipy,
+as pingouin 0.7 computes them: importing pingouin costs ~2 s, most of the
+command's start-up; the tests hold these functions to pingouin's results).
 
 Two layers:
 
@@ -10,20 +13,20 @@ Two layers:
   many tests at once where that matters for speed (one Friedman test per
   participant or identity: 10,000 participants are one scipy call, not 10,000);
 * pingouin-style functions on long-format DataFrames (:func:`friedman`,
-  :func:`pairwise_wilcoxon`, :func:`rm_anova`) returning DataFrames with
+  :func:`pairwise_wilcoxon`, :func:`rm_anova`, :func:`sphericity`) returning DataFrames with
   stable column names.
 """
 from __future__ import annotations
 
+import gc
 import itertools
 import math
-import warnings
 from typing import Sequence
 
 import numpy as np
 import pandas as pd
-import pingouin as pg
 import scipy.stats as st
+from statsmodels.stats.multitest import multipletests
 
 from analysis.constants import WILCOXON_DECIMALS, WILCOXON_EXACT_BELOW
 from caristudy_common.errors import BadInput
@@ -32,6 +35,9 @@ FRIEDMAN_COLUMNS = ["chi2", "df", "p", "kendall_w", "n", "k"]
 POSTHOC_COLUMNS = ["a", "b", "n", "W", "p", "p_holm", "rbc", "method", "median_diff"]
 ANOVA_COLUMNS = ["F", "df1", "df2", "p", "eps_gg", "p_gg", "eta2_g",
                  "mauchly_W", "p_sphericity", "sphericity", "n"]
+SPHERICITY_COLUMNS = ["sphericity", "W", "chi2", "dof", "p"]
+# Mauchly's test: sphericity is taken as met when its p is above this (pingouin's default).
+SPHERICITY_ALPHA = 0.05
 
 
 # --------------------------------------------------------------------------- Friedman
@@ -178,14 +184,23 @@ def wilcoxon_r(d) -> dict:
 
 
 def holm(p) -> np.ndarray:
-    """Holm-adjusted p-values; NaN entries (undefined tests) stay NaN and don't count."""
+    """Holm-adjusted p-values; NaN entries (undefined tests) stay NaN and don't count.
+
+    statsmodels' ``multipletests(method="holm")``.
+    """
     p = np.asarray(p, dtype=float)
     out = np.full(p.shape, np.nan)
     ok = np.isfinite(p)
     if ok.any():
-        # pingouin's Holm (statsmodels' multipletests gives the same values but
-        # runs a full gc.collect() per call, ~60 ms).
-        out[ok] = pg.multicomp(p[ok], method="holm")[1]
+        # multipletests runs a full gc.collect() after Holm, which walks every
+        # object of the process (pandas, scipy, matplotlib: ~30-60 ms a call, a
+        # dozen calls per analysis).  Frozen objects are left out of a
+        # collection; unfreeze hands them back to the collector.
+        gc.freeze()
+        try:
+            out[ok] = multipletests(p[ok], method="holm")[1]
+        finally:
+            gc.unfreeze()
     return out
 
 
@@ -221,11 +236,145 @@ def pairwise_wilcoxon(data: pd.DataFrame, dv: str, within: str, subject: str,
 
 # --------------------------------------------------------------------------- ANOVA
 
+def _contrast_cov(y: np.ndarray) -> np.ndarray:
+    """Covariance matrix of orthonormal contrasts of the columns, shape (k - 1, k - 1).
+
+    Mauchly's W and the Greenhouse-Geisser epsilon are functions of it; they do
+    not depend on which orthonormal basis of the contrasts (vectors orthogonal
+    to the grand mean) is taken.  This one is pingouin's: QR of [1, I].
+    """
+    k = y.shape[1]
+    q, _ = np.linalg.qr(np.column_stack([np.ones(k), np.eye(k)[:, :-1]]))
+    c = q[:, 1:]
+    return c.T @ np.cov(y, rowvar=False, ddof=1) @ c
+
+
+def _gg_epsilon(m: np.ndarray) -> float:
+    """Greenhouse-Geisser epsilon from the contrast covariance: tr(M)^2 / (d tr(M M)), at most 1."""
+    d = m.shape[0]
+    if d <= 1:
+        return 1.0  # one contrast (two levels): sphericity holds trivially
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return float(np.min([np.trace(m) ** 2 / (d * np.trace(m @ m)), 1.0]))
+
+
+def _mauchly(m: np.ndarray, n: int) -> tuple[float, float, float, float]:
+    """Mauchly's test from the contrast covariance of ``n`` subjects: W, chi2, dof, p.
+
+    As R's ``mauchly.test`` (and pingouin 0.7): W = det(M) / (tr(M) / d)^d,
+    chi2 = -(n - 1) f log W with f = 1 - (2 d^2 + d + 2) / (6 d (n - 1)), and
+    the p-value with the second-order term w2 (R uses the number of levels
+    k = d + 1 in its ``3 k`` term).
+    """
+    d = m.shape[0]
+    k = d + 1
+    df_resid = n - 1
+    dof = d * (d + 1) / 2 - 1
+    sign, logdet = np.linalg.slogdet(m)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_w = logdet - d * np.log(np.trace(m) / d) if sign > 0 else -np.inf
+        f = 1 - (2 * d ** 2 + d + 2) / (6 * d * df_resid)
+        w2 = ((d + 2) * (d - 1) * (d - 2) * (2 * d ** 3 + 6 * d ** 2 + 3 * k + 2)
+              / (288 * (df_resid * d * f) ** 2))
+        chi2 = -df_resid * f * log_w
+        p1 = st.chi2.sf(chi2, dof)
+        p2 = st.chi2.sf(chi2, dof + 4)
+    return float(np.exp(log_w)), float(chi2), float(dof), float(p1 + w2 * (p2 - p1))
+
+
+def sphericity(data: pd.DataFrame, dv: str, within: str, subject: str,
+               alpha: float = SPHERICITY_ALPHA) -> pd.DataFrame:
+    """Mauchly's test of sphericity of a one-way repeated-measures design.
+
+    Parameters
+    ----------
+    data : DataFrame
+        Long format, one value per subject and level; subjects missing a level
+        are dropped (complete blocks only).
+    dv, within, subject : str
+        Column names.
+    alpha : float
+        Sphericity is taken as met when the test's p is above ``alpha``.
+
+    Returns
+    -------
+    DataFrame
+        One row, columns ``sphericity, W, chi2, dof, p`` (as
+        :func:`pingouin.sphericity`).  With two levels sphericity holds
+        trivially: True, W and chi2 NaN, dof 1, p = 1, as pingouin reports it.
+    """
+    wide = _wide(data, dv, within, subject)
+    n, k = wide.shape
+    if k < 2 or n < 2:
+        raise BadInput(f"Mauchly's test needs at least 2 levels and 2 subjects with complete "
+                       f"data, got {k} level(s) and {n} subject(s)")
+    if k == 2:
+        row = {"sphericity": True, "W": math.nan, "chi2": math.nan, "dof": 1, "p": 1.0}
+    else:
+        w, chi2, dof, p = _mauchly(_contrast_cov(wide.to_numpy(dtype=float)), n)
+        row = {"sphericity": bool(p > alpha), "W": w, "chi2": chi2, "dof": int(dof), "p": p}
+    return pd.DataFrame([row], columns=SPHERICITY_COLUMNS, index=["mauchly"])
+
+
+def rm_anova_array(y: np.ndarray) -> dict:
+    """One-way repeated-measures ANOVA of a subjects x levels matrix (no missing values).
+
+    Parameters
+    ----------
+    y : ndarray, shape (n, k), float
+        One row per subject, one column per level of the within factor.
+
+    Returns
+    -------
+    dict
+        The :data:`ANOVA_COLUMNS`: ``F`` on ``df1 = k - 1`` and ``df2 = (k - 1)(n - 1)``
+        degrees of freedom, its ``p``; ``eps_gg`` (Greenhouse-Geisser epsilon) and
+        ``p_gg`` (p on both degrees of freedom times epsilon, each at least 1);
+        ``eta2_g`` (generalized eta squared, SS_levels / SS_total for a one-way
+        design, Bakeman 2005); Mauchly's ``mauchly_W`` and ``p_sphericity`` and
+        ``sphericity`` (p > .05).  With two levels there is no sphericity to test:
+        ``eps_gg`` = 1, ``p_gg`` = ``p``, the Mauchly entries NaN and None, as
+        pingouin reports them.
+    """
+    y = np.asarray(y, dtype=float)
+    n, k = y.shape
+    grand = y.mean()
+    ss_levels = n * float(np.sum((y.mean(axis=0) - grand) ** 2))
+    ss_subjects = k * float(np.sum((y.mean(axis=1) - grand) ** 2))
+    ss_total = float(np.sum((y - grand) ** 2))
+    ss_error = ss_total - ss_levels - ss_subjects
+    df1, df2 = k - 1, (k - 1) * (n - 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = (ss_levels / df1) / (ss_error / df2)
+        eta2_g = ss_levels / ss_total
+    p = float(st.f.sf(f, df1, df2))
+    row = {"F": float(f), "df1": df1, "df2": df2, "p": p, "eps_gg": 1.0, "p_gg": p,
+           "eta2_g": float(eta2_g), "mauchly_W": math.nan, "p_sphericity": math.nan,
+           "sphericity": None, "n": n}
+    if k >= 3:
+        m = _contrast_cov(y)
+        eps = _gg_epsilon(m)
+        w, _, _, p_spher = _mauchly(m, n)
+        row.update(eps_gg=eps,
+                   p_gg=float(st.f.sf(f, max(df1 * eps, 1.0), max(df2 * eps, 1.0))),
+                   mauchly_W=w, p_sphericity=p_spher,
+                   sphericity=bool(p_spher > SPHERICITY_ALPHA))
+    return row
+
+
 def rm_anova(data: pd.DataFrame, dv: str, within: str, subject: str) -> pd.DataFrame:
     """One-way repeated-measures ANOVA with the Greenhouse-Geisser correction.
 
-    Wraps :func:`pingouin.rm_anova` (``correction=True``, generalized eta
-    squared) and :func:`pingouin.sphericity` (Mauchly).
+    What :func:`pingouin.rm_anova` (``correction=True``, ``effsize="ng2"``)
+    reports, from :func:`rm_anova_array`.
+
+    Parameters
+    ----------
+    data : DataFrame
+        Long format, one value per subject and level; subjects missing a level
+        are dropped (complete blocks only).
+    dv, within, subject : str
+        Column names.
 
     Returns
     -------
@@ -241,28 +390,10 @@ def rm_anova(data: pd.DataFrame, dv: str, within: str, subject: str) -> pd.DataF
     if n < 2 or k < 2:
         return pd.DataFrame([nan_row], columns=ANOVA_COLUMNS)
     values = wide.to_numpy(dtype=float)
-    # No variance within subjects: F is 0/0 (pingouin then drops the column).
+    # No variance within subjects: F is 0/0.
     if np.allclose(values - values.mean(axis=1, keepdims=True), 0):
         return pd.DataFrame([nan_row], columns=ANOVA_COLUMNS)
-    long = wide.reset_index().melt(id_vars=subject, var_name=within, value_name=dv)
-    with np.errstate(divide="ignore", invalid="ignore"), warnings.catch_warnings():
-        # pingouin 0.7 calls pandas APIs that pandas 3 deprecates; not our concern here.
-        warnings.simplefilter("ignore", category=FutureWarning)
-        warnings.simplefilter("ignore", category=DeprecationWarning)
-        warnings.filterwarnings("ignore", message=".*inplace.*")
-        aov = pg.rm_anova(data=long, dv=dv, within=within, subject=subject,
-                          correction=True, detailed=False, effsize="ng2").iloc[0]
-    row = {"F": float(aov.get("F", math.nan)), "df1": int(aov["ddof1"]), "df2": int(aov["ddof2"]),
-           "p": float(aov["p_unc"]), "eps_gg": float(aov["eps"]),
-           # pingouin omits the corrected p when the factor has two levels (eps = 1).
-           "p_gg": float(aov.get("p_GG_corr", aov["p_unc"])),
-           "eta2_g": float(aov["ng2"]),
-           "mauchly_W": float(aov.get("W_spher", math.nan)),
-           "p_sphericity": float(aov.get("p_spher", math.nan)),
-           "sphericity": (None if "sphericity" not in aov or pd.isna(aov["sphericity"])
-                          else bool(aov["sphericity"])),
-           "n": n}
-    return pd.DataFrame([row], columns=ANOVA_COLUMNS)
+    return pd.DataFrame([rm_anova_array(values)], columns=ANOVA_COLUMNS)
 
 
 def mean_ci(values, level: float = 0.95) -> tuple[float, float, float]:
