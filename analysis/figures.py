@@ -2,6 +2,12 @@
 
 One function per figure, each taking the result tables and a path; the paper's
 figure each one corresponds to is named in its docstring.
+
+Figures are :class:`matplotlib.figure.Figure` objects drawn on an Agg canvas
+directly, without pyplot (no display, no global figure registry, and pyplot's
+import is not paid for), created at the resolution they are saved at: the text
+sizes that ``tight_layout`` measures are then cached for the draw that saves the
+file, instead of being measured again at another resolution.
 """
 from __future__ import annotations
 
@@ -9,10 +15,14 @@ from pathlib import Path
 
 import matplotlib
 
-matplotlib.use("Agg")  # no display: figures are files
-import matplotlib.pyplot as plt  # noqa: E402
+# No display: figures are files.  Named, too, so that reading rcParams (boxplot
+# does) does not import pyplot to resolve the default backend.
+matplotlib.use("Agg")
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from analysis.constants import METHOD_LABELS, STATEMENT_TEXT  # noqa: E402
 
@@ -33,17 +43,23 @@ def _labels(methods):
     return [METHOD_LABELS.get(m, m) for m in methods]
 
 
+def _subplots(figsize) -> tuple[Figure, object]:
+    """A figure of ``figsize`` inches at :data:`DPI` on its own Agg canvas, and its axes."""
+    fig = Figure(figsize=figsize, dpi=DPI)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots()
+
+
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
-    plt.close(fig)
     return path
 
 
 def average_rank_box(avg: pd.DataFrame, means: dict, path: Path) -> Path:
     """Box plot of participants' average ranks per method (paper Fig. 10)."""
     methods = list(avg.columns)
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = _subplots((6.4, 4.2))
     data = [avg[m].to_numpy() for m in methods]
     ax.boxplot(data, tick_labels=_labels(methods), widths=0.55, patch_artist=True,
                boxprops={"facecolor": "#dbe5f1", "edgecolor": "#333"},
@@ -66,7 +82,7 @@ def rank_distribution(dist: pd.DataFrame, path: Path) -> Path:
     """Stacked share of each rank per method (paper Fig. 11)."""
     methods = list(dist.index)
     ranks = list(dist.columns)
-    fig, ax = plt.subplots(figsize=(7.2, 3.8))
+    fig, ax = _subplots((7.2, 3.8))
     left = np.zeros(len(methods))
     y = np.arange(len(methods))
     for j, r in enumerate(ranks):
@@ -96,7 +112,7 @@ def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame
     m = sub["mean"].to_numpy()
     err = np.vstack([m - sub["ci_low"].to_numpy(), sub["ci_high"].to_numpy() - m])
     err = np.nan_to_num(err)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax = _subplots((6.4, 4.0))
     x = np.arange(len(methods))
     ax.bar(x, m - 1, bottom=1, color=METHOD_COLOR, alpha=0.8, width=0.6)
     ax.errorbar(x, m, yerr=err, fmt="none", ecolor="#222", capsize=5, linewidth=1.3)
@@ -135,7 +151,7 @@ def identity_heatmap(table: pd.DataFrame, significant: pd.Series, path: Path) ->
     """Mean rank per identity x method; identities whose Friedman p < .05 are starred."""
     methods = list(table.columns)
     ids = list(table.index)
-    fig, ax = plt.subplots(figsize=(6.4, 0.38 * len(ids) + 1.6))
+    fig, ax = _subplots((6.4, 0.38 * len(ids) + 1.6))
     v = table.to_numpy()
     k = len(methods)
     # Centre the colours on the no-preference rank so that small differences show.
@@ -158,7 +174,7 @@ def plackett_luce_plot(table: pd.DataFrame, path: Path) -> Path:
     methods = list(table["method"])
     w = table["worth"].to_numpy()
     err = np.vstack([w - table["ci_low"].to_numpy(), table["ci_high"].to_numpy() - w])
-    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    fig, ax = _subplots((6.4, 3.8))
     x = np.arange(len(methods))
     ax.errorbar(x, w, yerr=err, fmt="o", color=METHOD_COLOR, ecolor="#333", capsize=5,
                 markersize=7)
@@ -177,7 +193,7 @@ def plackett_luce_plot(table: pd.DataFrame, path: Path) -> Path:
 
 def position_bias_plot(table: pd.DataFrame, path: Path) -> Path:
     """Mean rank by screen position (a check of the randomization)."""
-    fig, ax = plt.subplots(figsize=(5.2, 3.4))
+    fig, ax = _subplots((5.2, 3.4))
     ax.bar(table["position"].astype(str), table["mean_rank"], color="#8172b2", width=0.6)
     k = len(table)
     ax.axhline((k + 1) / 2, color="#999", ls="--", lw=1, label="no bias")
