@@ -137,9 +137,21 @@ def _as_int(df: pd.DataFrame, col: str, where: str, required: bool = True,
     return num.astype("Int64") if not required else num.astype(np.int64)
 
 
+def _stripped(s: pd.Series) -> pd.Series:
+    """``s.astype("string").str.strip()``, stripping each distinct value once.
+
+    The columns hold few distinct values (methods, statements, identities, one id
+    per participant) in many rows, and ``str.strip`` is a Python call per row.
+    """
+    s = s.astype("string")
+    codes, uniques = pd.factorize(s)
+    stripped = pd.Series(uniques, dtype=s.dtype).str.strip().array
+    return pd.Series(stripped.take(codes, allow_fill=True), index=s.index, name=s.name)
+
+
 def _check_text(df, col, where, allowed=None):
-    s = df[col]
-    empty = s.isna() | (s.str.strip() == "")
+    s = df[col]  # stripped already (validate)
+    empty = s.isna() | (s == "")
     if empty.any():
         i = empty.to_numpy().nonzero()[0][0]
         _fail(where, df.index[i], f"{col} is empty")
@@ -193,7 +205,7 @@ def validate(tables: dict, source: str = "") -> StudyData:
         _check_columns(df, name, where(name))
         for col in _TEXT_COLUMNS:
             if col in df.columns:
-                df[col] = df[col].astype("string").str.strip()
+                df[col] = _stripped(df[col])
 
     # participants.csv
     w = where(PARTICIPANTS_FILE)
@@ -220,7 +232,8 @@ def validate(tables: dict, source: str = "") -> StudyData:
     _check_unknown_participants(rk, known, w)
     _check_duplicates(rk, ["participant", "trial", "method"], w, "answer")
     _check_duplicates(rk, ["participant", "trial", "position"], w, "screen position in a trial")
-    methods = tuple(m for m in METHODS if m in set(rk["method"]))
+    present = set(rk["method"].unique())  # unique() first: iterating the column is slow
+    methods = tuple(m for m in METHODS if m in present)
     if len(rk) and len(methods) < 3:
         raise BadInput(f"{w}: only {len(methods)} method(s) ranked ({', '.join(methods)}); "
                        f"the analysis needs at least 3")

@@ -24,7 +24,8 @@ def likert_means(likert: pd.DataFrame, methods, level: float = CI_LEVEL) -> pd.D
         Columns ``statement, method, mean, ci_low, ci_high, sd, n``.
     """
     rows = []
-    for s in [s for s in STATEMENTS if s in set(likert["statement"])]:
+    present = set(likert["statement"].unique())
+    for s in [s for s in STATEMENTS if s in present]:
         sub = likert[likert["statement"] == s]
         for m in methods:
             v = sub.loc[sub["method"] == m, "score"].to_numpy(dtype=float)

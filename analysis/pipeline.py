@@ -191,7 +191,8 @@ def _section_likert(r: _Run) -> None:
     anova_rows, lk_posthoc, likert_extra = [], [], {}
     if not len(lk):
         r.notes.append("no Likert answers: Part 2 is not analysed")
-    for s in [s for s in STATEMENTS if len(lk) and s in set(lk["statement"])]:
+    present = set(lk["statement"].unique()) if len(lk) else set()
+    for s in [s for s in STATEMENTS if s in present]:
         res = analyze_statement(lk, s, methods)
         a = res["anova"].iloc[0]
         ms = means[means["statement"] == s].set_index("method")

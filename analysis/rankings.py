@@ -47,7 +47,7 @@ def rank_cube(rankings: pd.DataFrame, methods: Sequence[str] | None = None,
               identities: Sequence[str] | None = None) -> RankCube:
     """Build the :class:`RankCube` of a validated rankings table."""
     if methods is None:
-        present = set(rankings["method"])
+        present = set(rankings["method"].unique())
         methods = [m for m in METHODS if m in present]
     methods = list(methods)
     p_codes, participants = pd.factorize(rankings["participant"], sort=False)
