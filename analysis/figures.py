@@ -11,6 +11,9 @@ file, instead of being measured again at another resolution.
 """
 from __future__ import annotations
 
+import multiprocessing
+import os
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import matplotlib
@@ -25,6 +28,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from analysis.constants import METHOD_LABELS, STATEMENT_TEXT  # noqa: E402
+from caristudy_common.errors import BadInput  # noqa: E402
 
 DPI = 110
 # Rank 1 (best) .. 5 (worst): a sequential palette, dark = good.
@@ -205,29 +209,80 @@ def position_bias_plot(table: pd.DataFrame, path: Path) -> Path:
     return _save(fig, path)
 
 
-def make_figures(result, folder) -> dict:
-    """All figures of a result; returns name -> path."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+def _jobs(result, folder: Path) -> list:
+    """(name, function, args) of every figure of a result, in the report's order."""
     tb, st = result.tables, result.stats
-    out = {}
-    out["average_rank_box"] = average_rank_box(tb["average_ranks"], st["average_rank"]["mean"],
-                                               folder / FIGURE_FILES["average_rank_box"])
-    out["rank_distribution"] = rank_distribution(tb["rank_distribution"],
-                                                 folder / FIGURE_FILES["rank_distribution"])
+    jobs = [("average_rank_box", average_rank_box,
+             (tb["average_ranks"], st["average_rank"]["mean"],
+              folder / FIGURE_FILES["average_rank_box"])),
+            ("rank_distribution", rank_distribution,
+             (tb["rank_distribution"], folder / FIGURE_FILES["rank_distribution"]))]
+    key = st.get("mode", {}).get("posthoc_p", "p_holm")
     for s in st["likert"]:
         post = tb["likert_posthoc"]
-        out[f"likert_{s}"] = likert_means_plot(tb["likert_means"], s,
-                                               post[post["statement"] == s],
-                                               folder / f"likert_{s}.png",
-                                               key=st.get("mode", {}).get("posthoc_p", "p_holm"))
+        jobs.append((f"likert_{s}", likert_means_plot,
+                     (tb["likert_means"], s, post[post["statement"] == s],
+                      folder / f"likert_{s}.png", key)))
     sig = tb["by_identity"].set_index("identity")["significant"]
-    out["identity_heatmap"] = identity_heatmap(tb["identity_method_mean_rank"], sig,
-                                               folder / FIGURE_FILES["identity_heatmap"])
+    jobs.append(("identity_heatmap", identity_heatmap,
+                 (tb["identity_method_mean_rank"], sig,
+                  folder / FIGURE_FILES["identity_heatmap"])))
     if tb["plackett_luce"]["worth"].notna().all():
-        out["plackett_luce"] = plackett_luce_plot(tb["plackett_luce"],
-                                                  folder / FIGURE_FILES["plackett_luce"])
+        jobs.append(("plackett_luce", plackett_luce_plot,
+                     (tb["plackett_luce"], folder / FIGURE_FILES["plackett_luce"])))
     if len(tb["position_bias"]):
-        out["position_bias"] = position_bias_plot(tb["position_bias"],
-                                                  folder / FIGURE_FILES["position_bias"])
-    return out
+        jobs.append(("position_bias", position_bias_plot,
+                     (tb["position_bias"], folder / FIGURE_FILES["position_bias"])))
+    return jobs
+
+
+def _draw(jobs) -> dict:
+    return {name: function(*args) for name, function, args in jobs}
+
+
+def default_processes() -> int:
+    """2 where this process may use at least 2 CPUs and can fork, else 1."""
+    try:
+        cpus = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cpus = os.cpu_count() or 1
+    return 2 if cpus >= 2 and "fork" in multiprocessing.get_all_start_methods() else 1
+
+
+def make_figures(result, folder, processes: int | None = None) -> dict:
+    """All figures of a result; returns name -> path, in the report's order.
+
+    Parameters
+    ----------
+    result : AnalysisResult
+    folder : path
+        Created if missing; one PNG per figure.
+    processes : int, optional
+        1: all figures drawn here.  2 (the default where :func:`default_processes`
+        finds 2 CPUs): a forked process draws every other figure while this one
+        draws the rest.  Drawing (text layout and rasterising, ~0.1-0.3 s a
+        figure) is most of what ``analyze`` costs at 1,000 participants, and the
+        figures are independent; the files are the same either way.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    jobs = _jobs(result, folder)
+    processes = default_processes() if processes is None else processes
+    if processes < 1:
+        raise BadInput(f"processes must be at least 1, got {processes}")
+    if processes == 1 or len(jobs) < 2:
+        return _draw(jobs)
+    # The heaviest figures first, dealt alternately, so that both halves take
+    # about as long.  Fork: the child has matplotlib and the tables already.
+    order = sorted(jobs, key=lambda job: -_COST.get(job[1].__name__, 1.0))
+    with ProcessPoolExecutor(max_workers=1,
+                             mp_context=multiprocessing.get_context("fork")) as pool:
+        theirs = pool.submit(_draw, order[1::2])
+        drawn = _draw(order[0::2])
+        drawn.update(theirs.result())
+    return {name: drawn[name] for name, _, _ in jobs}
+
+
+# Relative drawing time of each figure (measured at 1,000 participants), to share them out.
+_COST = {"identity_heatmap": 3.0, "rank_distribution": 1.6, "position_bias": 1.2,
+         "plackett_luce": 1.2, "average_rank_box": 1.0, "likert_means_plot": 1.0}
