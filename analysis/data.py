@@ -137,16 +137,22 @@ def _as_int(df: pd.DataFrame, col: str, where: str, required: bool = True,
     return num.astype("Int64") if not required else num.astype(np.int64)
 
 
-def _stripped(s: pd.Series) -> pd.Series:
+def _stripped(s: pd.Series) -> tuple[pd.Series, np.ndarray]:
     """``s.astype("string").str.strip()``, stripping each distinct value once.
 
     The columns hold few distinct values (methods, statements, identities, one id
     per participant) in many rows, and ``str.strip`` is a Python call per row.
+    Also returns the stripped values' integer codes (-1 for missing), for
+    :func:`_codes`.
     """
     s = s.astype("string")
     codes, uniques = pd.factorize(s)
     stripped = pd.Series(uniques, dtype=s.dtype).str.strip().array
-    return pd.Series(stripped.take(codes, allow_fill=True), index=s.index, name=s.name)
+    out = pd.Series(stripped.take(codes, allow_fill=True), index=s.index, name=s.name)
+    # Values that differed only by spaces are one value once stripped.
+    ucodes = pd.factorize(stripped)[0]
+    merged = np.where(codes < 0, -1, ucodes[np.maximum(codes, 0)]) if len(ucodes) else codes
+    return out, merged
 
 
 def _check_text(df, col, where, allowed=None):
@@ -163,8 +169,20 @@ def _check_text(df, col, where, allowed=None):
                                       f"{', '.join(allowed)})")
 
 
-def _check_duplicates(df, keys, where, what):
-    dup = df.duplicated(list(keys), keep="first")
+def _codes(df: pd.DataFrame, cols, text_codes: dict) -> pd.DataFrame:
+    """The key columns with text as integer codes, for grouping and duplicate checks.
+
+    Grouping by a text column hashes every row's string again each time;
+    grouping by the integer codes :func:`_stripped` made gives the same groups.
+    ``text_codes``: column -> codes of ``df``'s text columns.
+    """
+    return pd.DataFrame({c: text_codes[c] if c in text_codes else df[c].to_numpy()
+                         for c in cols}, index=df.index)
+
+
+def _check_duplicates(df, keys, where, what, codes=None):
+    """``codes``: :func:`_codes` of ``df`` with the ``keys`` (the same rows), to group faster."""
+    dup = (df if codes is None else codes).duplicated(list(keys), keep="first")
     if dup.any():
         i = dup.to_numpy().nonzero()[0][0]
         row = df.iloc[i]
@@ -201,11 +219,13 @@ def validate(tables: dict, source: str = "") -> StudyData:
     rk = tables["rankings"].reset_index(drop=True).copy()
     lk = tables["likert"].reset_index(drop=True).copy()
     pp = tables["participants"].reset_index(drop=True).copy()
+    text_codes = {}
     for df, name in ((rk, RANKINGS_FILE), (lk, LIKERT_FILE), (pp, PARTICIPANTS_FILE)):
         _check_columns(df, name, where(name))
+        text_codes[name] = {}
         for col in _TEXT_COLUMNS:
             if col in df.columns:
-                df[col] = _stripped(df[col])
+                df[col], text_codes[name][col] = _stripped(df[col])
 
     # participants.csv
     w = where(PARTICIPANTS_FILE)
@@ -230,8 +250,11 @@ def validate(tables: dict, source: str = "") -> StudyData:
         rk[col] = _as_int(rk, col, w)
     rk["rt_ms"] = pd.to_numeric(rk["rt_ms"], errors="coerce")
     _check_unknown_participants(rk, known, w)
-    _check_duplicates(rk, ["participant", "trial", "method"], w, "answer")
-    _check_duplicates(rk, ["participant", "trial", "position"], w, "screen position in a trial")
+    codes = _codes(rk, ["participant", "trial", "method", "position", "rank", "identity"],
+                   text_codes[RANKINGS_FILE])
+    _check_duplicates(rk, ["participant", "trial", "method"], w, "answer", codes)
+    _check_duplicates(rk, ["participant", "trial", "position"], w, "screen position in a trial",
+                      codes)
     present = set(rk["method"].unique())  # unique() first: iterating the column is slow
     methods = tuple(m for m in METHODS if m in present)
     if len(rk) and len(methods) < 3:
@@ -240,12 +263,11 @@ def validate(tables: dict, source: str = "") -> StudyData:
     k = len(methods)
     partial_trials = 0
     if len(rk):
-        _check_trials(rk, k, w)
+        size = _check_trials(rk, k, w, codes)
         # The rank statistics compare methods within complete blocks: a trial from
         # which flagged images were left out ranks fewer methods and is set aside.
-        size = rk.groupby(["participant", "trial"], sort=False, observed=True)["method"].transform("size")
         partial = (size < k).to_numpy()
-        partial_trials = int(rk[partial].groupby(["participant", "trial"], observed=True).ngroups)
+        partial_trials = int(codes[partial].groupby(["participant", "trial"]).ngroups)
         rk = rk[~partial]
 
     # likert.csv
@@ -256,7 +278,8 @@ def validate(tables: dict, source: str = "") -> StudyData:
     lk["score"] = _as_int(lk, "score", w, lo=LIKERT_MIN, hi=LIKERT_MAX)
     lk["rt_ms"] = pd.to_numeric(lk["rt_ms"], errors="coerce")
     _check_unknown_participants(lk, known, w)
-    _check_duplicates(lk, ["participant", "method", "statement"], w, "answer")
+    _check_duplicates(lk, ["participant", "method", "statement"], w, "answer",
+                      _codes(lk, ["participant", "method", "statement"], text_codes[LIKERT_FILE]))
 
     return StudyData(rankings=rk, likert=lk, participants=pp, methods=methods,
                      source=str(source), partial_trials=partial_trials)
@@ -270,13 +293,14 @@ def _check_unknown_participants(df, known, where):
                                   f"{PARTICIPANTS_FILE}")
 
 
-def _check_trials(rk: pd.DataFrame, k: int, where: str):
+def _check_trials(rk: pd.DataFrame, k: int, where: str, codes: pd.DataFrame) -> pd.Series:
     """Each (participant, trial) ranks its methods once with ranks 1..n, one identity.
 
     n is every method (k), or fewer when the study app left flagged images out
-    of the trial (``flagged = "omit"``); at least 2.
+    of the trial (``flagged = "omit"``); at least 2.  ``codes``: :func:`_codes`
+    of ``rk``.  Returns the number of methods of each row's trial.
     """
-    g = rk.groupby(["participant", "trial"], sort=False, observed=True)
+    g = codes.groupby(["participant", "trial"], sort=False)
     size = g["method"].transform("size")
     bad = (size < MIN_TRIAL_METHODS) | (size > k)
     if bad.any():
@@ -290,7 +314,7 @@ def _check_trials(rk: pd.DataFrame, k: int, where: str):
     if out.any():
         i = out.to_numpy().nonzero()[0][0]
         _fail(where, rk.index[i], f"rank {rk['rank'].iloc[i]} is outside 1..{size.iloc[i]}")
-    dup = rk.duplicated(["participant", "trial", "rank"])
+    dup = codes.duplicated(["participant", "trial", "rank"])
     if dup.any():
         i = dup.to_numpy().nonzero()[0][0]
         row = rk.iloc[i]
@@ -304,14 +328,15 @@ def _check_trials(rk: pd.DataFrame, k: int, where: str):
         row = rk.iloc[i]
         _fail(where, rk.index[i], f"trial {row['trial']} of participant {row['participant']!r} "
                                   f"mixes several identities")
-    trials_per_identity = rk.groupby(["participant", "identity"], sort=False,
-                                     observed=True)["trial"].transform("nunique")
+    trials_per_identity = codes.groupby(["participant", "identity"],
+                                        sort=False)["trial"].transform("nunique")
     bad = trials_per_identity > 1
     if bad.any():
         i = bad.to_numpy().nonzero()[0][0]
         row = rk.iloc[i]
         _fail(where, rk.index[i], f"identity {row['identity']!r} was ranked in more than one "
                                   f"trial by participant {row['participant']!r} (duplicated answer)")
+    return size
 
 
 STUDY_COLUMN = "study"

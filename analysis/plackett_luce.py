@@ -31,12 +31,21 @@ def _orderings(ranks: np.ndarray) -> np.ndarray:
     return np.argsort(ranks, axis=1, kind="stable")
 
 
-def _loglik_grad_hess(theta: np.ndarray, order: np.ndarray):
-    n, k = order.shape
+def _loglik_terms(theta: np.ndarray, order: np.ndarray):
     t = theta[order]                                   # (N, k) log-worths in chosen order
     # L[:, j] = log sum_{l >= j} exp(t[:, l]): the stage-j normaliser.
     L = np.logaddexp.accumulate(t[:, ::-1], axis=1)[:, ::-1]
-    ll = float((t[:, :-1] - L[:, :-1]).sum())
+    return float((t[:, :-1] - L[:, :-1]).sum()), t, L
+
+
+def _loglik(theta: np.ndarray, order: np.ndarray) -> float:
+    """The log-likelihood alone (the line search needs no derivatives)."""
+    return _loglik_terms(theta, order)[0]
+
+
+def _loglik_grad_hess(theta: np.ndarray, order: np.ndarray):
+    n, k = order.shape
+    ll, t, L = _loglik_terms(theta, order)
     grad = np.zeros(k)
     hess = np.zeros((k, k))
     for j in range(k - 1):
@@ -80,11 +89,12 @@ def fit_plackett_luce(ranks, methods, level: float = 0.95) -> dict:
     order = _orderings(r)
     k = len(methods)
     theta = np.zeros(k)
-    ll0, _, _ = _loglik_grad_hess(theta, order)
+    ll0 = _loglik(theta, order)
     ll = ll0
     converged = False
+    current = None  # (ll, g, h) at theta, when theta has not moved since
     for _ in range(_MAX_ITER):
-        ll, g, h = _loglik_grad_hess(theta, order)
+        ll, g, h = current = _loglik_grad_hess(theta, order)
         if np.abs(g).max() < _TOL * max(1, len(order)):
             converged = True
             break
@@ -94,16 +104,16 @@ def fit_plackett_luce(ranks, methods, level: float = 0.95) -> dict:
         while s > 1e-8:
             cand = theta + s * step
             cand -= cand.mean()
-            if _loglik_grad_hess(cand, order)[0] >= ll - 1e-12:
+            if _loglik(cand, order) >= ll - 1e-12:
                 break
             s /= 2
-        theta = cand
+        theta, current = cand, None
         if np.abs(theta).max() > _DIVERGED:
             break  # a method always wins or always loses: the MLE is infinite
         if np.abs(s * step).max() < 1e-12:
             converged = True
             break
-    ll, g, h = _loglik_grad_hess(theta, order)
+    ll, g, h = current if current is not None else _loglik_grad_hess(theta, order)
     if not converged:
         nan = np.full(k, np.nan)
         table = pd.DataFrame({"method": list(methods), "worth": nan, "ci_low": nan,
