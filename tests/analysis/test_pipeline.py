@@ -12,12 +12,14 @@ import scipy.stats as st
 from PIL import Image
 
 from analysis.data import validate
+from analysis.figures import make_figures
 from analysis.pipeline import run_analysis
 from analysis.power import simulate_average_rank_p
 from analysis.preference import PreferenceModel
 from analysis.rankings import average_ranks, rank_cube
 from analysis.synthetic import simulate_tables
 from analysis.stats import friedman_batch, pairwise_wilcoxon, rm_anova
+from caristudy_common.errors import BadInput
 from tests.analysis.conftest import run_process
 
 METHODS = ["edfm", "sela", "geo1", "geo2", "deep"]
@@ -126,6 +128,18 @@ def test_figures_and_tables_are_written(planted):
     assert list(avg.columns) == ["participant"] + METHODS and len(avg) == 60
     post = pd.read_csv(out / "tables" / "likert_posthoc.csv")
     assert len(post) == 30
+
+
+def test_figures_drawn_in_two_processes_are_the_files_drawn_in_one(tmp_path):
+    result = run_analysis(validate(simulate_tables(PreferenceModel.planted("sela", 2.0),
+                                                   participants=30, seed=5)))
+    one = make_figures(result, tmp_path / "one", processes=1)
+    two = make_figures(result, tmp_path / "two", processes=2)
+    assert list(one) == list(two) and len(one) == 8  # the report's order
+    for name, path in one.items():
+        assert path.read_bytes() == two[name].read_bytes(), name
+    with pytest.raises(BadInput, match="processes"):
+        make_figures(result, tmp_path / "none", processes=0)
 
 
 def test_statistics_equal_the_libraries_one_test_at_a_time(planted):

@@ -1,13 +1,26 @@
-"""The statistical tests, pinned to published values (source next to each one)."""
+"""The statistical tests, pinned to published values (source next to each one).
+
+pingouin and statsmodels are the references: the analysis computes the
+repeated-measures ANOVA, Mauchly's test and the Greenhouse-Geisser correction
+itself (pingouin's import costs ~2 s of `caristudy analyze`), and these tests
+hold it to pingouin's numbers on many designs.
+"""
 import math
+import warnings
 
 import numpy as np
 import pandas as pd
 import pingouin as pg
 import pytest
+from statsmodels.stats.multitest import multipletests
 
-from analysis.stats import (friedman, friedman_batch, holm, kendall_w, pairwise_wilcoxon,
-                            rm_anova, wilcoxon_r)
+from analysis.stats import (ANOVA_COLUMNS, SPHERICITY_COLUMNS, friedman, friedman_batch, holm,
+                            kendall_w, pairwise_wilcoxon, rm_anova, rm_anova_array, sphericity,
+                            wilcoxon_r)
+from caristudy_common.errors import BadInput
+
+# Agreement with pingouin: the same formulas, summed in another order.
+REFERENCE_RTOL = 1e-10
 
 # R's ?friedman.test example: Hollander & Wolfe (1973), p. 140ff, "RoundingTimes":
 # times to round first base with three methods, 22 players (it has ties within rows).
@@ -179,6 +192,22 @@ def test_holm_step_down():
     assert out[0] == pytest.approx(0.04) and out[2] == pytest.approx(0.02) and np.isnan(out[1])
 
 
+def test_holm_matches_statsmodels_and_pingouin():
+    rng = np.random.default_rng(8)
+    for m in (1, 2, 5, 10, 30):
+        for _ in range(20):
+            p = rng.uniform(size=m) ** rng.uniform(0.5, 4)
+            ref = multipletests(p, method="holm")[1]
+            np.testing.assert_allclose(holm(p), ref, rtol=0, atol=0)
+            np.testing.assert_allclose(holm(p), pg.multicomp(p, method="holm")[1], rtol=1e-15)
+    # NaN (undefined tests) left out of the family
+    p = np.array([0.01, np.nan, 0.04, 0.03])
+    out = holm(p)
+    assert np.isnan(out[1])
+    np.testing.assert_array_equal(out[[0, 2, 3]], multipletests(p[[0, 2, 3]], method="holm")[1])
+    assert np.isnan(holm([np.nan, np.nan])).all() and holm([]).shape == (0,)
+
+
 def test_pairwise_wilcoxon_all_pairs_in_level_order_with_holm():
     wide = np.column_stack([DEPRESSION_X, DEPRESSION_Y, DEPRESSION_X + 0.5])
     post = pairwise_wilcoxon(long(wide, dv="v", levels=["x", "y", "z"]), dv="v", within="cond",
@@ -234,3 +263,104 @@ def test_rm_anova_sphericity_values_match_pingouin_docs():
 def test_rm_anova_without_variance_is_undefined():
     res = rm_anova(long(np.full((6, 5), 3.0)), dv="y", within="cond", subject="subject").iloc[0]
     assert math.isnan(res["F"])
+
+
+def test_sphericity_matches_field_bushtucker():
+    # Field (2013), ch. 14 (BUSHTUCKER above): Mauchly's W = .136, chi2(5) = 11.41, p = .047.
+    cols = ["stick_insect", "kangaroo_testicle", "fish_eye", "witchetty_grub"]
+    res = sphericity(long(BUSHTUCKER, levels=cols), dv="y", within="cond",
+                     subject="subject").iloc[0]
+    assert list(res.index) == SPHERICITY_COLUMNS
+    assert res["W"] == pytest.approx(0.136, abs=5e-4)
+    assert res["chi2"] == pytest.approx(11.41, abs=5e-3)
+    assert res["dof"] == 5
+    assert res["p"] == pytest.approx(0.047, abs=5e-4)
+    assert not res["sphericity"]
+
+
+def _pingouin_rm_anova(data):
+    with warnings.catch_warnings():
+        # pingouin 0.7 calls pandas APIs that pandas 3 deprecates.
+        warnings.simplefilter("ignore")
+        return pg.rm_anova(data=data, dv="y", within="cond", subject="subject",
+                           correction=True, detailed=False, effsize="ng2").iloc[0]
+
+
+def _designs():
+    """Repeated-measures designs: Likert-like integers (many ties) and continuous
+    values with unequal variances (sphericity violated), 2 to 6 levels, from fewer
+    subjects than levels (singular covariance) to 60."""
+    rng = np.random.default_rng(21)
+    for n, k in [(3, 2), (8, 2), (4, 3), (5, 3), (3, 5), (4, 6), (12, 4), (30, 5), (60, 5),
+                 (25, 6), (9, 3), (40, 4)]:
+        for kind in ("likert", "continuous"):
+            subject = rng.normal(size=(n, 1))
+            if kind == "likert":
+                y = np.clip(np.round(3 + subject + rng.normal(size=(n, k))
+                                     + np.linspace(-0.5, 0.5, k)), 1, 5)
+            else:
+                y = 10 + subject + rng.normal(size=(n, k)) * rng.uniform(0.2, 3, size=k)
+            yield f"{kind} {n}x{k}", y
+
+
+@pytest.mark.parametrize("name,wide", list(_designs()), ids=lambda v: v if isinstance(v, str) else "")
+def test_rm_anova_matches_pingouin(name, wide):
+    data = long(wide)
+    res = rm_anova(data, dv="y", within="cond", subject="subject").iloc[0]
+    ref = _pingouin_rm_anova(data)
+    k = wide.shape[1]
+    assert list(res.index) == ANOVA_COLUMNS
+    assert (res["df1"], res["df2"], res["n"]) == (ref["ddof1"], ref["ddof2"], wide.shape[0])
+    pairs = {"F": "F", "p": "p_unc", "eta2_g": "ng2", "eps_gg": "eps"}
+    if k >= 3:
+        pairs.update(p_gg="p_GG_corr", mauchly_W="W_spher", p_sphericity="p_spher")
+    for ours, theirs in pairs.items():
+        assert res[ours] == pytest.approx(float(ref[theirs]), rel=REFERENCE_RTOL, abs=1e-300), ours
+    if k >= 3:
+        assert res["sphericity"] == bool(ref["sphericity"])
+    else:
+        # Two levels: nothing to correct, as pingouin reports it.
+        assert res["eps_gg"] == 1 and res["p_gg"] == res["p"]
+        assert math.isnan(res["mauchly_W"]) and math.isnan(res["p_sphericity"])
+        assert res["sphericity"] is None
+
+
+@pytest.mark.parametrize("name,wide", list(_designs()), ids=lambda v: v if isinstance(v, str) else "")
+def test_sphericity_matches_pingouin(name, wide):
+    data = long(wide)
+    res = sphericity(data, dv="y", within="cond", subject="subject").iloc[0]
+    # (spher, W, chi2, dof, pval); a plain tuple for two levels
+    spher, w, chi2, dof, pval = pg.sphericity(data, dv="y", within="cond", subject="subject")
+    assert res["sphericity"] == spher and res["dof"] == dof
+    for ours, theirs in (("W", w), ("chi2", chi2), ("p", pval)):
+        if math.isnan(theirs):
+            assert math.isnan(res[ours]), ours
+        else:
+            assert res[ours] == pytest.approx(theirs, rel=REFERENCE_RTOL, abs=1e-300), ours
+
+
+def test_rm_anova_singular_covariance_fails_sphericity_like_pingouin():
+    # 3 subjects, 5 levels: the 4 x 4 contrast covariance has rank 2, det = 0, W = 0.
+    y = np.array([[1, 2, 4, 3, 5], [2, 2, 5, 4, 4], [1, 3, 3, 5, 4]], float)
+    res = rm_anova(long(y), dv="y", within="cond", subject="subject").iloc[0]
+    assert res["mauchly_W"] == 0 and res["p_sphericity"] == 0 and not res["sphericity"]
+    assert 0 < res["eps_gg"] < 1
+
+
+def test_rm_anova_array_is_what_rm_anova_reports():
+    wide = BUSHTUCKER
+    a = rm_anova_array(wide)
+    b = rm_anova(long(wide), dv="y", within="cond", subject="subject").iloc[0]
+    assert list(a) == ANOVA_COLUMNS
+    for c in ANOVA_COLUMNS:
+        assert a[c] == b[c], c
+
+
+def test_sphericity_of_two_levels_and_bad_input():
+    res = sphericity(long(BUSHTUCKER[:, :2]), dv="y", within="cond", subject="subject").iloc[0]
+    assert bool(res["sphericity"]) and res["p"] == 1 and res["dof"] == 1
+    assert math.isnan(res["W"]) and math.isnan(res["chi2"])
+    with pytest.raises(BadInput, match="2 subjects"):
+        sphericity(long(BUSHTUCKER[:1]), dv="y", within="cond", subject="subject")
+    with pytest.raises(BadInput, match="'nope'"):
+        sphericity(long(BUSHTUCKER), dv="nope", within="cond", subject="subject")
