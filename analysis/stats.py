@@ -4,8 +4,9 @@ Friedman (R ``friedman.test``, ties-corrected), Kendall's W, the Wilcoxon
 signed-rank test as R's ``wilcox.test(a, b, paired = TRUE)`` computes it, Holm's
 correction (statsmodels) and the one-way repeated-measures ANOVA with Mauchly's
 test and the Greenhouse-Geisser correction (written here with numpy and scipy,
-as pingouin 0.7 computes them: importing pingouin costs ~2 s, most of the
-command's start-up; the tests hold these functions to pingouin's results).
+as pingouin 0.7 computes them: pingouin's import, with pyplot, xarray and
+scipy.integrate, cost ``caristudy analyze`` ~0.4 s of CPU; the tests hold these
+functions to pingouin's results).
 
 Two layers:
 
@@ -193,14 +194,18 @@ def holm(p) -> np.ndarray:
     ok = np.isfinite(p)
     if ok.any():
         # multipletests runs a full gc.collect() after Holm, which walks every
-        # object of the process (pandas, scipy, matplotlib: ~30-60 ms a call, a
+        # object of the process (pandas, scipy, matplotlib: 50-70 ms a call, a
         # dozen calls per analysis).  Frozen objects are left out of a
-        # collection; unfreeze hands them back to the collector.
-        gc.freeze()
-        try:
+        # collection; unfreeze hands them back to the collector.  Where objects
+        # are frozen already (a pre-forking server does that), they are left so.
+        if gc.get_freeze_count():
             out[ok] = multipletests(p[ok], method="holm")[1]
-        finally:
-            gc.unfreeze()
+        else:
+            gc.freeze()
+            try:
+                out[ok] = multipletests(p[ok], method="holm")[1]
+            finally:
+                gc.unfreeze()
     return out
 
 

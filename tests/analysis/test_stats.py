@@ -2,8 +2,8 @@
 
 pingouin and statsmodels are the references: the analysis computes the
 repeated-measures ANOVA, Mauchly's test and the Greenhouse-Geisser correction
-itself (pingouin's import costs ~2 s of `caristudy analyze`), and these tests
-hold it to pingouin's numbers on many designs.
+itself (pingouin's import slowed `caristudy analyze`), and these tests hold it to
+pingouin's numbers on many designs.
 """
 import math
 import warnings
@@ -206,6 +206,20 @@ def test_holm_matches_statsmodels_and_pingouin():
     assert np.isnan(out[1])
     np.testing.assert_array_equal(out[[0, 2, 3]], multipletests(p[[0, 2, 3]], method="holm")[1])
     assert np.isnan(holm([np.nan, np.nan])).all() and holm([]).shape == (0,)
+
+
+def test_holm_leaves_the_garbage_collector_as_it_found_it():
+    import gc
+    assert gc.get_freeze_count() == 0
+    holm([0.01, 0.2])
+    assert gc.get_freeze_count() == 0
+    gc.freeze()  # as a pre-forking server would
+    try:
+        frozen = gc.get_freeze_count()
+        assert holm([0.01, 0.2]) == pytest.approx([0.02, 0.2])
+        assert gc.get_freeze_count() == frozen
+    finally:
+        gc.unfreeze()
 
 
 def test_pairwise_wilcoxon_all_pairs_in_level_order_with_holm():
