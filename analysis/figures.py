@@ -283,6 +283,6 @@ def make_figures(result, folder, processes: int | None = None) -> dict:
     return {name: drawn[name] for name, _, _ in jobs}
 
 
-# Relative drawing time of each figure (measured at 1,000 participants), to share them out.
-_COST = {"identity_heatmap": 3.0, "rank_distribution": 1.6, "position_bias": 1.2,
-         "plackett_luce": 1.2, "average_rank_box": 1.0, "likert_means_plot": 1.0}
+# Drawing time of each figure relative to the others' (measured at 1,000 and 10,000
+# participants: 0.32 s, 0.19 s and 0.12-0.14 s on a loaded machine), to share them out.
+_COST = {"identity_heatmap": 2.5, "rank_distribution": 1.5}
