@@ -6,7 +6,7 @@ for the study app's simulator)
 load, validate, read_csv_dir, StudyData       -- read and check the export tables
 ExclusionRules, apply_exclusions              -- who is left out, and why
 run_analysis, write_outputs, analyze, AnalysisResult
-friedman, friedman_batch, kendall_w, wilcoxon_r, pairwise_wilcoxon, holm, rm_anova
+friedman, friedman_batch, kendall_w, wilcoxon_r, pairwise_wilcoxon, holm, rm_anova, sphericity
 rank_cube, RankCube, average_ranks, by_identity, top_k_counts, per_participant,
 per_participant_top1, position_bias
 likert_means, analyze_statement
@@ -22,7 +22,7 @@ _EXPORTS = {
     "analysis.exclusions": ["ExclusionRules", "apply_exclusions"],
     "analysis.pipeline": ["AnalysisResult", "analyze", "run_analysis", "write_outputs"],
     "analysis.stats": ["friedman", "friedman_batch", "holm", "kendall_w", "pairwise_wilcoxon",
-                       "rm_anova", "wilcoxon_r"],
+                       "rm_anova", "sphericity", "wilcoxon_r"],
     "analysis.rankings": ["RankCube", "average_ranks", "by_identity", "per_participant",
                           "per_participant_top1", "position_bias", "rank_cube", "top_k_counts"],
     "analysis.likert": ["analyze_statement", "likert_means"],

@@ -11,9 +11,11 @@ file, instead of being measured again at another resolution.
 """
 from __future__ import annotations
 
+import gc
 import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import matplotlib
@@ -275,11 +277,24 @@ def make_figures(result, folder, processes: int | None = None) -> dict:
     # The heaviest figures first, dealt alternately, so that both halves take
     # about as long.  Fork: the child has matplotlib and the tables already.
     order = sorted(jobs, key=lambda job: -_COST.get(job[1].__name__, 1.0))
-    with ProcessPoolExecutor(max_workers=1,
-                             mp_context=multiprocessing.get_context("fork")) as pool:
-        theirs = pool.submit(_draw, order[1::2])
-        drawn = _draw(order[0::2])
-        drawn.update(theirs.result())
+    # Frozen, the objects that exist at the fork are not walked by either
+    # process's garbage collector, which would otherwise write to (and so copy)
+    # every page of the heap they share.
+    frozen = gc.get_freeze_count() == 0
+    if frozen:
+        gc.freeze()
+    try:
+        with ProcessPoolExecutor(max_workers=1,
+                                 mp_context=multiprocessing.get_context("fork")) as pool:
+            theirs = pool.submit(_draw, order[1::2])
+            drawn = _draw(order[0::2])
+            try:
+                drawn.update(theirs.result())
+            except BrokenProcessPool:  # the process died (killed, out of memory): draw here
+                drawn.update(_draw(order[1::2]))
+    finally:
+        if frozen:
+            gc.unfreeze()
     return {name: drawn[name] for name, _, _ in jobs}
 
 
