@@ -2,8 +2,8 @@
 
 The three tables follow the export contract of ../shared/DESIGN.md.  Every
 problem found is a :class:`caristudy_common.errors.BadInput` naming the file, the
-line (1 = header) and what is wrong.  Validation is vectorised: 10,000
-participants (600,000 ranking rows) take well under a second.
+line (1 = header) and what is wrong.  Validation is vectorised: reading and
+checking 10,000 participants (600,000 ranking rows) takes about a second.
 """
 from __future__ import annotations
 
