@@ -14,6 +14,7 @@ from __future__ import annotations
 import gc
 import multiprocessing
 import os
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
@@ -243,12 +244,14 @@ def _draw(jobs) -> dict:
 
 
 def default_processes() -> int:
-    """2 where this process may use at least 2 CPUs and can fork, else 1."""
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cpus = os.cpu_count() or 1
-    return 2 if cpus >= 2 and "fork" in multiprocessing.get_all_start_methods() else 1
+    """2 on Linux where this process may use at least 2 CPUs, else 1.
+
+    Linux only: the second process is forked (it has matplotlib and the tables
+    already), and forking is not safe on macOS.
+    """
+    if not sys.platform.startswith("linux"):
+        return 1
+    return 2 if len(os.sched_getaffinity(0)) >= 2 else 1
 
 
 def make_figures(result, folder, processes: int | None = None) -> dict:
@@ -260,11 +263,13 @@ def make_figures(result, folder, processes: int | None = None) -> dict:
     folder : path
         Created if missing; one PNG per figure.
     processes : int, optional
-        1: all figures drawn here.  2 (the default where :func:`default_processes`
-        finds 2 CPUs): a forked process draws every other figure while this one
-        draws the rest.  Drawing (text layout and rasterising, ~0.1-0.3 s a
-        figure) is most of what ``analyze`` costs at 1,000 participants, and the
-        figures are independent; the files are the same either way.
+        1: all figures drawn here.  2 or more (2 is the default where
+        :func:`default_processes` finds 2 CPUs): a forked process draws every
+        other figure while this one draws the rest; where the platform cannot
+        fork, all are drawn here.  Drawing (text layout and rasterising,
+        ~0.1-0.3 s a figure) is a third of what ``analyze`` costs at 1,000
+        participants, and the figures are independent; the files are the same
+        either way.
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -272,7 +277,7 @@ def make_figures(result, folder, processes: int | None = None) -> dict:
     processes = default_processes() if processes is None else processes
     if processes < 1:
         raise BadInput(f"processes must be at least 1, got {processes}")
-    if processes == 1 or len(jobs) < 2:
+    if processes == 1 or len(jobs) < 2 or "fork" not in multiprocessing.get_all_start_methods():
         return _draw(jobs)
     # The heaviest figures first, dealt alternately, so that both halves take
     # about as long.  Fork: the child has matplotlib and the tables already.
