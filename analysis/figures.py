@@ -2,19 +2,36 @@
 
 One function per figure, each taking the result tables and a path; the paper's
 figure each one corresponds to is named in its docstring.
+
+Figures are :class:`matplotlib.figure.Figure` objects drawn on an Agg canvas
+directly, without pyplot (no display, no global figure registry, and pyplot's
+import is not paid for), created at the resolution they are saved at: the text
+sizes that ``tight_layout`` measures are then cached for the draw that saves the
+file, instead of being measured again at another resolution.
 """
 from __future__ import annotations
 
+import gc
+import multiprocessing
+import os
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import matplotlib
 
-matplotlib.use("Agg")  # no display: figures are files
-import matplotlib.pyplot as plt  # noqa: E402
+# No display: figures are files.  Named, too, so that reading rcParams (boxplot
+# does) does not import pyplot to resolve the default backend.
+matplotlib.use("Agg")
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
 
 from analysis.constants import METHOD_LABELS, STATEMENT_TEXT  # noqa: E402
+from caristudy_common.errors import BadInput  # noqa: E402
 
 DPI = 110
 # Rank 1 (best) .. 5 (worst): a sequential palette, dark = good.
@@ -33,17 +50,23 @@ def _labels(methods):
     return [METHOD_LABELS.get(m, m) for m in methods]
 
 
+def _subplots(figsize) -> tuple[Figure, object]:
+    """A figure of ``figsize`` inches at :data:`DPI` on its own Agg canvas, and its axes."""
+    fig = Figure(figsize=figsize, dpi=DPI)
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots()
+
+
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
-    plt.close(fig)
     return path
 
 
 def average_rank_box(avg: pd.DataFrame, means: dict, path: Path) -> Path:
     """Box plot of participants' average ranks per method (paper Fig. 10)."""
     methods = list(avg.columns)
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = _subplots((6.4, 4.2))
     data = [avg[m].to_numpy() for m in methods]
     ax.boxplot(data, tick_labels=_labels(methods), widths=0.55, patch_artist=True,
                boxprops={"facecolor": "#dbe5f1", "edgecolor": "#333"},
@@ -66,7 +89,7 @@ def rank_distribution(dist: pd.DataFrame, path: Path) -> Path:
     """Stacked share of each rank per method (paper Fig. 11)."""
     methods = list(dist.index)
     ranks = list(dist.columns)
-    fig, ax = plt.subplots(figsize=(7.2, 3.8))
+    fig, ax = _subplots((7.2, 3.8))
     left = np.zeros(len(methods))
     y = np.arange(len(methods))
     for j, r in enumerate(ranks):
@@ -96,7 +119,7 @@ def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame
     m = sub["mean"].to_numpy()
     err = np.vstack([m - sub["ci_low"].to_numpy(), sub["ci_high"].to_numpy() - m])
     err = np.nan_to_num(err)
-    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    fig, ax = _subplots((6.4, 4.0))
     x = np.arange(len(methods))
     ax.bar(x, m - 1, bottom=1, color=METHOD_COLOR, alpha=0.8, width=0.6)
     ax.errorbar(x, m, yerr=err, fmt="none", ecolor="#222", capsize=5, linewidth=1.3)
@@ -135,7 +158,7 @@ def identity_heatmap(table: pd.DataFrame, significant: pd.Series, path: Path) ->
     """Mean rank per identity x method; identities whose Friedman p < .05 are starred."""
     methods = list(table.columns)
     ids = list(table.index)
-    fig, ax = plt.subplots(figsize=(6.4, 0.38 * len(ids) + 1.6))
+    fig, ax = _subplots((6.4, 0.38 * len(ids) + 1.6))
     v = table.to_numpy()
     k = len(methods)
     # Centre the colours on the no-preference rank so that small differences show.
@@ -158,7 +181,7 @@ def plackett_luce_plot(table: pd.DataFrame, path: Path) -> Path:
     methods = list(table["method"])
     w = table["worth"].to_numpy()
     err = np.vstack([w - table["ci_low"].to_numpy(), table["ci_high"].to_numpy() - w])
-    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    fig, ax = _subplots((6.4, 3.8))
     x = np.arange(len(methods))
     ax.errorbar(x, w, yerr=err, fmt="o", color=METHOD_COLOR, ecolor="#333", capsize=5,
                 markersize=7)
@@ -177,7 +200,7 @@ def plackett_luce_plot(table: pd.DataFrame, path: Path) -> Path:
 
 def position_bias_plot(table: pd.DataFrame, path: Path) -> Path:
     """Mean rank by screen position (a check of the randomization)."""
-    fig, ax = plt.subplots(figsize=(5.2, 3.4))
+    fig, ax = _subplots((5.2, 3.4))
     ax.bar(table["position"].astype(str), table["mean_rank"], color="#8172b2", width=0.6)
     k = len(table)
     ax.axhline((k + 1) / 2, color="#999", ls="--", lw=1, label="no bias")
@@ -189,29 +212,97 @@ def position_bias_plot(table: pd.DataFrame, path: Path) -> Path:
     return _save(fig, path)
 
 
-def make_figures(result, folder) -> dict:
-    """All figures of a result; returns name -> path."""
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+def _jobs(result, folder: Path) -> list:
+    """(name, function, args) of every figure of a result, in the report's order."""
     tb, st = result.tables, result.stats
-    out = {}
-    out["average_rank_box"] = average_rank_box(tb["average_ranks"], st["average_rank"]["mean"],
-                                               folder / FIGURE_FILES["average_rank_box"])
-    out["rank_distribution"] = rank_distribution(tb["rank_distribution"],
-                                                 folder / FIGURE_FILES["rank_distribution"])
+    jobs = [("average_rank_box", average_rank_box,
+             (tb["average_ranks"], st["average_rank"]["mean"],
+              folder / FIGURE_FILES["average_rank_box"])),
+            ("rank_distribution", rank_distribution,
+             (tb["rank_distribution"], folder / FIGURE_FILES["rank_distribution"]))]
+    key = st.get("mode", {}).get("posthoc_p", "p_holm")
     for s in st["likert"]:
         post = tb["likert_posthoc"]
-        out[f"likert_{s}"] = likert_means_plot(tb["likert_means"], s,
-                                               post[post["statement"] == s],
-                                               folder / f"likert_{s}.png",
-                                               key=st.get("mode", {}).get("posthoc_p", "p_holm"))
+        jobs.append((f"likert_{s}", likert_means_plot,
+                     (tb["likert_means"], s, post[post["statement"] == s],
+                      folder / f"likert_{s}.png", key)))
     sig = tb["by_identity"].set_index("identity")["significant"]
-    out["identity_heatmap"] = identity_heatmap(tb["identity_method_mean_rank"], sig,
-                                               folder / FIGURE_FILES["identity_heatmap"])
+    jobs.append(("identity_heatmap", identity_heatmap,
+                 (tb["identity_method_mean_rank"], sig,
+                  folder / FIGURE_FILES["identity_heatmap"])))
     if tb["plackett_luce"]["worth"].notna().all():
-        out["plackett_luce"] = plackett_luce_plot(tb["plackett_luce"],
-                                                  folder / FIGURE_FILES["plackett_luce"])
+        jobs.append(("plackett_luce", plackett_luce_plot,
+                     (tb["plackett_luce"], folder / FIGURE_FILES["plackett_luce"])))
     if len(tb["position_bias"]):
-        out["position_bias"] = position_bias_plot(tb["position_bias"],
-                                                  folder / FIGURE_FILES["position_bias"])
-    return out
+        jobs.append(("position_bias", position_bias_plot,
+                     (tb["position_bias"], folder / FIGURE_FILES["position_bias"])))
+    return jobs
+
+
+def _draw(jobs) -> dict:
+    return {name: function(*args) for name, function, args in jobs}
+
+
+def default_processes() -> int:
+    """2 on Linux where this process may use at least 2 CPUs, else 1.
+
+    Linux only: the second process is forked (it has matplotlib and the tables
+    already), and forking is not safe on macOS.
+    """
+    if not sys.platform.startswith("linux"):
+        return 1
+    return 2 if len(os.sched_getaffinity(0)) >= 2 else 1
+
+
+def make_figures(result, folder, processes: int | None = None) -> dict:
+    """All figures of a result; returns name -> path, in the report's order.
+
+    Parameters
+    ----------
+    result : AnalysisResult
+    folder : path
+        Created if missing; one PNG per figure.
+    processes : int, optional
+        1: all figures drawn here.  2 or more (2 is the default where
+        :func:`default_processes` finds 2 CPUs): a forked process draws every
+        other figure while this one draws the rest; where the platform cannot
+        fork, all are drawn here.  Drawing (text layout and rasterising,
+        ~0.1-0.3 s a figure) is a third of what ``analyze`` costs at 1,000
+        participants, and the figures are independent; the files are the same
+        either way.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    jobs = _jobs(result, folder)
+    processes = default_processes() if processes is None else processes
+    if processes < 1:
+        raise BadInput(f"processes must be at least 1, got {processes}")
+    if processes == 1 or len(jobs) < 2 or "fork" not in multiprocessing.get_all_start_methods():
+        return _draw(jobs)
+    # The heaviest figures first, dealt alternately, so that both halves take
+    # about as long.  Fork: the child has matplotlib and the tables already.
+    order = sorted(jobs, key=lambda job: -_COST.get(job[1].__name__, 1.0))
+    # Frozen, the objects that exist at the fork are not walked by either
+    # process's garbage collector, which would otherwise write to (and so copy)
+    # every page of the heap they share.
+    frozen = gc.get_freeze_count() == 0
+    if frozen:
+        gc.freeze()
+    try:
+        with ProcessPoolExecutor(max_workers=1,
+                                 mp_context=multiprocessing.get_context("fork")) as pool:
+            theirs = pool.submit(_draw, order[1::2])
+            drawn = _draw(order[0::2])
+            try:
+                drawn.update(theirs.result())
+            except BrokenProcessPool:  # the process died (killed, out of memory): draw here
+                drawn.update(_draw(order[1::2]))
+    finally:
+        if frozen:
+            gc.unfreeze()
+    return {name: drawn[name] for name, _, _ in jobs}
+
+
+# Drawing time of each figure relative to the others' (measured at 1,000 and 10,000
+# participants: 0.32 s, 0.19 s and 0.12-0.14 s on a loaded machine), to share them out.
+_COST = {"identity_heatmap": 2.5, "rank_distribution": 1.5}
