@@ -44,7 +44,7 @@ def main(argv=None):
     model = landmark_model(face_set)
     mesh = _texturing_for(face_set)
     lm = detect_landmarks(image)
-    fit = fit_landmarks(lm, model)
+    fit = fit_landmarks(lm, model, image=image)
     caricaturize(args.method, fit.vertices, face_set=face_set)
     print(f"warm-up (face set, landmark model, MediaPipe graphs, {args.method} model): "
           f"{time.perf_counter() - start:.2f} s")
@@ -54,7 +54,7 @@ def main(argv=None):
         t0 = time.perf_counter()
         lm = detect_landmarks(image)
         t1 = time.perf_counter()
-        fit = fit_landmarks(lm, model)
+        fit = fit_landmarks(lm, model, image=image)
         t2 = time.perf_counter()
         colors, _, _ = texture_from_photo(image, fit.vertices, fit.camera, lm.points, mesh)
         apply_style(colors, "natural")

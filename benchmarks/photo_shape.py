@@ -37,6 +37,13 @@ CALIBRATION_VIEWS = 2
 TUNE_SEED = 999            # identities the refit's prior weight is chosen on (neither set above)
 TUNE_IDENTITIES = 10
 TUNE_PRIORS = (0.03, 0.1, 0.3, 1.0)
+IMAGE_PRIORS = (0.1, 0.3, 1.0, 3.0)
+# the image regressor (generators/photo/image_regressor.py): identities sampled per chunk with
+# seed IMAGE_SEED + chunk (none of the seeds above), rendered like the benchmark's photos
+IMAGE_SEED = 50000
+IMAGE_CHUNKS = 61
+IMAGE_CHUNK_IDENTITIES = 25
+IMAGE_VIEWS = 3
 YAWS = (-25.0, 25.0)
 SIZES = (256, 512, 768, 1024)
 # direction towards the light in the face's frame (None: only the renderer's fixed lights)
@@ -123,12 +130,12 @@ def astronaut_texture():
 
 
 def evaluate(photos, truths, mean, fit_fn) -> dict:
-    """Run ``fit_fn(image) -> vertices`` on each photo; per-photo RMS (mm) of the fit and of the mean."""
+    """Run ``fit_fn(photo) -> vertices`` on each photo (a dict of :func:`render_photos`); per-photo RMS (mm) of the fit and of the mean."""
     rows = []
     for p in photos:
         truth = truths[p["identity"]]
         t0 = time.perf_counter()
-        verts = fit_fn(p["image"])
+        verts = fit_fn(p)
         dt = time.perf_counter() - t0
         rows.append({**{k: p[k] for k in ("identity", "yaw", "light", "size", "variant")},
                      "fit_mm": 1e3 * similarity_rms(verts, truth), "mean_mm": 1e3 * similarity_rms(mean, truth),
@@ -189,8 +196,82 @@ def calibrate():
           f"{1e3 * reg.cv_rms_m:.2f} mm) -> {DATA_FILE}")
 
 
+def image_chunk(chunk: int, face_set, model, texture) -> dict:
+    """Training samples of the image regressor from one chunk of identities (arrays per sample)."""
+    from caristudy_common.errors import BadInput
+    from generators.faces import load_face_model
+    from generators.faces.sampling import identity_vertices, sample_identities
+    from generators.photo import detect_landmarks, fit_landmarks
+    from generators.photo.calibrate import default_regressor, predict_shape
+    from generators.photo.image_regressor import aligned_crop
+
+    fm = load_face_model()
+    reg = default_regressor(model)
+    seed = IMAGE_SEED + chunk
+    truths = identity_vertices(sample_identities(fm, IMAGE_CHUNK_IDENTITIES, seed=seed), fm)
+    true_a, *_ = np.linalg.lstsq(model.basis, (truths - model.mean).reshape(len(truths), -1).T, rcond=None)
+    photos = render_photos(truths, face_set.faces, IMAGE_VIEWS, seed, texture)
+    keys = ("crop", "points", "depth", "width", "geo", "ridge", "default", "true", "identity", "yaw", "fit_yaw",
+            "size", "textured", "light", "rot")
+    rec = {k: [] for k in keys}
+    for p in photos:
+        try:
+            lm = detect_landmarks(p["image"])
+        except BadInput as exc:
+            print(f"  left out (chunk {chunk}, identity {p['identity']}): {exc}")
+            continue
+        geo = fit_landmarks(lm, model, shape_regressor=None)
+        ridge = predict_shape(reg, lm.points, lm.depth, geo.coefficients, float(lm.image_size[1]), model)
+        default = fit_landmarks(lm, model, image_regressor=None)
+        row = {"crop": aligned_crop(p["image"], lm.points), "points": lm.points, "depth": lm.depth,
+               "width": lm.image_size[1], "geo": geo.coefficients, "ridge": ridge, "default": default.coefficients,
+               "true": true_a[:, p["identity"]], "identity": chunk * IMAGE_CHUNK_IDENTITIES + p["identity"],
+               "yaw": p["yaw"], "fit_yaw": geo.camera.angles_deg["yaw"], "size": p["size"],
+               "textured": p["variant"] == "textured", "light": p["light"], "rot": geo.camera.rotation}
+        for k in keys:
+            rec[k].append(row[k])
+    return {k: np.array(v) for k, v in rec.items()}
+
+
+def train_image(cache: pathlib.Path, chunks: int = IMAGE_CHUNKS):
+    """Render (or reuse from ``cache``) the image regressor's samples, train it, store it."""
+    from generators.faces import default_face_set
+    from generators.photo import landmark_model
+    from generators.photo.calibrate import MirrorMaps, model_key
+    from generators.photo.image_regressor import DATA_FILE, mask_crop, train_image_ridge
+
+    t0 = time.perf_counter()
+    face_set = default_face_set()
+    model = landmark_model(face_set)
+    cache.mkdir(parents=True, exist_ok=True)
+    texture = None
+    parts = []
+    for c in range(chunks):
+        path = cache / f"chunk{c:03d}.npz"
+        if not path.exists():
+            texture = astronaut_texture() if texture is None else texture
+            np.savez_compressed(path, **image_chunk(c, face_set, model, texture))
+        with np.load(path) as z:
+            part = {k: z[k] for k in ("crop", "points", "ridge", "rot", "true", "identity")}
+        part["crop"] = np.stack([mask_crop(c, p) for c, p in zip(part["crop"], part["points"])])
+        parts.append(part)
+    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    t1 = time.perf_counter()
+    print(f"image regressor: {len(data['crop'])} renders of {len(np.unique(data['identity']))} identities "
+          f"({t1 - t0:.0f} s to render or load)", flush=True)
+    maps = MirrorMaps.of(model)
+    reg = train_image_ridge(data["crop"], data["ridge"], data["rot"], data["true"], data["identity"], model.basis,
+                            model.mean, maps.matrix, maps.offset, model_key(model))
+    reg.save(DATA_FILE)
+    print(f"image regressor trained in {time.perf_counter() - t1:.0f} s: ridge weight {reg.alpha}, cross-validated "
+          f"vertex RMS (similarity removed) {reg.cv_rms_mm:.2f} mm against the landmark regressor's "
+          f"{reg.base_cv_rms_mm:.2f} mm and the mean face's {reg.mean_cv_rms_mm:.2f} mm -> {DATA_FILE} "
+          f"({DATA_FILE.stat().st_size / 1e6:.1f} MB)")
+
+
 def tune(views: int):
-    """Median ratio to the mean face and reprojection for each candidate REGRESSOR_PRIOR."""
+    """Median ratio to the mean face and reprojection for each candidate prior weight of the refit
+    (REGRESSOR_PRIOR for the landmarks' estimate, IMAGE_PRIOR for the image regressor's)."""
     from generators.faces import default_face_set
     from generators.photo import detect_landmarks, fit_landmarks, landmark_model
 
@@ -199,12 +280,14 @@ def tune(views: int):
     truths = held_out_identities(TUNE_IDENTITIES, TUNE_SEED)
     photos = render_photos(truths, face_set.faces, views, TUNE_SEED, astronaut_texture())
     detected = [(p, detect_landmarks(p["image"])) for p in photos]
-    for prior in TUNE_PRIORS:
-        fits = [(p, fit_landmarks(lm, model, regressor_prior=prior)) for p, lm in detected]
-        fit = np.median([similarity_rms(f.vertices, truths[p["identity"]]) for p, f in fits])
-        mean = np.median([similarity_rms(face_set.stats.mean, truths[p["identity"]]) for p, _ in fits])
-        reproj = np.median([f.reprojection_error_px for _, f in fits])
-        print(f"tune: regressor_prior={prior}: ratio {fit / mean:.3f}, median reprojection {reproj:.2f} px")
+    mean = np.median([similarity_rms(face_set.stats.mean, truths[p["identity"]]) for p, _ in detected])
+    for label, priors, with_image in (("regressor_prior", TUNE_PRIORS, False), ("image_prior", IMAGE_PRIORS, True)):
+        for prior in priors:
+            fits = [(p, fit_landmarks(lm, model, regressor_prior=prior, image=p["image"] if with_image else None))
+                    for p, lm in detected]
+            fit = np.median([similarity_rms(f.vertices, truths[p["identity"]]) for p, f in fits])
+            reproj = np.median([f.reprojection_error_px for _, f in fits])
+            print(f"tune: {label}={prior}: ratio {fit / mean:.3f}, median reprojection {reproj:.2f} px", flush=True)
 
 
 def main(argv=None):
@@ -216,11 +299,21 @@ def main(argv=None):
     parser.add_argument("--calibrate", action="store_true",
                         help="rebuild generators/photo/data/shape_regressor.npz from renders of "
                              f"{CALIBRATION_IDENTITIES} other identities (seed {CALIBRATION_SEED}), then evaluate")
+    parser.add_argument("--train-image", action="store_true",
+                        help="render (or reuse from --cache) the image regressor's samples "
+                             f"({IMAGE_CHUNKS} x {IMAGE_CHUNK_IDENTITIES} identities x {IMAGE_VIEWS} photos, seeds "
+                             f"{IMAGE_SEED}+chunk), train it and store generators/photo/data/image_regressor.npz, then evaluate")
+    parser.add_argument("--cache", type=pathlib.Path, default=None,
+                        help="folder of the image regressor's rendered samples (default: the user cache)")
     parser.add_argument("--tune", action="store_true",
                         help=f"scan the refit's prior weight on {TUNE_IDENTITIES} other identities (seed {TUNE_SEED})")
     args = parser.parse_args(argv)
     if args.calibrate:
         calibrate()
+    if args.train_image:
+        from caristudy_common.paths import cache_dir
+
+        train_image(args.cache or cache_dir("photo_shape_image"))
     if args.tune:
         tune(args.views)
 
@@ -233,16 +326,19 @@ def main(argv=None):
     texture = None if args.no_texture else astronaut_texture()
     photos = render_photos(truths, face_set.faces, args.views, args.seed, texture)
     mean = face_set.stats.mean
+    for p in photos:          # one detection per photo, shared by the fits compared below
+        p["landmarks"] = detect_landmarks(p["image"])
 
-    def landmark_only(image):
-        return fit_landmarks(detect_landmarks(image), model, shape_regressor=None).vertices
-
-    def calibrated(image):
-        return fit_landmarks(detect_landmarks(image), model).vertices
-
-    summarise(evaluate(photos, truths, mean, landmark_only), "landmark fit, PCA prior only")
-    rows = evaluate(photos, truths, mean, calibrated)
-    ratio = summarise(rows, "landmark fit + calibrated shape regressor (default)")
+    fits = {"landmark fit, PCA prior only": lambda p: fit_landmarks(p["landmarks"], model, shape_regressor=None),
+            "landmark fit + calibrated ridge regressor (the previous default)":
+                lambda p: fit_landmarks(p["landmarks"], model, image_regressor=None),
+            "landmark fit + ridge + image regressor (default)":
+                lambda p: fit_landmarks(p["landmarks"], model, image=p["image"])}
+    ratios = {}
+    for label, fn in fits.items():
+        rows = evaluate(photos, truths, mean, lambda p: fn(p).vertices)
+        ratios[label] = summarise(rows, label)
+    ratio = ratios["landmark fit + ridge + image regressor (default)"]
     print(f"median ratio to the mean face: {ratio:.2f} (target <= 0.5: {'met' if ratio <= 0.5 else 'NOT met'})")
 
 

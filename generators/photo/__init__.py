@@ -14,6 +14,8 @@ PhotoFace                     -- vertices, faces, colors, camera, reprojection_e
 TEXTURE_STYLES, apply_style   -- "natural", "green", "orange", "black-and-white"
 load_photo, detect_landmarks, detect_faces, Landmarks, mediapipe_available
 fit_landmarks, landmark_model, Fit
+                              -- fit_landmarks(..., image=photo) also corrects the shape from the
+                                 face crop's pixels (generators.photo.image_regressor)
 Camera                        -- the fitted pinhole camera (generators.camera.Camera)
 load_correspondence, build_correspondence, Correspondence
                               -- where the landmarks sit on the face set (built from renders

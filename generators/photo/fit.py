@@ -32,8 +32,13 @@ has its own shape prior), so by default a regressor calibrated on renders of
 other identities (:mod:`generators.photo.calibrate`) estimates the shape from
 the detection and this fit, and a second solve refits shape and translation
 with the prior centred on that estimate (``REGRESSOR_PRIOR``), keeping the
-rotation: 0.77x the mean face's error on held-out renders against 0.95x for
-the geometric fit alone (``benchmarks/photo_shape.py``).
+rotation.  Given the photo too, a second regressor
+(:mod:`generators.photo.image_regressor`) first corrects that estimate from the
+face crop's pixels (the shading the landmarks do not carry), and the refit
+centres on the corrected estimate (``IMAGE_PRIOR``).  Held-out renders
+(``benchmarks/photo_shape.py``, error relative to the mean face's): geometric
+fit alone 0.95x, with the landmark regressor 0.77x, with the pixels too see
+docs/photo.md.
 """
 from __future__ import annotations
 
@@ -62,6 +67,7 @@ MAX_ITERATIONS = 50
 FAR_SIDE_FACING = (0.0, 0.4)   # landmark weight fades in over this cosine between its normal and the camera
 MAX_STEP_HALVINGS = 10
 REGRESSOR_PRIOR = 1.0      # weight of |a - a_regressed|^2 in the refit (chosen by benchmarks/photo_shape.py --tune)
+IMAGE_PRIOR = 0.3          # the same weight when the image regressor corrected the estimate (--tune)
 
 
 @dataclass(frozen=True)
@@ -173,7 +179,8 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
                   shape_prior: float = SHAPE_PRIOR, depth_weight: float = DEPTH_WEIGHT,
                   focal_px: float | None = None, estimate_focal: bool = False,
                   n_components: int | None = None, shape_regressor="default",
-                  regressor_prior: float = REGRESSOR_PRIOR) -> Fit:
+                  regressor_prior: float | None = None, image: np.ndarray | None = None,
+                  image_regressor="default") -> Fit:
     """Fit identity coefficients and a camera to one face's landmarks.
 
     Parameters
@@ -192,7 +199,13 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
         shape and translation are then refitted with the prior centred on the regressor's
         estimate from the detection and the fit (weight ``regressor_prior``); the rotation stays
         the geometric fit's
-    regressor_prior : weight of ``|a - a_regressed|^2`` in that refit
+    regressor_prior : weight of ``|a - a_regressed|^2`` in that refit (default ``REGRESSOR_PRIOR``,
+        or ``IMAGE_PRIOR`` when the image regressor corrected the estimate)
+    image : (h, w, 3) uint8, the photo the landmarks come from: with it the
+        image regressor (:mod:`generators.photo.image_regressor`) corrects the regressor's estimate
+        from the face crop's pixels before the refit
+    image_regressor : "default" (the stored image regressor when it belongs to ``model``), None (landmarks
+        only), or an ``ImageRidge``
     """
     model = model or landmark_model()
     if np.shape(landmarks.points) != (N_LANDMARKS, 2) or not np.isfinite(landmarks.points).all():
@@ -239,6 +252,15 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
             from generators.photo.calibrate import predict_shape
 
             a = predict_shape(regressor, landmarks.points, landmarks.depth, state.a, float(w_img), model)
+            net = _image_regressor(image_regressor, model) if image is not None else None
+            if net is not None:
+                img = np.asarray(image)
+                if img.shape[:2] != (h, w_img) or img.ndim != 3 or img.dtype != np.uint8:
+                    raise BadInput(f"image must be the landmarks' ({h}, {w_img}, 3) uint8 photo, "
+                                   f"got {img.shape} {img.dtype}")
+                a = net.predict(img, landmarks.points, a, state.rot)
+            if regressor_prior is None:
+                regressor_prior = IMAGE_PRIOR if net is not None else REGRESSOR_PRIOR
             # the regressor's shape becomes the prior's centre and shape and translation are
             # refitted: the landmarks keep the face on the photo, the prior keeps the calibrated
             # shape.  The rotation stays the geometric fit's: refitting it too biased the yaw
@@ -270,6 +292,25 @@ def _regressor(choice, model):
         raise BadInput(f"shape_regressor must be 'default', None or a ShapeRegressor, got {type(choice).__name__}")
     if choice.topology_key != calibrate.model_key(model):
         raise BadInput("the shape regressor was calibrated for another face set or number of components")
+    return choice
+
+
+def _image_regressor(choice, model):
+    from generators.photo import image_regressor
+
+    if choice is None:
+        return None
+    if isinstance(choice, str):
+        if choice != "default":
+            raise BadInput(f"image_regressor must be 'default', None or an ImageRidge, got {choice!r}")
+        return image_regressor.default_image_regressor(model)
+    if not isinstance(choice, image_regressor.ImageRidge):
+        raise BadInput("image_regressor must be 'default', None or an ImageRidge, "
+                       f"got {type(choice).__name__}")
+    from generators.photo.calibrate import model_key
+
+    if choice.topology_key != model_key(model):
+        raise BadInput("the image regressor was trained for another face set or number of components")
     return choice
 
 

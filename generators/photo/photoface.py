@@ -81,7 +81,7 @@ def _texturing_for(face_set) -> MeshTexturing:
 def face_from_photo(image, *, texture_style: str = "natural", face_set=None,
                     focal_px: float | None = None, shape_prior: float = fit_mod.SHAPE_PRIOR,
                     render_views=None, name: str | None = None,
-                    shape_regressor="default") -> PhotoFace:
+                    shape_regressor="default", image_regressor="default") -> PhotoFace:
     """Fit a face of the face set (default: the built-in one) to the one face in a photo.
 
     Parameters
@@ -96,6 +96,8 @@ def face_from_photo(image, *, texture_style: str = "natural", face_set=None,
         ``stimuli.landmark_views.render_landmark_views``); the built-in face set needs none
     name : how error messages call an image given as an array (default "photo")
     shape_regressor : see :func:`generators.photo.fit.fit_landmarks` (None: the geometric fit's shape)
+    image_regressor : see :func:`generators.photo.fit.fit_landmarks` (None: the landmarks' estimate
+        without the image regressor's correction)
 
     Raises
     ------
@@ -118,7 +120,8 @@ def face_from_photo(image, *, texture_style: str = "natural", face_set=None,
     model = fit_mod.landmark_model(face_set, render_views=render_views)
     landmarks = detect_landmarks(img, what)
     fitted = fit_mod.fit_landmarks(landmarks, model, shape_prior=shape_prior, focal_px=focal_px,
-                                    shape_regressor=shape_regressor)
+                                    shape_regressor=shape_regressor, image=img,
+                                    image_regressor=image_regressor)
     natural, observed, _ = texture_from_photo(img, fitted.vertices, fitted.camera, landmarks.points,
                                               _texturing_for(face_set))
     return PhotoFace(vertices=fitted.vertices, faces=face_set.faces,

@@ -1,8 +1,9 @@
 """Shape recovery on renders of held-out faces, and the calibrated shape regressor.
 
 The 20-identity measurement is ``benchmarks/photo_shape.py``; this keeps a
-small share of it: three identities the population and the regressor's
-calibration never saw, one render each, and the fit must beat the mean face.
+small share of it: three identities the population and the regressors'
+calibrations never saw, one render each, and the fit must beat the mean face
+and the landmarks' estimate.
 """
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from caristudy_common.errors import BadInput
 
 from .conftest import needs_mediapipe
 
-TEST_SEED = 4711            # neither the population's (1), the calibration's (31337) nor the benchmark's (20260)
+TEST_SEED = 4711            # not the population's (1), the calibrations' (31337, 50000+) nor the benchmark's (20260)
 
 
 def similarity_rms(source, target):
@@ -35,22 +36,24 @@ def test_fit_beats_the_mean_face_on_held_out_renders(face_set):
     truths = identity_vertices(sample_identities(model, 3, seed=TEST_SEED), model)
     lm_model = landmark_model(face_set)
     settings = RenderSettings(size=512, cartoon=Cartoon.off())
-    fit_err, geo_err, mean_err = [], [], []
+    fit_err, ridge_err, geo_err, mean_err = [], [], [], []
     with Renderer(settings=settings) as renderer:
         for truth, yaw in zip(truths, (-15.0, 5.0, 20.0)):
             image = renderer.render(truth, face_set.faces, yaw=yaw, color=(0.8, 0.64, 0.54))
             paint_holes(image, settings.background)
             lm = detect_landmarks(image)
-            fit = fit_landmarks(lm, lm_model)
+            fit = fit_landmarks(lm, lm_model, image=image)
             fit_err.append(similarity_rms(fit.vertices, truth))
+            ridge_err.append(similarity_rms(fit_landmarks(lm, lm_model, image_regressor=None).vertices, truth))
             geo_err.append(similarity_rms(fit_landmarks(lm, lm_model, shape_regressor=None).vertices, truth))
             mean_err.append(similarity_rms(face_set.stats.mean, truth))
             assert fit.camera.angles_deg["yaw"] == pytest.approx(yaw, abs=4.0)
             assert fit.reprojection_error_px < 0.025 * np.ptp(fit.camera.project(fit.vertices)[:, 0])
-    fit_err, geo_err, mean_err = map(np.array, (fit_err, geo_err, mean_err))
-    # the calibrated fit is clearly better than the mean (0.77x on the 20-identity benchmark)
-    assert np.mean(fit_err) < 0.9 * np.mean(mean_err), (fit_err, mean_err)
-    assert np.mean(fit_err) < np.mean(geo_err), (fit_err, geo_err)
+    fit_err, ridge_err, geo_err, mean_err = map(np.array, (fit_err, ridge_err, geo_err, mean_err))
+    # with the pixels the fit is far better than the mean (see docs/photo.md for the 20-identity
+    # benchmark), and better than the landmarks' estimate, which is better than the geometric fit
+    assert np.mean(fit_err) < 0.75 * np.mean(mean_err), (fit_err, mean_err)
+    assert np.mean(fit_err) < np.mean(ridge_err) < np.mean(geo_err), (fit_err, ridge_err, geo_err)
 
 
 def test_regressor_recovers_a_linear_map_and_round_trips(tmp_path):

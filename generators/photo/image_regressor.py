@@ -1,0 +1,303 @@
+"""Shape from the face crop's pixels: a linear map calibrated on renders (the pixels' share of 3D-CariNet).
+
+MediaPipe's landmarks carry little of a face's shape beyond what the
+calibrated landmark regressor (:mod:`generators.photo.calibrate`) takes from
+them; the pixels carry more: the shading of the nose, the cheeks, the eyes and
+the mouth, and the face's outline where the oval reaches it.  This model reads the face crop, aligned by the
+landmarks (centre, roll and scale), in grey, masked to the landmarks' hull
+(MediaPipe's face oval: hair, ears, the background and a render's outline do
+not count, so that renders and photos look alike to it), area-averaged to ``PIXELS`` px
+and standardised (brightness and contrast do not count), the same pixels times
+the fitted yaw, the landmark regressor's estimate and the fitted pose, and
+predicts that
+estimate's error in standardised PCA coefficients: ridge regression on
+standardised features, its weight chosen by cross-validation over
+identities.  Every training render also enters as its mirror image, and a
+prediction is averaged with the mirrored prediction of the mirrored crop, so a
+mirrored photo gives the mirrored face (up to MediaPipe's asymmetry).
+
+A small CNN on the same crops (3D-CariNet's way) was tried first: on 225
+identities it corrected the landmarks' estimate by 6 % on held-out
+identities where this linear map corrected it by 20 %; with a few thousand
+renders a single CPU core cannot train it to beat the linear map here.
+
+The training renders come from the caller (``benchmarks/photo_shape.py
+--train-image``; the generators render nothing); the result for the built-in
+face set is stored as ``data/image_regressor.npz``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from caristudy_common.errors import BadInput
+
+DATA_FILE = Path(__file__).parent / "data" / "image_regressor.npz"
+FORMAT_VERSION = 1
+CROP_PX = 112               # side of the aligned crop (px)
+CROP_HALF_SIDE = 2.9        # crop half side in units of the landmarks' RMS radius
+CROP_RAISE = 0.35           # crop centre above the landmarks' centroid (same units): the forehead
+ROLL_PAIR = (33, 263)       # MediaPipe's outer eye corners: the crop's horizontal
+PIXELS = 40                 # side of the crop the linear model reads (area-averaged from CROP_PX)
+RIDGE_ALPHAS = (10.0, 30.0, 100.0, 300.0, 1000.0)   # candidate weights (standardised features)
+CV_FOLDS = 5
+
+
+def crop_transform(points: np.ndarray) -> np.ndarray:
+    """(2, 3) affine map from photo pixels to crop pixels, from the 468 landmarks.
+
+    The crop is centred above the landmarks' centroid, turned so that the outer
+    eye corners are level and scaled by the landmarks' RMS radius: symmetric in
+    the landmarks, so the crop of a mirrored photo is the mirrored crop.
+    """
+    pts = np.asarray(points, float)
+    c = pts.mean(axis=0)
+    radius = float(np.sqrt(((pts - c) ** 2).sum(axis=1).mean()))
+    d = pts[ROLL_PAIR[1]] - pts[ROLL_PAIR[0]]
+    if d[0] < 0:
+        d = -d
+    ang = np.arctan2(d[1], d[0])
+    s = (CROP_PX / 2.0) / (CROP_HALF_SIDE * radius)
+    cos, sin = np.cos(ang) * s, np.sin(ang) * s
+    rot = np.array([[cos, sin], [-sin, cos]])               # photo -> crop, roll removed
+    # the centre sits CROP_RAISE radii "up" in the face's frame
+    up = np.array([np.sin(ang), -np.cos(ang)])
+    centre = c + CROP_RAISE * radius * up
+    t = np.array([CROP_PX / 2.0, CROP_PX / 2.0]) - rot @ centre
+    return np.column_stack([rot, t])
+
+
+def aligned_crop(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(CROP_PX, CROP_PX) uint8 grey crop of the photo around the face (see :func:`crop_transform`).
+
+    image : (h, w, 3) uint8 RGB; points : (468, 2) landmark pixels
+    """
+    import cv2
+
+    m = crop_transform(points)
+    scale = float(np.hypot(m[0, 0], m[0, 1]))
+    grey = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    # shrink first (area average) so that the warp does not alias
+    factor = int(np.floor(0.5 / scale)) if scale < 0.5 else 1
+    if factor > 1:
+        grey = cv2.resize(grey, (grey.shape[1] // factor, grey.shape[0] // factor), interpolation=cv2.INTER_AREA)
+        m = m.copy()
+        m[:, :2] *= factor
+    return cv2.warpAffine(grey, m, (CROP_PX, CROP_PX), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def mask_crop(crop: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The crop with everything outside the landmarks' convex hull (MediaPipe's face oval) set
+    to the median inside: hair, ears, background and the outline of a render's mask do not count.
+
+    crop : (CROP_PX, CROP_PX) uint8 (:func:`aligned_crop`); points : (468, 2) the landmarks it was cut by
+    """
+    import cv2
+
+    m = crop_transform(points)
+    hull = cv2.convexHull((np.asarray(points, float) @ m[:, :2].T + m[:, 2]).astype(np.float32))
+    inside = np.zeros(np.shape(crop), np.uint8)
+    cv2.fillConvexPoly(inside, np.round(hull.reshape(-1, 2)).astype(np.int32), 1)
+    crop = np.asarray(crop, np.uint8)
+    if not inside.any():
+        return crop
+    return np.where(inside > 0, crop, np.uint8(np.median(crop[inside > 0]))).astype(np.uint8)
+
+
+def face_crop(image: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(CROP_PX, CROP_PX) uint8: :func:`aligned_crop` masked to the face (:func:`mask_crop`)."""
+    return mask_crop(aligned_crop(image, points), points)
+
+
+def similarity_tangent(mean: np.ndarray) -> np.ndarray:
+    """(3n, 7) vertex displacements of the mean face under small translations, rotations and a scaling."""
+    x = np.asarray(mean, float) - np.asarray(mean, float).mean(axis=0)
+    n = len(x)
+    cols = [np.tile(e, n) for e in np.eye(3)]
+    cols += [np.cross(e, x).ravel() for e in np.eye(3)]
+    cols.append(x.ravel())
+    return np.column_stack(cols)
+
+
+def pose_features(rotation: np.ndarray) -> np.ndarray:
+    """(3,) the fitted head's yaw, pitch and roll in units of 30 degrees."""
+    from scipy.spatial.transform import Rotation
+
+    yaw, pitch, roll = Rotation.from_matrix(np.asarray(rotation, float)).as_euler("YXZ", degrees=True)
+    return np.array([yaw, pitch, roll]) / 30.0
+
+
+def pixel_features(crop: np.ndarray, base: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """(2 PIXELS^2 + K + 3,) features of one crop: its pixels area-averaged to PIXELS px and
+    standardised (brightness and contrast do not count), the same times the yaw (how the face
+    looks depends on the turn of the head), the landmarks' estimate ``base`` (K,) and the
+    fitted ``pose`` (3,, :func:`pose_features`)."""
+    import cv2
+
+    small = cv2.resize(np.asarray(crop, np.uint8), (PIXELS, PIXELS), interpolation=cv2.INTER_AREA).astype(float)
+    small = ((small - small.mean()) / max(small.std(), 1e-3)).ravel()
+    pose = np.asarray(pose, float)
+    return np.concatenate([small, small * pose[0], np.asarray(base, float), pose])
+
+
+@dataclass(frozen=True, eq=False)
+class ImageRidge:
+    """Ridge map from :func:`pixel_features` to the correction of the landmarks' estimate.
+
+    feature_mean, feature_scale : (p,); weights : (p, K); target_mean : (K,)
+    mirror_matrix (K, K), mirror_offset (K,) : the coefficients' mirror map
+    alpha : the ridge weight cross-validation chose; cv_rms_mm / base_cv_rms_mm / mean_cv_rms_mm :
+    held-out vertex RMS (after a linearised similarity) of the corrected estimate, of the
+    landmarks' estimate and of the mean face; topology_key; n_train renders of n_identities
+    """
+
+    feature_mean: np.ndarray
+    feature_scale: np.ndarray
+    weights: np.ndarray
+    target_mean: np.ndarray
+    mirror_matrix: np.ndarray
+    mirror_offset: np.ndarray
+    alpha: float
+    cv_rms_mm: float
+    base_cv_rms_mm: float
+    mean_cv_rms_mm: float
+    topology_key: str
+    n_train: int
+    n_identities: int
+
+    @property
+    def n_components(self) -> int:
+        return self.weights.shape[1]
+
+    def mirror(self, a: np.ndarray) -> np.ndarray:
+        return np.asarray(a, float) @ self.mirror_matrix.T + self.mirror_offset
+
+    def correction(self, features: np.ndarray) -> np.ndarray:
+        return ((np.asarray(features, float) - self.feature_mean) / self.feature_scale) @ self.weights \
+            + self.target_mean
+
+    def predict(self, image: np.ndarray, points: np.ndarray, base: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+        """(K,) ``base`` (the landmarks' estimate) corrected from the photo's face crop, averaged
+        with the mirrored correction of the mirrored crop.
+
+        image : (h, w, 3) uint8; points : (468, 2) landmarks; base : (K,); rotation : (3, 3) fitted
+        """
+        crop = face_crop(image, points)
+        pose = pose_features(rotation)
+        base = np.asarray(base, float)
+        direct = self.correction(pixel_features(crop, base, pose))
+        mirrored = self.correction(pixel_features(crop[:, ::-1], self.mirror(base), pose * _POSE_MIRROR))
+        # corrections are differences of coefficients: they mirror by the linear part alone
+        return base + 0.5 * (direct + mirrored @ self.mirror_matrix.T)
+
+    def save(self, path) -> Path:
+        path = Path(path)
+        np.savez_compressed(path, format_version=FORMAT_VERSION, pixels=PIXELS, crop_px=CROP_PX,
+                            feature_mean=self.feature_mean.astype(np.float32),
+                            feature_scale=self.feature_scale.astype(np.float32),
+                            weights=self.weights.astype(np.float32), target_mean=self.target_mean,
+                            mirror_matrix=self.mirror_matrix, mirror_offset=self.mirror_offset, alpha=self.alpha,
+                            cv_rms_mm=self.cv_rms_mm, base_cv_rms_mm=self.base_cv_rms_mm,
+                            mean_cv_rms_mm=self.mean_cv_rms_mm, topology_key=self.topology_key,
+                            n_train=self.n_train, n_identities=self.n_identities)
+        return path
+
+    @classmethod
+    def load(cls, path) -> "ImageRidge":
+        with np.load(path) as z:
+            if int(z["format_version"]) != FORMAT_VERSION or int(z["pixels"]) != PIXELS or int(z["crop_px"]) != CROP_PX:
+                raise BadInput(f"{path}: image regressor format {int(z['format_version'])} ({int(z['pixels'])} px), "
+                               f"expected {FORMAT_VERSION} ({PIXELS} px)")
+            f = {k: z[k].astype(float) for k in ("feature_mean", "feature_scale", "weights", "target_mean",
+                                                "mirror_matrix", "mirror_offset")}
+            return cls(**f, alpha=float(z["alpha"]), cv_rms_mm=float(z["cv_rms_mm"]),
+                       base_cv_rms_mm=float(z["base_cv_rms_mm"]), mean_cv_rms_mm=float(z["mean_cv_rms_mm"]),
+                       topology_key=str(z["topology_key"]), n_train=int(z["n_train"]),
+                       n_identities=int(z["n_identities"]))
+
+
+_POSE_MIRROR = np.array([-1.0, 1.0, -1.0])   # yaw and roll change sign in a mirror image
+
+
+def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray, targets: np.ndarray,
+                      groups: np.ndarray, basis: np.ndarray, mean: np.ndarray, mirror_matrix: np.ndarray,
+                      mirror_offset: np.ndarray, topology_key: str, *, alphas=RIDGE_ALPHAS,
+                      folds: int = CV_FOLDS, seed: int = 0) -> ImageRidge:
+    """Ridge regression of the landmarks' estimate's error on :func:`pixel_features`, its weight
+    chosen by grouped cross-validation.
+
+    crops : (m, CROP_PX, CROP_PX) uint8 (:func:`face_crop`); base : (m, K) the landmarks' estimate
+    (:func:`generators.photo.calibrate.predict_shape`); rotations : (m, 3, 3) the fitted camera's;
+    targets : (m, K) true coefficients; groups : (m,) identity of each render (a fold holds whole
+    identities); basis : (3n, K) PCA basis (metres); mean : (n, 3) mean face; mirror_matrix,
+    mirror_offset : the coefficients' mirror map.  Every render also enters mirrored; the error
+    is the vertex RMS after removing what a similarity (linearised at the mean) removes.
+    """
+    crops, base, targets = np.asarray(crops), np.asarray(base, float), np.asarray(targets, float)
+    m, k = base.shape
+    g = np.asarray(groups)
+    if not (len(crops) == len(rotations) == len(targets) == len(g) == m) or crops.shape[1:] != (CROP_PX, CROP_PX) \
+            or len(np.unique(g)) < folds:
+        raise BadInput(f"need matching crops ({CROP_PX} px) / base / rotations / targets / groups over at least "
+                       f"{folds} identities")
+    mm, mo = np.asarray(mirror_matrix, float), np.asarray(mirror_offset, float)
+    pose = np.stack([pose_features(r) for r in rotations])
+    x = np.stack([pixel_features(c, b, p) for c, b, p in zip(crops, base, pose)])
+    xm = np.stack([pixel_features(c[:, ::-1], b @ mm.T + mo, p * _POSE_MIRROR) for c, b, p in zip(crops, base, pose)])
+    y = targets - base
+    ym = y @ mm.T
+    n = basis.shape[0] // 3
+    sim = similarity_tangent(mean)
+    b = np.asarray(basis, float)
+    b = b - sim @ np.linalg.lstsq(sim, b, rcond=None)[0]
+    chol = np.linalg.cholesky(b.T @ b * (1e6 / n) + 1e-12 * np.eye(k))
+
+    def rms(d):
+        return float(np.sqrt(np.mean(((d @ chol) ** 2).sum(axis=1))))
+
+    def fit(rows, alphas_):
+        xx, yy = np.vstack([x[rows], xm[rows]]), np.vstack([y[rows], ym[rows]])
+        mu, sd = xx.mean(axis=0), xx.std(axis=0)
+        sd = np.where(sd > 0, sd, 1.0)
+        z = (xx - mu) / sd
+        ymu = yy.mean(axis=0)
+        evals, evecs = np.linalg.eigh(z.T @ z)
+        proj = evecs.T @ (z.T @ (yy - ymu))
+        return {a: (mu, sd, evecs @ (proj / (evals + a)[:, None]), ymu) for a in alphas_}
+
+    def predict(params, rows):
+        mu, sd, w, ymu = params
+        return 0.5 * ((((x[rows] - mu) / sd) @ w + ymu) + (((xm[rows] - mu) / sd) @ w + ymu) @ mm.T)
+
+    ids = np.unique(g)
+    fold_of = dict(zip(np.random.default_rng(seed).permutation(ids), np.arange(len(ids)) % folds))
+    fold = np.array([fold_of[i] for i in g])
+    residual = {a: np.zeros_like(y) for a in alphas}
+    for f in range(folds):
+        models = fit(fold != f, alphas)
+        for a in alphas:
+            residual[a][fold == f] = y[fold == f] - predict(models[a], fold == f)
+    errors = {a: rms(residual[a]) for a in alphas}
+    best = min(errors, key=errors.get)
+    mu, sd, w, ymu = fit(np.ones(m, bool), (best,))[best]
+    return ImageRidge(feature_mean=mu, feature_scale=sd, weights=w, target_mean=ymu, mirror_matrix=mm,
+                      mirror_offset=mo, alpha=float(best), cv_rms_mm=errors[best], base_cv_rms_mm=rms(y),
+                      mean_cv_rms_mm=rms(targets), topology_key=str(topology_key), n_train=m,
+                      n_identities=len(ids))
+
+
+_LOADED: dict = {}
+
+
+def default_image_regressor(model):
+    """The stored image regressor when it belongs to ``model``'s face set and size, else None."""
+    if not DATA_FILE.exists():
+        return None
+    if "builtin" not in _LOADED:
+        _LOADED["builtin"] = ImageRidge.load(DATA_FILE)
+    from generators.photo.calibrate import model_key
+
+    reg = _LOADED["builtin"]
+    return reg if reg.topology_key == model_key(model) else None

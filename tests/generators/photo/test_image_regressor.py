@@ -1,0 +1,130 @@
+"""The image regressor (generators/photo/image_regressor.py): crop, symmetry, stored model, training.
+
+Its 20-identity measurement is ``benchmarks/photo_shape.py``; the share kept in
+``test_shape_recovery.py`` checks that the default fit (with the pixels) beats
+the landmarks' estimate on renders of held-out faces.
+"""
+import numpy as np
+import pytest
+
+from caristudy_common.errors import BadInput
+
+pytest.importorskip("cv2", reason="OpenCV is not installed (photo extra)")
+
+
+def _points(model, rng, width=640, roll_deg=7.0):
+    ang = np.deg2rad(roll_deg)
+    rot = np.array([[np.cos(ang), -np.sin(ang)], [np.sin(ang), np.cos(ang)]])
+    xy = model.landmark_mean[:, :2] * [2500, -2500]
+    return xy @ rot.T + [width / 2 + 20, 260] + rng.normal(0, 0.5, xy.shape)
+
+
+def test_crop_of_a_mirrored_photo_is_the_mirrored_crop(face_set):
+    from generators.photo import landmark_model
+    from generators.photo.image_regressor import CROP_PX, crop_transform, face_crop
+
+    model = landmark_model(face_set)
+    rng = np.random.default_rng(3)
+    pts = _points(model, rng)
+    # 32-px blocks: about 6 crop pixels, so that sub-pixel offsets change only their edges
+    image = rng.integers(0, 256, (15, 20, 3), dtype=np.uint8)
+    image = np.ascontiguousarray(np.repeat(np.repeat(image, 32, 0), 32, 1))
+    crop = face_crop(image, pts)
+    assert crop.shape == (CROP_PX, CROP_PX) and crop.dtype == np.uint8
+    # the landmarks' centroid maps to the crop's centre line, the eye corners to one height
+    m = crop_transform(pts)
+    eyes = pts[[33, 263]] @ m[:, :2].T + m[:, 2]
+    assert abs(eyes[0, 1] - eyes[1, 1]) < 1e-6
+    mirror = np.asarray(model.correspondence.mirror)
+    pts_m = np.column_stack([640 - pts[mirror, 0], pts[mirror, 1]])
+    crop_m = face_crop(np.ascontiguousarray(image[:, ::-1]), pts_m)
+    flipped = crop[:, ::-1].astype(int)
+    # the same pixels up to one crop pixel (OpenCV's pixel centres are at integers, a flip
+    # mirrors about the crop's centre line between pixels 55 and 56) and the landmark noise
+    shifted = {d: np.mean(np.abs(crop_m[:, 2:-2].astype(int) - flipped[:, 2 + d:CROP_PX - 2 + d]) > 40)
+               for d in (-1, 0, 1)}
+    assert min(shifted.values()) < 0.02, shifted
+
+
+def test_stored_regressor_is_small_and_belongs_to_the_built_in_face_set(face_set):
+    from generators.photo import landmark_model
+    from generators.photo.image_regressor import DATA_FILE, default_image_regressor
+
+    assert DATA_FILE.exists(), "rebuild with: python benchmarks/photo_shape.py --train-image"
+    assert DATA_FILE.stat().st_size < 5e6
+    model = landmark_model(face_set)
+    reg = default_image_regressor(model)
+    assert reg is not None and reg.n_components == model.n_components
+    assert reg.n_identities >= 1000
+    # cross-validated over identities: the pixels clearly improve on the landmarks' estimate
+    assert reg.cv_rms_mm < 0.85 * reg.base_cv_rms_mm < 0.85 * reg.mean_cv_rms_mm
+    assert default_image_regressor(landmark_model(face_set, 20)) is None
+
+
+def test_prediction_of_a_mirrored_photo_is_mirrored(face_set):
+    from generators.photo import landmark_model
+    from generators.photo.image_regressor import default_image_regressor
+
+    model = landmark_model(face_set)
+    reg = default_image_regressor(model)
+    rng = np.random.default_rng(4)
+    pts = _points(model, rng, roll_deg=0.0)
+    image = np.full((480, 640, 3), 235, np.uint8)
+    yy, xx = np.mgrid[:480, :640]
+    inside = ((xx - 340) / 150.0) ** 2 + ((yy - 240) / 200.0) ** 2 < 1
+    image[inside] = (200 - 0.3 * (xx[inside] - 190))[:, None].astype(np.uint8)   # lit from one side
+    base = rng.normal(0, 0.5, model.n_components)
+    rot = np.eye(3)
+    direct = reg.predict(image, pts, base, rot)
+    mirror = np.asarray(model.correspondence.mirror)
+    pts_m = np.column_stack([640 - pts[mirror, 0], pts[mirror, 1]])
+    mirrored = reg.predict(np.ascontiguousarray(image[:, ::-1]), pts_m, reg.mirror(base), rot)
+    change = np.abs(direct - base).max()
+    assert change > 0.05          # the crop changes the estimate
+    # up to the crop's one-pixel offset under a flip (see the crop test) and the coefficient
+    # mirror's distance from an involution
+    assert np.abs(reg.mirror(mirrored) - direct).max() < 0.1 * change
+
+
+def test_bad_image_or_regressor_choice_is_refused(face_set, astronaut):
+    from generators.photo import detect_landmarks, fit_landmarks, landmark_model, mediapipe_available
+
+    if not mediapipe_available():
+        pytest.skip("MediaPipe is not installed")
+    lm = detect_landmarks(astronaut)
+    model = landmark_model(face_set)
+    with pytest.raises(BadInput, match="image must be"):
+        fit_landmarks(lm, model, image=astronaut[:100])
+    with pytest.raises(BadInput, match="image_regressor must be"):
+        fit_landmarks(lm, model, image=astronaut, image_regressor="mine")
+
+
+def test_training_recovers_a_shape_the_pixels_show_and_round_trips(tmp_path):
+    """A toy task with the real training code: the target is the width of the crop's bright blob."""
+    from generators.photo.image_regressor import CROP_PX, ImageRidge, train_image_ridge
+
+    rng = np.random.default_rng(0)
+    m, k = 300, 2
+    widths = rng.uniform(-1, 1, m)
+    yy, xx = np.mgrid[:CROP_PX, :CROP_PX] - CROP_PX / 2
+    crops = np.stack([np.where((xx / (25 + 10 * w)) ** 2 + (yy / 40) ** 2 < 1, 200, 40)
+                      for w in widths]).astype(np.uint8)
+    targets = np.column_stack([widths, np.zeros(m)])
+    basis = np.zeros((3 * 6, k))
+    basis[0, 0] = basis[4, 1] = 1e-3
+    basis[6, 0] = -1e-3
+    mean = rng.normal(0, 0.05, (6, 3))
+    rot = np.tile(np.eye(3), (m, 1, 1))
+    # a width is symmetric: the mirror map leaves both coefficients
+    reg = train_image_ridge(crops, np.zeros((m, k)), rot, targets, np.arange(m) // 2, basis, mean,
+                            np.eye(k), np.zeros(k), "key")
+    assert reg.cv_rms_mm < 0.2 * reg.base_cv_rms_mm
+    back = ImageRidge.load(reg.save(tmp_path / "r.npz"))
+    assert back.topology_key == "key" and back.alpha == reg.alpha
+    image = np.dstack([crops[0]] * 3)
+    pts = rng.uniform(30, 80, (468, 2))
+    np.testing.assert_allclose(back.predict(image, pts, np.zeros(k), np.eye(3)),
+                               reg.predict(image, pts, np.zeros(k), np.eye(3)), atol=1e-4)
+    with pytest.raises(BadInput, match="need matching"):
+        train_image_ridge(crops[:5], np.zeros((m, k)), rot, targets, np.arange(m), basis, mean,
+                          np.eye(k), np.zeros(k), "key")
