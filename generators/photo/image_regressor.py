@@ -14,7 +14,9 @@ estimate's error in standardised PCA coefficients: ridge regression on
 standardised features, its weight chosen by cross-validation over
 identities.  Every training render also enters as its mirror image, and a
 prediction is averaged with the mirrored prediction of the mirrored crop, so a
-mirrored photo gives the mirrored face (up to MediaPipe's asymmetry).
+mirrored photo gives the mirrored face (up to MediaPipe's asymmetry).  A
+correction larger than the training renders' (its norm beyond their 99th
+percentile: a crop unlike theirs) is scaled down to that size.
 
 A small CNN on the same crops (3D-CariNet's way) was tried first: on 225
 identities it corrected the landmarks' estimate by 6 % on held-out
@@ -43,6 +45,7 @@ ROLL_PAIR = (33, 263)       # MediaPipe's outer eye corners: the crop's horizont
 PIXELS = 40                 # side of the crop the linear model reads (area-averaged from CROP_PX)
 RIDGE_ALPHAS = (10.0, 30.0, 100.0, 300.0, 1000.0)   # candidate weights (standardised features)
 CV_FOLDS = 5
+LIMIT_QUANTILE = 0.99       # a correction is capped at this quantile of the training renders' corrections
 
 
 def crop_transform(points: np.ndarray) -> np.ndarray:
@@ -150,7 +153,9 @@ class ImageRidge:
     mirror_matrix (K, K), mirror_offset (K,) : the coefficients' mirror map
     alpha : the ridge weight cross-validation chose; cv_rms_mm / base_cv_rms_mm / mean_cv_rms_mm :
     held-out vertex RMS (after a linearised similarity) of the corrected estimate, of the
-    landmarks' estimate and of the mean face; topology_key; n_train renders of n_identities
+    landmarks' estimate and of the mean face; correction_limit : ``LIMIT_QUANTILE`` of the norms of
+    the training renders' corrections (standardised coefficients); topology_key; n_train renders
+    of n_identities
     """
 
     feature_mean: np.ndarray
@@ -163,6 +168,7 @@ class ImageRidge:
     cv_rms_mm: float
     base_cv_rms_mm: float
     mean_cv_rms_mm: float
+    correction_limit: float
     topology_key: str
     n_train: int
     n_identities: int
@@ -190,7 +196,11 @@ class ImageRidge:
         direct = self.correction(pixel_features(crop, base, pose))
         mirrored = self.correction(pixel_features(crop[:, ::-1], self.mirror(base), pose * _POSE_MIRROR))
         # corrections are differences of coefficients: they mirror by the linear part alone
-        return base + 0.5 * (direct + mirrored @ self.mirror_matrix.T)
+        delta = 0.5 * (direct + mirrored @ self.mirror_matrix.T)
+        # a crop unlike the training renders' (a real photo's skin, hair, make-up) can ask for a
+        # correction larger than any of theirs: it is capped at what the renders needed
+        size = float(np.linalg.norm(delta))
+        return base + delta * min(1.0, self.correction_limit / size) if size > 0 else base
 
     def save(self, path) -> Path:
         path = Path(path)
@@ -200,7 +210,8 @@ class ImageRidge:
                             weights=self.weights.astype(np.float32), target_mean=self.target_mean,
                             mirror_matrix=self.mirror_matrix, mirror_offset=self.mirror_offset, alpha=self.alpha,
                             cv_rms_mm=self.cv_rms_mm, base_cv_rms_mm=self.base_cv_rms_mm,
-                            mean_cv_rms_mm=self.mean_cv_rms_mm, topology_key=self.topology_key,
+                            mean_cv_rms_mm=self.mean_cv_rms_mm, correction_limit=self.correction_limit,
+                            topology_key=self.topology_key,
                             n_train=self.n_train, n_identities=self.n_identities)
         return path
 
@@ -214,6 +225,7 @@ class ImageRidge:
                                                 "mirror_matrix", "mirror_offset")}
             return cls(**f, alpha=float(z["alpha"]), cv_rms_mm=float(z["cv_rms_mm"]),
                        base_cv_rms_mm=float(z["base_cv_rms_mm"]), mean_cv_rms_mm=float(z["mean_cv_rms_mm"]),
+                       correction_limit=float(z["correction_limit"]),
                        topology_key=str(z["topology_key"]), n_train=int(z["n_train"]),
                        n_identities=int(z["n_identities"]))
 
@@ -281,10 +293,12 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
             residual[a][fold == f] = y[fold == f] - predict(models[a], fold == f)
     errors = {a: rms(residual[a]) for a in alphas}
     best = min(errors, key=errors.get)
-    mu, sd, w, ymu = fit(np.ones(m, bool), (best,))[best]
+    final = fit(np.ones(m, bool), (best,))[best]
+    mu, sd, w, ymu = final
+    limit = float(np.quantile(np.linalg.norm(predict(final, np.ones(m, bool)), axis=1), LIMIT_QUANTILE))
     return ImageRidge(feature_mean=mu, feature_scale=sd, weights=w, target_mean=ymu, mirror_matrix=mm,
                       mirror_offset=mo, alpha=float(best), cv_rms_mm=errors[best], base_cv_rms_mm=rms(y),
-                      mean_cv_rms_mm=rms(targets), topology_key=str(topology_key), n_train=m,
+                      mean_cv_rms_mm=rms(targets), correction_limit=limit, topology_key=str(topology_key), n_train=m,
                       n_identities=len(ids))
 
 

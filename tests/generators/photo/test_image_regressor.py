@@ -99,9 +99,12 @@ def test_bad_image_or_regressor_choice_is_refused(face_set, astronaut):
         fit_landmarks(lm, model, image=astronaut, image_regressor="mine")
 
 
-def test_training_recovers_a_shape_the_pixels_show_and_round_trips(tmp_path):
+def test_training_recovers_a_shape_the_pixels_show_and_round_trips(tmp_path, monkeypatch):
     """A toy task with the real training code: the target is the width of the crop's bright blob."""
+    from generators.photo import image_regressor
     from generators.photo.image_regressor import CROP_PX, ImageRidge, train_image_ridge
+
+    monkeypatch.setattr(image_regressor, "PIXELS", 16)     # a small problem (the stored model: 40)
 
     rng = np.random.default_rng(0)
     m, k = 300, 2
@@ -119,6 +122,7 @@ def test_training_recovers_a_shape_the_pixels_show_and_round_trips(tmp_path):
     reg = train_image_ridge(crops, np.zeros((m, k)), rot, targets, np.arange(m) // 2, basis, mean,
                             np.eye(k), np.zeros(k), "key")
     assert reg.cv_rms_mm < 0.2 * reg.base_cv_rms_mm
+    assert reg.correction_limit > 0.9      # corrections of |width| up to 1 are allowed
     back = ImageRidge.load(reg.save(tmp_path / "r.npz"))
     assert back.topology_key == "key" and back.alpha == reg.alpha
     image = np.dstack([crops[0]] * 3)

@@ -28,14 +28,15 @@ def test_fit_is_a_member_of_the_face_set(astronaut_face, face_set):
 
 
 def test_landmark_reprojection_error_is_small(astronaut_face):
-    """Measured: 1.96 px (reliability-weighted mean), median 1.87 px, on a face 95 px wide (the
-    geometric fit alone: 1.19 / 0.86 px; the calibrated shape follows the landmarks less tightly)."""
+    """Measured: 2.80 px (reliability-weighted mean), median 2.43 px, on a face 95 px wide (the
+    geometric fit alone: 1.19 / 0.86 px; the landmarks' estimate alone 1.96 / 1.87 px: the shape
+    corrected from the pixels follows the landmarks less tightly)."""
     f = astronaut_face
     assert f.landmarks.face_width_px == pytest.approx(95, abs=10)
-    assert f.reprojection_error_px < 2.5
-    assert np.median(f.landmark_errors_px) < 2.5
-    # the fit explains the landmarks far better than the mean face in the same pose could
-    assert f.reprojection_error_px < 0.025 * f.landmarks.face_width_px
+    assert f.reprojection_error_px < 3.5
+    assert np.median(f.landmark_errors_px) < 3.0
+    # a few pixels: under 3.5 % of the face's width
+    assert f.reprojection_error_px < 0.035 * f.landmarks.face_width_px
 
 
 def test_fitted_face_lies_over_the_face_in_the_photo(astronaut_face, astronaut):

@@ -38,13 +38,21 @@ def test_texture_comes_from_the_photo(astronaut_face, astronaut):
     photo = astronaut[px[:, 1], px[:, 0]] / 255.0
     err = np.abs(f.natural_colors[observed] - photo).mean()
     assert err < 0.08
-    # lips are redder than the cheeks, as in the photo
+    # lips are redder than the cheeks, as in the photo: the well-observed vertices within 4 mm of
+    # MediaPipe's outer lip landmarks, and within 1 cm of its cheek landmarks, on the fitted face
     from generators.faces import default_face_set
+    from generators.photo import landmark_model
 
-    regions = default_face_set().regions
+    landmarks = landmark_model(default_face_set()).landmarks(f.coefficients)
+
+    def near(ids, radius):
+        d = np.linalg.norm(f.vertices[:, None] - landmarks[ids][None], axis=2).min(axis=1)
+        return (d < radius) & observed
+
     ratio = f.natural_colors[:, 0] / np.maximum(f.natural_colors[:, 1], 1e-3)
-    lips = (regions[:, 2] > 0.6) & observed
-    rest = (regions[:, 3] > 0.9) & observed
+    lips = near([61, 185, 40, 39, 37, 0, 267, 269, 270, 409, 291, 375, 321, 405, 314, 17, 84, 181, 91, 146], 0.004)
+    rest = near([50, 280, 205, 425, 101, 330], 0.01)
+    assert lips.sum() > 100 and rest.sum() > 50
     assert ratio[lips].mean() > ratio[rest].mean() + 0.03
 
 
