@@ -11,11 +11,17 @@ the recovered shape is compared with the true one after a similarity
 (Umeyama: rotation, translation, scale) alignment, and so is the population
 mean.  Prints the per-identity medians and the median ratio.
 
-    python benchmarks/photo_shape.py [--identities 20] [--views 3]
+    python benchmarks/photo_shape.py [--identities 20] [--views 3] [--calibrate] [--train-image] [--tune]
+
+Three fits are compared: the geometric fit alone, with the landmark regressor,
+and with the pixel regressor too (the default).
 
 The evaluated identities (seed ``EVAL_SEED``) are separate from those the
 shape regressor was calibrated on (``generators/photo/calibrate.py``;
-``CALIBRATION_SEED``, rebuilt with ``--calibrate``) and from the population (seed 1).
+``CALIBRATION_SEED``, rebuilt with ``--calibrate``), from those the pixel
+regressor was trained on (``generators/photo/image_regressor.py``; seeds
+``IMAGE_SEED`` + chunk, rebuilt with ``--train-image``), from the tuning's
+(``TUNE_SEED``) and from the population (seed 1).
 """
 import argparse
 import pathlib
@@ -302,7 +308,8 @@ def main(argv=None):
     parser.add_argument("--train-image", action="store_true",
                         help="render (or reuse from --cache) the image regressor's samples "
                              f"({IMAGE_CHUNKS} x {IMAGE_CHUNK_IDENTITIES} identities x {IMAGE_VIEWS} photos, seeds "
-                             f"{IMAGE_SEED}+chunk), train it and store generators/photo/data/image_regressor.npz, then evaluate")
+                             f"{IMAGE_SEED}+chunk), train it and store generators/photo/data/image_regressor.npz, "
+                             "then evaluate")
     parser.add_argument("--cache", type=pathlib.Path, default=None,
                         help="folder of the image regressor's rendered samples (default: the user cache)")
     parser.add_argument("--tune", action="store_true",

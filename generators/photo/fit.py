@@ -37,8 +37,8 @@ rotation.  Given the photo too, a second regressor
 face crop's pixels (the shading the landmarks do not carry), and the refit
 centres on the corrected estimate (``IMAGE_PRIOR``).  Held-out renders
 (``benchmarks/photo_shape.py``, error relative to the mean face's): geometric
-fit alone 0.95x, with the landmark regressor 0.77x, with the pixels too see
-docs/photo.md.
+fit alone 0.95x, with the landmark regressor 0.77x, with the pixels too
+0.57x.
 """
 from __future__ import annotations
 
@@ -67,7 +67,7 @@ MAX_ITERATIONS = 50
 FAR_SIDE_FACING = (0.0, 0.4)   # landmark weight fades in over this cosine between its normal and the camera
 MAX_STEP_HALVINGS = 10
 REGRESSOR_PRIOR = 1.0      # weight of |a - a_regressed|^2 in the refit (chosen by benchmarks/photo_shape.py --tune)
-IMAGE_PRIOR = 0.3          # the same weight when the image regressor corrected the estimate (--tune)
+IMAGE_PRIOR = 1.0          # the same weight when the image regressor corrected the estimate (--tune)
 
 
 @dataclass(frozen=True)

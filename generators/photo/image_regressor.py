@@ -2,26 +2,26 @@
 
 MediaPipe's landmarks carry little of a face's shape beyond what the
 calibrated landmark regressor (:mod:`generators.photo.calibrate`) takes from
-them; the pixels carry more: the shading of the nose, the cheeks, the eyes and
-the mouth, and the face's outline where the oval reaches it.  This model reads the face crop, aligned by the
-landmarks (centre, roll and scale), in grey, masked to the landmarks' hull
-(MediaPipe's face oval: hair, ears, the background and a render's outline do
-not count, so that renders and photos look alike to it), area-averaged to ``PIXELS`` px
-and standardised (brightness and contrast do not count), the same pixels times
-the fitted yaw, the landmark regressor's estimate and the fitted pose, and
-predicts that
+them; the pixels carry more: the shading of the nose, the cheeks, the eyes
+and the mouth, and the face's outline where the oval reaches it.  This model
+reads the face crop, aligned by the landmarks (centre, roll and scale), in
+grey, masked to the landmarks' hull (MediaPipe's face oval: hair, ears, the
+background and a render's outline do not count, so that renders and photos
+look alike to it), area-averaged to ``PIXELS`` px and standardised
+(brightness and contrast do not count), the same pixels times the fitted
+yaw, the landmark regressor's estimate and the fitted pose, and predicts that
 estimate's error in standardised PCA coefficients: ridge regression on
 standardised features, its weight chosen by cross-validation over
 identities.  Every training render also enters as its mirror image, and a
-prediction is averaged with the mirrored prediction of the mirrored crop, so a
-mirrored photo gives the mirrored face (up to MediaPipe's asymmetry).  A
+prediction is averaged with the mirrored prediction of the mirrored crop, so
+a mirrored photo gives the mirrored face (up to MediaPipe's asymmetry).  A
 correction larger than the training renders' (its norm beyond their 99th
 percentile: a crop unlike theirs) is scaled down to that size.
 
 A small CNN on the same crops (3D-CariNet's way) was tried first: on 225
-identities it corrected the landmarks' estimate by 6 % on held-out
-identities where this linear map corrected it by 20 %; with a few thousand
-renders a single CPU core cannot train it to beat the linear map here.
+identities (573 training renders) it took the landmarks' estimate's
+held-out error from 2.80 to 2.63 mm, where this linear map on 250 took it
+from 2.71 to 2.15 mm; on one CPU core it was not pursued (docs/photo.md).
 
 The training renders come from the caller (``benchmarks/photo_shape.py
 --train-image``; the generators render nothing); the result for the built-in

@@ -43,7 +43,7 @@ def test_from_photo_writes_a_coloured_mesh_of_the_face_set(photo_files, tmp_path
     assert code == 0
     summary = json.loads(stdout)
     assert summary["texture_style"] == "orange"
-    assert summary["reprojection_error_px"] < 3.5     # 2.8 px measured (docs/photo.md)
+    assert summary["reprojection_error_px"] < 3.5     # 3.0 px measured (docs/photo.md)
     assert abs(summary["camera"]["yaw_deg"]) < 10
     vertices, faces = read_mesh(out)
     assert vertices.shape == (face_set.n_vertices, 3)

@@ -28,7 +28,7 @@ def test_fit_is_a_member_of_the_face_set(astronaut_face, face_set):
 
 
 def test_landmark_reprojection_error_is_small(astronaut_face):
-    """Measured: 2.80 px (reliability-weighted mean), median 2.43 px, on a face 95 px wide (the
+    """Measured: 3.03 px (reliability-weighted mean), median 2.68 px, on a face 95 px wide (the
     geometric fit alone: 1.19 / 0.86 px; the landmarks' estimate alone 1.96 / 1.87 px: the shape
     corrected from the pixels follows the landmarks less tightly)."""
     f = astronaut_face

@@ -169,7 +169,7 @@ def test_upload_a_photo(client):
     assert r.status_code == 200, r.json
     ref = r.json["identity"]
     assert ref == {"kind": "upload", "name": "photo-eileen"}
-    assert r.json["fit"]["reprojection_error_px"] < 3.5     # 2.8 px with the pixel-corrected shape (docs/photo.md)
+    assert r.json["fit"]["reprojection_error_px"] < 3.5     # 3.0 px with the pixel-corrected shape (docs/photo.md)
     face = face_from_photo(portrait)
     header, arrays = decode(mesh(client, "edfm", {"factor": 1.5}, **ref).data)
     assert header["textured"]
