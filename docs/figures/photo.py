@@ -125,7 +125,7 @@ def pose_figure(face_set, seed: int = 777):
         for yaw in (-30.0, 0.0, 30.0):
             image = renderer.render(truth, face_set.faces, yaw=yaw, color=(0.8, 0.65, 0.55))
             paint_holes(image, settings.background)
-            fit = fit_landmarks(detect_landmarks(image), lm_model)
+            fit = fit_landmarks(detect_landmarks(image), lm_model, image=image)
             images.append(np.asarray(draw_mesh(image, fit.vertices, face_set.faces, fit.camera, alpha=0.45)))
             labels.append(f"render at yaw {yaw:+.0f}: fitted yaw {fit.camera.angles_deg['yaw']:+.1f}, "
                           f"{fit.reprojection_error_px:.1f} px")
