@@ -280,3 +280,54 @@ def uniform_laplacian(faces: np.ndarray, n_vertices: int) -> tuple:
     index[e[:, 0], slot] = e[:, 1]
     weight[e[:, 0], slot] = 1.0 / deg[e[:, 0]]
     return index, weight
+
+
+FOLD_COS = 0.25              # fold term: a triangle whose normal turns by more than ~75 degrees
+                             # (cos < 0.25) from its input's pays; at 1 % of the stand-in
+                             # caricatures' triangles turn that much, most of them flipped
+FOLD_EPS = 1e-3              # relative to the input triangle's doubled area: keeps the unit normal
+                             # of a (nearly) collapsed output triangle finite
+
+
+def fold_penalty(reference, deformed, faces, threshold: float = FOLD_COS):
+    """Mean over triangles of ``relu(threshold - n_ref . n_def)`` per mesh (torch).
+
+    Zero for a mesh whose triangles all turned by less than ``arccos(threshold)``
+    (the reference itself scores 0), about ``1 + threshold`` for each fully
+    flipped triangle.  Scale-free: only triangle orientations count.
+
+    Parameters
+    ----------
+    reference, deformed : (b, k, 3) float tensors, the same meshes before and after
+        (geometric coordinates, any uniform scale)
+    faces : (f, 3) int64 tensor, triangles
+    threshold : cosine below which a turned triangle is penalised
+
+    Returns
+    -------
+    (b,) tensor, differentiable in ``deformed`` (and ``reference``).
+    """
+    import torch
+
+    def cross(m):
+        a, b, c = (m.index_select(1, faces[:, i]) for i in range(3))
+        return torch.linalg.cross(b - a, c - a, dim=-1)
+
+    c0, c1 = cross(reference), cross(deformed)
+    a0 = c0.norm(dim=-1)
+    n0 = c0 / a0.clamp_min(1e-30).unsqueeze(-1)
+    cos = (n0 * c1).sum(-1) / (c1.pow(2).sum(-1) + (FOLD_EPS * a0).pow(2)).sqrt()
+    return torch.relu(threshold - cos).mean(dim=-1)
+
+
+def flipped_triangles(reference: np.ndarray, deformed: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(...,) number of triangles whose normal turned by more than 90 degrees (as the quality flags count).
+
+    reference, deformed : (..., n, 3) float arrays; faces : (f, 3) int
+    """
+    def cross(m):
+        m = np.asarray(m, np.float64)
+        a, b, c = (m[..., faces[:, i], :] for i in range(3))
+        return np.cross(b - a, c - a)
+
+    return (np.einsum("...i,...i->...", cross(reference), cross(deformed)) < 0).sum(axis=-1)

@@ -18,7 +18,12 @@ Losses (weights in :class:`TrainConfig`):
 - spread ``|mean_b r(G(x, s)) - R_y|`` per target domain y, where r is a mesh's
   RMS distance from the face domain's mean and R_y its average over domain y's
   training meshes (not in the paper: a moment-matching term; without it the
-  translations stay much closer to the face domain than the caricatures lie).
+  translations stay much closer to the face domain than the caricatures lie);
+- fold ``mean_t relu(c - n_t(x) . n_t(G(x, s)))`` over the work mesh's triangles t,
+  on both translations (against their input x) and the cycle's back-translation
+  (against the translation it undoes) (not in the paper: without it the generator creases the nose and the nasal
+  bridge so hard that ~1 % of the work mesh's triangles turn over, and the
+  smoothness term, an average over all vertices, hardly sees such isolated folds).
 
 Coordinates are normalised (per-vertex mean, one global scale) before they
 reach the networks; the statistics are saved with the weights.  Everything
@@ -40,7 +45,7 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from caristudy_common.errors import BadInput
-from generators.deep.mesh_ops import Hierarchy, cached_hierarchy, uniform_laplacian
+from generators.deep.mesh_ops import Hierarchy, cached_hierarchy, fold_penalty, uniform_laplacian
 from generators.deep.networks import DOMAINS, NetConfig, Networks
 from generators.deep.transfer import transfer_for
 
@@ -50,7 +55,7 @@ LOSS_CSV = "losses.csv"
 LOSS_PNG = "losses.png"
 INFO_NAME = "info.json"
 FORMAT_VERSION = 1
-LOSS_NAMES = ("d_real", "d_fake", "d_r1", "g_adv", "g_sty", "g_ds", "g_cyc", "g_rec", "g_smooth", "g_spread")
+LOSS_NAMES = ("d_real", "d_fake", "d_r1", "g_adv", "g_sty", "g_ds", "g_cyc", "g_rec", "g_smooth", "g_spread", "g_fold")
 FACE, CARICATURE = DOMAINS.index("face"), DOMAINS.index("caricature")
 
 
@@ -74,7 +79,8 @@ class TrainConfig:
     lambda_rec: float = 1.0
     lambda_r1: float = 1.0
     lambda_smooth: float = 10.0   # Laplacian of the generated displacement (0 = the paper's objective)
-    lambda_spread: float = 5.0    # distance-from-the-face-mean moment matching (0 = the paper's objective)
+    lambda_spread: float = 20.0   # distance-from-the-face-mean moment matching (0 = the paper's objective)
+    lambda_fold: float = 300.0    # triangles turned over on the work mesh (0 = the paper's objective)
     checkpoint_every: int = 250
 
 
@@ -136,6 +142,9 @@ class Trainer:
         lap_index, lap_weight = uniform_laplacian(self.hierarchy.faces[0], self.hierarchy.sizes[0])
         self.lap_index = torch.as_tensor(lap_index)
         self.lap_weight = torch.as_tensor(lap_weight, dtype=torch.float32)
+        # the fold term needs geometric coordinates: x * scale + mean, up to the scale
+        self.work_mean = torch.as_tensor(self.mean / self.scale, dtype=torch.float32)
+        self.work_triangles = torch.as_tensor(np.asarray(self.hierarchy.faces[0], np.int64))
         self.init_from = None     # warm start: where the initial weights came from
         self.face_centre = self.data[FACE].mean(dim=0)
         self.spread = torch.stack([self._radius(d).mean() for d in self.data])   # R_y per domain
@@ -190,6 +199,10 @@ class Trainer:
         """(b,) RMS distance of (b, k, 3) normalised meshes from the face domain's mean."""
         return (m - self.face_centre).pow(2).sum(-1).mean(-1).clamp_min(1e-12).sqrt()
 
+    def fold(self, reference: torch.Tensor, deformed: torch.Tensor) -> torch.Tensor:
+        """Mean fold penalty (:func:`mesh_ops.fold_penalty`) of normalised (b, k, 3) meshes."""
+        return fold_penalty(reference + self.work_mean, deformed + self.work_mean, self.work_triangles).mean()
+
     def _spread_loss(self, fake: torch.Tensor, y_trg: torch.Tensor) -> torch.Tensor:
         r = self._radius(fake)
         total = fake.new_zeros(())
@@ -239,10 +252,12 @@ class Trainer:
         g_smooth = (self.laplacian(fake - x).abs().mean() + self.laplacian(fake2 - x).abs().mean()
                     + self.laplacian(cyc - fake).abs().mean()) / 3
         g_spread = (self._spread_loss(fake, y_trg) + self._spread_loss(fake2, y_trg)) / 2
+        g_fold = (self.fold(x, fake) + self.fold(x, fake2) + self.fold(fake, cyc)) / 3 \
+            if c.lambda_fold else fake.new_zeros(())
         lambda_ds = c.lambda_ds * max(0.0, 1.0 - self.iteration / max(c.iterations, 1))
         g_loss = (c.lambda_adv * g_adv + c.lambda_sty * g_sty - lambda_ds * g_ds
                   + c.lambda_cyc * g_cyc + c.lambda_rec * g_rec + c.lambda_smooth * g_smooth
-                  + c.lambda_spread * g_spread)
+                  + c.lambda_spread * g_spread + c.lambda_fold * g_fold)
         for name in ("generator", "mapping", "style_encoder"):
             self.opt[name].zero_grad(set_to_none=True)
         self.opt["discriminator"].zero_grad(set_to_none=True)
@@ -251,7 +266,7 @@ class Trainer:
             self.opt[name].step()
         self._update_ema()
         self.iteration += 1
-        losses = dict(zip(LOSS_NAMES, (float(v.detach()) for v in (d_real, d_fake, d_r1, g_adv, g_sty, g_ds, g_cyc, g_rec, g_smooth, g_spread))))
+        losses = dict(zip(LOSS_NAMES, (float(v.detach()) for v in (d_real, d_fake, d_r1, g_adv, g_sty, g_ds, g_cyc, g_rec, g_smooth, g_spread, g_fold))))
         self.log.append({"iteration": self.iteration, **losses})
         return losses
 
@@ -331,7 +346,8 @@ class Trainer:
         if state["topology_key"] != topology_key:
             raise BadInput(f"{path}: checkpoint was trained on topology {state['topology_key']}, "
                            f"these faces have {topology_key}")
-        config = TrainConfig(**state["train_config"])
+        # checkpoints written before the fold term trained without it
+        config = TrainConfig(**{"lambda_fold": 0.0, **state["train_config"]})
         if iterations is not None:
             config = replace(config, iterations=int(iterations))
         self = cls(faces, caricatures, faces_topology, topology_key, seed=state["seed"],
@@ -451,7 +467,7 @@ def plot_losses(log: list, path) -> None:
     window = max(1, min(50, len(log) // 20))
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, names, title in ((axes[0], ("d_real", "d_fake", "g_adv", "d_r1"), "adversarial"),
-                             (axes[1], ("g_cyc", "g_rec", "g_sty", "g_ds", "g_smooth", "g_spread"), "cycle / reconstruction / style")):
+                             (axes[1], ("g_cyc", "g_rec", "g_sty", "g_ds", "g_smooth", "g_spread", "g_fold"), "cycle / reconstruction / style")):
         for name in names:
             v = np.array([r[name] for r in log])
             smooth = np.convolve(v, np.ones(window) / window, mode="valid")

@@ -16,6 +16,8 @@ from generators.faces.sampling import identity_vertices, sample_identities
 
 HELD_OUT_SEED = 2024     # the built-in population is seed 1, the caricature set seed 2
 N_HELD_OUT = 24
+MAX_MEDIAN_FLIPPED = 20  # flipped triangles per face (of 15,040): the issue's "about the stage-1 model's 19"
+MAX_FLIPPED = 200        # on any one face
 
 
 @pytest.fixture(scope="module")
@@ -219,3 +221,18 @@ def test_caricature_pairs_redraw_the_built_in_set(face_set):
     assert np.abs(cars - face_set.caricatures.vertices[:4]).max() < 1e-12
     d = displacements_mm(sources, cars)
     assert d.shape == (4,) and (d > 0.5).all() and (d < 20).all()
+
+
+def test_outputs_do_not_fold(face_set, held_out):
+    """The raw output turns (almost) no triangle over: the model committed before the fold
+    term had a median of 64.5 flipped triangles (of 15,040) on these 24 faces, up to 334, and
+    123.5 on the 12 study identities; the stage-1 model 19 there."""
+    from generators.deep.mesh_ops import flipped_triangles
+    from generators.faces import study_faces
+
+    _, study, _ = study_faces()
+    for inputs in (held_out, study):
+        outputs = np.stack([caricaturize(v, face_set=face_set, seed=i) for i, v in enumerate(inputs)])
+        flipped = flipped_triangles(inputs, outputs, face_set.faces)
+        # measured on the committed model: see docs/deep.md (Measured)
+        assert np.median(flipped) <= MAX_MEDIAN_FLIPPED and flipped.max() <= MAX_FLIPPED, flipped

@@ -187,3 +187,69 @@ def test_spread_term_measures_the_distance_gap_to_the_target_domain(data):
     centre = trainer.face_centre
     gaps = [float(trainer._spread_loss(centre + k * (faces - centre), car)) for k in (1.0, 1.2, 1.4)]
     assert gaps[0] > gaps[1] > gaps[2], gaps
+
+
+def _folded_over(trainer, mesh, vertex, reach):
+    """``mesh`` (k, 3, normalised) with one work vertex dragged ``reach`` times the way to one of
+    its neighbours, past it for ``reach > 1``: the triangles on that side turn over (a fold)."""
+    faces = trainer.hierarchy.faces[0]
+    neighbour = int(np.setdiff1d(faces[(faces == vertex).any(axis=1)], [vertex])[0])
+    geo = mesh + trainer.work_mean      # the fold is geometric: normalised coordinates are offsets
+    geo[vertex] = geo[vertex] + reach * (geo[neighbour] - geo[vertex])
+    return geo - trainer.work_mean
+
+
+def test_fold_term_is_zero_for_the_input_and_smooth_changes_and_positive_for_a_fold(data):
+    from generators.deep.mesh_ops import flipped_triangles
+
+    trainer = _trainer(data)
+    x = trainer.data[0][:2]
+    assert float(trainer.fold(x, x)) == 0.0
+    # a rotation with a uniform scaling, and a large smooth bend (normals turn by < 45 degrees),
+    # turn no triangle far
+    geo = x + trainer.work_mean
+    a = np.radians(30)
+    rot = torch.tensor([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]], dtype=x.dtype)
+    assert float(trainer.fold(x, 1.3 * geo @ rot.T - trainer.work_mean)) == 0.0
+    half_width = float(geo[..., 0].abs().max())
+    bent = geo.clone()
+    bent[..., 2] += 0.5 * geo[..., 0] ** 2 / half_width      # slope at most 1
+    assert float((bent - geo).abs().max()) > 0.4 * half_width
+    assert float(trainer.fold(x, bent - trainer.work_mean)) == 0.0
+    vertex = int(len(trainer.work_mean) // 2)
+    folded = torch.stack([_folded_over(trainer, m, vertex, 2.0) for m in x])
+    faces = trainer.hierarchy.faces[0]
+    flips = flipped_triangles((x + trainer.work_mean).numpy(), (folded + trainer.work_mean).numpy(), faces)
+    assert (flips >= 2).all(), flips
+    # about (1 + FOLD_COS) per flipped triangle, averaged over the triangles
+    pen = float(trainer.fold(x, folded))
+    assert pen >= flips.mean() / len(faces), (pen, flips)
+    assert float(trainer.fold(x, torch.stack([_folded_over(trainer, m, vertex, 3.0) for m in x]))) > pen
+
+
+def test_fold_term_unfolds_a_folding_generator(data):
+    # a generator whose output layer is scaled up folds the work mesh; the fold
+    # term alone must turn most of those triangles back within a few steps
+    from generators.deep.mesh_ops import flipped_triangles
+
+    trainer = Trainer(*data, seed=0, config=TrainConfig(
+        iterations=15, batch_size=4, lambda_adv=0.0, lambda_sty=0.0, lambda_ds=0.0, lambda_cyc=0.0,
+        lambda_rec=0.0, lambda_smooth=0.0, lambda_spread=0.0, lambda_fold=100.0))
+    with torch.no_grad():
+        trainer.nets.generator.out.linear.weight.mul_(30.0)
+
+    def flips():
+        x = trainer.data[0]
+        with torch.no_grad():
+            s = trainer.nets.mapping(torch.randn(len(x), 8, generator=torch.Generator().manual_seed(1)),
+                                     torch.ones(len(x), dtype=torch.long))
+            out = trainer.nets.generator(x, s)
+        return flipped_triangles((x + trainer.work_mean).numpy(), (out + trainer.work_mean).numpy(),
+                                 trainer.hierarchy.faces[0]).sum()
+
+    before = flips()
+    trainer.train(progress=False)
+    after = flips()
+    assert before > 100, before
+    assert after < 0.5 * before, (before, after)
+    assert trainer.log[-1]["g_fold"] < 0.5 * trainer.log[0]["g_fold"]
