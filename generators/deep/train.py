@@ -45,7 +45,7 @@ from torch.nn import functional as F
 from tqdm import tqdm
 
 from caristudy_common.errors import BadInput
-from generators.deep.mesh_ops import Hierarchy, cached_hierarchy, fold_penalty, uniform_laplacian
+from generators.deep.mesh_ops import FOLD_COS, Hierarchy, cached_hierarchy, fold_penalty, uniform_laplacian
 from generators.deep.networks import DOMAINS, NetConfig, Networks
 from generators.deep.transfer import transfer_for
 
@@ -81,6 +81,7 @@ class TrainConfig:
     lambda_smooth: float = 10.0   # Laplacian of the generated displacement (0 = the paper's objective)
     lambda_spread: float = 20.0   # distance-from-the-face-mean moment matching (0 = the paper's objective)
     lambda_fold: float = 300.0    # triangles turned over on the work mesh (0 = the paper's objective)
+    fold_cos: float = FOLD_COS    # the fold term's threshold: cosine of the largest free normal turn
     checkpoint_every: int = 250
 
 
@@ -201,7 +202,8 @@ class Trainer:
 
     def fold(self, reference: torch.Tensor, deformed: torch.Tensor) -> torch.Tensor:
         """Mean fold penalty (:func:`mesh_ops.fold_penalty`) of normalised (b, k, 3) meshes."""
-        return fold_penalty(reference + self.work_mean, deformed + self.work_mean, self.work_triangles).mean()
+        return fold_penalty(reference + self.work_mean, deformed + self.work_mean, self.work_triangles,
+                            self.config.fold_cos).mean()
 
     def _spread_loss(self, fake: torch.Tensor, y_trg: torch.Tensor) -> torch.Tensor:
         r = self._radius(fake)
