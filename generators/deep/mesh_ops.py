@@ -282,8 +282,8 @@ def uniform_laplacian(faces: np.ndarray, n_vertices: int) -> tuple:
     return index, weight
 
 
-FOLD_COS = 0.25              # fold term: a triangle whose normal turns by more than ~75 degrees
-                             # (cos < 0.25) from its input's pays; at 1 % of the stand-in
+FOLD_COS = 0.5               # fold term: a triangle whose normal turns by more than 60 degrees
+                             # (cos < 0.5) from its input's pays; 1.2 % of the stand-in
                              # caricatures' triangles turn that much, most of them flipped
 FOLD_EPS = 1e-3              # relative to the input triangle's doubled area: keeps the unit normal
                              # of a (nearly) collapsed output triangle finite

@@ -79,7 +79,7 @@ class TrainConfig:
     lambda_rec: float = 1.0
     lambda_r1: float = 1.0
     lambda_smooth: float = 10.0   # Laplacian of the generated displacement (0 = the paper's objective)
-    lambda_spread: float = 20.0   # distance-from-the-face-mean moment matching (0 = the paper's objective)
+    lambda_spread: float = 30.0   # distance-from-the-face-mean moment matching (0 = the paper's objective)
     lambda_fold: float = 300.0    # triangles turned over on the work mesh (0 = the paper's objective)
     fold_cos: float = FOLD_COS    # the fold term's threshold: cosine of the largest free normal turn
     checkpoint_every: int = 250
@@ -348,8 +348,8 @@ class Trainer:
         if state["topology_key"] != topology_key:
             raise BadInput(f"{path}: checkpoint was trained on topology {state['topology_key']}, "
                            f"these faces have {topology_key}")
-        # checkpoints written before the fold term trained without it
-        config = TrainConfig(**{"lambda_fold": 0.0, **state["train_config"]})
+        # checkpoints written before the fold term trained without it (and before fold_cos, at 0.25)
+        config = TrainConfig(**{"lambda_fold": 0.0, "fold_cos": 0.25, **state["train_config"]})
         if iterations is not None:
             config = replace(config, iterations=int(iterations))
         self = cls(faces, caricatures, faces_topology, topology_key, seed=state["seed"],
