@@ -64,7 +64,7 @@ def _exaggeration_row(face_set, model, clf, what, inputs, seed, sources, cars, c
     import numpy as np
 
     from generators.deep.evaluate import displacements_mm, identity_kept, roughness
-    from generators.deep.mesh_ops import flipped_triangles
+    from generators.operators import turned_over
 
     n_pairs = len(cars)
     outputs = np.stack([caricaturize(v, face_set=face_set, seed=seed + i, smoothing=smoothing, model_dir=model_dir)
@@ -72,8 +72,8 @@ def _exaggeration_row(face_set, model, clf, what, inputs, seed, sources, cars, c
     disp = displacements_mm(inputs, outputs)
     frac = float((clf.decision(outputs) > 0).mean())
     kept = float(identity_kept(inputs, outputs).mean())
-    flipped = flipped_triangles(inputs, outputs, face_set.faces)
-    car_flipped = flipped_triangles(sources, cars, face_set.faces)
+    flipped = turned_over(inputs, outputs, face_set.faces).sum(axis=-1)
+    car_flipped = turned_over(sources, cars, face_set.faces).sum(axis=-1)
     work_faces = model.transfer.work_faces
     ratio = np.median(disp) / np.median(car_disp)
     ok = (ratio >= TARGET_RATIO and frac >= TARGET_CARICATURE and kept == 1.0

@@ -76,6 +76,29 @@ def face_normals_areas(vertices, faces):
     return normals, 0.5 * double
 
 
+def turned_over(reference, deformed, faces) -> np.ndarray:
+    """Which triangles' normals turned by more than 90 degrees from ``reference`` to ``deformed``.
+
+    Parameters
+    ----------
+    reference, deformed : (..., n, 3) float arrays, the same meshes before and after
+        (leading axes are a batch)
+    faces : (f, 3) int array
+
+    Returns
+    -------
+    (..., f) bool array
+    """
+    f = np.asarray(faces, dtype=np.int64)
+
+    def cross(m):
+        m = np.asarray(m, dtype=np.float64)
+        a, b, c = (m[..., f[:, i], :] for i in range(3))
+        return np.cross(b - a, c - a)
+
+    return np.einsum("...i,...i->...", cross(reference), cross(deformed)) < 0
+
+
 def vertex_normals(vertices, faces) -> np.ndarray:
     """Area-weighted unit vertex normals (the sum of the incident triangles' cross products).
 

@@ -60,9 +60,9 @@ def quality_flags(original, result, face_set=None, *, faces=None, expect_fixed: 
     f = face_set.faces if own else np.asarray(faces, np.int64)
     fixed = np.asarray(face_set.border, np.int64) if own else op.boundary_vertices(f)
 
-    n0, a0 = op.face_normals_areas(x0, f)
-    n1, a1 = op.face_normals_areas(x1, f)
-    turned = np.einsum("ij,ij->i", n0, n1) < 0
+    _, a0 = op.face_normals_areas(x0, f)
+    _, a1 = op.face_normals_areas(x1, f)
+    turned = op.turned_over(x0, x1, f)
     flipped = int(np.count_nonzero(turned))
     flipped_area = float(a0[turned].sum() / a0.sum())
     ratio = np.log(np.maximum(a1, 1e-300) / np.maximum(a0, 1e-300))

@@ -318,16 +318,3 @@ def fold_penalty(reference, deformed, faces, threshold: float = FOLD_COS):
     n0 = c0 / a0.clamp_min(1e-30).unsqueeze(-1)
     cos = (n0 * c1).sum(-1) / (c1.pow(2).sum(-1) + (FOLD_EPS * a0).pow(2)).sqrt()
     return torch.relu(threshold - cos).mean(dim=-1)
-
-
-def flipped_triangles(reference: np.ndarray, deformed: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(...,) number of triangles whose normal turned by more than 90 degrees (as the quality flags count).
-
-    reference, deformed : (..., n, 3) float arrays; faces : (f, 3) int
-    """
-    def cross(m):
-        m = np.asarray(m, np.float64)
-        a, b, c = (m[..., faces[:, i], :] for i in range(3))
-        return np.cross(b - a, c - a)
-
-    return (np.einsum("...i,...i->...", cross(reference), cross(deformed)) < 0).sum(axis=-1)

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from caristudy_common.cache import LRUCache
 from caristudy_common.errors import BadInput
 
 DATA_FILE = Path(__file__).parent / "data" / "shape_regressor.npz"
@@ -194,17 +195,22 @@ def train_shape_regressor(features: np.ndarray, targets: np.ndarray, groups: np.
                           n_identities=len(ids))
 
 
-_LOADED: dict = {}
+_LOADED = LRUCache(4)   # path of a stored regressor -> the loaded regressor
+
+
+def stored_for(model, cls, path):
+    """``cls.load(path)`` (loaded once) when the file exists and belongs to ``model``'s
+    face set and size, else None.  Shared by the stored shape and image regressors."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    reg = _LOADED.get_or_build(path, lambda: cls.load(path))
+    return reg if reg.topology_key == model_key(model) else None
 
 
 def default_regressor(model):
     """The stored regressor when it belongs to ``model``'s face set and size, else None."""
-    if not DATA_FILE.exists():
-        return None
-    if "builtin" not in _LOADED:
-        _LOADED["builtin"] = ShapeRegressor.load(DATA_FILE)
-    reg = _LOADED["builtin"]
-    return reg if reg.topology_key == model_key(model) else None
+    return stored_for(model, ShapeRegressor, DATA_FILE)
 
 
 def model_key(model) -> str:

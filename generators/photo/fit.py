@@ -282,35 +282,32 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
 def _regressor(choice, model):
     from generators.photo import calibrate
 
-    if choice is None:
-        return None
-    if isinstance(choice, str):
-        if choice != "default":
-            raise BadInput(f"shape_regressor must be 'default', None or a ShapeRegressor, got {choice!r}")
-        return calibrate.default_regressor(model)
-    if not isinstance(choice, calibrate.ShapeRegressor):
-        raise BadInput(f"shape_regressor must be 'default', None or a ShapeRegressor, got {type(choice).__name__}")
-    if choice.topology_key != calibrate.model_key(model):
-        raise BadInput("the shape regressor was calibrated for another face set or number of components")
-    return choice
+    return _chosen(choice, model, "shape_regressor", "a ShapeRegressor", calibrate.ShapeRegressor,
+                   calibrate.default_regressor, "the shape regressor was calibrated")
 
 
 def _image_regressor(choice, model):
     from generators.photo import image_regressor
 
+    return _chosen(choice, model, "image_regressor", "an ImageRidge", image_regressor.ImageRidge,
+                   image_regressor.default_image_regressor, "the image regressor was trained")
+
+
+def _chosen(choice, model, option: str, kind: str, cls, default, made: str):
+    """A regressor option's value: None, "default" (the stored one for ``model``) or a ``cls``
+    made for ``model``'s face set; anything else is refused naming ``option``."""
+    from generators.photo.calibrate import model_key
+
     if choice is None:
         return None
     if isinstance(choice, str):
         if choice != "default":
-            raise BadInput(f"image_regressor must be 'default', None or an ImageRidge, got {choice!r}")
-        return image_regressor.default_image_regressor(model)
-    if not isinstance(choice, image_regressor.ImageRidge):
-        raise BadInput("image_regressor must be 'default', None or an ImageRidge, "
-                       f"got {type(choice).__name__}")
-    from generators.photo.calibrate import model_key
-
+            raise BadInput(f"{option} must be 'default', None or {kind}, got {choice!r}")
+        return default(model)
+    if not isinstance(choice, cls):
+        raise BadInput(f"{option} must be 'default', None or {kind}, got {type(choice).__name__}")
     if choice.topology_key != model_key(model):
-        raise BadInput("the image regressor was trained for another face set or number of components")
+        raise BadInput(f"{made} for another face set or number of components")
     return choice
 
 

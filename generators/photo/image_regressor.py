@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from caristudy_common.errors import BadInput
+from generators.photo.calibrate import stored_for
 
 DATA_FILE = Path(__file__).parent / "data" / "image_regressor.npz"
 FORMAT_VERSION = 1
@@ -302,16 +303,6 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
                       n_identities=len(ids))
 
 
-_LOADED: dict = {}
-
-
 def default_image_regressor(model):
     """The stored image regressor when it belongs to ``model``'s face set and size, else None."""
-    if not DATA_FILE.exists():
-        return None
-    if "builtin" not in _LOADED:
-        _LOADED["builtin"] = ImageRidge.load(DATA_FILE)
-    from generators.photo.calibrate import model_key
-
-    reg = _LOADED["builtin"]
-    return reg if reg.topology_key == model_key(model) else None
+    return stored_for(model, ImageRidge, DATA_FILE)

@@ -227,12 +227,12 @@ def test_outputs_do_not_fold(face_set, held_out):
     """The raw output turns (almost) no triangle over: the model committed before the fold
     term had a median of 64.5 flipped triangles (of 15,040) on these 24 faces, up to 334, and
     123.5 on the 12 study identities; the stage-1 model 19 there."""
-    from generators.deep.mesh_ops import flipped_triangles
+    from generators.operators import turned_over
     from generators.faces import study_faces
 
     _, study, _ = study_faces()
     for inputs in (held_out, study):
         outputs = np.stack([caricaturize(v, face_set=face_set, seed=i) for i, v in enumerate(inputs)])
-        flipped = flipped_triangles(inputs, outputs, face_set.faces)
+        flipped = turned_over(inputs, outputs, face_set.faces).sum(axis=-1)
         # measured on the committed model: see docs/deep.md (Measured)
         assert np.median(flipped) <= MAX_MEDIAN_FLIPPED and flipped.max() <= MAX_FLIPPED, flipped

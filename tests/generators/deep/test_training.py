@@ -200,7 +200,7 @@ def _folded_over(trainer, mesh, vertex, reach):
 
 
 def test_fold_term_is_zero_for_the_input_and_smooth_changes_and_positive_for_a_fold(data):
-    from generators.deep.mesh_ops import flipped_triangles
+    from generators.operators import turned_over
 
     trainer = _trainer(data)
     x = trainer.data[0][:2]
@@ -219,7 +219,7 @@ def test_fold_term_is_zero_for_the_input_and_smooth_changes_and_positive_for_a_f
     vertex = int(len(trainer.work_mean) // 2)
     folded = torch.stack([_folded_over(trainer, m, vertex, 2.0) for m in x])
     faces = trainer.hierarchy.faces[0]
-    flips = flipped_triangles((x + trainer.work_mean).numpy(), (folded + trainer.work_mean).numpy(), faces)
+    flips = turned_over((x + trainer.work_mean).numpy(), (folded + trainer.work_mean).numpy(), faces).sum(axis=-1)
     assert (flips >= 2).all(), flips
     # about (1 + FOLD_COS) per flipped triangle, averaged over the triangles
     pen = float(trainer.fold(x, folded))
@@ -230,7 +230,7 @@ def test_fold_term_is_zero_for_the_input_and_smooth_changes_and_positive_for_a_f
 def test_fold_term_unfolds_a_folding_generator(data):
     # a generator whose output layer is scaled up folds the work mesh; the fold
     # term alone must turn most of those triangles back within a few steps
-    from generators.deep.mesh_ops import flipped_triangles
+    from generators.operators import turned_over
 
     trainer = Trainer(*data, seed=0, config=TrainConfig(
         iterations=15, batch_size=4, lambda_adv=0.0, lambda_sty=0.0, lambda_ds=0.0, lambda_cyc=0.0,
@@ -244,8 +244,8 @@ def test_fold_term_unfolds_a_folding_generator(data):
             s = trainer.nets.mapping(torch.randn(len(x), 8, generator=torch.Generator().manual_seed(1)),
                                      torch.ones(len(x), dtype=torch.long))
             out = trainer.nets.generator(x, s)
-        return flipped_triangles((x + trainer.work_mean).numpy(), (out + trainer.work_mean).numpy(),
-                                 trainer.hierarchy.faces[0]).sum()
+        return turned_over((x + trainer.work_mean).numpy(), (out + trainer.work_mean).numpy(),
+                           trainer.hierarchy.faces[0]).sum()
 
     before = flips()
     trainer.train(progress=False)
