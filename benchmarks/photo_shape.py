@@ -47,7 +47,7 @@ IMAGE_PRIORS = (0.1, 0.3, 1.0, 3.0)
 # the image regressor (generators/photo/image_regressor.py): identities sampled per chunk with
 # seed IMAGE_SEED + chunk (none of the seeds above), rendered like the benchmark's photos
 IMAGE_SEED = 50000
-IMAGE_CHUNKS = 61
+IMAGE_CHUNKS = 378
 IMAGE_CHUNK_IDENTITIES = 25
 IMAGE_VIEWS = 3
 YAWS = (-25.0, 25.0)

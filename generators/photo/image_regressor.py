@@ -46,6 +46,7 @@ ROLL_PAIR = (33, 263)       # MediaPipe's outer eye corners: the crop's horizont
 PIXELS = 40                 # side of the crop the linear model reads (area-averaged from CROP_PX)
 RIDGE_ALPHAS = (10.0, 30.0, 100.0, 300.0, 1000.0)   # candidate weights (standardised features)
 CV_FOLDS = 5
+STATS_BLOCK = 2000          # renders whose features are held at once while training
 LIMIT_QUANTILE = 0.99       # a correction is capped at this quantile of the training renders' corrections
 
 
@@ -257,10 +258,7 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
                        f"{folds} identities")
     mm, mo = np.asarray(mirror_matrix, float), np.asarray(mirror_offset, float)
     pose = np.stack([pose_features(r) for r in rotations])
-    x = np.stack([pixel_features(c, b, p) for c, b, p in zip(crops, base, pose)])
-    xm = np.stack([pixel_features(c[:, ::-1], b @ mm.T + mo, p * _POSE_MIRROR) for c, b, p in zip(crops, base, pose)])
     y = targets - base
-    ym = y @ mm.T
     n = basis.shape[0] // 3
     sim = similarity_tangent(mean)
     b = np.asarray(basis, float)
@@ -270,33 +268,55 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
     def rms(d):
         return float(np.sqrt(np.mean(((d @ chol) ** 2).sum(axis=1))))
 
-    def fit(rows, alphas_):
-        xx, yy = np.vstack([x[rows], xm[rows]]), np.vstack([y[rows], ym[rows]])
-        mu, sd = xx.mean(axis=0), xx.std(axis=0)
-        sd = np.where(sd > 0, sd, 1.0)
-        z = (xx - mu) / sd
-        ymu = yy.mean(axis=0)
-        evals, evecs = np.linalg.eigh(z.T @ z)
-        proj = evecs.T @ (z.T @ (yy - ymu))
-        return {a: (mu, sd, evecs @ (proj / (evals + a)[:, None]), ymu) for a in alphas_}
-
-    def predict(params, rows):
-        mu, sd, w, ymu = params
-        return 0.5 * ((((x[rows] - mu) / sd) @ w + ymu) + (((xm[rows] - mu) / sd) @ w + ymu) @ mm.T)
+    def features(rows):
+        """Direct and mirrored features of these renders, and their targets."""
+        x = np.stack([pixel_features(crops[i], base[i], pose[i]) for i in rows])
+        xm = np.stack([pixel_features(crops[i][:, ::-1], base[i] @ mm.T + mo, pose[i] * _POSE_MIRROR) for i in rows])
+        return x, xm, y[rows], y[rows] @ mm.T
 
     ids = np.unique(g)
     fold_of = dict(zip(np.random.default_rng(seed).permutation(ids), np.arange(len(ids)) % folds))
     fold = np.array([fold_of[i] for i in g])
+    # sufficient statistics per fold (a render and its mirror image): a fold's training
+    # statistics are the totals less its own, so the features are computed once and never
+    # held all at once
+    stats = []
+    for f in range(folds):
+        st = None
+        for rows in np.array_split(np.flatnonzero(fold == f), max(1, int(np.ceil((fold == f).sum() / STATS_BLOCK)))):
+            x, xm, yy, ym = features(rows)
+            xx, yy = np.vstack([x, xm]), np.vstack([yy, ym])
+            part = [len(xx), xx.sum(axis=0), xx.T @ xx, xx.T @ yy, yy.sum(axis=0)]
+            st = part if st is None else [a + c for a, c in zip(st, part)]
+        stats.append(st)
+
+    def fit(st, alphas_):
+        count, sx, sxx, sxy, sy = st
+        mu, ymu = sx / count, sy / count
+        centred = sxx - count * np.outer(mu, mu)
+        sd = np.sqrt(np.clip(np.diag(centred), 0.0, None) / count)
+        sd = np.where(sd > 0, sd, 1.0)
+        evals, evecs = np.linalg.eigh(centred / np.outer(sd, sd))
+        proj = evecs.T @ ((sxy - count * np.outer(mu, ymu)) / sd[:, None])
+        return {a: (mu, sd, evecs @ (proj / (evals + a)[:, None]), ymu) for a in alphas_}
+
+    def predict(params, rows):
+        mu, sd, w, ymu = params
+        x, xm, _, _ = features(rows)
+        return 0.5 * ((((x - mu) / sd) @ w + ymu) + (((xm - mu) / sd) @ w + ymu) @ mm.T)
+
+    total = [sum(parts) for parts in zip(*stats)]
     residual = {a: np.zeros_like(y) for a in alphas}
     for f in range(folds):
-        models = fit(fold != f, alphas)
+        models = fit([t - s for t, s in zip(total, stats[f])], alphas)
+        rows = np.flatnonzero(fold == f)
         for a in alphas:
-            residual[a][fold == f] = y[fold == f] - predict(models[a], fold == f)
+            residual[a][rows] = y[rows] - predict(models[a], rows)
     errors = {a: rms(residual[a]) for a in alphas}
     best = min(errors, key=errors.get)
-    final = fit(np.ones(m, bool), (best,))[best]
+    final = fit(total, (best,))[best]
     mu, sd, w, ymu = final
-    limit = float(np.quantile(np.linalg.norm(predict(final, np.ones(m, bool)), axis=1), LIMIT_QUANTILE))
+    limit = float(np.quantile(np.linalg.norm(predict(final, np.arange(m)), axis=1), LIMIT_QUANTILE))
     return ImageRidge(feature_mean=mu, feature_scale=sd, weights=w, target_mean=ymu, mirror_matrix=mm,
                       mirror_offset=mo, alpha=float(best), cv_rms_mm=errors[best], base_cv_rms_mm=rms(y),
                       mean_cv_rms_mm=rms(targets), correction_limit=limit, topology_key=str(topology_key), n_train=m,
