@@ -24,9 +24,9 @@ def test_fit_is_a_member_of_the_face_set(astronaut_face, face_set):
     assert f.colors.shape == (face_set.n_vertices, 3)
     assert ((f.colors >= 0) & (f.colors <= 1)).all()
     # a plausible identity: within a few standard deviations per component (the unmasked pixel
-    # regressor once threw one out to 19).  Measured, largest |coefficient| (component 8 each
-    # time, same sign): geometric fit 1.5, landmarks' estimate 2.8, pixels trained on 1,525
-    # identities 4.2, on 9,450 identities 5.01: each stage moves her the same way
+    # regressor once threw one out to 19).  Measured, largest |coefficient|: geometric fit 1.5
+    # (component 7); component 8, same sign each time: landmarks' estimate 2.84, pixels trained
+    # on 1,525 identities 4.2, on 9,450 identities 5.01: each stage moves her the same way
     assert np.abs(f.coefficients).max() < 5.5
 
 
