@@ -217,7 +217,7 @@ def image_chunk(chunk: int, face_set, model, texture) -> dict:
     truths = identity_vertices(sample_identities(fm, IMAGE_CHUNK_IDENTITIES, seed=seed), fm)
     true_a, *_ = np.linalg.lstsq(model.basis, (truths - model.mean).reshape(len(truths), -1).T, rcond=None)
     photos = render_photos(truths, face_set.faces, IMAGE_VIEWS, seed, texture)
-    keys = ("crop", "points", "depth", "width", "geo", "ridge", "default", "true", "identity", "yaw", "fit_yaw",
+    keys = ("crop", "points", "depth", "width", "geo", "ridge", "true", "identity", "yaw", "fit_yaw",
             "size", "textured", "light", "rot")
     rec = {k: [] for k in keys}
     for p in photos:
@@ -228,9 +228,8 @@ def image_chunk(chunk: int, face_set, model, texture) -> dict:
             continue
         geo = fit_landmarks(lm, model, shape_regressor=None)
         ridge = predict_shape(reg, lm.points, lm.depth, geo.coefficients, float(lm.image_size[1]), model)
-        default = fit_landmarks(lm, model, image_regressor=None)
         row = {"crop": aligned_crop(p["image"], lm.points), "points": lm.points, "depth": lm.depth,
-               "width": lm.image_size[1], "geo": geo.coefficients, "ridge": ridge, "default": default.coefficients,
+               "width": lm.image_size[1], "geo": geo.coefficients, "ridge": ridge,
                "true": true_a[:, p["identity"]], "identity": chunk * IMAGE_CHUNK_IDENTITIES + p["identity"],
                "yaw": p["yaw"], "fit_yaw": geo.camera.angles_deg["yaw"], "size": p["size"],
                "textured": p["variant"] == "textured", "light": p["light"], "rot": geo.camera.rotation}

@@ -129,8 +129,7 @@ class ShapeRegressor:
         return self.weights.shape[1]
 
     def predict(self, features: np.ndarray) -> np.ndarray:
-        return ((np.asarray(features, float) - self.feature_mean) / self.feature_scale) @ self.weights \
-            + self.target_mean
+        return standardised_map(features, self.feature_mean, self.feature_scale, self.weights, self.target_mean)
 
     def save(self, path) -> Path:
         path = Path(path)
@@ -151,6 +150,19 @@ class ShapeRegressor:
                        target_mean=z["target_mean"], alpha=float(z["alpha"]), cv_rms_m=float(z["cv_rms_m"]),
                        topology_key=str(z["topology_key"]), n_train=int(z["n_train"]),
                        n_identities=int(z["n_identities"]))
+
+
+def standardised_map(features, feature_mean, feature_scale, weights, target_mean) -> np.ndarray:
+    """(..., K) a ridge map on standardised features: ``((x - mean) / scale) @ weights + target_mean``."""
+    return ((np.asarray(features, float) - feature_mean) / feature_scale) @ weights + target_mean
+
+
+def group_folds(groups: np.ndarray, folds: int, seed: int) -> np.ndarray:
+    """(m,) fold of each sample: whole groups (identities) are dealt to ``folds`` folds in a seeded random order."""
+    g = np.asarray(groups)
+    ids = np.unique(g)
+    fold_of = dict(zip(np.random.default_rng(seed).permutation(ids), np.arange(len(ids)) % folds))
+    return np.array([fold_of[i] for i in g])
 
 
 def _ridge(x, y, alpha):
@@ -174,9 +186,7 @@ def train_shape_regressor(features: np.ndarray, targets: np.ndarray, groups: np.
     x, y, g = np.asarray(features, float), np.asarray(targets, float), np.asarray(groups)
     if not (len(x) == len(y) == len(g)) or len(np.unique(g)) < folds:
         raise BadInput(f"need matching features/targets/groups over at least {folds} identities")
-    ids = np.unique(g)
-    fold_of = dict(zip(np.random.default_rng(seed).permutation(ids), np.arange(len(ids)) % folds))
-    fold = np.array([fold_of[i] for i in g])
+    fold = group_folds(g, folds, seed)
     n = basis.shape[0] // 3
     errors = {}
     for alpha in alphas:
@@ -192,7 +202,7 @@ def train_shape_regressor(features: np.ndarray, targets: np.ndarray, groups: np.
     mean, scale, w, ym = _ridge(x, y, best)
     return ShapeRegressor(feature_mean=mean, feature_scale=scale, weights=w, target_mean=ym, alpha=float(best),
                           cv_rms_m=errors[best], topology_key=str(topology_key), n_train=len(x),
-                          n_identities=len(ids))
+                          n_identities=len(np.unique(g)))
 
 
 _LOADED = LRUCache(4)   # path of a stored regressor -> the loaded regressor

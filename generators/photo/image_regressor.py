@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from caristudy_common.errors import BadInput
-from generators.photo.calibrate import stored_for
+from generators.photo.calibrate import group_folds, standardised_map, stored_for
 
 DATA_FILE = Path(__file__).parent / "data" / "image_regressor.npz"
 FORMAT_VERSION = 1
@@ -183,8 +183,7 @@ class ImageRidge:
         return np.asarray(a, float) @ self.mirror_matrix.T + self.mirror_offset
 
     def correction(self, features: np.ndarray) -> np.ndarray:
-        return ((np.asarray(features, float) - self.feature_mean) / self.feature_scale) @ self.weights \
-            + self.target_mean
+        return standardised_map(features, self.feature_mean, self.feature_scale, self.weights, self.target_mean)
 
     def predict(self, image: np.ndarray, points: np.ndarray, base: np.ndarray, rotation: np.ndarray) -> np.ndarray:
         """(K,) ``base`` (the landmarks' estimate) corrected from the photo's face crop, averaged
@@ -274,16 +273,18 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
         xm = np.stack([pixel_features(crops[i][:, ::-1], base[i] @ mm.T + mo, pose[i] * _POSE_MIRROR) for i in rows])
         return x, xm, y[rows], y[rows] @ mm.T
 
-    ids = np.unique(g)
-    fold_of = dict(zip(np.random.default_rng(seed).permutation(ids), np.arange(len(ids)) % folds))
-    fold = np.array([fold_of[i] for i in g])
-    # sufficient statistics per fold (a render and its mirror image): a fold's training
-    # statistics are the totals less its own, so the features are computed once and never
-    # held all at once
+    def blocks(rows):
+        return (rows[i:i + STATS_BLOCK] for i in range(0, len(rows), STATS_BLOCK))
+
+    fold = group_folds(g, folds, seed)
+    # sufficient statistics per fold (renders and their mirror images), in blocks so that the
+    # features are never held all at once: a fold's training statistics are the totals less its
+    # own.  The features are computed again where a model predicts (its held-out fold; the final
+    # model on every render, for the limit) rather than kept.
     stats = []
     for f in range(folds):
         st = None
-        for rows in np.array_split(np.flatnonzero(fold == f), max(1, int(np.ceil((fold == f).sum() / STATS_BLOCK)))):
+        for rows in blocks(np.flatnonzero(fold == f)):
             x, xm, yy, ym = features(rows)
             xx, yy = np.vstack([x, xm]), np.vstack([yy, ym])
             part = [len(xx), xx.sum(axis=0), xx.T @ xx, xx.T @ yy, yy.sum(axis=0)]
@@ -300,27 +301,32 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
         proj = evecs.T @ ((sxy - count * np.outer(mu, ymu)) / sd[:, None])
         return {a: (mu, sd, evecs @ (proj / (evals + a)[:, None]), ymu) for a in alphas_}
 
-    def predict(params, rows):
-        mu, sd, w, ymu = params
-        x, xm, _, _ = features(rows)
-        return 0.5 * ((((x - mu) / sd) @ w + ymu) + (((xm - mu) / sd) @ w + ymu) @ mm.T)
+    def predict(models, rows):
+        """{key: (len(rows), K)} each model's prediction, averaged with its mirrored prediction of
+        the mirrored render (the features computed once for all the models)."""
+        out = {key: [] for key in models}
+        for part in blocks(rows):
+            x, xm, _, _ = features(part)
+            for key, params in models.items():
+                out[key].append(0.5 * (standardised_map(x, *params) + standardised_map(xm, *params) @ mm.T))
+        return {key: np.vstack(v) for key, v in out.items()}
 
     total = [sum(parts) for parts in zip(*stats)]
     residual = {a: np.zeros_like(y) for a in alphas}
     for f in range(folds):
         models = fit([t - s for t, s in zip(total, stats[f])], alphas)
         rows = np.flatnonzero(fold == f)
-        for a in alphas:
-            residual[a][rows] = y[rows] - predict(models[a], rows)
+        for a, pred in predict(models, rows).items():
+            residual[a][rows] = y[rows] - pred
     errors = {a: rms(residual[a]) for a in alphas}
     best = min(errors, key=errors.get)
-    final = fit(total, (best,))[best]
-    mu, sd, w, ymu = final
-    limit = float(np.quantile(np.linalg.norm(predict(final, np.arange(m)), axis=1), LIMIT_QUANTILE))
+    final = fit(total, (best,))
+    mu, sd, w, ymu = final[best]
+    limit = float(np.quantile(np.linalg.norm(predict(final, np.arange(m))[best], axis=1), LIMIT_QUANTILE))
     return ImageRidge(feature_mean=mu, feature_scale=sd, weights=w, target_mean=ymu, mirror_matrix=mm,
                       mirror_offset=mo, alpha=float(best), cv_rms_mm=errors[best], base_cv_rms_mm=rms(y),
                       mean_cv_rms_mm=rms(targets), correction_limit=limit, topology_key=str(topology_key), n_train=m,
-                      n_identities=len(ids))
+                      n_identities=len(np.unique(g)))
 
 
 def default_image_regressor(model):

@@ -132,3 +132,11 @@ def test_training_recovers_a_shape_the_pixels_show_and_round_trips(tmp_path, mon
     with pytest.raises(BadInput, match="need matching"):
         train_image_ridge(crops[:5], np.zeros((m, k)), rot, targets, np.arange(m), basis, mean,
                           np.eye(k), np.zeros(k), "key")
+
+    # the statistics are accumulated in blocks of renders: many small blocks give the same model
+    monkeypatch.setattr(image_regressor, "STATS_BLOCK", 7)
+    blocked = train_image_ridge(crops, np.zeros((m, k)), rot, targets, np.arange(m) // 2, basis, mean,
+                                np.eye(k), np.zeros(k), "key")
+    assert blocked.alpha == reg.alpha and blocked.correction_limit == pytest.approx(reg.correction_limit)
+    np.testing.assert_allclose(blocked.weights, reg.weights, rtol=1e-7, atol=1e-9)
+    assert blocked.cv_rms_mm == pytest.approx(reg.cv_rms_mm)
