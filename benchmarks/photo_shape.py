@@ -77,6 +77,14 @@ def held_out_identities(n: int, seed: int) -> np.ndarray:
     return identity_vertices(sample_identities(model, n, seed=seed), model)
 
 
+def light_direction(name: str) -> np.ndarray:
+    """(2,) the x (right) and y (up) of the unit direction towards the light ``name`` of LIGHTS in the
+    face's frame (0, 0 for the renderer's own light, from the camera): the image regressor's
+    light target."""
+    light = LIGHTS[name]
+    return np.zeros(2) if light is None else (np.asarray(light, float) / np.linalg.norm(light))[:2]
+
+
 def lit_colors(vertices, faces, base, light) -> np.ndarray:
     """(n, 3) albedo with a directional light baked in (``light`` None: unchanged)."""
     from generators.operators import vertex_normals
@@ -257,7 +265,7 @@ def train_image(cache: pathlib.Path, chunks: int = IMAGE_CHUNKS):
             texture = astronaut_texture() if texture is None else texture
             np.savez_compressed(path, **image_chunk(c, face_set, model, texture))
         with np.load(path) as z:
-            part = {k: z[k] for k in ("crop", "points", "ridge", "rot", "true", "identity")}
+            part = {k: z[k] for k in ("crop", "points", "ridge", "rot", "true", "identity", "light")}
         part["crop"] = np.stack([mask_crop(c, p) for c, p in zip(part["crop"], part["points"])])
         parts.append(part)
     data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -266,7 +274,8 @@ def train_image(cache: pathlib.Path, chunks: int = IMAGE_CHUNKS):
           f"({t1 - t0:.0f} s to render or load)", flush=True)
     maps = MirrorMaps.of(model)
     reg = train_image_ridge(data["crop"], data["ridge"], data["rot"], data["true"], data["identity"], model.basis,
-                            model.mean, maps.matrix, maps.offset, model_key(model))
+                            model.mean, maps.matrix, maps.offset, model_key(model),
+                            lights=np.stack([light_direction(name) for name in data["light"]]))
     reg.save(DATA_FILE)
     print(f"image regressor trained in {time.perf_counter() - t1:.0f} s: ridge weight {reg.alpha}, cross-validated "
           f"vertex RMS (similarity removed) {reg.cv_rms_mm:.2f} mm against the landmark regressor's "

@@ -9,8 +9,11 @@ grey, masked to the landmarks' hull (MediaPipe's face oval: hair, ears, the
 background and a render's outline do not count, so that renders and photos
 look alike to it), area-averaged to ``PIXELS`` px and standardised
 (brightness and contrast do not count), the same pixels times the fitted
-yaw, the landmark regressor's estimate and the fitted pose, and predicts that
-estimate's error in standardised PCA coefficients: ridge regression on
+yaw and times the two components of the light's direction (estimated from the
+crop itself by a linear map trained on the renders' known lights: how a face's
+shading looks depends on where the light comes from), the landmark
+regressor's estimate, the fitted pose and the light's estimate, and predicts
+that estimate's error in standardised PCA coefficients: ridge regression on
 standardised features, its weight chosen by cross-validation over
 identities.  Every training render also enters as its mirror image, and a
 prediction is averaged with the mirrored prediction of the mirrored crop, so
@@ -38,7 +41,7 @@ from caristudy_common.errors import BadInput
 from generators.photo.calibrate import group_folds, standardised_map, stored_for
 
 DATA_FILE = Path(__file__).parent / "data" / "image_regressor.npz"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2          # 2: the pixels' weights also vary with the light's estimated direction
 CROP_PX = 112               # side of the aligned crop (px)
 CROP_HALF_SIDE = 2.9        # crop half side in units of the landmarks' RMS radius
 CROP_RAISE = 0.35           # crop centre above the landmarks' centroid (same units): the forehead
@@ -48,6 +51,8 @@ RIDGE_ALPHAS = (10.0, 30.0, 100.0, 300.0, 1000.0)   # candidate weights (standar
 CV_FOLDS = 5
 STATS_BLOCK = 2000          # renders whose features are held at once while training
 LIMIT_QUANTILE = 0.99       # a correction is capped at this quantile of the training renders' corrections
+LIGHT_PIXELS = 20           # side of the crop the light's direction is estimated from
+LIGHT_RIDGE = 10.0          # ridge weight of that estimate (standardised pixels; well determined, not tuned)
 
 
 def crop_transform(points: np.ndarray) -> np.ndarray:
@@ -134,17 +139,31 @@ def pose_features(rotation: np.ndarray) -> np.ndarray:
     return np.array([yaw, pitch, roll]) / 30.0
 
 
-def pixel_features(crop: np.ndarray, base: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """(2 PIXELS^2 + K + 3,) features of one crop: its pixels area-averaged to PIXELS px and
-    standardised (brightness and contrast do not count), the same times the yaw (how the face
-    looks depends on the turn of the head), the landmarks' estimate ``base`` (K,) and the
-    fitted ``pose`` (3,, :func:`pose_features`)."""
+def standardised_pixels(crop: np.ndarray, side: int) -> np.ndarray:
+    """(side^2,) the crop area-averaged to ``side`` px, zero mean and unit spread (brightness and
+    contrast do not count)."""
     import cv2
 
-    small = cv2.resize(np.asarray(crop, np.uint8), (PIXELS, PIXELS), interpolation=cv2.INTER_AREA).astype(float)
-    small = ((small - small.mean()) / max(small.std(), 1e-3)).ravel()
-    pose = np.asarray(pose, float)
-    return np.concatenate([small, small * pose[0], np.asarray(base, float), pose])
+    small = cv2.resize(np.asarray(crop, np.uint8), (side, side), interpolation=cv2.INTER_AREA).astype(float)
+    return ((small - small.mean()) / max(small.std(), 1e-3)).ravel()
+
+
+def light_features(crop: np.ndarray) -> np.ndarray:
+    """(LIGHT_PIXELS^2 + 1,) what the light's direction is estimated from: the crop's standardised
+    pixels at LIGHT_PIXELS px and a constant."""
+    return np.append(standardised_pixels(crop, LIGHT_PIXELS), 1.0)
+
+
+def pixel_features(crop: np.ndarray, base: np.ndarray, pose: np.ndarray, light: np.ndarray) -> np.ndarray:
+    """(4 PIXELS^2 + K + 5,) features of one crop: its standardised pixels at PIXELS px, the same
+    times the yaw and times each of the light direction's two components (how the face looks
+    depends on the turn of the head and on where the light comes from), the landmarks' estimate
+    ``base`` (K,), the fitted ``pose`` (3,, :func:`pose_features`) and ``light`` (2,, the
+    estimated direction: :meth:`ImageRidge.light`)."""
+    small = standardised_pixels(crop, PIXELS)
+    pose, light = np.asarray(pose, float), np.asarray(light, float)
+    return np.concatenate([small, small * pose[0], small * light[0], small * light[1], np.asarray(base, float),
+                           pose, light])
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,6 +172,10 @@ class ImageRidge:
 
     feature_mean, feature_scale : (p,); weights : (p, K); target_mean : (K,)
     mirror_matrix (K, K), mirror_offset (K,) : the coefficients' mirror map
+    light_weights (LIGHT_PIXELS^2 + 1, 2) : linear map from :func:`light_features` to the light's
+    direction (the x, right, and y, up, components of the unit vector towards it in the face's
+    frame; 0, 0 for light from the camera); light_range (2, 2) : the lowest and highest of the
+    training renders' light directions (mirrored included), which an estimate is clipped to
     alpha : the ridge weight cross-validation chose; cv_rms_mm / base_cv_rms_mm / mean_cv_rms_mm :
     held-out vertex RMS (after a linearised similarity) of the corrected estimate, of the
     landmarks' estimate and of the mean face; correction_limit : ``LIMIT_QUANTILE`` of the norms of
@@ -166,6 +189,8 @@ class ImageRidge:
     target_mean: np.ndarray
     mirror_matrix: np.ndarray
     mirror_offset: np.ndarray
+    light_weights: np.ndarray
+    light_range: np.ndarray
     alpha: float
     cv_rms_mm: float
     base_cv_rms_mm: float
@@ -182,6 +207,12 @@ class ImageRidge:
     def mirror(self, a: np.ndarray) -> np.ndarray:
         return np.asarray(a, float) @ self.mirror_matrix.T + self.mirror_offset
 
+    def light(self, crop: np.ndarray) -> np.ndarray:
+        """(2,) the light's estimated direction in this crop (see ``light_weights``), clipped to the
+        training renders' range (a photo lit from below is read as lit from the front, not
+        extrapolated)."""
+        return np.clip(light_features(crop) @ self.light_weights, *self.light_range)
+
     def correction(self, features: np.ndarray) -> np.ndarray:
         return standardised_map(features, self.feature_mean, self.feature_scale, self.weights, self.target_mean)
 
@@ -194,8 +225,10 @@ class ImageRidge:
         crop = face_crop(image, points)
         pose = pose_features(rotation)
         base = np.asarray(base, float)
-        direct = self.correction(pixel_features(crop, base, pose))
-        mirrored = self.correction(pixel_features(crop[:, ::-1], self.mirror(base), pose * _POSE_MIRROR))
+        direct = self.correction(pixel_features(crop, base, pose, self.light(crop)))
+        flipped = crop[:, ::-1]
+        mirrored = self.correction(pixel_features(flipped, self.mirror(base), pose * _POSE_MIRROR,
+                                                  self.light(flipped)))
         # corrections are differences of coefficients: they mirror by the linear part alone
         delta = 0.5 * (direct + mirrored @ self.mirror_matrix.T)
         # a crop unlike the training renders' (a real photo's skin, hair, make-up) can ask for a
@@ -206,6 +239,8 @@ class ImageRidge:
     def save(self, path) -> Path:
         path = Path(path)
         np.savez_compressed(path, format_version=FORMAT_VERSION, pixels=PIXELS, crop_px=CROP_PX,
+                            light_pixels=LIGHT_PIXELS, light_weights=self.light_weights,
+                            light_range=self.light_range,
                             feature_mean=self.feature_mean.astype(np.float32),
                             feature_scale=self.feature_scale.astype(np.float32),
                             weights=self.weights.astype(np.float32), target_mean=self.target_mean,
@@ -219,11 +254,14 @@ class ImageRidge:
     @classmethod
     def load(cls, path) -> "ImageRidge":
         with np.load(path) as z:
-            if int(z["format_version"]) != FORMAT_VERSION or int(z["pixels"]) != PIXELS or int(z["crop_px"]) != CROP_PX:
-                raise BadInput(f"{path}: image regressor format {int(z['format_version'])} ({int(z['pixels'])} px), "
-                               f"expected {FORMAT_VERSION} ({PIXELS} px)")
+            version = int(z["format_version"])
+            if version != FORMAT_VERSION or int(z["pixels"]) != PIXELS or int(z["crop_px"]) != CROP_PX \
+                    or int(z["light_pixels"]) != LIGHT_PIXELS:
+                raise BadInput(f"{path}: image regressor format {version} ({int(z['pixels'])} px), "
+                               f"expected {FORMAT_VERSION} ({PIXELS} px, light from {LIGHT_PIXELS} px)")
             f = {k: z[k].astype(float) for k in ("feature_mean", "feature_scale", "weights", "target_mean",
-                                                "mirror_matrix", "mirror_offset")}
+                                                "mirror_matrix", "mirror_offset", "light_weights",
+                                                "light_range")}
             return cls(**f, alpha=float(z["alpha"]), cv_rms_mm=float(z["cv_rms_mm"]),
                        base_cv_rms_mm=float(z["base_cv_rms_mm"]), mean_cv_rms_mm=float(z["mean_cv_rms_mm"]),
                        correction_limit=float(z["correction_limit"]),
@@ -234,9 +272,26 @@ class ImageRidge:
 _POSE_MIRROR = np.array([-1.0, 1.0, -1.0])   # yaw and roll change sign in a mirror image
 
 
+def train_light_map(crops: np.ndarray, lights: np.ndarray) -> np.ndarray:
+    """(LIGHT_PIXELS^2 + 1, 2) ridge map from :func:`light_features` to the light's direction.
+
+    crops : (m, CROP_PX, CROP_PX) uint8; lights : (m, 2) each render's light direction (x right,
+    y up).  Every render also enters mirrored, its light's x negated, so that the map is
+    (nearly) mirror-symmetric.
+    """
+    lights = np.asarray(lights, float)
+    if lights.shape != (len(crops), 2) or not np.isfinite(lights).all():
+        raise BadInput(f"lights must be ({len(crops)}, 2) finite directions, got shape {lights.shape}")
+    x = np.stack([light_features(c) for c in crops] + [light_features(c[:, ::-1]) for c in crops])
+    y = np.vstack([lights, lights * [-1.0, 1.0]])
+    penalty = LIGHT_RIDGE * np.eye(x.shape[1])
+    penalty[-1, -1] = 0.0                       # the constant is not shrunk
+    return np.linalg.solve(x.T @ x + penalty, x.T @ y)
+
+
 def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray, targets: np.ndarray,
                       groups: np.ndarray, basis: np.ndarray, mean: np.ndarray, mirror_matrix: np.ndarray,
-                      mirror_offset: np.ndarray, topology_key: str, *, alphas=RIDGE_ALPHAS,
+                      mirror_offset: np.ndarray, topology_key: str, *, lights: np.ndarray, alphas=RIDGE_ALPHAS,
                       folds: int = CV_FOLDS, seed: int = 0) -> ImageRidge:
     """Ridge regression of the landmarks' estimate's error on :func:`pixel_features`, its weight
     chosen by grouped cross-validation.
@@ -245,8 +300,11 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
     (:func:`generators.photo.calibrate.predict_shape`); rotations : (m, 3, 3) the fitted camera's;
     targets : (m, K) true coefficients; groups : (m,) identity of each render (a fold holds whole
     identities); basis : (3n, K) PCA basis (metres); mean : (n, 3) mean face; mirror_matrix,
-    mirror_offset : the coefficients' mirror map.  Every render also enters mirrored; the error
-    is the vertex RMS after removing what a similarity (linearised at the mean) removes.
+    mirror_offset : the coefficients' mirror map; lights : (m, 2) each render's light direction
+    (:func:`train_light_map`: the ridge's features use the direction estimated from the crop, as a
+    photo's do; the light map is fitted once on every render, a negligible leak into the
+    cross-validation for its 2 x 401 weights).  Every render also enters mirrored; the error is the
+    vertex RMS after removing what a similarity (linearised at the mean) removes.
     """
     crops, base, targets = np.asarray(crops), np.asarray(base, float), np.asarray(targets, float)
     m, k = base.shape
@@ -256,6 +314,13 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
         raise BadInput(f"need matching crops ({CROP_PX} px) / base / rotations / targets / groups over at least "
                        f"{folds} identities")
     mm, mo = np.asarray(mirror_matrix, float), np.asarray(mirror_offset, float)
+    light_weights = train_light_map(crops, lights)
+    seen = np.vstack([lights, np.asarray(lights, float) * [-1.0, 1.0]])
+    light_range = np.stack([seen.min(axis=0), seen.max(axis=0)])
+
+    def light(crop):
+        return np.clip(light_features(crop) @ light_weights, *light_range)
+
     pose = np.stack([pose_features(r) for r in rotations])
     y = targets - base
     n = basis.shape[0] // 3
@@ -269,8 +334,9 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
 
     def features(rows):
         """Direct and mirrored features of these renders, and their targets."""
-        x = np.stack([pixel_features(crops[i], base[i], pose[i]) for i in rows])
-        xm = np.stack([pixel_features(crops[i][:, ::-1], base[i] @ mm.T + mo, pose[i] * _POSE_MIRROR) for i in rows])
+        x = np.stack([pixel_features(crops[i], base[i], pose[i], light(crops[i])) for i in rows])
+        xm = np.stack([pixel_features(crops[i][:, ::-1], base[i] @ mm.T + mo, pose[i] * _POSE_MIRROR,
+                                      light(crops[i][:, ::-1])) for i in rows])
         return x, xm, y[rows], y[rows] @ mm.T
 
     def blocks(rows):
@@ -324,7 +390,7 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
     mu, sd, w, ymu = final[best]
     limit = float(np.quantile(np.linalg.norm(predict(final, np.arange(m))[best], axis=1), LIMIT_QUANTILE))
     return ImageRidge(feature_mean=mu, feature_scale=sd, weights=w, target_mean=ymu, mirror_matrix=mm,
-                      mirror_offset=mo, alpha=float(best), cv_rms_mm=errors[best], base_cv_rms_mm=rms(y),
+                      mirror_offset=mo, light_weights=light_weights, light_range=light_range, alpha=float(best), cv_rms_mm=errors[best], base_cv_rms_mm=rms(y),
                       mean_cv_rms_mm=rms(targets), correction_limit=limit, topology_key=str(topology_key), n_train=m,
                       n_identities=len(np.unique(g)))
 

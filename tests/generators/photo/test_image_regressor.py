@@ -119,8 +119,9 @@ def test_training_recovers_a_shape_the_pixels_show_and_round_trips(tmp_path, mon
     mean = rng.normal(0, 0.05, (6, 3))
     rot = np.tile(np.eye(3), (m, 1, 1))
     # a width is symmetric: the mirror map leaves both coefficients
+    lights = np.zeros((m, 2))
     reg = train_image_ridge(crops, np.zeros((m, k)), rot, targets, np.arange(m) // 2, basis, mean,
-                            np.eye(k), np.zeros(k), "key")
+                            np.eye(k), np.zeros(k), "key", lights=lights)
     assert reg.cv_rms_mm < 0.2 * reg.base_cv_rms_mm
     assert reg.correction_limit > 0.9      # corrections of |width| up to 1 are allowed
     back = ImageRidge.load(reg.save(tmp_path / "r.npz"))
@@ -131,12 +132,44 @@ def test_training_recovers_a_shape_the_pixels_show_and_round_trips(tmp_path, mon
                                reg.predict(image, pts, np.zeros(k), np.eye(3)), atol=1e-4)
     with pytest.raises(BadInput, match="need matching"):
         train_image_ridge(crops[:5], np.zeros((m, k)), rot, targets, np.arange(m), basis, mean,
-                          np.eye(k), np.zeros(k), "key")
+                          np.eye(k), np.zeros(k), "key", lights=lights[:5])
+    with pytest.raises(BadInput, match="lights must be"):
+        train_image_ridge(crops, np.zeros((m, k)), rot, targets, np.arange(m) // 2, basis, mean,
+                          np.eye(k), np.zeros(k), "key", lights=lights[:, :1])
 
     # the statistics are accumulated in blocks of renders: many small blocks give the same model
     monkeypatch.setattr(image_regressor, "STATS_BLOCK", 7)
     blocked = train_image_ridge(crops, np.zeros((m, k)), rot, targets, np.arange(m) // 2, basis, mean,
-                                np.eye(k), np.zeros(k), "key")
+                                np.eye(k), np.zeros(k), "key", lights=lights)
     assert blocked.alpha == reg.alpha and blocked.correction_limit == pytest.approx(reg.correction_limit)
     np.testing.assert_allclose(blocked.weights, reg.weights, rtol=1e-7, atol=1e-9)
     assert blocked.cv_rms_mm == pytest.approx(reg.cv_rms_mm)
+
+
+def test_light_map_reads_the_side_the_light_comes_from():
+    """Crops shaded from around the face (a light at 37 degrees from the camera, turned about it):
+    the map recovers the direction on unseen crops, and a mirrored crop's light is the mirrored
+    light.  (Standardised pixels keep the side the shade falls on, not its strength.)"""
+    from generators.photo.image_regressor import CROP_PX, train_light_map, light_features
+
+    rng = np.random.default_rng(5)
+    yy, xx = (np.mgrid[:CROP_PX, :CROP_PX] - CROP_PX / 2) / (CROP_PX / 2)
+
+    def crops(lights):
+        out = []
+        for lx, ly in lights:
+            shade = 140 + 80 * (lx * xx - ly * yy) + rng.normal(0, 12, xx.shape)   # image y points down
+            out.append(np.clip(shade, 0, 255).astype(np.uint8))
+        return np.stack(out)
+
+    def around(angles):
+        return 0.6 * np.column_stack([np.cos(angles), np.sin(angles)])
+
+    train = around(rng.uniform(0, 2 * np.pi, 200))
+    weights = train_light_map(crops(train), train)
+    test = around(np.array([3.0, 1.6, 5.5]))
+    test_crops = crops(test)
+    estimate = np.stack([light_features(c) @ weights for c in test_crops])
+    np.testing.assert_allclose(estimate, test, atol=0.1)
+    mirrored = np.stack([light_features(c[:, ::-1]) @ weights for c in test_crops])
+    np.testing.assert_allclose(mirrored, test * [-1, 1], atol=0.1)
