@@ -47,13 +47,20 @@ IMAGE_PRIORS = (0.1, 0.3, 1.0, 3.0)
 # the image regressor (generators/photo/image_regressor.py): identities sampled per chunk with
 # seed IMAGE_SEED + chunk (none of the seeds above), rendered like the benchmark's photos
 IMAGE_SEED = 50000
-IMAGE_CHUNKS = 378
+IMAGE_CHUNKS = 912
+# chunks from this one on are lit from a random direction (RANDOM_LIGHT_*) rather than by LIGHTS,
+# so that the pixel regressor does not learn only the benchmark's three lights
+IMAGE_RANDOM_LIGHT_FROM = 730
 IMAGE_CHUNK_IDENTITIES = 25
 IMAGE_VIEWS = 3
 YAWS = (-25.0, 25.0)
 SIZES = (256, 512, 768, 1024)
 # direction towards the light in the face's frame (None: only the renderer's fixed lights)
 LIGHTS = {"front": None, "left": (-0.8, 0.2, 0.55), "top": (0.0, 0.85, 0.5)}
+# random light: with this probability only the renderer's own, else a direction this many degrees
+# from the camera's axis (uniform), turned about it by a uniform angle
+RANDOM_LIGHT_FRONT = 0.25
+RANDOM_LIGHT_POLAR_DEG = (15.0, 65.0)
 SKIN = (0.80, 0.64, 0.54)
 
 
@@ -77,11 +84,11 @@ def held_out_identities(n: int, seed: int) -> np.ndarray:
     return identity_vertices(sample_identities(model, n, seed=seed), model)
 
 
-def light_direction(name: str) -> np.ndarray:
-    """(2,) the x (right) and y (up) of the unit direction towards the light ``name`` of LIGHTS in the
-    face's frame (0, 0 for the renderer's own light, from the camera): the image regressor's
-    light target."""
-    light = LIGHTS[name]
+def light_direction(light) -> np.ndarray:
+    """(2,) the x (right) and y (up) of the unit direction towards ``light`` (a name of LIGHTS or a
+    direction) in the face's frame (0, 0 for None, the renderer's own light, from the camera):
+    the image regressor's light target."""
+    light = LIGHTS[light] if isinstance(light, str) else light
     return np.zeros(2) if light is None else (np.asarray(light, float) / np.linalg.norm(light))[:2]
 
 
@@ -99,10 +106,23 @@ def lit_colors(vertices, faces, base, light) -> np.ndarray:
     return np.clip(base * shade[:, None], 0.0, 1.0)
 
 
-def render_photos(truths, faces, views_per_identity: int, seed: int, textures=None):
+def random_light(rng) -> tuple:
+    """(name, direction or None): the renderer's own light with probability RANDOM_LIGHT_FRONT,
+    else a unit direction towards the light at a uniform angle in RANDOM_LIGHT_POLAR_DEG from the
+    camera's axis, turned about it uniformly."""
+    if rng.uniform() < RANDOM_LIGHT_FRONT:
+        return "front", None
+    polar = np.deg2rad(rng.uniform(*RANDOM_LIGHT_POLAR_DEG))
+    turn = rng.uniform(0.0, 2.0 * np.pi)
+    return "random", (np.sin(polar) * np.cos(turn), np.sin(polar) * np.sin(turn), np.cos(polar))
+
+
+def render_photos(truths, faces, views_per_identity: int, seed: int, textures=None, random_lights: bool = False):
     """Render each identity ``views_per_identity`` times at random yaw / light / size.
 
-    Returns list of dicts: identity index, image, yaw, light, size, variant.
+    The light is one of LIGHTS, or with ``random_lights`` one of :func:`random_light`'s.
+    Returns list of dicts: identity index, image, yaw, light (its name), light_xy (the x and y of
+    its direction, :func:`light_direction`), size, variant.
     """
     from generators.photo.correspondence import paint_holes
     from stimuli.cartoon import Cartoon
@@ -116,16 +136,21 @@ def render_photos(truths, faces, views_per_identity: int, seed: int, textures=No
             for v in range(views_per_identity):
                 size = int(rng.choice(SIZES))
                 yaw = float(rng.uniform(*YAWS))
-                light = str(rng.choice(list(LIGHTS)))
+                if random_lights:
+                    light, direction = random_light(rng)
+                else:
+                    light = str(rng.choice(list(LIGHTS)))
+                    direction = LIGHTS[light]
                 textured = textures is not None and (i + v) % 2 == 1
                 base = textures if textured else SKIN
                 if size not in renderers:
                     renderers[size] = Renderer(settings=RenderSettings(size=size, cartoon=Cartoon.off()))
                     renderers[size].__enter__()
                 r = renderers[size]
-                image = r.render(truth, faces, yaw=yaw, vertex_colors=lit_colors(truth, faces, base, LIGHTS[light]))
+                image = r.render(truth, faces, yaw=yaw, vertex_colors=lit_colors(truth, faces, base, direction))
                 paint_holes(image, r.settings.background)
-                out.append({"identity": i, "image": image, "yaw": yaw, "light": light, "size": size,
+                out.append({"identity": i, "image": image, "yaw": yaw, "light": light,
+                            "light_xy": light_direction(direction), "size": size,
                             "variant": "textured" if textured else "plain"})
     finally:
         for r in renderers.values():
@@ -224,9 +249,10 @@ def image_chunk(chunk: int, face_set, model, texture) -> dict:
     seed = IMAGE_SEED + chunk
     truths = identity_vertices(sample_identities(fm, IMAGE_CHUNK_IDENTITIES, seed=seed), fm)
     true_a, *_ = np.linalg.lstsq(model.basis, (truths - model.mean).reshape(len(truths), -1).T, rcond=None)
-    photos = render_photos(truths, face_set.faces, IMAGE_VIEWS, seed, texture)
+    photos = render_photos(truths, face_set.faces, IMAGE_VIEWS, seed, texture,
+                           random_lights=chunk >= IMAGE_RANDOM_LIGHT_FROM)
     keys = ("crop", "points", "depth", "width", "geo", "ridge", "true", "identity", "yaw", "fit_yaw",
-            "size", "textured", "light", "rot")
+            "size", "textured", "light", "light_xy", "rot")
     rec = {k: [] for k in keys}
     for p in photos:
         try:
@@ -240,7 +266,8 @@ def image_chunk(chunk: int, face_set, model, texture) -> dict:
                "width": lm.image_size[1], "geo": geo.coefficients, "ridge": ridge,
                "true": true_a[:, p["identity"]], "identity": chunk * IMAGE_CHUNK_IDENTITIES + p["identity"],
                "yaw": p["yaw"], "fit_yaw": geo.camera.angles_deg["yaw"], "size": p["size"],
-               "textured": p["variant"] == "textured", "light": p["light"], "rot": geo.camera.rotation}
+               "textured": p["variant"] == "textured", "light": p["light"], "light_xy": p["light_xy"],
+               "rot": geo.camera.rotation}
         for k in keys:
             rec[k].append(row[k])
     return {k: np.array(v) for k, v in rec.items()}
@@ -265,7 +292,10 @@ def train_image(cache: pathlib.Path, chunks: int = IMAGE_CHUNKS):
             texture = astronaut_texture() if texture is None else texture
             np.savez_compressed(path, **image_chunk(c, face_set, model, texture))
         with np.load(path) as z:
-            part = {k: z[k] for k in ("crop", "points", "ridge", "rot", "true", "identity", "light")}
+            part = {k: z[k] for k in ("crop", "points", "ridge", "rot", "true", "identity")}
+            # chunks cached before the light's direction was recorded: from its name
+            part["light_xy"] = z["light_xy"] if "light_xy" in z.files else np.stack([light_direction(str(n))
+                                                                                      for n in z["light"]])
         part["crop"] = np.stack([mask_crop(c, p) for c, p in zip(part["crop"], part["points"])])
         parts.append(part)
     data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -275,7 +305,7 @@ def train_image(cache: pathlib.Path, chunks: int = IMAGE_CHUNKS):
     maps = MirrorMaps.of(model)
     reg = train_image_ridge(data["crop"], data["ridge"], data["rot"], data["true"], data["identity"], model.basis,
                             model.mean, maps.matrix, maps.offset, model_key(model),
-                            lights=np.stack([light_direction(name) for name in data["light"]]))
+                            lights=data["light_xy"])
     reg.save(DATA_FILE)
     print(f"image regressor trained in {time.perf_counter() - t1:.0f} s: ridge weight {reg.alpha}, cross-validated "
           f"vertex RMS (similarity removed) {reg.cv_rms_mm:.2f} mm against the landmark regressor's "
@@ -310,6 +340,9 @@ def main(argv=None):
     parser.add_argument("--views", type=int, default=3, help="photos per identity")
     parser.add_argument("--seed", type=int, default=EVAL_SEED)
     parser.add_argument("--no-texture", action="store_true", help="plain-shaded renders only")
+    parser.add_argument("--random-lights", action="store_true",
+                        help="light each photo from a random direction (as the later training chunks are) "
+                             "instead of the three LIGHTS: how the fit does under lights it was not tuned on")
     parser.add_argument("--calibrate", action="store_true",
                         help="rebuild generators/photo/data/shape_regressor.npz from renders of "
                              f"{CALIBRATION_IDENTITIES} other identities (seed {CALIBRATION_SEED}), then evaluate")
@@ -339,7 +372,7 @@ def main(argv=None):
     model = landmark_model(face_set)
     truths = held_out_identities(args.identities, args.seed)
     texture = None if args.no_texture else astronaut_texture()
-    photos = render_photos(truths, face_set.faces, args.views, args.seed, texture)
+    photos = render_photos(truths, face_set.faces, args.views, args.seed, texture, random_lights=args.random_lights)
     mean = face_set.stats.mean
     for p in photos:          # one detection per photo, shared by the fits compared below
         p["landmarks"] = detect_landmarks(p["image"])

@@ -38,7 +38,7 @@ face crop's pixels (the shading the landmarks do not carry), and the refit
 centres on the corrected estimate (``IMAGE_PRIOR``).  Held-out renders
 (``benchmarks/photo_shape.py``, error relative to the mean face's): geometric
 fit alone 0.95x, with the landmark regressor 0.77x, with the pixels too
-0.51x.
+0.47x.
 """
 from __future__ import annotations
 
