@@ -293,9 +293,10 @@ def train_image(cache: pathlib.Path, chunks: int = IMAGE_CHUNKS):
             np.savez_compressed(path, **image_chunk(c, face_set, model, texture))
         with np.load(path) as z:
             part = {k: z[k] for k in ("crop", "points", "ridge", "rot", "true", "identity")}
-            # chunks cached before the light's direction was recorded: from its name
-            part["light_xy"] = z["light_xy"] if "light_xy" in z.files else np.stack([light_direction(str(n))
-                                                                                      for n in z["light"]])
+            if "light_xy" in z.files:
+                part["light_xy"] = z["light_xy"]
+            else:       # chunks cached before the light's direction was recorded: from its name
+                part["light_xy"] = np.stack([light_direction(str(name)) for name in z["light"]])
         part["crop"] = np.stack([mask_crop(c, p) for c, p in zip(part["crop"], part["points"])])
         parts.append(part)
     data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}

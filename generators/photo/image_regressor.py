@@ -159,11 +159,31 @@ def pixel_features(crop: np.ndarray, base: np.ndarray, pose: np.ndarray, light: 
     times the yaw and times each of the light direction's two components (how the face looks
     depends on the turn of the head and on where the light comes from), the landmarks' estimate
     ``base`` (K,), the fitted ``pose`` (3,, :func:`pose_features`) and ``light`` (2,, the
-    estimated direction: :meth:`ImageRidge.light`)."""
+    estimated direction: :func:`estimate_light`)."""
     small = standardised_pixels(crop, PIXELS)
     pose, light = np.asarray(pose, float), np.asarray(light, float)
     return np.concatenate([small, small * pose[0], small * light[0], small * light[1], np.asarray(base, float),
                            pose, light])
+
+
+def estimate_light(crop: np.ndarray, light_weights: np.ndarray, light_range: np.ndarray) -> np.ndarray:
+    """(2,) the light's direction in this crop by the map ``light_weights`` (:func:`train_light_map`),
+    clipped to ``light_range`` (2, 2), the training lights' lowest and highest: a photo lit from
+    beyond them is read as lit from their edge, not extrapolated."""
+    return np.clip(light_features(crop) @ light_weights, *light_range)
+
+
+_POSE_MIRROR = np.array([-1.0, 1.0, -1.0])   # yaw and roll change sign in a mirror image
+_LIGHT_MIRROR = np.array([-1.0, 1.0])        # and the light's x
+
+
+def feature_pair(crop: np.ndarray, base: np.ndarray, mirrored_base: np.ndarray, pose: np.ndarray,
+                 light_of) -> tuple:
+    """(:func:`pixel_features` of the crop, of its mirror image): the mirror image with the
+    mirrored estimate ``mirrored_base``, the mirrored pose and its own light ``light_of(crop)``."""
+    flipped = crop[:, ::-1]
+    return (pixel_features(crop, base, pose, light_of(crop)),
+            pixel_features(flipped, mirrored_base, pose * _POSE_MIRROR, light_of(flipped)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,10 +228,8 @@ class ImageRidge:
         return np.asarray(a, float) @ self.mirror_matrix.T + self.mirror_offset
 
     def light(self, crop: np.ndarray) -> np.ndarray:
-        """(2,) the light's estimated direction in this crop (see ``light_weights``), clipped to the
-        training renders' range (a photo lit from below is read as lit from the front, not
-        extrapolated)."""
-        return np.clip(light_features(crop) @ self.light_weights, *self.light_range)
+        """(2,) the light's estimated direction in this crop (:func:`estimate_light`)."""
+        return estimate_light(crop, self.light_weights, self.light_range)
 
     def correction(self, features: np.ndarray) -> np.ndarray:
         return standardised_map(features, self.feature_mean, self.feature_scale, self.weights, self.target_mean)
@@ -225,10 +243,8 @@ class ImageRidge:
         crop = face_crop(image, points)
         pose = pose_features(rotation)
         base = np.asarray(base, float)
-        direct = self.correction(pixel_features(crop, base, pose, self.light(crop)))
-        flipped = crop[:, ::-1]
-        mirrored = self.correction(pixel_features(flipped, self.mirror(base), pose * _POSE_MIRROR,
-                                                  self.light(flipped)))
+        x, xm = feature_pair(crop, base, self.mirror(base), pose, self.light)
+        direct, mirrored = self.correction(x), self.correction(xm)
         # corrections are differences of coefficients: they mirror by the linear part alone
         delta = 0.5 * (direct + mirrored @ self.mirror_matrix.T)
         # a crop unlike the training renders' (a real photo's skin, hair, make-up) can ask for a
@@ -269,9 +285,6 @@ class ImageRidge:
                        n_identities=int(z["n_identities"]))
 
 
-_POSE_MIRROR = np.array([-1.0, 1.0, -1.0])   # yaw and roll change sign in a mirror image
-
-
 def train_light_map(crops: np.ndarray, lights: np.ndarray) -> np.ndarray:
     """(LIGHT_PIXELS^2 + 1, 2) ridge map from :func:`light_features` to the light's direction.
 
@@ -283,7 +296,7 @@ def train_light_map(crops: np.ndarray, lights: np.ndarray) -> np.ndarray:
     if lights.shape != (len(crops), 2) or not np.isfinite(lights).all():
         raise BadInput(f"lights must be ({len(crops)}, 2) finite directions, got shape {lights.shape}")
     x = np.stack([light_features(c) for c in crops] + [light_features(c[:, ::-1]) for c in crops])
-    y = np.vstack([lights, lights * [-1.0, 1.0]])
+    y = np.vstack([lights, lights * _LIGHT_MIRROR])
     penalty = LIGHT_RIDGE * np.eye(x.shape[1])
     penalty[-1, -1] = 0.0                       # the constant is not shrunk
     return np.linalg.solve(x.T @ x + penalty, x.T @ y)
@@ -315,11 +328,11 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
                        f"{folds} identities")
     mm, mo = np.asarray(mirror_matrix, float), np.asarray(mirror_offset, float)
     light_weights = train_light_map(crops, lights)
-    seen = np.vstack([lights, np.asarray(lights, float) * [-1.0, 1.0]])
+    seen = np.vstack([lights, np.asarray(lights, float) * _LIGHT_MIRROR])
     light_range = np.stack([seen.min(axis=0), seen.max(axis=0)])
 
     def light(crop):
-        return np.clip(light_features(crop) @ light_weights, *light_range)
+        return estimate_light(crop, light_weights, light_range)
 
     pose = np.stack([pose_features(r) for r in rotations])
     y = targets - base
@@ -334,10 +347,8 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
 
     def features(rows):
         """Direct and mirrored features of these renders, and their targets."""
-        x = np.stack([pixel_features(crops[i], base[i], pose[i], light(crops[i])) for i in rows])
-        xm = np.stack([pixel_features(crops[i][:, ::-1], base[i] @ mm.T + mo, pose[i] * _POSE_MIRROR,
-                                      light(crops[i][:, ::-1])) for i in rows])
-        return x, xm, y[rows], y[rows] @ mm.T
+        pairs = [feature_pair(crops[i], base[i], base[i] @ mm.T + mo, pose[i], light) for i in rows]
+        return np.stack([a for a, _ in pairs]), np.stack([b for _, b in pairs]), y[rows], y[rows] @ mm.T
 
     def blocks(rows):
         return (rows[i:i + STATS_BLOCK] for i in range(0, len(rows), STATS_BLOCK))
@@ -390,8 +401,9 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
     mu, sd, w, ymu = final[best]
     limit = float(np.quantile(np.linalg.norm(predict(final, np.arange(m))[best], axis=1), LIMIT_QUANTILE))
     return ImageRidge(feature_mean=mu, feature_scale=sd, weights=w, target_mean=ymu, mirror_matrix=mm,
-                      mirror_offset=mo, light_weights=light_weights, light_range=light_range, alpha=float(best), cv_rms_mm=errors[best], base_cv_rms_mm=rms(y),
-                      mean_cv_rms_mm=rms(targets), correction_limit=limit, topology_key=str(topology_key), n_train=m,
+                      mirror_offset=mo, light_weights=light_weights, light_range=light_range, alpha=float(best),
+                      cv_rms_mm=errors[best], base_cv_rms_mm=rms(y), mean_cv_rms_mm=rms(targets),
+                      correction_limit=limit, topology_key=str(topology_key), n_train=m,
                       n_identities=len(np.unique(g)))
 
 

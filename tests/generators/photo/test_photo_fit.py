@@ -25,13 +25,13 @@ def test_fit_is_a_member_of_the_face_set(astronaut_face, face_set):
     assert ((f.colors >= 0) & (f.colors <= 1)).all()
     # a plausible identity: within a few standard deviations per component (the unmasked pixel
     # regressor once threw one out to 19).  Measured, largest |coefficient|: geometric fit 1.5
-    # (component 7); component 8, same sign each time: landmarks' estimate 2.84, pixels trained
-    # on 1,525 identities 4.2, on 9,450 identities 5.01: each stage moves her the same way
+    # (component 7); component 8: landmarks' estimate 2.84, pixels trained on 1,525 identities
+    # 4.2, on 9,450 identities 5.01, with the light terms on 22,800 identities 5.29
     assert np.abs(f.coefficients).max() < 5.5
 
 
 def test_landmark_reprojection_error_is_small(astronaut_face):
-    """Measured: 3.01 px (reliability-weighted mean), median 2.65 px, on a face 95 px wide (the
+    """Measured: 2.87 px (reliability-weighted mean), median 2.41 px, on a face 95 px wide (the
     geometric fit alone: 1.19 / 0.86 px; the landmarks' estimate alone 1.96 / 1.87 px: the shape
     corrected from the pixels follows the landmarks less tightly)."""
     f = astronaut_face
