@@ -5,6 +5,8 @@ DESIGN.md.  Every part takes them from here.
 """
 from __future__ import annotations
 
+import re
+
 #: Caricature methods, in the order the paper lists them (tables and figures use it).
 METHODS = ("edfm", "sela", "geo1", "geo2", "deep")
 #: The unmodified face, shown beside the caricatures.
@@ -43,3 +45,50 @@ MANIFEST_COLUMNS = ("image_id", "identity", "method", "file")
 #: Analysis outputs.
 STATS_FILE = "stats.json"
 REPORT_FILE = "report.html"
+
+# ---------------------------------------------------------------------------
+# A lab's own study (DESIGN.md: "The method set is open").  These say what is
+# free and what is reserved; every part checks ids with them.
+
+#: Ids of a study's own methods and statements.
+ID_PATTERN = r"[a-z][a-z0-9_]{0,31}"
+ID_RE = re.compile(rf"^{ID_PATTERN}$")
+#: Method ids nobody else may take: the paper's five and the unmodified face.
+RESERVED_METHOD_IDS = frozenset(ALL_METHODS)
+#: Methods on one ranking page.
+MIN_STUDY_METHODS, MAX_STUDY_METHODS = 2, 8
+#: Likert statements per page and points on the scale.
+MAX_STATEMENTS = 10
+MIN_SCALE_POINTS, MAX_SCALE_POINTS = 2, 11
+#: The paper's scale (its five labels, 1 = strongly disagree).
+DEFAULT_SCALE_LABELS = ("Strongly disagree", "Disagree", "Neither agree nor disagree",
+                        "Agree", "Strongly agree")
+#: The group of the Python entry points that add methods (name = method id).
+METHOD_ENTRY_POINT_GROUP = "caristudy.methods"
+
+#: Pairwise trials (2AFC) and the data package that describes an export.
+PAIRWISE_FILE = "pairwise.csv"
+PAIRWISE_COLUMNS = ("participant", "trial", "identity", "left", "right", "chosen", "rt_ms")
+DATAPACKAGE_FILE = "datapackage.json"
+
+
+def check_id(value, what: str = "id") -> str:
+    """``value`` if it is a free-form id (``[a-z][a-z0-9_]{0,31}``), else ValueError naming it.
+
+    >>> check_id("scale2", "method id")
+    'scale2'
+    """
+    if not isinstance(value, str) or not ID_RE.match(value):
+        raise ValueError(f"{what} {value!r} must match {ID_PATTERN} "
+                         "(a lowercase letter, then up to 31 lowercase letters, digits or _)")
+    return value
+
+
+def is_paper_design(methods, statements, points) -> bool:
+    """Whether a design is the paper's: its five methods, its three statements, 5 points.
+
+    >>> is_paper_design(METHODS, STATEMENTS, 5)
+    True
+    """
+    return (tuple(methods) == METHODS and tuple(statements) == STATEMENTS
+            and int(points) == LIKERT_MAX - LIKERT_MIN + 1)
