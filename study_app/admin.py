@@ -25,7 +25,7 @@ from sqlalchemy import delete, func, insert, select, update
 from werkzeug.security import check_password_hash
 
 from .constants import (COMPLETED, DROPPED_AFTER_S, EXCLUDED, IN_PROGRESS, LIKERT,
-                        LOGIN_BACKOFF_BASE_S, LOGIN_BACKOFF_MAX_S, LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, METHODS,
+                        LOGIN_BACKOFF_BASE_S, LOGIN_BACKOFF_MAX_S, LOGIN_MAX_FAILURES, LOGIN_WINDOW_S,
                         RANKING, REFERENCE,
                         STATUSES)
 from .db import read_transaction, write_transaction
@@ -302,7 +302,7 @@ def set_status(slug, public_id):
 @login_required
 def stimuli(slug):
     study = _study_or_404(slug)
-    methods = (REFERENCE,) + tuple(m for m in METHODS if m in study.methods)
+    methods = (REFERENCE,) + tuple(study.methods)
     grid = [(ident, [study.stimuli.by_cell.get((ident, m)) for m in methods])
             for ident in study.stimuli.identities]
     return render_template("admin/stimuli.html", study=study, methods=methods, grid=grid,

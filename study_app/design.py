@@ -17,6 +17,11 @@ sequence number ``seq`` in that study:
   the trials later in Part 1 with another row of the square; the optional
   instructed-response item goes on one seeded Likert page.
 
+Any number of methods works (2-8 a study: :data:`MAX_STUDY_METHODS`): the
+squares are of the study's order; with ``reference = false`` the ranking
+pages have no position 0 (the original face), and with ``statements = []``
+there is no Part 2.
+
 With ``positions = "random"`` each ranking trial (practice and repeat
 included) instead shows the methods in a seeded random order, drawn
 independently per trial, and with ``likert_order = "random"`` the Part 2
@@ -109,7 +114,8 @@ def plan_participant(study: Study, seq: int) -> Plan:
         else:
             order = [symbol_to_method[symbol] for symbol in square[row % len(square)]]
         order = [m for m in order if study.shown(identity, m)]
-        return [(0, stim.image(identity, REFERENCE))] + [
+        reference = [(0, stim.image(identity, REFERENCE))] if study.reference else []
+        return reference + [
             (pos, stim.image(identity, m)) for pos, m in enumerate(order, start=1)]
 
     trials: list[TrialPlan] = []
@@ -132,6 +138,8 @@ def plan_participant(study: Study, seq: int) -> Plan:
             REPEAT, n + 1, chosen[source], None,
             ranking_items(chosen[source], latin_row + n + len(square) // 2),
             repeat_of=first_ranking + source))
+    if not study.has_likert:  # statements = []: no Part 2
+        return Plan(seed=seed, latin_row=latin_row, trials=trials)
     if study.likert_order == RANDOM:
         page_order = np.random.default_rng([seed, LIKERT_ORDER_STREAM]).permutation(len(methods))
     else:

@@ -23,7 +23,7 @@ from sqlalchemy.exc import IntegrityError
 
 from .constants import (AGE_MAX, AGE_MIN, ATTENTION_STATEMENT, CODE_ALPHABET, CODE_LENGTH,
                         COMPLETED, EXCLUDED, EXTERNAL_ID_PARAMS, GENDERS, IN_PROGRESS,
-                        LIKERT, LIKERT_MAX, LIKERT_MIN, MAX_PARAM_LENGTH, MAX_RT_MS,
+                        LIKERT, MAX_PARAM_LENGTH, MAX_RT_MS,
                         PRACTICE, RANKING, RECRUITER_ID_PATTERN, RECRUITER_PARAMS, REPEAT, SUBMISSION_ID_MAX,
                         TOKEN_BYTES, WITHDRAWN)
 from . import raw_sql as sql
@@ -251,6 +251,7 @@ def _state(study, p, layout: Layout, image_url=None) -> dict:
                  "part": current.part, "number": current.number, "of": current.of}
         if current.kind == LIKERT:
             trial["statements"] = [{"id": s, "text": t} for s, t in study.statements]
+            trial["scale"] = {"points": study.scale.points, "labels": study.scale.point_labels}
             if current.attention:
                 trial["statements"].append({"id": ATTENTION_STATEMENT,
                                             "text": study.attention.instructed_text})
@@ -323,9 +324,11 @@ def _validate_values(study, trial, n_items, ans):
     if got != expected:
         raise ProtocolError(422, f"scores must answer exactly {', '.join(sorted(expected))}; "
                                  f"missing {sorted(expected - got)}, unknown {sorted(got - expected)}")
+    lo, hi = study.scale.min, study.scale.max
     for sid, v in ans["scores"].items():
-        if not LIKERT_MIN <= v <= LIKERT_MAX:
-            raise ProtocolError(422, f"score of {sid!r} must be in {LIKERT_MIN}..{LIKERT_MAX}, got {v}")
+        if not lo <= v <= hi:
+            raise ProtocolError(422, f"score of {sid!r} must be in {lo}..{hi} (the study's "
+                                     f"{study.scale.points}-point scale), got {v}")
     return dict(ans["scores"])
 
 

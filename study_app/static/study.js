@@ -13,9 +13,11 @@
   var API = root.dataset.api;
   var DONE = root.dataset.done;
   var LABELS = JSON.parse(root.dataset.likertLabels);
+  var TEXTS = JSON.parse(root.dataset.texts || "{}");   // the study file's [texts], with {n}
+  var PARTS = Number(root.dataset.parts || 2);
   var PENDING_KEY = "caristudy:" + root.dataset.slug + ":pending";
   var LETTERS = "ABCDEFGHIJKLMNOPQRSTUVWXYZ";
-  var ORDINALS = ["1st", "2nd", "3rd", "4th", "5th", "6th", "7th", "8th", "9th"];
+  var ORDINALS = ["1st", "2nd", "3rd", "4th", "5th", "6th", "7th", "8th", "9th", "10th"];
   var MAX_DELAY_MS = 8000;
 
   var sections = ["demographics", "instructions", "ranking", "likert", "loading"];
@@ -27,6 +29,8 @@
   function sleep(ms) { return new Promise(function (r) { setTimeout(r, ms); }); }
   function frame() { return new Promise(function (r) { requestAnimationFrame(function () { r(); }); }); }
   function announce(text) { el("sr-live").textContent = text; }
+  /* The study file's text for `key` with {n} filled in, or null (then the page's default). */
+  function studyText(key, n) { return TEXTS[key] ? TEXTS[key].split("{n}").join(String(n)) : null; }
 
   function newId() {
     if (window.crypto && crypto.randomUUID) { return crypto.randomUUID(); }
@@ -114,8 +118,8 @@
     var t = st.trial;
     var text = "";
     if (t && t.part === 0) { text = "Practice"; }
-    else if (t && t.part === 1) { text = "Part 1 of 2 \u00b7 trial " + t.number + " of " + t.of; }
-    else if (t && t.part === 2) { text = "Part 2 of 2 \u00b7 set " + t.number + " of " + t.of; }
+    else if (t && t.part === 1) { text = "Part 1 of " + PARTS + " \u00b7 trial " + t.number + " of " + t.of; }
+    else if (t && t.part === 2) { text = "Part 2 of " + PARTS + " \u00b7 set " + t.number + " of " + t.of; }
     el("where").textContent = text;
     el("progress-bar").style.width = (100 * st.answered / Math.max(1, st.total)).toFixed(1) + "%";
   }
@@ -283,7 +287,9 @@
     sortables = [];
     select(null);
     var n = trial.items.length;
-    el("reference-img").src = trial.reference.url;
+    el("reference").hidden = !trial.reference;
+    if (trial.reference) { el("reference-img").src = trial.reference.url; }
+    else { el("reference-img").removeAttribute("src"); }
     var pool = el("pool");
     pool.innerHTML = "";
     trial.items.forEach(function (item) { pool.appendChild(makeCard(item, n)); });
@@ -320,13 +326,18 @@
       })));
     });
     updateRanking();
-    el("ranking-task").innerHTML = "Rank the " + n + " caricatures of this face from <strong>best (1)</strong> to <strong>worst (" + n + ")</strong>.";
+    var task = studyText("ranking_task", n);
+    if (task !== null) { el("ranking-task").textContent = task; }
+    else {
+      el("ranking-task").innerHTML = "Rank the " + n + " caricatures of this face from <strong>best (1)</strong> to <strong>worst (" + n + ")</strong>.";
+    }
   }
 
   async function showRanking(st) {
     var trial = st.trial;
     show("loading", true);
-    await loadAll([trial.reference.url].concat(trial.items.map(function (i) { return i.url; })));
+    await loadAll((trial.reference ? [trial.reference.url] : []).concat(
+      trial.items.map(function (i) { return i.url; })));
     buildRanking(trial);
     show("instructions", trial.kind === "practice");
     await reveal("ranking", trial);
@@ -346,6 +357,12 @@
   function buildLikert(trial) {
     var grid = el("likert-grid");
     grid.innerHTML = "";
+    var count = trial.items.length;
+    el("likert-task").textContent = studyText("likert_intro", count) ||
+      ("Part 2: here " + (count === 1 ? "is one caricature" : "are " + count + " caricatures") +
+       " made the same way. How much do you agree with each statement about " +
+       (count === 1 ? "it" : "them") + "?");
+    var labels = (trial.scale && trial.scale.labels) || LABELS;
     trial.items.forEach(function (item, i) {
       var img = document.createElement("img");
       img.src = item.url;
@@ -362,7 +379,8 @@
       fs.appendChild(legend);
       var scale = document.createElement("div");
       scale.className = "scale";
-      LABELS.forEach(function (label, li) {
+      scale.style.setProperty("--points", labels.length);
+      labels.forEach(function (label, li) {
         var id = "s" + si + "v" + (li + 1);
         var wrap = document.createElement("label");
         wrap.htmlFor = id;
