@@ -38,6 +38,7 @@ from .protocol import ProtocolError
 # re-exported: callers import the settings helpers from the app module too
 from .settings import (PASSWORD_SETTING, SECRET_SETTING, get_setting,  # noqa: F401
                        set_admin_password_hash, set_setting)
+from .export import record_designs
 from .study import Study, load_study
 
 
@@ -286,6 +287,7 @@ def create_app(config: dict | None = None) -> Flask:
         else:
             check_schema(db.engine)
         studies = load_studies(config.get("STUDIES"), config.get("STIMULI"))
+        record_designs(db, studies.values())  # for the export's datapackage.json
         if not app.config.get("SECRET_KEY"):
             app.config["SECRET_KEY"] = _shared_secret(db)
     except BaseException:

@@ -6,21 +6,32 @@
 Further columns follow the named ones.  Practice and repeated trials and the
 instructed-response item never enter rankings.csv / likert.csv; their
 results are columns of participants.csv.
+
+``datapackage.json`` beside them is a Frictionless Data Package
+(docs/own_study_interfaces.md): a table schema for each CSV and, under
+``design``, the study's methods (the stimulus set's methods.json entries),
+statements, scale and the study file's digest.  The server records each
+study's design in the database when it starts (:func:`record_designs`), so
+that the export, which reads only the database, can write it.
 """
 from __future__ import annotations
 
+import json
+from importlib import metadata
 from pathlib import Path
 
 import pandas as pd
 from sqlalchemy import and_, select
 from sqlalchemy.engine import Engine
+from sqlalchemy.exc import IntegrityError
 
 from caristudy_common import contract
 from caristudy_common.errors import BadInput
 
 from .constants import ATTENTION_STATEMENT, COMPLETED, LIKERT, RANKING
-from .db import Database, check_schema, make_engine, read_transaction
-from .models import answers, likert_values, participants, rank_values, trial_items, trials
+from .db import Database, check_schema, make_engine, read_transaction, write_transaction
+from .models import (answers, likert_values, participants, rank_values, settings, trial_items,
+                     trials)
 
 RANKING_COLUMNS = list(contract.RANKINGS_COLUMNS)
 LIKERT_COLUMNS = list(contract.LIKERT_COLUMNS)
@@ -164,5 +175,172 @@ def write_csvs(tables: dict, out) -> dict:
 
 
 def export(db, out, include_all: bool = False, study: str | None = None) -> dict:
-    """Load the tables from ``db`` and write the three CSVs to ``out``."""
-    return write_csvs(load_tables(db, include_all=include_all, study=study), out)
+    """Load the tables from ``db`` and write the three CSVs and ``datapackage.json``
+    to ``out``; returns name -> path (``"datapackage"`` included)."""
+    tables = load_tables(db, include_all=include_all, study=study)
+    paths = write_csvs(tables, out)
+    paths["datapackage"] = write_datapackage(tables, out, recorded_designs(db), study)
+    return paths
+
+
+# ------------------------------------------------------------ data package
+#: settings key under which the server records a study's design (JSON)
+DESIGN_SETTING = "design:{slug}"
+DATAPACKAGE = contract.DATAPACKAGE_FILE
+DATAPACKAGE_FORMAT = 1
+ISO_FORMAT = "%Y-%m-%dT%H:%M:%SZ"
+
+#: What the contract's columns (and the further ones) hold: name -> (type, description).
+COLUMN_DOCS = {
+    "participant": ("string", "participant id (<study slug>-<number>)"),
+    "trial": ("integer", "Part 1 trial number (1 = first ranking page the participant saw)"),
+    "identity": ("string", "identity of the face"),
+    "method": ("string", "method id (see design.methods)"),
+    "position": ("integer", "position of the caricature on the page (1 = A)"),
+    "rank": ("integer", "rank the participant gave (1 = best)"),
+    "rt_ms": ("integer", "response time of the page in milliseconds"),
+    "statement": ("string", "statement id (see design.statements)"),
+    "score": ("integer", "answer on the scale (1 = the first label, see design.scale)"),
+    "status": ("string", "in_progress, completed, withdrawn or excluded"),
+    "started_at": ("datetime", "consent time, UTC"),
+    "completed_at": ("datetime", "time of the last answer, UTC (empty: not finished)"),
+    "age": ("integer", "age in years (empty: not given)"),
+    "gender": ("string", "gender (empty: not given)"),
+    "study": ("string", "study slug"),
+    "page": ("integer", "Part 2 page number"),
+    "external_id": ("string", "recruiter id (PROLIFIC_PID: or workerId:)"),
+    "attention_passed": ("boolean", "instructed-response item answered as instructed "
+                                    "(empty: the study has none)"),
+    "retest_tau": ("number", "Kendall's tau of the repeated trial (empty: none)"),
+    "flags": ("string", "quality flags, comma-separated"),
+    "excluded_reason": ("string", "why the participant is excluded"),
+    "duration_s": ("number", "seconds from consent to the last answer"),
+    "answered": ("integer", "pages answered"),
+    "n_pages": ("integer", "pages of the participant's plan"),
+    "completion_code": ("string", "completion code shown on the debrief page"),
+}
+PRIMARY_KEYS = {"rankings": ["participant", "trial", "position"],
+                "likert": ["participant", "method", "statement"],
+                "participants": ["participant"]}
+
+
+def record_designs(db, studies) -> None:
+    """Store each study's :meth:`~study_app.study.Study.design` in the
+    ``settings`` table (written only when it changed), for the export."""
+    for study in studies:
+        key = DESIGN_SETTING.format(slug=study.slug)
+        value = json.dumps(study.design(), sort_keys=True)
+        with read_transaction(db) as conn:
+            old = conn.execute(select(settings.c.value).where(settings.c.key == key)).scalar()
+        if old == value:
+            continue
+        try:
+            with write_transaction(db) as conn:
+                if conn.execute(select(settings.c.key).where(settings.c.key == key)).first():
+                    conn.execute(settings.update().where(settings.c.key == key)
+                                 .values(value=value))
+                else:
+                    conn.execute(settings.insert().values(key=key, value=value))
+        except IntegrityError:
+            pass  # another server process recorded it at the same moment
+
+
+def recorded_designs(db) -> dict:
+    """slug -> design of every study a server recorded in ``db``."""
+    prefix = DESIGN_SETTING.format(slug="")
+    with read_transaction(_engine(db)) as conn:
+        rows = conn.execute(select(settings.c.key, settings.c.value)
+                            .where(settings.c.key.like(prefix + "%"))).all()
+    return {key[len(prefix):]: json.loads(value) for key, value in rows}
+
+
+def _field(name: str, dtype) -> dict:
+    kind, description = COLUMN_DOCS.get(name, (None, ""))
+    if kind is None:
+        if pd.api.types.is_bool_dtype(dtype):
+            kind = "boolean"
+        elif pd.api.types.is_integer_dtype(dtype):
+            kind = "integer"
+        elif pd.api.types.is_float_dtype(dtype):
+            kind = "number"
+        else:
+            kind = "string"
+    out = {"name": name, "type": kind}
+    if kind == "datetime":
+        out["format"] = ISO_FORMAT
+    if kind == "boolean":
+        out["trueValues"], out["falseValues"] = ["True"], ["False"]
+    if description:
+        out["description"] = description
+    return out
+
+
+def table_schema(name: str, table: pd.DataFrame, designs: list) -> dict:
+    """The Table Schema of ``<name>.csv`` as :func:`write_csvs` writes ``table``."""
+    fields = [_field(c, table[c].dtype) for c in table.columns]
+    by_name = {f["name"]: f for f in fields}
+    constraints = {"rt_ms": {"minimum": 0}, "trial": {"minimum": 1}, "page": {"minimum": 1},
+                   "status": {"enum": list(contract.STATUSES)}}
+    if designs:
+        k = max(len(d["methods"]) for d in designs)
+        points = max(d["scale"]["max"] for d in designs)
+        constraints.update(position={"minimum": 1, "maximum": k},
+                           rank={"minimum": 1, "maximum": k},
+                           score={"minimum": 1, "maximum": points})
+        if name == "rankings":
+            constraints["method"] = {"enum": sorted({m["id"] for d in designs
+                                                     for m in d["methods"]})}
+        if name == "likert":
+            constraints["statement"] = {"enum": sorted({s["id"] for d in designs
+                                                        for s in d["statements"]})}
+    for column, rule in constraints.items():
+        if column in by_name:
+            by_name[column]["constraints"] = rule
+    schema = {"fields": fields, "missingValues": [""], "primaryKey": PRIMARY_KEYS[name]}
+    if name in ("rankings", "likert"):
+        schema["foreignKeys"] = [{"fields": "participant", "reference": {
+            "resource": "participants", "fields": "participant"}}]
+    return schema
+
+
+def _version() -> str | None:
+    try:
+        return metadata.version("caricature-study")
+    except metadata.PackageNotFoundError:
+        return None
+
+
+def datapackage(tables: dict, designs: dict, study: str | None = None) -> dict:
+    """The ``datapackage.json`` of the CSVs written from ``tables``.
+
+    ``designs``: slug -> design (:func:`recorded_designs`).  With one study in
+    the export (``study``, else the one slug in the tables, else the one
+    recorded design) its design goes under ``design``; with several, each
+    under ``designs`` by slug.
+    """
+    slugs = ([study] if study is not None else
+             sorted(set(tables["participants"]["study"])) or sorted(designs))
+    used = {s: designs[s] for s in slugs if s in designs}
+    resources = [{"name": name, "path": f"{name}.csv", "profile": "tabular-data-resource",
+                  "format": "csv", "mediatype": "text/csv", "encoding": "utf-8",
+                  "schema": table_schema(name, tables[name], list(used.values()))}
+                 for name in TABLES]
+    package = {"profile": "tabular-data-package",
+               "name": slugs[0] if len(slugs) == 1 else "caristudy-export",
+               "title": (used[slugs[0]]["title"] if len(slugs) == 1 and slugs[0] in used
+                         else "caristudy export"),
+               "resources": resources,
+               "software": {"caricature-study": _version()}}
+    if len(slugs) == 1 and slugs[0] in used:
+        package["design"] = used[slugs[0]]
+    elif len(used) > 1:
+        package["designs"] = used
+    return package
+
+
+def write_datapackage(tables: dict, out, designs: dict, study: str | None = None) -> Path:
+    """Write ``datapackage.json`` into ``out`` (beside :func:`write_csvs`' files)."""
+    path = Path(out) / DATAPACKAGE
+    path.write_text(json.dumps(datapackage(tables, designs, study), indent=2,
+                               ensure_ascii=False) + "\n", encoding="utf-8")
+    return path

@@ -230,10 +230,21 @@ def migrate(db):
               help="also participants in progress, withdrawn or excluded")
 @click.option("--study", default=None, help="only this study slug")
 def export(db, out, include_all, study):
-    """Write rankings.csv, likert.csv and participants.csv."""
-    from study_app.export import load_tables, write_csvs
+    """Write rankings.csv, likert.csv, participants.csv and datapackage.json.
+
+    datapackage.json (a Frictionless Data Package) gives each CSV's table
+    schema and, under "design", the study's methods, statements and scale,
+    as the server recorded them when it started."""
+    from study_app.export import load_tables, recorded_designs, write_csvs, write_datapackage
 
     tables = load_tables(db, include_all=include_all, study=study)
     paths = write_csvs(tables, out)
     for name, path in paths.items():
         click.echo(f"{path}: {len(tables[name])} rows")
+    designs = recorded_designs(db)
+    package = write_datapackage(tables, out, designs, study)
+    slugs = [study] if study else sorted(set(tables["participants"]["study"])) or sorted(designs)
+    missing = [s for s in slugs if s not in designs]
+    note = (f" (no design recorded for {', '.join(missing)}: serve the study with this "
+            "version once to record it)" if missing else "")
+    click.echo(f"{package}: data package{note}")

@@ -81,8 +81,9 @@ def _rewrite_manifest(folder, fn):
      "lacks the column"),
     (lambda rows: ([dict(r, status="meh") if i == 2 else r for i, r in enumerate(rows)],
                    list(rows[0])), "status 'meh' is not one of"),
-    (lambda rows: ([dict(r, method="cubism") if i == 3 else r for i, r in enumerate(rows)],
-                   list(rows[0])), "unknown method 'cubism'"),
+    # any id matching ID_PATTERN is a method (issue #29); an ill-formed one is refused
+    (lambda rows: ([dict(r, method="Cubism!") if i == 3 else r for i, r in enumerate(rows)],
+                   list(rows[0])), "method 'Cubism!' must match"),
     (lambda rows: ([dict(r, file="images/none.png") if i == 0 else r for i, r in enumerate(rows)],
                    list(rows[0])), "does not exist"),
     (lambda rows: ([dict(r, image_id=rows[0]["image_id"]) if i == 1 else r for i, r in enumerate(rows)],
