@@ -35,7 +35,8 @@ import numpy as np
 
 from caristudy_common.errors import BadInput
 
-from study_app.constants import ATTENTION_STATEMENT, GENDERS, METHODS
+from study_app.constants import (ATTENTION_STATEMENT, GENDERS, LIKERT_MAX, LIKERT_MIN, METHODS,
+                                 REFERENCE)
 
 RETRY_STATUSES = (429, 500, 502, 503, 504)
 READ_LIMIT = 2 ** 16  # bytes read from the socket at a time
@@ -158,6 +159,21 @@ class Client:
         self._drop()
 
 
+#: the paper's scale, on which the preference model draws its scores
+LIKERT_POINTS = LIKERT_MAX - LIKERT_MIN + 1
+
+
+def _likert(model, method: str, statement: str, points: int, rng) -> int:
+    """A score in 1..points: the model's own on the paper's 5 points; on another
+    scale its mean and spread mapped linearly from 1..5 onto 1..points."""
+    if points == LIKERT_POINTS:
+        return model.likert(method, statement, rng)
+    stretch = (points - 1) / (LIKERT_POINTS - 1)
+    mu = 1 + (model.likert_mean.get(statement, {}).get(method, 3.0) - LIKERT_MIN) * stretch
+    score = round(float(rng.normal(mu, model.likert_sd * stretch)))
+    return min(max(score, 1), points)
+
+
 def _manifest_methods(stimuli) -> dict:
     from study_app.stimulus_set import load_stimulus_set
 
@@ -194,7 +210,7 @@ async def _participant(i, ctx):
             raise RuntimeError(f"enrolment refused ({status}): {body}")
         client.token = body["token"]
         public_id = body["participant"]
-        worths = model.participant_worths(list(METHODS), rng)
+        worths = model.participant_worths(ctx["methods"], rng)
         remembered = {}  # image url -> the rank this participant gave it
         status, st = 200, body["next"]  # enrolment answers with the first page
         while True:
@@ -219,9 +235,10 @@ async def _participant(i, ctx):
             if trial["kind"] == "likert":
                 ids = [it["url"].rsplit("/", 1)[1] for it in trial["items"]]
                 method = methods_of.get(ids[0]) if methods_of else None
+                points = (trial.get("scale") or {}).get("points", LIKERT_POINTS)
                 body["scores"] = {
                     s["id"]: (ctx["instructed"] if s["id"] == ATTENTION_STATEMENT
-                              else model.likert(method or "", s["id"], rng))
+                              else _likert(model, method or "", s["id"], points, rng))
                     for s in trial["statements"]}
             else:
                 positions = [it["position"] for it in trial["items"]]
@@ -446,7 +463,11 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
             raise BadInput(f"{url} runs studies {slugs}: give the study URL "
                            f"http://host:port/s/<slug>/")
         path = f"{path}/s/{slugs[0]}"
+    # the paper's five, then any other method of the set (a study of its own):
+    # each participant draws a worth for each
+    extra = sorted({m for m in (methods_of or {}).values()} - set(METHODS) - {REFERENCE})
     ctx = {"host": parts.hostname, "port": parts.port or 80, "base": path, "seed": seed,
+           "methods": list(METHODS) + extra,
            "model": model, "methods_of": methods_of, "retry_for": retry_for,
            "latencies": [], "all_latencies": [], "connections": {"open": 0, "max": 0},
            "instructed": instructed_answer, "think": think}

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import json
 from pathlib import Path
 
 from PIL import Image, ImageDraw
@@ -14,8 +15,20 @@ EXAGGERATION = {"original": (1, 1, 1, 1), "edfm": (1.3, 1.2, 1.2, 1.05),
                 "geo2": (1.1, 1, 1.9, 1.1), "deep": (1.5, 1.3, 1.1, 0.9)}
 
 
+def exaggeration(method: str) -> tuple:
+    """The paper methods' look, or one drawn from the id for any other method."""
+    if method in EXAGGERATION:
+        return EXAGGERATION[method]
+    h = hashlib.sha1(method.encode()).digest()
+    return (1 + h[0] / 255, 1 + h[1] / 400, 1 + h[2] / 300, 0.9 + h[3] / 1275)
+
+
+#: paper labels of the built-ins (what methods.json says for them)
+PAPER_LABELS = {"edfm": "EDFM", "sela": "Sela", "geo1": "Geo.1", "geo2": "Geo.2", "deep": "Deep"}
+
+
 def face(identity: int, method: str, size: int = 160) -> Image.Image:
-    nose, eye, mouth, width = EXAGGERATION[method]
+    nose, eye, mouth, width = exaggeration(method)
     img = Image.new("RGB", (size, size), (236, 238, 242))
     d = ImageDraw.Draw(img)
     skin = (200 + identity * 4 % 50, 160 + identity * 7 % 60, 130 + identity * 11 % 70)
@@ -40,12 +53,15 @@ FLAGGED_QUALITY = ('{"flipped_area_fraction":0.034,"flipped_triangles":812,"ok":
 
 
 def build_set(folder, n_identities: int = 12, methods=METHODS, size: int = 160,
-              flagged=()) -> Path:
+              flagged=(), labels=None) -> Path:
     """Write ``n_identities`` x ``methods`` PNGs and a manifest.csv with blinded names.
 
     ``flagged``: (identity, method) cells whose row gets ``status = flagged``
     (the others ``ok``), as `caristudy stimuli build` marks a caricature that
-    tripped the quality flags."""
+    tripped the quality flags.  ``methods`` may hold any ids (issue #29);
+    with ids other than the paper's, or with ``labels`` (id -> label), a
+    methods.json is written as the build writes it: the built-ins as
+    ``builtin``, the others as ``plugin`` methods."""
     flagged = set(flagged)
     folder = Path(folder)
     (folder / "images").mkdir(parents=True, exist_ok=True)
@@ -64,7 +80,25 @@ def build_set(folder, n_identities: int = 12, methods=METHODS, size: int = 160,
         writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
+    if labels is not None or any(m not in EXAGGERATION for m in methods):
+        write_methods_json(folder, [m for m in methods if m != "original"], labels or {})
     return folder
+
+
+def write_methods_json(folder, methods, labels) -> Path:
+    """methods.json (docs/own_study_interfaces.md) for ``methods``."""
+    entries = []
+    for m in methods:
+        if m in PAPER_LABELS:
+            entries.append({"id": m, "label": labels.get(m, PAPER_LABELS[m]), "source": "builtin",
+                            "base": m, "params": {"factor": 1.5} if m == "edfm" else {}})
+        else:
+            entries.append({"id": m, "label": labels.get(m, m), "source": "plugin",
+                            "callable": f"lab_methods.{m}:caricaturize",
+                            "params": {"strength": 2.0}})
+    path = Path(folder) / "methods.json"
+    path.write_text(json.dumps({"format": 1, "methods": entries}, indent=1))
+    return path
 
 
 def manifest_methods(folder) -> dict:
