@@ -327,3 +327,34 @@ def test_cli_export_writes_the_package(own_app, tmp_path):
     assert "datapackage.json: data package" in r.stdout and "no design" not in r.stdout
     assert json.loads((tmp_path / "cli" / "datapackage.json").read_text())["design"][
         "study"] == "own"
+
+
+# --------------------------------------------------------------- simulator
+def test_the_simulator_takes_an_own_design_through_the_live_server(tmp_path, own_set):
+    from analysis.preference import PreferenceModel
+    from caristudy.simulator import run
+
+    from .live import LiveServer
+
+    path = own_study(tmp_path, own_set, EIGHT_ON_SEVEN + "\n[attention]\ninstructed_item = true\n")
+    db = tmp_path / "sim.db"
+    server = LiveServer(path, db, workers=1).start()
+    try:
+        summary = run(server.url + "/s/own/", participants=4, concurrency=2, seed=5,
+                      model=PreferenceModel.planted("geo2", strength=4.0), stimuli=own_set)
+    finally:
+        server.stop()
+    assert summary["errors"] == []
+    assert summary["completed"] == 4
+    assert summary["answers_acknowledged"] == 4 * (3 + 8)  # 3 rankings of 8, 8 Likert pages
+    tables = load_tables(str(db))
+    assert sorted(tables["rankings"].method.unique()) == sorted(OWN_METHODS)
+    assert set(tables["rankings"]["rank"]) == set(range(1, 9))
+    lk = tables["likert"]
+    assert sorted(lk.statement.unique()) == ["charm", "realism"] and len(lk) == 4 * 8 * 2
+    assert lk.score.between(1, 7).all()
+    # the scores use the 7-point range, not the paper's 1..5 (measured: 9 of 64 above 5;
+    # the bound leaves a margin of 7)
+    assert (lk.score > 5).sum() >= 2
+    people = tables["participants"]
+    assert people.attention_passed.all()  # the instructed answer (2) is on the scale
