@@ -7,7 +7,7 @@ create_app(config=None)          Flask application factory
 load_study(path, stimuli=None)   read and validate a study TOML file
 load_stimulus_set(folder)        read and validate a stimulus folder (manifest.csv)
 load_tables(db, include_all=False) -> {"rankings", "likert", "participants"} DataFrames
-export(db, out, include_all=False) write the three contract CSVs
+export(db, out, include_all=False) write the three contract CSVs and datapackage.json
 make_engine(db), upgrade(engine) database connection and Alembic migrations
 williams_square(n), plan_participant(study, seq)  the counterbalanced design
 """
