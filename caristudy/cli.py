@@ -42,7 +42,7 @@ SHORT_HELP: dict[str, str] = {
     "deep": "The deep method (StarGAN v2 on meshes with SpiralNet++ convolutions).",
     "demo": "Build the default stimulus set and start the study (optionally simulate N "
             "participants).",
-    "export": "Write rankings.csv, likert.csv and participants.csv.",
+    "export": "Write rankings.csv, likert.csv, participants.csv and datapackage.json.",
     "expressions": "Expressive caricatures: Facial Deformation Tables (Obaid et al.",
     "faces": "Face sets: sample built-in identities, validate your own meshes.",
     "generate": "Caricature one mesh (or a face photo) with method M; prints the quality "
