@@ -358,3 +358,23 @@ def test_the_simulator_takes_an_own_design_through_the_live_server(tmp_path, own
     assert (lk.score > 5).sum() >= 2
     people = tables["participants"]
     assert people.attention_passed.all()  # the instructed answer (2) is on the scale
+
+
+def test_an_export_of_two_studies_gives_each_design(tmp_path, own_set, stimulus_dir, make_app):
+    frictionless = pytest.importorskip("frictionless")
+    from .conftest import write_study
+    own = own_study(tmp_path, own_set, EIGHT_ON_SEVEN)
+    pilot = write_study(tmp_path, stimulus_dir)
+    db = tmp_path / "two.db"
+    app = make_app({"DATABASE_URL": str(db), "STUDIES": [own, pilot], "TESTING": True,
+                    "SESSION_COOKIE_SECURE": False})
+    _complete(app.test_client(), "own", n=1)
+    _complete(app.test_client(), "pilot", n=1)
+    both = export(str(db), tmp_path / "both", include_all=True)
+    package = json.loads(both["datapackage"].read_text())
+    assert "design" not in package and sorted(package["designs"]) == ["own", "pilot"]
+    assert frictionless.validate(str(both["datapackage"])).valid
+    one = export(str(db), tmp_path / "one", study="pilot")
+    package = json.loads(one["datapackage"].read_text())
+    assert package["design"]["study"] == "pilot" and "designs" not in package
+    assert frictionless.validate(str(one["datapackage"])).valid
