@@ -9,10 +9,14 @@ mean face plus that residual.
 """
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 
 from generators.alignment import in_frame
-from generators.params import Param
+from generators.params import Param, resolve
+
+SUMMARY = "EDFM on vertex positions in the population's PCA space (Blanz & Vetter 1999)"
 
 DEFAULT_FACTOR = 1.5   # 2 crumples the nostrils and lips of some study faces
 MAX_FACTOR = 4.0
@@ -47,3 +51,21 @@ def edfm(vertices, faces=None, *, model: EdfmModel, factor: float = DEFAULT_FACT
         return aligned + (factor - 1.0) * (scores @ comps).astype(np.float64).reshape(-1, 3)
 
     return in_frame(v, mean, exaggerate)
+
+
+_MODELS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def edfm_model(face_set) -> EdfmModel:
+    """The PCA model of ``face_set``'s population (built once per face set)."""
+    model = _MODELS.get(face_set)
+    if model is None:
+        model = _MODELS[face_set] = EdfmModel(face_set.stats)
+    return model
+
+
+def caricaturize(vertices, *, face_set, **params) -> np.ndarray:
+    """The registry's entry point: EDFM of ``vertices`` (n, 3, the face set's
+    topology) with ``face_set``'s population; ``params`` see :data:`PARAMS`."""
+    values = resolve("edfm", PARAMS, params)
+    return edfm(vertices, face_set.faces, model=edfm_model(face_set), **values)

@@ -28,6 +28,7 @@ from generators.faces import REGION_NAMES
 from generators.params import Param
 from generators.proportion import DEFAULT_K, ProportionModel, fit_proportion_model
 
+SUMMARY = "gradient-PCA curvature EDFM + kNN caricature proportions, 10 regional knobs (paper sec. 3)"
 MODEL_VERSION = "5"           # bump when the fitted model changes
 GEO_REGIONS = (*REGION_NAMES, "full")   # eyes, nose, mouth, rest, full face
 MAX_PROPORTION = 3.0
@@ -128,6 +129,14 @@ def geo(vertices, faces=None, *, model: GeoModel, **params) -> np.ndarray:
     from generators.params import resolve
 
     return model.caricaturize(vertices, resolve("geo", PARAMS, params))
+
+
+def caricaturize(vertices, *, face_set, **params) -> np.ndarray:
+    """The registry's entry point: the 10-knob caricature of ``vertices`` (n, 3,
+    the face set's topology) with ``face_set``'s fitted model (missing knobs are 0)."""
+    from generators.params import resolve
+
+    return geo_model(face_set).caricaturize(vertices, resolve("geo", PARAMS, params))
 
 
 _MODELS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()

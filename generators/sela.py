@@ -55,6 +55,8 @@ features, inflated nose, lips and chin):
 """
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -62,6 +64,7 @@ from caristudy_common.errors import BadInput
 from generators import operators as op
 from generators.params import Param
 
+SUMMARY = "gradients scaled by |Gaussian curvature|^gamma, Poisson rebuild (Sela et al. 2015)"
 DEFAULT_GAMMA = 0.3
 MAX_GAMMA = 0.5        # 0.6 folds the built-in faces (thousands of flipped triangles)
 MAX_ABS_BETA = 0.5
@@ -253,3 +256,34 @@ def options(values: dict) -> dict:
     """The keyword arguments of :func:`sela` for resolved parameter values."""
     return {k: values[k] for k in ("gamma", "beta", "smoothing", "clip_percentile",
                                    "curvature_floor", "normalize")}
+
+
+_OPERATORS: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+
+def mean_face_operators(face_set) -> SelaOperators:
+    """Operators on the face set's mean face, shared by every face of its
+    topology (keyed by topology, mean face and fixed vertices, not identity)."""
+    ops = _OPERATORS.get(face_set)
+    if ops is None:
+        mean = face_set.stats.mean
+        border = np.asarray(face_set.border, np.int64)
+        key = ("sela", face_set.topology_key, op.array_key(mean), op.array_key(border))
+        ops = _OPERATORS[face_set] = op.cached(
+            key, lambda: SelaOperators(mean, face_set.faces, border))
+    return ops
+
+
+def caricaturize(vertices, *, face_set, **params) -> np.ndarray:
+    """The registry's entry point: Sela's caricature of ``vertices`` (n, 3, the
+    face set's topology), the face set's mean face as the reference; ``params``
+    see :data:`PARAMS`."""
+    from generators.params import resolve
+
+    values = resolve("sela", PARAMS, params)
+    v = np.asarray(vertices, float)
+    if values["metric"] == "input":     # the paper's form: the input's own operators
+        operators = SelaOperators(v, face_set.faces, face_set.border)
+    else:
+        operators = mean_face_operators(face_set)
+    return sela(v, face_set.faces, reference=face_set.stats.mean, operators=operators, **options(values))

@@ -14,6 +14,7 @@ from caristudy_common.errors import BadInput
 from generators.params import Param, resolve
 
 METHOD = "deep"
+SUMMARY = "StarGAN-v2-style mesh translation face -> caricature (paper sec. 4)"
 TARGETS = ("caricature", "face")
 STYLE_SOURCES = ("dataset", "latent")
 
