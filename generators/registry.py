@@ -122,12 +122,14 @@ class Method:
     def code(self) -> str:
         """SHA-256 of the code behind a row that is not built in (the module's
         package, or the module file): part of the stimulus cache's key, so that
-        a changed plugin is run again.  Empty for built-ins, whose code the
-        build hashes with the whole ``generators`` package."""
+        a changed plugin is run again (read from the files at each call, so
+        an edit shows even in a process that imported the old code).  Empty for
+        built-ins, whose code the build hashes with the whole ``generators`` package."""
         if self.source == "builtin" or (self.source == "variant" and self.target.startswith("generators.")):
             return ""
         self._check()
-        return _load(self)[3]
+        module = _load(self)[3]
+        return "" if module.__name__.startswith("generators.") else _code_digest(module, self)
 
     @property
     def display_label(self) -> str:
@@ -179,7 +181,7 @@ def _split_target(target: str, what: str) -> tuple:
 
 
 def _load(row: Method) -> tuple:
-    """(function, PARAMS, SUMMARY, code digest) of a row, imported once per process."""
+    """(function, PARAMS, SUMMARY, module) of a row, imported once per process."""
     key = row.target
     hit = _LOADED.get(key)
     if hit is not None:
@@ -207,8 +209,7 @@ def _load(row: Method) -> tuple:
         summary = doc.strip().splitlines()[0] if doc.strip() else "(no summary)"
     if not isinstance(summary, str):
         raise BadInput(f"method {row.id}: {module_name}.SUMMARY must be a string")
-    code = "" if module_name.startswith("generators.") else _code_digest(module, row)
-    hit = _LOADED[key] = (fn, tuple(params), summary.strip(), code)
+    hit = _LOADED[key] = (fn, tuple(params), summary.strip(), module)
     return hit
 
 

@@ -12,8 +12,16 @@ Steps (``build_set``):
    caricature is never cropped) and each image gets a *render key* (mesh,
    framing, render settings, render code); images whose key matches are
    reused, the others are rendered by the workers under blinded names;
-4. ``manifest.csv``, the meshes (PLY), ``contact_sheet.png`` (rows
-   identities, columns methods, for the experimenter) and ``build.json``.
+4. ``manifest.csv``, ``methods.json`` (each method's id, label, source and
+   parameters), the meshes (PLY), ``contact_sheet.png`` (rows identities,
+   columns methods, for the experimenter) and ``build.json``.
+
+A method may be a generator (built-in, entry point, a study file's
+``callable`` or ``base`` variant) or an external source: a folder of meshes
+(one per identity, treated as generated meshes from step 3 on: the same
+framing, texture, camera, lighting and cartoonization as the identity's
+other images, and quality flags) or of pre-rendered images (converted to the
+set's size and format, see :mod:`stimuli.external`).
 
 A cell that fails, or whose result trips the quality flags, is kept in the
 manifest (``status`` failed / flagged) and listed in the report.
@@ -37,10 +45,11 @@ import numpy as np
 
 from caristudy_common.errors import BadInput
 from caristudy_common.paths import cache_dir, writable_folder
+from stimuli import external as ext
 from stimuli import manifest as mf
 from stimuli import worker
 from stimuli.config import BuildConfig
-from stimuli.methods import ORIGINAL, resolve_params, takes_seed
+from stimuli.methods import METHODS_FILE, METHODS_FORMAT, ORIGINAL, generator_row, resolve_params, takes_seed
 from stimuli.render import Framing
 
 BUILD_INFO = "build.json"
@@ -99,6 +108,7 @@ class BuildReport:
     workers: int
     face_set: str = "built-in"  # the face set the generators used
     phase_seconds: dict = field(default_factory=dict)  # worker seconds per step, summed over tasks
+    warnings: list = field(default_factory=list)  # e.g. pre-rendered images that cannot match the others
 
     @property
     def failures(self) -> list:
@@ -141,6 +151,7 @@ class BuildReport:
             idents = [c.identity for c in flagged]
             lines.append(f"FLAGGED (quality flags tripped): {method} for {_count(idents)} "
                          f"({_id_range(idents)}); {flagged[0].identity}: {mf.flag_summary(flagged[0].quality)}")
+        lines += [f"WARNING: {w}" for w in self.warnings]
         return lines
 
 
@@ -169,7 +180,9 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     workers = workers or min(os.cpu_count() or 1, DEFAULT_MAX_WORKERS)
     if workers < 1:
         raise BadInput(f"--workers must be at least 1, got {workers}")
-    names, inputs, triangles, sources, looks, face_set_spec, face_set_key = _identities(config)
+    names, inputs, triangles, sources, looks, face_set_spec, face_set_key, stems = _identities(config)
+    # external sources are read (and checked) before anything is generated
+    external, warnings = _external_inputs(config, names, stems, triangles)
     if config.render.eyes and config.render.style == "shaded":
         _check_eye_openings(inputs[0], triangles, config.source)
     versions = code_versions()
@@ -181,14 +194,14 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
         (out / sub).mkdir(exist_ok=True)
 
     color_keys = [_look_key(look) for look in looks]
-    cells = _plan(config, names, inputs, sources, versions, face_set_key)
+    cells = _plan(config, names, inputs, sources, versions, face_set_key, external)
     by_identity: dict = {}
     for c in cells:
         by_identity.setdefault(c.identity, []).append(c)
 
     to_generate = []
     for c in cells:
-        if c.status == mf.FAILED:
+        if c.status == mf.FAILED or _is_images(config, c.method):
             continue
         if c.method == ORIGINAL:
             c.vertices = inputs[c.index]
@@ -197,7 +210,8 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
         if not _reuse_mesh(out, c, previous.get((c.identity, c.method))):
             to_generate.append(c)
 
-    pool = _Pool(workers, worker.init, (triangles, settings, face_set_spec, salt, str(out / mf.IMAGES_DIR)))
+    pool = _Pool(workers, worker.init, (triangles, settings, face_set_spec, salt, str(out / mf.IMAGES_DIR),
+                                        config.method_rows))
     bar = tqdm(total=len(to_generate) + len(cells), desc="stimuli", unit="task", disable=not progress,
                leave=False)
     pending: dict = {}
@@ -212,7 +226,12 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     warming = []
 
     def submit_generation(c):
-        pending[pool.submit(worker.generate, c.method, inputs[c.index], dict(c.params))] = ("gen", c)
+        if c.method in config.externals:   # an external mesh: only its quality flags to compute
+            task = pool.submit(worker.external_mesh, c.method, inputs[c.index],
+                               external[(c.identity, c.method)]["vertices"])
+        else:
+            task = pool.submit(worker.generate, c.method, inputs[c.index], dict(c.params))
+        pending[task] = ("gen", c)
 
     def release_generation(finished=None):
         if finished is not None and warming == [finished.method]:
@@ -235,11 +254,18 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
                 if any(c.awaiting for c in group):
                     continue
                 waiting.discard(ident)
+                for c in group:
+                    if _is_images(config, c.method):
+                        _place_image(out, c, external[(c.identity, c.method)], settings, salt,
+                                     previous.get((c.identity, c.method)))
+                        bar.update(1)
                 usable = [c for c in group if c.status != mf.FAILED and c.vertices is not None]
                 if not usable:
                     continue
                 framing = Framing.of(*(c.vertices for c in usable), yaw=settings.yaw)
                 for c in group:
+                    if _is_images(config, c.method):
+                        continue
                     if c.status == mf.FAILED:
                         bar.update(1)
                         continue
@@ -284,6 +310,7 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
 
     rows = [c.row(versions["code_version"], render_dict) for c in cells]
     mf.write_manifest(out, rows)
+    write_methods(out, config, cells)
     _remove_stale(out, cells)
     if any(c.rendered for c in cells) or not (out / CONTACT_SHEET).is_file() \
             or _contact_sheet_stale(out, previous, cells):
@@ -291,7 +318,8 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     report = BuildReport(out=out, cells=cells, seconds=time.perf_counter() - start,
                          code_version=versions["code_version"], workers=pool.size,
                          face_set="built-in" if face_set_spec is None else json.dumps(face_set_spec),
-                         phase_seconds={k: round(v, 2) for k, v in sorted(phase_seconds.items())})
+                         phase_seconds={k: round(v, 2) for k, v in sorted(phase_seconds.items())},
+                         warnings=warnings)
     _write_info(out, config, report, salt)
     return report
 
@@ -300,7 +328,8 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
 
 def _identities(config: BuildConfig):
     """names, input vertices (n, v, 3), triangles, sources, per-identity looks
-    (albedo and iris, see :func:`_look_key`), face set spec for the workers, face set key."""
+    (albedo and iris, see :func:`_look_key`), face set spec for the workers, face set key,
+    and the face files' stems (None for the built-in faces)."""
     textured = config.render.albedo == "textured"
     if config.faces is None:
         from generators.faces import load_face_model, study_faces
@@ -311,7 +340,7 @@ def _identities(config: BuildConfig):
         spec, key = _population_spec(config, triangles, len(vertices[0]))
         looks = [builtin_look(vertices[i], triangles, ident, _look_seed(config.seed, i), textured=textured)
                  for i, ident in enumerate(identities)]
-        return names, np.asarray(vertices, float), np.asarray(triangles), sources, looks, spec, key
+        return names, np.asarray(vertices, float), np.asarray(triangles), sources, looks, spec, key, None
     from generators.faces import FaceSet
     from generators.faces.meshio import MESH_SUFFIXES, mesh_files
 
@@ -329,7 +358,7 @@ def _identities(config: BuildConfig):
         sources = [f"{scans[f.stem]} registered to the built-in topology" for f in files]
     looks = [_mesh_look(f, fs.n_vertices) for f in files]
     spec, key = _population_spec(config, fs.faces, fs.n_vertices)
-    return names, fs.vertices[:n], np.asarray(fs.faces), sources, looks, spec, key
+    return names, fs.vertices[:n], np.asarray(fs.faces), sources, looks, spec, key, [f.stem for f in files]
 
 
 def _registered(scans: Path) -> Path:
@@ -458,23 +487,104 @@ def _folder_digest(folder) -> str:
     return h.hexdigest()
 
 
-def _plan(config, names, inputs, sources, versions, face_set_key) -> list:
+def _plan(config, names, inputs, sources, versions, face_set_key, external) -> list:
     cells = []
+    table = config.method_rows
+    codes: dict = {}   # a method's code digest, read once per build
     for i, ident in enumerate(names):
         input_sha = hashlib.sha256(np.ascontiguousarray(inputs[i], dtype=np.float64).tobytes()).hexdigest()
         for method in config.all_methods:
             c = Cell(identity=ident, method=method, index=i, source=sources[i])
             if method == ORIGINAL:
                 c.generation_key = _key({"input": input_sha, "method": ORIGINAL})
+            elif method in config.externals:
+                item = external[(ident, method)]
+                c.source = item["source"]
+                c.generation_key = _key({"input": input_sha, "method": method, "source": item["kind"],
+                                         "file": item["sha256"], "register": item["register"],
+                                         "face_set": face_set_key, "code": versions["generators"]})
             else:
-                c.params = resolve_params(method, config.params.get(method, {}))
-                if takes_seed(method) and "seed" not in config.params.get(method, {}):
+                c.params = resolve_params(method, config.params.get(method, {}), table)
+                if takes_seed(method, table) and "seed" not in config.params.get(method, {}):
                     c.seed = config.seed + i
                     c.params["seed"] = c.seed
-                c.generation_key = _key({"input": input_sha, "method": method, "params": c.params,
-                                         "face_set": face_set_key, "code": versions["generators"]})
+                payload = {"input": input_sha, "method": method, "params": c.params,
+                           "face_set": face_set_key, "code": versions["generators"]}
+                row = generator_row(method, table)
+                if row.source != "builtin":
+                    # a method from outside the package: its own code enters the key
+                    try:
+                        if method not in codes:
+                            codes[method] = row.code
+                        payload.update(source=row.source, base=row.base, target=row.target,
+                                       method_code=codes[method])
+                    except BadInput as exc:   # e.g. an entry point that no longer imports
+                        c.status, c.error, c.error_kind = mf.FAILED, str(exc), "bad_input"
+                c.generation_key = _key(payload)
             cells.append(c)
     return cells
+
+
+def _is_images(config: BuildConfig, method: str) -> bool:
+    return method in config.externals and config.externals[method].kind == "images"
+
+
+def _external_inputs(config: BuildConfig, names, stems, triangles) -> tuple:
+    """What the external methods of ``config`` hold per identity, read and checked.
+
+    Returns
+    -------
+    ({(identity, method): {"kind", "path", "sha256", "source", "register",
+    "vertices" (meshes) or "image" (images)}}, warnings)
+
+    Raises
+    ------
+    BadInput naming the file expected for an identity that has none, an
+    unreadable file, or a mesh in another topology without ``register = true``.
+    """
+    out, warnings = {}, []
+    for method, source in config.externals.items():
+        files = ext.identity_files(method, source.kind, source.path, names, stems)
+        registered = None
+        if source.kind == "meshes" and source.register:
+            if not _builtin_topology(triangles, int(np.asarray(triangles).max()) + 1):
+                raise BadInput(f"[method.{method}] register = true registers to the built-in topology, "
+                               "but this build's faces have another one")
+            registered = _registered(source.path)
+        notes = {}
+        for ident, path in files.items():
+            item = {"kind": source.kind, "path": str(path), "sha256": mf.sha256_file(path),
+                    "register": source.register}
+            if source.kind == "meshes":
+                if registered is not None:
+                    item["vertices"] = ext.read_mesh_in_topology(registered / f"{path.stem}.ply", triangles,
+                                                                 method)
+                    item["source"] = f"external mesh {path} registered to the built-in topology"
+                else:
+                    item["vertices"] = ext.read_mesh_in_topology(path, triangles, method)
+                    item["source"] = f"external mesh {path}"
+            else:
+                item["image"], found = ext.convert_image(path, config.render.size, config.render.background)
+                item["source"] = f"pre-rendered image {path}"
+                if found:
+                    notes[path.name] = found
+            out[(ident, method)] = item
+        if source.kind == "images":
+            warnings.append(f"{method}: pre-rendered images from {source.path}: their camera, lighting, "
+                            "framing and cartoonization are their own, not the build's")
+            warnings += [f"{method}: {name}: {'; '.join(found)}" for name, found in notes.items()]
+    return out, warnings
+
+
+def _place_image(out: Path, c: Cell, item: dict, settings, salt: str, prev) -> None:
+    """A pre-rendered image's cell: the converted image under a blinded name (kept when unchanged)."""
+    c.render_key = _key({"image": item["sha256"], "size": settings.size,
+                         "background": list(settings.background), "code": ext.code_digest()})
+    if _reuse_image(out, c, prev):
+        return
+    c.rendered = True
+    saved = worker.save_image(item["image"], c.identity, c.method, salt, out / mf.IMAGES_DIR)
+    c.image_id, c.file, c.image_sha256 = saved["image_id"], saved["file"], saved["image_sha256"]
 
 
 # -- reuse ----------------------------------------------------------------------
@@ -578,6 +688,42 @@ def _contact_sheet_stale(out: Path, previous: dict, cells) -> bool:
     return before != now
 
 
+def method_entries(config: BuildConfig, cells) -> list:
+    """The ``methods.json`` entries of a build, in its method order (see
+    docs/own_study_interfaces.md): id, label, source, base / callable / path, params."""
+    entries = []
+    for method in config.methods:
+        if method in config.externals:
+            entries.append(config.externals[method].describe())
+            continue
+        row = generator_row(method, config.method_rows)
+        entry = row.describe()
+        first = next((c for c in cells if c.method == method), None)
+        params = dict(first.params) if first is not None else {}
+        if first is not None and first.seed is not None:
+            params.pop("seed", None)
+            entry["seed"] = "the build's seed + the identity's index"
+        entry["params"] = params
+        try:
+            entry["summary"] = row.summary
+            if row.code:
+                entry["code_sha256"] = row.code
+        except BadInput as exc:   # e.g. deep without its model: the cells say it failed
+            entry["error"] = str(exc)
+        entries.append(entry)
+    return entries
+
+
+def write_methods(out: Path, config: BuildConfig, cells) -> Path:
+    """Write ``methods.json`` beside the manifest (atomically)."""
+    path = out / METHODS_FILE
+    tmp = out / f".{METHODS_FILE}.tmp"
+    tmp.write_text(json.dumps({"format": METHODS_FORMAT, "methods": method_entries(config, cells)},
+                              indent=1, default=str))
+    os.replace(tmp, path)
+    return path
+
+
 def _write_info(out: Path, config: BuildConfig, report: BuildReport, salt: str) -> None:
     info = {
         "code_version": report.code_version,
@@ -594,6 +740,7 @@ def _write_info(out: Path, config: BuildConfig, report: BuildReport, salt: str) 
                       "kind": c.error_kind} for c in report.failures],
         "flagged": [{"identity": c.identity, "method": c.method, "quality": c.quality}
                     for c in report.flagged],
+        "warnings": report.warnings,
         # the secret behind the blinded file names: keep this file away from participants
         "blinding_salt": salt,
     }

@@ -28,16 +28,42 @@ contrast = 0.8             # strength of the tone curve on the shaded face
 [build.params.sela]        # per-method parameters, passed to generators.caricaturize
 gamma = 0.3
 ```
+
+A study's own methods are rows of the top-level ``[method.<id>]`` tables
+(ids ``[a-z][a-z0-9_]{0,31}``, not the paper's five nor ``original``), each
+with exactly one of:
+
+```toml
+[method.scale2]
+callable = "caristudy_scale2.method:caricaturize"   # a function with the built-ins' signature
+label = "Scale x2"                                  # display name (default: the id)
+
+[method.geo_soft]
+base = "geo"               # a variant: another method's function with its own [build.params.geo_soft]
+
+[method.blender]
+meshes = "blender_out"     # one mesh per identity, named by identity (id01.obj, ...)
+register = true            # meshes of any topology: registered to the built-in one first
+
+[method.photos]
+images = "renders"         # pre-rendered images, one per identity (id01.png, ...)
+```
+
+An installed entry point (group ``caristudy.methods``) needs no table; a
+table with only ``label`` gives it a display name.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import generators
+
+from caristudy_common.contract import MAX_STUDY_METHODS, RESERVED_METHOD_IDS, check_id
 from caristudy_common.errors import BadInput
 from caristudy_common.tomlfile import check_keys, read_toml, typed_value
 from stimuli.cartoon import Cartoon
-from stimuli.methods import CONTRACT_METHODS, ORIGINAL
+from stimuli.methods import CONTRACT_METHODS, EXTERNAL_SOURCES, ORIGINAL, External
 from stimuli.render import RenderSettings
 
 DEFAULT_IDENTITIES = 12
@@ -47,6 +73,8 @@ BUILD_KEYS = {"identities", "seed", "faces", "population", "caricatures", "metho
               "supersample", "background", "skin", "cartoon", "params", "style", "albedo", "eyes",
               "register"}
 CARTOON_KEYS = {"blur", "contrast"}
+METHOD_KEYS = {"callable", "base", "meshes", "images", "label", "register"}
+METHOD_KINDS = ("callable", "base", *EXTERNAL_SOURCES)
 
 
 @dataclass(frozen=True)
@@ -60,6 +88,10 @@ class BuildConfig:
         topology first, so every method applies (``caristudy faces register``)
     methods : tuple of method ids (without ``original``, which is always built)
     params : {method: {name: value}} given per method
+    method_rows : {id: generators.Method} of the study file's own generator
+        methods (``[method.<id>]`` with ``callable`` or ``base``, or an entry
+        point's label); the built-ins and entry points need none
+    externals : {id: External} of the study file's ``meshes`` / ``images`` methods
     render : RenderSettings
     source : where the settings came from (for messages)
     """
@@ -72,6 +104,8 @@ class BuildConfig:
     register: bool = False
     methods: tuple = DEFAULT_METHODS
     params: dict = field(default_factory=dict)
+    method_rows: dict = field(default_factory=dict)
+    externals: dict = field(default_factory=dict)
     render: RenderSettings = field(default_factory=RenderSettings)
     source: str = "defaults"
 
@@ -98,14 +132,78 @@ def load_config(path=None, *, size=None, identities=None, methods=None) -> Build
         raise BadInput(f"{where}: [build] must be a table")
     return config_from_dict(build, base=base, where=f"{where} [build]",
                             study_methods=data.get("methods"), size=size,
-                            identities=identities, methods=methods)
+                            identities=identities, methods=methods,
+                            method_tables=data.get("method"), study_where=where)
+
+
+def method_tables(tables, *, base=".", where="study file") -> tuple:
+    """The study file's ``[method.<id>]`` tables, checked.
+
+    Returns
+    -------
+    (rows, externals): ``{id: generators.Method}`` of the generator methods
+    (callable, base, or an entry point's label) and ``{id: External}``.
+
+    Raises
+    ------
+    BadInput naming ``[method.<id>]`` and the key: an unknown key, not exactly
+    one of callable / base / meshes / images, a bad or reserved id, an
+    unimportable callable, an unknown base, a missing folder.
+    """
+    if tables is None:
+        return {}, {}
+    if not isinstance(tables, dict) or not all(isinstance(t, dict) for t in tables.values()):
+        raise BadInput(f"{where}: method must hold one table per method, e.g. [method.scale2]")
+    base = Path(base)
+    specs, externals = {}, {}
+    for mid, table in tables.items():
+        here = f"{where} [method.{mid}]"
+        try:
+            check_id(mid, "method id")
+        except ValueError as exc:
+            raise BadInput(f"{here}: {exc}") from None
+        if mid in RESERVED_METHOD_IDS or mid in generators.METHODS:
+            raise BadInput(f"{here}: {mid!r} is a built-in method id (reserved: "
+                           f"{', '.join(sorted(RESERVED_METHOD_IDS))}); give your method another id")
+        check_keys(table, METHOD_KEYS, here)
+        kinds = [k for k in METHOD_KINDS if k in table]
+        if len(kinds) > 1:
+            raise BadInput(f"{here}: give exactly one of callable, base, meshes or images, "
+                           f"not {' and '.join(kinds)}")
+        label = typed_value(table, "label", str, here, "")
+        if "label" in table and not label.strip():
+            raise BadInput(f"{here}: label must not be empty")
+        register = typed_value(table, "register", bool, here, False)
+        if "register" in table and kinds != ["meshes"]:
+            raise BadInput(f"{here}: register applies to meshes = \"DIR\" only")
+        if kinds and kinds[0] in EXTERNAL_SOURCES:
+            kind = kinds[0]
+            value = typed_value(table, kind, str, here, None)
+            p = Path(value).expanduser()
+            p = p if p.is_absolute() else base / p
+            if not p.is_dir():
+                raise BadInput(f"{here}: {kind} = {value!r}: no such folder ({p})")
+            externals[mid] = External(mid, kind, p.resolve(), register, label)
+            continue
+        spec = {"label": label}
+        for key in ("callable", "base"):
+            if key in table:
+                spec[key] = typed_value(table, key, str, here, None)
+        if spec.get("base") in tables and tables[spec["base"]].keys() & set(EXTERNAL_SOURCES):
+            raise BadInput(f"{here}: base = {spec['base']!r} is a method of external "
+                           f"{'meshes' if 'meshes' in tables[spec['base']] else 'images'}, not a generator")
+        specs[mid] = spec
+    rows = generators.study_methods(specs, where=where) if specs else {}
+    return rows, externals
 
 
 def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=None, size=None,
-                     identities=None, methods=None) -> BuildConfig:
-    """Build a :class:`BuildConfig` from a parsed ``[build]`` table (see :func:`load_config`)."""
+                     identities=None, methods=None, method_tables=None, study_where=None) -> BuildConfig:
+    """Build a :class:`BuildConfig` from a parsed ``[build]`` table (see :func:`load_config`);
+    ``method_tables`` is the study file's top-level ``method`` table."""
     check_keys(build, BUILD_KEYS, where)
     base = Path(base)
+    rows, externals = _method_tables(method_tables, base=base, where=study_where or where)
 
     def folder(key):
         value = typed_value(build, key, str, where, None)
@@ -128,11 +226,17 @@ def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=No
     if isinstance(methods, str) or not isinstance(methods, (list, tuple)) \
             or not all(isinstance(m, str) for m in methods):
         raise BadInput(f"{where}: methods must be a list of method ids, got {methods!r}")
-    known = CONTRACT_METHODS
-    bad = [m for m in methods if m != ORIGINAL and m not in known]
-    if bad:
-        raise BadInput(f"{where}: unknown method {bad[0]!r} (methods are {', '.join(known)})")
+    for m in methods:
+        if m == ORIGINAL or m in externals:
+            continue
+        try:
+            generators.lookup(m, rows)
+        except BadInput as exc:
+            raise BadInput(f"{where}: methods: {exc}") from None
     methods = tuple(dict.fromkeys(m for m in methods if m != ORIGINAL))
+    if len(methods) > MAX_STUDY_METHODS:
+        raise BadInput(f"{where}: methods lists {len(methods)} methods; a set has at most "
+                       f"{MAX_STUDY_METHODS} (besides original)")
 
     params = build.get("params", {})
     if not isinstance(params, dict) or not all(isinstance(v, dict) for v in params.values()):
@@ -141,6 +245,10 @@ def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=No
     if stray:
         raise BadInput(f"{where}: [build.params.{stray[0]}] names a method that is not built "
                        f"(methods: {', '.join(methods) or 'none'})")
+    fixed = [m for m in params if m in externals and params[m]]
+    if fixed:
+        raise BadInput(f"{where}: [build.params.{fixed[0]}]: method {fixed[0]!r} takes its "
+                       f"{externals[fixed[0]].kind} from a folder and has no parameters")
 
     cartoon_table = build.get("cartoon", {})
     if cartoon_table is False:
@@ -170,4 +278,9 @@ def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=No
     return BuildConfig(identities=n, seed=typed_value(build, "seed", int, where, 0), faces=faces,
                        population=folder("population"), caricatures=folder("caricatures"),
                        register=register, methods=methods, params={m: dict(v) for m, v in params.items()},
+                       method_rows={m: rows[m] for m in methods if m in rows},
+                       externals={m: externals[m] for m in methods if m in externals},
                        render=render, source=where)
+
+
+_method_tables = method_tables

@@ -15,10 +15,10 @@ import os
 import re
 from pathlib import Path
 
-from caristudy_common.contract import MANIFEST_COLUMNS
+from caristudy_common.contract import ID_RE, MANIFEST_COLUMNS
 from caristudy_common.contract import MANIFEST_FILE as MANIFEST
 from caristudy_common.errors import BadInput
-from stimuli.methods import ALL_METHODS, ORIGINAL
+from stimuli.methods import ALL_METHODS, METHODS_FILE, ORIGINAL, label_of
 
 COLUMNS = (*MANIFEST_COLUMNS, "params", "seed", "status", "quality",
            "mesh_file", "mesh_sha256", "image_sha256", "code_version", "render_settings",
@@ -90,6 +90,31 @@ def read_manifest(folder) -> list:
         return list(reader)
 
 
+def read_methods(folder) -> list:
+    """The entries of ``folder/methods.json`` (id, label, source, ...), in the set's order.
+
+    A set built before ``methods.json`` existed is read as the built-ins of its
+    manifest with their paper labels (source ``builtin``).
+
+    Raises BadInput when the file is there but unreadable or ill-formed.
+    """
+    folder = Path(folder)
+    path = folder / METHODS_FILE
+    if not path.is_file():
+        seen = list(dict.fromkeys(r.get("method", "") for r in read_manifest(folder)))
+        return [{"id": m, "label": label_of(m), "source": "builtin", "base": m, "params": {}}
+                for m in ALL_METHODS if m in seen and m != ORIGINAL]
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise BadInput(f"{path}: not readable JSON ({exc})") from None
+    entries = data.get("methods") if isinstance(data, dict) else None
+    if not isinstance(entries, list) or not all(isinstance(e, dict) and isinstance(e.get("id"), str)
+                                                and ID_RE.match(e["id"]) for e in entries):
+        raise BadInput(f"{path}: 'methods' must be a list of entries with an id matching {ID_RE.pattern}")
+    return entries
+
+
 def check_set(folder, *, methods=None, strict: bool = False) -> dict:
     """Verify a stimulus set.
 
@@ -110,13 +135,20 @@ def check_set(folder, *, methods=None, strict: bool = False) -> dict:
     """
     folder = Path(folder)
     rows = read_manifest(folder)
+    listed = [e["id"] for e in read_methods(folder)]
+    known = (ORIGINAL, *listed) if (folder / METHODS_FILE).is_file() else ALL_METHODS
+    # a method id made of hex digits only (e.g. "fab") may turn up in a blinded
+    # hex name by chance, which reveals nothing: the blinded names are checked
+    # to be hex instead
+    telling = [m for m in dict.fromkeys((*ALL_METHODS, *listed)) if not re.fullmatch(r"[0-9a-f]+", m)]
     problems, warnings = [], []
     seen_ids, cells = set(), {}
     for line, row in enumerate(rows, start=2):
         where = f"{MANIFEST} line {line}"
         ident, method, status = row.get("identity", ""), row.get("method", ""), row.get("status", "")
-        if method not in ALL_METHODS:
-            problems.append(f"{where}: unknown method {method!r}")
+        if method not in known:
+            problems.append(f"{where}: unknown method {method!r}"
+                            + (f" (not in {METHODS_FILE})" if (folder / METHODS_FILE).is_file() else ""))
             continue
         if (ident, method) in cells:
             problems.append(f"{where}: a second row for {ident} / {method}")
@@ -137,9 +169,11 @@ def check_set(folder, *, methods=None, strict: bool = False) -> dict:
             problems.append(f"{where}: duplicate image_id {image_id!r}")
         seen_ids.add(image_id)
         for name in (image_id, Path(file).name, Path(row.get("mesh_file", "")).name):
-            leaked = [m for m in ALL_METHODS if m in name.lower()]
+            leaked = [m for m in telling if m in name.lower()]
             if leaked:
                 problems.append(f"{where}: {name!r} reveals the method {leaked[0]!r}")
+        if image_id and not BLINDED_ID.match(image_id):
+            problems.append(f"{where}: image_id {image_id!r} is not a blinded id (12 hex digits)")
         for key, sha_key in (("file", "image_sha256"), ("mesh_file", "mesh_sha256")):
             rel = row.get(key, "")
             if not rel:
@@ -152,7 +186,7 @@ def check_set(folder, *, methods=None, strict: bool = False) -> dict:
             elif row.get(sha_key) and sha256_file(path) != row[sha_key]:
                 problems.append(f"{where}: {rel} does not match its recorded {sha_key}")
     identities = sorted({i for i, _ in cells})
-    wanted = tuple(methods) if methods else tuple(m for m in ALL_METHODS if any(k[1] == m for k in cells))
+    wanted = tuple(methods) if methods else tuple(m for m in known if any(k[1] == m for k in cells))
     wanted = (ORIGINAL,) + tuple(m for m in wanted if m != ORIGINAL)
     for ident in identities:
         for m in wanted:

@@ -23,11 +23,15 @@ _STATE: dict = {}
 PNG_COMPRESS_LEVEL = 3  # zlib level: level 6 (PIL's default) doubles the encoding time for ~5 % smaller files
 
 
-def init(faces, settings, face_set_spec, salt: str, images_dir: str):
-    """Set what every task of a build shares (the worker pool's initializer)."""
+def init(faces, settings, face_set_spec, salt: str, images_dir: str, method_rows=None):
+    """Set what every task of a build shares (the worker pool's initializer).
+
+    ``method_rows`` : {id: generators.Method} of the study file's own methods
+    (plugins and variants); built-ins and entry points need none.
+    """
     close()
     _STATE.update(faces=np.asarray(faces), settings=settings, face_set_spec=face_set_spec,
-                  salt=salt, images_dir=Path(images_dir))
+                  salt=salt, images_dir=Path(images_dir), method_rows=dict(method_rows or {}))
 
 
 def close():
@@ -62,7 +66,8 @@ def generate(method: str, vertices, params: dict) -> dict:
 
         start = _clock()
         face_set = _face_set()
-        result = np.asarray(generators.caricaturize(method, np.asarray(vertices), face_set=face_set,
+        row = generators.lookup(method, _STATE.get("method_rows"))
+        result = np.asarray(generators.caricaturize(row, np.asarray(vertices), face_set=face_set,
                                                     **params), dtype=np.float64)
         if result.shape != np.shape(vertices) or not np.isfinite(result).all():
             return {"vertices": None, "quality": {}, "error_kind": "error",
@@ -73,7 +78,7 @@ def generate(method: str, vertices, params: dict) -> dict:
         keeps = getattr(generators, "keeps_fixed_vertices", None)
         extra = {}
         if keeps is not None:  # params are resolved already (stimuli.methods.resolve_params)
-            extra["expect_fixed"] = bool(keeps(method, {k: v for k, v in params.items() if k != "preset"}))
+            extra["expect_fixed"] = bool(keeps(row, {k: v for k, v in params.items() if k != "preset"}))
         generated = _clock()
         quality = generators.quality_flags(np.asarray(vertices), result, face_set=face_set, **extra)
         seconds = _phases(("generate", start, generated), ("quality", generated, _clock()))
@@ -82,6 +87,24 @@ def generate(method: str, vertices, params: dict) -> dict:
     except BadInput as exc:
         return {"vertices": None, "quality": {}, "error": str(exc), "error_kind": "bad_input"}
     except Exception as exc:  # any generator failure is reported per cell, never fatal to the build
+        last = traceback.extract_tb(exc.__traceback__)[-1]
+        return {"vertices": None, "quality": {}, "error_kind": "error",
+                "error": f"{type(exc).__name__}: {exc} (at {Path(last.filename).name}:{last.lineno})"}
+
+
+def external_mesh(method: str, original, vertices) -> dict:
+    """The quality flags of an external mesh (``[method.<id>] meshes``) against
+    its identity's original, in the shape :func:`generate` returns; never raises."""
+    try:
+        import generators
+
+        start = _clock()
+        quality = generators.quality_flags(np.asarray(original), np.asarray(vertices), face_set=_face_set())
+        return {"vertices": np.asarray(vertices, np.float64), "quality": jsonable(quality), "error": None,
+                "error_kind": None, "seconds": _phases(("quality", start, _clock()))}
+    except BadInput as exc:
+        return {"vertices": None, "quality": {}, "error": str(exc), "error_kind": "bad_input"}
+    except Exception as exc:  # reported per cell like a generator's failure
         last = traceback.extract_tb(exc.__traceback__)[-1]
         return {"vertices": None, "quality": {}, "error_kind": "error",
                 "error": f"{type(exc).__name__}: {exc} (at {Path(last.filename).name}:{last.lineno})"}
@@ -98,8 +121,6 @@ def render(identity: str, method: str, vertices, framing, look=None) -> dict:
     of the image, its identity and method, so that it reveals nothing without
     the set's secret salt and changes whenever the picture does.
     """
-    from PIL import Image
-
     from stimuli.render import Renderer
 
     if "renderer" not in _STATE:
@@ -118,18 +139,29 @@ def render(identity: str, method: str, vertices, framing, look=None) -> dict:
                                           texture=look.get("texture"), uv=look.get("uv"),
                                           iris=look.get("iris"))
     rendered = _clock()
+    out = save_image(image, identity, method, _STATE["salt"], _STATE["images_dir"])
+    out["seconds"] = _phases(("render", start, rendered), ("encode", rendered, _clock()))
+    return out
+
+
+def save_image(image, identity: str, method: str, salt: str, folder: Path) -> dict:
+    """Write ``image`` (h, w, 3) uint8 as PNG under its blinded name in ``folder``.
+
+    Returns ``{"image_id", "file", "image_sha256"}`` (``file`` relative to the set).
+    """
+    from PIL import Image
+
     buf = io.BytesIO()
     Image.fromarray(image).save(buf, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
     data = buf.getvalue()
     sha = hashlib.sha256(data).hexdigest()
-    image_id = blinded_id(_STATE["salt"], identity, method, sha)
-    folder = _STATE["images_dir"]
+    image_id = blinded_id(salt, identity, method, sha)
+    folder = Path(folder)
     path = folder / f"{image_id}.png"
     tmp = folder / f".{image_id}.{os.getpid()}.tmp"
     tmp.write_bytes(data)
     os.replace(tmp, path)
-    return {"image_id": image_id, "file": f"{folder.name}/{path.name}", "image_sha256": sha,
-            "seconds": _phases(("render", start, rendered), ("encode", rendered, _clock()))}
+    return {"image_id": image_id, "file": f"{folder.name}/{path.name}", "image_sha256": sha}
 
 
 def _clock():

@@ -291,14 +291,15 @@ class Studio:
     # -- caricatures -----------------------------------------------------------
 
     def methods(self) -> list:
-        """What the page needs to build its knobs, one dict per method."""
-        from generators.registry import describe
-
+        """What the page needs to build its knobs, one dict per method: the
+        built-ins, then the installed entry points (group ``caristudy.methods``)."""
         out = []
-        for m in generators.METHODS:
-            entry = {"id": m, "summary": describe(m), "study": m in generators.STUDY_METHODS,
+        for m, row in generators.available_methods().items():
+            entry = {"id": m, "summary": "", "study": m in generators.STUDY_METHODS,
+                     "label": row.display_label, "source": row.source,
                      "presets": {}, "params": [], "error": None}
             try:
+                entry["summary"] = row.summary
                 entry["params"] = [_param_dict(p) for p in generators.method_params(m)]
                 entry["presets"] = {p: generators.preset_values(m, p) for p in generators.method_presets(m)}
             except BadInput as exc:
@@ -364,8 +365,7 @@ class Studio:
         if method == ORIGINAL:
             vertices, _ = self.original(ref)
             return Result(vertices, {}, {}, 0.0)
-        if method not in generators.METHODS:
-            raise BadInput(f"unknown method {method!r}; methods are {', '.join(generators.METHODS)}")
+        generators.lookup(method)   # BadInput naming the known methods for an unknown one
         given, values, auto = self.given_params(ref, method, params)
         key = (ref.key, method, _canonical(values))
         hit = self._results.get(key)

@@ -472,7 +472,11 @@ class Studio {
     const ids = [...STUDY_METHODS_ORDER.filter((m) => this.methods[m]),
       ...Object.keys(this.methods).filter((m) => !STUDY_METHODS_ORDER.includes(m))];
     select.replaceChildren(...ids.map((m) => {
-      const o = new Option(this.methods[m].study ? m : `${m} (not a study method)`, m);
+      const info = this.methods[m];
+      const note = info.study ? '' : (info.source && info.source !== 'builtin'
+        ? ` (${info.source === 'entry_point' ? 'installed' : info.source}: ${info.label || m})`
+        : ' (not a paper method)');
+      const o = new Option(`${m}${note}`, m);
       return o;
     }));
     const box = $('#save-methods');

@@ -1,0 +1,1 @@
+"""Example caricature method ``scale2`` for caricature-study (see method.py)."""
