@@ -329,3 +329,33 @@ def test_meshes_of_another_topology_need_register(tmp_path):
     with pytest.raises(BadInput, match=r"id01\.obj: 162 vertices and 320 triangles, not the face set's topology"
                                        r".*set register = true in \[method.x\]"):
         build_set(load_config(path), tmp_path / "set", workers=1, progress=False)
+
+
+def test_external_meshes_of_another_topology_are_registered(tmp_path):
+    """`register = true`: scans of the identities (remeshed, in millimetres) are
+    registered to the built-in topology and rendered in the identity's framing."""
+    pytest.importorskip("mediapipe", reason="registration places landmarks with MediaPipe")
+    import trimesh
+
+    from generators import registration as reg
+    from generators.faces import default_face_set, study_faces
+
+    names, vertices, _ = study_faces(n=1)
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    sv, sf = reg.synthetic_scan(np.asarray(vertices[0]), default_face_set().faces, target_vertices=8000)
+    trimesh.Trimesh(sv, sf, process=False).export(scans / "id01.obj")
+    path = tmp_path / "study.toml"
+    path.write_text('methods = ["edfm", "scan"]\n[method.scan]\nmeshes = "scans"\nregister = true\n'
+                    '[build]\nidentities = 1\nsize = 64\n')
+    report = build_set(load_config(path), tmp_path / "set", workers=1, progress=False)
+    assert not report.failures, report.summary()
+    cell = {r["method"]: r for r in read_manifest(tmp_path / "set")}
+    assert cell["scan"]["source"] == f"external mesh {scans / 'id01.obj'} registered to the built-in topology"
+    assert cell["scan"]["framing"] == cell["original"]["framing"]
+    registered = read_mesh_vertices(tmp_path / "set", cell["scan"])
+    original = read_mesh_vertices(tmp_path / "set", cell["original"])
+    extent = np.ptp(original, axis=0).max()
+    # the scan is the original face remeshed (its forehead top cut): registered back, its
+    # vertices lie near the original's (median measured 0.35 % of the extent; bound 2 %)
+    assert np.median(np.linalg.norm(registered - original, axis=1)) < 0.02 * extent
