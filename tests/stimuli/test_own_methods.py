@@ -221,11 +221,7 @@ def test_external_meshes_share_the_texture_framing_and_look(built, lab):
     # picture, pixel for pixel (texture, framing, camera, lighting, cartoonization)
     assert cell[("id01", "blender")]["image_sha256"] == cell[("id01", "original")]["image_sha256"]
     assert cell[("id02", "blender")]["image_sha256"] == cell[("id02", "edfm")]["image_sha256"]
-    # and the picture is the textured face, not a flat colour
-    with Image.open(built["out"] / cell[("id01", "blender")]["file"]) as im:
-        face = np.asarray(im.convert("RGB")).reshape(-1, 3)
-    skin = face[(np.abs(face.astype(int) - BACKGROUND).max(axis=1) > 10)]
-    assert len(np.unique(skin, axis=0)) > 200   # measured ~2,000 colours at 96 px
+    # (the originals are textured: albedo = "textured" is the default, tests/stimuli/test_textures.py)
 
 
 def test_pre_rendered_images_are_converted_and_warned_about(built, lab):
@@ -359,3 +355,15 @@ def test_external_meshes_of_another_topology_are_registered(tmp_path):
     # the scan is the original face remeshed (its forehead top cut): registered back, its
     # vertices lie near the original's (median measured 0.35 % of the extent; bound 2 %)
     assert np.median(np.linalg.norm(registered - original, axis=1)) < 0.02 * extent
+
+
+def test_the_commands_take_own_methods(built, tmp_path):
+    from tests.helpers import run_cli
+
+    checked = run_cli("stimuli", "check", built["out"])
+    assert checked.returncode == 0, checked.stdout + checked.stderr
+    assert json.loads(checked.stdout.splitlines()[-1])["methods"] == ["original", *METHODS]
+    bad = study(tmp_path, 'methods = ["edfm", "x"]\n[method.x]\ncallable = "no_such_pkg_zz.m:f"')
+    refused = run_cli("stimuli", "build", "--config", bad, "--out", tmp_path / "set")
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1 and "[method.x] callable" in refused.stderr
