@@ -21,7 +21,9 @@ def stimuli():
 @click.option("--size", type=int, default=None, help="Image size in px (default 768, or [build].size).")
 @click.option("--identities", type=int, default=None, help="Number of identities (default 12).")
 @click.option("--methods", default=None,
-              help="Comma-separated method ids (default edfm,sela,geo1,geo2,deep; original is always built).")
+              help="Comma-separated method ids (default edfm,sela,geo1,geo2,deep; original is always built): "
+                   "built-ins, installed methods (`caristudy generate --list`) and the --config file's "
+                   "[method.<id>] tables.")
 @click.option("--workers", type=int, default=None, help="Worker processes (default: the CPU count, at most 4).")
 @click.option("--strict", is_flag=True,
               help="Exit non-zero when a method failed or a result tripped the quality flags.")
@@ -30,7 +32,9 @@ def build(config_path, out, size, identities, methods, workers, strict, quiet):
     """Generate, render and blind N identities x methods (+ originals).
 
     Writes OUT/images/<id>.png (blinded names), OUT/meshes/<id>.ply,
-    OUT/manifest.csv, OUT/contact_sheet.png and OUT/build.json.  A rebuild
+    OUT/manifest.csv, OUT/methods.json, OUT/contact_sheet.png and OUT/build.json.
+    A study's own methods come from its [method.<id>] tables (callable, base,
+    meshes, images; docs/stimuli.md) and installed entry points.  A rebuild
     only redoes what changed.  Methods that could not be produced are listed
     at the end and marked `failed` in the manifest.
     """
