@@ -12,8 +12,9 @@ pairs:
   ICPR 2020, "Active Sampling for Pairwise Comparisons via Approximate Message
   Passing and Information Gain Maximization", code at gfxdisp/asap).  A
   Gaussian posterior per identity over the methods' scores is computed from
-  every stored answer by expectation propagation on the TrueSkill factor graph
-  (:func:`posterior`); each candidate pair's expected information gain is the
+  every stored answer by expectation propagation on TrueSkill's model (a full
+  covariance per identity where asap keeps one variance per score, see
+  :func:`ep_solve`); each candidate pair's expected information gain is the
   expected KL divergence between the posterior after its answer and the
   current one (:func:`expected_information_gain`); a batch of pairs for many
   participants at once is made of maximum-gain spanning trees, one per identity
@@ -181,17 +182,23 @@ def random_design(identities, methods, n: int, participant, seed: int = 0) -> li
 
 @dataclass(frozen=True)
 class Posterior:
-    """Gaussian marginals of every (identity, method) score, in TrueSkill units.
+    """Gaussian posterior of every identity's method scores, in TrueSkill units.
 
-    ``mean[i, m]`` and ``var[i, m]`` for ``identities[i]`` and ``methods[m]``;
-    ``n_answers`` the answers they come from; ``iterations`` the EP sweeps run.
+    ``mean[i, m]`` and ``cov[i, m, n]`` for ``identities[i]`` and ``methods[m]``
+    (identities are independent: one ``k x k`` covariance each); ``var`` its
+    diagonal; ``n_answers`` the answers it comes from; ``iterations`` the EP
+    sweeps run.
     """
     identities: tuple[str, ...]
     methods: tuple[str, ...]
     mean: np.ndarray
-    var: np.ndarray
+    cov: np.ndarray
     n_answers: int
     iterations: int
+
+    @property
+    def var(self) -> np.ndarray:
+        return np.diagonal(self.cov, axis1=1, axis2=2)
 
     def jod(self) -> np.ndarray:
         """Posterior means in JOD (1 JOD = 75 % preference), centred per identity."""
@@ -246,70 +253,95 @@ def _psi_lambda(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return psi, np.clip(lam, 0.0, 1.0 - 1e-12)
 
 
-def ep_solve(games: np.ndarray, n_players: int, prior_var: float = PRIOR_VAR,
-             tol: float = _EP_TOL, max_iter: int = _EP_MAX_ITER) -> tuple[np.ndarray, np.ndarray, int]:
-    """Expectation propagation on the TrueSkill factor graph: marginal means and variances.
+def _assemble(n_id, k, prior_var, onehot, UU, U, weight_tau, weight_nu):
+    """The posterior (means, covariances) of every identity from the sites' weights.
+    ``onehot`` (games x identities) says whose game each is; ``UU`` the games' u u'."""
+    lam = (onehot.T @ (weight_tau[:, None] * UU)).reshape(n_id, k, k) + np.eye(k) / prior_var
+    eta = onehot.T @ (weight_nu[:, None] * U)
+    cov = np.linalg.inv(lam)
+    return np.einsum("ijk,ik->ij", cov, eta), cov
 
-    Follows the message schedule of Rasmussen & Candela's TrueSkill demo as
-    gfxdisp/asap uses it (``ts_solve_fast.m``, ``TrueSkillSolver.solve``): skills
-    ``s ~ N(0, prior_var)``, game ``g`` won by ``w`` over ``l`` has the
-    performance difference ``t = s_w - s_l + N(0, 1)`` truncated to ``t > 0``;
-    all games' messages are updated in parallel each sweep.  Unlike asap (a
-    fixed 4-6 sweeps) this sweeps until the largest change of a mean and of a
-    relative variance is below ``tol``.
+
+def ep_solve(games: np.ndarray, n_identities: int, k: int, prior_var: float = PRIOR_VAR,
+             tol: float = _EP_TOL, max_iter: int = _EP_MAX_ITER):
+    """Expectation propagation for the scores of every identity: means, covariances, sweeps.
+
+    The model is TrueSkill's as gfxdisp/asap solves it (``ts_solve_fast.m``,
+    ``TrueSkillSolver.solve``): scores ``s ~ N(0, prior_var I)``; an answer
+    choosing ``w`` over ``l`` has the likelihood ``Phi(s_w - s_l)`` (a
+    performance difference with noise of variance 1, truncated at 0).  asap's
+    message passing keeps a fully factorised posterior (one variance per
+    score); here each identity keeps a full ``k x k`` Gaussian (EP with one
+    Gaussian site per answer along ``e_w - e_l``, as EP for probit models,
+    Minka 2001), because scores are identified only up to a common level: their
+    differences are known long before the level, and only a full covariance
+    says so (factorised marginals then stay wide and make the information gain
+    ask the same pairs again and again).  One EP step for one answer from the
+    prior is TrueSkill's update (see the tests).
+
+    Sites of copies of one answer (same winner, same loser) start equal and are
+    updated from the same posterior, so they stay equal: one site per distinct
+    game, counted ``count`` times.  All sites are updated in parallel each sweep,
+    damped by half whenever the largest change grows, until it is below ``tol``.
 
     Parameters
     ----------
     games : (n, 2) int array
-        (winner, loser) player indices.
-    n_players : int
+        (winner, loser) players, player ``i * k + m`` = method ``m`` of identity ``i``.
+    n_identities, k : int
     prior_var, tol, max_iter : float, float, int
 
     Returns
     -------
-    mean, var : (n_players,) arrays
+    mean : (n_identities, k)
+    cov : (n_identities, k, k)
     iterations : int
-        Sweeps run.
     """
     g = np.asarray(games, dtype=np.int64).reshape(-1, 2)
-    prior_prec = 1.0 / prior_var
-    ps = np.full(n_players, prior_prec)
-    ms = np.zeros(n_players)
     if not len(g):
-        return ms, 1.0 / ps, 0
-    # Copies of one game (same winner, same loser) start with the same messages and
-    # are updated from the same marginals, so they keep equal messages: one row
-    # per distinct game, counted `count` times in the marginals, is the same EP.
+        return np.zeros((n_identities, k)), np.broadcast_to(np.eye(k) * prior_var,
+                                                            (n_identities, k, k)).copy(), 0
     g, count = np.unique(g, axis=0, return_counts=True)
-    cw = np.repeat(count.astype(float), 2)
-    pgs = np.zeros(g.shape)            # game -> skill messages: precisions
-    mgs = np.zeros(g.shape)            # and means
-    flat = g.ravel()
+    count = count.astype(float)
+    ident = g[:, 0] // k
+    rows = np.arange(len(g))
+    U = np.zeros((len(g), k))
+    U[rows, g[:, 0] % k] = 1.0
+    U[rows, g[:, 1] % k] = -1.0
+    UU = (U[:, :, None] * U[:, None, :]).reshape(len(g), k * k)
+    onehot = np.zeros((len(g), n_identities))
+    onehot[rows, ident] = 1.0
+    tau, nu = np.zeros(len(g)), np.zeros(len(g))   # site precision and precision-mean along U
+    damp, last = 1.0, np.inf
     it = 0
     for it in range(1, max_iter + 1):
-        # skill -> game messages (the marginal divided by this game's message)
-        psg = ps[g] - pgs
-        msg = (ps[g] * ms[g] - pgs * mgs) / psg
-        # game -> performance-difference message, and its truncated moments
-        vgt = NOISE_VAR + (1.0 / psg).sum(axis=1)
-        mgt = msg[:, 0] - msg[:, 1]
-        sv = np.sqrt(vgt)
-        psi, lam = _psi_lambda(mgt / sv)
-        mt = mgt + sv * psi
-        pt = 1.0 / (vgt * (1.0 - lam))
-        # performance-difference -> game message
-        ptg = pt - 1.0 / vgt
-        mtg = (mt * pt - mgt / vgt) / ptg
-        # game -> skill messages
-        pgs = 1.0 / (NOISE_VAR + (1.0 / ptg)[:, None] + 1.0 / psg[:, ::-1])
-        mgs = np.stack((mtg, -mtg), axis=1) + msg[:, ::-1]
-        new_ps = prior_prec + np.bincount(flat, weights=cw * pgs.ravel(), minlength=n_players)
-        new_ms = np.bincount(flat, weights=cw * (pgs * mgs).ravel(), minlength=n_players) / new_ps
-        change = max(np.abs(new_ms - ms).max(), np.abs(new_ps / ps - 1.0).max())
-        ps, ms = new_ps, new_ms
+        mean, cov = _assemble(n_identities, k, prior_var, onehot, UU, U, count * tau, count * nu)
+        cg = cov[ident]
+        vu = np.einsum("gj,gjk,gk->g", U, cg, U)
+        mu = np.einsum("gj,gj->g", U, mean[ident])
+        # cavity: the posterior along U without one copy of the site
+        t_cav = 1.0 / vu - tau
+        ok = t_cav > 0
+        t_cav = np.where(ok, t_cav, 1.0)
+        n_cav = mu / vu - nu
+        v_c, m_c = 1.0 / t_cav, n_cav / t_cav
+        # tilted moments of cavity x Phi(t), t ~ N(m_c, v_c), noise variance 1
+        sc = np.sqrt(NOISE_VAR + v_c)
+        psi, lam = _psi_lambda(m_c / sc)
+        m_new = m_c + v_c * psi / sc
+        v_new = v_c * (1.0 - v_c * lam / (NOISE_VAR + v_c))
+        tau_new = np.where(ok, 1.0 / v_new - t_cav, tau)
+        nu_new = np.where(ok, m_new / v_new - n_cav, nu)
+        change = max(np.abs(tau_new - tau).max(), np.abs(nu_new - nu).max())
+        if change > last:
+            damp = max(damp * 0.5, 1.0 / 64)
+        last = change
+        tau = tau + damp * (tau_new - tau)
+        nu = nu + damp * (nu_new - nu)
         if change < tol:
             break
-    return ms, 1.0 / ps, it
+    mean, cov = _assemble(n_identities, k, prior_var, onehot, UU, U, count * tau, count * nu)
+    return mean, cov, it
 
 
 def posterior(answers, identities, methods, prior_var: float = PRIOR_VAR,
@@ -317,10 +349,9 @@ def posterior(answers, identities, methods, prior_var: float = PRIOR_VAR,
     """The asap state rebuilt from the stored answers alone.
 
     Identities are independent blocks (no pair crosses two identities, as
-    asap's ``PwcmpASAPScheduler`` blocks): one EP solve covers them all.  Its
-    cost grows with the number of distinct (identity, winner, loser) games, at
-    most ``len(identities) k (k - 1)``, not with the number of answers: about
-    0.1-0.2 s for 12 identities x 8 methods on this 2-core machine, to ``tol``.
+    asap's ``PwcmpASAPScheduler`` blocks).  The cost grows with the number of
+    distinct (identity, winner, loser) games, at most ``len(identities) k (k - 1)``,
+    not with the number of answers.
 
     >>> post = posterior([{"identity": "i1", "left": "a", "right": "b", "chosen": "a"}],
     ...                  ["i1"], ["a", "b", "c"])
@@ -331,9 +362,8 @@ def posterior(answers, identities, methods, prior_var: float = PRIOR_VAR,
     if not prior_var > 0:
         raise BadInput(f"prior_var must be positive, got {prior_var!r}")
     games = answers_to_games(answers, identities, methods)
-    k = len(methods)
-    ms, vs, it = ep_solve(games, len(identities) * k, prior_var, tol=tol)
-    return Posterior(identities, methods, ms.reshape(-1, k), vs.reshape(-1, k), len(games), it)
+    mean, cov, it = ep_solve(games, len(identities), len(methods), prior_var, tol=tol)
+    return Posterior(identities, methods, mean, cov, len(games), it)
 
 
 # ---------------------------------------------------------------------------
@@ -350,36 +380,36 @@ def expected_information_gain(post: Posterior) -> np.ndarray:
     of identity ``i`` next (symmetric in ``a, b``; 0 on the diagonal), in nats.
 
     ``gain = P(a > b) KL(post | a > b || post) + P(b > a) KL(post | b > a || post)``
-    with ``P(a > b) = Phi((mu_a - mu_b) / sqrt(1 + v_a + v_b))``, as asap's
-    ``compute_information_gain_mat``.  The posterior after one more answer is the
-    one-comparison (assumed-density) update of the two scores' current EP
-    marginals, the TrueSkill update that asap's ASAP-approx uses
-    (``solve_approx``), here with the full solver's noise variance 1 (asap's
-    approx path uses 2); the KL is that of the two changed marginals (asap's
-    ``kl_divergence_approx`` is twice this KL plus a constant).  All pairs of all
-    identities in one vectorised step.
+    with ``P(a > b) = Phi((mu_a - mu_b) / sqrt(1 + v))``, as asap's
+    ``compute_information_gain_mat``, where ``v = u' Sigma u`` is the posterior
+    variance of the difference ``u' s = s_a - s_b`` (asap: ``v_a + v_b``, its
+    factorised posterior having no covariance).  The posterior after one more
+    answer is the one-answer EP (assumed-density) update, TrueSkill's update
+    (asap's ``solve_approx``, here with the solver's noise variance 1: asap's
+    approx path uses 2).  One answer changes a Gaussian only along ``u``, so the
+    KL between the whole posteriors after and before equals the KL of the
+    one-dimensional distributions of ``u' s``: exact, in closed form, and all pairs
+    of all identities in one vectorised step.
     """
-    mu, var = post.mean, post.var
-    da = mu[:, :, None] - mu[:, None, :]
-    c2 = NOISE_VAR + var[:, :, None] + var[:, None, :]
+    mu, cov = post.mean, post.cov
+    var = np.diagonal(cov, axis1=1, axis2=2)
+    m = mu[:, :, None] - mu[:, None, :]
+    v = var[:, :, None] + var[:, None, :] - 2.0 * cov
+    k = mu.shape[1]
+    eye = np.eye(k, dtype=bool)
+    v = np.where(eye[None], 1.0, np.maximum(v, 1e-300))
+    c2 = NOISE_VAR + v
     c = np.sqrt(c2)
-    z = da / c
+    z = m / c
     p_ab = ndtr(z)
-    va, vb = var[:, :, None], var[:, None, :]
-    ma, mb = mu[:, :, None], mu[:, None, :]
 
     def gain_if(zz, sign):
         # sign +1: a beats b; -1: b beats a.  zz = sign * (mu_a - mu_b) / c
         psi, lam = _psi_lambda(zz)
-        ma1 = ma + sign * va / c * psi
-        mb1 = mb - sign * vb / c * psi
-        va1 = va * (1.0 - va / c2 * lam)
-        vb1 = vb * (1.0 - vb / c2 * lam)
-        return _kl(ma1, va1, ma, va) + _kl(mb1, vb1, mb, vb)
+        return _kl(m + sign * v / c * psi, v * (1.0 - v / c2 * lam), m, v)
 
     gain = p_ab * gain_if(z, 1.0) + (1.0 - p_ab) * gain_if(-z, -1.0)
-    k = mu.shape[1]
-    gain[:, np.arange(k), np.arange(k)] = 0.0
+    gain[:, eye] = 0.0
     return gain
 
 

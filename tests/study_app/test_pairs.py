@@ -74,52 +74,72 @@ def test_one_answer_from_the_prior_is_the_trueskill_update():
     assert post.var[0].tolist() == pytest.approx([0.42042, 0.42042], abs=1e-5)
 
 
-def _ep_one_message_per_answer(games, n_players, sweeps=3000):
-    """An independent EP: one message pair per answer (not per distinct game), loops
-    over the answers for the marginals, the TrueSkill demo's parallel schedule."""
-    prior_prec = 1 / P.PRIOR_VAR
-    ps, ms = np.full(n_players, prior_prec), np.zeros(n_players)
-    pgs, mgs = np.zeros((len(games), 2)), np.zeros((len(games), 2))
+def _serial_ep(games, k, sweeps=500):
+    """An independent EP for one identity: one site per answer (copies not merged),
+    updated one at a time (serial schedule) on a posterior recomputed from scratch."""
+    tau, nu = np.zeros(len(games)), np.zeros(len(games))
+    U = np.zeros((len(games), k))
+    for j, (w, l) in enumerate(games):
+        U[j, w], U[j, l] = 1.0, -1.0
+
+    def post():
+        lam = np.eye(k) / P.PRIOR_VAR + (U.T * tau) @ U
+        cov = np.linalg.inv(lam)
+        return cov @ (U.T @ nu), cov
+
     for _ in range(sweeps):
-        new_pgs, new_mgs = pgs.copy(), mgs.copy()
-        for g, (w, l) in enumerate(games):
-            psg = [ps[w] - pgs[g, 0], ps[l] - pgs[g, 1]]
-            msg = [(ps[w] * ms[w] - pgs[g, 0] * mgs[g, 0]) / psg[0],
-                   (ps[l] * ms[l] - pgs[g, 1] * mgs[g, 1]) / psg[1]]
-            vgt = 1 + 1 / psg[0] + 1 / psg[1]
-            mgt = msg[0] - msg[1]
-            z = mgt / math.sqrt(vgt)
+        biggest = 0.0
+        for j in range(len(games)):
+            mean, cov = post()
+            vu, mu = U[j] @ cov @ U[j], U[j] @ mean
+            t_cav, n_cav = 1 / vu - tau[j], mu / vu - nu[j]
+            vc, mc = 1 / t_cav, n_cav / t_cav
+            z = mc / math.sqrt(1 + vc)
             psi = math.exp(-z * z / 2) / math.sqrt(2 * math.pi) / (0.5 * (1 + math.erf(z / math.sqrt(2))))
-            lam = psi * (psi + z)
-            mt, pt = mgt + math.sqrt(vgt) * psi, 1 / (vgt * (1 - lam))
-            ptg = pt - 1 / vgt
-            mtg = (mt * pt - mgt / vgt) / ptg
-            new_pgs[g] = [1 / (1 + 1 / ptg + 1 / psg[1]), 1 / (1 + 1 / ptg + 1 / psg[0])]
-            new_mgs[g] = [mtg + msg[1], -mtg + msg[0]]
-        pgs, mgs = new_pgs, new_mgs
-        new_ps, acc = np.full(n_players, prior_prec), np.zeros(n_players)
-        for g, (w, l) in enumerate(games):
-            new_ps[w] += pgs[g, 0]
-            new_ps[l] += pgs[g, 1]
-            acc[w] += pgs[g, 0] * mgs[g, 0]
-            acc[l] += pgs[g, 1] * mgs[g, 1]
-        done = np.abs(acc / new_ps - ms).max() < 1e-12
-        ps, ms = new_ps, acc / new_ps
-        if done:
+            m_new = mc + vc * psi / math.sqrt(1 + vc)
+            v_new = vc - vc * vc * psi * (psi + z) / (1 + vc)
+            new_tau, new_nu = 1 / v_new - t_cav, m_new / v_new - n_cav
+            biggest = max(biggest, abs(new_tau - tau[j]), abs(new_nu - nu[j]))
+            tau[j], nu[j] = new_tau, new_nu
+        if biggest < 1e-13:
             break
-    return ms, 1 / ps
+    return post()
 
 
-def test_posterior_equals_an_ep_with_one_message_per_answer():
-    truth = np.random.default_rng(0).normal(0, 1, (2, 4))
-    ans = _answers(truth, 60, seed=1)            # 60 answers on 12 pairs: repeated games
-    post = P.posterior(ans, IDS[:2], METHODS8[:4], tol=1e-13)
-    games = P.answers_to_games(ans, IDS[:2], METHODS8[:4])
-    assert len(games) == 60 and len(np.unique(games, axis=0)) < 30
-    m, v = _ep_one_message_per_answer(games.tolist(), 8)
-    # measured agreement 3e-12 (means), 4e-15 (variances)
-    assert np.abs(post.mean.ravel() - m).max() < 1e-8
-    assert np.abs(post.var.ravel() - v).max() < 1e-8
+def test_posterior_equals_a_serial_ep_with_one_site_per_answer():
+    truth = np.random.default_rng(0).normal(0, 1, (1, 4))
+    ans = _answers(truth, 40, seed=1)            # 40 answers on 6 pairs: repeated games
+    post = P.posterior(ans, IDS[:1], METHODS8[:4], tol=1e-13)
+    games = P.answers_to_games(ans, IDS[:1], METHODS8[:4])
+    assert len(games) == 40 and len(np.unique(games, axis=0)) < 13
+    mean, cov = _serial_ep(games.tolist(), 4)
+    # measured agreement ~1e-15
+    assert np.abs(post.mean[0] - mean).max() < 1e-8
+    assert np.abs(post.cov[0] - cov).max() < 1e-8
+
+
+def test_gain_later_on_is_the_expected_kl_of_the_whole_posterior():
+    # After some answers, one more answer from the one-answer EP update: compare the
+    # closed form (along u) with the KL of the full Gaussians, the update done by hand.
+    truth = np.random.default_rng(4).normal(0, 1, (1, 4))
+    post = P.posterior(_answers(truth, 30, seed=2), IDS[:1], METHODS8[:4])
+    m0, c0 = post.mean[0], post.cov[0]
+    a, b = 1, 3
+    u = np.zeros(4)
+    u[a], u[b] = 1.0, -1.0
+    v, d = u @ c0 @ u, u @ m0
+    expected = 0.0
+    for sign in (1.0, -1.0):
+        z = sign * d / math.sqrt(1 + v)
+        p = st.norm.cdf(z)
+        psi = st.norm.pdf(z) / p
+        gain_m = sign * v / math.sqrt(1 + v) * psi                 # change of the mean along u
+        shrink = v / (1 + v) * psi * (psi + z)                     # relative change of its variance
+        cu = c0 @ u
+        m1 = m0 + cu * gain_m / v
+        c1 = c0 - np.outer(cu, cu) * shrink / v
+        expected += p * _kl(m1, c1, m0, c0)
+    assert P.expected_information_gain(post)[0, a, b] == pytest.approx(expected, rel=1e-9)
 
 
 def test_posterior_is_a_function_of_the_answers_alone():
@@ -148,18 +168,22 @@ def test_bad_answers_are_named():
 # expected information gain and batches
 
 
-def _kl(m1, v1, m0, v0):
-    return 0.5 * (np.log(v0 / v1) + v1 / v0 + (m1 - m0) ** 2 / v0 - 1)
+def _kl(m1, c1, m0, c0):
+    """KL(N(m1, c1) || N(m0, c0)) of two multivariate Gaussians."""
+    inv0 = np.linalg.inv(c0)
+    d = m1 - m0
+    return 0.5 * (np.trace(inv0 @ c1) + d @ inv0 @ d - len(m1)
+                  + np.linalg.slogdet(c0)[1] - np.linalg.slogdet(c1)[1])
 
 
 def test_gain_from_the_prior_is_the_expected_kl_of_the_two_outcomes():
-    # With no answers yet, the posterior after one answer is exact (one factor):
-    # compute it with posterior() and take the expected KL by hand.
+    # With no answers yet, EP after one answer is exact moment matching (one factor):
+    # compute it with posterior() and take the expected KL of the whole 3-d Gaussians.
     fresh = P.posterior([], ["x"], ["a", "b", "c"])
     gain = P.expected_information_gain(fresh)
     after = [P.posterior([{"identity": "x", "left": "a", "right": "b", "chosen": w}], ["x"], ["a", "b", "c"])
              for w in ("a", "b")]
-    kl = [_kl(p.mean[0], p.var[0], fresh.mean[0], fresh.var[0]).sum() for p in after]
+    kl = [_kl(p.mean[0], p.cov[0], fresh.mean[0], fresh.cov[0]) for p in after]
     assert gain[0, 0, 1] == pytest.approx(0.5 * kl[0] + 0.5 * kl[1], rel=1e-9)
     assert np.allclose(gain[0], gain[0].T) and np.all(np.diag(gain[0]) == 0)
 
