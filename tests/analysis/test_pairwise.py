@@ -224,3 +224,8 @@ def test_scale_figure_is_a_png(result, tmp_path):
     path = pw.scale_figure(res.table, tmp_path / "pairwise_scale.png", labels={"m1": "Method 1"})
     data = path.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+
+
+def test_the_docstring_examples_run():
+    import doctest
+    assert doctest.testmod(pw).failed == 0

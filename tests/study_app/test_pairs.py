@@ -230,3 +230,8 @@ def test_a_batch_for_200_participants_is_distinct_and_takes_milliseconds():
     assert best < 0.05, best
     with pytest.raises(BadInput, match="positive integer"):
         P.asap_batch(post, 0)
+
+
+def test_the_docstring_examples_run():
+    import doctest
+    assert doctest.testmod(P).failed == 0
