@@ -41,6 +41,7 @@ nothing is tuned on the reported seeds.
 
     .venv/bin/python benchmarks/pairwise.py [--reps 10] [--methods 5,8] [--seed 1000]
                                             [--out docs/pairwise_efficiency.png]
+    .venv/bin/python benchmarks/pairwise.py --methods 8 --reps 3 --seed 2000 --spread 3 --out /tmp/wide.png
     .venv/bin/python benchmarks/pairwise.py --timing
     .venv/bin/python benchmarks/pairwise.py --pwcmp-git-dir /path/to/mantiuk+pwcmp/repo
 """
@@ -79,11 +80,11 @@ def t_rank_s(k: int) -> float:
 class World:
     """One replication: true scores, and observers drawn on demand (seeded)."""
 
-    def __init__(self, k: int, seed: int):
+    def __init__(self, k: int, seed: int, spread: float = 1.0):
         self.k = k
         self.rng = np.random.default_rng(seed)
-        mu = self.rng.normal(0, 0.8, k)
-        s = mu[None, :] + self.rng.normal(0, 0.4, (N_IDENTITIES, k))
+        mu = self.rng.normal(0, 0.8 * spread, k)
+        s = mu[None, :] + self.rng.normal(0, 0.4 * spread, (N_IDENTITIES, k))
         self.truth = s - s.mean(axis=1, keepdims=True)
         self.ids = [f"id{i:02d}" for i in range(N_IDENTITIES)]
         self.methods = [f"m{j}" for j in range(k)]
@@ -196,8 +197,8 @@ def _errors(w: World, games) -> dict:
     return {"rmse": rmse, "tau": float(np.mean(taus)), "rmse_ep": rmse_ep}
 
 
-def replicate(k: int, seed: int) -> pd.DataFrame:
-    w = World(k, seed)
+def replicate(k: int, seed: int, spread: float = 1.0) -> pd.DataFrame:
+    w = World(k, seed, spread)
     budget_answers = FULL_REPEATS * N_IDENTITIES * k * (k - 1) // 2
     budget_s = budget_answers * T_2AFC_S
     times = budget_s / 2 ** (np.arange(10, -1, -1) / 2)          # sqrt(2) grid, 1/32 .. 1 of the budget
@@ -385,6 +386,8 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="5,8")
     ap.add_argument("--seed", type=int, default=1000, help="first seed (reported runs: 1000; development: 0)")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "pairwise_efficiency.png")
+    ap.add_argument("--spread", type=float, default=1.0,
+                    help="multiply the true scores' spread (the reported run: 1; a wide-spread check: 3)")
     ap.add_argument("--csv", type=Path, default=None, help="also write every replication's rows")
     ap.add_argument("--timing", action="store_true", help="only time the batch and the posterior rebuild")
     ap.add_argument("--pwcmp-git-dir", default=None, help="only check against pwcmp's published example")
@@ -399,7 +402,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     for k in [int(x) for x in args.methods.split(",")]:
         for r in range(args.reps):
-            frames.append(replicate(k, args.seed + r))
+            frames.append(replicate(k, args.seed + r, args.spread))
             print(f"k={k} replication {r + 1}/{args.reps} done ({time.perf_counter() - t0:.0f} s)", flush=True)
     df = pd.concat(frames, ignore_index=True)
     if args.csv:
