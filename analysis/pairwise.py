@@ -8,7 +8,7 @@ identities:
 * **Thurstone Case V scores in JOD** by the maximum-likelihood scaling of
   pwcmp (Perez-Ortiz & Mantiuk 2017, "A practical guide and software for
   analysing pairwise comparison experiments", arXiv:1712.03686; code
-  mantiuk/pwcmp, also gfxdisp/pwcmp).  The case implemented is pwcmp's
+  mantiuk/pwcmp; no snapshot of gfxdisp/pwcmp could be fetched here).  The case implemented is pwcmp's
   ``pw_scale(D)`` with its defaults, ``'prior', 'gaussian'`` and
   ``'regularization', 'mean0'``, as in its ``pw_scale.m`` (checked at commit
   07876b2): ``P(i over j) = Phi((q_i - q_j) / sigma)`` with ``sigma = 1.4826``
@@ -328,7 +328,7 @@ def analyze_pairwise(df: pd.DataFrame, methods=None, bootstrap: int = 500, seed:
     ...         pick_l = rng.random() < st.norm.cdf((better[l] - better[r]) / SIGMA)
     ...         rows.append({"participant": f"P{p}", "trial": t, "identity": "id1" if t < 3 else "id2",
     ...                      "left": l, "right": r, "chosen": l if pick_l else r, "rt_ms": 900})
-    >>> res = analyze_pairwise(pd.DataFrame(rows), ["a", "b", "c"], bootstrap=50, seed=1)
+    >>> res = analyze_pairwise(pd.DataFrame(rows), ["a", "b", "c"], bootstrap=20, seed=1)
     >>> sorted(res.stats["jod"], key=res.stats["jod"].get, reverse=True)
     ['a', 'b', 'c']
     >>> sorted(res.stats["by_identity"])

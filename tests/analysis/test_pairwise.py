@@ -34,7 +34,7 @@ def _pwcmp_reference(D):
     compared = [(i, j) for j in range(n) for i in range(n) if S[i, j] > 0]   # column-major as MATLAB
 
     def objective(q):
-        prob = [st.norm.cdf(q[i] - q[j], 0, sigma) for i, j in compared]
+        prob = [0.5 * (1 + math.erf((q[i] - q[j]) / (sigma * math.sqrt(2)))) for i, j in compared]
         total = 0.0
         for (i, j), p in zip(compared, prob):
             total += math.log(p ** D[i, j] * (1 - p) ** D[j, i])
