@@ -64,6 +64,8 @@ SIGMA = 1.4826
 PRIORS = ("gaussian", "none")
 _PRIOR_OFFSET = 0.1          # pwcmp: log(prior + 0.1)
 _MEAN0_WEIGHT = 0.01         # pwcmp: 0.01 * mean(q)^2
+_GTOL = 1e-9                 # largest gradient entry at the optimum
+_CHORD_STEPS = 60
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 #: choix's regularisation for the Bradley-Terry cross-check
 BT_ALPHA = 0.01
@@ -117,15 +119,14 @@ def _objective(q, r, c, dn, dt, nb, kb, prior: bool):
     f = -(dn @ lp + dt @ lq)
     dd = -(dn * h1 - dt * h0)
     if prior:
-        L = lp[:, None] * kb[None, :] + lq[:, None] * (nb - kb)[None, :]
-        W = np.exp(L - L.max(axis=0, keepdims=True))      # normalised over a: stable in log space
+        L = np.stack((lp, lq), axis=1) @ np.stack((kb, nb - kb))  # L[a, b] = log P_a^k_b (1-P_a)^(n_b-k_b)
+        W = np.exp(L - L.max(axis=0, keepdims=True))                # normalised over a: stable in log space
         W /= W.sum(axis=0, keepdims=True)
         pr = W.sum(axis=1)
         f -= np.log(pr + _PRIOR_OFFSET).sum()
         u = 1.0 / (pr + _PRIOR_OFFSET)
-        s = u @ W
-        g = h1[:, None] * kb[None, :] - h0[:, None] * (nb - kb)[None, :]
-        dd -= (W * g * (u[:, None] - s[None, :])).sum(axis=1)
+        T = W * (u[:, None] - (u @ W)[None, :])
+        dd -= h1 * (T @ kb) - h0 * (T @ (nb - kb))
     mean = q.mean()
     f += _MEAN0_WEIGHT * mean * mean
     grad = np.bincount(r, dd, minlength=len(q)) - np.bincount(c, dd, minlength=len(q))
@@ -142,8 +143,7 @@ def pw_scale(D, prior: str = "gaussian", start=None) -> tuple[np.ndarray, int]:
         ``D[i, j]``: how often condition ``i`` was chosen over ``j``.
     prior : ``"gaussian"`` (pwcmp's default) or ``"none"``
     start : (n,) array, optional
-        Starting scores (default zeros, as pwcmp); the bootstrap starts from
-        the point estimate.
+        Starting scores (default zeros, as pwcmp).
 
     Returns
     -------
@@ -156,6 +156,17 @@ def pw_scale(D, prior: str = "gaussian", start=None) -> tuple[np.ndarray, int]:
     >>> [round(float(x), 4) for x in q]
     [0.5, -0.5]
     """
+    q, n_comp, _ = _fit(D, prior, start)
+    return q, n_comp
+
+
+def _fit(D, prior: str = "gaussian", start=None, hess_inv=None):
+    """:func:`pw_scale`, and the inverse Hessian at the optimum of a fit from zero.
+
+    The bootstrap fits each resample from the point estimate with that inverse
+    Hessian held fixed (Newton's chord method, 3-4 times fewer gradients than BFGS
+    here), falling back to BFGS where the steps do not decrease the objective:
+    the same optimum to the gradient tolerance (a test compares)."""
     D = np.asarray(D)
     if D.ndim != 2 or D.shape[0] != D.shape[1] or D.shape[0] < 2:
         raise BadInput(f"the comparison matrix must be square with at least 2 conditions, got shape {D.shape}")
@@ -165,12 +176,43 @@ def pw_scale(D, prior: str = "gaussian", start=None) -> tuple[np.ndarray, int]:
         raise BadInput(f"prior {prior!r} must be one of {PRIORS}")
     _, r, c, dn, dt, nb, kb, n_comp, n = _prepare(D)
     if not len(r):
-        return np.zeros(n), n
+        return np.zeros(n), n, None
     q0 = np.zeros(n) if start is None else np.array(start, dtype=float)
-    res = opt.minimize(_objective, q0, args=(r, c, dn, dt, nb, kb, prior == "gaussian"),
-                       jac=True, method="BFGS", options={"gtol": 1e-9, "maxiter": 2000})
-    q = res.x
-    return q - q.mean(), n_comp
+    args = (r, c, dn, dt, nb, kb, prior == "gaussian")
+    if hess_inv is not None:
+        # a resample near the point estimate: Newton steps with the point estimate's
+        # Hessian (chord method), some 15 gradients to the gradient tolerance
+        q = q0.copy()
+        f_last = np.inf
+        for _ in range(_CHORD_STEPS):
+            f, g = _objective(q, *args)
+            if np.abs(g).max() < _GTOL:
+                return q - q.mean(), n_comp, None
+            if not f < f_last + 1e-12:
+                break                              # not contracting: BFGS below
+            f_last = f
+            q = q - hess_inv @ g
+    res = opt.minimize(_objective, q0, args=args, jac=True, method="BFGS",
+                       options={"gtol": _GTOL, "maxiter": 2000})
+    return res.x - res.x.mean(), n_comp, (_inverse_hessian(res.x, args) if start is None else None)
+
+
+def _inverse_hessian(q, args, h: float = 1e-5):
+    """The inverse of the objective's Hessian at ``q`` (central differences of the exact
+    gradient), or None where it is not positive definite."""
+    n = len(q)
+    H = np.empty((n, n))
+    for j in range(n):
+        e = np.zeros(n)
+        e[j] = h
+        H[j] = (_objective(q + e, *args)[1] - _objective(q - e, *args)[1]) / (2 * h)
+    H = (H + H.T) / 2
+    try:
+        L = np.linalg.cholesky(H)
+    except np.linalg.LinAlgError:
+        return None
+    inv = np.linalg.inv(L)
+    return inv.T @ inv
 
 
 # ---------------------------------------------------------------------------
@@ -353,9 +395,9 @@ def analyze_pairwise(df: pd.DataFrame, methods=None, bootstrap: int = 500, seed:
     tail = (1 - level) / 2 * 100
     for scope, Cp in zip(scopes, per_participant):
         D = Cp.sum(axis=0)
-        q, n_comp = pw_scale(D, prior)
-        samples = np.array([pw_scale(np.tensordot(w, Cp, axes=1), prior, start=q)[0] for w in weights]
-                           ).reshape(-1, k)
+        q, n_comp, hinv = _fit(D, prior)
+        samples = np.array([_fit(np.tensordot(w, Cp, axes=1), prior, start=q, hess_inv=hinv)[0]
+                            for w in weights]).reshape(-1, k)
         boot[scope] = samples
         if len(samples):
             lo, hi = np.percentile(samples, [tail, 100 - tail], axis=0, method="hazen")

@@ -180,6 +180,19 @@ def test_bootstrap_is_seeded_and_resamples_participants(truth, result):
         assert one.stats["ci_low"][m] == pytest.approx(one.stats["jod"][m], abs=1e-5)
 
 
+def test_bootstrap_samples_are_the_scaling_of_the_resamples(result):
+    # the resamples are fitted from the point estimate (chord method): the same optimum
+    # as a fit from zero of the resampled counts, drawn as analyze_pairwise draws them
+    df, res = result
+    checked, methods = pw.check_pairwise(df, ["m1", "m2", "m3"])
+    people = sorted(df["participant"].unique())
+    C = pw._counts(checked, methods, ["id01", "id02", "id03"], people)
+    weights = np.random.default_rng(5).multinomial(len(people), np.full(len(people), 1 / len(people)), size=20)
+    for scope, Cp in (("pooled", C.sum(axis=1)), ("id02", C[:, 1])):
+        cold = np.array([pw.pw_scale(np.tensordot(w, Cp, axes=1))[0] for w in weights])
+        assert np.abs(cold - res.bootstrap[scope]).max() < 1e-6      # measured ~1e-8
+
+
 def test_bradley_terry_agrees_in_order(result):
     _, res = result
     assert res.stats["bt_kendall_tau"] == pytest.approx(1.0)
