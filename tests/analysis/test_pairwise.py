@@ -190,7 +190,7 @@ def test_bootstrap_samples_are_the_scaling_of_the_resamples(result):
     weights = np.random.default_rng(5).multinomial(len(people), np.full(len(people), 1 / len(people)), size=20)
     for scope, Cp in (("pooled", C.sum(axis=1)), ("id02", C[:, 1])):
         cold = np.array([pw.pw_scale(np.tensordot(w, Cp, axes=1))[0] for w in weights])
-        assert np.abs(cold - res.bootstrap[scope]).max() < 1e-6      # measured ~1e-8
+        assert np.abs(cold - res.bootstrap[scope]).max() < 1e-6      # measured 2e-9 and 5e-9
 
 
 def test_bradley_terry_agrees_in_order(result):
