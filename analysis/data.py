@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from analysis.constants import (CSV_COLUMNS, LIKERT_FILE, LIKERT_MAX, LIKERT_MIN, METHODS,
-                                MIN_TRIAL_METHODS,
-                                PARTICIPANTS_FILE, RANKINGS_FILE, STATEMENTS, STATUSES,
-                                TABLE_FILES)
+from analysis.constants import (CSV_COLUMNS, LIKERT_FILE, MIN_TRIAL_METHODS,
+                                PARTICIPANTS_FILE, RANKINGS_FILE, STATUSES, TABLE_FILES)
+from analysis.design import Design, design_from_mapping, infer_design, read_datapackage
+from caristudy_common.contract import ID_PATTERN, ID_RE, MAX_SCALE_POINTS
 from caristudy_common.errors import BadInput
 
 # Columns read as text, so that ids such as "007" keep their spelling.
@@ -36,7 +36,10 @@ class StudyData:
         ``participant``, ``identity``, ``method`` and ``statement`` as text and
         ``trial``, ``position``, ``rank``, ``score`` as integers.
     methods : tuple of str
-        Methods present, in the paper's order.
+        Methods present, in the design's order.
+    design : Design
+        Methods (those present), labels, statements (those answered) and scale
+        (:mod:`analysis.design`): from ``datapackage.json``, else from the CSVs.
     source : str
         Where the data came from (for the report).
     partial_trials : int
@@ -50,10 +53,22 @@ class StudyData:
     methods: tuple
     source: str = ""
     partial_trials: int = 0
+    design: Design | None = None
 
     @property
     def identities(self) -> list:
         return sorted(self.rankings["identity"].unique(), key=_natural_key)
+
+
+def design_of(data: StudyData) -> Design:
+    """``data.design``, or (for StudyData built without one) the design its tables imply."""
+    if data.design is not None:
+        return data.design
+    rk, lk = data.rankings, data.likert
+    statements = list(lk["statement"].unique()) if len(lk) else []
+    return infer_design(list(data.methods), statements,
+                        lk["score"].max() if len(lk) else None).restricted(data.methods,
+                                                                              statements)
 
 
 def _natural_key(s):
@@ -155,7 +170,7 @@ def _stripped(s: pd.Series) -> tuple[pd.Series, np.ndarray]:
     return out, merged
 
 
-def _check_text(df, col, where, allowed=None):
+def _check_text(df, col, where, allowed=None, why=""):
     s = df[col]  # stripped already (validate)
     empty = s.isna() | (s == "")
     if empty.any():
@@ -166,7 +181,18 @@ def _check_text(df, col, where, allowed=None):
         if bad.any():
             i = bad.to_numpy().nonzero()[0][0]
             _fail(where, df.index[i], f"unknown {col} {s.iloc[i]!r} (expected one of "
-                                      f"{', '.join(allowed)})")
+                                      f"{', '.join(allowed)}{why})")
+
+
+def _check_ids(df, col, where):
+    """Every value of ``col`` is a free-form id (contract ID_PATTERN); names the first bad line."""
+    values = pd.Series(df[col].unique())
+    bad_values = [v for v in values if not ID_RE.match(str(v))]
+    if bad_values:
+        i = df[col].isin(bad_values).to_numpy().nonzero()[0][0]
+        _fail(where, df.index[i], f"{col} {df[col].iloc[i]!r} is not a valid id (ids match "
+                                  f"{ID_PATTERN}: a lowercase letter, then up to 31 lowercase "
+                                  f"letters, digits or _)")
 
 
 def _codes(df: pd.DataFrame, cols, text_codes: dict) -> pd.DataFrame:
@@ -191,7 +217,7 @@ def _check_duplicates(df, keys, where, what, codes=None):
         _fail(where, df.index[i], f"duplicated {what} ({desc}; first given on line {first + 2})")
 
 
-def validate(tables: dict, source: str = "") -> StudyData:
+def validate(tables: dict, source: str = "", design: Design | None = None) -> StudyData:
     """Check the three export tables and return them typed as :class:`StudyData`.
 
     Parameters
@@ -201,14 +227,21 @@ def validate(tables: dict, source: str = "") -> StudyData:
         contract's columns (further columns may follow).
     source : str
         A folder (file names are reported inside it) or a database name.
+    design : Design, optional
+        The study's design (from ``datapackage.json``): methods, statements and
+        scores must be its own.  Without it the design is inferred from the
+        tables (:func:`analysis.design.infer_design`): any valid ids, scores
+        1..11.
 
     Raises
     ------
     BadInput
-        Missing or misnamed columns, unknown methods, statements or statuses,
-        ranks that are not a permutation of 1..k in a trial, an identity shown
-        twice to one participant, duplicated answers, Likert scores outside
-        1..5, answers of participants absent from participants.csv.
+        Missing or misnamed columns, methods or statements that are not ids
+        (or not the design's), a method that no trial ranks beside all the
+        others (without a design: a typo), statuses, ranks that are not a
+        permutation of 1..k in a trial, an identity shown twice to one
+        participant, duplicated answers, Likert scores that are not integers
+        in 1..points, answers of participants absent from participants.csv.
     """
     def where(name):
         return str(Path(source) / name) if source and Path(source).is_dir() else name
@@ -245,7 +278,11 @@ def validate(tables: dict, source: str = "") -> StudyData:
     w = where(RANKINGS_FILE)
     for col in ("participant", "identity"):
         _check_text(rk, col, w)
-    _check_text(rk, "method", w, METHODS)
+    if design is not None:
+        _check_text(rk, "method", w, design.methods, why=f"; the design in {design.where}")
+    else:
+        _check_text(rk, "method", w)
+        _check_ids(rk, "method", w)
     for col in ("trial", "position", "rank"):
         rk[col] = _as_int(rk, col, w)
     rk["rt_ms"] = pd.to_numeric(rk["rt_ms"], errors="coerce")
@@ -255,14 +292,19 @@ def validate(tables: dict, source: str = "") -> StudyData:
     _check_duplicates(rk, ["participant", "trial", "method"], w, "answer", codes)
     _check_duplicates(rk, ["participant", "trial", "position"], w, "screen position in a trial",
                       codes)
-    present = set(rk["method"].unique())  # unique() first: iterating the column is slow
-    methods = tuple(m for m in METHODS if m in present)
-    if len(rk) and len(methods) < 3:
+    seen = list(rk["method"].unique())  # unique() first: iterating the column is slow
+    if design is not None:
+        methods = tuple(m for m in design.methods if m in set(seen))
+    else:
+        methods = infer_design(seen, [], None).methods
+    if len(rk) and len(methods) < MIN_TRIAL_METHODS:
         raise BadInput(f"{w}: only {len(methods)} method(s) ranked ({', '.join(methods)}); "
-                       f"the analysis needs at least 3")
+                       f"a ranking compares at least {MIN_TRIAL_METHODS}")
     k = len(methods)
     partial_trials = 0
     if len(rk):
+        if design is None:
+            _check_inferred_methods(rk, methods, w, codes)
         size = _check_trials(rk, k, w, codes)
         # The rank statistics compare methods within complete blocks: a trial from
         # which flagged images were left out ranks fewer methods and is set aside.
@@ -273,16 +315,73 @@ def validate(tables: dict, source: str = "") -> StudyData:
     # likert.csv
     w = where(LIKERT_FILE)
     _check_text(lk, "participant", w)
-    _check_text(lk, "method", w, METHODS)
-    _check_text(lk, "statement", w, STATEMENTS)
-    lk["score"] = _as_int(lk, "score", w, lo=LIKERT_MIN, hi=LIKERT_MAX)
+    if design is not None:
+        in_design = f"; the design in {design.where}"
+        _check_text(lk, "method", w, design.methods, why=in_design)
+        _check_text(lk, "statement", w, design.statements, why=in_design)
+        lk["score"] = _as_int(lk, "score", w, lo=1, hi=design.points)
+    else:
+        _check_text(lk, "method", w, methods if len(rk) else None,
+                    why=f"; the methods ranked in {RANKINGS_FILE}")
+        _check_text(lk, "statement", w)
+        _check_ids(lk, "method", w)
+        _check_ids(lk, "statement", w)
+        lk["score"] = _as_int(lk, "score", w, lo=1, hi=MAX_SCALE_POINTS)
     lk["rt_ms"] = pd.to_numeric(lk["rt_ms"], errors="coerce")
     _check_unknown_participants(lk, known, w)
-    _check_duplicates(lk, ["participant", "method", "statement"], w, "answer",
-                      _codes(lk, ["participant", "method", "statement"], text_codes[LIKERT_FILE]))
+    lk_codes = _codes(lk, ["participant", "method", "statement"], text_codes[LIKERT_FILE])
+    _check_duplicates(lk, ["participant", "method", "statement"], w, "answer", lk_codes)
+    said = list(lk["statement"].unique())
+    if design is None:
+        _check_inferred_statements(lk, w, lk_codes)
+        design = infer_design(seen, said, lk["score"].max() if len(lk) else None,
+                              where=f"the data ({source})" if source else "the data")
+    design = design.restricted(methods, said)
 
     return StudyData(rankings=rk, likert=lk, participants=pp, methods=methods,
-                     source=str(source), partial_trials=partial_trials)
+                     source=str(source), partial_trials=partial_trials, design=design)
+
+
+def _check_inferred_methods(rk: pd.DataFrame, methods, where: str, codes: pd.DataFrame):
+    """Without a design, every method id seen must be ranked beside all the others in some trial.
+
+    A trial ranks every method of the study (or fewer, when flagged images were
+    left out); an id that no trial ranks beside all the others is a typo or a
+    method from another study, and would leave no complete trial.
+    """
+    largest = int(codes.groupby(["participant", "trial"], sort=False).size().max())
+    if largest >= len(methods):
+        return
+    # (participant, trial, method) is unique: a method's rows are its trials.
+    trials = rk["method"].value_counts()
+    rare = trials.idxmin()
+    i = (rk["method"] == rare).to_numpy().nonzero()[0][0]
+    _fail(where, rk.index[i], f"{len(methods)} method ids are ranked ({', '.join(methods)}) but "
+                              f"no trial ranks more than {largest} of them; method {rare!r} is "
+                              f"ranked in only {int(trials[rare])} trial(s). A typo, or another "
+                              f"study's method? (with the export's datapackage.json beside the "
+                              f"CSVs the design is read from it)")
+
+
+def _check_inferred_statements(lk: pd.DataFrame, where: str, codes: pd.DataFrame):
+    """Without a design, every Likert page (participant, method) answers the same statements.
+
+    A statement answered on some pages only is a typo or another study's.
+    """
+    if not len(lk):
+        return
+    pages = codes.groupby(["participant", "method"], sort=False).ngroups
+    # (participant, method, statement) is unique: a statement's rows are its pages.
+    per = lk["statement"].value_counts()
+    if int(per.min()) == pages:
+        return
+    rare = per.idxmin()
+    i = (lk["statement"] == rare).to_numpy().nonzero()[0][0]
+    _fail(where, lk.index[i], f"statement {rare!r} is answered on {int(per[rare])} of the "
+                              f"{pages} Likert pages (participant and method); every page "
+                              f"answers every statement. A typo, or another study's statement? "
+                              f"(with the export's datapackage.json beside the CSVs the design "
+                              f"is read from it)")
 
 
 def _check_unknown_participants(df, known, where):
@@ -340,6 +439,8 @@ def _check_trials(rk: pd.DataFrame, k: int, where: str, codes: pd.DataFrame) -> 
 
 
 STUDY_COLUMN = "study"
+#: The key of ``tables`` that may carry a data package's ``design`` (see :func:`load`).
+DESIGN_KEY = "design"
 
 
 def select_study(tables: dict, study: str | None, source: str = "") -> dict:
@@ -374,11 +475,23 @@ def load(data_dir=None, tables=None, study: str | None = None, source: str | Non
         (as the study app's exporter returns them), or None
     study : keep only this study slug when the tables hold several
     source : how errors name ``tables`` (e.g. the database URL)
+
+    The design (methods, statements, scale) comes from ``data_dir/datapackage.json``
+    when it exists, or from ``tables["design"]`` (a data package's ``design``
+    property, for an exporter that can give it), else from the tables themselves
+    (:mod:`analysis.design`).
     """
     if (data_dir is None) == (tables is None):
         raise BadInput("give exactly one of --data DIR or --db DB")
+    design = None
     if data_dir is not None:
         source = str(data_dir)
         tables = read_csv_dir(data_dir)
+        design = read_datapackage(data_dir)
+    else:
+        tables = dict(tables)
+        mapping = tables.pop(DESIGN_KEY, None)
+        if mapping is not None:
+            design = design_from_mapping(mapping, where=f"the design of {source or 'the tables'}")
     source = source or "<tables>"
-    return validate(select_study(tables, study, source), source=source)
+    return validate(select_study(tables, study, source), source=source, design=design)

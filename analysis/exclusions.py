@@ -233,5 +233,6 @@ def apply_exclusions(data: StudyData, rules: ExclusionRules | None = None):
         rankings=rk[rk["participant"].isin(keep)].reset_index(drop=True),
         likert=lk[lk["participant"].isin(keep)].reset_index(drop=True),
         participants=pp[pp["participant"].isin(keep)].reset_index(drop=True),
-        methods=data.methods, source=data.source, partial_trials=data.partial_trials)
+        methods=data.methods, source=data.source, partial_trials=data.partial_trials,
+        design=data.design)
     return kept, excluded_df, notes

@@ -46,8 +46,18 @@ FIGURE_FILES = {
 }
 
 
-def _labels(methods):
-    return [METHOD_LABELS.get(m, m) for m in methods]
+def _labels(methods, labels=None):
+    """Display names: ``labels`` (the design's), else the paper's for its ids."""
+    names = METHOD_LABELS if labels is None else labels
+    return [names.get(m, m) for m in methods]
+
+
+def _rank_colors(k: int) -> list:
+    """One colour per rank, dark green (best) to red (worst): the paper's five for k = 5."""
+    if k == len(RANK_COLORS):
+        return RANK_COLORS
+    cmap = matplotlib.colormaps["RdYlGn_r"]
+    return [matplotlib.colors.to_hex(cmap(0.05 + 0.9 * j / max(k - 1, 1))) for j in range(k)]
 
 
 def _subplots(figsize) -> tuple[Figure, object]:
@@ -63,12 +73,12 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def average_rank_box(avg: pd.DataFrame, means: dict, path: Path) -> Path:
+def average_rank_box(avg: pd.DataFrame, means: dict, path: Path, labels=None) -> Path:
     """Box plot of participants' average ranks per method (paper Fig. 10)."""
     methods = list(avg.columns)
     fig, ax = _subplots((6.4, 4.2))
     data = [avg[m].to_numpy() for m in methods]
-    ax.boxplot(data, tick_labels=_labels(methods), widths=0.55, patch_artist=True,
+    ax.boxplot(data, tick_labels=_labels(methods, labels), widths=0.55, patch_artist=True,
                boxprops={"facecolor": "#dbe5f1", "edgecolor": "#333"},
                medianprops={"color": "#c44e52", "linewidth": 2},
                flierprops={"marker": ".", "markersize": 3, "alpha": 0.4})
@@ -85,35 +95,41 @@ def average_rank_box(avg: pd.DataFrame, means: dict, path: Path) -> Path:
     return _save(fig, path)
 
 
-def rank_distribution(dist: pd.DataFrame, path: Path) -> Path:
+def rank_distribution(dist: pd.DataFrame, path: Path, labels=None) -> Path:
     """Stacked share of each rank per method (paper Fig. 11)."""
     methods = list(dist.index)
     ranks = list(dist.columns)
     fig, ax = _subplots((7.2, 3.8))
     left = np.zeros(len(methods))
     y = np.arange(len(methods))
+    colors = _rank_colors(len(ranks))
     for j, r in enumerate(ranks):
         v = dist[r].to_numpy()
-        ax.barh(y, v, left=left, color=RANK_COLORS[j % len(RANK_COLORS)], edgecolor="white",
+        ax.barh(y, v, left=left, color=colors[j], edgecolor="white",
                 label=f"rank {r}")
         for yi, (l, w) in enumerate(zip(left, v)):
             if w >= 0.06:
                 ax.text(l + w / 2, yi, f"{100 * w:.0f}%", ha="center", va="center", fontsize=8)
         left += v
-    ax.set_yticks(y, _labels(methods))
+    ax.set_yticks(y, _labels(methods, labels))
     ax.invert_yaxis()
     ax.set_xlim(0, 1)
     ax.xaxis.set_major_formatter(matplotlib.ticker.PercentFormatter(1.0))
     ax.set_xlabel("share of trials")
-    ax.set_title("Distribution of ranks per method (Top-1 ... Top-5)")
+    ax.set_title(f"Distribution of ranks per method (Top-1 ... Top-{len(ranks)})")
     ax.legend(ncol=len(ranks), loc="upper center", bbox_to_anchor=(0.5, -0.2), frameon=False)
     return _save(fig, path)
 
 
 def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame | None,
-                      path: Path, key: str = "p_holm") -> Path:
+                      path: Path, key: str = "p_holm", labels=None, text=None, points: int = 5,
+                      ends=("Strongly disagree", "Strongly agree")) -> Path:
     """Mean Likert score with 95% CI per method for one statement (paper Figs. 12-14);
-    brackets mark the pairs whose ``key`` column ("p_holm" or "p") is below .05."""
+    brackets mark the pairs whose ``key`` column ("p_holm" or "p") is below .05.
+
+    ``labels``: method display names; ``text``: the statement's wording;
+    ``points``: the scale's (scores 1..points); ``ends``: its end labels, or ()
+    when unknown."""
     sub = means[means["statement"] == statement]
     methods = list(sub["method"])
     m = sub["mean"].to_numpy()
@@ -126,11 +142,15 @@ def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame
     for xi, v in zip(x, m):
         ax.text(xi, 1.08, f"{v:.2f}", ha="center", va="bottom", color="white", fontsize=9,
                 fontweight="bold")
-    ax.set_xticks(x, _labels(methods))
-    ax.set_ylim(1, 5.05)
-    ax.set_yticks(range(1, 6))
-    ax.set_title(f"\u201c{STATEMENT_TEXT.get(statement, statement)}\u201d", fontsize=10)
-    ax.set_ylabel("mean score, 95% CI\n(1 = strongly disagree, 5 = strongly agree)", fontsize=9)
+    ax.set_xticks(x, _labels(methods, labels))
+    top_score = int(points)
+    ax.set_ylim(1, top_score + 0.05)
+    ax.set_yticks(range(1, top_score + 1))
+    wording = STATEMENT_TEXT.get(statement, statement) if text is None else text
+    ax.set_title(f"\u201c{wording}\u201d", fontsize=10)
+    scale = (f"1 = {ends[0].lower()}, {top_score} = {ends[-1].lower()}" if ends
+             else f"scale 1 to {top_score}")
+    ax.set_ylabel(f"mean score, 95% CI\n({scale})", fontsize=9)
     ax.grid(axis="y", alpha=0.3)
     # Significant pairs (on ``key``: Holm's p, or the uncorrected p in paper mode)
     # as brackets above the bars, the shortest first.
@@ -141,7 +161,7 @@ def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame
             sig["span"] = [abs(pos[a] - pos[b]) for a, b in zip(sig["a"], sig["b"])]
             sig = sig.sort_values("span")
             top = max(np.nanmax(sub["ci_high"].to_numpy()), np.nanmax(m)) + 0.12
-            step = (5.55 - top) / max(len(sig), 1)
+            step = (top_score + 0.55 - top) / max(len(sig), 1)
             step = min(step, 0.2)
             for i, r in enumerate(sig.itertuples()):
                 x0, x1 = sorted((pos[r.a], pos[r.b]))
@@ -150,11 +170,12 @@ def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame
                 p = getattr(r, key)
                 stars = "***" if p < 0.001 else "**" if p < 0.01 else "*"
                 ax.text((x0 + x1) / 2, yb - 0.01, stars, ha="center", va="bottom", fontsize=7)
-            ax.set_ylim(1, max(5.05, top + len(sig) * step + 0.05))
+            ax.set_ylim(1, max(top_score + 0.05, top + len(sig) * step + 0.05))
     return _save(fig, path)
 
 
-def identity_heatmap(table: pd.DataFrame, significant: pd.Series, path: Path) -> Path:
+def identity_heatmap(table: pd.DataFrame, significant: pd.Series, path: Path,
+                     labels=None) -> Path:
     """Mean rank per identity x method; identities whose Friedman p < .05 are starred."""
     methods = list(table.columns)
     ids = list(table.index)
@@ -168,7 +189,7 @@ def identity_heatmap(table: pd.DataFrame, significant: pd.Series, path: Path) ->
     for i in range(len(ids)):
         for j in range(k):
             ax.text(j, i, f"{v[i, j]:.2f}", ha="center", va="center", fontsize=8)
-    ax.set_xticks(range(k), _labels(methods))
+    ax.set_xticks(range(k), _labels(methods, labels))
     ax.set_yticks(range(len(ids)), [f"{s} *" if significant.get(s, False) else str(s) for s in ids])
     ax.set_title("Mean rank per identity (* Friedman p < .05)", fontsize=10)
     cb = fig.colorbar(im, ax=ax, fraction=0.05)
@@ -176,7 +197,7 @@ def identity_heatmap(table: pd.DataFrame, significant: pd.Series, path: Path) ->
     return _save(fig, path)
 
 
-def plackett_luce_plot(table: pd.DataFrame, path: Path) -> Path:
+def plackett_luce_plot(table: pd.DataFrame, path: Path, labels=None) -> Path:
     """Plackett-Luce worths (probability of being ranked first) with 95% CIs."""
     methods = list(table["method"])
     w = table["worth"].to_numpy()
@@ -186,7 +207,7 @@ def plackett_luce_plot(table: pd.DataFrame, path: Path) -> Path:
     ax.errorbar(x, w, yerr=err, fmt="o", color=METHOD_COLOR, ecolor="#333", capsize=5,
                 markersize=7)
     ax.axhline(1 / len(methods), color="#999", ls="--", lw=1, label="no preference")
-    ax.set_xticks(x, _labels(methods))
+    ax.set_xticks(x, _labels(methods, labels))
     ax.set_ylabel("worth = P(ranked first)")
     ax.set_title("Plackett-Luce worths (95% CI)")
     lo = min(np.nanmin(table["ci_low"]), 1 / len(methods))
@@ -215,28 +236,38 @@ def position_bias_plot(table: pd.DataFrame, path: Path) -> Path:
 def _jobs(result, folder: Path) -> list:
     """(name, function, args) of every figure of a result, in the report's order."""
     tb, st = result.tables, result.stats
+    design = result.design
+    labels = None if design is None else {m: design.label(m) for m in design.methods}
     jobs = [("average_rank_box", average_rank_box,
              (tb["average_ranks"], st["average_rank"]["mean"],
-              folder / FIGURE_FILES["average_rank_box"])),
+              folder / FIGURE_FILES["average_rank_box"], labels)),
             ("rank_distribution", rank_distribution,
-             (tb["rank_distribution"], folder / FIGURE_FILES["rank_distribution"]))]
+             (tb["rank_distribution"], folder / FIGURE_FILES["rank_distribution"], labels))]
     key = st.get("mode", {}).get("posthoc_p", "p_holm")
+    scale = ({} if design is None else
+             {"text": None, "points": design.points, "ends": design.scale_ends})
     for s in st["likert"]:
         post = tb["likert_posthoc"]
-        jobs.append((f"likert_{s}", likert_means_plot,
+        kw = dict(scale, text=design.text(s)) if design is not None else {}
+        jobs.append((f"likert_{s}", _likert_job,
                      (tb["likert_means"], s, post[post["statement"] == s],
-                      folder / f"likert_{s}.png", key)))
+                      folder / f"likert_{s}.png", key, labels, kw)))
     sig = tb["by_identity"].set_index("identity")["significant"]
     jobs.append(("identity_heatmap", identity_heatmap,
                  (tb["identity_method_mean_rank"], sig,
-                  folder / FIGURE_FILES["identity_heatmap"])))
+                  folder / FIGURE_FILES["identity_heatmap"], labels)))
     if tb["plackett_luce"]["worth"].notna().all():
         jobs.append(("plackett_luce", plackett_luce_plot,
-                     (tb["plackett_luce"], folder / FIGURE_FILES["plackett_luce"])))
+                     (tb["plackett_luce"], folder / FIGURE_FILES["plackett_luce"], labels)))
     if len(tb["position_bias"]):
         jobs.append(("position_bias", position_bias_plot,
                      (tb["position_bias"], folder / FIGURE_FILES["position_bias"])))
     return jobs
+
+
+def _likert_job(means, statement, posthoc, path, key, labels, kw):
+    """:func:`likert_means_plot` with the design's keywords (jobs carry positional args)."""
+    return likert_means_plot(means, statement, posthoc, path, key, labels=labels, **kw)
 
 
 def _draw(jobs) -> dict:

@@ -9,14 +9,17 @@ from __future__ import annotations
 
 import pandas as pd
 
-from analysis.constants import CI_LEVEL, STATEMENTS
+from analysis.constants import CI_LEVEL
 from analysis.stats import mean_ci, pairwise_wilcoxon, rm_anova
 
 MEANS_COLUMNS = ["statement", "method", "mean", "ci_low", "ci_high", "sd", "n"]
 
 
-def likert_means(likert: pd.DataFrame, methods, level: float = CI_LEVEL) -> pd.DataFrame:
+def likert_means(likert: pd.DataFrame, methods, statements=None,
+                 level: float = CI_LEVEL) -> pd.DataFrame:
     """Mean score with a t confidence interval per statement and method.
+
+    ``statements``: their order (default: as they first appear).
 
     Returns
     -------
@@ -24,8 +27,9 @@ def likert_means(likert: pd.DataFrame, methods, level: float = CI_LEVEL) -> pd.D
         Columns ``statement, method, mean, ci_low, ci_high, sd, n``.
     """
     rows = []
-    present = set(likert["statement"].unique())
-    for s in [s for s in STATEMENTS if s in present]:
+    present = list(likert["statement"].unique())
+    order = present if statements is None else [s for s in statements if s in set(present)]
+    for s in order:
         sub = likert[likert["statement"] == s]
         for m in methods:
             v = sub.loc[sub["method"] == m, "score"].to_numpy(dtype=float)

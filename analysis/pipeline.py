@@ -18,9 +18,9 @@ import pandas as pd
 
 from caristudy_common.jsonable import jsonable
 
-from analysis.constants import (ALPHA, FIGURES_DIR, REPORT_FILE, STATEMENTS, STATS_FILE,
-                                TABLES_DIR, TOP_K)
-from analysis.data import StudyData
+from analysis.constants import ALPHA, FIGURES_DIR, REPORT_FILE, STATS_FILE, TABLES_DIR, TOP_K
+from analysis.data import StudyData, design_of
+from analysis.design import Design
 from analysis.exclusions import ExclusionRules, apply_exclusions
 from analysis.likert import analyze_statement, likert_means
 from analysis.plackett_luce import fit_plackett_luce
@@ -28,9 +28,11 @@ from analysis.rankings import (average_ranks, by_identity, family, identity_meth
                                per_participant, per_participant_top1, position_bias, rank_cube,
                                rank_distribution, top_k_counts)
 from analysis.replication import replicate
+from analysis.stats import MAUCHLY_UNDEFINED
 from caristudy_common.errors import BadInput
 
-MIN_PARTICIPANTS = 2
+# One participant is a pilot: the report says what is undefined with one.
+MIN_PARTICIPANTS = 1
 
 
 @dataclass
@@ -41,6 +43,8 @@ class AnalysisResult:
     ----------
     stats : dict
         The ``stats.json`` content (contract keys of DESIGN.md, plus extras).
+    design : Design
+        The design analysed (methods, labels, statements, scale).
     tables : dict of DataFrame
         Result tables, written as ``tables/<name>.csv``.
     notes : list of str
@@ -54,6 +58,7 @@ class AnalysisResult:
     notes: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
     source: str = ""
+    design: Design | None = None
 
 
 def _num(x):
@@ -103,6 +108,8 @@ class _Run:
     stats: dict
     tables: dict
     notes: list
+    design: Design
+    paper: bool = False
     extras: dict = field(default_factory=dict)
 
 
@@ -119,10 +126,22 @@ def _section_average_rank(r: _Run) -> None:
     if not math.isfinite(fr["chi2"]):
         r.notes.append("average ranks: the Friedman test is undefined (every participant gave "
                        "every method the same average rank)")
+    _undefined_pairs(r, "average ranks", fam["posthoc"])
     r.tables["average_ranks"] = avg.pivot(index="participant", columns="method",
                                           values="avg_rank")[methods]
     r.tables["average_rank_posthoc"] = fam["posthoc"]
     r.extras["overall_kendall_w"] = _num(fr["kendall_w"])
+
+
+def _undefined_pairs(r: _Run, family_name: str, posthoc: pd.DataFrame) -> None:
+    """A note naming the post-hoc pairs whose Wilcoxon test is undefined (no non-zero difference)."""
+    bad = posthoc[posthoc["p"].isna()]
+    if len(bad):
+        pairs = ", ".join(f"{r.design.label(a)} \u2013 {r.design.label(b)}"
+                          for a, b in zip(bad["a"], bad["b"]))
+        r.notes.append(f"{family_name}: the Wilcoxon test is undefined for {len(bad)} of "
+                       f"{len(posthoc)} pair(s) ({pairs}): every participant's difference is "
+                       f"zero")
 
 
 def _section_by_identity(r: _Run) -> None:
@@ -132,12 +151,24 @@ def _section_by_identity(r: _Run) -> None:
                                                 "p": _num(x.p)} for x in ident.itertuples()}
     r.tables["by_identity"] = ident
     r.tables["identity_method_mean_rank"] = identity_method_means(r.cube)
+    undefined = ident.loc[ident["chi2"].isna(), "identity"].astype(str).tolist()
+    if undefined:
+        r.notes.append(f"per identity: the Friedman test is undefined for {len(undefined)} "
+                       f"identit{'y' if len(undefined) == 1 else 'ies'} ({', '.join(undefined)}): "
+                       f"every participant ranked the methods of that identity alike in ties, "
+                       f"or nobody ranked it completely")
 
 
 def _section_top_k(r: _Run) -> None:
     """5.4.2: Friedman on the Top-X counts, Wilcoxon post-hoc."""
     r.stats["top_k"] = {}
     top_rows, top_w = [], {}
+    skipped = [x for x in TOP_K if x >= len(r.methods)]
+    if skipped:
+        r.notes.append(f"Top-{'/'.join(map(str, skipped))}: not computed with "
+                       f"{len(r.methods)} methods (Top-X compares methods only for X below the "
+                       f"number of methods: every method is in the top {len(r.methods)} of "
+                       f"every trial)")
     for x in TOP_K:
         if x >= len(r.methods):
             continue
@@ -150,6 +181,7 @@ def _section_top_k(r: _Run) -> None:
         if not math.isfinite(row["chi2"]):
             r.notes.append(f"Top-{x}: the Friedman test is undefined (every participant's "
                            f"counts are tied across methods)")
+        _undefined_pairs(r, f"Top-{x} counts", f["posthoc"])
         top_rows.append(f["posthoc"].assign(top=x))
         r.tables[f"top{x}_counts"] = cnt.pivot(index="participant", columns="method",
                                                values="count")[r.methods]
@@ -186,13 +218,14 @@ def _section_likert(r: _Run) -> None:
     methods = r.methods
     r.stats["likert"] = {}
     lk = r.kept.likert
-    means = likert_means(lk, methods) if len(lk) else pd.DataFrame()
+    statements = list(r.design.statements)
+    means = likert_means(lk, methods, statements) if len(lk) else pd.DataFrame()
     r.tables["likert_means"] = means
     anova_rows, lk_posthoc, likert_extra = [], [], {}
     if not len(lk):
         r.notes.append("no Likert answers: Part 2 is not analysed")
     present = set(lk["statement"].unique()) if len(lk) else set()
-    for s in [s for s in STATEMENTS if s in present]:
+    for s in [s for s in statements if s in present]:
         res = analyze_statement(lk, s, methods)
         a = res["anova"].iloc[0]
         ms = means[means["statement"] == s].set_index("method")
@@ -208,7 +241,12 @@ def _section_likert(r: _Run) -> None:
                            "p_sphericity": _num(a["p_sphericity"]),
                            "sphericity": a["sphericity"], "n": int(a["n"])}
         if not math.isfinite(a["F"]):
-            r.notes.append(f"Likert '{s}': the ANOVA is undefined (no variance in the scores)")
+            r.notes.append(f"Likert '{s}': the ANOVA is undefined ({_anova_reason(a)})")
+        elif len(methods) > 2 and not math.isfinite(a["p_sphericity"]):
+            r.notes.append(f"Likert '{s}': {MAUCHLY_UNDEFINED} (n = {int(a['n'])}, "
+                           f"{len(methods)} methods); the Greenhouse-Geisser epsilon is still "
+                           f"computed, at its lower bound 1/(k - 1) when n = 2")
+        _undefined_pairs(r, f"Likert '{s}'", res["posthoc"])
         anova_rows.append(res["anova"].assign(statement=s))
         lk_posthoc.append(res["posthoc"].assign(statement=s))
     if anova_rows:
@@ -217,8 +255,35 @@ def _section_likert(r: _Run) -> None:
     r.extras["likert"] = likert_extra
 
 
+def _anova_reason(a) -> str:
+    """Why a repeated-measures ANOVA row is undefined."""
+    if int(a["n"]) < 2:
+        return f"{int(a['n'])} participant(s) with every method's score: it needs at least 2"
+    if math.isinf(a["F"]):
+        return ("no residual variance: every participant's scores differ between methods in "
+                "exactly the same way, F is infinite")
+    return "no variance in the scores within participants"
+
+
+#: stats.json's ``replication`` for a design that is not the paper's.
+REPLICATION_SKIPPED = ("the design is not the paper's (its five methods edfm, sela, geo1, geo2, "
+                       "deep in this order, its three statements identity, expected, like, "
+                       "5 points); the paper's published values compare with it only with "
+                       "--paper")
+
+
 def _section_replication(r: _Run) -> None:
-    """The paper's published values beside this study's (analysis.replication)."""
+    """The paper's published values beside this study's (analysis.replication).
+
+    Only for the paper's design, or in paper mode; otherwise ``replication`` is
+    ``{"skipped": reason}`` and there is no replication table.
+    """
+    if not (r.design.is_paper or r.paper):
+        d = r.design
+        r.stats["replication"] = {"skipped": REPLICATION_SKIPPED + (
+            f"; this study: methods {', '.join(d.methods)}; statements "
+            f"{', '.join(d.statements) or 'none'}; {d.points} points")}
+        return
     top1 = r.tables["per_participant_top1"]
     r.stats["replication"] = replicate(r.stats, r.tables, n_single_method=int(
         top1.loc[top1["significant"], "single_method"].notna().sum()), alpha=r.alpha)
@@ -234,6 +299,8 @@ def _section_beyond(r: _Run) -> None:
                        "estimate does not exist when a method always wins or always loses)")
     r.tables["plackett_luce"] = pl["table"]
     pos = position_bias(cube)
+    if pos["friedman"] is None:
+        r.notes.append(f"position bias: {pos['reason']}")
     r.tables["position_bias"] = pos["table"]
     r.tables["rank_distribution"] = rank_distribution(cube)
     ptab = pl["table"].set_index("method")
@@ -249,6 +316,8 @@ def _section_beyond(r: _Run) -> None:
         "mean_rank": {str(x.position): _num(x.mean_rank) for x in pos["table"].itertuples()},
         "friedman": (None if pos["friedman"] is None
                      else _friedman_dict(pos["friedman"].iloc[0]))}
+    if pos["friedman"] is None:
+        r.extras["position_bias"]["undefined"] = pos["reason"]
     r.extras["agreement"] = {
         "overall_kendall_w": r.extras["overall_kendall_w"],
         "by_identity_kendall_w": {str(x.identity): _num(x.kendall_w) for x in ident.itertuples()},
@@ -294,11 +363,15 @@ def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
         Paper mode: the report calls post-hoc pairs significant on the
         uncorrected p, as the paper does; by default it uses Holm's p.
         ``stats.json`` holds both either way (``mode`` says which the report used).
+        Paper mode also gives the paper's labels to the paper's method ids and
+        adds the replication table whatever the design; without it the
+        replication table is there only for the paper's design.
 
     Raises
     ------
     BadInput
-        When fewer than 2 participants remain after the exclusions.
+        When no participant remains after the exclusions.  One participant
+        gives a report, with the reasons for what is undefined.
     """
     timings = Timings()
     with timings.stage("total"):
@@ -311,15 +384,23 @@ def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
                 where = f" in {data.source}" if data.source else ""
                 raise BadInput(f"{n} participant(s) with complete answers left{where} after the "
                                f"exclusions ({len(excluded)} of {n_total} excluded); the "
-                               f"within-subject tests need at least {MIN_PARTICIPANTS}")
+                               f"analysis needs at least {MIN_PARTICIPANTS}")
             methods = list(kept.methods)
+            design = design_of(kept)
+            if paper:
+                design = design.with_paper_labels()
         with timings.stage("cube"):
             cube = rank_cube(kept.rankings, methods)
         stats = {"n_participants": int(n), "methods": methods,
                  "mode": {"name": "paper" if paper else "recommended",
                           "posthoc_p": "p" if paper else "p_holm", "alpha": alpha}}
         run = _Run(kept=kept, cube=cube, methods=methods, alpha=alpha, stats=stats,
-                   tables={"exclusions": excluded}, notes=notes)
+                   tables={"exclusions": excluded}, notes=notes, design=design, paper=paper)
+        if n == 1:
+            notes.append("1 participant: the tests across participants (Friedman on average "
+                         "ranks and Top-X counts, per identity, Wilcoxon pairs) have a single "
+                         "block; their values are what R gives, but they say nothing about other "
+                         "participants; the Likert ANOVAs need at least 2")
         for name, section in SECTIONS:
             with timings.stage(name):
                 section(run)
@@ -332,6 +413,9 @@ def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
                                                     "likert", "top_k_kendall_w",
                                                     "per_participant_top1")}
         stats["partial_trials"] = data.partial_trials
+        if not design.is_paper:
+            # The paper's design keeps the stats.json it always had: no "design" key.
+            stats["design"] = design.describe()
         if data.partial_trials:
             notes.append(f"{data.partial_trials} ranking trial(s) ranked fewer than every method "
                          "(the study app left flagged images out of them) and are left out of "
@@ -339,7 +423,7 @@ def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
         stats["notes"] = notes
         stats = jsonable(stats)
     return AnalysisResult(stats=stats, tables=run.tables, notes=notes, timings=timings,
-                          source=data.source)
+                          source=data.source, design=design)
 
 
 def write_outputs(result: AnalysisResult, out, figures: bool = True) -> dict:

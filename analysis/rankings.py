@@ -243,8 +243,8 @@ def position_bias(cube: RankCube) -> dict:
     -------
     dict
         ``table``: DataFrame ``position, mean_rank, n`` ; ``friedman``: one-row
-        DataFrame (chi2, df, p, kendall_w, n, k) or None when positions vary
-        too little to test.
+        DataFrame (chi2, df, p, kendall_w, n, k) or None when it cannot be
+        tested; ``reason``: why not (None when tested).
     """
     pos = cube.positions
     levels = np.unique(pos[np.isfinite(pos)])
@@ -252,7 +252,9 @@ def position_bias(cube: RankCube) -> dict:
                           "mean_rank": [float(cube.ranks[pos == v].mean()) for v in levels],
                           "n": [int((pos == v).sum()) for v in levels]})
     if len(levels) < 3:
-        return {"table": table, "friedman": None}
+        return {"table": table, "friedman": None,
+                "reason": f"not testable with {len(levels)} screen position(s): the Friedman "
+                          f"test across positions needs at least 3"}
     # participants x positions: mean over that participant's (identity, method) cells.
     sums = np.zeros((len(cube.participants), len(levels)))
     cnts = np.zeros_like(sums)
@@ -264,11 +266,14 @@ def position_bias(cube: RankCube) -> dict:
         per = sums / cnts
     ok = np.isfinite(per).all(axis=1)
     if ok.sum() < 2:
-        return {"table": table, "friedman": None}
+        return {"table": table, "friedman": None,
+                "reason": f"not testable: {int(ok.sum())} participant(s) saw every screen "
+                          f"position; the test compares positions within participants and "
+                          f"needs at least 2"}
     data = _long(per[ok], np.asarray(cube.participants, dtype=object)[ok], list(levels.astype(int)),
                  "mean_rank").rename(columns={"method": "position"})
     res = friedman(data, dv="mean_rank", within="position", subject="participant")
-    return {"table": table, "friedman": res}
+    return {"table": table, "friedman": res, "reason": None}
 
 
 def rank_distribution(cube: RankCube) -> pd.DataFrame:

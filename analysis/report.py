@@ -103,9 +103,9 @@ def fmt_p_cell(p) -> str:
 P_NAMES = {"p_holm": "p_Holm", "p": "p"}
 
 
-def posthoc_rows(posthoc, key: str = "p_holm") -> list:
+def posthoc_rows(posthoc, key: str = "p_holm", label=label) -> list:
     """Table rows of a post-hoc DataFrame (see analysis.stats.pairwise_wilcoxon);
-    the stars follow ``key`` ("p_holm" or the uncorrected "p")."""
+    the stars follow ``key`` ("p_holm" or the uncorrected "p"); ``label`` names a method."""
     return [{"pair": f"{label(r['a'])} \u2013 {label(r['b'])}",
              "W": fmt_num(r["W"], 1), "p": fmt_p_cell(r["p"]),
              "p_holm": fmt_p_cell(r["p_holm"]), "rbc": fmt_num(r.get("rbc"), 2),
@@ -114,7 +114,7 @@ def posthoc_rows(posthoc, key: str = "p_holm") -> list:
 
 
 def significant_pairs(posthoc: list, means: dict | None = None, lower_better: bool = True,
-                      key: str = "p_holm") -> str:
+                      key: str = "p_holm", label=label) -> str:
     """ "EDFM over Deep (p_Holm = .012), ..." or "none"; ``key`` is the p the call is made on."""
     out = []
     name = P_NAMES[key]
@@ -130,7 +130,7 @@ def significant_pairs(posthoc: list, means: dict | None = None, lower_better: bo
     return "; ".join(out) if out else "none"
 
 
-def _top1_context(st: dict, ex: dict, tb: dict) -> dict:
+def _top1_context(st: dict, ex: dict, tb: dict, label=label) -> dict:
     """The paper's per-participant test (Friedman on the Top-1 indicator) for the report."""
     t1 = st["per_participant_top1"]
     single = ex["per_participant_top1"]["single_method_counts"]
@@ -145,7 +145,7 @@ VERDICT_CLASS = {"same": "same", "differs": "differs", "not testable": "untestab
 
 def _replication_context(rep: dict | None):
     """Rows of the replication table and the power table (None without a replication)."""
-    if rep is None:
+    if rep is None or "skipped" in rep:
         return None
     claims = [{"section": c["section"], "what": c["what"], "paper": c["paper"],
                "this": c["this"], "n": f"{c['n_paper']} / {c['n_this']}",
@@ -167,6 +167,15 @@ def _replication_context(rep: dict | None):
             "rule": rep["verdict_rule"], "alpha": rep["alpha"]}
 
 
+def _scale_text(design) -> str:
+    """The Likert scale in words for a design that is not the paper's ("" for the paper's)."""
+    if design is None or design.is_paper:
+        return ""
+    ends = design.scale_ends
+    return (f"{design.points}-point scale" + (f" (1 = {ends[0]}, {design.points} = {ends[-1]})"
+                                              if ends else ""))
+
+
 def _embed(path) -> str:
     data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
     return f"data:image/png;base64,{data}"
@@ -179,6 +188,9 @@ def render_report(result, figures: dict) -> str:
     st = result.stats
     tb = result.tables
     methods = st["methods"]
+    design = result.design
+    label = globals()["label"] if design is None else design.label
+    text_of = (lambda s: STATEMENT_TEXT.get(s, s)) if design is None else design.text
     ar = st["average_rank"]
     ex = st["extras"]
     key = st.get("mode", {}).get("posthoc_p", "p_holm")
@@ -209,8 +221,8 @@ def render_report(result, figures: dict) -> str:
                     "mean": ", ".join(f"{label(m)} {counts[m].mean():.2f}" for m in methods),
                     "pairs": significant_pairs(d["posthoc"],
                                                {m: counts[m].mean() for m in methods},
-                                               lower_better=False, key=key),
-                    "posthoc": posthoc_rows(post[post["top"] == int(x)], key)})
+                                               lower_better=False, key=key, label=label),
+                    "posthoc": posthoc_rows(post[post["top"] == int(x)], key, label)})
 
     pp = tb["per_participant"]
     sig_pp = pp[pp["significant"]]
@@ -223,14 +235,15 @@ def render_report(result, figures: dict) -> str:
         means = tb["likert_means"]
         mrows = means[means["statement"] == s]
         likert.append({
-            "id": s, "text": STATEMENT_TEXT.get(s, s),
+            "id": s, "text": text_of(s),
             "anova": anova_text(d["anova"], extra), "sphericity": sphericity_text(extra),
             "means": [{"method": label(r.method), "mean": fmt_num(r.mean),
                        "ci": f"[{fmt_num(r.ci_low)}, {fmt_num(r.ci_high)}]",
                        "sd": fmt_num(r.sd), "n": r.n} for r in mrows.itertuples()],
-            "pairs": significant_pairs(d["posthoc"], d["mean"], lower_better=False, key=key),
+            "pairs": significant_pairs(d["posthoc"], d["mean"], lower_better=False, key=key,
+                                       label=label),
             "posthoc": posthoc_rows(tb["likert_posthoc"][tb["likert_posthoc"]["statement"] == s],
-                                    key),
+                                    key, label),
             "figure": figures.get(f"likert_{s}")})
 
     pl = ex["plackett_luce"]
@@ -260,13 +273,15 @@ def render_report(result, figures: dict) -> str:
         avg_friedman=friedman_text(ar["friedman"]), mean_table=mean_table,
         avg_lo=label(lo), avg_hi=label(hi), avg_lo_v=fmt_num(ar["mean"][lo]),
         avg_hi_v=fmt_num(ar["mean"][hi]),
-        avg_pairs=significant_pairs(ar["posthoc"], ar["mean"], key=key),
-        avg_posthoc=posthoc_rows(tb["average_rank_posthoc"], key),
+        avg_pairs=significant_pairs(ar["posthoc"], ar["mean"], key=key, label=label),
+        avg_posthoc=posthoc_rows(tb["average_rank_posthoc"], key, label),
         paper_mode=paper_mode,
         correction=("uncorrected (the paper's calls; Holm-corrected p beside them)" if paper_mode
                     else "Holm-corrected over the pairs of each family (uncorrected p beside them)"),
-        top1=_top1_context(st, ex, tb),
+        top1=_top1_context(st, ex, tb, label),
         replication=_replication_context(st.get("replication")),
+        replication_skipped=(st.get("replication") or {}).get("skipped"),
+        scale=_scale_text(design),
         ident_rows=ident_rows, sig_ids=sig_ids,
         n_sig_holm=int((ident["p_holm"] < 0.05).sum()),
         top=top,
@@ -277,6 +292,6 @@ def render_report(result, figures: dict) -> str:
         pl_n=pl["n_rankings"], pl_ok=bool(pl["converged"]),
         pos_means=", ".join(f"position {k_}: {fmt_num(v)}" for k_, v in pos["mean_rank"].items()),
         pos_friedman=friedman_text(pos["friedman"]) if pos["friedman"] else
-        "not testable (fewer than 3 screen positions)",
+        pos.get("undefined", "not testable (fewer than 3 screen positions)"),
         agree_w=fmt_small(ex["agreement"]["overall_kendall_w"]),
         notes=st["notes"], img=img, timings=result.timings)

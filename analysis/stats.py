@@ -39,6 +39,9 @@ ANOVA_COLUMNS = ["F", "df1", "df2", "p", "eps_gg", "p_gg", "eta2_g",
 SPHERICITY_COLUMNS = ["sphericity", "W", "chi2", "dof", "p"]
 # Mauchly's test: sphericity is taken as met when its p is above this (pingouin's default).
 SPHERICITY_ALPHA = 0.05
+#: Why Mauchly's test is undefined with fewer subjects than levels.
+MAUCHLY_UNDEFINED = ("Mauchly's test of sphericity is undefined with fewer participants than "
+                     "methods (the covariance of the contrasts is singular)")
 
 
 # --------------------------------------------------------------------------- Friedman
@@ -63,10 +66,12 @@ def friedman_batch(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if x.ndim < 2:
         raise BadInput(f"Friedman test needs a blocks x treatments matrix, got shape {x.shape}")
     n, k = x.shape[-2:]
-    if k < 3:
-        raise BadInput(f"Friedman test needs at least 3 treatments, got {k}")
+    if k < 2:
+        raise BadInput(f"Friedman test needs at least 2 treatments, got {k}")
     if n < 1:
         raise BadInput("Friedman test needs at least one block")
+    if k == 2:
+        return _friedman_r(x)
     # scipy's implementation is vectorised over the other axes and applies the
     # same ties correction as R (statistic / (1 - sum(t^3 - t) / (n k (k^2 - 1)))).
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -78,6 +83,26 @@ def friedman_batch(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         chi2 = np.where(bad, np.nan, chi2)
         p = np.where(bad, np.nan, p)
     return chi2, p
+
+
+def _friedman_r(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R ``friedman.test``'s statistic written out (scipy's refuses fewer than 3 treatments).
+
+    ``12 sum_j (R_j - n (k + 1) / 2)^2 / (n k (k + 1) - sum(t^3 - t) / (k - 1))``
+    with R_j the rank sums and t the sizes of the tied groups within blocks;
+    chi-squared on k - 1 degrees of freedom.  NaN where every block is tied.
+    """
+    n, k = x.shape[-2:]
+    r = st.rankdata(x, axis=-1)
+    rsum = r.sum(axis=-2)
+    # tied groups of a block: for each value, how many of the block's values equal it
+    same = (x[..., :, None] == x[..., None, :]).sum(axis=-1).astype(float)   # (..., n, k)
+    ties = (same ** 2 - 1).sum(axis=(-2, -1))   # sum over groups of t^3 - t (t per member)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        chi2 = 12 * ((rsum - n * (k + 1) / 2) ** 2).sum(axis=-1) / (n * k * (k + 1)
+                                                                   - ties / (k - 1))
+    chi2 = np.where(np.isfinite(chi2), chi2, np.nan)
+    return chi2, np.where(np.isfinite(chi2), st.chi2.sf(chi2, k - 1), np.nan)
 
 
 def kendall_w(chi2, n, k):
@@ -269,12 +294,17 @@ def _mauchly(m: np.ndarray, n: int) -> tuple[float, float, float, float]:
     As R's ``mauchly.test`` (and pingouin 0.7): W = det(M) / (tr(M) / d)^d,
     chi2 = -(n - 1) f log W with f = 1 - (2 d^2 + d + 2) / (6 d (n - 1)), and
     the p-value with the second-order term w2 (R uses the number of levels
-    k = d + 1 in its ``3 k`` term).
+    k = d + 1 in its ``3 k`` term).  Undefined (NaN) with fewer subjects than
+    levels (``n < d + 1``): :data:`MAUCHLY_UNDEFINED`.
     """
     d = m.shape[0]
     k = d + 1
     df_resid = n - 1
     dof = d * (d + 1) / 2 - 1
+    if df_resid < d:
+        # Fewer subjects than levels: the contrast covariance is singular, W = 0
+        # and the test's correction term divides by zero (R's mauchly.test fails too).
+        return math.nan, math.nan, float(dof), math.nan
     sign, logdet = np.linalg.slogdet(m)
     with np.errstate(divide="ignore", invalid="ignore"):
         log_w = logdet - d * np.log(np.trace(m) / d) if sign > 0 else -np.inf
@@ -317,7 +347,8 @@ def sphericity(data: pd.DataFrame, dv: str, within: str, subject: str,
         row = {"sphericity": True, "W": math.nan, "chi2": math.nan, "dof": 1, "p": 1.0}
     else:
         w, chi2, dof, p = _mauchly(_contrast_cov(wide.to_numpy(dtype=float)), n)
-        row = {"sphericity": bool(p > alpha), "W": w, "chi2": chi2, "dof": int(dof), "p": p}
+        row = {"sphericity": bool(p > alpha) if math.isfinite(p) else None, "W": w,
+               "chi2": chi2, "dof": int(dof), "p": p}
     return pd.DataFrame([row], columns=SPHERICITY_COLUMNS, index=["mauchly"])
 
 
@@ -363,7 +394,8 @@ def rm_anova_array(y: np.ndarray) -> dict:
         row.update(eps_gg=eps,
                    p_gg=float(st.f.sf(f, max(df1 * eps, 1.0), max(df2 * eps, 1.0))),
                    mauchly_W=w, p_sphericity=p_spher,
-                   sphericity=bool(p_spher > SPHERICITY_ALPHA))
+                   sphericity=bool(p_spher > SPHERICITY_ALPHA) if math.isfinite(p_spher)
+                   else None)
     return row
 
 

@@ -73,10 +73,13 @@ def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min
                f"Friedman chi2({f['df']}) = {f['chi2']:.2f}, {fmt_p(f['p'])}"
                if f["chi2"] is not None else
                f"{st['n_participants']} participants analysed; average-rank Friedman undefined")
-    rep = st["replication"]["summary"]
-    click.echo(f"replication of the paper's section 5.4: {rep['same']} claim(s) the same, "
-               f"{rep['differs']} different, {rep['not testable']} not testable"
-               f"{' (paper mode: post-hoc calls on uncorrected p)' if paper else ''}")
+    if "skipped" in st["replication"]:
+        click.echo("no replication table: the design is not the paper's (--paper adds it)")
+    else:
+        rep = st["replication"]["summary"]
+        click.echo(f"replication of the paper's section 5.4: {rep['same']} claim(s) the same, "
+                   f"{rep['differs']} different, {rep['not testable']} not testable"
+                   f"{' (paper mode: post-hoc calls on uncorrected p)' if paper else ''}")
     click.echo(f"wrote {paths['stats']} and {paths['report']}")
 
 
