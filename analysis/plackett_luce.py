@@ -59,6 +59,25 @@ def _loglik_grad_hess(theta: np.ndarray, order: np.ndarray):
     return ll, grad, hess
 
 
+def mle_exists(order: np.ndarray, k: int) -> bool:
+    """Whether the Plackett-Luce maximum-likelihood estimate exists (Hunter 2004, Ford 1957).
+
+    It does exactly when the graph "i was ranked above j in some ranking" is
+    strongly connected: otherwise a group of methods always beats the rest and
+    its worths grow without bound.  ``order``: (N, k) item indices best first.
+    """
+    beat = np.zeros((k, k), dtype=bool)
+    for j in range(k - 1):
+        # the item at place j beat every item after it
+        above = order[:, j][:, None]
+        below = order[:, j + 1:]
+        beat[np.repeat(above, below.shape[1], axis=1).ravel(), below.ravel()] = True
+    reach = beat | np.eye(k, dtype=bool)
+    for m in range(k):  # transitive closure (Warshall); k is at most a handful
+        reach |= reach[:, [m]] & reach[[m], :]
+    return bool(reach.all())
+
+
 def fit_plackett_luce(ranks, methods, level: float = 0.95) -> dict:
     """Maximum-likelihood Plackett-Luce worths of the methods.
 
@@ -114,6 +133,9 @@ def fit_plackett_luce(ranks, methods, level: float = 0.95) -> dict:
             converged = True
             break
     ll, g, h = current if current is not None else _loglik_grad_hess(theta, order)
+    if converged and not mle_exists(order, k):
+        # Newton's steps shrink as the worths run off: a "converged" fit is not an estimate.
+        converged = False
     if not converged:
         nan = np.full(k, np.nan)
         table = pd.DataFrame({"method": list(methods), "worth": nan, "ci_low": nan,

@@ -17,8 +17,8 @@ import pandas as pd
 import scipy.stats as st
 from tqdm import tqdm
 
-from analysis.constants import ALPHA, METHODS, N_IDENTITIES, STATEMENTS
-from analysis.data import StudyData
+from analysis.constants import ALPHA, METHODS, N_IDENTITIES
+from analysis.data import StudyData, design_of
 from analysis.plackett_luce import fit_plackett_luce
 from analysis.preference import PreferenceModel
 from analysis.rankings import rank_cube
@@ -115,8 +115,13 @@ def fit_model(data: StudyData, seed: int = 0) -> PreferenceModel:
     variance over methods).  Likert means and spread are the observed ones.
     """
     methods = list(data.methods)
+    design = design_of(data)
     cube = rank_cube(data.rankings, methods)
     pl = fit_plackett_luce(cube.ranks.reshape(-1, len(methods)), methods)
+    if not pl["converged"]:
+        raise BadInput("no ranking model can be fitted to these data: the Plackett-Luce worths "
+                       "do not exist (a method, or a group of methods, always wins or always "
+                       "loses); give the effect to plan for with --effect or --model instead")
     logw = pl["table"]["log_worth"].to_numpy()
     worth = dict(zip(methods, np.exp(logw - logw.mean())))
     observed = float(np.nanmean(np.nanvar(np.nanmean(cube.ranks, axis=1), axis=0, ddof=1)))
@@ -134,12 +139,13 @@ def fit_model(data: StudyData, seed: int = 0) -> PreferenceModel:
     if len(lk):
         g = lk.groupby(["statement", "method"])["score"]
         for (s, mth), mu in g.mean().items():
-            if s in STATEMENTS and mth in methods:
-                likert_mean.setdefault(s, {})[mth] = float(np.clip(mu, 1, 5))
+            if s in design.statements and mth in methods:
+                likert_mean.setdefault(s, {})[mth] = float(np.clip(mu, 1, design.points))
         resid = lk["score"] - g.transform("mean")
         likert_sd = float(resid.std(ddof=1)) if len(lk) > 1 else 0.9
     return PreferenceModel(worth=worth, likert_mean=likert_mean, participant_sd=best,
-                           likert_sd=likert_sd if math.isfinite(likert_sd) else 0.9)
+                           likert_sd=likert_sd if math.isfinite(likert_sd) else 0.9,
+                           points=design.points)
 
 
 # --------------------------------------------------------------------------- against the paper

@@ -7,6 +7,7 @@ participant as in the protocol; response times are log-normal.
 """
 from __future__ import annotations
 
+import json
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -16,6 +17,8 @@ import pandas as pd
 from analysis.constants import (COMPLETED, IDENTITY_NAMES, LIKERT_COLUMNS, METHODS,
                                 PARTICIPANTS_COLUMNS, RANKINGS_COLUMNS, STATEMENTS, TABLE_FILES)
 from analysis.preference import PreferenceModel
+from caristudy_common.contract import (DATAPACKAGE_FILE, DEFAULT_SCALE_LABELS, METHOD_LABELS,
+                                       STATEMENT_TEXT)
 from caristudy_common.errors import BadInput
 
 # Typical times (ms): a ranking trial ~ 15 s, a Likert answer ~ 4 s.
@@ -103,8 +106,12 @@ def simulate_tables(model: PreferenceModel | None = None, participants: int = 49
     return {"rankings": rankings, "likert": likert, "participants": people}
 
 
-def write_tables(tables: dict, out) -> list:
-    """Write the tables as the export CSVs into ``out``; returns the paths."""
+def write_tables(tables: dict, out, design: dict | None = None) -> list:
+    """Write the tables as the export CSVs into ``out``; returns the paths.
+
+    ``design``: also write ``datapackage.json`` with this ``design`` property
+    (see :func:`simulated_design` and docs/own_study_interfaces.md).
+    """
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -115,4 +122,59 @@ def write_tables(tables: dict, out) -> list:
         path = out / name
         tables[key].to_csv(path, index=False)
         paths.append(path)
+    if design is not None:
+        path = out / DATAPACKAGE_FILE
+        path.write_text(json.dumps(datapackage(tables, design), indent=1) + "\n",
+                        encoding="utf-8")
+        paths.append(path)
     return paths
+
+
+def simulated_design(methods=METHODS, statements=STATEMENTS, points: int = 5,
+                     labels: dict | None = None, texts: dict | None = None,
+                     trials: int = len(IDENTITY_NAMES), generator: dict | None = None) -> dict:
+    """The ``design`` property of a simulated export's data package.
+
+    The layout of docs/own_study_interfaces.md; a simulated method's ``source``
+    is ``"builtin"`` for the paper's five and ``"simulated"`` otherwise (there is
+    no stimulus set), and there is no study file, so no ``study_digest``.
+    Labels default to the paper's for its ids and to the id otherwise; the
+    wording to the paper's for its statement ids and to the id otherwise.
+    """
+    labels, texts = labels or {}, texts or {}
+    scale_labels = list(DEFAULT_SCALE_LABELS) if points == len(DEFAULT_SCALE_LABELS) else \
+        [DEFAULT_SCALE_LABELS[0], DEFAULT_SCALE_LABELS[-1]]
+    design = {
+        "format": 1, "study": "simulated", "title": "Simulated participants (caristudy simulate)",
+        "methods": [{"id": m, "label": labels.get(m, METHOD_LABELS.get(m, m)),
+                     "source": "builtin" if m in METHOD_LABELS else "simulated", "params": {}}
+                    for m in methods],
+        "reference": True, "trials": int(trials),
+        "statements": [{"id": s, "text": texts.get(s, STATEMENT_TEXT.get(s, s))}
+                       for s in statements],
+        "scale": {"points": int(points), "min": 1, "max": int(points), "labels": scale_labels}}
+    if generator is not None:
+        design["generator"] = generator
+    return design
+
+
+# Frictionless table schema field types of the export's columns.
+_FIELD_TYPES = {"participant": "string", "trial": "integer", "identity": "string",
+                "method": "string", "position": "integer", "rank": "integer",
+                "rt_ms": "integer", "statement": "string", "score": "integer",
+                "status": "string", "started_at": "datetime", "completed_at": "datetime",
+                "age": "integer", "gender": "string"}
+
+
+def datapackage(tables: dict, design: dict) -> dict:
+    """A Frictionless tabular data package describing the CSVs of ``tables`` and the design."""
+    resources = []
+    for key, name in TABLE_FILES.items():
+        fields = [{"name": str(c), "type": _FIELD_TYPES.get(str(c), "any")}
+                  for c in tables[key].columns]
+        resources.append({"name": key, "path": name, "profile": "tabular-data-resource",
+                          "format": "csv", "mediatype": "text/csv", "encoding": "utf-8",
+                          "schema": {"fields": fields}})
+    return {"profile": "tabular-data-package", "name": "caristudy-simulated",
+            "title": design.get("title", "caristudy export"), "resources": resources,
+            "design": design}

@@ -112,22 +112,55 @@ def _parse_effect(text: str) -> dict:
     return worth
 
 
-def _model(prefer, strength, model_file, participant_sd):
+def _model(prefer, strength, model_file, participant_sd, methods=METHODS,
+           statements=None, points=None):
+    """The simulator's preference model; ``points`` None: the model file's, else 5."""
+    import dataclasses
+
+    from analysis.constants import STATEMENTS
     from analysis.preference import PreferenceModel
+    statements = STATEMENTS if statements is None else statements
     if prefer and model_file:
         raise BadInput("give either --prefer or --model, not both")
     if model_file:
         model = PreferenceModel.from_toml(model_file)
+        if points is not None and points != model.points:
+            raise BadInput(f"--points {points} differs from the model file's points "
+                           f"{model.points} ({model_file})")
     elif prefer:
-        if prefer not in METHODS:
-            raise BadInput(f"--prefer: unknown method {prefer!r} (methods: {', '.join(METHODS)})")
-        model = PreferenceModel.planted(prefer, strength)
+        if prefer not in methods:
+            raise BadInput(f"--prefer: unknown method {prefer!r} (methods: {', '.join(methods)})")
+        model = PreferenceModel.planted(prefer, strength, methods=methods, statements=statements,
+                                        points=5 if points is None else points)
     else:
-        model = PreferenceModel.uniform()
+        model = PreferenceModel.uniform(methods)
+        if points is not None:
+            model = dataclasses.replace(model, points=points)
     if participant_sd is not None:
-        import dataclasses
         model = dataclasses.replace(model, participant_sd=participant_sd)
     return model
+
+
+def _id_list(text: str, option: str, what: str, lo: int, hi: int) -> tuple:
+    """ "a,b=Label B" -> ((a, b), {b: "Label B"}): ids (checked, distinct) and given names."""
+    from caristudy_common.contract import check_id
+    ids, names = [], {}
+    parts = [] if text.strip().lower() == "none" else [p.strip() for p in text.split(",")]
+    for part in parts:
+        key, _, name = part.partition("=")
+        key = key.strip()
+        try:
+            check_id(key, f"{option}: {what} id")
+        except ValueError as exc:
+            raise BadInput(str(exc)) from None
+        if key in ids:
+            raise BadInput(f"{option}: {what} {key!r} is given twice")
+        ids.append(key)
+        if name.strip():
+            names[key] = name.strip()
+    if not lo <= len(ids) <= hi:
+        raise BadInput(f"{option}: {len(ids)} {what}(s) given; a study has {lo} to {hi}")
+    return tuple(ids), names
 
 
 @click.command()
@@ -293,13 +326,26 @@ def _paper_power(alpha, target, out, as_json):
 @click.option("--stimuli", type=click.Path(file_okay=False, path_type=Path),
               help="--url with a preference: the stimulus folder whose manifest.csv tells "
                    "which method each image shows (the server never does).")
+@click.option("--methods", "methods_text", default=None, metavar="ID[=LABEL],...",
+              help="--out: the study's methods in order (2-8 ids, a label after '='; default "
+                   "the paper's five).")
+@click.option("--statements", "statements_text", default=None, metavar="ID[=TEXT],...",
+              help="--out: the Likert statements (0-10 ids, the wording after '='; 'none' for "
+                   "none; default the paper's three).")
+@click.option("--points", type=int, default=None,
+              help="--out: points of the Likert scale (2-11; default 5, the paper's).")
+@click.option("--identities", type=int, default=None,
+              help="--out: identities, one ranking trial each (default 12, the paper's).")
 def simulate(url, out, participants, concurrency, arrival_rate, think, seed, prefer, strength,
-             model_file, participant_sd, stimuli):
+             model_file, participant_sd, stimuli, methods_text, statements_text, points,
+             identities):
     """Simulated participants answering from a preference model.
 
-    With --out, writes rankings.csv, likert.csv and participants.csv exactly as
-    `caristudy export` does (12 identities, 5 methods, randomized positions);
-    with --url, drives the real study server over HTTP.
+    With --out, writes rankings.csv, likert.csv, participants.csv and
+    datapackage.json as `caristudy export` does (by default the paper's design:
+    12 identities, 5 methods, 3 statements on 5 points; --methods, --statements,
+    --points and --identities give another design); with --url, drives the real
+    study server over HTTP.
     """
     if (url is None) == (out is None):
         raise BadInput("give exactly one of --url URL or --out DIR")
@@ -311,7 +357,24 @@ def simulate(url, out, participants, concurrency, arrival_rate, think, seed, pre
         raise BadInput(f"--strength must be positive, got {strength}")
     if participant_sd is not None and participant_sd < 0:
         raise BadInput(f"--participant-sd must be non-negative, got {participant_sd}")
-    model = _model(prefer, strength, model_file, participant_sd)
+    from caristudy_common.contract import (MAX_SCALE_POINTS, MAX_STATEMENTS, MAX_STUDY_METHODS,
+                                           MIN_SCALE_POINTS, MIN_STUDY_METHODS, STATEMENTS)
+    design_options = {"--methods": methods_text, "--statements": statements_text,
+                      "--points": points, "--identities": identities}
+    if url is not None and any(v is not None for v in design_options.values()):
+        given = [k for k, v in design_options.items() if v is not None]
+        raise BadInput(f"{', '.join(given)} go with --out (with --url the study file sets the "
+                       f"design)")
+    methods, labels = (METHODS, {}) if methods_text is None else _id_list(
+        methods_text, "--methods", "method", MIN_STUDY_METHODS, MAX_STUDY_METHODS)
+    statements, texts = (STATEMENTS, {}) if statements_text is None else _id_list(
+        statements_text, "--statements", "statement", 0, MAX_STATEMENTS)
+    if points is not None and not MIN_SCALE_POINTS <= points <= MAX_SCALE_POINTS:
+        raise BadInput(f"--points must be from {MIN_SCALE_POINTS} to {MAX_SCALE_POINTS}, "
+                       f"got {points}")
+    if identities is not None and identities < 1:
+        raise BadInput(f"--identities must be at least 1, got {identities}")
+    model = _model(prefer, strength, model_file, participant_sd, methods, statements, points)
     if stimuli is not None and url is None:
         raise BadInput("--stimuli goes with --url (with --out the simulator knows the methods)")
     if url is None and (arrival_rate is not None or think is not None):
@@ -323,9 +386,18 @@ def simulate(url, out, participants, concurrency, arrival_rate, think, seed, pre
                       think=None if think is None else parse_think(think))
         click.echo(json.dumps(summary, indent=1, default=str))
         return
-    from analysis.synthetic import simulate_tables, write_tables
-    tables = simulate_tables(model, participants=participants, seed=seed)
-    paths = write_tables(tables, out)
+    from analysis.constants import IDENTITY_NAMES
+    from analysis.synthetic import simulate_tables, simulated_design, write_tables
+    names = IDENTITY_NAMES if identities in (None, len(IDENTITY_NAMES)) else \
+        tuple(f"id{i:02d}" for i in range(1, identities + 1))
+    tables = simulate_tables(model, participants=participants, seed=seed, identities=names,
+                             methods=methods, statements=statements)
+    design = simulated_design(methods, statements, model.points, labels=labels, texts=texts,
+                              trials=len(names),
+                              generator={"command": "caristudy simulate", "seed": seed,
+                                         "participants": participants,
+                                         "model": model.to_mapping()})
+    paths = write_tables(tables, out, design=design)
     click.echo(json.dumps({"out": str(out), "participants": participants, "seed": seed,
                            "model": model.to_mapping(), "files": [str(p) for p in paths]},
                           indent=1))
