@@ -129,6 +129,14 @@ def _check_columns(df: pd.DataFrame, name: str, where: str):
                        f"got {','.join(have[:len(wanted)])}")
 
 
+def _shown(value) -> str:
+    """A cell for a message: numbers as written (12, 2.5), text quoted ('x')."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, float, np.number)):
+        return repr(value)
+    value = value.item() if isinstance(value, np.generic) else value
+    return str(int(value)) if float(value).is_integer() else str(value)
+
+
 def _as_int(df: pd.DataFrame, col: str, where: str, required: bool = True,
             lo=None, hi=None) -> pd.Series:
     """Column as integers (nullable when not required); names the first bad line."""
@@ -141,14 +149,14 @@ def _as_int(df: pd.DataFrame, col: str, where: str, required: bool = True,
     if bad.any():
         i = bad.to_numpy().nonzero()[0][0]
         value = raw.iloc[i]
-        what = "is empty" if pd.isna(value) else f"is {value!r}, not an integer"
+        what = "is empty" if pd.isna(value) else f"is {_shown(value)}, not an integer"
         _fail(where, df.index[i], f"{col} {what}")
     if lo is not None or hi is not None:
         out = num.notna() & ((num < (lo if lo is not None else -np.inf))
                              | (num > (hi if hi is not None else np.inf)))
         if out.any():
             i = out.to_numpy().nonzero()[0][0]
-            _fail(where, df.index[i], f"{col} is {raw.iloc[i]!r}, outside {lo}..{hi}")
+            _fail(where, df.index[i], f"{col} is {_shown(raw.iloc[i])}, outside {lo}..{hi}")
     return num.astype("Int64") if not required else num.astype(np.int64)
 
 

@@ -83,19 +83,36 @@ def test_identity_ranked_twice(tables, tmp_path):
     assert f"identity '{first}'" in msg and "more than one trial" in msg
 
 
-def test_unknown_method(tables, tmp_path):
+def test_a_method_id_in_one_trial_only_is_a_typo(tables, tmp_path):
+    # Without a datapackage.json any id is a method, but one that no trial ranks
+    # beside all the others leaves no complete trial: a typo, named with its line.
     tables["rankings"].loc[5, "method"] = "picasso"
     msg = error_of(tables, tmp_path)
-    assert "rankings.csv line 7" in msg and "unknown method 'picasso'" in msg
+    assert "rankings.csv line 7" in msg and "method 'picasso' is ranked in only 1 trial" in msg
+
+
+def test_a_method_that_is_not_an_id(tables, tmp_path):
+    tables["rankings"]["method"] = tables["rankings"]["method"].replace("deep", "Deep!")
+    msg = error_of(tables, tmp_path)
+    assert "method 'Deep!' is not a valid id" in msg and "rankings.csv line" in msg
 
 
 def test_unknown_statement_and_score_range(tables, tmp_path):
     t2 = {k: v.copy() for k, v in tables.items()}
+    t3 = {k: v.copy() for k, v in tables.items()}
     tables["likert"].loc[0, "statement"] = "beauty"
-    assert "unknown statement 'beauty'" in error_of(tables, tmp_path)
-    t2["likert"].loc[4, "score"] = 7
+    msg = error_of(tables, tmp_path)
+    assert "likert.csv line 2" in msg and "statement 'beauty' is answered on 1 of" in msg
+    # Without a data package a 12 is beyond any scale (2-11 points) ...
+    t2["likert"].loc[4, "score"] = 12
     msg = error_of(t2, tmp_path)
-    assert "likert.csv line 6" in msg and "outside 1..5" in msg
+    assert "likert.csv line 6" in msg and "score is 12, outside 1..11" in msg
+    # ... and a score must be a positive integer, named with its column and line.
+    t3["likert"]["score"] = t3["likert"]["score"].astype(object)
+    t3["likert"].loc[3, "score"] = "2.5"
+    assert "likert.csv line 5: score is 2.5, not an integer" in error_of(t3, tmp_path)
+    t3["likert"].loc[3, "score"] = 0
+    assert "likert.csv line 5: score is 0, outside 1..11" in error_of(t3, tmp_path)
 
 
 def test_participant_missing_from_participants_csv(tables, tmp_path):
@@ -112,11 +129,10 @@ def test_bad_status_and_time(tables, tmp_path):
     assert "not an ISO 8601 time" in error_of(t2, tmp_path)
 
 
-def test_single_participant_is_a_clear_error(tables, tmp_path):
-    keep = "P00001"
-    tables = {k: v[v["participant"] == keep] for k, v in tables.items()}
+def test_no_participant_left_is_a_clear_error(tables, tmp_path):
+    tables["participants"]["status"] = "withdrawn"
     msg = error_of(tables, tmp_path)
-    assert "1 participant(s)" in msg and "at least 2" in msg
+    assert "0 participant(s)" in msg and "8 of 8 excluded" in msg and "at least 1" in msg
 
 
 def test_missing_file_and_empty_file(tables, tmp_path):

@@ -71,8 +71,16 @@ def test_model_file_round_trip_and_errors(tmp_path):
     m = PreferenceModel.from_toml(f)
     assert m.worth["sela"] == 2.5 and m.worth["edfm"] == 1.0 and m.participant_sd == 0.1
     assert PreferenceModel.from_mapping(m.to_mapping()) == m
-    f.write_text('[worth]\npicasso = 2\n')
-    with pytest.raises(BadInput, match="unknown method 'picasso'"):
+    # a study's own method ids are free; names that are not ids are refused
+    f.write_text('points = 7\n[worth]\npicasso = 2\n[likert_mean.realism]\npicasso = 6.5\n')
+    m = PreferenceModel.from_toml(f)
+    assert m.worth["picasso"] == 2 and m.points == 7 and PreferenceModel.from_mapping(
+        m.to_mapping()) == m
+    f.write_text('[worth]\nPicasso = 2\n')
+    with pytest.raises(BadInput, match="method id in worth 'Picasso' must match"):
+        PreferenceModel.from_toml(f)
+    f.write_text('[likert_mean.realism]\nsela = 6.5\n')
+    with pytest.raises(BadInput, match=r"must be in \[1, 5\], got 6.5"):
         PreferenceModel.from_toml(f)
     f.write_text('[worth]\nsela = -1\n')
     with pytest.raises(BadInput, match="positive"):

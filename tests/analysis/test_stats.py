@@ -330,11 +330,21 @@ def test_rm_anova_matches_pingouin(name, wide):
     assert list(res.index) == ANOVA_COLUMNS
     assert (res["df1"], res["df2"], res["n"]) == (ref["ddof1"], ref["ddof2"], wide.shape[0])
     pairs = {"F": "F", "p": "p_unc", "eta2_g": "ng2", "eps_gg": "eps"}
+    singular = k >= 3 and wide.shape[0] < k
     if k >= 3:
-        pairs.update(p_gg="p_GG_corr", mauchly_W="W_spher", p_sphericity="p_spher")
+        pairs.update(p_gg="p_GG_corr")
+    if k >= 3 and not singular:
+        pairs.update(mauchly_W="W_spher", p_sphericity="p_spher")
     for ours, theirs in pairs.items():
         assert res[ours] == pytest.approx(float(ref[theirs]), rel=REFERENCE_RTOL, abs=1e-300), ours
-    if k >= 3:
+    if singular:
+        # Fewer subjects than levels: pingouin (and R's mauchly.test) give W = 0 whatever
+        # the data, which tests nothing; here Mauchly's test is undefined.
+        # (0 up to rounding: 4.3e-33 measured on "continuous 3x5"; bound 1e-12)
+        assert abs(float(ref["W_spher"])) < 1e-12
+        assert math.isnan(res["mauchly_W"]) and math.isnan(res["p_sphericity"])
+        assert res["sphericity"] is None
+    elif k >= 3:
         assert res["sphericity"] == bool(ref["sphericity"])
     else:
         # Two levels: nothing to correct, as pingouin reports it.
@@ -349,7 +359,13 @@ def test_sphericity_matches_pingouin(name, wide):
     res = sphericity(data, dv="y", within="cond", subject="subject").iloc[0]
     # (spher, W, chi2, dof, pval); a plain tuple for two levels
     spher, w, chi2, dof, pval = pg.sphericity(data, dv="y", within="cond", subject="subject")
-    assert res["sphericity"] == spher and res["dof"] == dof
+    assert res["dof"] == dof
+    if wide.shape[1] >= 3 and wide.shape[0] < wide.shape[1]:
+        # pingouin's W = 0 for every data set with fewer subjects than levels: undefined here.
+        assert abs(w) < 1e-12 and res["sphericity"] is None  # 0 up to rounding (4.3e-33 seen)
+        assert math.isnan(res["W"]) and math.isnan(res["chi2"]) and math.isnan(res["p"])
+        return
+    assert res["sphericity"] == spher
     for ours, theirs in (("W", w), ("chi2", chi2), ("p", pval)):
         if math.isnan(theirs):
             assert math.isnan(res[ours]), ours
@@ -357,12 +373,25 @@ def test_sphericity_matches_pingouin(name, wide):
             assert res[ours] == pytest.approx(theirs, rel=REFERENCE_RTOL, abs=1e-300), ours
 
 
-def test_rm_anova_singular_covariance_fails_sphericity_like_pingouin():
-    # 3 subjects, 5 levels: the 4 x 4 contrast covariance has rank 2, det = 0, W = 0.
+def test_rm_anova_singular_covariance_leaves_sphericity_undefined():
+    # 3 subjects, 5 levels: the 4 x 4 contrast covariance has rank 2, det = 0, so
+    # W = 0 for any data (R's mauchly.test and pingouin then say p = 0): no test.
     y = np.array([[1, 2, 4, 3, 5], [2, 2, 5, 4, 4], [1, 3, 3, 5, 4]], float)
     res = rm_anova(long(y), dv="y", within="cond", subject="subject").iloc[0]
-    assert res["mauchly_W"] == 0 and res["p_sphericity"] == 0 and not res["sphericity"]
-    assert 0 < res["eps_gg"] < 1
+    assert math.isnan(res["mauchly_W"]) and math.isnan(res["p_sphericity"])
+    assert res["sphericity"] is None
+    assert 0 < res["eps_gg"] < 1 and math.isfinite(res["p_gg"])
+
+
+def test_two_subjects_three_levels_no_longer_divide_by_zero():
+    # n = 2, k = 3: Mauchly's correction factor is 0 (the old ZeroDivisionError).
+    y = np.array([[1, 2, 4], [2, 2, 5]], float)
+    res = rm_anova(long(y), dv="y", within="cond", subject="subject").iloc[0]
+    assert math.isnan(res["mauchly_W"]) and res["sphericity"] is None
+    # rank-1 contrast covariance: epsilon at its lower bound 1 / (k - 1)
+    assert res["eps_gg"] == pytest.approx(0.5, abs=1e-12)
+    assert math.isnan(sphericity(long(y), dv="y", within="cond", subject="subject")
+                      .iloc[0]["W"])
 
 
 def test_rm_anova_array_is_what_rm_anova_reports():
