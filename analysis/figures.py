@@ -130,6 +130,14 @@ def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame
     ``labels``: method display names; ``text``: the statement's wording;
     ``points``: the scale's (scores 1..points); ``ends``: its end labels, or ()
     when unknown."""
+    fig = likert_figure(means, statement, posthoc, key, labels, text, points, ends)
+    return _save(fig, path)
+
+
+def likert_figure(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame | None,
+                  key: str = "p_holm", labels=None, text=None, points: int = 5,
+                  ends=("Strongly disagree", "Strongly agree")) -> Figure:
+    """The figure of :func:`likert_means_plot`, not yet laid out or saved."""
     sub = means[means["statement"] == statement]
     methods = list(sub["method"])
     m = sub["mean"].to_numpy()
@@ -171,7 +179,7 @@ def likert_means_plot(means: pd.DataFrame, statement: str, posthoc: pd.DataFrame
                 stars = "***" if p < 0.001 else "**" if p < 0.01 else "*"
                 ax.text((x0 + x1) / 2, yb - 0.01, stars, ha="center", va="bottom", fontsize=7)
             ax.set_ylim(1, max(top_score + 0.05, top + len(sig) * step + 0.05))
-    return _save(fig, path)
+    return fig
 
 
 def identity_heatmap(table: pd.DataFrame, significant: pd.Series, path: Path,

@@ -381,8 +381,9 @@ def rm_anova_array(y: np.ndarray) -> dict:
     ss_error = ss_total - ss_levels - ss_subjects
     df1, df2 = k - 1, (k - 1) * (n - 1)
     with np.errstate(divide="ignore", invalid="ignore"):
-        f = (ss_levels / df1) / (ss_error / df2)
-        eta2_g = ss_levels / ss_total
+        # numpy floats: no residual variance gives F = inf (and 0 / 0 NaN), not an exception
+        f = np.float64(ss_levels / df1) / np.float64(ss_error / df2)
+        eta2_g = np.float64(ss_levels) / np.float64(ss_total)
     p = float(st.f.sf(f, df1, df2))
     row = {"F": float(f), "df1": df1, "df2": df2, "p": p, "eps_gg": 1.0, "p_gg": p,
            "eta2_g": float(eta2_g), "mauchly_W": math.nan, "p_sphericity": math.nan,
