@@ -14,6 +14,7 @@ and ``afex::aov_ez`` (Greenhouse-Geisser, ges): pinned values computed once with
 :data:`R_SCRIPT` (R 4.2.2, afex 1.2.1), and the same script run live where
 ``Rscript`` with afex is installed.
 """
+import functools
 import json
 import math
 import shutil
@@ -245,6 +246,7 @@ def test_own_design_equals_r_pinned(tmp_path):
     assert worst < R_TOL
 
 
+@functools.lru_cache(maxsize=1)
 def _r_with_afex() -> str | None:
     """Why R cannot be run here, or None when Rscript with afex and jsonlite is there."""
     if shutil.which("Rscript") is None:
@@ -578,3 +580,25 @@ def test_simulate_writes_any_design_with_its_datapackage(tmp_path):
 def test_simulate_design_options_are_checked(tmp_path, args, message):
     res = run_cli("simulate", "--out", tmp_path / "s", "--participants", 2, *args)
     assert res.returncode == 2 and message in res.stderr
+
+
+def test_the_paper_study_gives_the_same_bytes_with_or_without_its_datapackage(tmp_path):
+    # simulate --out writes datapackage.json; the paper's design read from it or from the
+    # CSVs gives one stats.json and the same tables
+    folder = tmp_path / "paper"
+    assert run_cli("simulate", "--out", folder, "--participants", 12, "--seed", 1,
+                   "--prefer", "edfm", "--strength", 1.5).returncode == 0
+    alone = tmp_path / "alone"
+    shutil.copytree(folder, alone, ignore=shutil.ignore_patterns("datapackage.json"))
+    outs = []
+    for data in (folder, alone):
+        out = tmp_path / f"{data.name}_out"
+        assert run_cli("analyze", "--data", data, "--out", out, "--no-figures").returncode == 0
+        outs.append(out)
+    a, b = outs
+    stats = json.loads((a / "stats.json").read_text())
+    assert stats["mode"]["name"] == "recommended" and "claims" in stats["replication"]
+    # the paths differ in nothing the stats record: the bytes are the same
+    assert (a / "stats.json").read_bytes() == (b / "stats.json").read_bytes()
+    for table in (a / "tables").iterdir():
+        assert table.read_bytes() == (b / "tables" / table.name).read_bytes(), table.name
