@@ -84,8 +84,12 @@ def anova_text(a: dict, extra: dict) -> str:
     return s
 
 
-def sphericity_text(extra: dict) -> str:
+def sphericity_text(extra: dict, k: int | None = None) -> str:
+    """Mauchly's test in words; ``k``: the number of methods (to say why it is undefined)."""
     if not _ok(extra.get("mauchly_W")):
+        if k is not None and k > 2 and extra.get("n", k) < k:
+            return (f"Mauchly\u2019s test undefined: fewer participants ({extra['n']}) than "
+                    f"methods ({k})")
         return "Mauchly's test not applicable"
     verdict = ("sphericity violated: read the Greenhouse-Geisser corrected p"
                if _ok(extra.get("p_sphericity")) and extra["p_sphericity"] < 0.05
@@ -236,7 +240,7 @@ def render_report(result, figures: dict) -> str:
         mrows = means[means["statement"] == s]
         likert.append({
             "id": s, "text": text_of(s),
-            "anova": anova_text(d["anova"], extra), "sphericity": sphericity_text(extra),
+            "anova": anova_text(d["anova"], extra), "sphericity": sphericity_text(extra, len(methods)),
             "means": [{"method": label(r.method), "mean": fmt_num(r.mean),
                        "ci": f"[{fmt_num(r.ci_low)}, {fmt_num(r.ci_high)}]",
                        "sd": fmt_num(r.sd), "n": r.n} for r in mrows.itertuples()],

@@ -49,13 +49,17 @@ def _rules(exclusions, keep_status, min_trial_ms, min_duration_s):
 @click.option("--no-figures", is_flag=True, help="Skip the PNG figures (faster).")
 @click.option("--paper", is_flag=True,
               help="Paper mode: the report calls post-hoc pairs significant on the uncorrected "
-                   "p, as the paper does (default: Holm's p; stats.json holds both).")
+                   "p, as the paper does (default: Holm's p; stats.json holds both), and adds "
+                   "the replication table (and the paper's labels) to any design.")
 def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min_duration_s, alpha,
             no_figures, paper):
     """Reproduce the paper's section 5.4 statistics from a study's answers.
 
     Writes OUT/stats.json, a self-contained OUT/report.html, OUT/figures/*.png
-    and OUT/tables/*.csv, with a replication table beside the paper's values.
+    and OUT/tables/*.csv.  The methods, statements and scale come from
+    DIR/datapackage.json when there is one, else from the CSVs.  For the
+    paper's design (or with --paper) a replication table puts the paper's
+    published values beside this study's.
     """
     from analysis.pipeline import run_analysis, write_outputs
     from caristudy.wiring import load_answers
@@ -93,7 +97,7 @@ def _parse_sizes(text: str) -> list:
     return sizes
 
 
-def _parse_effect(text: str) -> dict:
+def _parse_effect(text: str, methods=METHODS) -> dict:
     """ "edfm=1.5,sela=0.8" -> worths (others 1); "none" -> no preference."""
     if text.strip().lower() in ("none", "null", "0"):
         return {}
@@ -103,8 +107,9 @@ def _parse_effect(text: str) -> dict:
             raise BadInput(f"--effect must look like METHOD=WORTH[,METHOD=WORTH...] (worths "
                            f"relative to 1), got {text!r}")
         m, v = (s.strip() for s in part.split("=", 1))
-        if m not in METHODS:
-            raise BadInput(f"--effect: unknown method {m!r} (methods: {', '.join(METHODS)})")
+        if m not in methods:
+            raise BadInput(f"--effect: unknown method {m!r} (methods: {', '.join(methods)}; "
+                           f"--methods gives a study's own)")
         try:
             worth[m] = float(v)
         except ValueError:
@@ -189,8 +194,11 @@ def _id_list(text: str, option: str, what: str, lo: int, hi: int) -> tuple:
 @click.option("--paper", is_flag=True,
               help="Against the paper: participants a replication needs on each of the paper's "
                    "tests, from its published statistics (analytic, no simulation).")
+@click.option("--methods", "methods_text", default=None, metavar="ID,...",
+              help="With --effect or --model: the study's methods (2-8 ids; default the "
+                   "paper's five).")
 def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, participant_sd,
-          identities, seed, out, as_json, paper):
+          identities, seed, out, as_json, paper, methods_text):
     """Power of the average-rank Friedman test, by simulating studies.
 
     The ranking model is fitted to pilot data (--from-data / --from-db) or
@@ -216,6 +224,11 @@ def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, pa
     if not 0 < target <= 1:
         raise BadInput(f"--target must be in (0, 1], got {target}")
     n_sizes = _parse_sizes(sizes)
+    from caristudy_common.contract import MAX_STUDY_METHODS, MIN_STUDY_METHODS
+    if methods_text is not None and (from_data is not None or from_db is not None):
+        raise BadInput("--methods goes with --effect or --model (pilot data have their own)")
+    own = list(METHODS) if methods_text is None else list(_id_list(
+        methods_text, "--methods", "method", MIN_STUDY_METHODS, MAX_STUDY_METHODS)[0])
     if from_data is not None or from_db is not None:
         from analysis.exclusions import apply_exclusions
         from caristudy.wiring import load_answers
@@ -226,15 +239,15 @@ def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, pa
         methods = list(data.methods)
         source = f"fitted to {from_data or from_db}"
     elif effect is not None:
-        worth = {m: 1.0 for m in METHODS}
-        worth.update(_parse_effect(effect))
+        worth = {m: 1.0 for m in own}
+        worth.update(_parse_effect(effect, own))
         model = PreferenceModel(worth=worth, participant_sd=0.3 if participant_sd is None
                                 else participant_sd)
-        methods = list(METHODS)
+        methods = own
         source = f"effect {effect}"
     else:
         model = PreferenceModel.from_toml(model_file)
-        methods = list(METHODS)
+        methods = own
         source = f"model {model_file}"
     if participant_sd is not None and effect is None:
         import dataclasses

@@ -479,6 +479,7 @@ def test_two_participants_three_methods_give_a_report_with_reasons(tmp_path):
             "identity_heatmap.png", "position_bias.png"} <= figures
     html = (out / "report.html").read_text()
     assert "Mauchly&#39;s test of sphericity is undefined" in html
+    assert "Mauchly\u2019s test undefined: fewer participants (2) than methods (3)" in html
     assert "Replication of the paper" not in html
 
 
@@ -503,20 +504,31 @@ def test_one_participant_two_methods_constant_answers(tmp_path):
     assert "Plackett-Luce: the worths cannot be estimated" in html
 
 
-@pytest.mark.parametrize("n,methods,statements,constant", [
-    (2, ["a", "b"], ["q"], True),
-    (3, ["a", "b", "c"], ["q"], True),
-    (1, ["a", "b", "c"], ["q"], False),
-    (2, ["a", "b", "c"], [], False),
+@pytest.mark.parametrize("n,methods,statements,constant,withdrawn", [
+    (2, ["a", "b"], ["q"], True, 0),
+    (3, ["a", "b", "c"], ["q"], True, 0),
+    (1, ["a", "b", "c"], ["q"], False, 0),
+    (2, ["a", "b", "c"], [], False, 0),
+    (3, ["a", "b", "c"], ["q", "r"], False, 1),   # one excluded: 2 left
 ])
-def test_tiny_pilots_never_traceback(tmp_path, n, methods, statements, constant):
+def test_tiny_pilots_never_traceback(tmp_path, n, methods, statements, constant, withdrawn):
     folder = write_pilot(tmp_path / "p", n, methods, statements, constant)
+    if withdrawn:
+        pp = pd.read_csv(folder / "participants.csv")
+        pp.loc[:withdrawn - 1, "status"] = "withdrawn"
+        pp.to_csv(folder / "participants.csv", index=False)
     out = tmp_path / "out"
     res = run_cli("analyze", "--data", folder, "--out", out)
     assert res.returncode == 0, res.stderr
-    assert (out / "report.html").is_file()
+    stats = json.loads((out / "stats.json").read_text())
+    assert stats["n_participants"] == n - withdrawn
+    assert stats["exclusions"]["n_excluded"] == withdrawn
+    assert (out / "report.html").is_file() and (out / "figures" / "average_rank_box.png").is_file()
+    # --paper adds the replication with its power table, whatever the design
     res = run_cli("analyze", "--data", folder, "--out", tmp_path / "paper", "--paper")
     assert res.returncode == 0, res.stderr
+    power = json.loads((tmp_path / "paper" / "stats.json").read_text())["replication"]["power"]
+    assert power and all("power_at_this_n" in row for row in power)
 
 
 def test_power_from_a_pilot(tmp_path):
@@ -531,6 +543,15 @@ def test_power_from_a_pilot(tmp_path):
     constant = write_pilot(tmp_path / "const", 3, ["a", "b", "c"], ["q"])
     res = run_cli("power", "--from-data", constant, "--participants", "5", "--sims", 5)
     assert res.returncode == 2 and "Plackett-Luce worths do not exist" in res.stderr
+
+
+def test_power_of_an_effect_on_a_studys_own_methods():
+    res = run_cli("power", "--effect", "scale2=1.5", "--methods", "edfm,sela,scale2",
+                  "--participants", "10", "--sims", 20, "--json")
+    assert res.returncode == 0, res.stderr
+    assert json.loads(res.stdout)["model"]["worth"]["scale2"] == 1.5
+    res = run_cli("power", "--effect", "scale2=1.5", "--participants", "10", "--sims", 5)
+    assert res.returncode == 2 and "unknown method 'scale2'" in res.stderr
 
 
 def test_plackett_luce_without_an_estimate_says_so():
