@@ -64,7 +64,7 @@ def design_of(data: StudyData) -> Design:
     """``data.design``, or (for StudyData built without one) the design its tables imply."""
     if data.design is not None:
         return data.design
-    rk, lk = data.rankings, data.likert
+    lk = data.likert
     statements = list(lk["statement"].unique()) if len(lk) else []
     return infer_design(list(data.methods), statements,
                         lk["score"].max() if len(lk) else None).restricted(data.methods,

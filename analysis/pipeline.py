@@ -134,7 +134,7 @@ def _section_average_rank(r: _Run) -> None:
 
 
 def _undefined_pairs(r: _Run, family_name: str, posthoc: pd.DataFrame) -> None:
-    """A note naming the post-hoc pairs whose Wilcoxon test is undefined (no non-zero difference)."""
+    """A note naming the post-hoc pairs whose Wilcoxon test is undefined (no difference)."""
     bad = posthoc[posthoc["p"].isna()]
     if len(bad):
         pairs = ", ".join(f"{r.design.label(a)} \u2013 {r.design.label(b)}"

@@ -5,7 +5,8 @@ the live server) and by the power analysis.  Rankings follow a Plackett-Luce
 model: a participant ranks the methods by sampling without replacement with
 probabilities proportional to ``worth`` (multiplied by per-participant noise);
 Likert scores are a rounded normal around a per-method, per-statement mean,
-clipped to the scale 1..``points`` (5 by default, the paper's).  Every draw takes a ``numpy.random.Generator`` so that runs are seeded.
+clipped to the scale 1..``points`` (5 by default, the paper's).  Every draw takes
+a ``numpy.random.Generator`` so that runs are seeded.
 """
 from __future__ import annotations
 

@@ -240,7 +240,8 @@ def render_report(result, figures: dict) -> str:
         mrows = means[means["statement"] == s]
         likert.append({
             "id": s, "text": text_of(s),
-            "anova": anova_text(d["anova"], extra), "sphericity": sphericity_text(extra, len(methods)),
+            "anova": anova_text(d["anova"], extra),
+            "sphericity": sphericity_text(extra, len(methods)),
             "means": [{"method": label(r.method), "mean": fmt_num(r.mean),
                        "ci": f"[{fmt_num(r.ci_low)}, {fmt_num(r.ci_high)}]",
                        "sd": fmt_num(r.sd), "n": r.n} for r in mrows.itertuples()],
