@@ -164,12 +164,14 @@ LIKERT_POINTS = LIKERT_MAX - LIKERT_MIN + 1
 
 
 def _likert(model, method: str, statement: str, points: int, rng) -> int:
-    """A score in 1..points: the model's own on the paper's 5 points; on another
-    scale its mean and spread mapped linearly from 1..5 onto 1..points."""
-    if points == LIKERT_POINTS:
+    """A score in 1..points: the model's own when the study's scale is the model's
+    (``model.points``, 5 unless its file says otherwise); on another scale its mean
+    and spread mapped linearly from 1..model.points onto 1..points."""
+    if points == model.points:
         return model.likert(method, statement, rng)
-    stretch = (points - 1) / (LIKERT_POINTS - 1)
-    mu = 1 + (model.likert_mean.get(statement, {}).get(method, 3.0) - LIKERT_MIN) * stretch
+    stretch = (points - 1) / (model.points - 1)
+    mu = 1 + (model.likert_mean.get(statement, {}).get(method, model.midpoint)
+              - LIKERT_MIN) * stretch
     score = round(float(rng.normal(mu, model.likert_sd * stretch)))
     return min(max(score, 1), points)
 

@@ -24,7 +24,12 @@ def load_answers(data_dir=None, db=None, study: str | None = None):
         raise BadInput("give exactly one of --data DIR or --db DB")
     if data_dir is not None:
         return load(data_dir=data_dir, study=study)
-    from study_app.export import load_tables
+    from study_app.export import datapackage, load_tables, recorded_designs
 
     tables = load_tables(str(db), include_all=False, study=study)
+    # the design the server recorded, as `caristudy export` writes it into
+    # datapackage.json, so that --db reads the same methods, labels and scale as --data
+    package = datapackage(tables, recorded_designs(str(db)), study)
+    if "design" in package:
+        tables["design"] = package["design"]
     return load(tables=tables, study=study, source=str(db))

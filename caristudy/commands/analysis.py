@@ -380,6 +380,10 @@ def simulate(url, out, participants, concurrency, arrival_rate, think, seed, pre
                        f"design)")
     methods, labels = (METHODS, {}) if methods_text is None else _id_list(
         methods_text, "--methods", "method", MIN_STUDY_METHODS, MAX_STUDY_METHODS)
+    if url is not None and stimuli is not None:
+        # a study of its own: the methods are the stimulus set's
+        from study_app.stimulus_set import load_stimulus_set
+        methods = tuple(m for m in load_stimulus_set(stimuli).methods if m != "original")
     statements, texts = (STATEMENTS, {}) if statements_text is None else _id_list(
         statements_text, "--statements", "statement", 0, MAX_STATEMENTS)
     if points is not None and not MIN_SCALE_POINTS <= points <= MAX_SCALE_POINTS:
