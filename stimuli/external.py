@@ -62,7 +62,7 @@ def identity_files(method: str, kind: str, folder: Path, names, stems=None) -> d
         where = f"[method.{method}] {kind} = {str(folder)!r}"
         if not found:
             shown = " or ".join(f"{folder / s}{suffixes[0]}" for s in wanted)
-            raise BadInput(f"{where}: no {kind[:-1]} for identity {name}: expected {shown} "
+            raise BadInput(f"{where}: no {'mesh' if kind == 'meshes' else 'image'} for identity {name}: expected {shown} "
                            f"(or another of {', '.join(suffixes)})")
         if len(found) > 1:
             raise BadInput(f"{where}: identity {name} has two files, {found[0].name} and {found[1].name}; "
