@@ -10,8 +10,8 @@ A pilot study (2 participants x 3 methods) on the same stimulus set is served
 beside it and analysed too.  The paper's own study is covered by
 tests/caristudy/test_paper_study.py.
 
-Measured on the shared 2-core machine (load ~12): about 150 s in all, of which the
-stimulus build is ~90 s wall (~35 s CPU).
+Measured on the shared 2-core machine (load ~12): 157 s wall (116 s CPU) in all, of which the
+stimulus build is about 60-90 s wall (~35 s CPU).
 """
 from __future__ import annotations
 
