@@ -190,6 +190,13 @@ def test_the_export_is_a_valid_data_package_with_the_design(study):
     # the simulator answers on the study's 7 points: scale2's recognizable mean is 6
     # (sd 0.9); measured max 7, 17 of 112 scores above 5 (seed 1)
     assert likert["score"].max() > 5
+    # ... on the model's own 7 points, not stretched again from 5: scale2's
+    # recognizable mean measured 5.75 (model 6, 8 answers, SE ~0.3); the methods the
+    # model leaves at the midpoint 4 measured 3.90 (80 answers, SE ~0.1)
+    cell = likert[(likert["method"] == "scale2") & (likert["statement"] == "recognizable")]
+    assert 5.0 <= cell["score"].mean() <= 6.7
+    others = likert[~likert["method"].isin(["scale2", "sculpted"])]
+    assert 3.5 <= others["score"].mean() <= 4.5
 
 
 def test_the_analysis_reads_the_design(study):
