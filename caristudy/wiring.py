@@ -24,7 +24,21 @@ def load_answers(data_dir=None, db=None, study: str | None = None):
         raise BadInput("give exactly one of --data DIR or --db DB")
     if data_dir is not None:
         return load(data_dir=data_dir, study=study)
-    from study_app.export import load_tables
+    from study_app.export import load_tables, recorded_designs
 
     tables = load_tables(str(db), include_all=False, study=study)
+    design = _one_design(recorded_designs(str(db)), tables, study)
+    if design is not None:
+        tables["design"] = design
     return load(tables=tables, study=study, source=str(db))
+
+
+def _one_design(designs: dict, tables: dict, study: str | None):
+    """The design the server recorded for the analysed study, or None when the
+    database holds none (written before designs were recorded) or several
+    studies are analysed together (``analysis.data`` then reads the design
+    off the answers)."""
+    slugs = [study] if study else sorted(set(tables["participants"]["study"])) or sorted(designs)
+    if len(slugs) != 1:
+        return None
+    return designs.get(slugs[0])
