@@ -203,8 +203,8 @@ def calibrate():
     from caristudy_common.errors import BadInput
     from generators.faces import default_face_set
     from generators.photo import detect_landmarks, fit_landmarks, landmark_model
-    from generators.photo.calibrate import (DATA_FILE, MirrorMaps, model_key, shape_features,
-                                            train_shape_regressor)
+    from generators.photo.calibrate import DATA_FILE, MirrorMaps, shape_features, train_shape_regressor
+    from generators.photo.ridge import model_key
 
     t0 = time.perf_counter()
     face_set = default_face_set()
@@ -277,7 +277,8 @@ def train_image(cache: pathlib.Path, chunks: int = IMAGE_CHUNKS):
     """Render (or reuse from ``cache``) the image regressor's samples, train it, store it."""
     from generators.faces import default_face_set
     from generators.photo import landmark_model
-    from generators.photo.calibrate import MirrorMaps, model_key
+    from generators.photo.calibrate import MirrorMaps
+    from generators.photo.ridge import model_key
     from generators.photo.image_regressor import DATA_FILE, mask_crop, train_image_ridge
 
     t0 = time.perf_counter()

@@ -43,6 +43,8 @@ import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
 from caristudy_common.errors import BadInput
+from generators.alignment import kabsch, umeyama
+from generators.operators import vertex_normals
 
 # ---- tolerances and parameters (all in one place) ------------------------
 MIN_SCAN_VERTICES = 300          # fewer vertices cannot resolve a face's features
@@ -250,17 +252,6 @@ def check_scan(vertices, faces, name: str = "scan") -> tuple:
 
 # ---- geometry helpers --------------------------------------------------------
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) area-weighted unit vertex normals."""
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(length > 0, length, 1.0)
-
-
 def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """(n,) bool: vertices on an open edge."""
     e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
@@ -268,27 +259,6 @@ def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     mask = np.zeros(n_vertices, bool)
     mask[uniq[counts == 1].ravel()] = True
     return mask
-
-
-def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple:
-    """Weighted rotation and translation (R, t) minimising sum w |R source + t - target|^2."""
-    w = weights / weights.sum()
-    mu_s, mu_t = w @ source, w @ target
-    u, _, vt = np.linalg.svd((w[:, None] * (target - mu_t)).T @ (source - mu_s))
-    rot = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0]) @ vt
-    return rot, mu_t - rot @ mu_s
-
-
-def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple:
-    """Weighted similarity (s, R, t) minimising sum w |s R source + t - target|^2 (det R = +1)."""
-    w = weights / weights.sum()
-    mu_s, mu_t = w @ source, w @ target
-    xs, xt = source - mu_s, target - mu_t
-    u, d, vt = np.linalg.svd((w[:, None] * xt).T @ xs)
-    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
-    rot = u @ sign @ vt
-    s = float(np.trace(np.diag(d) @ sign) / (w * (xs ** 2).sum(axis=1)).sum())
-    return s, rot, mu_t - s * rot @ mu_s
 
 
 def closest_points(mesh, points: np.ndarray) -> tuple:

@@ -30,8 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from caristudy_common.cache import LRUCache
 from caristudy_common.errors import BadInput
+from generators.alignment import umeyama
+from generators.photo.ridge import group_folds, standardised_map, standardised_ridge, stored_for
 
 DATA_FILE = Path(__file__).parent / "data" / "shape_regressor.npz"
 FORMAT_VERSION = 1
@@ -45,8 +46,6 @@ def shape_features(points: np.ndarray, depth: np.ndarray, coefficients: np.ndarr
     points : (468, 2) px; depth : (468,) MediaPipe's relative depth (px); coefficients : (K,)
     model : :class:`generators.photo.fit.LandmarkModel`
     """
-    from generators.photo.fit import umeyama
-
     obs = np.column_stack([points[:, 0], -points[:, 1], -np.asarray(depth, float)])  # y up, z to the viewer
     s, rot, t = umeyama(obs, model.landmark_mean, np.ones(len(obs)))
     aligned = s * obs @ rot.T + t - model.landmark_mean
@@ -111,7 +110,7 @@ class ShapeRegressor:
 
     feature_mean, feature_scale : (p,); weights : (p, K); target_mean : (K,)
     alpha : the ridge weight cross-validation chose; cv_rms_m : its held-out vertex RMS (m)
-    topology_key : :func:`model_key` of the landmark model it belongs to; n_train : training renders (identities: n_identities)
+    topology_key : :func:`generators.photo.ridge.model_key` of the landmark model it belongs to; n_train : training renders (identities: n_identities)
     """
 
     feature_mean: np.ndarray
@@ -152,28 +151,6 @@ class ShapeRegressor:
                        n_identities=int(z["n_identities"]))
 
 
-def standardised_map(features, feature_mean, feature_scale, weights, target_mean) -> np.ndarray:
-    """(..., K) a ridge map on standardised features: ``((x - mean) / scale) @ weights + target_mean``."""
-    return ((np.asarray(features, float) - feature_mean) / feature_scale) @ weights + target_mean
-
-
-def group_folds(groups: np.ndarray, folds: int, seed: int) -> np.ndarray:
-    """(m,) fold of each sample: whole groups (identities) are dealt to ``folds`` folds in a seeded random order."""
-    g = np.asarray(groups)
-    ids = np.unique(g)
-    fold_of = dict(zip(np.random.default_rng(seed).permutation(ids), np.arange(len(ids)) % folds))
-    return np.array([fold_of[i] for i in g])
-
-
-def _ridge(x, y, alpha):
-    mean, scale = x.mean(axis=0), x.std(axis=0)
-    scale = np.where(scale > 0, scale, 1.0)
-    z = (x - mean) / scale
-    ym = y.mean(axis=0)
-    u, s, vt = np.linalg.svd(z, full_matrices=False)
-    return mean, scale, vt.T @ ((s / (s**2 + alpha))[:, None] * (u.T @ (y - ym))), ym
-
-
 def train_shape_regressor(features: np.ndarray, targets: np.ndarray, groups: np.ndarray, basis: np.ndarray,
                           topology_key: str, *, alphas=RIDGE_ALPHAS, folds: int = CV_FOLDS,
                           seed: int = 0) -> ShapeRegressor:
@@ -193,44 +170,18 @@ def train_shape_regressor(features: np.ndarray, targets: np.ndarray, groups: np.
         sq = []
         for f in range(folds):
             tr, te = fold != f, fold == f
-            mean, scale, w, ym = _ridge(x[tr], y[tr], alpha)
+            mean, scale, w, ym = standardised_ridge(x[tr], y[tr], alpha)
             pred = ((x[te] - mean) / scale) @ w + ym
             diff = (pred - y[te]) @ basis.T                    # (m_te, 3n) vertex offsets
             sq.append((diff.reshape(len(diff), n, 3) ** 2).sum(axis=2).mean(axis=1))
         errors[alpha] = float(np.sqrt(np.median(np.concatenate(sq))))
     best = min(errors, key=errors.get)
-    mean, scale, w, ym = _ridge(x, y, best)
+    mean, scale, w, ym = standardised_ridge(x, y, best)
     return ShapeRegressor(feature_mean=mean, feature_scale=scale, weights=w, target_mean=ym, alpha=float(best),
                           cv_rms_m=errors[best], topology_key=str(topology_key), n_train=len(x),
                           n_identities=len(np.unique(g)))
 
 
-_LOADED = LRUCache(4)   # path of a stored regressor -> the loaded regressor
-
-
-def stored_for(model, cls, path):
-    """``cls.load(path)`` (loaded once) when the file exists and belongs to ``model``'s
-    face set and size, else None.  Shared by the stored shape and image regressors."""
-    path = Path(path)
-    if not path.exists():
-        return None
-    reg = _LOADED.get_or_build(path, lambda: cls.load(path))
-    return reg if reg.topology_key == model_key(model) else None
-
-
 def default_regressor(model):
     """The stored regressor when it belongs to ``model``'s face set and size, else None."""
     return stored_for(model, ShapeRegressor, DATA_FILE)
-
-
-def model_key(model) -> str:
-    """Fingerprint of a landmark model's mean and PCA basis (a regressor belongs to one)."""
-    import hashlib
-
-    key = model.__dict__.get("_regressor_key")
-    if key is None:
-        digest = hashlib.sha1(np.ascontiguousarray(model.mean, np.float32).tobytes())
-        digest.update(np.ascontiguousarray(model.basis, np.float32).tobytes())
-        key = f"{model.correspondence.topology_key}:{model.n_components}:{digest.hexdigest()[:16]}"
-        object.__setattr__(model, "_regressor_key", key)
-    return key

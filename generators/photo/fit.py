@@ -49,10 +49,14 @@ from threadpoolctl import threadpool_limits
 
 from caristudy_common.cache import LRUCache
 from caristudy_common.errors import BadInput
+from generators.alignment import umeyama
 from generators.camera import Camera
 from generators.operators import vertex_normals
+from generators.photo.calibrate import ShapeRegressor, default_regressor, predict_shape
 from generators.photo.correspondence import Correspondence, RenderViews, load_correspondence
+from generators.photo.image_regressor import ImageRidge, default_image_regressor
 from generators.photo.landmarks import N_LANDMARKS, Landmarks
+from generators.photo.ridge import model_key
 
 N_COMPONENTS = 60          # principal components fitted (of the face set's ~200)
 SHAPE_PRIOR = 1e-2         # weight of |a|^2 against squared residuals in face-size units
@@ -161,20 +165,6 @@ def landmark_model(face_set=None, n_components: int = N_COMPONENTS, *,
     return _MODELS.get_or_build((face_set, n), lambda: LandmarkModel.of(face_set, n, render_views=render_views))
 
 
-def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple:
-    """Weighted similarity (s, R, t) minimising sum w |s R source + t - target|^2 (det R = +1)."""
-    w = weights / weights.sum()
-    mu_s, mu_t = w @ source, w @ target
-    xs, xt = source - mu_s, target - mu_t
-    cov = (w[:, None] * xt).T @ xs
-    u, d, vt = np.linalg.svd(cov)
-    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt))])
-    rot = u @ sign @ vt
-    var = (w * (xs**2).sum(axis=1)).sum()
-    s = float(np.trace(np.diag(d) @ sign) / var)
-    return s, rot, mu_t - s * rot @ mu_s
-
-
 def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
                   shape_prior: float = SHAPE_PRIOR, depth_weight: float = DEPTH_WEIGHT,
                   focal_px: float | None = None, estimate_focal: bool = False,
@@ -249,8 +239,6 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
         state, iterations = problem.solve(start)
         regressor = _regressor(shape_regressor, model)
         if regressor is not None and n_components is None:
-            from generators.photo.calibrate import predict_shape
-
             a = predict_shape(regressor, landmarks.points, landmarks.depth, state.a, float(w_img), model)
             net = _image_regressor(image_regressor, model) if image is not None else None
             if net is not None:
@@ -280,24 +268,18 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
 
 
 def _regressor(choice, model):
-    from generators.photo import calibrate
-
-    return _chosen(choice, model, "shape_regressor", "a ShapeRegressor", calibrate.ShapeRegressor,
-                   calibrate.default_regressor, "the shape regressor was calibrated")
+    return _chosen(choice, model, "shape_regressor", "a ShapeRegressor", ShapeRegressor,
+                   default_regressor, "the shape regressor was calibrated")
 
 
 def _image_regressor(choice, model):
-    from generators.photo import image_regressor
-
-    return _chosen(choice, model, "image_regressor", "an ImageRidge", image_regressor.ImageRidge,
-                   image_regressor.default_image_regressor, "the image regressor was trained")
+    return _chosen(choice, model, "image_regressor", "an ImageRidge", ImageRidge,
+                   default_image_regressor, "the image regressor was trained")
 
 
 def _chosen(choice, model, option: str, kind: str, cls, default, made: str):
     """A regressor option's value: None, "default" (the stored one for ``model``) or a ``cls``
     made for ``model``'s face set; anything else is refused naming ``option``."""
-    from generators.photo.calibrate import model_key
-
     if choice is None:
         return None
     if isinstance(choice, str):

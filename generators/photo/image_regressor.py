@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from caristudy_common.errors import BadInput
-from generators.photo.calibrate import group_folds, standardised_map, stored_for
+from generators.photo.ridge import group_folds, standardised_map, stored_for
 
 DATA_FILE = Path(__file__).parent / "data" / "image_regressor.npz"
 FORMAT_VERSION = 2          # 2: the pixels' weights also vary with the light's estimated direction

@@ -16,8 +16,11 @@ from click.testing import CliRunner
 
 from caristudy_common.errors import BadInput
 from generators import registration as reg
+from generators.photo.landmarks import mediapipe_available
 
-pytest.importorskip("mediapipe", reason="registration places landmarks with MediaPipe")
+# only what places landmarks needs MediaPipe: the cheap checks run without it
+needs_mediapipe = pytest.mark.skipif(not mediapipe_available(),
+                                     reason="registration places landmarks with MediaPipe")
 
 HELD_OUT_SEED = 20261   # the population is seed 1, the study seed 0
 N_SCANS = 3
@@ -48,6 +51,8 @@ def scan_folder(tmp_path_factory, face_set):
 @pytest.fixture(scope="module")
 def registered(scan_folder, tmp_path_factory):
     from caristudy.commands.register import register
+
+    pytest.importorskip("mediapipe", reason="registration places landmarks with MediaPipe")
 
     out = tmp_path_factory.mktemp("registered")
     result = CliRunner().invoke(register, [str(scan_folder), "--out", str(out)])
@@ -107,6 +112,7 @@ def test_scan_colours_are_kept(registered):
     assert "red" not in PlyData.read(str(out / "scan1.ply"))["vertex"].data.dtype.names
 
 
+@needs_mediapipe
 def test_a_sphere_is_refused_naming_the_file(tmp_path):
     import trimesh
 
@@ -170,6 +176,7 @@ def test_camera_rays_pass_through_their_pixels():
     assert np.allclose(directions[1] / -directions[1, 2], [-tan_half, tan_half, -1.0])
 
 
+@needs_mediapipe
 def test_a_build_with_register_true_gets_all_five_methods(scan_folder, tmp_path):
     """`[build] faces = SCANS, register = true`: the scans, in their own topology and in
     millimetres, get every method, and the manifest says they were registered."""
