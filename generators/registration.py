@@ -75,6 +75,15 @@ ICP_STEPS_PER_STIFFNESS = 2
 CG_TOLERANCE = 1e-6              # relative residual of each displacement solve
 CG_MAX_ITERATIONS = 500
 DISPLACEMENT_DAMPING = 1e-4      # keeps the displacement system definite where nothing pulls
+# Where the scan is silent (above a cut, holes, behind hair): the PCA prior's posterior mean
+# given the observed vertices, joined to the fit by a displacement that decays from the border
+OBSERVED_MAX_DISTANCE = 0.001    # m: a registered vertex this close to a kept pair's scan point is observed
+OBSERVED_PCA_DISTANCE = 0.003    # m: the same for the PCA fit (it lies farther from the scan)
+OBSERVED_ERODE_RINGS = 2         # edge rings taken off the observed part (its border is the least certain)
+POSTERIOR_NOISE = 0.005          # m: per-coordinate noise of an observed vertex (correspondence sliding)
+POSTERIOR_ROTATION_SD = np.inf   # rad: prior SD of the observed part's rotation left by the fit
+POSTERIOR_ROUNDS = 3             # alternations of the posterior's scores and its rigid pose
+BLEND_SCREENING = 0.05           # screened membrane (L + s I) d = 0: the border offset decays over ~1/sqrt(s) rings
 
 
 @dataclass(frozen=True)
@@ -194,6 +203,10 @@ class Registration:
     extent : float, the scan's bounding-box diagonal, scan units
     coverage : float, fraction of scan vertices whose nearest registered point is inside the mask
     distances : (m,) float64, per scan vertex (NaN outside the mask), scan units
+    observed : (n,) bool, registered vertices the scan observes (the rest is the PCA prior's
+        posterior mean given them, :func:`posterior_mean`)
+    unobserved_to_mean : float, median distance of the unobserved vertices to the mean face
+        (rigidly aligned), scan units; NaN when the scan observes the whole mask
     """
 
     vertices: np.ndarray
@@ -209,6 +222,8 @@ class Registration:
     extent: float
     coverage: float
     distances: np.ndarray
+    observed: np.ndarray
+    unobserved_to_mean: float
 
     def summary(self) -> dict:
         """JSON-ready figures (distances also as fractions of the scan's extent)."""
@@ -219,6 +234,10 @@ class Registration:
                 "p95_distance_fraction": self.p95_distance / self.extent,
                 "landmark_error": self.landmark_error, "extent": self.extent,
                 "coverage": self.coverage,
+                "observed_fraction": float(np.mean(self.observed)),
+                "unobserved_to_mean": None if np.isnan(self.unobserved_to_mean) else self.unobserved_to_mean,
+                "unobserved_to_mean_fraction": (None if np.isnan(self.unobserved_to_mean)
+                                                else self.unobserved_to_mean / self.extent),
                 "scan_to_registered": np.round(self.to_template, 12).tolist()}
 
 
@@ -575,6 +594,111 @@ def fit_nonrigid(v0, scan: ScanSurface, lm_target, lm_weight, template: Template
     return v0 + d.reshape(n, 3)
 
 
+def observed_vertices(vertices: np.ndarray, scan: ScanSurface, template: Template, *,
+                      max_distance: float = OBSERVED_MAX_DISTANCE,
+                      erode_rings: int = OBSERVED_ERODE_RINGS) -> np.ndarray:
+    """(n,) bool: the registered vertices the scan observes.
+
+    A vertex is observed when it has a kept closest-point pair (:func:`_pairs`:
+    near, facing alike, not on the scan's border nor off to its side) whose scan
+    point lies within ``max_distance`` of it along the scan's normal; the
+    observed part then loses ``erode_rings`` edge rings next to the unobserved
+    part (above a cut, a hole, hair), where the fit is least certain.
+    """
+    nrm = vertex_normals(vertices, template.faces)
+    idx, keep = _pairs(vertices, nrm, scan)
+    along = np.abs(((scan.vertices[idx] - vertices) * scan.normals[idx]).sum(axis=1))
+    observed = keep & (along < max_distance)
+    adjacency = (template.membrane() != 0).astype(np.int8)
+    for _ in range(int(erode_rings)):
+        observed = observed & ~(adjacency @ (~observed).astype(np.int8) > 0)
+    return observed
+
+
+def posterior_mean(vertices: np.ndarray, observed: np.ndarray, template: Template, *,
+                   noise: float = POSTERIOR_NOISE, rotation_sd: float = POSTERIOR_ROTATION_SD,
+                   rounds: int = POSTERIOR_ROUNDS) -> np.ndarray:
+    """The face set's PCA prior's posterior mean given the observed vertices; (n, 3) in their frame.
+
+    With ``v = mean + sum_k a_k u_k``, ``a_k ~ N(0, sigma_k^2)`` and each observed
+    coordinate seen with Gaussian noise of ``noise`` (m), up to a rigid motion
+    (a flat prior: the observed part's pose is the scan's, not a shape), the
+    scores' posterior mean solves ``(B_o^T B_o + noise^2 diag(1 / sigma^2)) a =
+    B_o^T (x_o - mean_o)`` jointly with a linearised rotation and translation
+    (``B_o``: the components' rows of the observed vertices).  The pose is
+    free because the shape modes are rigid-free over the whole mask only: over
+    a part (a face cut above the brows) a millimetre of offset, taken up as
+    shape, swung the unobserved forehead by centimetres.  ``rounds`` Gauss-Newton
+    steps re-align the observed vertices (Kabsch) onto the posterior; the
+    result is mapped back to their frame.  Where nothing is observed the
+    posterior is the mean face.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float, the registered face (its unobserved vertices are not read)
+    observed : (n,) bool, :func:`observed_vertices`
+    """
+    obs = np.flatnonzero(observed)
+    if len(obs) < 3:
+        return template.mean.copy()
+    rows = (3 * obs[:, None] + np.arange(3)).ravel()
+    basis_o = np.ascontiguousarray(template.components[:, rows].T)           # (3k, c)
+    c = basis_o.shape[1]
+    centre = template.mean[obs].mean(axis=0)
+    rot, t = np.eye(3), np.zeros(3)
+    pred = template.mean
+    for _ in range(int(rounds)):
+        seen = vertices[obs] @ rot.T + t                                      # in the prior's frame
+        # rigid columns: translation (3) and a small rotation about the observed centroid (3)
+        p = seen - centre
+        rigid = np.zeros((len(obs), 3, 6))
+        rigid[:, :, :3] = np.eye(3)
+        rigid[:, 0, 4], rigid[:, 0, 5] = p[:, 2], -p[:, 1]
+        rigid[:, 1, 3], rigid[:, 1, 5] = -p[:, 2], p[:, 0]
+        rigid[:, 2, 3], rigid[:, 2, 4] = p[:, 1], -p[:, 0]
+        design = np.hstack([basis_o, rigid.reshape(-1, 6)])
+        penalty = np.r_[noise ** 2 / template.sigmas ** 2, np.zeros(3), np.full(3, (noise / rotation_sd) ** 2)]
+        gram = design.T @ design + np.diag(penalty)
+        x = np.linalg.solve(gram, design.T @ (seen - template.mean[obs]).ravel())
+        pred = template.mean + (template.components.T @ x[:c]).reshape(-1, 3)
+        rot, t = kabsch(vertices[obs], pred[obs])
+    return (pred - t) @ rot
+
+
+def blend_unobserved(vertices: np.ndarray, prior: np.ndarray, observed: np.ndarray, template: Template, *,
+                     screening: float = BLEND_SCREENING) -> np.ndarray:
+    """The fit where observed, the prior elsewhere, joined smoothly; (n, 3).
+
+    The offset ``d = vertices - prior`` is kept on the observed vertices and
+    extended into the unobserved ones as the solution of the screened membrane
+    equation ``(L + screening I) d = 0`` (L: the mesh graph's Laplacian), so it
+    is continuous at the border and fades to zero over ~``1 / sqrt(screening)``
+    edge rings: far from the scan's data the face is the prior's.
+    """
+    from scipy.sparse.linalg import splu
+
+    u = np.flatnonzero(~observed)
+    o = np.flatnonzero(observed)
+    if len(u) == 0:
+        return np.array(vertices, dtype=float)
+    lap = template.membrane()
+    d = np.asarray(vertices, float) - prior
+    system = (lap[u][:, u] + screening * sp.eye(len(u))).tocsc()
+    d_u = splu(system).solve(np.ascontiguousarray(-(lap[u][:, o] @ d[o])))
+    out = np.array(vertices, dtype=float)
+    out[u] = prior[u] + d_u
+    return out
+
+
+def distance_to_mean(vertices: np.ndarray, where: np.ndarray, template: Template) -> float:
+    """Median distance (m) of ``vertices`` to the mean face over the vertices ``where``, the mean
+    rigidly aligned onto ``vertices`` first (NaN if ``where`` is empty)."""
+    if not np.any(where):
+        return float("nan")
+    rot, t = kabsch(template.mean, vertices)
+    return float(np.median(np.linalg.norm(template.mean[where] @ rot.T + t - vertices[where], axis=1)))
+
+
 def transfer_colors(points: np.ndarray, scan_v: np.ndarray, scan_f: np.ndarray,
                     colors: np.ndarray) -> np.ndarray:
     """Colours (k, 3) uint8 at the scan's surface points nearest ``points`` (barycentric blend)."""
@@ -635,7 +759,14 @@ def register_scan(vertices, faces, template: Template, render: RenderFrontal, *,
         v_pca, surface, lm_target, realign = fit_pca(surface, lm_target, lm_weight, template)
         to_tpl = realign @ to_tpl
         sv = surface.vertices
-        v_reg = fit_nonrigid(v_pca, surface, lm_target, lm_weight, template)
+        # where the scan is silent the fit extrapolates freely (a cut forehead rose into a cone):
+        # there the face is the PCA prior's posterior mean given what the scan shows, both
+        # before the non-rigid step (so the cone does not drag the fit) and after it
+        seen = observed_vertices(v_pca, surface, template, max_distance=OBSERVED_PCA_DISTANCE)
+        v_start = blend_unobserved(v_pca, posterior_mean(v_pca, seen, template), seen, template)
+        v_fit = fit_nonrigid(v_start, surface, lm_target, lm_weight, template)
+        observed = observed_vertices(v_fit, surface, template)
+        v_reg = blend_unobserved(v_fit, posterior_mean(v_fit, observed, template), observed, template)
 
     dist_m, outside = surface_distances(sv, v_reg, template.faces)
     inside = ~outside
@@ -660,7 +791,8 @@ def register_scan(vertices, faces, template: Template, render: RenderFrontal, *,
                         orientation=orientation, to_template=to_tpl, scan_landmarks=lm_scan,
                         landmark_error=landmark_error, median_distance=median,
                         p95_distance=float(np.nanpercentile(dist, 95)), extent=extent,
-                        coverage=float(inside.mean()), distances=dist)
+                        coverage=float(inside.mean()), distances=dist, observed=observed,
+                        unobserved_to_mean=distance_to_mean(v_reg, ~observed, template) * unit_scale)
 
 
 def synthetic_scan(vertices, faces, *, cut_fraction: float = 0.15, target_vertices: int = 10000,
