@@ -800,9 +800,9 @@ def synthetic_scan(vertices, faces, *, cut_fraction: float = 0.15, target_vertic
     """A scan made from a face of the face set, for checking registration.
 
     The top ``cut_fraction`` of the face's height (the forehead) is cut off,
-    the rest is subdivided once and decimated (fast_simplification) to about
-    ``target_vertices`` vertices -- another topology -- and scaled by ``scale``
-    (1000: millimetres).
+    the rest is remeshed (:func:`remesh`: another topology, about
+    ``target_vertices``) and scaled by ``scale`` (1000: millimetres).
+    :func:`cut_top` cuts by a fraction of the triangles instead.
 
     Parameters
     ----------
@@ -812,9 +812,6 @@ def synthetic_scan(vertices, faces, *, cut_fraction: float = 0.15, target_vertic
     -------
     vertices : (m, 3) float64, faces : (t, 3) int64
     """
-    import fast_simplification
-    import trimesh
-
     from generators.faces.mask import clean_manifold
 
     v = np.asarray(vertices, float)
@@ -822,7 +819,155 @@ def synthetic_scan(vertices, faces, *, cut_fraction: float = 0.15, target_vertic
     top = v[:, 1].max() - cut_fraction * np.ptp(v[:, 1])
     kept = clean_manifold(f[(v[f][:, :, 1] < top).all(axis=1)], len(v))
     used, local = np.unique(kept, return_inverse=True)
-    fine_v, fine_f = trimesh.remesh.subdivide(v[used], local.reshape(-1, 3))
+    out_v, out_f = remesh(v[used], local.reshape(-1, 3), target_vertices)
+    return out_v * scale, out_f
+
+
+TRUTH_ICP_ROUNDS = 5   # similarity ICP rounds of :func:`truth_errors` (from the vertex-wise Procrustes)
+
+
+def truth_errors(vertices: np.ndarray, truth: np.ndarray, faces: np.ndarray, observed: np.ndarray,
+                 mean: np.ndarray) -> dict:
+    """How far a registered face lies from the face its scan was made from (same topology).
+
+    Returns
+    -------
+    dict with
+    ``whole_fraction``: median distance of the registered vertices to the true surface after a
+    similarity ICP of the whole registered mesh onto it (started from the vertex-wise
+    Procrustes), as a fraction of the truth's bounding-box diagonal;
+    ``correspondence_fraction``: the same for the vertex-to-same-vertex distance after a
+    similarity Procrustes (it also counts sliding along the surface);
+    ``unobserved_mm`` / ``mean_face_unobserved_mm``: median vertex-to-same-vertex distance over
+    the unobserved vertices of the registered face and of the mean face, each aligned
+    (similarity) onto the truth by the observed vertices (NaN when everything is observed);
+    ``height_ratio`` / ``width_ratio``: registered over true extent along y / x;
+    ``observed_fraction``.
+    """
+    import trimesh
+
+    v, t, m = (np.asarray(a, float) for a in (vertices, truth, mean))
+    obs = np.asarray(observed, bool)
+    extent = float(np.linalg.norm(np.ptp(t, axis=0)))
+    s, rot, shift = umeyama(v, t)
+    moved = s * v @ rot.T + shift
+    out = {"correspondence_fraction": float(np.median(np.linalg.norm(moved - t, axis=1))) / extent}
+    mesh = trimesh.Trimesh(t, np.asarray(faces, np.int64), process=False)
+    for _ in range(TRUTH_ICP_ROUNDS):
+        closest = closest_points(mesh, moved)[0]
+        s, rot, shift = umeyama(moved, closest)
+        moved = s * moved @ rot.T + shift
+    out["whole_fraction"] = float(np.median(closest_points(mesh, moved)[1])) / extent
+    for key, x in (("unobserved_mm", v), ("mean_face_unobserved_mm", m)):
+        if obs.all() or not obs.any():
+            out[key] = float("nan")
+            continue
+        s, rot, shift = umeyama(x[obs], t[obs])
+        out[key] = 1000.0 * float(np.median(np.linalg.norm(s * x[~obs] @ rot.T + shift - t[~obs], axis=1)))
+    out["height_ratio"] = float(np.ptp(v[:, 1]) / np.ptp(t[:, 1]))
+    out["width_ratio"] = float(np.ptp(v[:, 0]) / np.ptp(t[:, 0]))
+    out["observed_fraction"] = float(obs.mean())
+    return out
+
+
+def cut_top(vertices, faces, fraction: float) -> tuple:
+    """The mesh without the top ``fraction`` of its triangles (by their centres' height, +y up):
+    a scanner's field of view or a hairline cutting a scan above the brows.
+
+    Returns (vertices, faces) of the kept part, unused vertices dropped.
+    """
+    from generators.faces.mask import clean_manifold
+
+    v, f = np.asarray(vertices, float), np.asarray(faces, np.int64)
+    height = v[f][:, :, 1].mean(axis=1)
+    kept = clean_manifold(f[height < np.quantile(height, 1.0 - fraction)], len(v))
+    used, local = np.unique(kept, return_inverse=True)
+    return v[used], local.reshape(-1, 3).astype(np.int64)
+
+
+def remesh(vertices, faces, target_vertices: int) -> tuple:
+    """Another topology of the same surface: subdivided once (trimesh) and decimated
+    (fast_simplification) to about ``target_vertices``; returns (vertices float64, faces int64)."""
+    import fast_simplification
+    import trimesh
+
+    fine_v, fine_f = trimesh.remesh.subdivide(np.asarray(vertices, float), np.asarray(faces, np.int64))
     reduction = float(np.clip(1.0 - target_vertices / len(fine_v), 0.0, 0.99))
     out_v, out_f = fast_simplification.simplify(fine_v.astype(np.float32), fine_f.astype(np.int32), reduction)
-    return out_v.astype(np.float64) * scale, out_f.astype(np.int64)
+    return out_v.astype(np.float64), out_f.astype(np.int64)
+
+
+HEAD_NECK_DROP_DM = 0.6      # the head scan's neck reaches this far below anny's head skin (dm)
+HEAD_NECK_HALF_WIDTH_DM = 0.6  # and no wider than this from the midline (no shoulders)
+
+
+def _head_model(model):
+    """anny's whole head (skin, ears, scalp and neck) with the face model's blend targets, as a
+    :class:`generators.faces.face_model.FaceModel` whose template is the head's coarse vertices,
+    the indices of the mask's coarse vertices in it and its triangles."""
+    import dataclasses
+
+    from generators.faces import anny_data, face_model as fm
+    from generators.faces.mask import cut_facial_mask, split_quads
+
+    cached = getattr(_head_model, "_cache", None)
+    if cached is not None and cached[0] is model:
+        return cached[1]
+    base = anny_data.load_base_mesh()
+    labels = anny_data.quad_labels(base)
+    head_quads = base.quads[labels == anny_data.HEAD_LABEL]
+    low = base.vertices[np.unique(head_quads), 1].min() - HEAD_NECK_DROP_DM
+    body = base.quads[labels == anny_data.BODY_GROUP]
+    neck = body[((base.vertices[body, 1] > low) & (np.abs(base.vertices[body, 0]) < HEAD_NECK_HALF_WIDTH_DM)
+                 ).all(axis=1)]
+    quads = np.concatenate([head_quads, neck])
+    mask_ids = cut_facial_mask(base.vertices, head_quads).vertex_ids
+    ids = np.unique(np.concatenate([quads.ravel(), mask_ids]))
+    if not np.allclose(base.vertices[mask_ids], model.template):
+        raise RuntimeError("the face model's mask is not anny's current head cut; rebuild the face model")
+    n_base = len(base.vertices)
+    mdir = anny_data.targets_dir() / "macrodetails"
+    macro = []
+    for name in model.macro_names:
+        macro.append(anny_data.read_target(mdir / f"{name}.target.gz", n_base)[ids])
+    neg, pos = [], []
+    for mod in anny_data.modifier_catalog(fm.FACE_GROUPS):
+        if mod.name.startswith(fm.EXCLUDED_MODIFIER_PREFIXES):
+            continue
+        for targets, out in ((mod.negative, neg), (mod.positive, pos)):
+            total = np.zeros((len(ids), 3))
+            for t in targets:
+                total += anny_data.read_target(anny_data.target_path(mod.group, t), n_base)[ids]
+            out.append(total)
+    local = np.searchsorted(ids, quads)
+    tris = split_quads(base.vertices[ids], local, np.ones(len(ids), bool))
+    head = dataclasses.replace(model, template=base.vertices[ids], macro_targets=np.array(macro),
+                               modifier_neg=np.array(neg), modifier_pos=np.array(pos))
+    result = (head, np.searchsorted(ids, mask_ids), tris)
+    _head_model._cache = (model, result)
+    return result
+
+
+def head_scan(identity, model, *, target_vertices: int = 20000) -> tuple:
+    """A whole-head scan (skin, ears, scalp, neck) of a built-in identity, for checking registration.
+
+    anny's head mesh with the identity's blend targets, placed the way the
+    identity's facial mask is (the mask's rigid alignment), Loop-subdivided
+    once as the mask is, then remeshed (:func:`remesh`) to about
+    ``target_vertices``: its facial part is the identity's mask (up to the
+    subdivision's border rule) in another topology and resolution.
+
+    Returns
+    -------
+    vertices : (m, 3) float64 metres, faces : (t, 3) int64
+    """
+    from generators.alignment import fit_rigid
+    from generators.faces import sampling
+    from generators.faces.face_model import DM_TO_M
+    from generators.faces.subdivision import subdivision_matrix
+
+    head, mask_local, tris = _head_model(model)
+    coarse = sampling.coarse_vertices(identity, head)
+    placed = fit_rigid(coarse[mask_local], model.template).apply(coarse)
+    subdivision, fine_faces = subdivision_matrix(tris, len(placed), 1)
+    return remesh(DM_TO_M * (subdivision @ placed), fine_faces, target_vertices)

@@ -138,8 +138,22 @@ def heat_colors(distance: np.ndarray, limit: float) -> np.ndarray:
     return np.rint(c * 255).astype(np.uint8)
 
 
+UNOBSERVED_COLOR = np.array([110, 150, 235])   # the registered face where the scan is silent (the prior's)
+OBSERVED_COLOR = np.array([205, 200, 195])     # and where it is not, when the scan has no colours
+
+
+def observed_colors(reg) -> np.ndarray:
+    """(n, 3) uint8 colours of a registered face: its own (or a plain grey) where the scan observes
+    it, tinted blue where the scan is silent and the face is the PCA prior's posterior mean."""
+    base = OBSERVED_COLOR[None, :] if reg.colors is None else np.asarray(reg.colors, float)
+    c = np.broadcast_to(base, (len(reg.vertices), 3)).astype(float)
+    c = np.where(reg.observed[:, None], c, 0.35 * c + 0.65 * UNOBSERVED_COLOR)
+    return np.clip(np.rint(c), 0, 255).astype(np.uint8)
+
+
 def contact_sheet(scans, results, faces, names):
-    """scan | registered | scan coloured by its distance to the registered face, one row per face."""
+    """scan | registered (blue where the scan is silent) | scan coloured by its distance to the
+    registered face, one row per face."""
     from stimuli.render import Framing, Renderer, contact_sheet as tile
 
     images, labels = [], []
@@ -150,8 +164,10 @@ def contact_sheet(scans, results, faces, names):
             framing = Framing.of(sv, reg.vertices, yaw=30.0)
             heat = heat_colors(reg.distances, HEAT_RANGE_FRACTION * reg.extent)
             images += [renderer.render(sv, f, framing=framing, vertex_colors=colors),
-                       renderer.render(reg.vertices, faces, framing=framing, vertex_colors=reg.colors),
+                       renderer.render(reg.vertices, faces, framing=framing, vertex_colors=observed_colors(reg)),
                        renderer.render(sv, f, framing=framing, vertex_colors=heat)]
-            labels += [f"{name}: scan", f"registered (median {reg.median_distance / reg.extent:.3%})",
+            silent = ("" if np.isnan(reg.unobserved_to_mean)
+                      else f", blue: prior, {reg.unobserved_to_mean / reg.scale * 1000:.1f} mm from mean")
+            labels += [f"{name}: scan", f"registered: observed {reg.observed.mean():.0%}{silent}",
                        f"distance: white 0, red >= {HEAT_RANGE_FRACTION:.1%} of size"]
     return tile(images, labels, columns=3, cell=SHEET_CELL)
