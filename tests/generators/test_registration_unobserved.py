@@ -1,0 +1,178 @@
+"""Registration where the scan is silent: the PCA prior's posterior mean, never free extrapolation.
+
+Scans of held-out identities cut above the brows (the top 8 % / 15 % of the
+mask's triangles removed, remeshed, millimetres) came back as coneheads (26-31
+cm tall for 12 cm scans): the unobserved forehead was the PCA fit's free
+extrapolation.  The end-to-end checks register such scans and a whole head
+with ears, neck and scalp, and compare them with the faces they were made
+from; the pure checks test the posterior and the blend on exact data.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from generators import registration as reg
+from generators.photo.landmarks import mediapipe_available
+
+HELD_OUT_SEED = 20261          # as test_registration.py: the population is seed 1, the study seed 0
+WHOLE_MAX = 0.005              # of the truth's extent, median (the issue's acceptance figure)
+EXTENT_RATIO_MAX = 0.15        # no registered face more than 15 % taller or wider than its truth
+
+needs_mediapipe = pytest.mark.skipif(not mediapipe_available(),
+                                     reason="registration places landmarks with MediaPipe")
+
+
+@pytest.fixture(scope="module")
+def template():
+    from stimuli.registration import builtin_template
+
+    return builtin_template()
+
+
+@pytest.fixture(scope="module")
+def held_out():
+    from generators.faces import load_face_model, sampling
+
+    model = load_face_model()
+    identities = sampling.sample_identities(model, 2, seed=HELD_OUT_SEED)
+    return model, identities, sampling.identity_vertices(identities, model)
+
+
+def _below(vertices, fraction):
+    """All vertices but the highest ``fraction`` of them."""
+    return vertices[:, 1] < np.quantile(vertices[:, 1], 1.0 - fraction)
+
+
+def test_the_posterior_predicts_the_unobserved_forehead_better_than_the_mean_face(template, held_out):
+    (face_set, tpl), (_, _, truths) = template, held_out
+    for truth in truths:
+        observed = _below(truth, 0.3)
+        post = reg.posterior_mean(truth, observed, tpl)
+        err = reg.truth_errors(post, truth, face_set.faces, observed, tpl.mean)
+        print("posterior of the exact lower face:", err)
+        # measured 0.41x and 0.44x the mean face's error (1.36 / 3.32 mm, 1.28 / 2.90 mm): bound 0.6x
+        assert err["unobserved_mm"] < 0.6 * err["mean_face_unobserved_mm"], err
+    # nothing observed: the mean face
+    assert np.array_equal(reg.posterior_mean(truths[0], np.zeros(len(truths[0]), bool), tpl), tpl.mean)
+
+
+def test_the_posterior_does_not_take_the_pose_as_shape(template, held_out):
+    """A millimetre of offset and a degree of pitch of the observed part, taken up as shape,
+    swung the unobserved forehead by centimetres: the posterior moves with the data instead."""
+    from scipy.spatial.transform import Rotation
+
+    (_, tpl), (_, _, truths) = template, held_out
+    truth = truths[0]
+    observed = _below(truth, 0.3)
+    rot = Rotation.from_euler("x", 1.0, degrees=True).as_matrix()
+    moved = truth @ rot.T + [0.001, -0.002, 0.001]
+    post, post_moved = reg.posterior_mean(truth, observed, tpl), reg.posterior_mean(moved, observed, tpl)
+    gap = np.linalg.norm(post @ rot.T + [0.001, -0.002, 0.001] - post_moved, axis=1)
+    assert gap.max() < 1e-6, gap.max()   # measured 6e-10 m
+
+
+def test_the_blend_keeps_the_fit_where_observed_and_fades_to_the_prior(template, held_out):
+    (_, tpl), (_, _, truths) = template, held_out
+    fit = truths[0]
+    prior = tpl.mean
+    observed = _below(fit, 0.5)
+    out = reg.blend_unobserved(fit, prior, observed, tpl)
+    assert np.array_equal(out[observed], fit[observed])
+    # continuous at the border: no edge stretches by more than it does in the fit or the prior
+    f = tpl.faces
+    edges = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    length = np.linalg.norm(out[edges[:, 0]] - out[edges[:, 1]], axis=1)
+    longest = np.maximum(np.linalg.norm(fit[edges[:, 0]] - fit[edges[:, 1]], axis=1),
+                         np.linalg.norm(prior[edges[:, 0]] - prior[edges[:, 1]], axis=1))
+    assert (length < longest + 0.002).all()   # measured at most 0.87 mm longer
+    # 15 edge rings from the observed part the face is the prior's: on a chain the offset
+    # decays by 0.8 a ring (BLEND_SCREENING 0.05), 0.035 after 15
+    near = observed.copy()
+    adjacency = tpl.membrane() != 0
+    for _ in range(15):
+        near |= adjacency @ near
+    offset = np.linalg.norm(fit - prior, axis=1)[observed].max()
+    far = np.abs(out[~near] - prior[~near]).max()
+    assert far < 0.05 * offset
+
+
+def test_observed_vertices_of_a_scan_with_a_cut_and_a_hole(template, held_out):
+    """The mask itself as a scan, cut above the brows and with a hole: vertices above the cut
+    and in the hole are unobserved, the rest observed."""
+    (face_set, tpl), (_, _, truths) = template, held_out
+    truth = truths[0]
+    f = face_set.faces
+    cut = truth[f][:, :, 1].max(axis=1) < truth[:, 1].max() - 0.2 * np.ptp(truth[:, 1])
+    centre = truth[np.argmin(np.linalg.norm(truth - np.median(truth, axis=0), axis=1))]
+    hole = (np.linalg.norm(truth[f] - centre, axis=2) < 0.01).any(axis=1)
+    scan = reg.ScanSurface.of(truth, f[cut & ~hole])
+    observed = reg.observed_vertices(truth, scan, tpl)
+    used = np.zeros(len(truth), bool)
+    used[f[cut & ~hole]] = True
+    assert not observed[~used].any()
+    # the scan's vertices 3 edge rings or more from its open border (the cut, the hole, the mask's
+    # own eyes and mouth): pairs on a border do not pull, and two more rings are taken off
+    inner = used & ~reg.boundary_vertex_mask(f[cut & ~hole], len(truth))
+    adjacency = tpl.membrane() != 0
+    for _ in range(2):
+        inner &= ~(adjacency @ ~inner)
+    assert observed[inner].all()
+
+
+@pytest.fixture(scope="module")
+def registered_cuts(template, held_out):
+    from stimuli.registration import FrontalRenderer
+
+    face_set, tpl = template
+    _, _, truths = held_out
+    out = []
+    with FrontalRenderer() as render:
+        for fraction in (0.08, 0.15):
+            for i, truth in enumerate(truths):
+                v, f = reg.cut_top(truth, face_set.faces, fraction)
+                v, f = reg.remesh(v, f, 8000)
+                r = reg.register_scan(v * 1000.0, f, tpl, render, name=f"id{i + 1} cut {fraction:.0%}")
+                out.append((fraction, i, r, reg.truth_errors(r.vertices, truth, face_set.faces, r.observed,
+                                                             tpl.mean)))
+    return out
+
+
+@needs_mediapipe
+def test_scans_cut_above_the_brows_are_no_coneheads(registered_cuts):
+    for fraction, i, r, err in registered_cuts:
+        print(f"id{i + 1} cut {fraction:.0%}: {err}")
+        assert err["whole_fraction"] < WHOLE_MAX, (fraction, i, err)
+        assert abs(err["height_ratio"] - 1.0) <= EXTENT_RATIO_MAX, (fraction, i, err)
+        assert abs(err["width_ratio"] - 1.0) <= EXTENT_RATIO_MAX, (fraction, i, err)
+        assert err["unobserved_mm"] <= err["mean_face_unobserved_mm"], (fraction, i, err)
+
+
+@needs_mediapipe
+def test_the_report_says_what_the_scan_does_not_observe(registered_cuts):
+    for fraction, _, r, err in registered_cuts:
+        row = r.summary()
+        assert row["observed_fraction"] == pytest.approx(err["observed_fraction"])
+        assert 0.4 < row["observed_fraction"] < 0.95
+        # the unobserved part's distance to the mean face, in the scan's millimetres
+        assert 0.0 < row["unobserved_to_mean"] < 20.0
+        assert row["unobserved_to_mean_fraction"] == pytest.approx(row["unobserved_to_mean"] / row["extent"])
+
+
+@needs_mediapipe
+def test_a_whole_head_with_ears_neck_and_scalp_registers_to_the_mask(template, held_out):
+    from stimuli.registration import FrontalRenderer
+
+    face_set, tpl = template
+    model, identities, truths = held_out
+    v, f = reg.head_scan(identities[0], model)
+    with FrontalRenderer() as render:
+        r = reg.register_scan(v * 1000.0, f, tpl, render, name="head.obj")
+    err = reg.truth_errors(r.vertices, truths[0], face_set.faces, r.observed, tpl.mean)
+    print(err, r.summary()["coverage"])
+    assert r.units == "millimetres"
+    assert err["whole_fraction"] < WHOLE_MAX, err
+    assert abs(err["height_ratio"] - 1.0) <= EXTENT_RATIO_MAX and abs(err["width_ratio"] - 1.0) <= EXTENT_RATIO_MAX
+    # the scalp, ears and neck lie beyond the mask: only part of the scan is fitted
+    assert r.coverage < 0.7
+    assert err["observed_fraction"] > 0.8
