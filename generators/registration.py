@@ -28,7 +28,15 @@ set's template, so that the registered face is a member of the face set:
    border or off to its side are dropped, and scan vertices whose nearest
    template vertex is on the mask's border pull nothing, so hair, ears, a
    neck or holes do not pull the mask: where the scan has no data the
-   displacement relaxes to the PCA fit (the prior).
+   displacement relaxes to the PCA fit.
+5. **Where the scan is silent.**  Vertices the scan does not observe (above
+   a cut, in a hole, behind hair: :func:`observed_vertices`) are the face
+   set's PCA prior's posterior mean given the observed vertices
+   (:func:`posterior_mean`, the observed part's pose left free), joined to
+   the fit by an offset that fades from the border (:func:`blend_unobserved`),
+   both for the PCA fit the non-rigid step starts from and for its result:
+   the fit's own extrapolation there made cut foreheads rise into cones
+   (26-31 cm tall for 12 cm scans).
 
 The result is in the face set's frame and in metres; scan colours are
 transferred by nearest surface point.  Every step is deterministic.

@@ -23,7 +23,9 @@ def register(folder, out):
 
     Prints one JSON line per face (units found, median and 95th-percentile
     surface distance scan -> registered in the scan's units, landmark
-    error).  A mesh that is not a face or has far too few vertices is
+    error, the fraction of the mask the scan observes and, where it is
+    silent, the registered face's distance to the mean face there: that
+    part is the face set's PCA prior's posterior mean given the rest).  A mesh that is not a face or has far too few vertices is
     refused (exit 2, naming the file).
     """
     def show(name, row):
