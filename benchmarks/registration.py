@@ -6,12 +6,12 @@ scan-like inputs in another topology (remeshed: subdivided and decimated):
 * ``cut 8 %`` / ``cut 15 %`` / ``cut 25 %``: the top of the mask's triangles
   cut off (a scanner's field of view or a hairline), millimetres;
 * ``hole + noise``: a 15 mm hole over the left cheek and 0.2 mm of noise;
-* ``z up, cm``: facing -y with +z up (as many scanners export), centimetres;
+* ``z-up cm``: facing -y with +z up (as many scanners export), centimetres;
 * ``full head``: anny's whole head (skin, ears, scalp, neck) with the
   identity's blend targets, Loop-subdivided and remeshed to ~20k vertices,
   millimetres (:func:`generators.registration.head_scan`): the registration
   itself finds and fits the facial mask on it;
-* ``full head, cut 15 %, noise, z up, inches``: all of it at once.
+* ``full head + cut 15 % + noise + z-up inches``: all of it at once.
 
 Each case reports, against the true face (:func:`generators.registration.truth_errors`):
 the whole registered mesh's median distance to the true surface after a
@@ -28,9 +28,17 @@ observed fraction of the mask and the seconds taken.
 import argparse
 import json
 import os
+import pathlib
+import sys
 import time
 
 import numpy as np
+
+# run as a script, this folder comes first on sys.path, where benchmarks/generators.py
+# would shadow the generators package
+_HERE = pathlib.Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if pathlib.Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
 
 HELD_OUT_SEED = 777
 TARGET_WHOLE = 0.005
@@ -65,13 +73,13 @@ def make_case(name, truth, identity, faces, model, rng):
         v, f = reg.remesh(truth, faces, SCAN_VERTICES)
         v, f = with_hole(v * 1000.0, f, HOLE_RADIUS_MM)
         return v + rng.normal(0.0, NOISE_MM, v.shape), f
-    if name == "z up, cm":
+    if name == "z-up cm":
         v, f = reg.remesh(truth, faces, SCAN_VERTICES)
         return v @ Z_UP.T * 100.0, f
     if name == "full head":
         v, f = reg.head_scan(identity, model, target_vertices=HEAD_VERTICES)
         return v * 1000.0, f
-    if name == "full head, cut 15 %, noise, z up, inches":
+    if name == "full head + cut 15 % + noise + z-up inches":
         v, f = reg.head_scan(identity, model, target_vertices=HEAD_VERTICES)
         v, f = reg.cut_top(v, f, 0.15)
         v = v + rng.normal(0.0, NOISE_MM / 1000.0, v.shape)
@@ -79,8 +87,8 @@ def make_case(name, truth, identity, faces, model, rng):
     raise SystemExit(f"unknown case {name!r}; cases: {', '.join(CASES)}")
 
 
-CASES = ("cut 8 %", "cut 15 %", "cut 25 %", "hole + noise", "z up, cm", "full head",
-         "full head, cut 15 %, noise, z up, inches")
+CASES = ("cut 8 %", "cut 15 %", "cut 25 %", "hole + noise", "z-up cm", "full head",
+         "full head + cut 15 % + noise + z-up inches")
 
 
 def main(argv=None):
