@@ -87,8 +87,8 @@ DISPLACEMENT_DAMPING = 1e-4      # keeps the displacement system definite where 
 # given the observed vertices, joined to the fit by a displacement that decays from the border
 OBSERVED_MAX_DISTANCE = 0.001    # m: a registered vertex this close to a kept pair's scan point is observed
 OBSERVED_PCA_DISTANCE = 0.003    # m: the same for the PCA fit (it lies farther from the scan)
-OBSERVED_ERODE_RINGS = 2         # edge rings taken off the observed part (its border is the least certain)
-POSTERIOR_NOISE = 0.005          # m: per-coordinate noise of an observed vertex (correspondence sliding)
+OBSERVED_ERODE_DISTANCE = 0.004  # m: observed vertices this close to an unobserved one are not (the least certain)
+POSTERIOR_NOISE = 0.01           # m: per-coordinate noise of an observed vertex (correlated correspondence sliding)
 POSTERIOR_ROTATION_SD = np.inf   # rad: prior SD of the observed part's rotation left by the fit
 POSTERIOR_ROUNDS = 3             # alternations of the posterior's scores and its rigid pose
 BLEND_SCREENING = 0.05           # screened membrane (L + s I) d = 0: the border offset decays over ~1/sqrt(s) rings
@@ -604,23 +604,30 @@ def fit_nonrigid(v0, scan: ScanSurface, lm_target, lm_weight, template: Template
 
 def observed_vertices(vertices: np.ndarray, scan: ScanSurface, template: Template, *,
                       max_distance: float = OBSERVED_MAX_DISTANCE,
-                      erode_rings: int = OBSERVED_ERODE_RINGS) -> np.ndarray:
+                      erode_distance: float = OBSERVED_ERODE_DISTANCE) -> np.ndarray:
     """(n,) bool: the registered vertices the scan observes.
 
     A vertex is observed when it has a kept closest-point pair (:func:`_pairs`:
     near, facing alike, not on the scan's border nor off to its side) whose scan
     point lies within ``max_distance`` of it along the scan's normal; the
-    observed part then loses ``erode_rings`` edge rings next to the unobserved
-    part (above a cut, a hole, hair), where the fit is least certain.
+    observed part then loses its vertices within ``erode_distance`` of an
+    unobserved one (above a cut, a hole, hair), where the fit is least
+    certain.  A distance, not a number of edge rings: the mask's triangles
+    are large towards its rim (three rings there were several centimetres
+    of forehead a scan did show).
     """
+    from scipy.spatial import cKDTree
+
     nrm = vertex_normals(vertices, template.faces)
     idx, keep = _pairs(vertices, nrm, scan)
     along = np.abs(((scan.vertices[idx] - vertices) * scan.normals[idx]).sum(axis=1))
     observed = keep & (along < max_distance)
-    adjacency = (template.membrane() != 0).astype(np.int8)
-    for _ in range(int(erode_rings)):
-        observed = observed & ~(adjacency @ (~observed).astype(np.int8) > 0)
-    return observed
+    if observed.all() or not observed.any():
+        return observed
+    gap, _ = cKDTree(vertices[~observed]).query(vertices[observed])
+    out = observed.copy()
+    out[observed] = gap > erode_distance
+    return out
 
 
 def posterior_mean(vertices: np.ndarray, observed: np.ndarray, template: Template, *,

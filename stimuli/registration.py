@@ -166,8 +166,6 @@ def contact_sheet(scans, results, faces, names):
             images += [renderer.render(sv, f, framing=framing, vertex_colors=colors),
                        renderer.render(reg.vertices, faces, framing=framing, vertex_colors=observed_colors(reg)),
                        renderer.render(sv, f, framing=framing, vertex_colors=heat)]
-            silent = ("" if np.isnan(reg.unobserved_to_mean)
-                      else f", blue: prior, {reg.unobserved_to_mean / reg.scale * 1000:.1f} mm from mean")
-            labels += [f"{name}: scan", f"registered: observed {reg.observed.mean():.0%}{silent}",
+            labels += [f"{name}: scan", f"registered, {reg.observed.mean():.0%} seen (blue: prior)",
                        f"distance: white 0, red >= {HEAT_RANGE_FRACTION:.1%} of size"]
     return tile(images, labels, columns=3, cell=SHEET_CELL)

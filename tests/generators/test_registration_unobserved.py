@@ -111,13 +111,13 @@ def test_observed_vertices_of_a_scan_with_a_cut_and_a_hole(template, held_out):
     used = np.zeros(len(truth), bool)
     used[f[cut & ~hole]] = True
     assert not observed[~used].any()
-    # the scan's vertices 3 edge rings or more from its open border (the cut, the hole, the mask's
-    # own eyes and mouth): pairs on a border do not pull, and two more rings are taken off
-    inner = used & ~reg.boundary_vertex_mask(f[cut & ~hole], len(truth))
-    adjacency = tpl.membrane() != 0
-    for _ in range(2):
-        inner &= ~(adjacency @ ~inner)
-    assert observed[inner].all()
+    # the scan's vertices farther than OBSERVED_ERODE_DISTANCE from its open border (the cut, the
+    # hole, the mask's own eyes and mouth) and from where it has nothing: pairs on a border do not pull
+    from scipy.spatial import cKDTree
+
+    silent = ~used | reg.boundary_vertex_mask(f[cut & ~hole], len(truth))
+    gap, _ = cKDTree(truth[silent]).query(truth)
+    assert np.array_equal(observed, ~silent & (gap > reg.OBSERVED_ERODE_DISTANCE))
 
 
 @pytest.fixture(scope="module")
