@@ -158,7 +158,7 @@ def test_the_report_says_what_the_scan_does_not_observe(registered_cuts):
         assert row["observed_fraction"] == pytest.approx(err["observed_fraction"])
         assert 0.4 < row["observed_fraction"] < 0.95   # measured 0.59-0.74
         # the unobserved part's distance to the mean face, in the scan's millimetres
-        assert 0.0 < row["unobserved_to_mean"] < 20.0
+        assert 0.0 < row["unobserved_to_mean"] < 20.0   # the sheets showed 2.1-3.0 mm
         assert row["unobserved_to_mean_fraction"] == pytest.approx(row["unobserved_to_mean"] / row["extent"])
 
 
