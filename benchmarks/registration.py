@@ -23,7 +23,7 @@ the height and width against the truth's (target: within 15 %), the
 observed fraction of the mask and the seconds taken.
 
     python benchmarks/registration.py [--identities 3] [--cases "cut 8 %,full head"]
-        [--json out.json] [--sheet registration_cases.png]
+        [--limit 1] [--json out.json] [--sheet registration_cases.png]
 """
 import argparse
 import json
@@ -95,6 +95,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--identities", type=int, default=3)
     parser.add_argument("--seed", type=int, default=HELD_OUT_SEED)
+    parser.add_argument("--limit", type=int, help="register only the first LIMIT of the sampled identities "
+                                                  "(the sample depends on --identities)")
     parser.add_argument("--cases", default=",".join(CASES), help="comma-separated case names")
     parser.add_argument("--json", help="write every case's figures here")
     parser.add_argument("--sheet", help="write a contact sheet of the first identity's cases here")
@@ -109,6 +111,8 @@ def main(argv=None):
     model = load_face_model()
     identities = sampling.sample_identities(model, args.identities, args.seed)
     truths = sampling.identity_vertices(identities, model)
+    if args.limit is not None:
+        identities, truths = identities[:args.limit], truths[:args.limit]
     cases = [c.strip() for c in args.cases.split(",") if c.strip()]
     rows, sheet = [], ([], [], [])
     with FrontalRenderer() as render:
