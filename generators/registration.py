@@ -660,6 +660,9 @@ def posterior_mean(vertices: np.ndarray, observed: np.ndarray, template: Templat
     basis_o = np.ascontiguousarray(template.components[:, rows].T)           # (3k, c)
     c = basis_o.shape[1]
     centre = template.mean[obs].mean(axis=0)
+    # the shape block of the normal equations is the same every round (computed once)
+    gram = np.zeros((c + 6, c + 6))
+    gram[:c, :c] = basis_o.T @ basis_o + np.diag(noise ** 2 / template.sigmas ** 2)
     rot, t = np.eye(3), np.zeros(3)
     pred = template.mean
     for _ in range(int(rounds)):
@@ -671,10 +674,12 @@ def posterior_mean(vertices: np.ndarray, observed: np.ndarray, template: Templat
         rigid[:, 0, 4], rigid[:, 0, 5] = p[:, 2], -p[:, 1]
         rigid[:, 1, 3], rigid[:, 1, 5] = -p[:, 2], p[:, 0]
         rigid[:, 2, 3], rigid[:, 2, 4] = p[:, 1], -p[:, 0]
-        design = np.hstack([basis_o, rigid.reshape(-1, 6)])
-        penalty = np.r_[noise ** 2 / template.sigmas ** 2, np.zeros(3), np.full(3, (noise / rotation_sd) ** 2)]
-        gram = design.T @ design + np.diag(penalty)
-        x = np.linalg.solve(gram, design.T @ (seen - template.mean[obs]).ravel())
+        rigid = rigid.reshape(-1, 6)
+        cross = basis_o.T @ rigid
+        gram[:c, c:], gram[c:, :c] = cross, cross.T
+        gram[c:, c:] = rigid.T @ rigid + np.diag(np.r_[np.zeros(3), np.full(3, (noise / rotation_sd) ** 2)])
+        r = (seen - template.mean[obs]).ravel()
+        x = np.linalg.solve(gram, np.r_[basis_o.T @ r, rigid.T @ r])
         pred = template.mean + (template.components.T @ x[:c]).reshape(-1, 3)
         rot, t = kabsch(vertices[obs], pred[obs])
     return (pred - t) @ rot
