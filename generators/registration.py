@@ -28,7 +28,15 @@ set's template, so that the registered face is a member of the face set:
    border or off to its side are dropped, and scan vertices whose nearest
    template vertex is on the mask's border pull nothing, so hair, ears, a
    neck or holes do not pull the mask: where the scan has no data the
-   displacement relaxes to the PCA fit (the prior).
+   displacement relaxes to the PCA fit.
+5. **Where the scan is silent.**  Vertices the scan does not observe (above
+   a cut, in a hole, behind hair: :func:`observed_vertices`) are the face
+   set's PCA prior's posterior mean given the observed vertices
+   (:func:`posterior_mean`, the observed part's pose left free), joined to
+   the fit by an offset that fades from the border (:func:`blend_unobserved`),
+   both for the PCA fit the non-rigid step starts from and for its result:
+   the fit's own extrapolation there made cut foreheads rise into cones
+   (26-31 cm tall for 12 cm scans).
 
 The result is in the face set's frame and in metres; scan colours are
 transferred by nearest surface point.  Every step is deterministic.
@@ -43,6 +51,8 @@ import scipy.sparse as sp
 from threadpoolctl import threadpool_limits
 
 from caristudy_common.errors import BadInput
+from generators.alignment import kabsch, umeyama
+from generators.operators import vertex_normals
 
 # ---- tolerances and parameters (all in one place) ------------------------
 MIN_SCAN_VERTICES = 300          # fewer vertices cannot resolve a face's features
@@ -73,6 +83,15 @@ ICP_STEPS_PER_STIFFNESS = 2
 CG_TOLERANCE = 1e-6              # relative residual of each displacement solve
 CG_MAX_ITERATIONS = 500
 DISPLACEMENT_DAMPING = 1e-4      # keeps the displacement system definite where nothing pulls
+# Where the scan is silent (above a cut, holes, behind hair): the PCA prior's posterior mean
+# given the observed vertices, joined to the fit by a displacement that decays from the border
+OBSERVED_MAX_DISTANCE = 0.001    # m: a registered vertex this close to a kept pair's scan point is observed
+OBSERVED_PCA_DISTANCE = 0.003    # m: the same for the PCA fit (it lies farther from the scan)
+OBSERVED_ERODE_DISTANCE = 0.004  # m: observed vertices this close to an unobserved one are not (the least certain)
+POSTERIOR_NOISE = 0.01           # m: per-coordinate noise of an observed vertex (correlated correspondence sliding)
+POSTERIOR_ROTATION_SD = np.inf   # rad: prior SD of the observed part's rotation left by the fit
+POSTERIOR_ROUNDS = 3             # alternations of the posterior's scores and its rigid pose
+BLEND_SCREENING = 0.05           # screened membrane (L + s I) d = 0: the border offset decays over ~1/sqrt(s) rings
 
 
 @dataclass(frozen=True)
@@ -192,6 +211,10 @@ class Registration:
     extent : float, the scan's bounding-box diagonal, scan units
     coverage : float, fraction of scan vertices whose nearest registered point is inside the mask
     distances : (m,) float64, per scan vertex (NaN outside the mask), scan units
+    observed : (n,) bool, registered vertices the scan observes (the rest is the PCA prior's
+        posterior mean given them, :func:`posterior_mean`)
+    unobserved_to_mean : float, median distance of the unobserved vertices to the mean face
+        (rigidly aligned), scan units; NaN when the scan observes the whole mask
     """
 
     vertices: np.ndarray
@@ -207,6 +230,8 @@ class Registration:
     extent: float
     coverage: float
     distances: np.ndarray
+    observed: np.ndarray
+    unobserved_to_mean: float
 
     def summary(self) -> dict:
         """JSON-ready figures (distances also as fractions of the scan's extent)."""
@@ -217,6 +242,10 @@ class Registration:
                 "p95_distance_fraction": self.p95_distance / self.extent,
                 "landmark_error": self.landmark_error, "extent": self.extent,
                 "coverage": self.coverage,
+                "observed_fraction": float(np.mean(self.observed)),
+                "unobserved_to_mean": None if np.isnan(self.unobserved_to_mean) else self.unobserved_to_mean,
+                "unobserved_to_mean_fraction": (None if np.isnan(self.unobserved_to_mean)
+                                                else self.unobserved_to_mean / self.extent),
                 "scan_to_registered": np.round(self.to_template, 12).tolist()}
 
 
@@ -250,17 +279,6 @@ def check_scan(vertices, faces, name: str = "scan") -> tuple:
 
 # ---- geometry helpers --------------------------------------------------------
 
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(n, 3) area-weighted unit vertex normals."""
-    tri = vertices[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n = np.zeros_like(vertices)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(length > 0, length, 1.0)
-
-
 def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """(n,) bool: vertices on an open edge."""
     e = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
@@ -268,27 +286,6 @@ def boundary_vertex_mask(faces: np.ndarray, n_vertices: int) -> np.ndarray:
     mask = np.zeros(n_vertices, bool)
     mask[uniq[counts == 1].ravel()] = True
     return mask
-
-
-def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple:
-    """Weighted rotation and translation (R, t) minimising sum w |R source + t - target|^2."""
-    w = weights / weights.sum()
-    mu_s, mu_t = w @ source, w @ target
-    u, _, vt = np.linalg.svd((w[:, None] * (target - mu_t)).T @ (source - mu_s))
-    rot = u @ np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0]) @ vt
-    return rot, mu_t - rot @ mu_s
-
-
-def umeyama(source: np.ndarray, target: np.ndarray, weights: np.ndarray) -> tuple:
-    """Weighted similarity (s, R, t) minimising sum w |s R source + t - target|^2 (det R = +1)."""
-    w = weights / weights.sum()
-    mu_s, mu_t = w @ source, w @ target
-    xs, xt = source - mu_s, target - mu_t
-    u, d, vt = np.linalg.svd((w[:, None] * xt).T @ xs)
-    sign = np.diag([1.0, 1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
-    rot = u @ sign @ vt
-    s = float(np.trace(np.diag(d) @ sign) / (w * (xs ** 2).sum(axis=1)).sum())
-    return s, rot, mu_t - s * rot @ mu_s
 
 
 def closest_points(mesh, points: np.ndarray) -> tuple:
@@ -605,6 +602,123 @@ def fit_nonrigid(v0, scan: ScanSurface, lm_target, lm_weight, template: Template
     return v0 + d.reshape(n, 3)
 
 
+def observed_vertices(vertices: np.ndarray, scan: ScanSurface, template: Template, *,
+                      max_distance: float = OBSERVED_MAX_DISTANCE,
+                      erode_distance: float = OBSERVED_ERODE_DISTANCE) -> np.ndarray:
+    """(n,) bool: the registered vertices the scan observes.
+
+    A vertex is observed when it has a kept closest-point pair (:func:`_pairs`:
+    near, facing alike, not on the scan's border nor off to its side) whose scan
+    point lies within ``max_distance`` of it along the scan's normal; the
+    observed part then loses its vertices within ``erode_distance`` of an
+    unobserved one (above a cut, a hole, hair), where the fit is least
+    certain.  A distance, not a number of edge rings: the mask's triangles
+    are large towards its rim (three rings there were several centimetres
+    of forehead a scan did show).
+    """
+    from scipy.spatial import cKDTree
+
+    nrm = vertex_normals(vertices, template.faces)
+    idx, keep = _pairs(vertices, nrm, scan)
+    along = np.abs(((scan.vertices[idx] - vertices) * scan.normals[idx]).sum(axis=1))
+    observed = keep & (along < max_distance)
+    if observed.all() or not observed.any():
+        return observed
+    gap, _ = cKDTree(vertices[~observed]).query(vertices[observed])
+    out = observed.copy()
+    out[observed] = gap > erode_distance
+    return out
+
+
+def posterior_mean(vertices: np.ndarray, observed: np.ndarray, template: Template, *,
+                   noise: float = POSTERIOR_NOISE, rotation_sd: float = POSTERIOR_ROTATION_SD,
+                   rounds: int = POSTERIOR_ROUNDS) -> np.ndarray:
+    """The face set's PCA prior's posterior mean given the observed vertices; (n, 3) in their frame.
+
+    With ``v = mean + sum_k a_k u_k``, ``a_k ~ N(0, sigma_k^2)`` and each observed
+    coordinate seen with Gaussian noise of ``noise`` (m), up to a rigid motion
+    (a flat prior: the observed part's pose is the scan's, not a shape), the
+    scores' posterior mean solves ``(B_o^T B_o + noise^2 diag(1 / sigma^2)) a =
+    B_o^T (x_o - mean_o)`` jointly with a linearised rotation and translation
+    (``B_o``: the components' rows of the observed vertices).  The pose is
+    free because the shape modes are rigid-free over the whole mask only: over
+    a part (a face cut above the brows) a millimetre of offset, taken up as
+    shape, swung the unobserved forehead by centimetres.  ``rounds`` Gauss-Newton
+    steps re-align the observed vertices (Kabsch) onto the posterior; the
+    result is mapped back to their frame.  Where nothing is observed the
+    posterior is the mean face.
+
+    Parameters
+    ----------
+    vertices : (n, 3) float, the registered face (its unobserved vertices are not read)
+    observed : (n,) bool, :func:`observed_vertices`
+    """
+    obs = np.flatnonzero(observed)
+    if len(obs) < 3:
+        return template.mean.copy()
+    rows = (3 * obs[:, None] + np.arange(3)).ravel()
+    basis_o = np.ascontiguousarray(template.components[:, rows].T)           # (3k, c)
+    c = basis_o.shape[1]
+    centre = template.mean[obs].mean(axis=0)
+    # the shape block of the normal equations is the same every round (computed once)
+    gram = np.zeros((c + 6, c + 6))
+    gram[:c, :c] = basis_o.T @ basis_o + np.diag(noise ** 2 / template.sigmas ** 2)
+    rot, t = np.eye(3), np.zeros(3)
+    pred = template.mean
+    for _ in range(int(rounds)):
+        seen = vertices[obs] @ rot.T + t                                      # in the prior's frame
+        # rigid columns: translation (3) and a small rotation about the observed centroid (3)
+        p = seen - centre
+        rigid = np.zeros((len(obs), 3, 6))
+        rigid[:, :, :3] = np.eye(3)
+        rigid[:, 0, 4], rigid[:, 0, 5] = p[:, 2], -p[:, 1]
+        rigid[:, 1, 3], rigid[:, 1, 5] = -p[:, 2], p[:, 0]
+        rigid[:, 2, 3], rigid[:, 2, 4] = p[:, 1], -p[:, 0]
+        rigid = rigid.reshape(-1, 6)
+        cross = basis_o.T @ rigid
+        gram[:c, c:], gram[c:, :c] = cross, cross.T
+        gram[c:, c:] = rigid.T @ rigid + np.diag(np.r_[np.zeros(3), np.full(3, (noise / rotation_sd) ** 2)])
+        r = (seen - template.mean[obs]).ravel()
+        x = np.linalg.solve(gram, np.r_[basis_o.T @ r, rigid.T @ r])
+        pred = template.mean + (template.components.T @ x[:c]).reshape(-1, 3)
+        rot, t = kabsch(vertices[obs], pred[obs])
+    return (pred - t) @ rot
+
+
+def blend_unobserved(vertices: np.ndarray, prior: np.ndarray, observed: np.ndarray, template: Template, *,
+                     screening: float = BLEND_SCREENING) -> np.ndarray:
+    """The fit where observed, the prior elsewhere, joined smoothly; (n, 3).
+
+    The offset ``d = vertices - prior`` is kept on the observed vertices and
+    extended into the unobserved ones as the solution of the screened membrane
+    equation ``(L + screening I) d = 0`` (L: the mesh graph's Laplacian), so it
+    is continuous at the border and fades to zero over ~``1 / sqrt(screening)``
+    edge rings: far from the scan's data the face is the prior's.
+    """
+    from scipy.sparse.linalg import splu
+
+    u = np.flatnonzero(~observed)
+    o = np.flatnonzero(observed)
+    if len(u) == 0:
+        return np.array(vertices, dtype=float)
+    lap = template.membrane()
+    d = np.asarray(vertices, float) - prior
+    system = (lap[u][:, u] + screening * sp.eye(len(u))).tocsc()
+    d_u = splu(system).solve(np.ascontiguousarray(-(lap[u][:, o] @ d[o])))
+    out = np.array(vertices, dtype=float)
+    out[u] = prior[u] + d_u
+    return out
+
+
+def distance_to_mean(vertices: np.ndarray, where: np.ndarray, template: Template) -> float:
+    """Median distance (m) of ``vertices`` to the mean face over the vertices ``where``, the mean
+    rigidly aligned onto ``vertices`` first (NaN if ``where`` is empty)."""
+    if not np.any(where):
+        return float("nan")
+    rot, t = kabsch(template.mean, vertices)
+    return float(np.median(np.linalg.norm(template.mean[where] @ rot.T + t - vertices[where], axis=1)))
+
+
 def transfer_colors(points: np.ndarray, scan_v: np.ndarray, scan_f: np.ndarray,
                     colors: np.ndarray) -> np.ndarray:
     """Colours (k, 3) uint8 at the scan's surface points nearest ``points`` (barycentric blend)."""
@@ -665,7 +779,14 @@ def register_scan(vertices, faces, template: Template, render: RenderFrontal, *,
         v_pca, surface, lm_target, realign = fit_pca(surface, lm_target, lm_weight, template)
         to_tpl = realign @ to_tpl
         sv = surface.vertices
-        v_reg = fit_nonrigid(v_pca, surface, lm_target, lm_weight, template)
+        # where the scan is silent the fit extrapolates freely (a cut forehead rose into a cone):
+        # there the face is the PCA prior's posterior mean given what the scan shows, both
+        # before the non-rigid step (so the cone does not drag the fit) and after it
+        seen = observed_vertices(v_pca, surface, template, max_distance=OBSERVED_PCA_DISTANCE)
+        v_start = blend_unobserved(v_pca, posterior_mean(v_pca, seen, template), seen, template)
+        v_fit = fit_nonrigid(v_start, surface, lm_target, lm_weight, template)
+        observed = observed_vertices(v_fit, surface, template)
+        v_reg = blend_unobserved(v_fit, posterior_mean(v_fit, observed, template), observed, template)
 
     dist_m, outside = surface_distances(sv, v_reg, template.faces)
     inside = ~outside
@@ -690,7 +811,8 @@ def register_scan(vertices, faces, template: Template, render: RenderFrontal, *,
                         orientation=orientation, to_template=to_tpl, scan_landmarks=lm_scan,
                         landmark_error=landmark_error, median_distance=median,
                         p95_distance=float(np.nanpercentile(dist, 95)), extent=extent,
-                        coverage=float(inside.mean()), distances=dist)
+                        coverage=float(inside.mean()), distances=dist, observed=observed,
+                        unobserved_to_mean=distance_to_mean(v_reg, ~observed, template) * unit_scale)
 
 
 def synthetic_scan(vertices, faces, *, cut_fraction: float = 0.15, target_vertices: int = 10000,
@@ -698,9 +820,9 @@ def synthetic_scan(vertices, faces, *, cut_fraction: float = 0.15, target_vertic
     """A scan made from a face of the face set, for checking registration.
 
     The top ``cut_fraction`` of the face's height (the forehead) is cut off,
-    the rest is subdivided once and decimated (fast_simplification) to about
-    ``target_vertices`` vertices -- another topology -- and scaled by ``scale``
-    (1000: millimetres).
+    the rest is remeshed (:func:`remesh`: another topology, about
+    ``target_vertices``) and scaled by ``scale`` (1000: millimetres).
+    :func:`cut_top` cuts by a fraction of the triangles instead.
 
     Parameters
     ----------
@@ -710,9 +832,6 @@ def synthetic_scan(vertices, faces, *, cut_fraction: float = 0.15, target_vertic
     -------
     vertices : (m, 3) float64, faces : (t, 3) int64
     """
-    import fast_simplification
-    import trimesh
-
     from generators.faces.mask import clean_manifold
 
     v = np.asarray(vertices, float)
@@ -720,7 +839,155 @@ def synthetic_scan(vertices, faces, *, cut_fraction: float = 0.15, target_vertic
     top = v[:, 1].max() - cut_fraction * np.ptp(v[:, 1])
     kept = clean_manifold(f[(v[f][:, :, 1] < top).all(axis=1)], len(v))
     used, local = np.unique(kept, return_inverse=True)
-    fine_v, fine_f = trimesh.remesh.subdivide(v[used], local.reshape(-1, 3))
+    out_v, out_f = remesh(v[used], local.reshape(-1, 3), target_vertices)
+    return out_v * scale, out_f
+
+
+TRUTH_ICP_ROUNDS = 5   # similarity ICP rounds of :func:`truth_errors` (from the vertex-wise Procrustes)
+
+
+def truth_errors(vertices: np.ndarray, truth: np.ndarray, faces: np.ndarray, observed: np.ndarray,
+                 mean: np.ndarray) -> dict:
+    """How far a registered face lies from the face its scan was made from (same topology).
+
+    Returns
+    -------
+    dict with
+    ``whole_fraction``: median distance of the registered vertices to the true surface after a
+    similarity ICP of the whole registered mesh onto it (started from the vertex-wise
+    Procrustes), as a fraction of the truth's bounding-box diagonal;
+    ``correspondence_fraction``: the same for the vertex-to-same-vertex distance after a
+    similarity Procrustes (it also counts sliding along the surface);
+    ``unobserved_mm`` / ``mean_face_unobserved_mm``: median vertex-to-same-vertex distance over
+    the unobserved vertices of the registered face and of the mean face, each aligned
+    (similarity) onto the truth by the observed vertices (NaN when everything is observed);
+    ``height_ratio`` / ``width_ratio``: registered over true extent along y / x;
+    ``observed_fraction``.
+    """
+    import trimesh
+
+    v, t, m = (np.asarray(a, float) for a in (vertices, truth, mean))
+    obs = np.asarray(observed, bool)
+    extent = float(np.linalg.norm(np.ptp(t, axis=0)))
+    s, rot, shift = umeyama(v, t)
+    moved = s * v @ rot.T + shift
+    out = {"correspondence_fraction": float(np.median(np.linalg.norm(moved - t, axis=1))) / extent}
+    mesh = trimesh.Trimesh(t, np.asarray(faces, np.int64), process=False)
+    for _ in range(TRUTH_ICP_ROUNDS):
+        closest = closest_points(mesh, moved)[0]
+        s, rot, shift = umeyama(moved, closest)
+        moved = s * moved @ rot.T + shift
+    out["whole_fraction"] = float(np.median(closest_points(mesh, moved)[1])) / extent
+    for key, x in (("unobserved_mm", v), ("mean_face_unobserved_mm", m)):
+        if obs.all() or not obs.any():
+            out[key] = float("nan")
+            continue
+        s, rot, shift = umeyama(x[obs], t[obs])
+        out[key] = 1000.0 * float(np.median(np.linalg.norm(s * x[~obs] @ rot.T + shift - t[~obs], axis=1)))
+    out["height_ratio"] = float(np.ptp(v[:, 1]) / np.ptp(t[:, 1]))
+    out["width_ratio"] = float(np.ptp(v[:, 0]) / np.ptp(t[:, 0]))
+    out["observed_fraction"] = float(obs.mean())
+    return out
+
+
+def cut_top(vertices, faces, fraction: float) -> tuple:
+    """The mesh without the top ``fraction`` of its triangles (by their centres' height, +y up):
+    a scanner's field of view or a hairline cutting a scan above the brows.
+
+    Returns (vertices, faces) of the kept part, unused vertices dropped.
+    """
+    from generators.faces.mask import clean_manifold
+
+    v, f = np.asarray(vertices, float), np.asarray(faces, np.int64)
+    height = v[f][:, :, 1].mean(axis=1)
+    kept = clean_manifold(f[height < np.quantile(height, 1.0 - fraction)], len(v))
+    used, local = np.unique(kept, return_inverse=True)
+    return v[used], local.reshape(-1, 3).astype(np.int64)
+
+
+def remesh(vertices, faces, target_vertices: int) -> tuple:
+    """Another topology of the same surface: subdivided once (trimesh) and decimated
+    (fast_simplification) to about ``target_vertices``; returns (vertices float64, faces int64)."""
+    import fast_simplification
+    import trimesh
+
+    fine_v, fine_f = trimesh.remesh.subdivide(np.asarray(vertices, float), np.asarray(faces, np.int64))
     reduction = float(np.clip(1.0 - target_vertices / len(fine_v), 0.0, 0.99))
     out_v, out_f = fast_simplification.simplify(fine_v.astype(np.float32), fine_f.astype(np.int32), reduction)
-    return out_v.astype(np.float64) * scale, out_f.astype(np.int64)
+    return out_v.astype(np.float64), out_f.astype(np.int64)
+
+
+HEAD_NECK_DROP_DM = 0.6      # the head scan's neck reaches this far below anny's head skin (dm)
+HEAD_NECK_HALF_WIDTH_DM = 0.6  # and no wider than this from the midline (no shoulders)
+
+
+def _head_model(model):
+    """anny's whole head (skin, ears, scalp and neck) with the face model's blend targets, as a
+    :class:`generators.faces.face_model.FaceModel` whose template is the head's coarse vertices,
+    the indices of the mask's coarse vertices in it and its triangles."""
+    import dataclasses
+
+    from generators.faces import anny_data, face_model as fm
+    from generators.faces.mask import cut_facial_mask, split_quads
+
+    cached = getattr(_head_model, "_cache", None)
+    if cached is not None and cached[0] is model:
+        return cached[1]
+    base = anny_data.load_base_mesh()
+    labels = anny_data.quad_labels(base)
+    head_quads = base.quads[labels == anny_data.HEAD_LABEL]
+    low = base.vertices[np.unique(head_quads), 1].min() - HEAD_NECK_DROP_DM
+    body = base.quads[labels == anny_data.BODY_GROUP]
+    neck = body[((base.vertices[body, 1] > low) & (np.abs(base.vertices[body, 0]) < HEAD_NECK_HALF_WIDTH_DM)
+                 ).all(axis=1)]
+    quads = np.concatenate([head_quads, neck])
+    mask_ids = cut_facial_mask(base.vertices, head_quads).vertex_ids
+    ids = np.unique(np.concatenate([quads.ravel(), mask_ids]))
+    if not np.allclose(base.vertices[mask_ids], model.template):
+        raise RuntimeError("the face model's mask is not anny's current head cut; rebuild the face model")
+    n_base = len(base.vertices)
+    mdir = anny_data.targets_dir() / "macrodetails"
+    macro = []
+    for name in model.macro_names:
+        macro.append(anny_data.read_target(mdir / f"{name}.target.gz", n_base)[ids])
+    neg, pos = [], []
+    for mod in anny_data.modifier_catalog(fm.FACE_GROUPS):
+        if mod.name.startswith(fm.EXCLUDED_MODIFIER_PREFIXES):
+            continue
+        for targets, out in ((mod.negative, neg), (mod.positive, pos)):
+            total = np.zeros((len(ids), 3))
+            for t in targets:
+                total += anny_data.read_target(anny_data.target_path(mod.group, t), n_base)[ids]
+            out.append(total)
+    local = np.searchsorted(ids, quads)
+    tris = split_quads(base.vertices[ids], local, np.ones(len(ids), bool))
+    head = dataclasses.replace(model, template=base.vertices[ids], macro_targets=np.array(macro),
+                               modifier_neg=np.array(neg), modifier_pos=np.array(pos))
+    result = (head, np.searchsorted(ids, mask_ids), tris)
+    _head_model._cache = (model, result)
+    return result
+
+
+def head_scan(identity, model, *, target_vertices: int = 20000) -> tuple:
+    """A whole-head scan (skin, ears, scalp, neck) of a built-in identity, for checking registration.
+
+    anny's head mesh with the identity's blend targets, placed the way the
+    identity's facial mask is (the mask's rigid alignment), Loop-subdivided
+    once as the mask is, then remeshed (:func:`remesh`) to about
+    ``target_vertices``: its facial part is the identity's mask (up to the
+    subdivision's border rule) in another topology and resolution.
+
+    Returns
+    -------
+    vertices : (m, 3) float64 metres, faces : (t, 3) int64
+    """
+    from generators.alignment import fit_rigid
+    from generators.faces import sampling
+    from generators.faces.face_model import DM_TO_M
+    from generators.faces.subdivision import subdivision_matrix
+
+    head, mask_local, tris = _head_model(model)
+    coarse = sampling.coarse_vertices(identity, head)
+    placed = fit_rigid(coarse[mask_local], model.template).apply(coarse)
+    subdivision, fine_faces = subdivision_matrix(tris, len(placed), 1)
+    return remesh(DM_TO_M * (subdivision @ placed), fine_faces, target_vertices)
