@@ -15,6 +15,7 @@ from __future__ import annotations
 import gc
 import hashlib
 import os
+import re
 import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +32,8 @@ from .constants import (ADMIN_PASSWORD_ENV, ADMIN_PASSWORD_HASH_ENV, DATABASE_UR
                         ENROL_LIMIT, ENROL_LIMIT_ENV, ENROL_WINDOW_S, MAX_BODY_BYTES,
                         MIGRATE_ENV, SECURE_COOKIES_ENV, SQLITE_SYNCHRONOUS_ENV, STIMULI_ENV,
                         STUDY_ENV, TRUSTED_PROXIES_ENV)
+from .blinding import INSTANCE_ENV, ImageNames, default_instance_path, load_key
+from .constants import SESSION_PARAM_PATTERN
 from .db import Database, check_schema, upgrade, write_transaction
 from .layout import LayoutCache
 from .models import settings
@@ -56,6 +59,9 @@ class AppState:
     enrol_limit: int = ENROL_LIMIT
     enrol_window_s: float = ENROL_WINDOW_S
     etags: dict = field(default_factory=dict)
+    #: the blinding key of the instance folder (study_app.blinding)
+    blinding_key: bytes | None = None
+    image_names: ImageNames | None = None
 
     @property
     def engine(self):
@@ -69,17 +75,20 @@ class AppState:
             return self.admin_hash_override
         return get_setting(self.db, PASSWORD_SETTING)
 
-    def image_etag(self, image_id: str, path) -> str:
-        """The ETag of a stimulus image: a hash of its bytes (read once)."""
-        etag = self.etags.get(image_id)
-        if etag is None:
+    def image_digest(self, image_id: str, path) -> str:
+        """A hash of a stimulus image's bytes (read once): the admin preview's
+        ETag, and what a participant URL's ETag is derived from."""
+        digest = self.etags.get(image_id)
+        if digest is None:
             with open(path, "rb") as f:
-                etag = self.etags[image_id] = hashlib.file_digest(f, "sha256").hexdigest()[:32]
-        return etag
+                digest = self.etags[image_id] = hashlib.file_digest(f, "sha256").hexdigest()[:32]
+        return digest
 
     def close(self) -> None:
         self.layouts.clear()
         self.etags.clear()
+        if self.image_names is not None:
+            self.image_names.clear()
         self.db.close()
 
 
@@ -105,7 +114,7 @@ def _shared_secret(db) -> str:
 
 _FLAG_ENVS = (("SESSION_COOKIE_SECURE", SECURE_COOKIES_ENV), ("MIGRATE", MIGRATE_ENV))
 _VALUE_ENVS = (("ENROL_LIMIT", ENROL_LIMIT_ENV), ("TRUSTED_PROXIES", TRUSTED_PROXIES_ENV),
-               ("SQLITE_SYNCHRONOUS", SQLITE_SYNCHRONOUS_ENV))
+               ("SQLITE_SYNCHRONOUS", SQLITE_SYNCHRONOUS_ENV), ("INSTANCE_PATH", INSTANCE_ENV))
 
 
 def _config_from_env() -> dict:
@@ -137,8 +146,8 @@ def config_environment(database_url: str, studies, stimuli=None, **flags) -> dic
     app of this configuration: what a WSGI server's workers read.
 
     ``studies`` are study-file paths; ``flags`` are ``SESSION_COOKIE_SECURE``
-    and ``MIGRATE`` (booleans), ``ENROL_LIMIT``, ``TRUSTED_PROXIES`` and
-    ``SQLITE_SYNCHRONOUS``.  Paths are made absolute.
+    and ``MIGRATE`` (booleans), ``ENROL_LIMIT``, ``TRUSTED_PROXIES``,
+    ``SQLITE_SYNCHRONOUS`` and ``INSTANCE_PATH``.  Paths are made absolute.
     """
     env = {DATABASE_URL_ENV: database_url,
            STUDY_ENV: os.pathsep.join(str(Path(p).resolve()) for p in studies)}
@@ -164,6 +173,10 @@ def load_studies(entries, stimuli=None) -> dict:
     out = {}
     for entry in entries:
         study = entry if isinstance(entry, Study) else load_study(entry, stimuli=stimuli)
+        if study.session_param and not re.fullmatch(SESSION_PARAM_PATTERN, study.session_param):
+            raise BadInput(f"{study.source or study.slug}: session_param "
+                           f"{study.session_param!r} must be a query parameter name "
+                           "(a letter, then up to 39 letters, digits or _)")
         if study.slug in out:
             raise BadInput(f"two studies use the slug {study.slug!r}: give each its own")
         out[study.slug] = study
@@ -183,8 +196,11 @@ NO_STORE = ("Cache-Control", "no-store")
 
 
 def _private(path: str) -> bool:
-    """Admin pages, CSV downloads and every API reply: never kept by a cache."""
-    return path.startswith("/admin") or path.startswith("/api/") or "/api/" in path
+    """Admin pages, CSV downloads, every API reply and the participant pages
+    that show a participant's own state (``/run``, ``/done`` with the
+    completion code): never kept by a cache."""
+    return (path.startswith("/admin") or path.startswith("/api/") or "/api/" in path
+            or (path.startswith("/s/") and path.endswith(("/run", "/done"))))
 
 
 class StudyResponse(Response):
@@ -247,7 +263,10 @@ def create_app(config: dict | None = None) -> Flask:
         ``DATABASE_URL`` (URL or SQLite path), ``STUDIES`` (Study objects or
         TOML paths), ``STIMULI`` (stimulus folder replacing the study's),
         ``MIGRATE`` (upgrade the schema at start, default True),
-        ``ADMIN_PASSWORD_HASH``, ``SESSION_COOKIE_SECURE`` (default True:
+        ``ADMIN_PASSWORD_HASH``, ``INSTANCE_PATH`` (the instance folder
+        holding the blinding key, :mod:`study_app.blinding`; default
+        ``$CARISTUDY_INSTANCE`` or Flask's instance folder),
+        ``SESSION_COOKIE_SECURE`` (default True:
         the participant and admin cookies are Secure and replies carry
         HSTS), ``TRUSTED_PROXIES`` (how many reverse proxies set
         X-Forwarded-*; default 0, the headers are ignored), ``ENROL_LIMIT``
@@ -291,14 +310,24 @@ def create_app(config: dict | None = None) -> Flask:
     except BaseException:
         db.close()
         raise
+    try:
+        key = load_key(config.get("INSTANCE_PATH") or default_instance_path())
+    except BaseException:
+        db.close()
+        raise
     override = config.get("ADMIN_PASSWORD_HASH") or os.environ.get(ADMIN_PASSWORD_HASH_ENV)
     if not override and os.environ.get(ADMIN_PASSWORD_ENV):
+        # one process (--dev, tests): `caristudy serve` hashes the password once
+        # and hands the hash to every worker (each hashing it would salt it its
+        # own way, and the admin session, which includes the hash, would be
+        # valid in one worker only)
         from werkzeug.security import generate_password_hash
 
         override = generate_password_hash(os.environ[ADMIN_PASSWORD_ENV])
     app.extensions["caristudy"] = AppState(
         db=db, studies=studies, admin_hash_override=override or None,
-        enrol_limit=enrol_limit, enrol_window_s=enrol_window_s)
+        enrol_limit=enrol_limit, enrol_window_s=enrol_window_s,
+        blinding_key=key, image_names=ImageNames(key))
 
     from . import admin, participant
 

@@ -111,3 +111,21 @@ SQLITE_CHECKPOINT_IDLE_S = 30.0
 #: a writer still checkpoints itself if the WAL grows past this many pages
 #: (SQLite's default is 1,000; the background thread normally keeps it far below)
 SQLITE_WAL_AUTOCHECKPOINT_PAGES = 20000
+
+#: The recruiter parameter carrying the per-session value that a resume from
+#: another browser must bring, per person-id parameter (a study file's
+#: ``session_param`` names another): Prolific's SESSION_ID, MTurk's assignmentId.
+SESSION_PARAMS = {"PROLIFIC_PID": "SESSION_ID", "workerId": "assignmentId"}
+#: What a study file's ``session_param`` may be (a query parameter name).
+SESSION_PARAM_PATTERN = r"[A-Za-z][A-Za-z0-9_]{0,39}"
+#: Refused answers (409 already answered / not current, 404 not this
+#: participant's trial, 403) per participant per window; past it, 429.
+REFUSAL_LIMIT = 100
+REFUSAL_WINDOW_S = 10 * 60
+#: The largest trial id (the column is a 32-bit INTEGER on PostgreSQL).
+TRIAL_ID_MAX = 2**31 - 1
+#: Admin logins: failures of all addresses together per LOGIN_WINDOW_S past
+#: which only browsers with a device cookie (an earlier successful login)
+#: may try; the device cookie lives this long.
+LOGIN_GLOBAL_FAILURES = 50
+DEVICE_COOKIE_DAYS = 180

@@ -10,9 +10,10 @@ sequence number ``seq`` in that study:
   to methods by a seeded permutation.  Over any ``R`` consecutive trials each
   method sits at each position equally often, and each ordered pair of methods
   is neighbours equally often, within a participant and therefore across them;
-* the method order of Part 2 is row ``seq mod R`` of the Williams square over
-  the methods (fixed symbol mapping), so that orders are balanced across
-  participants; the 12 images of a Likert page are in a seeded random order;
+* the method order of Part 2 is a row of the Williams square over the
+  methods (fixed symbol mapping): row ``seq mod R``, or with the server's
+  blinding key a keyed permutation of the rows within each block of ``R``
+  participants, so that orders are balanced across participants; the 12 images of a Likert page are in a seeded random order;
 * the optional repeated trial (test-retest) repeats one of the first half of
   the trials later in Part 1 with another row of the square; the optional
   instructed-response item goes on one seeded Likert page.
@@ -36,6 +37,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .blinding import keyed_int
 from .constants import LIKERT, PRACTICE, RANDOM, RANKING, REFERENCE, REPEAT
 from .study import Study
 
@@ -80,10 +82,30 @@ def williams_square(n: int) -> list[list[int]]:
     return rows
 
 
-def participant_seed(study: Study, seq: int) -> int:
-    """A 63-bit seed from the study's seed, its slug and the participant number."""
-    ss = np.random.SeedSequence([study.seed, zlib.crc32(study.slug.encode()), seq])
+def participant_seed(study: Study, seq: int, key: bytes | None = None) -> int:
+    """A 63-bit seed from the study's seed, its slug, the participant number and
+    the server's blinding key (:mod:`study_app.blinding`).
+
+    ``key`` None: the seed follows from the study file alone (the design's
+    own tests); the server always passes its key, so that a participant who
+    knows the study file and its number still cannot compute its plan."""
+    entropy = [study.seed, zlib.crc32(study.slug.encode()), seq]
+    if key is not None:
+        entropy.append(keyed_int(key, "seed", study.slug, seq))
+    ss = np.random.SeedSequence(entropy)
     return int(ss.generate_state(1, np.uint64)[0] >> np.uint64(1))
+
+
+def likert_row(study: Study, seq: int, n_rows: int, key: bytes | None = None) -> int:
+    """The row of the Part 2 Williams square of participant ``seq``: ``seq mod
+    n_rows`` without a key; with one, row ``perm_b[seq mod n_rows]`` where
+    ``perm_b`` is a keyed permutation of the rows for the block ``b = seq //
+    n_rows``, so every block of ``n_rows`` consecutive participants still uses
+    every row once (the balance) but nobody can tell which row is whose."""
+    if key is None:
+        return seq % n_rows
+    block_rng = np.random.default_rng(keyed_int(key, "likert-order", study.slug, seq // n_rows))
+    return int(block_rng.permutation(n_rows)[seq % n_rows])
 
 
 #: Sub-streams of a participant's seed for the "random" orderings (kept apart
@@ -91,9 +113,10 @@ def participant_seed(study: Study, seq: int) -> int:
 POSITIONS_STREAM, LIKERT_ORDER_STREAM = 1, 2
 
 
-def plan_participant(study: Study, seq: int) -> Plan:
-    """The full trial sequence of participant number ``seq`` (0-based) of ``study``."""
-    seed = participant_seed(study, seq)
+def plan_participant(study: Study, seq: int, key: bytes | None = None) -> Plan:
+    """The full trial sequence of participant number ``seq`` (0-based) of ``study``;
+    ``key``: the server's blinding key (see :func:`participant_seed`)."""
+    seed = participant_seed(study, seq, key)
     rng = np.random.default_rng(seed)
     positions_rng = np.random.default_rng([seed, POSITIONS_STREAM])
     methods = list(study.methods)
@@ -136,7 +159,7 @@ def plan_participant(study: Study, seq: int) -> Plan:
         page_order = np.random.default_rng([seed, LIKERT_ORDER_STREAM]).permutation(len(methods))
     else:
         order_square = williams_square(len(methods))
-        page_order = order_square[seq % len(order_square)]
+        page_order = order_square[likert_row(study, seq, len(order_square), key)]
     attention_page = int(rng.integers(len(methods))) if study.attention.instructed_item else -1
     pages = []
     for page, symbol in enumerate(page_order):

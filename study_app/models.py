@@ -62,6 +62,13 @@ class Participant(Base):
     retest_tau: Mapped[float | None] = mapped_column(Float, nullable=True)
     flags: Mapped[str] = mapped_column(String(128), default="")
     excluded_reason: Mapped[str] = mapped_column(String(256), default="")
+    #: the recruiter's per-session value at the first enrolment (Prolific
+    #: SESSION_ID, MTurk assignmentId, or the study's ``session_param``): a
+    #: resume from another browser must bring the same one
+    recruiter_session: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    #: refused answers (409, 404) in the current window, for the per-token limit
+    refusals: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    refusals_since: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
 
 
 class Trial(Base):
@@ -161,7 +168,24 @@ class Enrolment(Base):
     at: Mapped[datetime] = mapped_column(DateTime)
 
 
+class EnrolRefusal(Base):
+    """An enrolment with a participant's recruiter id that got no token: another
+    session's value (or none), or a second session under ``repeat_visits =
+    "refuse"``.  Shown on the admin pages: a refusal of a real person's session
+    is how an id taken by someone else first shows up."""
+
+    __tablename__ = "enrol_refusals"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True)
+    at: Mapped[datetime] = mapped_column(DateTime)
+    reason: Mapped[str] = mapped_column(String(32))
+    recruiter_session: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    user_agent: Mapped[str | None] = mapped_column(String(256), nullable=True)
+
+
 participants = Participant.__table__
+enrol_refusals = EnrolRefusal.__table__
 participant_tokens = ParticipantToken.__table__
 enrolments = Enrolment.__table__
 trials = Trial.__table__

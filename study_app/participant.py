@@ -12,7 +12,8 @@ from flask import (Blueprint, abort, current_app, g, jsonify, make_response, red
                    render_template, request, send_file, url_for)
 
 from . import protocol
-from .constants import GENDERS, LIKERT_LABELS, RECRUITER_PARAMS
+from .blinding import image_etag
+from .constants import GENDERS, LIKERT_LABELS
 from .protocol import ProtocolError
 
 bp = Blueprint("participant", __name__, url_prefix="/s/<slug>")
@@ -60,9 +61,18 @@ def _set_token(response, token):
 
 
 def _image_url():
-    """image id -> URL for this request's study (read ``g`` once: it is a
-    context-local proxy, slow to read for each of a reply's images)."""
-    return f"/s/{g.study.slug}/img/".__add__
+    """participant public id -> (image id -> URL) for this request's study:
+    ``/s/<slug>/img/<participant>/<tag>``, the tag an HMAC of the participant
+    and the image (:mod:`study_app.blinding`), so that no two participants
+    see the same URL for an image.  (``g`` is read once: it is a context-local
+    proxy, slow to read for each of a reply's images.)"""
+    study, names = g.study, _state().image_names
+
+    def for_participant(public_id):
+        tags = names.url_names(study, public_id)
+        prefix = f"/s/{study.slug}/img/{public_id}/"
+        return lambda image_id: prefix + tags[image_id]
+    return for_participant
 
 
 def _body():
@@ -85,13 +95,13 @@ def landing():
             return redirect(url_for(".run"))
         except ProtocolError:
             pass  # stale cookie: start afresh
-    params = {k: request.args[k] for k in RECRUITER_PARAMS if request.args.get(k)}
+    params = {k: request.args[k] for k in protocol.link_params(g.study) if request.args.get(k)}
     return render_template("consent.html", study=g.study, params=params)
 
 
 @bp.post("/consent")
 def consent():
-    params = {k: request.form[k] for k in RECRUITER_PARAMS if request.form.get(k)}
+    params = {k: request.form[k] for k in protocol.link_params(g.study) if request.form.get(k)}
     if request.form.get("choice") != "agree":
         # nothing is stored for a participant who declines
         return render_template("declined.html", study=g.study)
@@ -127,23 +137,32 @@ def done():
     return render_template("debrief.html", study=g.study, info=info)
 
 
-@bp.get("/img/<image_id>")
-def image(image_id):
-    img = g.study.stimuli.images.get(image_id)
-    if img is None or image_id in g.study.hidden:  # a hidden (flagged) image is never served
+@bp.get("/img/<participant>/<tag>")
+def image(participant, tag):
+    # the names of this participant's images (hidden, flagged ones have none);
+    # a made-up participant id has names too, but nobody can compute them
+    state = _state()
+    image_id = (state.image_names.lookup(g.study, participant).get(tag)
+                if participant.startswith(g.study.slug + "-") and len(participant) <= 64 else None)
+    if image_id is None:
         abort(404, "no such image")
-    return send_image(img)
+    img = g.study.stimuli.images[image_id]
+    digest = state.image_digest(image_id, img.path)
+    return send_image(img, image_etag(state.blinding_key, tag, digest), private=True)
 
 
-def send_image(img):
-    """The image's bytes under its blinded id (also the admin's preview)."""
-    image_id = img.image_id
-    # only the blinded id and the bytes are visible: no file name, and no
+def send_image(img, etag=None, private=False):
+    """The image's bytes under a blinded name (also the admin's preview)."""
+    # only the blinded name and the bytes are visible: no file name, and no
     # Last-Modified or mtime-based ETag, which could differ by method (the
     # methods' images are written at different times)
-    etag = _state().image_etag(image_id, img.path)
+    if etag is None:
+        etag = _state().image_digest(img.image_id, img.path)
     response = send_file(img.path, mimetype=img.mimetype, max_age=3600, conditional=False,
                          etag=False)
+    if private:  # one participant's URL: no shared cache keeps it
+        response.cache_control.private = True
+        response.cache_control.public = False
     response.headers.pop("Last-Modified", None)
     response.headers.pop("Content-Disposition", None)
     response.set_etag(etag)

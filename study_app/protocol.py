@@ -13,24 +13,26 @@ acknowledged.
 from __future__ import annotations
 
 import hashlib
+import hmac
 import re
 import secrets
 from datetime import datetime, timedelta, timezone
 from types import SimpleNamespace
 
-from sqlalchemy import select, update
+from sqlalchemy import update
 from sqlalchemy.exc import IntegrityError
 
 from .constants import (AGE_MAX, AGE_MIN, ATTENTION_STATEMENT, CODE_ALPHABET, CODE_LENGTH,
                         COMPLETED, EXCLUDED, EXTERNAL_ID_PARAMS, GENDERS, IN_PROGRESS,
                         LIKERT, LIKERT_MAX, LIKERT_MIN, MAX_PARAM_LENGTH, MAX_RT_MS,
-                        PRACTICE, RANKING, RECRUITER_ID_PATTERN, RECRUITER_PARAMS, REPEAT, SUBMISSION_ID_MAX,
-                        TOKEN_BYTES, WITHDRAWN)
+                        PRACTICE, RANKING, RECRUITER_ID_PATTERN, RECRUITER_PARAMS, REFUSAL_LIMIT,
+                        REFUSAL_WINDOW_S, REPEAT, SESSION_PARAMS, SUBMISSION_ID_MAX, TOKEN_BYTES,
+                        TRIAL_ID_MAX, WITHDRAWN)
 from . import raw_sql as sql
 from .db import read_transaction, write_transaction
 from .design import plan_participant
 from .layout import Layout, plan_layout
-from .models import answers, likert_values, participants, rank_values, trials
+from .models import participants
 from .quality import assess
 from .study import Study
 
@@ -48,6 +50,8 @@ class ProtocolError(Exception):
         self.status = status
         self.message = message
         self.extra = extra
+        #: the participant whose request was refused, where known (per-token limit)
+        self.participant_id = None
 
 
 def utcnow() -> datetime:
@@ -67,52 +71,78 @@ def new_code(study: Study) -> str:
 _RECRUITER_ID = re.compile(RECRUITER_ID_PATTERN)
 
 
-def recruiter_fields(params) -> dict:
+def _param_value(params, param):
+    value = params.get(param)
+    if value is None or value == "":
+        return None
+    if not isinstance(value, str):
+        raise ProtocolError(400, f"parameter {param} must be a string, "
+                                 f"got {type(value).__name__}")
+    if not _RECRUITER_ID.fullmatch(value):  # no stripping: a real id has no spaces
+        raise ProtocolError(400, f"parameter {param} must be 1-{MAX_PARAM_LENGTH} "
+                                 "letters, digits, - or _")
+    return value
+
+
+def recruiter_fields(params, session_param: str = "") -> dict:
     """Participant columns from recruiter query parameters (Prolific, MTurk).
 
     Each value must be 1-128 letters, digits, ``-`` or ``_``
     (:data:`~study_app.constants.RECRUITER_ID_PATTERN`); others are refused
-    with 400, so no formula or control character is ever stored."""
+    with 400, so no formula or control character is ever stored.
+
+    ``recruiter_session`` is the per-session value a resume must match: the
+    parameter ``session_param`` names (a study-file key), else ``SESSION_ID``
+    for a ``PROLIFIC_PID`` and ``assignmentId`` for a ``workerId``
+    (:data:`~study_app.constants.SESSION_PARAMS`)."""
     out = {}
     for param, column in RECRUITER_PARAMS.items():
-        value = params.get(param)
-        if value is None or value == "":
-            continue
-        if not isinstance(value, str):
-            raise ProtocolError(400, f"parameter {param} must be a string, "
-                                     f"got {type(value).__name__}")
-        if not _RECRUITER_ID.fullmatch(value):  # no stripping: a real id has no spaces
-            raise ProtocolError(400, f"parameter {param} must be 1-{MAX_PARAM_LENGTH} "
-                                     "letters, digits, - or _")
-        out[column] = value
+        value = _param_value(params, param)
+        if value is not None:
+            out[column] = value
     for param in EXTERNAL_ID_PARAMS:
         column = RECRUITER_PARAMS[param]
         if column in out:
             out["external_id"] = f"{param}:{out[column]}"
+            session = _param_value(params, session_param or SESSION_PARAMS[param])
+            if session is not None:
+                out["recruiter_session"] = session
             break
     return out
+
+
+def link_params(study: Study) -> tuple:
+    """The query parameters a consent page carries over to the enrolment."""
+    extra = (study.session_param,) if study.session_param not in ("", *RECRUITER_PARAMS) else ()
+    return tuple(RECRUITER_PARAMS) + extra
 
 
 # --------------------------------------------------------------------- enrol
 def enrol(res, study: Study, params=None, user_agent: str = "",
           image_url=None, address: str | None = None) -> dict:
-    """Create a participant who consented (or resume one by external id).
+    """Create a participant who consented (or resume one by external id and session).
 
     Returns ``{"token", "participant", "resumed", "next"}``; ``next`` is the
     participant's state, as :func:`state` gives it.  The token is the
     participant's only credential; only its hash is stored.  A resume (the
-    same recruiter id again, from another client) gets a token of its own,
-    recorded in ``participant_tokens``: the earlier tokens keep working.
+    same recruiter id *and* the same recruiter session value as at the first
+    enrolment, from another client) gets a token of its own, recorded in
+    ``participant_tokens``: the earlier tokens keep working.  A known
+    recruiter id with another session value, or none, gets 409 and no token
+    (recorded in ``enrol_refusals`` for the admin pages): a recruiter id
+    alone, which others can see, is no credential.
 
     ``address`` is the client's; more than ``res.enrol_limit`` enrolments
     from one address within ``res.enrol_window_s`` are refused with 429
     (``enrol_limit`` 0: no limit).
     """
-    fields = recruiter_fields(params or {})
+    fields = recruiter_fields(params or {}, study.session_param)
     token = secrets.token_urlsafe(TOKEN_BYTES)
     external = fields.get("external_id")
+    session = fields.get("recruiter_session")
     limit = getattr(res, "enrol_limit", 0)
     for _ in range(_SEQ_RETRIES):
+        refused = None
         try:
             with write_transaction(res.db) as conn:
                 if limit and address is not None:
@@ -121,25 +151,31 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
                        if external else None)
                 resumed = row is not None
                 if resumed:
-                    row_id, public_id = row
-                    if study.repeat_visits == "refuse":
-                        raise ProtocolError(409, f"{external.split(':')[0]} "
-                                                 "has already taken part in this study")
+                    row_id, public_id, stored = row
                     now = sql.db_time(conn, utcnow())
-                    sql.ADD_TOKEN.execute(conn, {"p": row_id, "h": token_hash(token), "now": now,
-                                                 "ua": (user_agent or "")[:256]})
-                    sql.SEEN.execute(conn, {"id": row_id, "now": now})
+                    if not _same_session(stored, session):
+                        refused = _refusal(study, external)
+                        _REFUSAL.execute(conn, {"p": row_id, "now": now, "r": refused[0],
+                                                "s": session, "ua": (user_agent or "")[:256]})
+                    else:
+                        sql.ADD_TOKEN.execute(conn, {"p": row_id, "h": token_hash(token),
+                                                     "now": now, "ua": (user_agent or "")[:256]})
+                        sql.SEEN.execute(conn, {"id": row_id, "now": now})
                 else:
                     seq = sql.NEXT_SEQ.execute(conn, {"s": study.slug}).fetchone()[0]
-                    pid, ids, plan = _insert_participant(conn, study, seq, token, fields,
-                                                         user_agent)
+                    public_id = _public_id(study)
+                    pid, ids, plan = _insert_participant(conn, study, seq, public_id, token,
+                                                         fields, user_agent,
+                                                         getattr(res, "blinding_key", None))
+            if refused is not None:  # recorded (committed), and no token
+                raise ProtocolError(409, refused[1])
             if resumed:
                 return {"token": token, "participant": public_id, "resumed": True,
                         "next": state(res, study, token, image_url)}
             layout = plan_layout(ids, plan)  # after the commit: off the write lock
             res.layouts.put(pid, layout)
             # a new participant's state is known without reading it back
-            p = SimpleNamespace(public_id=_public_id(study, seq), status=IN_PROGRESS, progress=0,
+            p = SimpleNamespace(public_id=public_id, status=IN_PROGRESS, progress=0,
                                 n_trials=len(layout.trials), completed_at=None,
                                 demographics_done=not study.demographics)
             return {"token": token, "participant": p.public_id, "resumed": False,
@@ -164,14 +200,44 @@ def _count_enrolment(conn, address: str, limit: int, window_s: float) -> None:
         sql.PRUNE_ALL_ENROLMENTS.execute(conn, {"since": since})
 
 
-def _public_id(study: Study, seq: int) -> str:
-    return f"{study.slug}-{seq + 1:04d}"
+_REFUSAL = sql.RawSql("INSERT INTO enrol_refusals (participant_id, at, reason, "
+                      "recruiter_session, user_agent) VALUES (:p, :now, :r, :s, :ua)")
+#: enrol_refusals.reason: another session value than the first enrolment's (or
+#: none), and a second session under repeat_visits = "refuse"
+OTHER_SESSION, SECOND_SESSION = "other-session", "second-session"
 
 
-def _insert_participant(conn, study, seq, token, fields, user_agent):
-    plan = plan_participant(study, seq)
+def _same_session(stored: str | None, given: str | None) -> bool:
+    """Whether a resume brings the session value of the first enrolment (no
+    value on either side never matches: a recruiter id alone is no credential)."""
+    if not stored or not given:
+        return False
+    return hmac.compare_digest(stored.encode(), given.encode())
+
+
+def _refusal(study: Study, external: str) -> tuple:
+    """(reason, message) of an enrolment with a known recruiter id that gets no token."""
+    param = external.split(":")[0]
+    if study.repeat_visits == "refuse":
+        return SECOND_SESSION, f"{param} has already taken part in this study"
+    return OTHER_SESSION, ("you already started this study in another browser: carry on "
+                           "there (this link's session is not the one that started it)")
+
+
+#: characters of the random part of a public participant id (hex: 40 bits)
+PUBLIC_ID_HEX = 10
+
+
+def _public_id(study: Study) -> str:
+    """A random public id: it says nothing about the order of enrolment (the
+    sequence number, which the counterbalancing uses, stays in the database)."""
+    return f"{study.slug}-{secrets.token_hex(PUBLIC_ID_HEX // 2)}"
+
+
+def _insert_participant(conn, study, seq, public_id, token, fields, user_agent, key):
+    plan = plan_participant(study, seq, key)
     now = sql.db_time(conn, utcnow())
-    row = dict(study=study.slug, seq=seq, public_id=_public_id(study, seq),
+    row = dict(study=study.slug, seq=seq, public_id=public_id,
                token_hash=token_hash(token), status=IN_PROGRESS, started_at=now,
                last_seen_at=now, demographics_done=not study.demographics, progress=0,
                n_trials=len(plan.trials), seed=plan.seed, latin_row=plan.latin_row,
@@ -206,10 +272,14 @@ def _participant(conn, study: Study, token: str | None, *, lock=False):
         raise ProtocolError(401, "unknown participant token")
     p = SimpleNamespace(**dict(zip(sql.PARTICIPANT_COLUMNS, row)))
     if p.study != study.slug:
-        raise ProtocolError(403, f"this participant token belongs to another study, "
+        exc = ProtocolError(403, f"this participant token belongs to another study, "
                                  f"not {study.slug!r}")
+        exc.participant_id = p.id
+        raise exc
     if isinstance(p.completed_at, str):
         p.completed_at = datetime.fromisoformat(p.completed_at)
+    if isinstance(p.refusals_since, str):
+        p.refusals_since = datetime.fromisoformat(p.refusals_since)
     p.demographics_done = bool(p.demographics_done)
     return p
 
@@ -235,7 +305,8 @@ def state(res, study: Study, token: str | None, image_url=None) -> dict:
 
 
 def _state(study, p, layout: Layout, image_url=None) -> dict:
-    image_url = image_url or (lambda image_id: image_id)
+    """``image_url``: participant public id -> (image id -> URL); None: the ids."""
+    image_url = image_url(p.public_id) if image_url else (lambda image_id: image_id)
     current = None
     if p.status == IN_PROGRESS and p.progress < len(layout.trials):
         current = layout.trials[p.progress]
@@ -286,7 +357,8 @@ def parse_answer(payload) -> dict:
     unknown = sorted(set(payload) - {"trial_id", "submission_id", "rt_ms", "ranks", "scores"})
     if unknown:
         raise ProtocolError(400, f"unknown field(s): {', '.join(unknown)}")
-    trial_id = _check_int(payload, "trial_id", 1, 2**62)
+    # no row id is larger (an INTEGER column): a larger one never reaches the database
+    trial_id = _check_int(payload, "trial_id", 1, TRIAL_ID_MAX)
     sub = payload["submission_id"]
     if not isinstance(sub, str) or not SUBMISSION_RE.fullmatch(sub):
         raise ProtocolError(400, f"submission_id must be 8-{SUBMISSION_ID_MAX} characters "
@@ -329,82 +401,120 @@ def _validate_values(study, trial, n_items, ans):
     return dict(ans["scores"])
 
 
-def _stored_values(conn, trial, answer_id):
-    if trial.kind in RANKING_KINDS:
-        rows = conn.execute(select(rank_values.c.position, rank_values.c.rank)
-                            .where(rank_values.c.answer_id == answer_id)).all()
-    else:
-        rows = conn.execute(select(likert_values.c.statement, likert_values.c.score)
-                            .where(likert_values.c.answer_id == answer_id)).all()
-    return {k: v for k, v in rows}
-
-
 def submit(res, study: Study, token: str | None, payload, image_url=None) -> dict:
     """Store one answer.
 
     Returns ``{"status": "stored"|"duplicate", "trial_id", "completed", "next"}``
-    where ``next`` is the participant's state after this answer.  A retry of
-    an answer already stored (same values) is acknowledged as a duplicate
-    without a new row; a different answer to an answered trial is refused
-    with 409 and the first answer is kept.
+    where ``next`` is the participant's state after this answer.  A retry
+    (the same ``submission_id`` as the stored answer of that trial) is
+    acknowledged as a duplicate without a new row; any other second answer
+    to an answered trial is refused with 409, whatever its values, and the
+    first answer is kept.  Refusals (409, 404, 403) count towards the
+    participant's limit (:func:`check_refusals`).
     """
     ans = parse_answer(payload)
     cache = res.layouts
     try:
-        with write_transaction(res.db) as conn:
-            result, p, layout = _submit(conn, study, token, ans, cache)
-    except (IntegrityError, res.db.engine.dialect.dbapi.IntegrityError):
-        # a concurrent copy of this submission won the race: answer as for a retry
-        with read_transaction(res.db) as conn:
-            p = _participant(conn, study, token)
-            layout = cache.get(conn, p.id)
-            trial = _trial_of(conn, p, layout, ans["trial_id"])
-            result = _already_answered(conn, study, p, trial, ans)
+        try:
+            with write_transaction(res.db) as conn:
+                result, p, layout = _submit(conn, study, token, ans, cache)
+        except (IntegrityError, res.db.engine.dialect.dbapi.IntegrityError):
+            # a concurrent copy of this submission won the race (or the
+            # submission id is taken): answer as for a retry
+            with read_transaction(res.db) as conn:
+                p = _participant(conn, study, token)
+                try:
+                    layout = cache.get(conn, p.id)
+                    trial = _trial_of(layout, ans["trial_id"])
+                    result = _already_answered(conn, p, trial, ans)
+                except ProtocolError as exc:
+                    exc.participant_id = p.id
+                    raise
+    except ProtocolError as exc:
+        count_refusal(res, exc)
+        raise
     result["next"] = _state(study, p, layout, image_url)
     return result
 
 
-def _trial_of(conn, p, layout: Layout, trial_id):
+def _trial_of(layout: Layout, trial_id):
+    """The caller's trial ``trial_id``; 404 for any other, another
+    participant's or none (the same reply: existence is not told)."""
     trial = layout.by_id.get(trial_id)
-    if trial is not None:
-        return trial
-    owner = conn.execute(select(trials.c.participant_id).where(trials.c.id == trial_id)).scalar()
-    if owner is None:
-        raise ProtocolError(404, f"unknown trial id {trial_id}")
-    raise ProtocolError(403, f"trial {trial_id} belongs to another participant")
+    if trial is None:
+        raise ProtocolError(404, f"unknown trial id {trial_id} (not one of this participant's)")
+    return trial
 
 
-def _already_answered(conn, study, p, trial, ans):
-    existing = conn.execute(select(answers.c.id, answers.c.submission_id)
-                            .where(answers.c.trial_id == trial.id)).first()
-    if existing is None:
-        raise ProtocolError(409, f"submission id {ans['submission_id']!r} was already used "
-                                 "for another trial")
-    try:
-        values = _validate_values(study, trial, len(trial.images), ans)
-    except ProtocolError:
-        values = None
-    if values is not None and values == _stored_values(conn, trial, existing.id):
+_ANSWER_OF = sql.RawSql("SELECT submission_id FROM answers WHERE trial_id = :t")
+
+
+def _already_answered(conn, p, trial, ans):
+    """The reply to an answer for a trial already answered, or a submission
+    id already used: a duplicate only for the stored answer's own submission
+    id; the values are never compared (they would tell the stored ones)."""
+    row = _ANSWER_OF.execute(conn, {"t": trial.id}).fetchone()
+    if row is not None and hmac.compare_digest(row[0].encode(), ans["submission_id"].encode()):
         return {"status": "duplicate", "trial_id": trial.id,
                 "completed": p.status in (COMPLETED, EXCLUDED)}
+    if row is None:
+        raise ProtocolError(409, f"submission id {ans['submission_id']!r} was already used; "
+                                 "give each answer a new one")
     raise ProtocolError(409, f"trial {trial.id} was already answered; the first answer is kept")
+
+
+def check_refusals(p) -> None:
+    """429 once the participant had :data:`REFUSAL_LIMIT` refused requests
+    (409, 404, 403) within :data:`REFUSAL_WINDOW_S`: a token probing trial
+    ids or answers gets no further (a person with two tabs gets a few)."""
+    if p.refusals >= REFUSAL_LIMIT and p.refusals_since is not None and (
+            utcnow() - p.refusals_since).total_seconds() < REFUSAL_WINDOW_S:
+        exc = ProtocolError(429, f"too many refused requests from this participant "
+                                 f"({REFUSAL_LIMIT} in {REFUSAL_WINDOW_S // 60} minutes); "
+                                 "wait a few minutes and reload the page")
+        raise exc
+
+
+_COUNT_REFUSAL = sql.RawSql(
+    "UPDATE participants SET "
+    "refusals = CASE WHEN refusals_since IS NULL OR refusals_since < :since THEN 1 "
+    "ELSE refusals + 1 END, "
+    "refusals_since = CASE WHEN refusals_since IS NULL OR refusals_since < :since THEN :now "
+    "ELSE refusals_since END WHERE id = :id")
+
+
+def count_refusal(res, exc: ProtocolError) -> None:
+    """Count a refused request (409, 404, 403) of a known participant, in a
+    transaction of its own (the refused one was rolled back)."""
+    if exc.participant_id is None or exc.status not in (403, 404, 409):
+        return
+    now = utcnow()
+    with write_transaction(res.db) as conn:
+        _COUNT_REFUSAL.execute(conn, {
+            "since": sql.db_time(conn, now - timedelta(seconds=REFUSAL_WINDOW_S)),
+            "now": sql.db_time(conn, now), "id": exc.participant_id})
 
 
 def _submit(conn, study, token, ans, cache):
     p = _participant(conn, study, token, lock=True)
-    layout = cache.get(conn, p.id)
-    trial = _trial_of(conn, p, layout, ans["trial_id"])
-    if trial.idx < p.progress:
-        return _already_answered(conn, study, p, trial, ans), p, layout
-    if p.status != IN_PROGRESS:
-        raise ProtocolError(409, f"participant {p.public_id} has status {p.status}; "
-                                 "no more answers are taken")
-    if not p.demographics_done:
-        raise ProtocolError(409, "the demographics page comes first")
-    if trial.idx != p.progress:
-        current = layout.trials[p.progress].id
-        raise ProtocolError(409, f"trial {trial.id} is not the current trial "
-                                 f"(answer trial {current} first)", current_trial=current)
+    try:
+        check_refusals(p)
+        layout = cache.get(conn, p.id)
+        trial = _trial_of(layout, ans["trial_id"])
+        if trial.idx < p.progress:
+            return _already_answered(conn, p, trial, ans), p, layout
+        if p.status != IN_PROGRESS:
+            raise ProtocolError(409, f"participant {p.public_id} has status {p.status}; "
+                                     "no more answers are taken")
+        if not p.demographics_done:
+            raise ProtocolError(409, "the demographics page comes first")
+        if trial.idx != p.progress:
+            current = layout.trials[p.progress].id
+            raise ProtocolError(409, f"trial {trial.id} is not the current trial "
+                                     f"(answer trial {current} first)", current_trial=current)
+    except ProtocolError as exc:
+        exc.participant_id = p.id
+        raise
     values = _validate_values(study, trial, len(trial.images), ans)
     now = utcnow()
     answer_id = sql.ANSWER.execute(conn, {"t": trial.id, "p": p.id, "s": ans["submission_id"],
@@ -470,16 +580,26 @@ def demographics(res, study: Study, token: str | None, payload) -> dict:
     if gender is not None and gender not in GENDERS:
         raise ProtocolError(422, f"'gender' must be one of {', '.join(GENDERS)} or null, "
                                  f"got {gender!r}")
-    with write_transaction(res.db) as conn:
-        p = _participant(conn, study, token, lock=True)
-        if p.demographics_done:
-            if (p.age, p.gender) == (age, gender):
-                return {"status": "duplicate"}
-            raise ProtocolError(409, "demographics were already answered; the first answer is kept")
-        if p.status != IN_PROGRESS:
-            raise ProtocolError(409, f"participant has status {p.status}")
-        sql.DEMOGRAPHICS.execute(conn, {"age": age, "gender": gender, "done": True,
-                                         "now": sql.db_time(conn, utcnow()), "id": p.id})
+    try:
+        with write_transaction(res.db) as conn:
+            p = _participant(conn, study, token, lock=True)
+            try:
+                check_refusals(p)
+                # a second answer is refused whatever its values: comparing them
+                # with the stored ones would let a token read the stored ones back
+                if p.demographics_done:
+                    raise ProtocolError(409, "demographics were already answered; the first "
+                                             "answer is kept")
+                if p.status != IN_PROGRESS:
+                    raise ProtocolError(409, f"participant has status {p.status}")
+            except ProtocolError as exc:
+                exc.participant_id = p.id
+                raise
+            sql.DEMOGRAPHICS.execute(conn, {"age": age, "gender": gender, "done": True,
+                                             "now": sql.db_time(conn, utcnow()), "id": p.id})
+    except ProtocolError as exc:
+        count_refusal(res, exc)
+        raise
     return {"status": "stored"}
 
 

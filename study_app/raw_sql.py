@@ -52,7 +52,8 @@ def db_time(conn, value: datetime):
 
 #: the participant columns :func:`study_app.protocol` reads, in this order
 PARTICIPANT_COLUMNS = ("id", "study", "public_id", "status", "progress", "n_trials",
-                       "demographics_done", "completed_at", "age", "gender", "completion_code")
+                       "demographics_done", "completed_at", "age", "gender", "completion_code",
+                       "refusals", "refusals_since")
 PARTICIPANT = RawSql(f"SELECT {', '.join(PARTICIPANT_COLUMNS)} FROM participants "
                      "WHERE token_hash = :h")
 PARTICIPANT_LOCK = RawSql(PARTICIPANT.sqlite + " FOR UPDATE")
@@ -75,7 +76,7 @@ ANSWER = RawSql("INSERT INTO answers (trial_id, participant_id, submission_id, r
                 "received_at) VALUES (:t, :p, :s, :rt, :now) RETURNING id")
 RANK = RawSql("INSERT INTO rank_values (answer_id, position, rank) VALUES (:a, :k, :v)")
 LIKERT = RawSql("INSERT INTO likert_values (answer_id, statement, score) VALUES (:a, :k, :v)")
-BY_EXTERNAL = RawSql("SELECT id, public_id FROM participants "
+BY_EXTERNAL = RawSql("SELECT id, public_id, recruiter_session FROM participants "
                      "WHERE study = :s AND external_id = :e")
 NEXT_SEQ = RawSql("SELECT COALESCE(MAX(seq) + 1, 0) FROM participants WHERE study = :s")
 TRIAL = RawSql("INSERT INTO trials (participant_id, idx, kind, number, identity, method, "

@@ -73,6 +73,9 @@ class Study:
     practice_identity: str | None = None
     seed: int = 0
     repeat_visits: str = "resume"
+    #: the link parameter carrying the recruiter's per-session value ("" : SESSION_ID
+    #: with PROLIFIC_PID, assignmentId with workerId); a resume must match it
+    session_param: str = ""
     completion_code: str = ""
     redirect_url: str = ""
     attention: Attention = field(default_factory=Attention)
@@ -116,7 +119,7 @@ class Study:
 _TOP_KEYS = {"slug", "title", "description", "stimuli", "methods", "trials", "identities",
              "demographics", "practice", "practice_identity", "seed", "repeat_visits",
              "completion_code", "redirect_url", "consent", "debrief", "statements", "attention",
-             "exclusion", "flagged", "positions", "likert_order",
+             "exclusion", "flagged", "positions", "likert_order", "session_param",
              # owned by `caristudy stimuli build` (stimuli/config.py checks it)
              "build"}
 
@@ -255,6 +258,7 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>") -> S
         demographics=typed_value(data, "demographics", bool, where, True),
         practice=typed_value(data, "practice", bool, where, True),
         practice_identity=practice_identity, seed=seed, repeat_visits=repeat_visits,
+        session_param=typed_value(data, "session_param", str, where, ""),
         completion_code=typed_value(data, "completion_code", str, where, ""),
         redirect_url=redirect, attention=attention, exclusion=exclusion,
         flagged=flagged, positions=positions, likert_order=likert_order,

@@ -82,3 +82,14 @@ def table_counts(db_path) -> dict:
         return out
     finally:
         con.close()
+
+
+def image_of(client_or_app, url: str) -> str:
+    """The image id behind a participant's image URL, as the experimenter (who
+    holds the blinding key) finds it: the participant never can."""
+    from study_app.blinding import image_of_url
+
+    app = getattr(client_or_app, "application", client_or_app)
+    state = app.extensions["caristudy"]
+    slug = url.split("/s/", 1)[1].split("/", 1)[0]
+    return image_of_url(state.blinding_key, url, state.study(slug).stimuli.images)

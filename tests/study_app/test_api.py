@@ -11,12 +11,8 @@ from study_app import load_tables
 from study_app.constants import METHODS
 
 from .conftest import write_study
-from .helpers import Participant, table_counts
+from .helpers import Participant, image_of, table_counts
 from .stimuli_factory import manifest_methods
-
-
-def image_id(url):
-    return url.rsplit("/", 1)[1]
 
 
 def seeded_ranker(seed):
@@ -33,6 +29,9 @@ def seeded_scorer(seed):
 def expected_rows(p, stimulus_dir):
     """What the export must hold for the answers participant ``p`` gave."""
     lookup = manifest_methods(stimulus_dir)
+
+    def image_id(url):
+        return image_of(p.client, url)
     rankings, likert, seen = [], [], {}
     for st, body in p.given:
         t = st["trial"]
@@ -142,7 +141,8 @@ def bad_requests(p, other, third):
     yield "scores on a ranking trial", p.post("answers", {k: v for k, v in dict(good, scores={"like": 3}).items() if k != "ranks"}), 422, "ranking trial"
     yield "negative rt", p.post("answers", dict(good, rt_ms=-5)), 422, "rt_ms"
     yield "unknown trial", p.post("answers", dict(good, trial_id=10**9)), 404, "unknown trial"
-    yield "another participant's trial", p.post("answers", dict(good, trial_id=third_st["trial"]["id"])), 403, "another participant"
+    # #30: the same 404 as a trial that does not exist (existence is not told)
+    yield "another participant's trial", p.post("answers", dict(good, trial_id=third_st["trial"]["id"])), 404, "unknown trial"
     fresh = p.client.application.test_client()  # no participant cookie
     yield "no token", fresh.post("/s/pilot/api/answers", json=good), 401, "token"
     yield "forged token", fresh.post("/s/pilot/api/answers", json=good, headers={"X-Participant-Token": "nope"}), 401, "unknown participant token"
@@ -204,14 +204,15 @@ def test_resume_after_reload_starts_at_first_unanswered(client):
 
 
 def test_enrolment_answers_with_the_state_get_state_gives(client):
-    p = Participant(client, params={"PROLIFIC_PID": "again"})
+    p = Participant(client, params={"PROLIFIC_PID": "again", "SESSION_ID": "sess-again"})
     assert p.first_state == p.state()
     assert p.first_state["phase"] == "demographics"
     p.demographics()
     st = p.answer(p.state())
     # a second visit resumes: its enrolment reply is the resumed participant's state
     r = client.post("/s/pilot/api/participants",
-                    json={"consent": True, "params": {"PROLIFIC_PID": "again"}})
+                    json={"consent": True, "params": {"PROLIFIC_PID": "again",
+                                                      "SESSION_ID": "sess-again"}})
     assert r.status_code == 201 and r.get_json()["resumed"] is True
     assert r.get_json()["next"] == st
     assert r.get_json()["next"]["answered"] == 1
@@ -262,9 +263,11 @@ def test_consent_form_sets_cookie_and_second_visit_resumes(client, db_path):
     assert r.status_code == 302 and r.headers["Location"].endswith("/s/pilot/run")
     st = client.get("/s/pilot/api/state").get_json()  # the cookie is the credential
     assert st["phase"] == "demographics"
-    # a second visit (another browser) with the same PROLIFIC_PID resumes the same participant
+    # a second visit (another browser) with the same PROLIFIC_PID and SESSION_ID
+    # resumes the same participant (#30: the id alone does not)
     other = client.application.test_client()
-    r2 = other.post("/s/pilot/consent", data={"choice": "agree", "PROLIFIC_PID": "abc123"})
+    r2 = other.post("/s/pilot/consent", data={"choice": "agree", "PROLIFIC_PID": "abc123",
+                                              "SESSION_ID": "se"})
     assert r2.status_code == 302
     assert other.get("/s/pilot/api/state").get_json()["participant"] == st["participant"]
     assert table_counts(db_path)["participants"] == 1
@@ -275,11 +278,17 @@ def test_second_visit_refused_when_configured(tmp_path, stimulus_dir, make_app):
     app = make_app({"DATABASE_URL": str(tmp_path / "r.db"), "STUDIES": [f],
                     "SESSION_COOKIE_SECURE": False})
     c = app.test_client()
-    assert c.post("/s/pilot/api/participants", json={"consent": True, "params": {"workerId": "W1"}}).status_code == 201
-    r = c.post("/s/pilot/api/participants", json={"consent": True, "params": {"workerId": "W1"}})
-    assert r.status_code == 409 and "already taken part" in r.get_json()["error"]
+    first = {"workerId": "W1", "assignmentId": "A1"}
+    assert c.post("/s/pilot/api/participants", json={"consent": True, "params": first}).status_code == 201
+    # a second session (another assignment, or none) is refused ...
+    for params in ({"workerId": "W1"}, {"workerId": "W1", "assignmentId": "A2"}):
+        r = c.post("/s/pilot/api/participants", json={"consent": True, "params": params})
+        assert r.status_code == 409 and "already taken part" in r.get_json()["error"]
     page = c.post("/s/pilot/consent", data={"choice": "agree", "workerId": "W1"})
     assert page.status_code == 409 and b"already taken part" in page.data
+    # ... the same session from another browser is not a second session (#30)
+    r = c.post("/s/pilot/api/participants", json={"consent": True, "params": first})
+    assert r.status_code == 201 and r.get_json()["resumed"] is True
 
 
 def test_failed_attention_check_excludes(client, db_path):
@@ -318,6 +327,7 @@ def test_images_are_blinded(client, stimulus_dir):
     assert r.status_code == 200 and r.mimetype == "image/png"
     assert "Content-Disposition" not in r.headers
     assert client.get("/s/pilot/img/doesnotexist").status_code == 404
+    assert client.get(f"/s/pilot/img/{p.public_id}/doesnotexist").status_code == 404
 
 
 def test_completion_code_and_redirect(tmp_path, stimulus_dir, make_app):
