@@ -3,7 +3,10 @@
 Behind one password (a werkzeug scrypt hash, set with ``caristudy admin
 set-password`` or ``CARISTUDY_ADMIN_PASSWORD[_HASH]``; there is no default).
 Failed logins are counted per client address in the database (shared by
-all server processes) and slowed by a back-off; every form carries a CSRF
+all server processes) and slowed by a back-off; a browser that logged in
+before carries a device cookie (OWASP's "device cookies") and is counted on
+its own, so that guessing from the admin's address never delays the admin;
+past a global failure budget only such browsers may try.  Every form carries a CSRF
 token; the session cookie is HttpOnly, SameSite=Strict and Secure (unless
 the server is started with --insecure-cookies) and is valid only for the
 current session generation and password (logout and a new password end
@@ -24,14 +27,15 @@ from flask import (Blueprint, Response, abort, current_app, flash, redirect, ren
 from sqlalchemy import delete, func, insert, select, update
 from werkzeug.security import check_password_hash
 
-from .constants import (COMPLETED, DROPPED_AFTER_S, EXCLUDED, IN_PROGRESS, LIKERT,
-                        LOGIN_BACKOFF_BASE_S, LOGIN_BACKOFF_MAX_S, LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, METHODS,
-                        RANKING, REFERENCE,
-                        STATUSES)
+from itsdangerous import BadSignature, URLSafeTimedSerializer
+
+from .constants import (COMPLETED, DEVICE_COOKIE_DAYS, DROPPED_AFTER_S, EXCLUDED, IN_PROGRESS,
+                        LIKERT, LOGIN_BACKOFF_BASE_S, LOGIN_BACKOFF_MAX_S, LOGIN_GLOBAL_FAILURES,
+                        LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, METHODS, RANKING, REFERENCE, STATUSES)
 from .db import read_transaction, write_transaction
 from .export import TABLES, load_tables, to_csv
-from .models import (answers, likert_values, login_failures, participant_tokens, participants,
-                     rank_values, trial_items, trials)
+from .models import (answers, enrol_refusals, likert_values, login_failures, participant_tokens,
+                     participants, rank_values, trial_items, trials)
 from .settings import GENERATION_SETTING, get_setting, revoke_admin_sessions
 from .participant import send_image
 from .protocol import utcnow
@@ -86,29 +90,64 @@ def _study_or_404(slug):
     return study
 
 
-def _reserve_attempt(db, address: str) -> float:
+DEVICE_COOKIE = "caristudy_admin_device"
+DEVICE_PREFIX = "device:"
+
+
+def _device_signer():
+    return URLSafeTimedSerializer(current_app.secret_key, salt="caristudy-admin-device")
+
+
+def _device_id() -> str | None:
+    """The device id of this browser's device cookie (set by an earlier
+    successful login, signed with the server's secret), if valid."""
+    value = request.cookies.get(DEVICE_COOKIE)
+    if not value:
+        return None
+    try:
+        device = _device_signer().loads(value, max_age=DEVICE_COOKIE_DAYS * 86400)
+    except BadSignature:  # also an expired one (SignatureExpired is a BadSignature)
+        return None
+    return device if isinstance(device, str) and len(device) <= 40 else None
+
+
+def _set_device_cookie(response, device: str):
+    response.set_cookie(DEVICE_COOKIE, _device_signer().dumps(device),
+                        max_age=DEVICE_COOKIE_DAYS * 86400, path="/admin", httponly=True,
+                        samesite="Strict", secure=current_app.config["SESSION_COOKIE_SECURE"])
+    return response
+
+
+def _reserve_attempt(db, key: str, *, trusted_device: bool = False) -> tuple:
     """Count this login attempt as a failure until it succeeds, in one write
-    transaction with the check (so parallel attempts cannot all pass), after
-    pruning the address's old rows.  Returns 0, or the seconds to wait
-    (nothing is recorded then)."""
+    transaction with the checks (so parallel attempts cannot all pass), after
+    pruning old rows.  ``key``: the client address, or ``device:<id>`` for a
+    browser with a valid device cookie.  Returns ``(None, 0)``, or
+    ``("key" | "global", seconds to wait)`` (nothing is recorded then):
+    past :data:`LOGIN_GLOBAL_FAILURES` failures of all clients in the window
+    only a trusted device may try."""
     now = utcnow()
+    since = now - timedelta(seconds=LOGIN_WINDOW_S)
     f = login_failures.c
     with write_transaction(db) as conn:
-        conn.execute(delete(login_failures).where(
-            f.address == address, f.at < now - timedelta(seconds=LOGIN_WINDOW_S)))
+        conn.execute(delete(login_failures).where(f.address == key, f.at < since))
+        if not trusted_device:
+            total, oldest = conn.execute(select(func.count(), func.min(f.at))
+                                         .where(f.at >= since)).one()
+            if total >= LOGIN_GLOBAL_FAILURES:
+                return "global", max(1.0, LOGIN_WINDOW_S - (now - oldest).total_seconds())
         failures, last = conn.execute(select(func.count(), func.max(f.at))
-                                      .where(f.address == address)).one()
+                                      .where(f.address == key)).one()
         if failures >= LOGIN_MAX_FAILURES:
             backoff = min(LOGIN_BACKOFF_BASE_S * 2.0 ** (failures - LOGIN_MAX_FAILURES),
                           LOGIN_BACKOFF_MAX_S)
             wait = backoff - (now - last).total_seconds()
             if wait > 0:
-                return wait
-        conn.execute(insert(login_failures).values(address=address, at=now))
+                return "key", wait
+        conn.execute(insert(login_failures).values(address=key, at=now))
         if secrets.randbelow(100) == 0:  # other addresses' old rows, now and then
-            conn.execute(delete(login_failures).where(
-                f.at < now - timedelta(seconds=LOGIN_WINDOW_S)))
-    return 0.0
+            conn.execute(delete(login_failures).where(f.at < since))
+    return None, 0.0
 
 
 @bp.route("/login", methods=["GET", "POST"])
@@ -119,12 +158,23 @@ def login():
     headers = {}
     if request.method == "POST":
         db = _state().db
-        address = (request.remote_addr or "?")[:64]
-        wait = _reserve_attempt(db, address)
-        if wait:
+        device = _device_id()
+        # a browser that logged in before is counted on its own: failures from
+        # its address (an attacker beside the admin) never delay it
+        key = DEVICE_PREFIX + device if device else (request.remote_addr or "?")[:64]
+        which, wait = _reserve_attempt(db, key, trusted_device=device is not None)
+        if which:
             seconds = max(1, math.ceil(wait))
-            error = (f"Too many failed logins from this address; try again in "
-                     f"{seconds} seconds.")
+            if which == "global":
+                error = (f"Too many failed admin logins on this server (at least "
+                         f"{LOGIN_GLOBAL_FAILURES} in {LOGIN_WINDOW_S // 60} minutes): logins "
+                         f"from browsers that have not logged in here before are paused for "
+                         f"{seconds} seconds. A browser that logged in before can log in now; "
+                         "`caristudy admin set-password` sets a new password.")
+            else:
+                error = (f"Too many failed logins from this "
+                         f"{'browser' if device else 'address'}; try again in "
+                         f"{seconds} seconds.")
             status, headers = 429, {"Retry-After": str(seconds)}
         elif hashed and check_password_hash(hashed, request.form.get("password", "")):
             nxt = request.args.get("next") or ""
@@ -134,9 +184,10 @@ def login():
             session["admin_gen"] = session_generation(db, hashed)
             csrf_token()
             with write_transaction(db) as conn:
-                conn.execute(delete(login_failures).where(login_failures.c.address == address))
+                conn.execute(delete(login_failures).where(login_failures.c.address == key))
             # only local paths, never an open redirect
-            return redirect(nxt if nxt.startswith("/admin") else url_for("admin.dashboard"))
+            response = redirect(nxt if nxt.startswith("/admin") else url_for("admin.dashboard"))
+            return _set_device_cookie(response, device or secrets.token_urlsafe(16))
         else:
             error = "Wrong password." if hashed else "No admin password is set."
             status = 401
@@ -224,8 +275,13 @@ def participant_list(slug):
             .join(participants, participants.c.id == participant_tokens.c.participant_id)
             .where(participants.c.study == slug)
             .group_by(participant_tokens.c.participant_id)).all())
+        refusals = dict(conn.execute(
+            select(enrol_refusals.c.participant_id, func.count())
+            .join(participants, participants.c.id == enrol_refusals.c.participant_id)
+            .where(participants.c.study == slug)
+            .group_by(enrol_refusals.c.participant_id)).all())
     return render_template("admin/participants.html", study=study, rows=rows, now=utcnow(),
-                           dropped_after=DROPPED_AFTER_S, resumes=resumes)
+                           dropped_after=DROPPED_AFTER_S, resumes=resumes, refusals=refusals)
 
 
 @bp.get("/<slug>/participants/<public_id>")
@@ -246,6 +302,9 @@ def participant_detail(slug, public_id):
         resumes = conn.execute(select(participant_tokens)
                                .where(participant_tokens.c.participant_id == p.id)
                                .order_by(participant_tokens.c.id)).all()
+        refused = conn.execute(select(enrol_refusals)
+                               .where(enrol_refusals.c.participant_id == p.id)
+                               .order_by(enrol_refusals.c.id)).all()
         ranks = conn.execute(select(rank_values).join(answers, answers.c.id == rank_values.c.answer_id)
                              .where(answers.c.participant_id == p.id)).all()
         scores = conn.execute(select(likert_values)
@@ -269,7 +328,7 @@ def participant_detail(slug, public_id):
                       "ranks": rank_of.get(a.id, {}) if a else {},
                       "scores": score_of.get(a.id, {}) if a else {}})
     return render_template("admin/participant.html", study=study, p=p, pages=pages,
-                           reference=REFERENCE, resumes=resumes)
+                           reference=REFERENCE, resumes=resumes, refused=refused)
 
 
 @bp.post("/<slug>/participants/<public_id>/status")

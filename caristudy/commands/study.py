@@ -11,7 +11,8 @@ from caristudy_common.errors import BadInput
 
 from caristudy.processes import SHUTDOWN_TIMEOUT_S
 
-from study_app.constants import (DATABASE_URL_ENV, ENROL_LIMIT, ENROL_LIMIT_ENV, ENROL_WINDOW_S,
+from study_app.constants import (ADMIN_PASSWORD_ENV, ADMIN_PASSWORD_HASH_ENV, DATABASE_URL_ENV,
+                                 ENROL_LIMIT, ENROL_LIMIT_ENV, ENROL_WINDOW_S,
                                  MIN_PASSWORD_LENGTH, SQLITE_SYNCHRONOUS_ENV, TRUSTED_PROXIES_ENV)
 
 # Granian runs the WSGI app on blocking threads: with one per worker a request
@@ -96,17 +97,23 @@ def _check_port(host: str, port: int) -> None:
               type=click.Choice(["NORMAL", "FULL", "EXTRA"], case_sensitive=False),
               help="SQLite durability: NORMAL survives a server crash, FULL also a power "
                    f"cut (default: ${SQLITE_SYNCHRONOUS_ENV} or NORMAL)")
+@click.option("--instance", default=None, type=click.Path(file_okay=False),
+              help="instance folder holding the blinding key (created at the first start; "
+                   "default: $CARISTUDY_INSTANCE or the app's instance folder)")
 @click.option("--dev", is_flag=True, help="Flask's single-process development server instead of Granian")
 def serve(studies, db, host, port, stimuli, workers, threads, max_connections, backlog,
-          secure_cookies, trusted_proxies, enrol_limit, sqlite_synchronous, dev):
+          secure_cookies, trusted_proxies, enrol_limit, sqlite_synchronous, instance, dev):
     """Run the study server (Granian, a WSGI server with its HTTP layer in
     Rust) for one or more study files.  SIGINT, SIGTERM and SIGHUP stop it
     and its workers."""
     from study_app.app import load_studies
+    from study_app.blinding import KEY_FILE, default_instance_path, load_key
     from study_app.db import make_engine, upgrade
 
     url = _db(db)
     loaded = load_studies(studies, stimuli)  # BadInput before anything starts
+    instance = os.path.abspath(instance) if instance else str(default_instance_path())
+    load_key(instance)  # made here once, read by every worker
     engine = make_engine(url)
     upgrade(engine)
     engine.dispose()
@@ -115,13 +122,24 @@ def serve(studies, db, host, port, stimuli, workers, threads, max_connections, b
     values = {"TRUSTED_PROXIES": _env_int(trusted_proxies, TRUSTED_PROXIES_ENV, 0),
               "ENROL_LIMIT": _env_int(enrol_limit, ENROL_LIMIT_ENV, ENROL_LIMIT),
               "SQLITE_SYNCHRONOUS": (sqlite_synchronous or os.environ.get(SQLITE_SYNCHRONOUS_ENV)
-                                     or "NORMAL").upper()}
+                                     or "NORMAL").upper(),
+              "INSTANCE_PATH": instance}
+    if os.environ.get(ADMIN_PASSWORD_ENV) and not os.environ.get(ADMIN_PASSWORD_HASH_ENV):
+        # hashed once, here: every worker gets the same hash (each hashing the
+        # password would salt it its own way, and an admin session, which is
+        # bound to the hash, would be valid in one worker only: random logouts)
+        from werkzeug.security import generate_password_hash
+
+        os.environ[ADMIN_PASSWORD_HASH_ENV] = generate_password_hash(
+            os.environ.pop(ADMIN_PASSWORD_ENV))
     config = {"DATABASE_URL": url, "STUDIES": list(loaded.values()), "MIGRATE": False,
               "SESSION_COOKIE_SECURE": secure, **values}
     for slug, study in loaded.items():
         click.echo(f"study {study.title!r}: http://{host}:{port}/s/{slug}/ "
                    f"({len(study.stimuli.images)} images from {study.stimuli.root})")
     click.echo(f"admin: http://{host}:{port}/admin/   database: {url}")
+    click.echo(f"blinding key: {os.path.join(instance, KEY_FILE)} (keep it with the database: "
+               "with it, the database reproduces every participant's plan)")
     from study_app.app import config_environment, create_app
 
     if dev:

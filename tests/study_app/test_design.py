@@ -81,11 +81,20 @@ def test_repeat_trial_repeats_an_earlier_identity_later(study_file):
 
 
 def test_stored_layout_is_the_plan(client, db_path, study_file):
+    """The experimenter reproduces every stored plan from the database (the
+    participant's seq) and the blinding key of the instance folder (#30); the
+    study file alone does not give it."""
     study = load_study(study_file)
+    key = client.application.extensions["caristudy"].blinding_key
     people = [Participant(client) for _ in range(3)]
     con = sqlite3.connect(db_path)
-    for seq, p in enumerate(people):
-        plan = plan_participant(study, seq)
+    for p in people:
+        seq, = con.execute("select seq from participants where public_id = ?",
+                           (p.public_id,)).fetchone()
+        plan = plan_participant(study, seq, key)
+        unkeyed = plan_participant(study, seq)
+        assert [img.image_id for t in unkeyed.trials for _, img in t.items] != \
+            [img.image_id for t in plan.trials for _, img in t.items]
         rows = con.execute(
             "select t.idx, t.kind, i.position, i.image_id from trials t join trial_items i "
             "on i.trial_id = t.id join participants p on p.id = t.participant_id "

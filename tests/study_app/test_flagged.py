@@ -13,7 +13,7 @@ from study_app import load_study, load_tables, plan_participant
 from study_app.constants import LIKERT, METHODS, RANKING
 
 from .conftest import write_study
-from .helpers import Participant
+from .helpers import Participant, image_of
 from .stimuli_factory import build_set, manifest_methods
 
 FLAGGED_CELL = ("id03", "sela")
@@ -48,13 +48,23 @@ def _run(app, n, images):
         st = p.state()
         while st["phase"] in ("practice", "ranking", "likert"):
             t = st["trial"]
-            cells = [images[item["url"].rsplit("/", 1)[1]] for item in t["items"]]
+            cells = [images[image_of(app, item["url"])] for item in t["items"]]
             if t["kind"] != "likert":
-                cells.append(images[t["reference"]["url"].rsplit("/", 1)[1]])
+                cells.append(images[image_of(app, t["reference"]["url"])])
             pages.append((t["kind"], cells, [item["url"] for item in t["items"]]))
             st = p.answer(st)
         assert st["status"] == "completed"
     return pages
+
+
+def _url_of(app, url, image_id):
+    """The URL image ``image_id`` would have for the participant of ``url``
+    (made with the server's key, as no participant can)."""
+    from study_app.blinding import image_tag
+
+    slug, _, participant = url.split("/")[2:5]
+    tag = image_tag(app.extensions["caristudy"].blinding_key, slug, participant, image_id)
+    return f"/s/{slug}/img/{participant}/{tag}"
 
 
 def _instructions(app):
@@ -86,7 +96,7 @@ def test_by_default_a_flagged_image_reaches_no_participant(tmp_path, flagged_dir
                                     for c in likert)
     # the image URL refuses it; the others are served
     client = app.test_client()
-    assert client.get(f"/s/pilot/img/{flagged_id}").status_code == 404
+    assert client.get(_url_of(app, pages[0][2][0], flagged_id)).status_code == 404
     assert client.get(pages[0][2][0]).status_code == 200
     # the export has one row per shown method: 4 for the flagged identity's trials
     tables = load_tables(app.extensions["caristudy"].db)
@@ -117,7 +127,7 @@ def test_a_ranking_trial_with_fewer_items_takes_only_their_ranks(tmp_path, flagg
     p = Participant(app.test_client())
     assert p.demographics().status_code == 201
     st = p.state()
-    while images[st["trial"]["reference"]["url"].rsplit("/", 1)[1]][0] != FLAGGED_CELL[0]:
+    while images[image_of(app, st["trial"]["reference"]["url"])][0] != FLAGGED_CELL[0]:
         st = p.answer(st)
     t = st["trial"]
     assert len(t["items"]) == 4 and [i["position"] for i in t["items"]] == [1, 2, 3, 4]
@@ -134,7 +144,7 @@ def test_serve_shows_flagged_images(tmp_path, flagged_dir, flagged_id, make_app)
     assert sum(FLAGGED_CELL in cells for kind, cells, _ in pages if kind == "likert") == 2
     assert all(len(cells) == 6 for kind, cells, _ in pages if kind == "ranking")
     client = app.test_client()
-    assert client.get(f"/s/pilot/img/{flagged_id}").status_code == 200
+    assert client.get(_url_of(app, pages[0][2][0], flagged_id)).status_code == 200
     _login(client)
     row = re.search(r"<tr><td>id03</td><td>sela</td>.*?</tr>",
                     client.get("/admin/").get_data(as_text=True), re.S)
@@ -152,7 +162,7 @@ def test_drop_identity_leaves_the_identity_out(tmp_path, flagged_dir, flagged_id
     assert all(FLAGGED_CELL[0] not in {i for i, _ in cells} for _, cells, _ in pages)
     assert all(len(cells) == 6 for kind, cells, _ in pages if kind != "likert")
     assert all(len(cells) == 11 for kind, cells, _ in pages if kind == "likert")
-    assert app.test_client().get(f"/s/pilot/img/{flagged_id}").status_code == 404
+    assert app.test_client().get(_url_of(app, pages[0][2][0], flagged_id)).status_code == 404
     assert "fewer" not in _instructions(app) and "worst (5)" in _instructions(app)
     with pytest.raises(BadInput, match="'id03' is left out with flagged = 'drop-identity'"):
         load_study(write_study(tmp_path, flagged_dir,
