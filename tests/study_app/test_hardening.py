@@ -221,13 +221,14 @@ def test_random_requests_to_every_route_never_give_a_5xx_nor_change_a_row(
 
 # ---------------------------------------------- lock-out by a known id
 def test_a_resume_elsewhere_never_locks_the_first_browser_out_and_is_shown(admin_app, db_path):
-    first = Participant(admin_app.test_client(), params={"PROLIFIC_PID": "known1"})
+    first = Participant(admin_app.test_client(), params={"PROLIFIC_PID": "known1", "SESSION_ID": "sess-known1"})
     first.demographics()
     st = first.answer(first.state())
-    # someone else (or the same person on a phone) enrols with the same id
+    # the same person on a phone enrols with the same id and session (#30: an
+    # id alone no longer resumes, test_integrity.py)
     second_client = admin_app.test_client()
     r = second_client.post("/s/pilot/api/participants",
-                           json={"consent": True, "params": {"PROLIFIC_PID": "known1"}},
+                           json={"consent": True, "params": {"PROLIFIC_PID": "known1", "SESSION_ID": "sess-known1"}},
                            headers={"User-Agent": "PhoneBrowser/1.0"})
     assert r.status_code == 201 and r.get_json()["resumed"] is True
     second_token = r.get_json()["token"]
@@ -239,7 +240,7 @@ def test_a_resume_elsewhere_never_locks_the_first_browser_out_and_is_shown(admin
     assert again.status_code == 200 and again.get_json() == st
     # a third resume: all three tokens work
     third = admin_app.test_client().post(
-        "/s/pilot/api/participants", json={"consent": True, "params": {"PROLIFIC_PID": "known1"}})
+        "/s/pilot/api/participants", json={"consent": True, "params": {"PROLIFIC_PID": "known1", "SESSION_ID": "sess-known1"}})
     assert third.status_code == 201
     for token in (first.token, second_token, third.get_json()["token"]):
         got = admin_app.test_client().get("/s/pilot/api/state",
@@ -458,33 +459,53 @@ def test_admin_sessions_end_at_logout_and_password_change(study_file, db_path, m
 # ------------------------------------------------ uniform image metadata
 def test_image_metadata_does_not_depend_on_the_method(client, stimulus_dir, tmp_path):
     """Files of one method written later must not show it: no Last-Modified,
-    an ETag from the bytes alone, the same header names on every image."""
-    import hashlib
+    the same header names on every image; the ETag (#30) changes with the
+    bytes and differs between participants, like the URL."""
     import os
 
     from study_app.stimulus_set import load_stimulus_set
 
+    from .helpers import image_of
+
     images = load_stimulus_set(stimulus_dir).images
-    by_method = {}
-    for image_id, img in images.items():
-        by_method.setdefault(img.method, image_id)
     # one method's files as if rendered a day later
     later = [img.path for img in images.values() if img.method == "geo2"]
     for path in later:
         st = os.stat(path)
         os.utime(path, (st.st_atime, st.st_mtime + 86400))
+    people = [Participant(client), Participant(client)]
+    etags = []
     names = set()
-    for method, image_id in by_method.items():
-        r = client.get(f"/s/pilot/img/{image_id}")
-        assert r.status_code == 200
-        assert "Last-Modified" not in r.headers
-        data = Path(images[image_id].path).read_bytes()
-        assert r.headers["ETag"] == '"%s"' % hashlib.sha256(data).hexdigest()[:32]
-        assert "Content-Disposition" not in r.headers
-        names.add(tuple(sorted(k for k in r.headers.keys() if k != "Content-Length")))
-        again = client.get(f"/s/pilot/img/{image_id}", headers={"If-None-Match": r.headers["ETag"]})
-        assert again.status_code == 304 and not again.data
+    for p in people:
+        p.demographics()
+        trial = p.state()["trial"]
+        urls = [trial["reference"]["url"]] + [it["url"] for it in trial["items"]]
+        assert {images[image_of(client, u)].method for u in urls} == \
+            {"original", "edfm", "sela", "deep", "geo1", "geo2"}
+        by_image = {}
+        for url in urls:
+            r = client.get(url)
+            assert r.status_code == 200
+            assert "Last-Modified" not in r.headers
+            assert "Content-Disposition" not in r.headers
+            assert "private" in r.headers["Cache-Control"]
+            names.add(tuple(sorted(k for k in r.headers.keys() if k != "Content-Length")))
+            again = client.get(url, headers={"If-None-Match": r.headers["ETag"]})
+            assert again.status_code == 304 and not again.data
+            by_image[image_of(client, url)] = r.headers["ETag"]
+        etags.append(by_image)
     assert len(names) == 1
+    # the same image under the second participant's name for it (made with the
+    # key, as only the server can): the same bytes, another ETag
+    from study_app.blinding import image_tag
+
+    key = client.application.extensions["caristudy"].blinding_key
+    for image_id, etag in etags[0].items():
+        url = f"/s/pilot/img/{people[1].public_id}/" + image_tag(key, "pilot", people[1].public_id,
+                                                                image_id)
+        r = client.get(url)
+        assert r.status_code == 200 and r.headers["ETag"] != etag
+        assert r.data == Path(images[image_id].path).read_bytes()
 
 
 # ------------------------------------------- serve stops on every signal
