@@ -17,7 +17,9 @@ keep-alive connections at once).
 
 The server never says which method an image shows; to apply a non-uniform
 preference model pass ``stimuli`` (the folder whose manifest.csv maps image
-ids to methods).
+ids to methods) and, as image URLs are names per participant made with the
+server's blinding key, ``instance`` (the server's instance folder, where the
+key is; default: the one a server started from this installation uses).
 """
 from __future__ import annotations
 
@@ -177,6 +179,7 @@ async def _participant(i, ctx):
     think_rng = np.random.default_rng([ctx["seed"], i, 1])
     think = ctx["think"]
     model, methods_of = ctx["model"], ctx["methods_of"]
+    name_of = {}  # URL name -> image id (this participant's)
     client = Client(ctx["host"], ctx["port"], ctx["retry_for"], ctx["latencies"],
                     ctx["all_latencies"], ctx["connections"])
 
@@ -194,6 +197,12 @@ async def _participant(i, ctx):
             raise RuntimeError(f"enrolment refused ({status}): {body}")
         client.token = body["token"]
         public_id = body["participant"]
+        if methods_of:
+            from study_app.blinding import image_tag
+
+            slug = base.rstrip("/").rsplit("/", 1)[1]
+            name_of = {image_tag(ctx["key"], slug, public_id, image_id): image_id
+                       for image_id in methods_of}
         worths = model.participant_worths(list(METHODS), rng)
         remembered = {}  # image url -> the rank this participant gave it
         status, st = 200, body["next"]  # enrolment answers with the first page
@@ -217,7 +226,7 @@ async def _participant(i, ctx):
             body = {"trial_id": trial["id"], "submission_id": uuid.uuid4().hex,
                     "rt_ms": int(rng.integers(800, 9000))}
             if trial["kind"] == "likert":
-                ids = [it["url"].rsplit("/", 1)[1] for it in trial["items"]]
+                ids = [name_of.get(it["url"].rsplit("/", 1)[1]) for it in trial["items"]]
                 method = methods_of.get(ids[0]) if methods_of else None
                 body["scores"] = {
                     s["id"]: (ctx["instructed"] if s["id"] == ATTENTION_STATEMENT
@@ -231,7 +240,7 @@ async def _participant(i, ctx):
                     # opinion ranks the same images the same way
                     body["ranks"] = [remembered[u] for u in urls]
                 elif methods_of:
-                    ms = [methods_of[it["url"].rsplit("/", 1)[1]] for it in trial["items"]]
+                    ms = [methods_of[name_of[it["url"].rsplit("/", 1)[1]]] for it in trial["items"]]
                     rank_of = model.rank(ms, rng, worths={m: worths.get(m, 1.0) for m in ms})
                     body["ranks"] = [rank_of[m] for m in ms]
                 else:
@@ -389,7 +398,7 @@ def parse_think(text: str):
 
 
 def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, model=None,
-        stimuli=None, retry_for: float = 60.0, instructed_answer: int = 2,
+        stimuli=None, instance=None, retry_for: float = 60.0, instructed_answer: int = 2,
         progress: bool = False, arrival_rate: float | None = None,
         think: tuple[float, float] | None = None) -> dict:
     """Drive ``participants`` simulated people through the study at ``url``.
@@ -402,6 +411,7 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
     seed : seeds every participant's answers (participant ``i`` uses ``[seed, i]``).
     model : ``analysis.preference.PreferenceModel``; default uniform.
     stimuli : stimulus folder, needed for a non-uniform model (see module doc).
+    instance : the server's instance folder (its blinding key), with ``stimuli``.
     retry_for : seconds a request is retried while the server is unreachable.
     instructed_answer : what the simulated people answer to the instructed item.
     arrival_rate : people arriving per second (open loop, Poisson); then
@@ -434,6 +444,11 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
     parts = _resolve(url)
     model = model or PreferenceModel.uniform()
     methods_of = _manifest_methods(stimuli) if stimuli is not None else None
+    key = None
+    if methods_of is not None:
+        from study_app.blinding import load_key
+
+        key = load_key(instance, create=False)
     if methods_of is None and (len(set(model.worth.values())) > 1 or model.likert_mean):
         raise BadInput("a non-uniform preference model needs stimuli=<folder with "
                        "manifest.csv>: the server never says which method an image shows")
@@ -447,7 +462,7 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
                            f"http://host:port/s/<slug>/")
         path = f"{path}/s/{slugs[0]}"
     ctx = {"host": parts.hostname, "port": parts.port or 80, "base": path, "seed": seed,
-           "model": model, "methods_of": methods_of, "retry_for": retry_for,
+           "model": model, "methods_of": methods_of, "key": key, "retry_for": retry_for,
            "latencies": [], "all_latencies": [], "connections": {"open": 0, "max": 0},
            "instructed": instructed_answer, "think": think}
     _raise_fd_limit(participants if arrival_rate is not None else concurrency)
