@@ -19,10 +19,11 @@ of cartoon faces (tests/study_app/stimuli_factory.py), then:
    rates are printed with their chance level (1 in the number of methods),
    a 95% interval and a binomial p-value against chance.
 
-It also measures what the bytes say: the file size and ETag of every image
-as served, a leave-one-identity-out nearest-centroid classifier of the
-method from the file size (what someone with labelled images from
-elsewhere could do), and the response time per method.
+It also measures what the bytes say, on three participants' pages: the
+size and ETag of every image as served, a leave-one-identity-out
+nearest-centroid classifier of the method from the size (what someone with
+labelled images from elsewhere could do; of the files, and of the bytes as
+served), and the median response time per method.
 
 Usage: python benchmarks/blinding_attack.py [--participants 30] [--server-root DIR]
 
@@ -305,26 +306,32 @@ def main():
             ord_hits, ord_n = ord_hits + o, ord_n + len(true_order)
             pooled_used += pooled
             per_participant.append({"participant": pid, "trial1_hits": h, "order_hits": o})
-            if i <= 3:  # the bytes of three participants' trial 1
-                served += [(it["url"], m) for it, m in zip(trial1["items"], true_positions)]
+            if i <= 3:  # the bytes of three participants' pages
+                served += [(t["id"], it["position"], it["url"]) for t in seen for it in t["items"]]
         k = len(study.methods)
 
         # 3. the bytes: sizes, ETags, timings of what was served
+        con = sqlite3.connect(db)
+        cell = {(t, p): (ident, m) for t, p, ident, m in con.execute(
+            "select trial_id, position, identity, method from trial_items")}
+        con.close()
         c = Http(port)
-        by_method = {}
-        etags = {}
-        for url, method in served:
+        by_method, etags, served_sizes = {}, {}, []
+        for trial_id, position, url in served:
+            ident, method = cell[(trial_id, position)]
             status, headers, data, elapsed = c.request("GET", url, raw=True)
             by_method.setdefault(method, []).append((len(data), elapsed))
             etags.setdefault(method, set()).add(headers.get("etag"))
-        timings = {m: sorted(e for _, e in v) for m, v in by_method.items()}
-        for _ in range(20):  # repeat the timing to get a median per method
-            for url, method in served:
-                timings[method].append(c.request("GET", url, raw=True)[3])
+            served_sizes.append((ident, method, len(data)))
+        timings = {m: [] for m in by_method}
+        for _ in range(5):  # repeat the timing to get a median per method
+            for trial_id, position, url in served:
+                timings[cell[(trial_id, position)][1]].append(c.request("GET", url, raw=True)[3])
         c.close()
         sizes = [(img.identity, img.method, Path(img.path).stat().st_size)
                  for img in images.values() if img.method != "original"]
         size_hits, size_n = size_classifier(sizes)
+        served_hits, served_n = size_classifier(served_sizes)
         out = {
             "server": str(args.server_root), "participants": args.participants,
             "methods": k, "chance": 1 / k,
@@ -340,7 +347,10 @@ def main():
                                           for m in study.methods},
             "file_size_classifier": {"hits": size_hits, "n": size_n,
                                      "rate": size_hits / size_n},
-            "served_size_by_method": {m: sorted({s for s, _ in v}) for m, v in by_method.items()},
+            "served_size_classifier": {"hits": served_hits, "n": served_n,
+                                       "rate": served_hits / served_n},
+            "served_size_by_method": {m: [min(s for s, _ in v), max(s for s, _ in v)]
+                                      for m, v in by_method.items()},
             "etags_distinct_per_method": {m: len(v) for m, v in etags.items()},
             "median_response_ms_by_method": {m: 1000 * statistics.median(v)
                                              for m, v in timings.items()},

@@ -159,3 +159,48 @@ def image_of_url(key: bytes, url: str, image_ids) -> str:
         if hmac.compare_digest(image_tag(key, slug, participant, image_id), tag):
             return image_id
     raise KeyError(f"no image of {url!r} among the {len(list(image_ids))} candidates")
+
+
+#: bytes a padding chunk adds at least: PNG (length, type, CRC), JPEG (marker, length)
+_PAD_OVERHEAD = {"image/png": 12, "image/jpeg": 4}
+_JPEG_SEGMENT_MAX = 65533  # data bytes of one COM segment
+
+
+def can_pad(mimetype: str) -> bool:
+    return mimetype in _PAD_OVERHEAD
+
+
+def padded_length(sizes_by_type: dict, mimetype: str) -> int | None:
+    """The length every image of ``mimetype`` is served at: the largest file's
+    plus one padding chunk (None: this type is served as it is)."""
+    if mimetype not in _PAD_OVERHEAD or mimetype not in sizes_by_type:
+        return None
+    return max(sizes_by_type[mimetype]) + _PAD_OVERHEAD[mimetype]
+
+
+def pad_image(data: bytes, mimetype: str, length: int) -> bytes:
+    """``data`` grown to ``length`` bytes with content viewers ignore, so that
+    file sizes say nothing about the method: a private ancillary PNG chunk
+    ``paDd`` before IEND, or JPEG comment segments after SOI (zero bytes)."""
+    import struct
+    import zlib
+
+    pad = length - len(data)
+    if mimetype == "image/png":
+        if pad < 12 or data[-12:-8] != b"\x00\x00\x00\x00" or data[-8:-4] != b"IEND":
+            raise ValueError(f"cannot pad a PNG of {len(data)} bytes to {length}")
+        body = b"paDd" + b"\x00" * (pad - 12)
+        chunk = struct.pack(">I", pad - 12) + body + struct.pack(">I", zlib.crc32(body))
+        return data[:-12] + chunk + data[-12:]
+    if mimetype == "image/jpeg":
+        if pad < 4 or data[:2] != b"\xff\xd8":
+            raise ValueError(f"cannot pad a JPEG of {len(data)} bytes to {length}")
+        segments = []
+        while pad > 0:
+            n = min(pad - 4, _JPEG_SEGMENT_MAX)
+            if 0 < pad - (n + 4) < 4:  # leave at least a whole segment for the rest
+                n -= 4
+            segments.append(b"\xff\xfe" + struct.pack(">H", n + 2) + b"\x00" * n)
+            pad -= n + 4
+        return data[:2] + b"".join(segments) + data[2:]
+    raise ValueError(f"cannot pad {mimetype}")

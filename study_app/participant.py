@@ -12,7 +12,7 @@ from flask import (Blueprint, abort, current_app, g, jsonify, make_response, red
                    render_template, request, send_file, url_for)
 
 from . import protocol
-from .blinding import image_etag
+from .blinding import image_etag, pad_image
 from .constants import GENDERS, LIKERT_LABELS
 from .protocol import ProtocolError
 
@@ -148,7 +148,18 @@ def image(participant, tag):
         abort(404, "no such image")
     img = g.study.stimuli.images[image_id]
     digest = state.image_digest(image_id, img.path)
-    return send_image(img, image_etag(state.blinding_key, tag, digest), private=True)
+    etag = image_etag(state.blinding_key, tag, digest)
+    length = state.padded_length(g.study, img.mimetype)
+    if length is None:  # a type that cannot be padded (WebP): as it is
+        return send_image(img, etag, private=True)
+    # every image of the study at one length: its size says nothing of its method
+    with open(img.path, "rb") as f:
+        data = pad_image(f.read(), img.mimetype, length)
+    response = current_app.response_class(data, mimetype=img.mimetype)
+    response.cache_control.max_age = 3600
+    response.cache_control.private = True
+    response.set_etag(etag)
+    return response.make_conditional(request, accept_ranges=True, complete_length=len(data))
 
 
 def send_image(img, etag=None, private=False):

@@ -457,6 +457,47 @@ def test_admin_sessions_end_at_logout_and_password_change(study_file, db_path, m
 
 
 # ------------------------------------------------ uniform image metadata
+def _pixels(data: bytes):
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as img:
+        img.load()
+        return img.mode, img.size, img.tobytes()
+
+
+def test_served_images_all_have_one_length_and_the_same_pixels(client, stimulus_dir):
+    """#30: file sizes separated the methods (a nearest-centroid guess from the
+    size alone was right for 43% of the test set's caricatures, chance 20%:
+    benchmarks/blinding_attack.py); every image is now served at the study's
+    largest length, padded with a chunk viewers ignore."""
+    from study_app.stimulus_set import load_stimulus_set
+
+    from .helpers import image_of
+
+    images = load_stimulus_set(stimulus_dir).images
+    sizes = {Path(img.path).stat().st_size for img in images.values()}
+    assert len(sizes) > 1  # the files differ
+    p = Participant(client)
+    p.demographics()
+    lengths, seen = set(), set()
+    st = p.state()
+    while st["phase"] in ("practice", "ranking", "likert") and len(seen) < 30:
+        t = st["trial"]
+        for url in [it["url"] for it in t["items"]] + ([t["reference"]["url"]]
+                                                        if t.get("reference") else []):
+            r = client.get(url)
+            assert r.status_code == 200
+            lengths.add(len(r.data))
+            assert int(r.headers["Content-Length"]) == len(r.data)
+            image_id = image_of(client, url)
+            assert _pixels(r.data) == _pixels(Path(images[image_id].path).read_bytes())
+            seen.add(images[image_id].method)
+            part = client.get(url, headers={"Range": "bytes=0-99"})
+            assert part.status_code == 206 and part.data == r.data[:100]
+        st = p.answer(st)
+    assert len(seen) == 6 and lengths == {max(sizes) + 12}
+
+
 def test_image_metadata_does_not_depend_on_the_method(client, stimulus_dir, tmp_path):
     """Files of one method written later must not show it: no Last-Modified,
     the same header names on every image; the ETag (#30) changes with the
@@ -505,7 +546,7 @@ def test_image_metadata_does_not_depend_on_the_method(client, stimulus_dir, tmp_
                                                                 image_id)
         r = client.get(url)
         assert r.status_code == 200 and r.headers["ETag"] != etag
-        assert r.data == Path(images[image_id].path).read_bytes()
+        assert _pixels(r.data) == _pixels(Path(images[image_id].path).read_bytes())
 
 
 # ------------------------------------------- serve stops on every signal
