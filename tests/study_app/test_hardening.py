@@ -1,6 +1,9 @@
 """Issue #20 ("Hardening"), the study app's items: each test here failed
 before its fix.  Spreadsheet formulas in the CSVs, recruiter ids at the door,
-malformed requests that gave 500s, and a property-based sweep of every route."""
+malformed requests that gave 500s, and a property-based sweep of every route;
+issue #30 adds a stateful sweep (two people, one recruiter id in several
+browsers and in other sessions, replays, probes) at the end, and
+tests/study_app/test_integrity.py the reproductions of its findings."""
 from __future__ import annotations
 
 import csv
@@ -8,6 +11,7 @@ import io
 import json
 import os
 import sqlite3
+import uuid
 from pathlib import Path
 from urllib.parse import urlencode
 
@@ -16,6 +20,7 @@ import pytest
 from werkzeug.security import generate_password_hash
 
 from study_app import load_tables
+from study_app.constants import REFUSAL_LIMIT
 from study_app.export import write_csvs
 from tests.helpers import run_cli
 
@@ -579,3 +584,159 @@ def test_serve_stops_with_its_workers_on_every_stop_signal(study_file, tmp_path,
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
+
+
+# ------------------------------------- #30: a stateful sweep of the protocol
+from hypothesis.stateful import (Bundle, RuleBasedStateMachine, invariant,  # noqa: E402
+                                 precondition, rule)
+
+
+class _Protocol(RuleBasedStateMachine):
+    """Two people; one of them opens the study in several browsers (the same
+    recruiter id and session) while someone else tries the same recruiter id
+    with other sessions; answers, replays of stored answers, probes of them
+    with new submission ids and other values, other people's and made-up
+    trial ids.  After every step: exactly the acknowledged answers are
+    stored, every token of a person sees the same state, a refused
+    enrolment got no token, and nothing was a 5xx."""
+
+    app = None  # set by the test
+    runs = 0
+
+    def __init__(self):
+        super().__init__()
+        type(self).runs += 1
+        self.pid = f"hyp{type(self).runs:05d}"
+        self.session = f"sess{type(self).runs:05d}"
+        self.client = self.app.test_client()
+        first = Participant(self.client, params={"PROLIFIC_PID": self.pid,
+                                                 "SESSION_ID": self.session})
+        self.public_id = first.public_id
+        self.tokens = [first.token]
+        self.other = Participant(self.client)  # another person
+        self.other.demographics()
+        self.stored = {}  # trial id -> body acknowledged first
+        self.refused = 0
+
+    def _post(self, token, path, body):
+        r = self.client.post(f"/s/pilot/api/{path}", json=body,
+                             headers={"X-Participant-Token": token})
+        assert r.status_code < 500, (path, body, r.status_code, r.data[:300])
+        return r
+
+    def _state(self, token):
+        r = self.client.get("/s/pilot/api/state", headers={"X-Participant-Token": token})
+        assert r.status_code == 200
+        return r.get_json()
+
+    def _limited(self, r):
+        if self.refused >= REFUSAL_LIMIT:
+            assert r.status_code == 429
+            return True
+        return False
+
+    @rule(same_session=st.booleans(), session=st.text("abcdef0123456789", min_size=1,
+                                                       max_size=12))
+    def enrol_again(self, same_session, session):
+        params = {"PROLIFIC_PID": self.pid}
+        if same_session:
+            params["SESSION_ID"] = self.session
+        elif session != self.session:
+            params["SESSION_ID"] = session
+        else:
+            return
+        r = self.client.post("/s/pilot/api/participants",
+                             json={"consent": True, "params": params})
+        body = r.get_json()
+        if same_session:
+            assert r.status_code == 201 and body["resumed"] and body["participant"] == self.public_id
+            self.tokens.append(body["token"])
+        else:
+            assert r.status_code == 409 and "token" not in body, body
+            assert "Set-Cookie" not in r.headers
+
+    @rule(which=st.integers(0, 10), data=st.data())
+    def answer(self, which, data):
+        token = self.tokens[which % len(self.tokens)]
+        st_ = self._state(token)
+        if st_["phase"] == "demographics":
+            r = self._post(token, "demographics", {"age": None, "gender": None})
+            if not self._limited(r):
+                assert r.status_code == 201
+            return
+        if st_["phase"] not in ("practice", "ranking", "likert"):
+            return
+        t = st_["trial"]
+        body = {"trial_id": t["id"], "submission_id": uuid.uuid4().hex, "rt_ms": 1000}
+        if t["kind"] == "likert":
+            body["scores"] = {s["id"]: data.draw(st.integers(1, 5)) for s in t["statements"]}
+        else:
+            body["ranks"] = data.draw(st.permutations(range(1, len(t["items"]) + 1)))
+        r = self._post(token, "answers", body)
+        if not self._limited(r):
+            assert r.status_code == 201, r.get_json()
+            self.stored[t["id"]] = body
+
+    @precondition(lambda self: self.stored)
+    @rule(which=st.integers(0, 10), data=st.data())
+    def replay(self, which, data):
+        trial_id = data.draw(st.sampled_from(sorted(self.stored)))
+        r = self._post(self.tokens[which % len(self.tokens)], "answers", self.stored[trial_id])
+        if not self._limited(r):
+            assert r.status_code == 200 and r.get_json()["status"] == "duplicate"
+            assert r.get_json()["trial_id"] == trial_id
+
+    @precondition(lambda self: self.stored)
+    @rule(which=st.integers(0, 10), data=st.data())
+    def probe(self, which, data):
+        """A stored answer's values (or others) under a new submission id: one 409."""
+        trial_id = data.draw(st.sampled_from(sorted(self.stored)))
+        body = dict(self.stored[trial_id], submission_id=uuid.uuid4().hex)
+        if "ranks" in body and data.draw(st.booleans()):
+            body["ranks"] = data.draw(st.permutations(body["ranks"]))
+        r = self._post(self.tokens[which % len(self.tokens)], "answers", body)
+        if not self._limited(r):
+            assert r.status_code == 409 and "already answered" in r.get_json()["error"]
+            self.refused += 1
+
+    @rule(which=st.integers(0, 10), foreign=st.booleans(), offset=st.integers(1, 2**31 - 1))
+    def other_trial(self, which, foreign, offset):
+        trial_id = self.other.state()["trial"]["id"] if foreign else offset
+        if trial_id in self._my_trials():
+            return
+        body = {"trial_id": trial_id, "submission_id": uuid.uuid4().hex, "rt_ms": 5,
+                "ranks": [1, 2, 3, 4, 5]}
+        r = self._post(self.tokens[which % len(self.tokens)], "answers", body)
+        if not self._limited(r):
+            assert r.status_code == 404 and "unknown trial" in r.get_json()["error"]
+            self.refused += 1
+
+    def _my_trials(self):
+        with self.app.extensions["caristudy"].db.engine.connect() as conn:
+            return {r[0] for r in conn.exec_driver_sql(
+                "select t.id from trials t join participants p on p.id = t.participant_id "
+                "where p.public_id = ?", (self.public_id,))}
+
+    @invariant()
+    def stored_is_acknowledged_and_tokens_agree(self):
+        with self.app.extensions["caristudy"].db.engine.connect() as conn:
+            rows = conn.exec_driver_sql(
+                "select a.trial_id, a.submission_id from answers a join participants p "
+                "on p.id = a.participant_id where p.public_id = ?", (self.public_id,)).all()
+            people = conn.exec_driver_sql(
+                "select count(*) from participants where prolific_pid = ?", (self.pid,)).scalar()
+        assert dict(rows) == {t: b["submission_id"] for t, b in self.stored.items()}
+        assert people == 1
+        states = [self._state(t) for t in self.tokens]
+        assert all(s == states[0] for s in states)
+
+
+def test_stateful_sweep_of_resumes_replays_and_probes(study_file, db_path, make_app):
+    from hypothesis.stateful import run_state_machine_as_test
+
+    # many people from one address: no enrolment limit
+    _Protocol.app = make_app({"DATABASE_URL": str(db_path), "STUDIES": [study_file],
+                              "SESSION_COOKIE_SECURE": False, "ENROL_LIMIT": 0})
+    run_state_machine_as_test(_Protocol, settings=settings(
+        max_examples=30, stateful_step_count=25, deadline=None,
+        suppress_health_check=[HealthCheck.too_slow]))
