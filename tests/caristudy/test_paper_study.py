@@ -13,7 +13,7 @@ from stimuli.config import load_config
 from study_app import create_app
 from study_app.study import load_study
 from tests.analysis.conftest import run_cli
-from tests.study_app.helpers import Participant
+from tests.study_app.helpers import Participant, image_of
 from tests.study_app.stimuli_factory import build_set, manifest_methods
 
 PAPER = Path(__file__).resolve().parents[2] / "examples" / "paper.toml"
@@ -64,7 +64,7 @@ def test_a_participant_sees_12_ranking_and_5_likert_pages_only(app, stimuli):
     images = manifest_methods(stimuli)
 
     def image(url):
-        return images[url.rsplit("/", 1)[1]]
+        return images[image_of(app, url)]  # the URL names are per participant (#30)
 
     p = Participant(app.test_client(), slug="paper")
     st = p.state()
@@ -102,7 +102,7 @@ def test_paper_study_answers_go_through_the_papers_analysis(app, stimuli, tmp_pa
     rng = random.Random(5)
 
     def ranker(trial):  # a taste for edfm, noise otherwise
-        methods = [images[item["url"].rsplit("/", 1)[1]][1] for item in trial["items"]]
+        methods = [images[image_of(app, item["url"])][1] for item in trial["items"]]
         score = [rng.random() + (0.6 if m == "edfm" else 0) for m in methods]
         order = sorted(range(len(methods)), key=lambda i: -score[i])
         ranks = [0] * len(methods)

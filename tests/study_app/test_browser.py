@@ -17,6 +17,7 @@ from study_app import create_app, load_tables
 from study_app.app import close_app
 
 from .conftest import write_study
+from .helpers import image_of
 from .stimuli_factory import manifest_methods
 
 PASSWORD = "correct horse battery"
@@ -37,7 +38,8 @@ def _serve(tmp_path_factory, stimulus_dir):
     httpd = make_server("127.0.0.1", 0, app, threaded=True)
     thread = threading.Thread(target=httpd.serve_forever, daemon=True)
     thread.start()
-    yield {"url": f"http://127.0.0.1:{httpd.server_port}", "db": db, "stimuli": stimulus_dir}
+    yield {"url": f"http://127.0.0.1:{httpd.server_port}", "db": db, "stimuli": stimulus_dir,
+           "app": app}
     httpd.shutdown()
     thread.join(5)
     close_app(app)
@@ -92,6 +94,11 @@ class Journey:
         self.rankings, self.likert = {}, {}  # identity -> {method: rank}; method -> {statement: score}
         self.seen = set()
 
+    def image(self, src):
+        """The image id behind a URL the page shows (its names are per participant:
+        the experimenter's key tells them, as the test server's app holds it)."""
+        return image_of(self.server["app"], src)
+
     def start(self, params=""):
         self.page.goto(f"{self.server['url']}/s/pilot/{params}")
 
@@ -104,12 +111,12 @@ class Journey:
 
     def layout(self):
         """position -> method of the current ranking trial, and its identity."""
-        ref = self.page.locator("#reference-img").get_attribute("src").rsplit("/", 1)[1]
+        ref = self.image(self.page.locator("#reference-img").get_attribute("src"))
         cards = self.page.locator("#ranking .card")
         out = {}
         for i in range(cards.count()):
             c = cards.nth(i)
-            img = c.locator("img").get_attribute("src").rsplit("/", 1)[1]
+            img = self.image(c.locator("img").get_attribute("src"))
             out[int(c.get_attribute("data-position"))] = (c.get_attribute("data-letter"),
                                                           self.lookup[img][1])
         return self.lookup[ref][0], out
@@ -131,7 +138,7 @@ class Journey:
 
     def likert_method(self):
         srcs = self.page.locator("#likert-grid img").evaluate_all("els => els.map(e => e.getAttribute('src'))")
-        cells = {self.lookup[s.rsplit("/", 1)[1]] for s in srcs}
+        cells = {self.lookup[self.image(s)] for s in srcs}
         methods = {m for _, m in cells}
         assert len(methods) == 1 and len(srcs) == 12 - self.left_out(methods)
         return methods.pop()

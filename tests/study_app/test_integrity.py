@@ -433,3 +433,26 @@ def test_serve_hashes_the_environment_password_once_for_every_worker(db_url, stu
         assert codes == [200] * 20
     finally:
         server.stop()
+
+
+@pytest.mark.parametrize("fmt", ["PNG", "JPEG"])
+def test_padding_keeps_the_pixels_and_reaches_the_length(tmp_path, fmt):
+    import io
+
+    from PIL import Image
+
+    from study_app.blinding import pad_image
+
+    img = Image.new("RGB", (40, 30), (10, 200, 30))
+    buf = io.BytesIO()
+    img.save(buf, fmt)
+    data = buf.getvalue()
+    mimetype = f"image/{fmt.lower()}"
+    # JPEG: more than one comment segment's worth (65,533 bytes) too
+    for extra in (12, 13, 100, 5000, 70000, 131071):
+        padded = pad_image(data, mimetype, len(data) + extra)
+        assert len(padded) == len(data) + extra
+        with Image.open(io.BytesIO(padded)) as back, Image.open(io.BytesIO(data)) as orig:
+            assert back.format == fmt and back.tobytes() == orig.tobytes()
+    with pytest.raises(ValueError, match="cannot pad"):
+        pad_image(data, mimetype, len(data) + 2)
