@@ -357,6 +357,28 @@ def set_status(slug, public_id):
     return redirect(url_for("admin.participant_detail", slug=slug, public_id=public_id))
 
 
+@bp.post("/<slug>/participants/<public_id>/release")
+@login_required
+def release(slug, public_id):
+    """Free a recruiter id that someone else enrolled with first (the admin
+    page shows the real person's refused session beside it): the participation
+    is excluded and keeps its rows, and the id may enrol afresh."""
+    _study_or_404(slug)
+    with write_transaction(_state().db) as conn:
+        p = conn.execute(select(participants).where(participants.c.study == slug,
+                                                    participants.c.public_id == public_id)).first()
+        if p is None:
+            abort(404, f"no participant {public_id!r}")
+        if not p.external_id:
+            abort(409, f"{public_id} has no recruiter id to release")
+        conn.execute(update(participants).where(participants.c.id == p.id).values(
+            external_id=None, status=EXCLUDED,
+            excluded_reason=f"recruiter id {p.external_id} released by the experimenter "
+                            "(enrolled with a session the recruiter does not list)"))
+    flash(f"{p.external_id} is released: {public_id} is excluded, and the id may enrol again.")
+    return redirect(url_for("admin.participant_detail", slug=slug, public_id=public_id))
+
+
 @bp.get("/<slug>/stimuli")
 @login_required
 def stimuli(slug):

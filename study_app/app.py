@@ -32,7 +32,7 @@ from .constants import (ADMIN_PASSWORD_ENV, ADMIN_PASSWORD_HASH_ENV, DATABASE_UR
                         ENROL_LIMIT, ENROL_LIMIT_ENV, ENROL_WINDOW_S, MAX_BODY_BYTES,
                         MIGRATE_ENV, SECURE_COOKIES_ENV, SQLITE_SYNCHRONOUS_ENV, STIMULI_ENV,
                         STUDY_ENV, TRUSTED_PROXIES_ENV)
-from .blinding import INSTANCE_ENV, ImageNames, default_instance_path, load_key, padded_length
+from .blinding import INSTANCE_ENV, ImageNames, default_instance_path, load_key, pad_lengths
 from .constants import SESSION_PARAM_PATTERN
 from .db import Database, check_schema, upgrade, write_transaction
 from .layout import LayoutCache
@@ -62,6 +62,7 @@ class AppState:
     #: the blinding key of the instance folder (study_app.blinding)
     blinding_key: bytes | None = None
     image_names: ImageNames | None = None
+    #: per study slug, {mimetype: the length its images are served at}
     pad_lengths: dict = field(default_factory=dict)
 
     @property
@@ -84,18 +85,6 @@ class AppState:
             with open(path, "rb") as f:
                 digest = self.etags[image_id] = hashlib.file_digest(f, "sha256").hexdigest()[:32]
         return digest
-
-    def padded_length(self, study, mimetype: str) -> int | None:
-        """The length every image of ``study`` of ``mimetype`` is served at
-        (:func:`study_app.blinding.padded_length`), from the file sizes (read once)."""
-        lengths = self.pad_lengths.get(study.slug)
-        if lengths is None:
-            sizes: dict = {}
-            for img in study.stimuli.images.values():
-                sizes.setdefault(img.mimetype, []).append(os.path.getsize(img.path))
-            lengths = self.pad_lengths[study.slug] = {
-                t: padded_length(sizes, t) for t in sizes}
-        return lengths.get(mimetype)
 
     def close(self) -> None:
         self.layouts.clear()
@@ -325,6 +314,7 @@ def create_app(config: dict | None = None) -> Flask:
         raise
     try:
         key = load_key(config.get("INSTANCE_PATH") or default_instance_path())
+        lengths = {slug: pad_lengths(s.stimuli.images.values()) for slug, s in studies.items()}
     except BaseException:
         db.close()
         raise
@@ -340,7 +330,8 @@ def create_app(config: dict | None = None) -> Flask:
     app.extensions["caristudy"] = AppState(
         db=db, studies=studies, admin_hash_override=override or None,
         enrol_limit=enrol_limit, enrol_window_s=enrol_window_s,
-        blinding_key=key, image_names=ImageNames(key))
+        blinding_key=key, image_names=ImageNames(key),
+        pad_lengths=lengths)
 
     from . import admin, participant
 

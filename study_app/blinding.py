@@ -164,37 +164,47 @@ def image_of_url(key: bytes, url: str, image_ids) -> str:
 #: bytes a padding chunk adds at least: PNG (length, type, CRC), JPEG (marker, length)
 _PAD_OVERHEAD = {"image/png": 12, "image/jpeg": 4}
 _JPEG_SEGMENT_MAX = 65533  # data bytes of one COM segment
+_PNG_END = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 
 
-def can_pad(mimetype: str) -> bool:
-    return mimetype in _PAD_OVERHEAD
+def pad_lengths(images) -> dict:
+    """``{mimetype: length}``: every PNG (JPEG) of ``images`` (stimulus-set
+    images) is served at the largest one's length plus one padding chunk, so
+    that sizes say nothing of the method; other types are served as they are.
+    Raises BadInput naming a PNG that does not end with IEND or a JPEG that
+    does not start with SOI (no chunk could go in)."""
+    sizes: dict = {}
+    for img in images:
+        if img.mimetype not in _PAD_OVERHEAD:
+            continue
+        with open(img.path, "rb") as f:
+            head = f.read(2)
+            f.seek(-min(12, os.path.getsize(img.path)), os.SEEK_END)
+            tail = f.read(12)
+        if (img.mimetype == "image/png" and tail != _PNG_END) or (
+                img.mimetype == "image/jpeg" and head != b"\xff\xd8"):
+            raise BadInput(f"{img.path}: not a complete {img.mimetype} file (cannot be padded)")
+        sizes.setdefault(img.mimetype, []).append(os.path.getsize(img.path))
+    return {t: max(v) + _PAD_OVERHEAD[t] for t, v in sizes.items()}
 
 
-def padded_length(sizes_by_type: dict, mimetype: str) -> int | None:
-    """The length every image of ``mimetype`` is served at: the largest file's
-    plus one padding chunk (None: this type is served as it is)."""
-    if mimetype not in _PAD_OVERHEAD or mimetype not in sizes_by_type:
-        return None
-    return max(sizes_by_type[mimetype]) + _PAD_OVERHEAD[mimetype]
-
-
-def pad_image(data: bytes, mimetype: str, length: int) -> bytes:
-    """``data`` grown to ``length`` bytes with content viewers ignore, so that
-    file sizes say nothing about the method: a private ancillary PNG chunk
-    ``paDd`` before IEND, or JPEG comment segments after SOI (zero bytes)."""
+def padding(mimetype: str, size: int, length: int) -> tuple:
+    """``(offset, chunk)``: inserting ``chunk`` at byte ``offset`` of a file of
+    ``size`` bytes makes it ``length`` bytes, content viewers ignore: a private
+    ancillary PNG chunk ``paDd`` before IEND, or JPEG comment segments after
+    SOI (zero bytes)."""
     import struct
     import zlib
 
-    pad = length - len(data)
+    pad = length - size
     if mimetype == "image/png":
-        if pad < 12 or data[-12:-8] != b"\x00\x00\x00\x00" or data[-8:-4] != b"IEND":
-            raise ValueError(f"cannot pad a PNG of {len(data)} bytes to {length}")
+        if pad < 12:
+            raise ValueError(f"cannot pad a PNG of {size} bytes to {length}")
         body = b"paDd" + b"\x00" * (pad - 12)
-        chunk = struct.pack(">I", pad - 12) + body + struct.pack(">I", zlib.crc32(body))
-        return data[:-12] + chunk + data[-12:]
+        return size - 12, struct.pack(">I", pad - 12) + body + struct.pack(">I", zlib.crc32(body))
     if mimetype == "image/jpeg":
-        if pad < 4 or data[:2] != b"\xff\xd8":
-            raise ValueError(f"cannot pad a JPEG of {len(data)} bytes to {length}")
+        if pad < 4:
+            raise ValueError(f"cannot pad a JPEG of {size} bytes to {length}")
         segments = []
         while pad > 0:
             n = min(pad - 4, _JPEG_SEGMENT_MAX)
@@ -202,5 +212,30 @@ def pad_image(data: bytes, mimetype: str, length: int) -> bytes:
                 n -= 4
             segments.append(b"\xff\xfe" + struct.pack(">H", n + 2) + b"\x00" * n)
             pad -= n + 4
-        return data[:2] + b"".join(segments) + data[2:]
+        return 2, b"".join(segments)
     raise ValueError(f"cannot pad {mimetype}")
+
+
+def pad_image(data: bytes, mimetype: str, length: int) -> bytes:
+    """``data`` grown to ``length`` bytes (see :func:`padding`)."""
+    if (mimetype == "image/png" and data[-12:] != _PNG_END) or (
+            mimetype == "image/jpeg" and data[:2] != b"\xff\xd8"):
+        raise ValueError(f"cannot pad: not a complete {mimetype} file")
+    offset, chunk = padding(mimetype, len(data), length)
+    return data[:offset] + chunk + data[offset:]
+
+
+def padded_file(path, offset: int, chunk: bytes, block: int = 1 << 16):
+    """The bytes of the file at ``path`` with ``chunk`` inserted at ``offset``,
+    streamed (the file is opened only once the body is read)."""
+    with open(path, "rb") as f:
+        left = offset
+        while left > 0:
+            data = f.read(min(block, left))
+            if not data:
+                break
+            left -= len(data)
+            yield data
+        yield chunk
+        while data := f.read(block):
+            yield data

@@ -8,11 +8,13 @@ a cookie (browsers) or the ``X-Participant-Token`` header (scripts).
 """
 from __future__ import annotations
 
+import os
+
 from flask import (Blueprint, abort, current_app, g, jsonify, make_response, redirect,
                    render_template, request, send_file, url_for)
 
 from . import protocol
-from .blinding import image_etag, pad_image
+from .blinding import image_etag, padded_file, padding
 from .constants import GENDERS, LIKERT_LABELS
 from .protocol import ProtocolError
 
@@ -149,17 +151,19 @@ def image(participant, tag):
     img = g.study.stimuli.images[image_id]
     digest = state.image_digest(image_id, img.path)
     etag = image_etag(state.blinding_key, tag, digest)
-    length = state.padded_length(g.study, img.mimetype)
+    length = state.pad_lengths[g.study.slug].get(img.mimetype)
     if length is None:  # a type that cannot be padded (WebP): as it is
         return send_image(img, etag, private=True)
-    # every image of the study at one length: its size says nothing of its method
-    with open(img.path, "rb") as f:
-        data = pad_image(f.read(), img.mimetype, length)
-    response = current_app.response_class(data, mimetype=img.mimetype)
+    # every image of the study at one length: its size says nothing of its
+    # method; streamed from the file like send_file does
+    offset, chunk = padding(img.mimetype, os.path.getsize(img.path), length)
+    response = current_app.response_class(padded_file(img.path, offset, chunk),
+                                          mimetype=img.mimetype, direct_passthrough=True)
+    response.content_length = length
     response.cache_control.max_age = 3600
     response.cache_control.private = True
     response.set_etag(etag)
-    return response.make_conditional(request, accept_ranges=True, complete_length=len(data))
+    return response.make_conditional(request, accept_ranges=True, complete_length=length)
 
 
 def send_image(img, etag=None, private=False):

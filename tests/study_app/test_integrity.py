@@ -122,13 +122,13 @@ def test_a_second_session_is_refused_and_shown(db_url, study_file, tmp_path, mak
         "second-session" if mode == "refuse" else "other-session")
 
 
-def test_an_id_taken_first_by_someone_else_is_shown_with_both_sessions(app):
-    """Enrolling first with someone's id still makes the real person's
+def test_an_id_taken_first_by_someone_else_is_shown_and_can_be_released(app):
+    """Enrolling first with someone's id still makes the real person's first
     enrolment a refused one (the server cannot tell who is real without a
-    signed link), but it no longer gives the squatter the real person's
-    session: the admin page shows both session values, and the export's
-    prolific_session_id is the squatter's, which the recruiter's list of
-    submissions does not have."""
+    link the recruiter signs), but the admin page shows both session values,
+    the export's prolific_session_id is the squatter's, which the recruiter's
+    list of submissions does not have, and the experimenter can release the
+    id so that the real person gets in."""
     squatter = Participant(app.test_client(), params={"PROLIFIC_PID": VICTIM["PROLIFIC_PID"],
                                                        "SESSION_ID": "0" * 24})
     r = enrol(app.test_client(), VICTIM)
@@ -139,6 +139,22 @@ def test_an_id_taken_first_by_someone_else_is_shown_with_both_sessions(app):
     assert VICTIM["SESSION_ID"] in detail and "0" * 24 in detail
     exported = admin.get("/admin/export/participants.csv?all=1").get_data(as_text=True)
     assert "0" * 24 in exported
+    # the experimenter, who finds the real session in the recruiter's list,
+    # releases the id: the squatter's participation is excluded, the real
+    # person enrols (before #30 the id stayed taken for good)
+    r = admin.post(f"/admin/pilot/participants/{squatter.public_id}/release",
+                   data={"csrf": csrf_of(admin.get(f"/admin/pilot/participants/"
+                                                   f"{squatter.public_id}"))})
+    assert r.status_code == 302
+    r = enrol(app.test_client(), VICTIM)
+    assert r.status_code == 201 and r.get_json()["resumed"] is False
+    assert r.get_json()["participant"] != squatter.public_id
+    assert squatter.state()["status"] == "excluded"
+    assert squatter.post("answers", {"trial_id": 1, "submission_id": uuid.uuid4().hex,
+                                     "rt_ms": 1, "ranks": [1]}).status_code in (404, 409)
+    reason = scalar(app, "select excluded_reason from participants where public_id = :p",
+                    p=squatter.public_id)
+    assert "released by the experimenter" in reason
 
 
 def test_a_study_file_names_the_session_parameter_of_another_recruiter(
@@ -456,3 +472,14 @@ def test_padding_keeps_the_pixels_and_reaches_the_length(tmp_path, fmt):
             assert back.format == fmt and back.tobytes() == orig.tobytes()
     with pytest.raises(ValueError, match="cannot pad"):
         pad_image(data, mimetype, len(data) + 2)
+
+
+def test_an_image_that_cannot_be_padded_is_named_at_start(tmp_path, make_app):
+    from .stimuli_factory import build_set
+
+    folder = build_set(tmp_path / "set", n_identities=13)
+    victim = sorted((folder / "images").iterdir())[3]
+    victim.write_bytes(victim.read_bytes()[:-12])  # no IEND chunk
+    study = write_study(tmp_path, folder)
+    with pytest.raises(Exception, match=f"{victim.name}: not a complete image/png file"):
+        make_app(_config(str(tmp_path / "s.db"), study, tmp_path))

@@ -49,7 +49,10 @@ def test_idempotency_and_refusals(pg_app, postgres_url):
     assert p.post("answers", body).get_json()["status"] == "duplicate"
     r = p.post("answers", dict(body, submission_id=uuid.uuid4().hex, ranks=[1, 2, 3, 4, 5]))
     assert r.status_code == 409
-    assert p.post("answers", dict(body, ranks=[1, 1, 2, 3, 4])).status_code in (409, 422)
+    # #30: the stored answer's submission id is a retry whatever the body says
+    # (the values are never compared with the stored ones)
+    retry = p.post("answers", dict(body, ranks=[1, 1, 2, 3, 4]))
+    assert retry.status_code == 200 and retry.get_json()["status"] == "duplicate"
     engine = make_engine(postgres_url)
     with engine.connect() as conn:
         assert conn.execute(text("select count(*) from answers")).scalar() == 1
