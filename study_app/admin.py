@@ -31,7 +31,7 @@ from itsdangerous import BadSignature, URLSafeTimedSerializer
 
 from .constants import (COMPLETED, DEVICE_COOKIE_DAYS, DROPPED_AFTER_S, EXCLUDED, IN_PROGRESS,
                         LIKERT, LOGIN_BACKOFF_BASE_S, LOGIN_BACKOFF_MAX_S, LOGIN_GLOBAL_FAILURES,
-                        LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, METHODS, RANKING, REFERENCE, STATUSES)
+                        LOGIN_MAX_FAILURES, LOGIN_WINDOW_S, RANKING, REFERENCE, STATUSES)
 from .db import read_transaction, write_transaction
 from .export import TABLES, load_tables, to_csv
 from .models import (answers, enrol_refusals, likert_values, login_failures, participant_tokens,
@@ -383,7 +383,7 @@ def release(slug, public_id):
 @login_required
 def stimuli(slug):
     study = _study_or_404(slug)
-    methods = (REFERENCE,) + tuple(m for m in METHODS if m in study.methods)
+    methods = (REFERENCE,) + tuple(study.methods)
     grid = [(ident, [study.stimuli.by_cell.get((ident, m)) for m in methods])
             for ident in study.stimuli.identities]
     return render_template("admin/stimuli.html", study=study, methods=methods, grid=grid,

@@ -96,8 +96,14 @@ class Journey:
 
     def image(self, src):
         """The image id behind a URL the page shows (its names are per participant:
-        the experimenter's key tells them, as the test server's app holds it)."""
-        return image_of(self.server["app"], src)
+        the experimenter's key tells them: the test server's app holds it, a
+        server in another process keeps it in its instance folder)."""
+        if "app" in self.server:
+            return image_of(self.server["app"], src)
+        from study_app.blinding import image_of_url, load_key
+
+        key = load_key(self.server.get("instance"), create=False)
+        return image_of_url(key, src, self.lookup)
 
     def start(self, params=""):
         self.page.goto(f"{self.server['url']}/s/pilot/{params}")
