@@ -123,6 +123,9 @@ class Study:
     practice_identity: str | None = None
     seed: int = 0
     repeat_visits: str = "resume"
+    #: the link parameter carrying the recruiter's per-session value ("" : SESSION_ID
+    #: with PROLIFIC_PID, assignmentId with workerId); a resume must match it
+    session_param: str = ""
     completion_code: str = ""
     redirect_url: str = ""
     attention: Attention = field(default_factory=Attention)
@@ -204,7 +207,7 @@ _TOP_KEYS = {"slug", "title", "description", "stimuli", "methods", "trials", "id
              "demographics", "practice", "practice_identity", "seed", "repeat_visits",
              "completion_code", "redirect_url", "consent", "debrief", "statements", "attention",
              "exclusion", "flagged", "positions", "likert_order", "reference", "scale",
-             "texts",
+             "texts", "session_param",
              # owned by `caristudy stimuli build` (stimuli/config.py checks them)
              "build", "method"}
 
@@ -350,6 +353,7 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
         demographics=typed_value(data, "demographics", bool, where, True),
         practice=typed_value(data, "practice", bool, where, True),
         practice_identity=practice_identity, seed=seed, repeat_visits=repeat_visits,
+        session_param=typed_value(data, "session_param", str, where, ""),
         completion_code=typed_value(data, "completion_code", str, where, ""),
         redirect_url=redirect, attention=attention, exclusion=exclusion,
         flagged=flagged, positions=positions, likert_order=likert_order,

@@ -11,6 +11,7 @@ import pytest
 from study_app import create_app, load_tables
 from study_app.app import close_app
 
+from .helpers import image_of
 from .stimuli_factory import build_set, manifest_methods
 from .test_browser import press_until
 
@@ -62,7 +63,7 @@ def own_server(tmp_path_factory):
     thread = threading.Thread(target=httpd.serve_forever, daemon=True)
     thread.start()
     yield {"url": f"http://127.0.0.1:{httpd.server_port}", "db": db,
-           "lookup": manifest_methods(stimuli)}
+           "lookup": manifest_methods(stimuli), "app": app}
     httpd.shutdown()
     thread.join(5)
     close_app(app)
@@ -121,7 +122,8 @@ def test_eight_caricatures_keyboard_only_on_a_seven_point_scale(page, own_server
                 c = cards.nth(i)
                 pos = int(c.get_attribute("data-position"))
                 letters[pos] = c.get_attribute("data-letter")
-                layout[pos] = lookup[c.locator("img").get_attribute("src").rsplit("/", 1)[1]]
+                layout[pos] = lookup[image_of(own_server["app"],
+                                              c.locator("img").get_attribute("src"))]
             assert sorted(letters.values()) == list("ABCDEFGH")
             identity = {ident for ident, _ in layout.values()}.pop()
             shift = int(identity[2:])
@@ -138,7 +140,7 @@ def test_eight_caricatures_keyboard_only_on_a_seven_point_scale(page, own_server
         else:
             srcs = page.locator("#likert-grid img").evaluate_all(
                 "els => els.map(e => e.getAttribute('src'))")
-            method = {lookup[s.rsplit("/", 1)[1]][1] for s in srcs}.pop()
+            method = {lookup[image_of(own_server["app"], s)][1] for s in srcs}.pop()
             assert "here are 3 caricatures made the same way" in page.inner_text("#likert-task")
             fieldsets = page.locator("#likert-items fieldset")
             assert fieldsets.count() == 2

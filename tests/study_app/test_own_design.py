@@ -22,7 +22,7 @@ from study_app.export import export
 from study_app.study import load_study
 
 from ..helpers import CLI
-from .helpers import Participant
+from .helpers import Participant, image_of
 from .stimuli_factory import build_set, manifest_methods
 
 #: the paper's five and three of the lab's own: 8 methods, the most a page takes
@@ -83,8 +83,9 @@ def own_app(tmp_path, own_set, make_app):
     return app, path, tmp_path / "own.db"
 
 
-def image_id(url):
-    return url.rsplit("/", 1)[1]
+def image_id(url, app):
+    """The image id behind a participant's URL (names are per participant, #30)."""
+    return image_of(app, url)
 
 
 # ------------------------------------------------------------ study file
@@ -207,7 +208,8 @@ def test_eight_methods_seven_points_custom_statements_through_the_api(own_app, o
         t = st["trial"]
         assert t["reference"] is None  # reference = false
         assert len(t["items"]) == 8
-        assert sorted(lookup[image_id(i["url"])][1] for i in t["items"]) == sorted(OWN_METHODS)
+        assert sorted(lookup[image_id(i["url"], app)][1] for i in t["items"]) == \
+            sorted(OWN_METHODS)
         bad = p.post("answers", p.answer_body(st, ranks=[1, 2, 3, 4, 5, 6, 7, 9]))
         assert bad.status_code == 422 and "1..8" in bad.get_json()["error"]
         st = p.answer(st, ranks=[8, 7, 6, 5, 4, 3, 2, 1])
