@@ -339,6 +339,10 @@ def _paper_power(alpha, target, out, as_json):
 @click.option("--stimuli", type=click.Path(file_okay=False, path_type=Path),
               help="--url with a preference: the stimulus folder whose manifest.csv tells "
                    "which method each image shows (the server never does).")
+@click.option("--instance", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="--url with a preference: the server's instance folder (its blinding key "
+                   "names the images; default: $CARISTUDY_INSTANCE or the app's instance folder, "
+                   "as for caristudy serve).")
 @click.option("--methods", "methods_text", default=None, metavar="ID[=LABEL],...",
               help="--out: the study's methods in order (2-8 ids, a label after '='; default "
                    "the paper's five).")
@@ -350,8 +354,8 @@ def _paper_power(alpha, target, out, as_json):
 @click.option("--identities", type=int, default=None,
               help="--out: identities, one ranking trial each (default 12, the paper's).")
 def simulate(url, out, participants, concurrency, arrival_rate, think, seed, prefer, strength,
-             model_file, participant_sd, stimuli, methods_text, statements_text, points,
-             identities):
+             model_file, participant_sd, stimuli, instance, methods_text, statements_text,
+             points, identities):
     """Simulated participants answering from a preference model.
 
     With --out, writes rankings.csv, likert.csv, participants.csv and
@@ -394,12 +398,15 @@ def simulate(url, out, participants, concurrency, arrival_rate, think, seed, pre
     model = _model(prefer, strength, model_file, participant_sd, methods, statements, points)
     if stimuli is not None and url is None:
         raise BadInput("--stimuli goes with --url (with --out the simulator knows the methods)")
+    if instance is not None and stimuli is None:
+        raise BadInput("--instance goes with --url and --stimuli (it names the images of the set)")
     if url is None and (arrival_rate is not None or think is not None):
         raise BadInput("--arrival-rate and --think go with --url")
     if url is not None:
         from caristudy.simulator import parse_think, run
         summary = run(url, participants=participants, concurrency=concurrency, seed=seed,
-                      model=model, stimuli=stimuli, progress=True, arrival_rate=arrival_rate,
+                      model=model, stimuli=stimuli, instance=instance, progress=True,
+                      arrival_rate=arrival_rate,
                       think=None if think is None else parse_think(think))
         click.echo(json.dumps(summary, indent=1, default=str))
         return
