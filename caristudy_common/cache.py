@@ -67,3 +67,33 @@ class LRUCache:
     def clear(self) -> None:
         with self._lock:
             self._items.clear()
+
+
+def disk_cached_arrays(path, build, *, compressed: bool = False) -> dict:
+    """The arrays cached in the ``.npz`` file ``path``, built by ``build()`` on a miss.
+
+    ``build()`` returns a dict of arrays.  On a miss they are written to a
+    temporary file beside ``path`` (moved into place atomically, so a reader
+    never sees a half-written file) and then *read back*: a cold cache and a
+    warm one hand every caller the same values, dtypes, memory layouts and
+    sparse-index orders (a value derived from a freshly built array could
+    otherwise differ in the last bits from one derived from the stored copy,
+    and with it every key and hash computed downstream).
+
+    Returns
+    -------
+    dict of name -> ndarray, fully loaded (the file is closed).
+    """
+    import os
+    from pathlib import Path
+
+    import numpy as np
+
+    path = Path(path)
+    if not path.exists():
+        arrays = build()
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npz")
+        (np.savez_compressed if compressed else np.savez)(tmp, **arrays)
+        tmp.replace(path)
+    with np.load(path) as d:
+        return {k: d[k] for k in d.files}

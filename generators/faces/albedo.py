@@ -38,6 +38,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
+from caristudy_common.cache import disk_cached_arrays
 from caristudy_common.paths import cache_dir
 from generators.faces import anny_data, face_model
 
@@ -102,18 +103,15 @@ def _cache_file():
 
 @lru_cache(maxsize=1)
 def albedo_maps() -> AlbedoMaps:
-    path = _cache_file()
-    if path.exists():
-        d = np.load(path)
-        raster = sp.csr_matrix((d["r_val"], d["r_ind"], d["r_ptr"]), shape=tuple(d["r_shape"]))
-        return AlbedoMaps(d["uv"], raster, d["lips"], d["eyelids"], d["sss"])
-    maps = build_albedo_maps()
-    tmp = path.with_suffix(".tmp.npz")
-    r = maps.raster
-    np.savez_compressed(tmp, uv=maps.uv, r_val=r.data, r_ind=r.indices, r_ptr=r.indptr,
-                        r_shape=np.array(r.shape), lips=maps.lips, eyelids=maps.eyelids, sss=maps.sss)
-    tmp.replace(path)
-    return maps
+    def build():
+        maps = build_albedo_maps()
+        r = maps.raster
+        return dict(uv=maps.uv, r_val=r.data, r_ind=r.indices, r_ptr=r.indptr,
+                    r_shape=np.array(r.shape), lips=maps.lips, eyelids=maps.eyelids, sss=maps.sss)
+
+    d = disk_cached_arrays(_cache_file(), build, compressed=True)
+    raster = sp.csr_matrix((d["r_val"], d["r_ind"], d["r_ptr"]), shape=tuple(d["r_shape"]))
+    return AlbedoMaps(d["uv"], raster, d["lips"], d["eyelids"], d["sss"])
 
 
 def coarse_mask_uv(base=None) -> np.ndarray:

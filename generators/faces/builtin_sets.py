@@ -8,6 +8,7 @@ from functools import lru_cache
 import numpy as np
 from tqdm import tqdm
 
+from caristudy_common.cache import disk_cached_arrays
 from caristudy_common.paths import cache_dir
 from generators.faces import albedo, face_model, sampling
 from generators.faces.faceset import FaceSet
@@ -24,18 +25,17 @@ CARICATURE_DESCRIPTION = (
 
 
 def _coarse_cached(kind: str, n: int, seed: int, make) -> np.ndarray:
-    path = cache_dir("faces") / f"{kind}_v{face_model.MODEL_VERSION}_n{n}_s{seed}.npy"
-    if path.exists():
-        return np.load(path)
-    model = face_model.load_face_model()
-    identities = make(model)
-    coarse = np.stack([sampling.procrustes_align(sampling.coarse_vertices(i, model), model.template)
-                       for i in tqdm(identities, desc=f"building {kind}", unit="face",
-                                     disable=n < 200, leave=False)])
-    tmp = path.with_suffix(".tmp.npy")
-    np.save(tmp, coarse)
-    tmp.replace(path)
-    return coarse
+    path = cache_dir("faces") / f"{kind}_v{face_model.MODEL_VERSION}_n{n}_s{seed}.npz"
+
+    def build():
+        model = face_model.load_face_model()
+        identities = make(model)
+        return {"coarse": np.stack([
+            sampling.procrustes_align(sampling.coarse_vertices(i, model), model.template)
+            for i in tqdm(identities, desc=f"building {kind}", unit="face", disable=n < 200,
+                          leave=False)])}
+
+    return disk_cached_arrays(path, build)["coarse"]
 
 
 def builtin_caricatures(n: int = CARICATURE_SET_SIZE, seed: int = CARICATURE_SEED) -> FaceSet:

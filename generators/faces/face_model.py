@@ -15,6 +15,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.sparse as sp
 
+from caristudy_common.cache import disk_cached_arrays
 from caristudy_common.paths import cache_dir
 from generators.faces import anny_data
 from generators.faces.mask import cut_facial_mask
@@ -94,15 +95,15 @@ def _cache_file():
 
 @lru_cache(maxsize=1)
 def load_face_model() -> FaceModel:
-    """The built-in face model, from the cache or built from anny's data."""
-    path = _cache_file()
-    if path.exists():
-        return _from_npz(path)
-    model = build_face_model()
-    tmp = path.with_suffix(".tmp.npz")
-    _to_npz(model, tmp)
-    tmp.replace(path)
-    return model
+    """The built-in face model, from the cache or built from anny's data.
+
+    A freshly built model is stored and read back before use: the stored
+    subdivision matrix comes back with sorted indices (the built one has
+    them unsorted), which changes the order of the sums in ``fine`` and
+    with it the last bits of every vertex; reading back makes a cold cache
+    give the same meshes as a warm one."""
+    return _from_arrays(disk_cached_arrays(_cache_file(), lambda: _to_arrays(build_face_model()),
+                                           compressed=True))
 
 
 def build_face_model() -> FaceModel:
@@ -224,10 +225,10 @@ def fixed_vertices(fine_template, faces, regions, template, coarse_faces, region
     return np.flatnonzero(fixed | near).astype(np.int64)
 
 
-def _to_npz(model: FaceModel, path):
+def _to_arrays(model: FaceModel) -> dict:
     S = model.subdivision.tocoo()
-    np.savez_compressed(
-        path, template=model.template, coarse_faces=model.coarse_faces,
+    return dict(
+        template=model.template, coarse_faces=model.coarse_faces,
         S_row=S.row, S_col=S.col, S_val=S.data, S_shape=np.array(S.shape), faces=model.faces,
         macro_names=np.array(model.macro_names), macro_targets=model.macro_targets,
         modifier_names=np.array(model.modifier_names), modifier_groups=np.array(model.modifier_groups),
@@ -235,8 +236,7 @@ def _to_npz(model: FaceModel, path):
         regions=model.regions, border=model.border)
 
 
-def _from_npz(path) -> FaceModel:
-    d = np.load(path)
+def _from_arrays(d: dict) -> FaceModel:
     S = sp.csr_matrix((d["S_val"], (d["S_row"], d["S_col"])), shape=tuple(d["S_shape"]))
     return FaceModel(
         template=d["template"], coarse_faces=d["coarse_faces"], subdivision=S, faces=d["faces"],

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from caristudy_common.cache import disk_cached_arrays
 from caristudy_common.errors import BadInput
 from caristudy_common.paths import cache_dir
 from generators.faces.face_model import REGION_NAMES, boundary_vertices
@@ -284,12 +285,11 @@ def _cached_stats(vertices: np.ndarray, faces: np.ndarray) -> PopulationStats:
     h = hashlib.sha1(np.ascontiguousarray(vertices).tobytes())
     h.update(np.ascontiguousarray(faces).tobytes())
     path = cache_dir("stats") / f"{h.hexdigest()[:20]}.npz"
-    if path.exists():
-        d = np.load(path)
-        return PopulationStats(d["mean"], d["std"], d["components"], d["eigenvalues"], int(d["n_samples"]))
-    stats = PopulationStats.compute(vertices)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, mean=stats.mean, std=stats.std, components=stats.components,
-             eigenvalues=stats.eigenvalues, n_samples=stats.n_samples)
-    tmp.replace(path)
-    return stats
+
+    def build():
+        stats = PopulationStats.compute(vertices)
+        return dict(mean=stats.mean, std=stats.std, components=stats.components,
+                    eigenvalues=stats.eigenvalues, n_samples=stats.n_samples)
+
+    d = disk_cached_arrays(path, build)
+    return PopulationStats(d["mean"], d["std"], d["components"], d["eigenvalues"], int(d["n_samples"]))
