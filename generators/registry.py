@@ -138,7 +138,7 @@ def caricaturize(method: str, vertices, *, face_set=None, faces=None, preset: st
         return edfm_module.edfm(v, face_set.faces, model=_edfm_model(face_set), **values)
     if method == "sela":
         if values["metric"] == "input":     # the paper's form: the input's own operators
-            operators = sela_module.SelaOperators(v, face_set.faces, face_set.border)
+            operators = sela_module.input_operators(v, face_set.faces, face_set.border)
         else:
             operators = _sela_operators(face_set)
         return sela_module.sela(v, face_set.faces, reference=face_set.stats.mean,

@@ -8,8 +8,18 @@ field by a Poisson solve with fixed vertices::
     x     = argmin  sum_f A_f |grad_f x - s_f grad_f x0|^2,   x_B = x0_B
     i.e.  L_UU x_U = (D (s * G x0))_U - L_UB x_B
 
-By default this is the paper's formula, with these choices where the paper
-leaves something open (docs/generators.md, "Fidelity", lists each):
+The paper gives no parameters.  The default is the **unit-free reading** of
+Sela et al.'s formula: ``normalize = true`` (``s`` divided by its
+area-weighted mean, so the unit of ``|K|`` cancels and the surface is not
+inflated as a whole) and ``metric = "input"`` (the least-squares weights,
+``L``, ``G`` and ``D``, are the input's own, so a rigid motion of the input
+moves the output rigidly), ``gamma`` 0.3.  The public C++ port
+(ycjungSubhuman/computational-caricaturization) rescales the right-hand side
+instead, its counterpart.  ``normalize = false`` is the **unit-area reading**
+(``|K|`` measured on the mesh scaled to unit total area, no rescaling: the
+previous default, :data:`UNIT_AREA`), which inflates and folds the built-in
+faces.  The choices where the paper leaves something open
+(docs/generators.md, "Fidelity", lists each):
 
 - Gaussian curvature: the angle defect of each interior vertex over its
   barycentric area, averaged onto the faces (mean of a face's interior
@@ -19,29 +29,28 @@ leaves something open (docs/generators.md, "Fidelity", lists each):
   whose fixed set is not its boundary.
 - Units: curvature is measured on the mesh scaled to unit total area
   (``K * area``, dimensionless), so the result does not depend on the input's
-  units (a mesh in millimetres and in metres get the same caricature).
+  units (a mesh in millimetres and in metres get the same caricature); with
+  ``normalize`` (the default) the unit cancels anyway.
 - ``|K|`` is clamped at ``TINY_CURVATURE`` only to keep ``0 ** negative``
   finite when ``beta`` makes an exponent negative.
 - Reference variant (``beta``): areas are compared after normalising both
   meshes to unit total area, ``a_f = A_f / sum A``.  **Sign convention:**
   ``beta > 0`` exaggerates the difference from the reference where
-  ``|K| > 1``; the public C++ port (ycjungSubhuman/computational-caricaturization)
-  negates beta.  ``gamma`` and ``beta`` combine (``gamma_f = gamma + beta *
-  log ratio``).
+  ``|K| > 1``; the public C++ port negates beta.  ``gamma`` and ``beta``
+  combine (``gamma_f = gamma + beta * log ratio``).
 - Fixed vertices: the caller's (the face set's four boundary loops and the
   nostril pits, as the paper's Sela keeps "the eyes, the nostrils, the inner
   lips and the contour"); by default every boundary vertex, or vertex 0 on a
   closed mesh.
-- Metric: with ``metric="mean"`` (the registry's default for the face set's
-  topology) the cotangent weights of the least-squares fit come from the
-  face set's mean face, so one factorization serves every face; the per-face
-  target (triangle f scaled by s_f) and the curvature are the input's.
-  ``metric="input"`` is the paper's form (the input's own operators, one
-  factorization per face).
+- Metric: ``metric="input"`` (the default, the paper's form) builds the
+  operators and the factorization from the input; :func:`input_operators`
+  keeps the last ``INPUT_CACHE_SIZE`` inputs' operators, so that a face seen
+  again (the studio's sliders, the benchmark's rounds) costs a right-hand
+  side and a solve.  ``metric="mean"`` takes the cotangent weights from the
+  face set's mean face (one factorization per topology; an approximation:
+  the per-face target and the curvature are still the input's).
 
-Four regularisations, each off by default (they were on in earlier versions
-and remove the failures the study paper reports for Sela: interpenetrating
-features, inflated nose, lips and chin):
+Three regularisations, each off by default (they were on in earlier versions):
 
 - ``smoothing`` (length / sqrt(area), e.g. 0.025 ~ 5 mm): the curvature is
   averaged over a neighbourhood by one implicit heat-diffusion step of both
@@ -49,15 +58,14 @@ features, inflated nose, lips and chin):
   and eyelid margins;
 - ``clip_percentile`` (< 100): ``|K|`` clipped at that percentile of the faces;
 - ``curvature_floor`` (> 0): ``|K| * area`` floored there (1: a sphere whose
-  radius is sqrt(area), flatter than any facial feature), so ``s_f >= 1``;
-- ``normalize``: ``s`` divided by its area-weighted mean, so the surface is
-  not inflated as a whole.
+  radius is sqrt(area), flatter than any facial feature), so ``s_f >= 1``.
 """
 from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
 
+from caristudy_common.cache import LRUCache
 from caristudy_common.errors import BadInput
 from generators import operators as op
 from generators.params import Param
@@ -69,7 +77,10 @@ MAX_SMOOTHING = 0.2    # smoothing length / sqrt(area)
 TINY_CURVATURE = 1e-12  # |K| * area clamp: keeps 0 ** (negative exponent) finite
 # the values the regularisations had when they were on by default
 SUGGESTED = {"smoothing": 0.025, "clip_percentile": 95.0, "curvature_floor": 1.0, "normalize": True}
-METRICS = ("mean", "input")
+METRICS = ("input", "mean")
+INPUT_CACHE_SIZE = 32  # inputs whose operators (and factorization) are kept: ~2 MB each
+# the named option of the previous default: Sela's formula on the unit-area mesh, unnormalised
+UNIT_AREA = {"normalize": False}
 
 PARAMS = (
     Param("gamma", DEFAULT_GAMMA, 0.0, MAX_GAMMA,
@@ -84,11 +95,12 @@ PARAMS = (
           help="regularisation, off at 100: clip |K| at this percentile of the faces"),
     Param("curvature_floor", 0.0, 0.0, 100.0,
           help="regularisation, off at 0: floor of |K| * area (1 makes every scale >= 1)"),
-    Param("normalize", False, kind=bool,
-          help="regularisation, off by default: divide the scale field by its area-weighted mean"),
-    Param("metric", "mean", kind=str, choices=METRICS,
-          help="geometry of the least-squares weights: the face set's mean face (one "
-               "factorization per topology) or the input itself (the paper's form, slower)"),
+    Param("normalize", True, kind=bool,
+          help="divide the scale field by its area-weighted mean (the unit-free reading, default); "
+               "false: the unit-area reading, unnormalised"),
+    Param("metric", "input", kind=str, choices=METRICS,
+          help="geometry of the least-squares weights: the input itself (the paper's form, "
+               "default) or the face set's mean face (one factorization per topology)"),
 )
 
 
@@ -187,7 +199,8 @@ def face_curvature(angles_t, area, operators: SelaOperators, *, smoothing: float
 def scale_field(vertices, faces, operators, gamma, beta=0.0, reference=None, *,
                 smoothing=0.0, clip_percentile=100.0, curvature_floor=0.0,
                 normalize=False) -> np.ndarray:
-    """Per-face gradient scale s (f,) (area-weighted mean 1 when ``normalize``)."""
+    """Per-face gradient scale s (f,) (area-weighted mean 1 when ``normalize``;
+    the function's own default is the unnormalised field)."""
     angles_t, double_area = op.corner_angles_t(vertices, operators.corners_t)
     area = 0.5 * double_area
     k = face_curvature(angles_t, area, operators, smoothing=smoothing,
@@ -209,7 +222,7 @@ def scale_field(vertices, faces, operators, gamma, beta=0.0, reference=None, *,
 def sela(vertices, faces, *, gamma: float = DEFAULT_GAMMA, beta: float = 0.0, fixed=None,
          reference=None, operators: SelaOperators | None = None, smoothing: float = 0.0,
          clip_percentile: float = 100.0, curvature_floor: float = 0.0,
-         normalize: bool = False) -> np.ndarray:
+         normalize: bool = True) -> np.ndarray:
     """Sela et al.'s caricature of one mesh.
 
     Parameters
@@ -221,8 +234,9 @@ def sela(vertices, faces, *, gamma: float = DEFAULT_GAMMA, beta: float = 0.0, fi
     reference : (n, 3) reference shape for ``beta`` (same topology)
     operators : precomputed :class:`SelaOperators` of a metric geometry of
         this topology (default: built from the input itself, the paper's form)
-    smoothing, clip_percentile, curvature_floor, normalize : the optional
+    smoothing, clip_percentile, curvature_floor : the optional
         regularisations of the module docstring (all off by default)
+    normalize : the unit-free reading (default); ``False``: the unit-area one
 
     Returns
     -------
@@ -241,6 +255,20 @@ def sela(vertices, faces, *, gamma: float = DEFAULT_GAMMA, beta: float = 0.0, fi
     rhs = operators.weighted.matrix(s) @ x0
     solver = operators.solver
     return solver.solve(rhs, x0[solver.fixed])
+
+
+_INPUT_OPERATORS = LRUCache(INPUT_CACHE_SIZE)
+
+
+def input_operators(vertices, faces, fixed) -> SelaOperators:
+    """The :class:`SelaOperators` of the input itself (``metric="input"``),
+    kept for the last ``INPUT_CACHE_SIZE`` inputs (keyed by the content of
+    the vertices, triangles and fixed vertices; safe across threads)."""
+    v = np.asarray(vertices, float)
+    f = np.asarray(faces, np.int64)
+    fixed = np.asarray(fixed, np.int64)
+    return _INPUT_OPERATORS.get_or_build((op.array_key(v), op.array_key(f), op.array_key(fixed)),
+                                         lambda: SelaOperators(v, f, fixed))
 
 
 def default_fixed(faces) -> np.ndarray:

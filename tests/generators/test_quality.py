@@ -65,16 +65,17 @@ def test_flags_see_a_broken_result(face_set, faces_of_study):
 
 def test_sela_folds_at_high_gamma_and_is_clean_when_regularised(face_set, faces_of_study):
     """The DESIGN note: gamma ~0.3 clear (with the regularisations), ~0.6 folds
-    (thousands of flipped triangles); the paper's plain formula at 0.3 is
-    flagged (it inflates the face and folds ~3 % of its area)."""
-    from generators.sela import SUGGESTED, sela
+    (thousands of flipped triangles); the unit-area reading at 0.3 is flagged
+    (it inflates the face and folds ~3 % of its area)."""
+    from generators.sela import SUGGESTED, UNIT_AREA, sela
     from generators.registry import _sela_operators
 
     x = faces_of_study[1][1]
     ops = _sela_operators(face_set)
     clean = quality_flags(x, caricaturize("sela", x, face_set=face_set, **SUGGESTED), face_set,
                           expect_fixed=True)
-    plain = quality_flags(x, caricaturize("sela", x, face_set=face_set), face_set, expect_fixed=True)
+    plain = quality_flags(x, caricaturize("sela", x, face_set=face_set, **UNIT_AREA), face_set,
+                          expect_fixed=True)
     assert not plain["ok"] and plain["flipped_area_fraction"] > 0.01
     folded = quality_flags(x, sela(x, face_set.faces, gamma=0.8, operators=ops, **SUGGESTED),
                            face_set)

@@ -15,12 +15,14 @@ from .conftest import bumpy_grid, random_rotation
 
 
 def dense_sela(x0, faces, gamma, beta=0.0, reference=None, *, smoothing=0.0, clip_percentile=100.0,
-               curvature_floor=0.0, normalize=False, fixed=None):
+               curvature_floor=0.0, normalize=True, fixed=None):
     """Sela with dense matrices and per-triangle loops, written from the
     formulas (gradient through the metric tensor J (J^T J)^-1, angles by
-    arccos), independently of generators.operators.  With the defaults it is
-    Sela et al.'s formula: s_f = |K_f|^gamma_f, K_f the mean over the face's
-    interior corners of angle defect / barycentric area, on the unit-area mesh."""
+    arccos), independently of generators.operators, in the input's own
+    metric.  s_f = |K_f|^gamma_f, K_f the mean over the face's interior
+    corners of angle defect / barycentric area, on the unit-area mesh; with
+    the default ``normalize`` s is divided by its area-weighted mean (the
+    unit-free reading), without it this is the unit-area reading."""
     n, nf = len(x0), len(faces)
 
     def grad_and_area(x):
@@ -83,12 +85,13 @@ def dense_sela(x0, faces, gamma, beta=0.0, reference=None, *, smoothing=0.0, cli
     return x, s
 
 
-def test_matches_dense_reference_on_a_small_mesh():
+@pytest.mark.parametrize("normalize", [True, False])
+def test_matches_dense_reference_on_a_small_mesh(normalize):
     v, f = bumpy_grid()
-    expected, s = dense_sela(v, f, 0.35)
+    expected, s = dense_sela(v, f, 0.35, normalize=normalize)
     assert s.std() > 0.1 and s.max() / s.min() > 2     # the scale field is not trivial
     assert np.abs(expected - v).max() > 0.01            # and the result differs from the input
-    np.testing.assert_allclose(sela(v, f, gamma=0.35), expected, atol=1e-8)
+    np.testing.assert_allclose(sela(v, f, gamma=0.35, normalize=normalize), expected, atol=1e-8)
 
 
 def test_reference_variant_matches_dense_reference():
@@ -104,19 +107,20 @@ def test_reference_variant_matches_dense_reference():
                                atol=1e-8)
 
 
-def test_default_is_the_papers_formula_by_direct_computation():
-    """Off = Sela et al.'s s_f = |K_f|^gamma on the unit-area mesh, computed
-    here directly from angle defects, with no smoothing, clip, floor or
-    normalisation; and the parameters' defaults are these."""
+def test_default_is_the_unit_free_reading_by_direct_computation():
+    """The unit-area field s_f = |K_f|^gamma on the unit-area mesh, computed
+    here directly from angle defects, with no smoothing, clip or floor; the
+    default divides it by its area-weighted mean (the unit-free reading) and
+    uses the input's own metric."""
     from generators.registry import method_params
 
     defaults = {p.name: p.default for p in method_params("sela")}
     assert defaults == {"gamma": 0.3, "beta": 0.0, "smoothing": 0.0, "clip_percentile": 100.0,
-                        "curvature_floor": 0.0, "normalize": False, "metric": "mean"}
+                        "curvature_floor": 0.0, "normalize": True, "metric": "input"}
     v, f = bumpy_grid(7, seed=2)
     ops = sela_module.SelaOperators(v, f, op.boundary_vertices(f))
     gamma = 0.3
-    s = sela_module.scale_field(v, f, ops, gamma)
+    s = sela_module.scale_field(v, f, ops, gamma, normalize=False)
     area = op.face_areas(v, f)
     angles = op.corner_angles(v, f)
     inner = np.ones(len(v), bool)
@@ -130,12 +134,15 @@ def test_default_is_the_papers_formula_by_direct_computation():
                 ks.append(defect / (area[at].sum() / 3))
         expected = abs(np.mean(ks)) ** gamma * area.sum() ** gamma if ks else 1.0
         assert np.isclose(s[t], expected, rtol=1e-12), t
-    # unnormalised: the mean scale is not 1 (Sela's field is not rescaled)
+    # unnormalised (the unit-area reading): the mean scale is not 1
     assert abs(area @ s / area.sum() - 1) > 0.05
+    unit_free = sela_module.scale_field(v, f, ops, gamma, normalize=True)
+    np.testing.assert_allclose(unit_free, s / (area @ s / area.sum()), rtol=1e-13)
+    np.testing.assert_allclose(sela(v, f), sela(v, f, gamma=0.3, normalize=True), atol=0)
 
 
 @pytest.mark.parametrize("option, value", [("smoothing", 0.1), ("clip_percentile", 80.0),
-                                           ("curvature_floor", 30.0), ("normalize", True)])
+                                           ("curvature_floor", 30.0), ("normalize", False)])
 def test_each_regularisation_matches_the_reference_and_changes_the_result(option, value):
     v, f = bumpy_grid()
     off, _ = dense_sela(v, f, 0.35)
@@ -145,37 +152,42 @@ def test_each_regularisation_matches_the_reference_and_changes_the_result(option
 
 
 def test_registry_options_differ_from_the_default(face_set, faces_of_study):
-    """Every regularisation, switched on through the registry, changes the
-    built-in face; each is off by default (the default equals all of them off)."""
+    """Every regularisation, switched on through the registry, and the
+    unit-area reading change the built-in face; the default is the unit-free
+    reading in the input's own metric with every regularisation off."""
     x = faces_of_study[1][5]
-    paper = caricaturize("sela", x, face_set=face_set)
-    np.testing.assert_array_equal(paper, caricaturize("sela", x, face_set=face_set, smoothing=0.0,
-                                                      clip_percentile=100.0, curvature_floor=0.0,
-                                                      normalize=False))
-    for option, value in sela_module.SUGGESTED.items():
+    default = caricaturize("sela", x, face_set=face_set)
+    np.testing.assert_array_equal(default, caricaturize(
+        "sela", x, face_set=face_set, smoothing=0.0, clip_percentile=100.0, curvature_floor=0.0,
+        normalize=True, metric="input"))
+    changes = {k: v for k, v in sela_module.SUGGESTED.items() if k != "normalize"}
+    for option, value in [*changes.items(), *sela_module.UNIT_AREA.items(), ("metric", "mean")]:
         on = caricaturize("sela", x, face_set=face_set, **{option: value})
-        assert np.sqrt(np.mean(np.sum((on - paper) ** 2, axis=1))) > 2e-4, option
-    # the metric of the paper's form: the input's own operators
-    own = caricaturize("sela", x, face_set=face_set, metric="input")
+        assert np.sqrt(np.mean(np.sum((on - default) ** 2, axis=1))) > 2e-4, option
+    # the default's operators are the input's own (cached per input)
     ops = sela_module.SelaOperators(x, face_set.faces, face_set.border)
-    np.testing.assert_allclose(own, sela(x, face_set.faces, operators=ops), atol=1e-12)
-    assert np.abs(own - paper).max() > 1e-4
+    np.testing.assert_allclose(default, sela(x, face_set.faces, operators=ops), atol=1e-12)
+    assert sela_module.input_operators(x, face_set.faces, face_set.border) is \
+        sela_module.input_operators(x.copy(), face_set.faces, face_set.border)
 
 
-def test_quality_flags_report_the_papers_failure_modes(face_set, faces_of_study):
-    """Sela's formula at the default gamma inflates and folds the built-in
-    faces (the study paper: inflated nose, lips and chin, interpenetrating
-    features); the flags say so.  With all four regularisations on it is clean."""
+def test_quality_flags_tell_the_unit_area_reading_from_the_default(face_set, faces_of_study):
+    """The unit-area reading at the default gamma inflates and folds the
+    built-in faces (interpenetrating features, a drifting scale); the flags
+    say so.  The default (unit-free) reading is clean, and so is the old
+    default with all four regularisations."""
     from generators.quality import quality_flags
 
     x = faces_of_study[1][5]
-    paper = quality_flags(x, caricaturize("sela", x, face_set=face_set), face_set, expect_fixed=True)
-    assert not paper["ok"]
-    assert paper["self_intersections"] > paper["self_intersections_original"] + 300
-    assert paper["scale_drift"] > 0.05
-    tamed = quality_flags(x, caricaturize("sela", x, face_set=face_set, **sela_module.SUGGESTED),
-                          face_set, expect_fixed=True)
-    assert tamed["ok"] and tamed["scale_drift"] < paper["scale_drift"]
+    unit_area = quality_flags(x, caricaturize("sela", x, face_set=face_set, **sela_module.UNIT_AREA),
+                              face_set, expect_fixed=True)
+    assert not unit_area["ok"]
+    assert unit_area["self_intersections"] > unit_area["self_intersections_original"] + 300
+    assert unit_area["scale_drift"] > 0.05
+    for params in ({}, sela_module.SUGGESTED):
+        tamed = quality_flags(x, caricaturize("sela", x, face_set=face_set, **params), face_set,
+                              expect_fixed=True)
+        assert tamed["ok"] and abs(tamed["scale_drift"]) < unit_area["scale_drift"], params
 
 
 def test_neutral_parameters_return_the_input(face_set, faces_of_study):
@@ -200,6 +212,32 @@ def test_equivariant_under_rotation_translation_and_scale(face_set, faces_of_stu
     base = caricaturize("sela", x, face_set=face_set, gamma=0.3, beta=0.2)
     moved = caricaturize("sela", 1.7 * x @ R.T + t, face_set=face_set, gamma=0.3, beta=0.2)
     np.testing.assert_allclose(moved, 1.7 * base @ R.T + t, atol=1e-9)
+
+
+def test_a_rigid_motion_of_the_input_moves_the_output_rigidly_through_the_cli(tmp_path, face_set,
+                                                                             faces_of_study):
+    """The default (the input's own metric): ``caristudy generate --method
+    sela`` of a rotated and translated study face (a held-out identity) is
+    the rotated and translated caricature, to 1e-9 of the face's extent
+    (measured: ~1e-15; the mean-face metric gives ~1e-4)."""
+    from generators.faces import read_mesh, write_mesh
+    from tests.helpers import run_cli
+
+    x = faces_of_study[1][6]
+    R = random_rotation(11)
+    t = np.array([0.31, -0.12, 0.57])
+    write_mesh(tmp_path / "face.ply", x, face_set.faces)
+    write_mesh(tmp_path / "moved.ply", x @ R.T + t, face_set.faces)
+    outputs = []
+    for name in ("face", "moved"):
+        r = run_cli("generate", "--method", "sela", "--input", tmp_path / f"{name}.ply",
+                    "--output", tmp_path / f"{name}_sela.ply")
+        assert r.returncode == 0, r.stderr
+        outputs.append(read_mesh(tmp_path / f"{name}_sela.ply")[0])
+    base, moved = outputs
+    extent = np.linalg.norm(x.max(axis=0) - x.min(axis=0))
+    assert np.abs(base - x).max() > 1e-3 * extent                  # a caricature, not the input
+    assert np.abs(moved - (base @ R.T + t)).max() < 1e-9 * extent
 
 
 def test_distinctiveness_grows_with_gamma_and_beta(face_set, faces_of_study):
