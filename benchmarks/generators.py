@@ -8,7 +8,10 @@ population member, caricature and study face Loop-subdivided once more,
   (Sela's factorizations, EDFM's components, the geo model's gradient PCAs
   and kNN data are all built there);
 - warm: the median time of one caricature once everything is cached
-  (12 study faces x 5 rounds);
+  (12 study faces x 5 rounds; Sela's default ``metric = "input"`` keeps each
+  input's factorization, so rounds 2-5 reuse it);
+- first sight: the median of the first round, where each face is new (for
+  Sela's default, the input's own operators and factorization are built);
 - ratio: warm / one ``scipy.sparse.linalg.spsolve`` of the mesh's cotangent
   Laplacian system with the face set's fixed vertices (three right-hand
   sides), timed between the caricatures so that both see the same load.
@@ -81,9 +84,10 @@ def spsolve_problem(face_set, face):
     return L[free][:, free].tocsc(), (L @ face)[free] - L[free][:, fixed] @ face[fixed]
 
 
-def measure(face_set, study, rounds):
-    """{method: (set-up s, warm median s, spsolve median s)}; one spsolve is
-    timed after every identity, so that both medians see the same load."""
+def measure(face_set, study, rounds, methods=METHODS):
+    """{method: (set-up s, warm median s, spsolve median s, first-round median s)};
+    one spsolve is timed after every identity, so that both medians see the
+    same load."""
     import numpy as np
     import scipy.sparse.linalg as spla
 
@@ -92,7 +96,7 @@ def measure(face_set, study, rounds):
     face_set.stats  # the population's PCA belongs to the face data layer, not to a method
     A, b = spsolve_problem(face_set, study[0])
     rows = {}
-    for method in METHODS:
+    for method in methods:
         t = time.perf_counter()
         caricaturize(method, study[0], face_set=face_set)
         setup = time.perf_counter() - t
@@ -105,7 +109,8 @@ def measure(face_set, study, rounds):
                 t = time.perf_counter()
                 spla.spsolve(A, b)
                 solves.append(time.perf_counter() - t)
-        rows[method] = (setup, float(np.median(times)), float(np.median(solves)))
+        first = float(np.median(times[1:len(study)]))   # face 0 was the set-up call
+        rows[method] = (setup, float(np.median(times)), float(np.median(solves)), first)
     return rows
 
 
@@ -114,6 +119,7 @@ def main(argv=None):
     parser.add_argument("--levels", type=int, nargs="+", default=[0, 1],
                         help="0 = the default mesh, 1 = one more subdivision")
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     args = parser.parse_args(argv)
     # an empty cache, so that set-up includes fitting the geo model
     os.environ["CARISTUDY_CACHE"] = tempfile.mkdtemp(prefix="caristudy-bench-")
@@ -124,14 +130,16 @@ def main(argv=None):
     base = default_face_set()
     _, study, _ = study_faces()
     print(f"{'mesh':>14} {'method':>7} {'set-up s':>9} {'warm ms':>9} {'spsolve ms':>11} "
-          f"{'ratio':>6}  target")
+          f"{'ratio':>6}  target  {'first-sight ms':>14}")
     for level in args.levels:
         face_set, faces = (base, study) if level == 0 else finer_face_set(base, study)
-        for method, (setup, warm, solve) in measure(face_set, faces, args.rounds).items():
+        for method, (setup, warm, solve, first) in measure(face_set, faces, args.rounds,
+                                                            args.methods).items():
             ratio = warm / solve
             ok = ratio <= TARGET_RATIO and (level > 0 or warm * 1e3 < TARGET_MS)
             print(f"{face_set.n_vertices:>8} verts {method:>7} {setup:9.2f} {warm * 1e3:9.2f} "
-                  f"{solve * 1e3:11.1f} {ratio:6.3f}  {'ok' if ok else 'MISSED'}", flush=True)
+                  f"{solve * 1e3:11.1f} {ratio:6.3f}  {'ok' if ok else 'MISSED':>6}  "
+                  f"{first * 1e3:14.1f}", flush=True)
     return 0
 
 

@@ -78,7 +78,7 @@ TINY_CURVATURE = 1e-12  # |K| * area clamp: keeps 0 ** (negative exponent) finit
 # the values the regularisations had when they were on by default
 SUGGESTED = {"smoothing": 0.025, "clip_percentile": 95.0, "curvature_floor": 1.0, "normalize": True}
 METRICS = ("input", "mean")
-INPUT_CACHE_SIZE = 32  # inputs whose operators (and factorization) are kept: ~2 MB each
+INPUT_CACHE_SIZE = 16  # inputs whose operators (and factorization) are kept: ~8 MB each (measured)
 # the named option of the previous default: Sela's formula on the unit-area mesh, unnormalised
 UNIT_AREA = {"normalize": False}
 
@@ -121,18 +121,42 @@ class SelaOperators:
         self.metric = metric
         self.faces = np.asarray(faces, np.int64)
         self.corners_t = np.ascontiguousarray(self.faces.T)          # (3, f)
-        n, nf = len(metric), len(self.faces)
         self.weighted = op.WeightedLaplacian(metric, self.faces)
-        self.laplacian = self.weighted.matrix(np.ones(nf))
+        self.laplacian = self.weighted.matrix(np.ones(len(self.faces)))
         self.solver = op.ConstrainedSolver(self.laplacian, fixed)
         self._smoothers = {}
+        # the curvature bookkeeping depends on the triangles only: shared by
+        # every geometry of the topology (the input metric builds one per face)
+        measures = _TOPOLOGY.get_or_build((op.array_key(self.faces), len(metric)),
+                                          lambda: CurvatureMeasures(self.faces, len(metric)))
+        self.interior = measures.interior
+        self.angle_sum, self.area_share = measures.angle_sum, measures.area_share
+        self.no_interior = measures.no_interior
+        self.face_mean_interior = measures.face_mean_interior
+        self.face_mean_all = measures.face_mean_all
+
+    def smoother(self, length: float) -> op.ConstrainedSolver:
+        """The factorized diffusion step of ``length`` (relative to sqrt(area))."""
+        solver = self._smoothers.get(length)
+        if solver is None:
+            solver = self._smoothers[length] = op.ConstrainedSolver(
+                smoothing_matrix(self.metric, self.faces, self.laplacian, length), [])
+        return solver
+
+
+class CurvatureMeasures:
+    """The corner bookkeeping of the curvature measures of one topology:
+    corner angles -> angle sums of the interior vertices (n, 3f), triangle
+    areas -> their barycentric areas (n, f) (boundary rows empty), and the
+    face mean of the interior corners' values (f, n) or, after smoothing, of
+    all three corners."""
+
+    def __init__(self, faces, n_vertices: int):
+        faces = np.asarray(faces, np.int64)
+        n, nf = int(n_vertices), len(faces)
         self.interior = np.ones(n, dtype=bool)
-        self.interior[op.boundary_vertices(self.faces)] = False
-        # the curvature measures of the interior vertices (boundary rows
-        # empty): corner angles -> angle sums (n, 3f), triangle areas ->
-        # barycentric vertex areas (n, f); and the face mean of the interior
-        # corners' values (f, n)
-        corner_ids = self.corners_t.ravel()
+        self.interior[op.boundary_vertices(faces)] = False
+        corner_ids = np.ascontiguousarray(faces.T).ravel()
         corner_faces = np.tile(np.arange(nf), 3)
         inside = self.interior[corner_ids]
         self.angle_sum = sp.csr_matrix((np.ones(inside.sum()), (corner_ids[inside],
@@ -145,17 +169,11 @@ class SelaOperators:
         self.face_mean_interior = sp.csr_matrix(((1.0 / np.maximum(count, 1))[corner_faces[inside]],
                                                  (corner_faces[inside], corner_ids[inside])),
                                                 shape=(nf, n))
-        # after smoothing every vertex carries a diffused value: all corners count
         self.face_mean_all = sp.csr_matrix((np.full(3 * nf, 1.0 / 3.0), (corner_faces, corner_ids)),
                                            shape=(nf, n))
 
-    def smoother(self, length: float) -> op.ConstrainedSolver:
-        """The factorized diffusion step of ``length`` (relative to sqrt(area))."""
-        solver = self._smoothers.get(length)
-        if solver is None:
-            solver = self._smoothers[length] = op.ConstrainedSolver(
-                smoothing_matrix(self.metric, self.faces, self.laplacian, length), [])
-        return solver
+
+_TOPOLOGY = LRUCache(4)   # CurvatureMeasures by topology (a few MB each)
 
 
 def smoothing_matrix(vertices, faces, laplacian, length) -> sp.csr_matrix:

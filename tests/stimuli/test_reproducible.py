@@ -28,6 +28,10 @@ size = 48
 methods = ["edfm", "sela"]
 """
 HASHES = ("generation_key", "mesh_sha256", "render_key", "image_sha256")
+# what two builds that each render their own images must share: the renderer itself
+# (Mesa's llvmpipe) is not bit-stable across processes (measured on examples/study.toml
+# at 96 px: 1 image of 72 differed in 2 pixels by 2 levels, its mesh bit-identical)
+MESH_HASHES = ("generation_key", "mesh_sha256", "render_key")
 
 
 def _env(cache) -> dict:
@@ -40,8 +44,8 @@ def _build(config, out, cache):
     return r.stdout + r.stderr
 
 
-def _hashes(out) -> dict:
-    return {(row["identity"], row["method"]): tuple(row[k] for k in HASHES)
+def _hashes(out, columns=HASHES) -> dict:
+    return {(row["identity"], row["method"]): tuple(row[k] for k in columns)
             for row in read_manifest(out)}
 
 
@@ -60,7 +64,7 @@ def test_a_rebuild_on_the_cache_a_cold_build_filled_reuses_everything(tmp_path):
     assert _hashes(out) == cold
 
     _build(config, tmp_path / "set_b", other_cache)           # another empty cache
-    assert _hashes(tmp_path / "set_b") == cold
+    assert _hashes(tmp_path / "set_b", MESH_HASHES) == _hashes(out, MESH_HASHES)
 
 
 PRINT_DERIVED = """
