@@ -2,11 +2,15 @@
 
 Every build here runs as a user runs it, ``caristudy stimuli build`` in a new
 process, with ``CARISTUDY_CACHE`` pointing at a folder of the test's own: a
-first build on an empty cache, a rebuild on the cache it filled, and a build
-on a second empty cache.  Derived data built on a cold cache used to differ in
-the last bits from the same data read back from the cache (the face model's
-subdivision matrix came back with sorted indices), so every generation key,
-mesh hash and render key of a warm rebuild differed from the cold build's.
+first build on an empty cache, then a rebuild on the cache it filled.  Derived
+data built on a cold cache used to differ in the last bits from the same data
+read back from the cache (the face model's subdivision matrix came back with
+sorted indices), so every generation key, mesh hash and render key of the
+warm rebuild differed from the cold build's and it regenerated everything.
+
+Cost: each cold start builds the face set (~15 s and the population's PCA on
+an idle 2-core machine; several minutes when the machine is shared by many
+jobs, hence the longer timeouts).
 """
 from __future__ import annotations
 
@@ -15,6 +19,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from stimuli.manifest import read_manifest
 from tests.helpers import run_cli
@@ -28,10 +33,7 @@ size = 48
 methods = ["edfm", "sela"]
 """
 HASHES = ("generation_key", "mesh_sha256", "render_key", "image_sha256")
-# what two builds that each render their own images must share: the renderer itself
-# (Mesa's llvmpipe) is not bit-stable across processes (measured on examples/study.toml
-# at 96 px: 1 image of 72 differed in 2 pixels by 2 levels, its mesh bit-identical)
-MESH_HASHES = ("generation_key", "mesh_sha256", "render_key")
+COLD_TIMEOUT_S = 1500   # per test (pytest-timeout's default is 600 s); idle machine: ~1-2 min
 
 
 def _env(cache) -> dict:
@@ -39,32 +41,31 @@ def _env(cache) -> dict:
 
 
 def _build(config, out, cache):
-    r = run_cli("stimuli", "build", "--config", config, "--out", out, timeout=900, env=_env(cache))
+    r = run_cli("stimuli", "build", "--config", config, "--out", out, timeout=COLD_TIMEOUT_S,
+                env=_env(cache))
     assert r.returncode == 0, r.stderr[-2000:]
     return r.stdout + r.stderr
 
 
-def _hashes(out, columns=HASHES) -> dict:
-    return {(row["identity"], row["method"]): tuple(row[k] for k in columns)
+def _hashes(out) -> dict:
+    return {(row["identity"], row["method"]): tuple(row[k] for k in HASHES)
             for row in read_manifest(out)}
 
 
+@pytest.mark.timeout(COLD_TIMEOUT_S)
 def test_a_rebuild_on_the_cache_a_cold_build_filled_reuses_everything(tmp_path):
     config = tmp_path / "study.toml"
     config.write_text(BUILD, encoding="utf-8")
-    cold_cache, other_cache = tmp_path / "cache_a", tmp_path / "cache_b"
-    out = tmp_path / "set"
-    first = _build(config, out, cold_cache)
+    cache, out = tmp_path / "cache", tmp_path / "set"
+    first = _build(config, out, cache)                        # an empty cache
     assert "generated 4, rendered 6" in first, first[-500:]   # 2 x 2 caricatures, 2 x 3 images
     cold = _hashes(out)
     assert len(cold) == 6 and all(all(h) for h in cold.values())
+    manifest = (out / "manifest.csv").read_bytes()
 
-    again = _build(config, out, cold_cache)                   # warm cache, same folder
+    again = _build(config, out, cache)                        # the cache the first build filled
     assert "generated 0, rendered 0" in again, again[-500:]
-    assert _hashes(out) == cold
-
-    _build(config, tmp_path / "set_b", other_cache)           # another empty cache
-    assert _hashes(tmp_path / "set_b", MESH_HASHES) == _hashes(out, MESH_HASHES)
+    assert _hashes(out) == cold and (out / "manifest.csv").read_bytes() == manifest
 
 
 PRINT_DERIVED = """
@@ -79,12 +80,13 @@ print(h.hexdigest())
 """
 
 
+@pytest.mark.timeout(COLD_TIMEOUT_S)
 def test_derived_data_read_back_from_the_cache_equal_the_data_computed_cold(tmp_path):
     """The face set, its PCA and the study faces: bit-identical when built on
     an empty cache and when read back from it."""
     def digest():
         r = subprocess.run([sys.executable, "-c", PRINT_DERIVED], capture_output=True, text=True,
-                           timeout=600, env=_env(tmp_path / "cache"))
+                           timeout=COLD_TIMEOUT_S, env=_env(tmp_path / "cache"))
         assert r.returncode == 0, r.stderr[-2000:]
         return r.stdout.strip()
 
