@@ -12,8 +12,8 @@ The paper gives no parameters.  The default is the **unit-free reading** of
 Sela et al.'s formula: ``normalize = true`` (``s`` divided by its
 area-weighted mean, so the unit of ``|K|`` cancels and the surface is not
 inflated as a whole) and ``metric = "input"`` (the least-squares weights,
-``L``, ``G`` and ``D``, are the input's own, so a rigid motion of the input
-moves the output rigidly), ``gamma`` 0.3.  The public C++ port
+``L``, ``G`` and ``D``, are the input's own, the paper's form; a rigid motion
+of the input moves the output rigidly), ``gamma`` 0.3.  The public C++ port
 (ycjungSubhuman/computational-caricaturization) rescales the right-hand side
 instead, its counterpart.  ``normalize = false`` is the **unit-area reading**
 (``|K|`` measured on the mesh scaled to unit total area, no rescaling: the

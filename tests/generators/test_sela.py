@@ -219,7 +219,8 @@ def test_a_rigid_motion_of_the_input_moves_the_output_rigidly_through_the_cli(tm
     """The default (the input's own metric): ``caristudy generate --method
     sela`` of a rotated and translated study face (a held-out identity) is
     the rotated and translated caricature, to 1e-9 of the face's extent
-    (measured: ~1e-15; the mean-face metric gives ~1e-4)."""
+    (measured in-process: 5.4e-13; ``metric=mean`` gives 1.9e-13, rigid
+    motions commute with its fixed weights too)."""
     from generators.faces import read_mesh, write_mesh
     from tests.helpers import run_cli
 
