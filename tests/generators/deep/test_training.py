@@ -53,11 +53,11 @@ def test_a_few_iterations_reduce_the_reconstruction_loss(data):
     before = _reconstruction(trainer)
     trainer.train(progress=False)
     after = _reconstruction(trainer)
-    # Measured (issue 31) in 10 runs, torch.set_num_threads 1 / 2, OMP_NUM_THREADS 1 / 2 /
-    # unset, cold and warm cache: before 1.8738, after 0.8158 (0.435x), the training log's
-    # g_rec 1.7936 -> 1.1964 (0.667x), the same to 6 digits in every run (the comment's
-    # earlier "1.85 -> 0.65" is not reproduced on this machine).  Bounds: the measured
-    # ratios + 0.13-0.17 margin for other CPUs' BLAS / oneDNN kernels.
+    # Measured (issue 31) in 8 runs, torch.set_num_threads 1 / 2, OMP_NUM_THREADS 1 / 2 /
+    # unset, cold and warm cache: before 1.8738217 (+-6e-8 between 1 and 2 threads), after
+    # 0.8157977 (0.43537x), the training log's g_rec 1.7935532 -> 1.1963929 (0.66705x) in
+    # every run (the comment's earlier "1.85 -> 0.65" is not reproduced on this machine).
+    # Bounds: the measured ratios + 0.13-0.16 margin for other CPUs' BLAS / oneDNN kernels.
     assert before > 1.0
     assert after < 0.6 * before, (before, after)
     assert trainer.log[-1]["g_rec"] < 0.8 * trainer.log[0]["g_rec"], (trainer.log[0], trainer.log[-1])
