@@ -53,7 +53,7 @@ def test_a_few_iterations_reduce_the_reconstruction_loss(data):
     before = _reconstruction(trainer)
     trainer.train(progress=False)
     after = _reconstruction(trainer)
-    # Measured (issue 31) in 8 runs, torch.set_num_threads 1 / 2, OMP_NUM_THREADS 1 / 2 /
+    # Measured (issue 31) in 10 runs, torch.set_num_threads 1 / 2, OMP_NUM_THREADS 1 / 2 /
     # unset, cold and warm cache: before 1.8738217 (+-6e-8 between 1 and 2 threads), after
     # 0.8157977 (0.43537x), the training log's g_rec 1.7935532 -> 1.1963929 (0.66705x) in
     # every run (the comment's earlier "1.85 -> 0.65" is not reproduced on this machine).
