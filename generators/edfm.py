@@ -14,7 +14,7 @@ import weakref
 import numpy as np
 
 from generators.alignment import in_frame
-from generators.params import Param, resolve
+from caristudy_common.params import Param, resolve
 
 SUMMARY = "EDFM on vertex positions in the population's PCA space (Blanz & Vetter 1999)"
 

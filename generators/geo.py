@@ -25,7 +25,7 @@ from generators.curvature_pca import (MAX_FACTOR, CurvatureModel, exaggerate_cur
                                       fit_curvature_model, graph_laplacian_solver,
                                       reconstruction_shifts)
 from generators.faces import REGION_NAMES
-from generators.params import Param
+from caristudy_common.params import Param
 from generators.proportion import DEFAULT_K, ProportionModel, fit_proportion_model
 
 SUMMARY = "gradient-PCA curvature EDFM + kNN caricature proportions, 10 regional knobs (paper sec. 3)"
@@ -126,7 +126,7 @@ def geo(vertices, faces=None, *, model: GeoModel, **params) -> np.ndarray:
     """The 10-knob caricature of ``vertices`` (n, 3) with a fitted ``model``;
     ``params`` are checked against :data:`PARAMS` (missing knobs are 0).
     ``faces`` is unused (the model fixes the topology)."""
-    from generators.params import resolve
+    from caristudy_common.params import resolve
 
     return model.caricaturize(vertices, resolve("geo", PARAMS, params))
 
@@ -134,7 +134,7 @@ def geo(vertices, faces=None, *, model: GeoModel, **params) -> np.ndarray:
 def caricaturize(vertices, *, face_set, **params) -> np.ndarray:
     """The registry's entry point: the 10-knob caricature of ``vertices`` (n, 3,
     the face set's topology) with ``face_set``'s fitted model (missing knobs are 0)."""
-    from generators.params import resolve
+    from caristudy_common.params import resolve
 
     return geo_model(face_set).caricaturize(vertices, resolve("geo", PARAMS, params))
 

@@ -52,7 +52,7 @@ from caristudy_common.errors import BadInput
 from generators import geo as geo_module
 from generators import operators as op
 from generators import sela as sela_module
-from generators.params import Param, resolve
+from caristudy_common.params import Param, resolve
 
 METHODS = (*STUDY_METHODS, "geo")
 DEEP_MODULE = "generators.deep.method"

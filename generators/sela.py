@@ -70,7 +70,7 @@ import scipy.sparse as sp
 from caristudy_common.cache import LRUCache
 from caristudy_common.errors import BadInput
 from generators import operators as op
-from generators.params import Param
+from caristudy_common.params import Param
 
 SUMMARY = "gradients scaled by |Gaussian curvature|^gamma, Poisson rebuild (Sela et al. 2015)"
 DEFAULT_GAMMA = 0.3
@@ -324,7 +324,7 @@ def caricaturize(vertices, *, face_set, **params) -> np.ndarray:
     """The registry's entry point: Sela's caricature of ``vertices`` (n, 3, the
     face set's topology), the face set's mean face as the reference; ``params``
     see :data:`PARAMS`."""
-    from generators.params import resolve
+    from caristudy_common.params import resolve
 
     values = resolve("sela", PARAMS, params)
     v = np.asarray(vertices, float)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from caristudy_common.errors import BadInput
-from generators.params import Param, resolve
+from caristudy_common.params import Param, resolve
 
 METHOD = "deep"
 SUMMARY = "StarGAN-v2-style mesh translation face -> caricature (paper sec. 4)"

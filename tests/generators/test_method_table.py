@@ -16,6 +16,7 @@ import generators
 from caristudy_common.contract import METHOD_ENTRY_POINT_GROUP
 from caristudy_common.errors import BadInput
 from generators import registry
+from caristudy_common.params import Param
 from generators.faces import write_mesh
 from tests.helpers import run_cli
 
@@ -77,7 +78,7 @@ def test_built_in_modules_declare_their_row():
     for module in ("generators.edfm", "generators.sela", "generators.geo", "generators.deep.method"):
         m = importlib.import_module(module)
         assert isinstance(m.SUMMARY, str) and m.SUMMARY and "\n" not in m.SUMMARY
-        assert callable(m.caricaturize) and all(isinstance(p, generators.params.Param) for p in m.PARAMS)
+        assert callable(m.caricaturize) and all(isinstance(p, Param) for p in m.PARAMS)
     rows = registry.builtin_methods()
     assert tuple(rows) == generators.METHODS
     assert rows["geo1"].params == generators.method_params("geo1")
