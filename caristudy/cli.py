@@ -10,49 +10,58 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import sys
+from dataclasses import dataclass
 
 import click
 
 from caristudy_common.errors import BadInput
 
-# name -> "module:attribute" of a click command or group.
-SUBCOMMANDS: dict[str, str] = {
-    "faces": "caristudy.commands.faces:faces",
-    "generate": "caristudy.commands.generate:generate",
-    "deep": "caristudy.commands.deep:deep",
-    "stimuli": "caristudy.commands.stimuli:stimuli",
-    "serve": "caristudy.commands.study:serve",
-    "admin": "caristudy.commands.study:admin",
-    "export": "caristudy.commands.study:export",
-    "simulate": "caristudy.commands.analysis:simulate",
-    "analyze": "caristudy.commands.analysis:analyze",
-    "power": "caristudy.commands.analysis:power",
-    "studio": "caristudy.commands.studio:studio",
-    "expressions": "caristudy.commands.expressions:expressions",
-    "demo": "caristudy.demo:demo",
-}
+@dataclass(frozen=True)
+class CommandInfo:
+    """One subcommand: where it lives and its short help.
 
-# name -> the command's short help (the first sentence of its docstring), so
-# that `caristudy --help` lists the commands without importing them: their
-# modules pull in NumPy, trimesh, Flask... (~2 s).  tests/caristudy/test_cli.py checks
-# that these match the commands.
-SHORT_HELP: dict[str, str] = {
-    "admin": "Administration: the admin password and the database schema.",
-    "analyze": "Reproduce the paper's section 5.4 statistics from a study's answers.",
-    "deep": "The deep method (StarGAN v2 on meshes with SpiralNet++ convolutions).",
-    "demo": "Build the default stimulus set and start the study (optionally simulate N "
-            "participants).",
-    "export": "Write rankings.csv, likert.csv, participants.csv and datapackage.json.",
-    "expressions": "Expressive caricatures: Facial Deformation Tables (Obaid et al.",
-    "faces": "Face sets: sample built-in identities, validate your own meshes.",
-    "generate": "Caricature one mesh (or a face photo) with method M; prints the quality "
-                "flags as JSON.",
-    "power": "Power of the average-rank Friedman test, by simulating studies.",
-    "serve": "Run the study server (Granian, a WSGI server with its HTTP layer in Rust) for "
-             "one or more study files.",
-    "simulate": "Simulated participants answering from a preference model.",
-    "stimuli": "Stimulus images: build the study's blinded set, check it, preview renders.",
-    "studio": "Tune the caricature methods on any identity in the browser.",
+    ``target`` is the ``"module:attribute"`` of a click command or group, imported
+    on first use.  ``summary`` is the command's short help (the first sentence of
+    its docstring), kept here so that ``caristudy --help`` lists the commands
+    without importing them: their modules pull in NumPy, trimesh, Flask... (~2 s).
+    tests/caristudy/test_cli.py checks that each summary matches its command.
+    """
+
+    target: str
+    summary: str
+
+
+#: name -> CommandInfo: the one table of subcommands (a new command is one row here)
+COMMANDS: dict[str, CommandInfo] = {
+    "faces": CommandInfo("caristudy.commands.faces:faces",
+                         "Face sets: sample built-in identities, validate your own meshes."),
+    "generate": CommandInfo("caristudy.commands.generate:generate",
+                            "Caricature one mesh (or a face photo) with method M; prints the quality "
+                            "flags as JSON."),
+    "deep": CommandInfo("caristudy.commands.deep:deep",
+                        "The deep method (StarGAN v2 on meshes with SpiralNet++ convolutions)."),
+    "stimuli": CommandInfo("caristudy.commands.stimuli:stimuli",
+                           "Stimulus images: build the study's blinded set, check it, preview renders."),
+    "serve": CommandInfo("caristudy.commands.study:serve",
+                         "Run the study server (Granian, a WSGI server with its HTTP layer in Rust) for "
+                         "one or more study files."),
+    "admin": CommandInfo("caristudy.commands.study:admin",
+                         "Administration: the admin password and the database schema."),
+    "export": CommandInfo("caristudy.commands.study:export",
+                          "Write rankings.csv, likert.csv, participants.csv and datapackage.json."),
+    "simulate": CommandInfo("caristudy.commands.analysis:simulate",
+                            "Simulated participants answering from a preference model."),
+    "analyze": CommandInfo("caristudy.commands.analysis:analyze",
+                           "Reproduce the paper's section 5.4 statistics from a study's answers."),
+    "power": CommandInfo("caristudy.commands.analysis:power",
+                         "Power of the average-rank Friedman test, by simulating studies."),
+    "studio": CommandInfo("caristudy.commands.studio:studio",
+                          "Tune the caricature methods on any identity in the browser."),
+    "expressions": CommandInfo("caristudy.commands.expressions:expressions",
+                               "Expressive caricatures: Facial Deformation Tables (Obaid et al."),
+    "demo": CommandInfo("caristudy.demo:demo",
+                        "Build the default stimulus set and start the study (optionally simulate N "
+                        "participants)."),
 }
 
 
@@ -80,23 +89,23 @@ class LazyGroup(click.Group):
     """A group whose subcommands are imported on first use."""
 
     def list_commands(self, ctx):
-        return sorted(name for name, target in SUBCOMMANDS.items() if _available(target))
+        return sorted(name for name, info in COMMANDS.items() if _available(info.target))
 
     def format_commands(self, ctx, formatter):
-        """The command list from :data:`SHORT_HELP`, laid out as click does."""
+        """The command list from :data:`COMMANDS`' summaries, laid out as click does."""
         names = self.list_commands(ctx)
         if not names:
             return
         limit = formatter.width - 6 - max(len(n) for n in names)
-        rows = [(n, _shorten(SHORT_HELP.get(n, ""), limit)) for n in names]
+        rows = [(n, _shorten(COMMANDS[n].summary, limit)) for n in names]
         with formatter.section("Commands"):
             formatter.write_dl(rows)
 
     def get_command(self, ctx, name):
-        target = SUBCOMMANDS.get(name)
-        if target is None or not _available(target):
+        info = COMMANDS.get(name)
+        if info is None or not _available(info.target):
             return None
-        module_name, attr = target.split(":")
+        module_name, attr = info.target.split(":")
         return getattr(importlib.import_module(module_name), attr)
 
 

@@ -23,16 +23,15 @@ def test_unknown_subcommand_is_usage_error():
 
 
 def test_help_lists_every_command_without_importing_them():
-    """`caristudy --help` must stay fast: the short help is kept in cli.py
+    """`caristudy --help` must stay fast: the short help is kept in cli.py's COMMANDS table
     (checked here against the commands themselves) and nothing heavy loads."""
     import click
 
-    from caristudy.cli import SHORT_HELP, SUBCOMMANDS, cli
+    from caristudy.cli import COMMANDS, cli
 
     ctx = click.Context(cli)
     for name in cli.list_commands(ctx):
-        assert SHORT_HELP[name] == cli.get_command(ctx, name).get_short_help_str(10**6), name
-    assert set(SHORT_HELP) == set(SUBCOMMANDS)
+        assert COMMANDS[name].summary == cli.get_command(ctx, name).get_short_help_str(10**6), name
     result = run("--help")
     for name in cli.list_commands(ctx):
         assert f"  {name} " in result.stdout
