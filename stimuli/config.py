@@ -59,8 +59,9 @@ from pathlib import Path
 
 import generators
 
-from caristudy_common.contract import MAX_STUDY_METHODS, RESERVED_METHOD_IDS, check_id
+from caristudy_common.contract import MAX_STUDY_METHODS, MIN_STUDY_METHODS, RESERVED_METHOD_IDS, check_id
 from caristudy_common.errors import BadInput
+from caristudy_common.params import Param, read_table
 from caristudy_common.tomlfile import check_keys, read_toml, typed_value
 from stimuli.cartoon import Cartoon
 from stimuli.methods import CONTRACT_METHODS, EXTERNAL_SOURCES, ORIGINAL, External
@@ -69,9 +70,33 @@ from stimuli.render import RenderSettings
 DEFAULT_IDENTITIES = 12
 MAX_IDENTITIES = 1000
 DEFAULT_METHODS = CONTRACT_METHODS
-BUILD_KEYS = {"identities", "seed", "faces", "population", "caricatures", "methods", "size", "yaw",
-              "supersample", "background", "skin", "cartoon", "params", "style", "albedo", "eyes",
-              "register"}
+_RENDER = RenderSettings()
+#: the scalar keys of ``[build]``, read strictly (TOML types; an int is accepted for a
+#: float); sizes, styles and colours are then checked by RenderSettings, folders here
+BUILD_PARAMS = (
+    Param("identities", None, kind=int,
+          help=f"built-in study identities, or the first of `faces` (default {DEFAULT_IDENTITIES}; "
+               "with `faces`, all of them)"),
+    Param("seed", 0, kind=int, help="identity sampling seed; stochastic methods get seed + identity index"),
+    Param("faces", None, kind=str, help="a folder of OBJ/PLY meshes (one topology) instead of the built-in ones"),
+    Param("register", False, kind=bool,
+          help="scans of any topology/unit: fit the built-in template to each first"),
+    Param("population", None, kind=str,
+          help="face set the generators use (default: built-in, or `faces` if its topology differs)"),
+    Param("caricatures", None, kind=str, help="caricature set for geo1/geo2/deep (same topology as the population)"),
+    Param("size", _RENDER.size, kind=int, help="image width = height (px)"),
+    Param("yaw", _RENDER.yaw, kind=float, help="degrees about the vertical axis (paper section 5.2)"),
+    Param("supersample", _RENDER.supersample, kind=int, help="extra supersampling on top of the 4x MSAA"),
+    Param("background", list(_RENDER.background), kind=list, help="sRGB floats of the background"),
+    Param("skin", list(_RENDER.skin), kind=list, help="sRGB floats of untextured meshes"),
+    Param("style", _RENDER.style, kind=str, help='"shaded" or "sketch" (stimuli/strokes.py)'),
+    Param("albedo", _RENDER.albedo, kind=str,
+          help='"textured" (per-identity textured masks, the paper\'s) or "flat" (one skin colour)'),
+    Param("eyes", _RENDER.eyes, kind=bool, help="eyeballs behind the openings (beyond the paper)"),
+)
+#: the keys of ``[build]`` that are lists or tables, checked by hand (they tie into other keys)
+BUILD_TABLE_KEYS = ("methods", "params", "cartoon")
+BUILD_KEYS = {p.name for p in BUILD_PARAMS} | set(BUILD_TABLE_KEYS)
 CARTOON_KEYS = {"blur", "contrast"}
 METHOD_KEYS = {"callable", "base", "meshes", "images", "label", "register"}
 METHOD_KINDS = ("callable", "base", *EXTERNAL_SOURCES)
@@ -200,29 +225,69 @@ def method_tables(tables, *, base=".", where="study file") -> tuple:
 def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=None, size=None,
                      identities=None, methods=None, method_tables=None, study_where=None) -> BuildConfig:
     """Build a :class:`BuildConfig` from a parsed ``[build]`` table (see :func:`load_config`);
-    ``method_tables`` is the study file's top-level ``method`` table."""
-    check_keys(build, BUILD_KEYS, where)
+    ``method_tables`` is the study file's top-level ``method`` table.
+
+    The scalar keys are the rows of :data:`BUILD_PARAMS` (read strictly by
+    :func:`caristudy_common.params.read_table`); what is written here is what
+    ties keys together: the command-line overrides, the identities' default
+    (all of ``faces``), the methods against the method tables, the per-method
+    parameters against the methods, and ``register`` against ``faces``.
+    """
     base = Path(base)
+    values = read_table(BUILD_PARAMS, build, where, also=BUILD_TABLE_KEYS)
     rows, externals = _method_tables(method_tables, base=base, where=study_where or where)
-
-    def folder(key):
-        value = typed_value(build, key, str, where, None)
-        if value is None:
-            return None
-        p = Path(value).expanduser()
-        p = p if p.is_absolute() else base / p
-        if not p.is_dir():
-            raise BadInput(f"{where}: {key} = {value!r}: no such folder ({p})")
-        return p
-
-    faces = folder("faces")
-    n = identities if identities is not None else typed_value(build, "identities", int, where,
-                                                         None if faces else DEFAULT_IDENTITIES)
+    _check_study_methods(study_methods, study_where or where)
+    faces = _folder(values, "faces", base, where)
+    n = identities if identities is not None else values["identities"]
+    if n is None and faces is None:
+        n = DEFAULT_IDENTITIES
     if n is not None and not 1 <= n <= MAX_IDENTITIES:
         raise BadInput(f"{where}: identities must be between 1 and {MAX_IDENTITIES}, got {n}")
-
     if methods is None:
         methods = build.get("methods", study_methods if study_methods is not None else DEFAULT_METHODS)
+    methods = _checked_methods(methods, rows, externals, where)
+    params = _checked_params(build.get("params", {}), methods, externals, where)
+    render = RenderSettings(
+        size=size if size is not None else values["size"], yaw=values["yaw"],
+        supersample=values["supersample"], background=tuple(values["background"]),
+        skin=tuple(values["skin"]), cartoon=_cartoon(build.get("cartoon", {}), where),
+        style=values["style"], albedo=values["albedo"], eyes=values["eyes"])
+    if values["register"] and faces is None:
+        raise BadInput(f"{where}: register = true needs faces = \"DIR\" (the scans to register)")
+    return BuildConfig(identities=n, seed=values["seed"], faces=faces,
+                       population=_folder(values, "population", base, where),
+                       caricatures=_folder(values, "caricatures", base, where),
+                       register=values["register"], methods=methods, params=params,
+                       method_rows={m: rows[m] for m in methods if m in rows},
+                       externals={m: externals[m] for m in methods if m in externals},
+                       render=render, source=where)
+
+
+def _folder(values: dict, key: str, base: Path, where: str) -> Path | None:
+    """The folder a ``[build]`` key names (relative to the study file), which must exist."""
+    value = values[key]
+    if value is None:
+        return None
+    p = Path(value).expanduser()
+    p = p if p.is_absolute() else base / p
+    if not p.is_dir():
+        raise BadInput(f"{where}: {key} = {value!r}: no such folder ({p})")
+    return p
+
+
+def _check_study_methods(study_methods, where: str) -> None:
+    """A study file's top-level ``methods`` holds at least 2 ids, as the study app asks
+    (``[build].methods`` and ``--methods`` may build fewer, e.g. originals only; more
+    than 8 is refused with the methods to build, :func:`_checked_methods`)."""
+    if isinstance(study_methods, (list, tuple)):
+        listed = [m for m in dict.fromkeys(study_methods) if m != ORIGINAL]
+        if len(listed) < MIN_STUDY_METHODS:
+            raise BadInput(f"{where}: methods lists {len(listed)} method(s); a study has "
+                           f"{MIN_STUDY_METHODS} to {MAX_STUDY_METHODS} (besides original)")
+
+
+def _checked_methods(methods, rows: dict, externals: dict, where: str) -> tuple:
+    """The methods to build (without ``original``, each once), every one known."""
     if isinstance(methods, str) or not isinstance(methods, (list, tuple)) \
             or not all(isinstance(m, str) for m in methods):
         raise BadInput(f"{where}: methods must be a list of method ids, got {methods!r}")
@@ -237,8 +302,11 @@ def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=No
     if len(methods) > MAX_STUDY_METHODS:
         raise BadInput(f"{where}: methods lists {len(methods)} methods; a set has at most "
                        f"{MAX_STUDY_METHODS} (besides original)")
+    return methods
 
-    params = build.get("params", {})
+
+def _checked_params(params, methods: tuple, externals: dict, where: str) -> dict:
+    """``[build.params.<method>]``: one table per built generator method."""
     if not isinstance(params, dict) or not all(isinstance(v, dict) for v in params.values()):
         raise BadInput(f"{where}: params must hold one table per method, e.g. [build.params.sela]")
     stray = [m for m in params if m not in methods]
@@ -249,38 +317,19 @@ def config_from_dict(build: dict, *, base=".", where="[build]", study_methods=No
     if fixed:
         raise BadInput(f"{where}: [build.params.{fixed[0]}]: method {fixed[0]!r} takes its "
                        f"{externals[fixed[0]].kind} from a folder and has no parameters")
+    return {m: dict(v) for m, v in params.items()}
 
-    cartoon_table = build.get("cartoon", {})
-    if cartoon_table is False:
-        cartoon = Cartoon.off()
-    elif cartoon_table is True or cartoon_table == {}:
-        cartoon = Cartoon()
-    elif isinstance(cartoon_table, dict):
-        check_keys(cartoon_table, CARTOON_KEYS, f"{where}.cartoon")
-        cartoon = Cartoon(**cartoon_table)
-    else:
-        raise BadInput(f"{where}: cartoon must be a table or true/false, got {cartoon_table!r}")
 
-    defaults = RenderSettings()
-    render = RenderSettings(
-        size=size if size is not None else typed_value(build, "size", int, where, defaults.size),
-        yaw=typed_value(build, "yaw", float, where, defaults.yaw),
-        supersample=typed_value(build, "supersample", int, where, defaults.supersample),
-        background=tuple(typed_value(build, "background", list, where, list(defaults.background))),
-        skin=tuple(typed_value(build, "skin", list, where, list(defaults.skin))),
-        cartoon=cartoon,
-        style=typed_value(build, "style", str, where, defaults.style),
-        albedo=typed_value(build, "albedo", str, where, defaults.albedo),
-        eyes=typed_value(build, "eyes", bool, where, defaults.eyes))
-    register = typed_value(build, "register", bool, where, False)
-    if register and faces is None:
-        raise BadInput(f"{where}: register = true needs faces = \"DIR\" (the scans to register)")
-    return BuildConfig(identities=n, seed=typed_value(build, "seed", int, where, 0), faces=faces,
-                       population=folder("population"), caricatures=folder("caricatures"),
-                       register=register, methods=methods, params={m: dict(v) for m, v in params.items()},
-                       method_rows={m: rows[m] for m in methods if m in rows},
-                       externals={m: externals[m] for m in methods if m in externals},
-                       render=render, source=where)
+def _cartoon(table, where: str) -> Cartoon:
+    """``[build.cartoon]``: a table of :data:`CARTOON_PARAMS`, or true / false."""
+    if table is False:
+        return Cartoon.off()
+    if table is True or table == {}:
+        return Cartoon()
+    if isinstance(table, dict):
+        check_keys(table, CARTOON_KEYS, f"{where}.cartoon")
+        return Cartoon(**table)
+    raise BadInput(f"{where}: cartoon must be a table or true/false, got {table!r}")
 
 
 _method_tables = method_tables

@@ -84,12 +84,8 @@ def generate(method: str, vertices, params: dict) -> dict:
         seconds = _phases(("generate", start, generated), ("quality", generated, _clock()))
         return {"vertices": result, "quality": jsonable(quality), "error": None, "error_kind": None,
                 "seconds": seconds}
-    except BadInput as exc:
-        return {"vertices": None, "quality": {}, "error": str(exc), "error_kind": "bad_input"}
     except Exception as exc:  # any generator failure is reported per cell, never fatal to the build
-        last = traceback.extract_tb(exc.__traceback__)[-1]
-        return {"vertices": None, "quality": {}, "error_kind": "error",
-                "error": f"{type(exc).__name__}: {exc} (at {Path(last.filename).name}:{last.lineno})"}
+        return _cell_error(exc)
 
 
 def external_mesh(method: str, original, vertices) -> dict:
@@ -102,12 +98,19 @@ def external_mesh(method: str, original, vertices) -> dict:
         quality = generators.quality_flags(np.asarray(original), np.asarray(vertices), face_set=_face_set())
         return {"vertices": np.asarray(vertices, np.float64), "quality": jsonable(quality), "error": None,
                 "error_kind": None, "seconds": _phases(("quality", start, _clock()))}
-    except BadInput as exc:
-        return {"vertices": None, "quality": {}, "error": str(exc), "error_kind": "bad_input"}
     except Exception as exc:  # reported per cell like a generator's failure
-        last = traceback.extract_tb(exc.__traceback__)[-1]
-        return {"vertices": None, "quality": {}, "error_kind": "error",
-                "error": f"{type(exc).__name__}: {exc} (at {Path(last.filename).name}:{last.lineno})"}
+        return _cell_error(exc)
+
+
+def _cell_error(exc: Exception) -> dict:
+    """The result of a cell whose task raised, in the shape :func:`generate` returns:
+    a BadInput's message as is (``error_kind`` ``"bad_input"``), anything else with its
+    type and the file and line it came from (``"error"``)."""
+    if isinstance(exc, BadInput):
+        return {"vertices": None, "quality": {}, "error": str(exc), "error_kind": "bad_input"}
+    last = traceback.extract_tb(exc.__traceback__)[-1]
+    return {"vertices": None, "quality": {}, "error_kind": "error",
+            "error": f"{type(exc).__name__}: {exc} (at {Path(last.filename).name}:{last.lineno})"}
 
 
 def render(identity: str, method: str, vertices, framing, look=None) -> dict:

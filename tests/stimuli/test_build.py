@@ -211,6 +211,46 @@ def test_other_study_keys_are_not_checked_and_study_methods_are_the_default(tmp_
     assert load_config(None).render.size == 768
 
 
+@pytest.mark.parametrize("build, message", [
+    ("seed = 1.5", r"\[build\]: 'seed' must be int, got 1.5"),
+    ('yaw = "left"', r"\[build\]: 'yaw' must be float, got 'left'"),
+    ("eyes = 1", r"\[build\]: 'eyes' must be bool, got 1"),
+    ('background = "grey"', r"\[build\]: 'background' must be list"),
+    ("register = true", r"register = true needs faces"),
+])
+def test_build_rows_are_read_strictly(tmp_path, build, message):
+    """The [build] rows (stimuli.config.BUILD_PARAMS) keep TOML's types: no conversion."""
+    with pytest.raises(BadInput, match=message):
+        load_config(write_config(tmp_path / "study.toml", build))
+
+
+def test_build_rows_are_the_allowed_keys():
+    from stimuli.config import BUILD_KEYS, BUILD_PARAMS, config_from_dict
+
+    assert {p.name for p in BUILD_PARAMS} < BUILD_KEYS
+    cfg = config_from_dict({"yaw": 25, "seed": 3, "albedo": "flat"})  # an int where a float is asked
+    assert (cfg.render.yaw, cfg.seed, cfg.render.albedo) == (25.0, 3, "flat")
+    assert isinstance(cfg.render.yaw, float)
+
+
+@pytest.mark.parametrize("top", ['methods = ["edfm"]', 'methods = ["edfm", "original"]', "methods = []"])
+def test_a_study_of_fewer_than_two_methods_is_refused(tmp_path, top):
+    """A study file's methods must be 2-8 (caristudy_common.contract), as serve asks;
+    [build].methods may still build fewer (originals only, one method)."""
+    with pytest.raises(BadInput, match=r"methods lists [01] method\(s\); a study has 2 to 8"):
+        load_config(write_config(tmp_path / "study.toml", "identities = 1", top=top))
+    one = load_config(write_config(tmp_path / "build.toml", 'methods = ["edfm"]'))
+    assert one.methods == ("edfm",)
+
+
+def test_cli_refuses_a_study_of_one_method(tmp_path):
+    study = write_config(tmp_path / "study.toml", "identities = 1\nsize = 64", top='methods = ["edfm"]')
+    proc = _cli("stimuli", "build", "--config", str(study), "--out", str(tmp_path / "x"), "--quiet")
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.startswith("error: ") and "a study has 2 to 8" in proc.stderr, proc.stderr
+    assert not (tmp_path / "x").exists()
+
+
 def _cli(*args):
     return run_cli(*args, cwd=ROOT, timeout=120)
 
