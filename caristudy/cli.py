@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import click
 
+from caristudy.processes import Stopped
 from caristudy_common.errors import BadInput
 
 @dataclass(frozen=True)
@@ -138,6 +139,9 @@ def main(argv=None):
         sys.exit(2)
     except KeyboardInterrupt:
         sys.exit(130)
+    except Stopped as exc:  # a long command stopped by a signal, after its clean-up
+        click.echo(f"stopped by {exc}", err=True)
+        sys.exit(128 + exc.signum)
     sys.exit(code if isinstance(code, int) else 0)
 
 

@@ -28,12 +28,15 @@ manifest (``status`` failed / flagged) and listed in the report.
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import multiprocessing
 import os
 import secrets
 import shutil
+import signal
+import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
@@ -171,7 +174,10 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
 
     Raises
     ------
-    BadInput for an unwritable folder or unreadable face meshes.
+    BadInput for an unwritable folder or unreadable face meshes.  An exception
+    raised while the workers run (a worker's death, or KeyboardInterrupt /
+    a stop signal turned into an exception by the caller) ends the workers
+    before it propagates: none outlives the build.
     """
     from tqdm import tqdm
 
@@ -180,147 +186,219 @@ def build_set(config: BuildConfig, out, *, workers: int | None = None, progress:
     workers = workers or min(os.cpu_count() or 1, DEFAULT_MAX_WORKERS)
     if workers < 1:
         raise BadInput(f"--workers must be at least 1, got {workers}")
+    inputs = _read_inputs(config, out)
+    cells = _plan(config, inputs.names, inputs.vertices, inputs.sources, inputs.versions,
+                  inputs.face_set_key, inputs.external)
+    pool = _Pool(workers, worker.init, (inputs.triangles, config.render, inputs.face_set_spec, inputs.salt,
+                                        str(out / mf.IMAGES_DIR), config.method_rows))
+    schedule = _Schedule(config, out, inputs, cells, pool)
+    bar = tqdm(total=len(schedule.to_generate) + len(cells), desc="stimuli", unit="task",
+               disable=not progress, leave=False)
+    try:
+        schedule.run(bar)
+    except BrokenProcessPool as exc:
+        raise RuntimeError(f"a build worker died ({exc}); rerun the build, finished images are kept") from None
+    except BaseException:
+        pool.terminate()  # interrupted: the workers end now, not after their tasks
+        raise
+    finally:
+        bar.close()
+        pool.shutdown()
+    return _write_outputs(config, out, inputs, cells, schedule, pool, start)
+
+
+@dataclass
+class _Inputs:
+    """What a build reads before it plans: the identities, external sources, the
+    previous build's manifest, the set's salt and the code versions."""
+
+    names: list
+    vertices: np.ndarray
+    triangles: np.ndarray
+    sources: list
+    looks: list
+    face_set_spec: dict | None
+    face_set_key: str
+    external: dict
+    warnings: list
+    versions: dict
+    previous: dict
+    salt: str
+
+
+def _read_inputs(config: BuildConfig, out: Path) -> _Inputs:
+    """Read and check everything the build starts from (before any generation)."""
     names, inputs, triangles, sources, looks, face_set_spec, face_set_key, stems = _identities(config)
     # external sources are read (and checked) before anything is generated
     external, warnings = _external_inputs(config, names, stems, triangles)
     if config.render.eyes and config.render.style == "shaded":
         _check_eye_openings(inputs[0], triangles, config.source)
     versions = code_versions()
-    settings = config.render
-    render_dict = settings.as_dict()
     previous = _previous_rows(out)
     salt = _salt(out)
     for sub in (mf.IMAGES_DIR, mf.MESHES_DIR):
         (out / sub).mkdir(exist_ok=True)
+    return _Inputs(names, inputs, triangles, sources, looks, face_set_spec, face_set_key, external,
+                   warnings, versions, previous, salt)
 
-    color_keys = [_look_key(look) for look in looks]
-    cells = _plan(config, names, inputs, sources, versions, face_set_key, external)
-    by_identity: dict = {}
-    for c in cells:
-        by_identity.setdefault(c.identity, []).append(c)
 
-    to_generate = []
-    for c in cells:
-        if c.status == mf.FAILED or _is_images(config, c.method):
-            continue
-        if c.method == ORIGINAL:
-            c.vertices = inputs[c.index]
-            _store_mesh(out, c, salt, triangles, previous)
-            continue
-        if not _reuse_mesh(out, c, previous.get((c.identity, c.method))):
-            to_generate.append(c)
+class _Schedule:
+    """The build's tasks in flight and what waits on them.
 
-    pool = _Pool(workers, worker.init, (triangles, settings, face_set_spec, salt, str(out / mf.IMAGES_DIR),
-                                        config.method_rows))
-    bar = tqdm(total=len(to_generate) + len(cells), desc="stimuli", unit="task", disable=not progress,
-               leave=False)
-    pending: dict = {}
-    phase_seconds: dict = {}
-    # A method's first caricature runs alone: it fills the generators' disk
-    # caches (a cold geo model takes minutes), which every later task of the
-    # method, in any worker, then reads instead of fitting the same model again.
-    queues: dict = {}
-    for c in to_generate:
-        c.awaiting = True
-        queues.setdefault(c.method, []).append(c)
-    warming = []
+    Meshes are generated method by method, a method's first caricature alone
+    (``warming``): it fills the generators' disk caches (a cold geo model takes
+    minutes), which every later task of the method, in any worker, then reads
+    instead of fitting the same model again; the rest of the method
+    (``queues``) follows at once.  An identity (``waiting``) is framed and
+    rendered once none of its meshes is still awaited.  ``pending`` maps each
+    future to its kind (``"gen"`` / ``"render"``) and cell.
+    """
 
-    def submit_generation(c):
-        if c.method in config.externals:   # an external mesh: only its quality flags to compute
-            task = pool.submit(worker.external_mesh, c.method, inputs[c.index],
-                               external[(c.identity, c.method)]["vertices"])
-        else:
-            task = pool.submit(worker.generate, c.method, inputs[c.index], dict(c.params))
-        pending[task] = ("gen", c)
+    def __init__(self, config: BuildConfig, out: Path, inputs: _Inputs, cells: list, pool: "_Pool"):
+        self.config, self.out, self.inputs, self.cells, self.pool = config, out, inputs, cells, pool
+        self.render_dict = config.render.as_dict()
+        self.color_keys = [_look_key(look) for look in inputs.looks]
+        self.by_identity: dict = {}
+        for c in cells:
+            self.by_identity.setdefault(c.identity, []).append(c)
+        self.pending: dict = {}
+        self.phase_seconds: dict = {}
+        self.queues: dict = {}
+        self.warming: list = []
+        self.waiting = set(self.by_identity)
+        self.to_generate = self._reuse_or_queue()
 
-    def release_generation(finished=None):
-        if finished is not None and warming == [finished.method]:
-            warming.clear()
-            for c in queues.pop(finished.method):
-                submit_generation(c)
-        if not warming:
-            method = next((m for m, q in queues.items() if q), None)
-            if method is not None:
-                warming.append(method)
-                submit_generation(queues[method].pop(0))
+    def _reuse_or_queue(self) -> list:
+        """Store the originals, reuse the meshes whose key matches, queue the others."""
+        inputs, to_generate = self.inputs, []
+        for c in self.cells:
+            if c.status == mf.FAILED or _is_images(self.config, c.method):
+                continue
+            if c.method == ORIGINAL:
+                c.vertices = inputs.vertices[c.index]
+                _store_mesh(self.out, c, inputs.salt, inputs.triangles, inputs.previous)
+                continue
+            if not _reuse_mesh(self.out, c, inputs.previous.get((c.identity, c.method))):
+                to_generate.append(c)
+        for c in to_generate:
+            c.awaiting = True
+            self.queues.setdefault(c.method, []).append(c)
+        return to_generate
 
-    try:
-        release_generation()
-        waiting = set(by_identity)
-
-        def schedule_ready():
-            for ident in sorted(waiting):
-                group = by_identity[ident]
-                if any(c.awaiting for c in group):
-                    continue
-                waiting.discard(ident)
-                for c in group:
-                    if _is_images(config, c.method):
-                        _place_image(out, c, external[(c.identity, c.method)], settings, salt,
-                                     previous.get((c.identity, c.method)))
-                        bar.update(1)
-                usable = [c for c in group if c.status != mf.FAILED and c.vertices is not None]
-                if not usable:
-                    continue
-                framing = Framing.of(*(c.vertices for c in usable), yaw=settings.yaw)
-                for c in group:
-                    if _is_images(config, c.method):
-                        continue
-                    if c.status == mf.FAILED:
-                        bar.update(1)
-                        continue
-                    c.framing = framing
-                    c.render_key = _key({"mesh": c.mesh_sha256, "framing": framing.as_dict(),
-                                         "render": render_dict, "code": versions["render"],
-                                         "colors": color_keys[c.index]})
-                    if _reuse_image(out, c, previous.get((c.identity, c.method))):
-                        bar.update(1)
-                    else:
-                        pending[pool.submit(worker.render, c.identity, c.method, c.vertices,
-                                            framing, looks[c.index])] = ("render", c)
-
-        schedule_ready()
-        while pending:
-            done, _ = wait(list(pending), return_when=FIRST_COMPLETED)
+    def run(self, bar) -> None:
+        """Submit, collect and submit again until no task is pending."""
+        self.bar = bar
+        self.release_generation()
+        self.schedule_ready()
+        while self.pending:
+            done, _ = wait(list(self.pending), return_when=FIRST_COMPLETED)
             for fut in done:
-                kind, c = pending.pop(fut)
+                kind, c = self.pending.pop(fut)
                 result = fut.result()
                 bar.update(1)
                 for phase, sec in result.get("seconds", {}).items():
-                    phase_seconds[phase] = phase_seconds.get(phase, 0.0) + sec
+                    self.phase_seconds[phase] = self.phase_seconds.get(phase, 0.0) + sec
                 if kind == "gen":
-                    c.generated, c.awaiting = True, False
-                    release_generation(c)
-                    if result["error"]:
-                        c.status, c.error, c.error_kind = mf.FAILED, result["error"], result["error_kind"]
-                    else:
-                        c.vertices, c.quality = result["vertices"], result["quality"]
-                        c.status = mf.OK if c.quality.get("ok", True) else mf.FLAGGED
-                        _store_mesh(out, c, salt, triangles, previous)
+                    self.generated(c, result)
                 else:
                     c.rendered = True
                     c.image_id, c.file, c.image_sha256 = (result["image_id"], result["file"],
                                                           result["image_sha256"])
-            schedule_ready()
-    except BrokenProcessPool as exc:
-        raise RuntimeError(f"a build worker died ({exc}); rerun the build, finished images are kept") from None
-    finally:
-        bar.close()
-        pool.shutdown()
+            self.schedule_ready()
 
-    rows = [c.row(versions["code_version"], render_dict) for c in cells]
+    def submit_generation(self, c: Cell) -> None:
+        """One cell's mesh to the pool: a generator's task, or an external mesh's flags."""
+        inputs = self.inputs
+        if c.method in self.config.externals:   # an external mesh: only its quality flags to compute
+            task = self.pool.submit(worker.external_mesh, c.method, inputs.vertices[c.index],
+                                    inputs.external[(c.identity, c.method)]["vertices"])
+        else:
+            task = self.pool.submit(worker.generate, c.method, inputs.vertices[c.index], dict(c.params))
+        self.pending[task] = ("gen", c)
+
+    def release_generation(self, finished: Cell | None = None) -> None:
+        """After a method's first cell, submit the rest of it; start the next method's first."""
+        if finished is not None and self.warming == [finished.method]:
+            self.warming.clear()
+            for c in self.queues.pop(finished.method):
+                self.submit_generation(c)
+        if not self.warming:
+            method = next((m for m, q in self.queues.items() if q), None)
+            if method is not None:
+                self.warming.append(method)
+                self.submit_generation(self.queues[method].pop(0))
+
+    def generated(self, c: Cell, result: dict) -> None:
+        """A generation task came back: record the mesh (or the failure) and store it."""
+        c.generated, c.awaiting = True, False
+        self.release_generation(c)
+        if result["error"]:
+            c.status, c.error, c.error_kind = mf.FAILED, result["error"], result["error_kind"]
+        else:
+            c.vertices, c.quality = result["vertices"], result["quality"]
+            c.status = mf.OK if c.quality.get("ok", True) else mf.FLAGGED
+            _store_mesh(self.out, c, self.inputs.salt, self.inputs.triangles, self.inputs.previous)
+
+    def schedule_ready(self) -> None:
+        """Frame and render (or reuse) every identity none of whose meshes is awaited."""
+        for ident in sorted(self.waiting):
+            group = self.by_identity[ident]
+            if any(c.awaiting for c in group):
+                continue
+            self.waiting.discard(ident)
+            self._place_images(group)
+            usable = [c for c in group if c.status != mf.FAILED and c.vertices is not None]
+            if usable:
+                self._render_group(group, Framing.of(*(c.vertices for c in usable),
+                                                     yaw=self.config.render.yaw))
+
+    def _place_images(self, group: list) -> None:
+        """The identity's pre-rendered images (``[method.<id>] images``), converted."""
+        inputs = self.inputs
+        for c in group:
+            if _is_images(self.config, c.method):
+                _place_image(self.out, c, inputs.external[(c.identity, c.method)], self.config.render,
+                             inputs.salt, inputs.previous.get((c.identity, c.method)))
+                self.bar.update(1)
+
+    def _render_group(self, group: list, framing: Framing) -> None:
+        """Give each mesh of the identity the shared framing and its render key; reuse or render."""
+        inputs = self.inputs
+        for c in group:
+            if _is_images(self.config, c.method):
+                continue
+            if c.status == mf.FAILED:
+                self.bar.update(1)
+                continue
+            c.framing = framing
+            c.render_key = _key({"mesh": c.mesh_sha256, "framing": framing.as_dict(),
+                                 "render": self.render_dict, "code": inputs.versions["render"],
+                                 "colors": self.color_keys[c.index]})
+            if _reuse_image(self.out, c, inputs.previous.get((c.identity, c.method))):
+                self.bar.update(1)
+            else:
+                self.pending[self.pool.submit(worker.render, c.identity, c.method, c.vertices,
+                                              framing, inputs.looks[c.index])] = ("render", c)
+
+
+def _write_outputs(config: BuildConfig, out: Path, inputs: _Inputs, cells: list, schedule: _Schedule,
+                   pool: "_Pool", start: float) -> BuildReport:
+    """Manifest, methods.json, stale files removed, contact sheet, build.json; the report."""
+    versions, previous = inputs.versions, inputs.previous
+    rows = [c.row(versions["code_version"], schedule.render_dict) for c in cells]
     mf.write_manifest(out, rows)
     write_methods(out, config, cells)
     _remove_stale(out, cells)
     if any(c.rendered for c in cells) or not (out / CONTACT_SHEET).is_file() \
             or _contact_sheet_stale(out, previous, cells):
         write_contact_sheet(out, cells, config.all_methods)
+    spec = inputs.face_set_spec
     report = BuildReport(out=out, cells=cells, seconds=time.perf_counter() - start,
                          code_version=versions["code_version"], workers=pool.size,
-                         face_set="built-in" if face_set_spec is None else json.dumps(face_set_spec),
-                         phase_seconds={k: round(v, 2) for k, v in sorted(phase_seconds.items())},
-                         warnings=warnings)
-    _write_info(out, config, report, salt)
+                         face_set="built-in" if spec is None else json.dumps(spec),
+                         phase_seconds={k: round(v, 2) for k, v in sorted(schedule.phase_seconds.items())},
+                         warnings=inputs.warnings)
+    _write_info(out, config, report, inputs.salt)
     return report
 
 
@@ -818,15 +896,70 @@ class _Pool:
             except BaseException as exc:  # delivered through the future like a worker's error
                 fut.set_exception(exc)
             return fut
+        # a stop signal (turned into an exception by the caller) must not land
+        # inside the executor's submit, where a worker being spawned is not yet
+        # recorded and could not be ended: it waits until the submit is done
+        with _signals_held():
+            if self._executor is None:
+                ctx = multiprocessing.get_context("spawn")
+                self._executor = ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=self._init,
+                                                     initargs=self._args)
+                self.size = self.workers
+            return self._executor.submit(fn, *args)
+
+    def terminate(self):
+        """End the worker processes now, without waiting for their tasks: the build
+        was interrupted.  :meth:`shutdown` still follows.
+
+        SIGKILL, not SIGTERM: a worker has nothing to clean up (it handles neither
+        signal, and writes its images under temporary names first), and one still
+        starting up would print a traceback when SIGTERM or its parent's exit
+        catches it half-way.
+        """
         if self._executor is None:
-            ctx = multiprocessing.get_context("spawn")
-            self._executor = ProcessPoolExecutor(self.workers, mp_context=ctx, initializer=self._init,
-                                                 initargs=self._args)
-            self.size = self.workers
-        return self._executor.submit(fn, *args)
+            return
+        # the executor has no public way to stop running tasks before Python 3.14
+        # (terminate_workers): its worker processes are in ``_processes``, and its
+        # queue of tasks must not wait at shutdown for a task half-written to a
+        # worker that is gone (its feeder thread would block for ever)
+        processes = set((getattr(self._executor, "_processes", None) or {}).values())
+        processes |= set(multiprocessing.active_children())
+        call_queue = getattr(self._executor, "_call_queue", None)
+        if call_queue is not None:
+            call_queue.cancel_join_thread()
+        for proc in processes:
+            proc.kill()
+        for proc in processes:
+            proc.join()
 
     def shutdown(self):
         if self._executor is not None:
             self._executor.shutdown(cancel_futures=True)
         if self._inline:
             worker.close()
+
+
+#: the signals a long command turns into an exception (caristudy.processes.STOP_SIGNALS)
+_STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+
+
+@contextlib.contextmanager
+def _signals_held():
+    """Within the block (main thread only), SIGINT, SIGTERM and SIGHUP are only
+    noted; the first one noted is raised again after it, to the handlers of
+    before (which may turn it into an exception).  A signal mask would not do:
+    the kernel hands a process's signal to any thread not blocking it, and
+    Python then runs the handler in the main thread wherever it is."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got: list = []
+    old = {s: signal.signal(s, lambda signum, _frame: got.append(signum)) for s in _STOP_SIGNALS}
+    try:
+        yield
+    finally:
+        for s, handler in old.items():
+            if handler is not None:  # None: set outside Python, cannot be put back
+                signal.signal(s, handler)
+        if got:
+            signal.raise_signal(got[0])

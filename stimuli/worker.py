@@ -20,6 +20,7 @@ from caristudy_common.errors import BadInput
 from caristudy_common.jsonable import jsonable
 
 _STATE: dict = {}
+_PR_SET_PDEATHSIG = 1  # prctl option (linux/prctl.h)
 PNG_COMPRESS_LEVEL = 3  # zlib level: level 6 (PIL's default) doubles the encoding time for ~5 % smaller files
 
 
@@ -30,8 +31,26 @@ def init(faces, settings, face_set_spec, salt: str, images_dir: str, method_rows
     (plugins and variants); built-ins and entry points need none.
     """
     close()
+    _end_with_parent()
     _STATE.update(faces=np.asarray(faces), settings=settings, face_set_spec=face_set_spec,
                   salt=salt, images_dir=Path(images_dir), method_rows=dict(method_rows or {}))
+
+
+def _end_with_parent() -> None:
+    """In a worker process on Linux: get SIGTERM when the build's process dies, even
+    by SIGKILL (which runs no clean-up), so that no worker outlives its build."""
+    import multiprocessing
+    import sys
+
+    parent = multiprocessing.parent_process()
+    if parent is None or not sys.platform.startswith("linux"):
+        return  # the build's own process (one worker), or no prctl
+    import ctypes
+    import signal
+
+    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    if os.getppid() != parent.pid:  # the build died before prctl took effect
+        os._exit(1)
 
 
 def close():

@@ -38,12 +38,14 @@ def build(config_path, out, size, identities, methods, workers, strict, quiet):
     only redoes what changed.  Methods that could not be produced are listed
     at the end and marked `failed` in the manifest.
     """
+    from caristudy.processes import stop_on_signals
     from stimuli.build import build_set
     from stimuli.config import load_config
 
     method_list = None if methods is None else [m.strip() for m in methods.split(",") if m.strip()]
     config = load_config(config_path, size=size, identities=identities, methods=method_list)
-    report = build_set(config, out, workers=workers, progress=not quiet)
+    with stop_on_signals():  # SIGTERM / SIGINT / SIGHUP end the worker pool too (build_set)
+        report = build_set(config, out, workers=workers, progress=not quiet)
     for line in report.summary():
         click.echo(line)
     click.echo(f"contact sheet: {report.out / 'contact_sheet.png'}")
