@@ -49,6 +49,12 @@ class _Gone(Exception):
     """The server stayed unreachable for longer than ``retry_for``."""
 
 
+class _Refused(Exception):
+    """The server answered, but not with what a participant can go on with: a
+    refusal (an unexpected status) or a body that is not JSON.  Anything else a
+    participant raises is a bug (the simulator's or the server's) and fails the run."""
+
+
 class _Response:
     """One HTTP response, filled in by httptools' parser callbacks."""
 
@@ -148,7 +154,7 @@ class Client:
                         self.latencies.append(elapsed)
                     if self.all_latencies is not None:
                         self.all_latencies.append(elapsed)
-                    return status, (json.loads(payload) if payload else None)
+                    return status, _json(method, path, status, payload)
             except (OSError, asyncio.TimeoutError, httptools.HttpParserError):
                 self._drop()
             if time.monotonic() > deadline:
@@ -159,6 +165,16 @@ class Client:
 
     def close(self):
         self._drop()
+
+
+def _json(method, path, status, payload: bytes):
+    """A reply's JSON body (None when empty); :class:`_Refused` when it is not JSON."""
+    if not payload:
+        return None
+    try:
+        return json.loads(payload)
+    except ValueError:  # json.JSONDecodeError and UnicodeDecodeError are ValueErrors
+        raise _Refused(f"{method} {path}: reply {status} is not JSON: {payload[:80]!r}") from None
 
 
 #: the paper's scale, on which the preference model draws its scores
@@ -212,7 +228,7 @@ async def _participant(i, ctx):
             "consent": True, "params": {"PROLIFIC_PID": f"sim-{ctx['seed']}-{i}",
                                         "SESSION_ID": uuid.uuid4().hex[:12]}})
         if status != 201:
-            raise RuntimeError(f"enrolment refused ({status}): {body}")
+            raise _Refused(f"enrolment refused ({status}): {body}")
         client.token = body["token"]
         public_id = body["participant"]
         if methods_of:
@@ -226,7 +242,7 @@ async def _participant(i, ctx):
         status, st = 200, body["next"]  # enrolment answers with the first page
         while True:
             if status != 200 and status != 201:
-                raise RuntimeError(f"unexpected reply {status}: {st}")
+                raise _Refused(f"unexpected reply {status}: {st}")
             if "next" in st:
                 st = st["next"]
             phase = st["phase"]
@@ -277,13 +293,13 @@ async def _participant(i, ctx):
                 stats["conflicts"] += 1
                 status, st = await client.request("GET", f"{base}/api/state")
             else:
-                raise RuntimeError(f"answer refused ({status}): {reply}")
+                raise _Refused(f"answer refused ({status}): {reply}")
         status, info = await client.request("GET", f"{base}/api/completion")
         if status == 200:
             stats["completed"] = True
             stats["code"] = info["code"]
         stats["error"] = None
-    except (_Gone, RuntimeError, KeyError, ValueError) as exc:
+    except (_Gone, _Refused) as exc:
         stats["error"] = f"participant {i}: {exc}"
     finally:
         client.close()
