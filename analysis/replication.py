@@ -244,14 +244,38 @@ def replicate(stats: dict, tables: dict, n_single_method: int, alpha: float = AL
     from analysis.power import paper_power
     n = int(stats["n_participants"])
     methods = list(stats["methods"])
-    claims = []
-    ar = stats["average_rank"]
+    claims = (_friedman_claims(stats, n, alpha) + _range_claims(stats, n)
+              + _ranking_posthoc_claims(stats, tables, n, alpha)
+              + _count_claims(stats, n, n_single_method, alpha)
+              + _likert_claims(stats, methods, n, alpha))
+    summary = {SAME: 0, DIFFERS: 0, UNTESTABLE: 0}
+    for c in claims:
+        if c["verdict"] is not None:
+            summary[c["verdict"]] += 1
+    return {
+        "source": SOURCE, "paper_n": dict(PAPER_N),
+        "this_n": {"participants": n, "identities": len(stats["by_identity"]),
+                   "methods": len(methods)},
+        "alpha": alpha, "posthoc_p": "p",
+        "verdict_rule": ("tests: same when this study's p < alpha exactly when the paper's is; "
+                         "post-hoc pairs (uncorrected p, as the paper): same when significance "
+                         "and, where the paper names it, the better method agree; counts: same "
+                         "when Fisher's exact test does not tell the proportions apart "
+                         "(p >= alpha); average-rank range: same best and worst method; "
+                         "quoted means: no verdict"),
+        "claims": claims, "summary": summary,
+        "power": paper_power(n_this=n, alpha=ALPHA),
+    }
 
-    # 5.4.1 and 5.4.2: the Friedman tests
+
+def _friedman_claims(stats: dict, n: int, alpha: float) -> list:
+    """5.4.1 and 5.4.2: the Friedman tests of the average ranks and the Top-X counts."""
+    ar = stats["average_rank"]
     ours = {"average_rank_friedman": ar["friedman"]}
     for x in ("1", "2", "3"):
         if x in stats["top_k"]:
             ours[f"top{x}_friedman"] = stats["top_k"][x]["friedman"]
+    claims = []
     for cid, section, what, text, chi2, p, bound, sig in PAPER_TESTS:
         f = ours.get(cid)
         if f is None:
@@ -263,42 +287,57 @@ def replicate(stats: dict, tables: dict, n_single_method: int, alpha: float = AL
             this=f"\u03c7\u00b2 = {_fmt(f['chi2'])}; {_fmt_p(f['p'])}",
             this_stat=_num(f["chi2"]), this_p=_num(f["p"]), this_significant=this_sig,
             n_paper=PAPER_N["participants"], n_this=n, verdict=_test_verdict(sig, this_sig)))
+    return claims
 
-    # 5.4.1: the range of average ranks
-    means = {m: v for m, v in ar["mean"].items() if _num(v) is not None}
-    if means:
-        best, worst = min(means, key=means.get), max(means, key=means.get)
-        (pb, vb), (pw, vw) = PAPER_RANGE["best"], PAPER_RANGE["worst"]
-        claims.append(_claim(
-            id="average_rank_range", section="5.4.1", kind="range",
-            what="average ranks per method, lowest (best) to highest",
-            paper=f"{vb:.2f} ({pb}) to {vw:.2f} ({pw})",
-            this=f"{means[best]:.2f} ({best}) to {means[worst]:.2f} ({worst})",
-            paper_better=pb, this_better=best, paper_stat=vw - vb,
-            this_stat=means[worst] - means[best], n_paper=PAPER_N["participants"], n_this=n,
-            verdict=SAME if (best, worst) == (pb, pw) else DIFFERS))
 
-    # post-hoc pairs of 5.4.1 and 5.4.2
-    claims += _posthoc_claims("average_rank", ar["posthoc"], ar["mean"], True, n, alpha,
-                              "average ranks")
+def _range_claims(stats: dict, n: int) -> list:
+    """5.4.1: the range of average ranks (best and worst method)."""
+    means = {m: v for m, v in stats["average_rank"]["mean"].items() if _num(v) is not None}
+    if not means:
+        return []
+    best, worst = min(means, key=means.get), max(means, key=means.get)
+    (pb, vb), (pw, vw) = PAPER_RANGE["best"], PAPER_RANGE["worst"]
+    return [_claim(
+        id="average_rank_range", section="5.4.1", kind="range",
+        what="average ranks per method, lowest (best) to highest",
+        paper=f"{vb:.2f} ({pb}) to {vw:.2f} ({pw})",
+        this=f"{means[best]:.2f} ({best}) to {means[worst]:.2f} ({worst})",
+        paper_better=pb, this_better=best, paper_stat=vw - vb,
+        this_stat=means[worst] - means[best], n_paper=PAPER_N["participants"], n_this=n,
+        verdict=SAME if (best, worst) == (pb, pw) else DIFFERS)]
+
+
+def _ranking_posthoc_claims(stats: dict, tables: dict, n: int, alpha: float) -> list:
+    """The post-hoc pairs of 5.4.1 (average ranks) and 5.4.2 (Top-2, Top-3 counts)."""
+    ar = stats["average_rank"]
+    claims = _posthoc_claims("average_rank", ar["posthoc"], ar["mean"], True, n, alpha,
+                             "average ranks")
     for x in ("2", "3"):
         if x in stats["top_k"] and f"top{x}_counts" in tables:
             counts = tables[f"top{x}_counts"].mean().to_dict()
             claims += _posthoc_claims(f"top{x}", stats["top_k"][x]["posthoc"], counts, False,
                                       n, alpha, f"Top-{x} counts")
+    return claims
 
-    # counts: 5.4.1 identities, 5.4.3 participants
+
+def _count_claims(stats: dict, n: int, n_single_method: int, alpha: float) -> list:
+    """Counts: 5.4.1 significant identities, 5.4.3 significant participants."""
     n_id_sig = sum(1 for v in stats["by_identity"].values() if _sig(v["p"], alpha))
     top1 = stats["per_participant_top1"]
     this_counts = {"identities_significant": (n_id_sig, len(stats["by_identity"])),
                    "participants_top1_significant": (int(top1["n_significant"]), n),
                    "participants_top1_single_method": (int(n_single_method),
                                                        int(top1["n_significant"]))}
+    claims = []
     for cid, section, what, x_paper, n_paper in PAPER_COUNTS:
         x_this, n_this = this_counts[cid]
         claims.append(_count_claim(cid, section, what, x_paper, n_paper, x_this, n_this, alpha))
+    return claims
 
-    # 5.4.4: the ANOVAs, their post-hoc groups and the quoted means
+
+def _likert_claims(stats: dict, methods: list, n: int, alpha: float) -> list:
+    """5.4.4: the ANOVAs, their post-hoc groups and the quoted means."""
+    claims = []
     for s, p_paper in PAPER_ANOVA_P.items():
         d = stats["likert"].get(s)
         if d is None:
@@ -323,22 +362,4 @@ def replicate(stats: dict, tables: dict, n_single_method: int, alpha: float = AL
                     paper=f"{v:.1f}", paper_stat=v, this=_fmt(d["mean"].get(m)),
                     this_stat=_num(d["mean"].get(m)), n_paper=PAPER_N["participants"],
                     n_this=n, verdict=None))
-
-    summary = {SAME: 0, DIFFERS: 0, UNTESTABLE: 0}
-    for c in claims:
-        if c["verdict"] is not None:
-            summary[c["verdict"]] += 1
-    return {
-        "source": SOURCE, "paper_n": dict(PAPER_N),
-        "this_n": {"participants": n, "identities": len(stats["by_identity"]),
-                   "methods": len(methods)},
-        "alpha": alpha, "posthoc_p": "p",
-        "verdict_rule": ("tests: same when this study's p < alpha exactly when the paper's is; "
-                         "post-hoc pairs (uncorrected p, as the paper): same when significance "
-                         "and, where the paper names it, the better method agree; counts: same "
-                         "when Fisher's exact test does not tell the proportions apart "
-                         "(p >= alpha); average-rank range: same best and worst method; "
-                         "quoted means: no verdict"),
-        "claims": claims, "summary": summary,
-        "power": paper_power(n_this=n, alpha=ALPHA),
-    }
+    return claims

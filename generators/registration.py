@@ -95,6 +95,82 @@ BLEND_SCREENING = 0.05           # screened membrane (L + s I) d = 0: the border
 
 
 @dataclass(frozen=True)
+class RegistrationOptions:
+    """The knobs of :func:`register_scan`; each default is the module constant of
+    the same name in capitals (e.g. ``pair_max_distance`` = PAIR_MAX_DISTANCE),
+    which documents why it has that value.  Pass any of them to
+    :func:`register_scan` as a keyword (``register_scan(..., pair_max_distance=0.02)``)
+    or as ``options=RegistrationOptions(...)``.
+
+    Landmarks and similarity (steps 1-2)
+        min_landmark_hits : landmark rays (of 468) that must hit the scan
+        landmark_trim : landmarks beyond this x the median residual are dropped
+        landmark_rounds : rounds of the trimmed similarity
+        max_landmark_residual : median landmark residual / template size above which
+            the scan is not a face
+        unit_tolerance : ``|log(scale / unit)|`` below which the scale snaps to a known unit
+    Closest-point pairs (steps 3-4)
+        pair_max_distance : m, farther pairs are not used
+        pair_max_tangential : x the scan's mean edge length: a pair farther sideways
+            is off the scan's edge
+        pair_min_normal_dot : pairs whose normals disagree more are not used
+        reverse_weight : scan -> model pairs against model -> scan pairs
+        point_to_point : weight of the point-to-point part against point-to-plane
+    PCA fit (step 3)
+        pca_prior : m^2, a residual's noise variance: the ridge weight on ``(a_k / sigma_k)^2``
+        pca_landmark_weights : landmark weight of each solve (one solve per entry)
+    Non-rigid ICP (step 4)
+        icp_landmark_weight : landmark weight
+        stiffness : membrane weights, relative to the mean pair weight, one stage each
+        icp_steps_per_stiffness : ICP steps per stage
+        cg_tolerance, cg_max_iterations : of each displacement solve
+        displacement_damping : keeps the displacement system definite where nothing pulls
+    Where the scan is silent (step 5)
+        observed_max_distance : m, a registered vertex this close to its kept pair's
+            scan point is observed
+        observed_pca_distance : m, the same for the PCA fit (it lies farther from the scan)
+        observed_erode_distance : m, observed vertices this close to an unobserved one are not
+        posterior_noise : m, per-coordinate noise of an observed vertex
+        posterior_rotation_sd : rad, prior SD of the observed part's rotation (inf: free)
+        posterior_rounds : alternations of the posterior's scores and its rigid pose
+        blend_screening : screened membrane ``(L + s I) d = 0`` joining fit and prior
+    Acceptance
+        max_fit_distance : median scan -> registered distance / the scan's extent above
+            which the scan is refused
+    """
+
+    min_landmark_hits: int = MIN_LANDMARK_HITS
+    landmark_trim: float = LANDMARK_TRIM
+    landmark_rounds: int = LANDMARK_ROUNDS
+    max_landmark_residual: float = MAX_LANDMARK_RESIDUAL
+    unit_tolerance: float = UNIT_TOLERANCE
+    pair_max_distance: float = PAIR_MAX_DISTANCE
+    pair_max_tangential: float = PAIR_MAX_TANGENTIAL
+    pair_min_normal_dot: float = PAIR_MIN_NORMAL_DOT
+    reverse_weight: float = REVERSE_WEIGHT
+    point_to_point: float = POINT_TO_POINT
+    pca_prior: float = PCA_PRIOR
+    pca_landmark_weights: tuple = PCA_LANDMARK_WEIGHTS
+    icp_landmark_weight: float = ICP_LANDMARK_WEIGHT
+    stiffness: tuple = STIFFNESS
+    icp_steps_per_stiffness: int = ICP_STEPS_PER_STIFFNESS
+    cg_tolerance: float = CG_TOLERANCE
+    cg_max_iterations: int = CG_MAX_ITERATIONS
+    displacement_damping: float = DISPLACEMENT_DAMPING
+    observed_max_distance: float = OBSERVED_MAX_DISTANCE
+    observed_pca_distance: float = OBSERVED_PCA_DISTANCE
+    observed_erode_distance: float = OBSERVED_ERODE_DISTANCE
+    posterior_noise: float = POSTERIOR_NOISE
+    posterior_rotation_sd: float = POSTERIOR_ROTATION_SD
+    posterior_rounds: int = POSTERIOR_ROUNDS
+    blend_screening: float = BLEND_SCREENING
+    max_fit_distance: float = MAX_FIT_DISTANCE
+
+
+DEFAULT_OPTIONS = RegistrationOptions()
+
+
+@dataclass(frozen=True)
 class PinholeCamera:
     """A square perspective camera at ``centre + (0, 0, distance)`` looking down -z.
 
@@ -331,7 +407,7 @@ def surface_distances(points: np.ndarray, vertices: np.ndarray, faces: np.ndarra
 # ---- landmarks ----------------------------------------------------------------
 
 def scan_landmarks(vertices, faces, render: RenderFrontal, *, vertex_colors=None,
-                   name: str = "scan") -> tuple:
+                   name: str = "scan", min_hits: int = MIN_LANDMARK_HITS) -> tuple:
     """MediaPipe's 468 landmarks on the scan's surface.
 
     Returns
@@ -365,7 +441,7 @@ def scan_landmarks(vertices, faces, render: RenderFrontal, *, vertex_colors=None
         points = np.full((len(lm.points), 3), np.nan)
         points[ray_idx] = loc @ rot + centre   # back to scan coordinates
         hits = int(np.isfinite(points[:, 0]).sum())
-        if hits < MIN_LANDMARK_HITS:
+        if hits < min_hits:
             causes.append(f"only {hits} of {len(points)} landmarks fell on the surface")
             continue
         return points, orientation
@@ -373,8 +449,10 @@ def scan_landmarks(vertices, faces, render: RenderFrontal, *, vertex_colors=None
                    f"{len(ORIENTATIONS)} directions ({'; '.join(sorted(set(causes)))})")
 
 
-def similarity_to_template(scan_points: np.ndarray, template: Template, *, name: str = "scan") -> tuple:
-    """Trimmed weighted similarity from template landmarks to scan landmarks.
+def similarity_to_template(scan_points: np.ndarray, template: Template, *, name: str = "scan",
+                           options: RegistrationOptions = DEFAULT_OPTIONS) -> tuple:
+    """Trimmed weighted similarity from template landmarks to scan landmarks
+    (``options``: landmark_rounds, landmark_trim, max_landmark_residual, min_landmark_hits).
 
     Returns
     -------
@@ -391,25 +469,31 @@ def similarity_to_template(scan_points: np.ndarray, template: Template, *, name:
     w = np.where(ok, template.landmark_weights, 0.0)
     target = np.where(ok[:, None], scan_points, 0.0)
     used = ok.copy()
-    for _ in range(LANDMARK_ROUNDS):
+    for _ in range(options.landmark_rounds):
         s, rot, t = umeyama(tpl[used], target[used], w[used])
         res = np.linalg.norm(s * tpl @ rot.T + t - target, axis=1)
         med = np.median(res[used])
-        used = ok & (res <= LANDMARK_TRIM * max(med, 1e-12 * s))
+        used = ok & (res <= options.landmark_trim * max(med, 1e-12 * s))
     s, rot, t = umeyama(tpl[used], target[used], w[used])
     res = np.linalg.norm(s * tpl @ rot.T + t - target, axis=1)
     relative = float(np.median(res[used]) / (s * template.size))
-    if relative > MAX_LANDMARK_RESIDUAL or used.sum() < MIN_LANDMARK_HITS // 2:
+    if relative > options.max_landmark_residual or used.sum() < options.min_landmark_hits // 2:
         raise BadInput(f"{name}: not a face: its landmarks do not fit a face's shape (median "
                        f"residual {relative:.1%} of the face's size, at most "
-                       f"{MAX_LANDMARK_RESIDUAL:.0%} allowed)")
+                       f"{options.max_landmark_residual:.0%} allowed)")
     return s, rot, t, used, relative
 
 
-def detect_units(scale: float) -> tuple:
-    """(name, scale): the known unit of ``scale`` scan units per metre, or ("unknown", scale)."""
+def detect_units(scale: float, tolerance: float = UNIT_TOLERANCE) -> tuple:
+    """(name, scale): the known unit of ``scale`` scan units per metre, or ("unknown", scale).
+
+    >>> detect_units(1012.0)
+    ('millimetres', 1000.0)
+    >>> detect_units(3.0)
+    ('unknown', 3.0)
+    """
     for unit, per_metre in UNITS.items():
-        if abs(np.log(scale / per_metre)) < UNIT_TOLERANCE:
+        if abs(np.log(scale / per_metre)) < tolerance:
             return unit, per_metre
     return "unknown", float(scale)
 
@@ -447,7 +531,7 @@ class ScanSurface:
         return ScanSurface(v, self.normals @ rotation.T, self.border, cKDTree(v), self.spacing)
 
 
-def _pairs(model_v, model_n, scan: ScanSurface):
+def _pairs(model_v, model_n, scan: ScanSurface, options: RegistrationOptions = DEFAULT_OPTIONS):
     """Closest scan vertex of each model vertex, kept if near, facing alike, not on
     the scan's border, and not off to the side of it: a model vertex beyond the
     scan's edge finds its nearest vertex on the edge, sideways (tangentially)
@@ -457,12 +541,13 @@ def _pairs(model_v, model_n, scan: ScanSurface):
     sn = scan.normals[idx]
     offset = scan.vertices[idx] - model_v
     tangential = np.linalg.norm(offset - sn * (offset * sn).sum(axis=1, keepdims=True), axis=1)
-    keep = (dist < PAIR_MAX_DISTANCE) & ((model_n * sn).sum(axis=1) > PAIR_MIN_NORMAL_DOT)
-    keep &= ~scan.border[idx] & (tangential < PAIR_MAX_TANGENTIAL * scan.spacing)
+    keep = (dist < options.pair_max_distance) & ((model_n * sn).sum(axis=1) > options.pair_min_normal_dot)
+    keep &= ~scan.border[idx] & (tangential < options.pair_max_tangential * scan.spacing)
     return idx, keep
 
 
-def _reverse_pairs(model_v, model_n, model_border, scan: ScanSurface):
+def _reverse_pairs(model_v, model_n, model_border, scan: ScanSurface,
+                   options: RegistrationOptions = DEFAULT_OPTIONS):
     """Nearest model vertex of each scan vertex, with the same tests as :func:`_pairs`
     (the model's own open border excluded: scan parts beyond the mask, such
     as a neck, ears or hair, find their nearest model vertex there).
@@ -475,21 +560,22 @@ def _reverse_pairs(model_v, model_n, model_border, scan: ScanSurface):
     mn = model_n[idx]
     offset = scan.vertices - model_v[idx]
     tangential = np.linalg.norm(offset - mn * (offset * mn).sum(axis=1, keepdims=True), axis=1)
-    keep = (dist < PAIR_MAX_DISTANCE) & ((mn * scan.normals).sum(axis=1) > PAIR_MIN_NORMAL_DOT)
-    keep &= ~model_border[idx] & ~scan.border & (tangential < PAIR_MAX_TANGENTIAL * scan.spacing)
+    keep = (dist < options.pair_max_distance) & ((mn * scan.normals).sum(axis=1) > options.pair_min_normal_dot)
+    keep &= ~model_border[idx] & ~scan.border & (tangential < options.pair_max_tangential * scan.spacing)
     j = np.flatnonzero(keep)
-    return j, idx[j], REVERSE_WEIGHT * len(model_v) / max(len(scan.vertices), 1)
+    return j, idx[j], options.reverse_weight * len(model_v) / max(len(scan.vertices), 1)
 
 
 def fit_pca(scan: ScanSurface, lm_target, lm_weight, template: Template,
-            landmark_weights=None) -> tuple:
+            landmark_weights=None, *, options: RegistrationOptions = DEFAULT_OPTIONS) -> tuple:
     """The template's shape coefficients fitted to the scan (template frame, metres).
 
     Minimises, over the scores ``a`` of ``v = mean + B a``, one linear solve
     per entry of ``landmark_weights`` (pairs found anew each time):
-    point-to-plane (both directions) + POINT_TO_POINT point-to-point
+    point-to-plane (both directions) + ``point_to_point`` point-to-point
     distances of the kept pairs, the entry x landmark distances, and
-    PCA_PRIOR |a / sigma|^2.  The population's faces are aligned without
+    ``pca_prior`` |a / sigma|^2 (``options``, :class:`RegistrationOptions`;
+    ``landmark_weights`` defaults to its ``pca_landmark_weights``).  The population's faces are aligned without
     scale, so size is one of the shape modes; free rigid or size terms were
     tried and let the unseen forehead swing by centimetres.
 
@@ -501,11 +587,12 @@ def fit_pca(scan: ScanSurface, lm_target, lm_weight, template: Template,
     scan : ScanSurface, the scan re-aligned;  lm_target : (468, 3), likewise
     transform : (4, 4) float64, the re-alignment (applied after the input frame)
     """
-    landmark_weights = PCA_LANDMARK_WEIGHTS if landmark_weights is None else landmark_weights
+    landmark_weights = options.pca_landmark_weights if landmark_weights is None else landmark_weights
+    point_to_point = options.point_to_point
     mean = template.mean
     n = len(mean)
     basis = np.ascontiguousarray(template.components.T)
-    prior = 1.0 / template.sigmas ** 2 * PCA_PRIOR
+    prior = 1.0 / template.sigmas ** 2 * options.pca_prior
     lm = template.landmark_matrix
     lm_basis = np.stack([lm @ basis[d::3] for d in range(3)], axis=1)  # (468, 3, p)
     lm_mean = lm @ mean
@@ -520,8 +607,8 @@ def fit_pca(scan: ScanSurface, lm_target, lm_weight, template: Template,
     v = mean
     for lm_w in landmark_weights:
         nrm = vertex_normals(v, template.faces)
-        idx, keep = _pairs(v, nrm, scan)
-        sj, mi, wr = _reverse_pairs(v, nrm, model_border, scan)
+        idx, keep = _pairs(v, nrm, scan, options)
+        sj, mi, wr = _reverse_pairs(v, nrm, model_border, scan, options)
         rn, rr = scan.normals[sj], scan.vertices[sj] - mean[mi]
         rev = sum(per_axis[d][mi] * rn[:, d:d + 1] for d in range(3))
         k, drop = np.flatnonzero(keep), np.flatnonzero(~keep)
@@ -529,11 +616,11 @@ def fit_pca(scan: ScanSurface, lm_target, lm_weight, template: Template,
         rows = [b[k] for b in per_axis]
         plane = rows[0] * nn[:, :1] + rows[1] * nn[:, 1:2] + rows[2] * nn[:, 2:]
         dropped = np.concatenate([b[drop] for b in per_axis])
-        gram = (plane.T @ plane + POINT_TO_POINT * (full_gram - dropped.T @ dropped)
+        gram = (plane.T @ plane + point_to_point * (full_gram - dropped.T @ dropped)
                 + wr * rev.T @ rev + lm_w * lm_gram + np.diag(prior))
         lm_rhs = np.einsum("l,ldp,ld->p", lm_weight, lm_basis, lm_target - lm_mean)
         rhs = (plane.T @ (nn * r0).sum(axis=1) + wr * rev.T @ (rn * rr).sum(axis=1)
-               + POINT_TO_POINT * sum(rows[d].T @ r0[:, d] for d in range(3)) + lm_w * lm_rhs)
+               + point_to_point * sum(rows[d].T @ r0[:, d] for d in range(3)) + lm_w * lm_rhs)
         x = np.linalg.solve(gram, rhs)
         v = mean + (basis @ x).reshape(n, 3)
         # the shape modes hold no rigid motion: re-align the scan onto the fit
@@ -552,21 +639,25 @@ def fit_pca(scan: ScanSurface, lm_target, lm_weight, template: Template,
 
 
 def fit_nonrigid(v0, scan: ScanSurface, lm_target, lm_weight, template: Template,
-                 stiffness=STIFFNESS, steps: int = ICP_STEPS_PER_STIFFNESS) -> np.ndarray:
+                 stiffness=None, steps: int | None = None, *,
+                 options: RegistrationOptions = DEFAULT_OPTIONS) -> np.ndarray:
     """Non-rigid ICP: a smooth displacement of ``v0`` (n, 3) onto the scan; returns (n, 3).
 
     Each step solves, for the displacement ``d`` (3n unknowns, one sparse
-    system), point-to-plane + POINT_TO_POINT point-to-point terms of the kept
+    system), point-to-plane + ``point_to_point`` point-to-point terms of the kept
     pairs, the landmarks, ``stiffness`` x membrane energy of ``d`` and a tiny
     damping, so that unmatched vertices follow their neighbours and relax to
-    ``v0`` (the PCA fit) far from any data.
+    ``v0`` (the PCA fit) far from any data.  ``stiffness`` and ``steps`` (per
+    stiffness) default to ``options``' (:class:`RegistrationOptions`).
     """
     from scipy.sparse.linalg import cg
 
+    stiffness = options.stiffness if stiffness is None else stiffness
+    steps = options.icp_steps_per_stiffness if steps is None else steps
     n = len(v0)
     lap = sp.kron(template.membrane(), sp.eye(3), format="csr")
     lm3 = sp.kron(template.landmark_matrix, sp.eye(3), format="csr")     # (3*468, 3n)
-    wl = np.repeat(ICP_LANDMARK_WEIGHT * lm_weight, 3)
+    wl = np.repeat(options.icp_landmark_weight * lm_weight, 3)
     lm_normal = (lm3.T @ sp.diags(wl) @ lm3).tocsr()
     lm_target_flat = lm_target.ravel()
     d = np.zeros(3 * n)
@@ -575,15 +666,15 @@ def fit_nonrigid(v0, scan: ScanSurface, lm_target, lm_weight, template: Template
         for _ in range(steps):
             v = v0 + d.reshape(n, 3)
             nrm = vertex_normals(v, template.faces)
-            idx, keep = _pairs(v, nrm, scan)
+            idx, keep = _pairs(v, nrm, scan, options)
             nn = np.where(keep[:, None], scan.normals[idx], 0.0)
-            w_pt = np.where(keep, POINT_TO_POINT, 0.0)
+            w_pt = np.where(keep, options.point_to_point, 0.0)
             # per-vertex 3x3 blocks: n n^T + w_pt I
             blocks = nn[:, :, None] * nn[:, None, :] + w_pt[:, None, None] * np.eye(3)
             r = scan.vertices[idx] - v0                                        # target for d
             rhs_v = np.einsum("kij,kj->ki", blocks, np.where(keep[:, None], r, 0.0))
             # scan -> model pairs: point-to-plane on the scan's normal at the model vertex
-            sj, mi, wr = _reverse_pairs(v, nrm, model_border, scan)
+            sj, mi, wr = _reverse_pairs(v, nrm, model_border, scan, options)
             rn = scan.normals[sj]
             np.add.at(blocks, mi, wr * rn[:, :, None] * rn[:, None, :])
             np.add.at(rhs_v, mi, wr * rn * ((scan.vertices[sj] - v0[mi]) * rn).sum(axis=1, keepdims=True))
@@ -593,18 +684,20 @@ def fit_nonrigid(v0, scan: ScanSurface, lm_target, lm_weight, template: Template
             data_mat = sp.csr_matrix((blocks.ravel(), (rows, cols)), shape=(3 * n, 3 * n))
             scale = max(float(keep.mean()), 1e-3)
             system = (data_mat + lm_normal + (alpha * scale) * lap
-                      + DISPLACEMENT_DAMPING * sp.eye(3 * n)).tocsr()
+                      + options.displacement_damping * sp.eye(3 * n)).tocsr()
             rhs = rhs_v + lm3.T @ (wl * (lm_target_flat - lm3 @ v0.ravel()))
             # SPD system: conjugate gradients warm-started from the last step
             # (a few ms; a direct sparse factorisation takes ~1 s here)
             precond = sp.diags(1.0 / system.diagonal())
-            d, _ = cg(system, rhs, x0=d, rtol=CG_TOLERANCE, maxiter=CG_MAX_ITERATIONS, M=precond)
+            d, _ = cg(system, rhs, x0=d, rtol=options.cg_tolerance, maxiter=options.cg_max_iterations,
+                      M=precond)
     return v0 + d.reshape(n, 3)
 
 
 def observed_vertices(vertices: np.ndarray, scan: ScanSurface, template: Template, *,
                       max_distance: float = OBSERVED_MAX_DISTANCE,
-                      erode_distance: float = OBSERVED_ERODE_DISTANCE) -> np.ndarray:
+                      erode_distance: float = OBSERVED_ERODE_DISTANCE,
+                      options: RegistrationOptions = DEFAULT_OPTIONS) -> np.ndarray:
     """(n,) bool: the registered vertices the scan observes.
 
     A vertex is observed when it has a kept closest-point pair (:func:`_pairs`:
@@ -619,7 +712,7 @@ def observed_vertices(vertices: np.ndarray, scan: ScanSurface, template: Templat
     from scipy.spatial import cKDTree
 
     nrm = vertex_normals(vertices, template.faces)
-    idx, keep = _pairs(vertices, nrm, scan)
+    idx, keep = _pairs(vertices, nrm, scan, options)  # options: the pairs' tests
     along = np.abs(((scan.vertices[idx] - vertices) * scan.normals[idx]).sum(axis=1))
     observed = keep & (along < max_distance)
     if observed.all() or not observed.any():
@@ -734,7 +827,8 @@ def transfer_colors(points: np.ndarray, scan_v: np.ndarray, scan_f: np.ndarray,
 
 
 def register_scan(vertices, faces, template: Template, render: RenderFrontal, *,
-                  vertex_colors=None, name: str = "scan") -> Registration:
+                  vertex_colors=None, name: str = "scan", options: RegistrationOptions | None = None,
+                  **knobs) -> Registration:
     """Register one scan to the template's topology.
 
     Parameters
@@ -744,24 +838,45 @@ def register_scan(vertices, faces, template: Template, render: RenderFrontal, *,
     render : RenderFrontal, draws a frontal view for the landmark detector
     vertex_colors : (m, 3) uint8 or None, kept on the registered face
     name : str, used in error messages (the scan's file name)
+    options : RegistrationOptions or None, the fit's knobs (default: the module's constants)
+    **knobs : any field of :class:`RegistrationOptions` by name, replacing that of
+        ``options`` (e.g. ``pair_max_distance=0.02``, ``stiffness=(10.0, 1.0)``);
+        an unknown name is a TypeError, as for any keyword
 
     Raises
     ------
     BadInput naming ``name`` if the scan is not a face, far too small, or
-    cannot be brought within MAX_FIT_DISTANCE of its surface.
-    """
+    cannot be brought within ``max_fit_distance`` of its surface.
 
+    Examples
+    --------
+    A scan is checked before anything is fitted (no template or renderer needed
+    to refuse it):
+
+    >>> import numpy as np
+    >>> register_scan(np.zeros((3, 3)), [[0, 1, 2]], None, None, name="tiny.ply")
+    Traceback (most recent call last):
+    ...
+    caristudy_common.errors.BadInput: tiny.ply: far too few vertices to be a face scan (3 vertices, 1 triangles; at least 300 and 300 needed)
+
+    The knobs are keywords; their defaults are the module's constants:
+
+    >>> RegistrationOptions().pair_max_distance == PAIR_MAX_DISTANCE
+    True
+    >>> register_scan(np.zeros((3, 3)), [[0, 1, 2]], None, None, pair_max_distanse=0.02)
+    Traceback (most recent call last):
+    ...
+    TypeError: RegistrationOptions.__init__() got an unexpected keyword argument 'pair_max_distanse'
+    """
+    from dataclasses import replace
+
+    opts = replace(options or DEFAULT_OPTIONS, **knobs)
     scan_v, scan_f = check_scan(vertices, faces, name)
-    colors = None
-    if vertex_colors is not None:
-        colors = np.asarray(vertex_colors)
-        if colors.shape[0] != len(scan_v) or colors.ndim != 2 or colors.shape[1] < 3:
-            raise BadInput(f"{name}: vertex colours have shape {colors.shape}, expected ({len(scan_v)}, 3)")
-        colors = colors[:, :3] if colors.dtype == np.uint8 else \
-            np.clip(np.rint(colors[:, :3] * (255.0 if colors.dtype.kind == "f" else 1.0)), 0, 255).astype(np.uint8)
-    lm_scan, orientation = scan_landmarks(scan_v, scan_f, render, vertex_colors=colors, name=name)
-    s, rot, t, used, _ = similarity_to_template(lm_scan, template, name=name)
-    units, unit_scale = detect_units(s)
+    colors = _scan_colors(vertex_colors, len(scan_v), name)
+    lm_scan, orientation = scan_landmarks(scan_v, scan_f, render, vertex_colors=colors, name=name,
+                                          min_hits=opts.min_landmark_hits)
+    s, rot, t, used, _ = similarity_to_template(lm_scan, template, name=name, options=opts)
+    units, unit_scale = detect_units(s, opts.unit_tolerance)
     # scan -> template frame: rotation and translation of the similarity, the unit's scale
     # (the face keeps its own size; the PCA fit's size term absorbs the rest)
     lm_centre = (template.landmark_matrix @ template.mean)[used].mean(axis=0)
@@ -773,32 +888,10 @@ def register_scan(vertices, faces, template: Template, render: RenderFrontal, *,
     lm_target = np.where(used[:, None], lm_scan @ to_tpl[:3, :3].T + to_tpl[:3, 3], 0.0)
     lm_weight = np.where(used, template.landmark_weights, 0.0)
     surface = ScanSurface.of(sv, scan_f)
-    # vector-sized BLAS calls: threads only add synchronisation (and spin badly
-    # on shared cores: 10x slower measured), so the fit runs on one
-    with threadpool_limits(1, user_api="blas"):
-        v_pca, surface, lm_target, realign = fit_pca(surface, lm_target, lm_weight, template)
-        to_tpl = realign @ to_tpl
-        sv = surface.vertices
-        # where the scan is silent the fit extrapolates freely (a cut forehead rose into a cone):
-        # there the face is the PCA prior's posterior mean given what the scan shows, both
-        # before the non-rigid step (so the cone does not drag the fit) and after it
-        seen = observed_vertices(v_pca, surface, template, max_distance=OBSERVED_PCA_DISTANCE)
-        v_start = blend_unobserved(v_pca, posterior_mean(v_pca, seen, template), seen, template)
-        v_fit = fit_nonrigid(v_start, surface, lm_target, lm_weight, template)
-        observed = observed_vertices(v_fit, surface, template)
-        v_reg = blend_unobserved(v_fit, posterior_mean(v_fit, observed, template), observed, template)
-
-    dist_m, outside = surface_distances(sv, v_reg, template.faces)
-    inside = ~outside
-    if inside.sum() < MIN_SCAN_VERTICES // 2:
-        raise BadInput(f"{name}: cannot be registered: the fitted face covers only "
-                       f"{int(inside.sum())} of its {len(sv)} vertices")
-    dist = np.where(inside, dist_m * unit_scale, np.nan)
-    extent = float(np.linalg.norm(np.ptp(scan_v, axis=0)))
-    median = float(np.nanmedian(dist))
-    if median > MAX_FIT_DISTANCE * extent:
-        raise BadInput(f"{name}: cannot be registered: the fitted face lies {median / extent:.1%} of "
-                       f"the scan's size from it (at most {MAX_FIT_DISTANCE:.0%} allowed)")
+    v_reg, observed, surface, lm_target, realign = _fit(surface, lm_target, lm_weight, template, opts)
+    to_tpl = realign @ to_tpl
+    sv = surface.vertices
+    dist, inside, extent, median = _accepted(sv, scan_v, v_reg, template, unit_scale, name, opts)
     lm_reg = template.landmark_matrix @ v_reg
     lm_err = np.linalg.norm(lm_reg - lm_target, axis=1)[used] * unit_scale
     order = np.argsort(lm_err)
@@ -813,6 +906,65 @@ def register_scan(vertices, faces, template: Template, render: RenderFrontal, *,
                         p95_distance=float(np.nanpercentile(dist, 95)), extent=extent,
                         coverage=float(inside.mean()), distances=dist, observed=observed,
                         unobserved_to_mean=distance_to_mean(v_reg, ~observed, template) * unit_scale)
+
+
+def _scan_colors(vertex_colors, n: int, name: str):
+    """A scan's vertex colours as (n, 3) uint8 (floats in [0, 1] scaled), or None."""
+    if vertex_colors is None:
+        return None
+    colors = np.asarray(vertex_colors)
+    if colors.shape[0] != n or colors.ndim != 2 or colors.shape[1] < 3:
+        raise BadInput(f"{name}: vertex colours have shape {colors.shape}, expected ({n}, 3)")
+    return colors[:, :3] if colors.dtype == np.uint8 else \
+        np.clip(np.rint(colors[:, :3] * (255.0 if colors.dtype.kind == "f" else 1.0)), 0, 255).astype(np.uint8)
+
+
+def _fit(surface: ScanSurface, lm_target, lm_weight, template: Template, opts: RegistrationOptions):
+    """Steps 3-5: PCA fit, non-rigid ICP, the prior's posterior where the scan is silent.
+
+    Returns (registered vertices, observed mask, the re-aligned surface and
+    landmarks, the re-alignment (4, 4))."""
+    # vector-sized BLAS calls: threads only add synchronisation (and spin badly
+    # on shared cores: 10x slower measured), so the fit runs on one
+    with threadpool_limits(1, user_api="blas"):
+        v_pca, surface, lm_target, realign = fit_pca(surface, lm_target, lm_weight, template, options=opts)
+        # where the scan is silent the fit extrapolates freely (a cut forehead rose into a cone):
+        # there the face is the PCA prior's posterior mean given what the scan shows, both
+        # before the non-rigid step (so the cone does not drag the fit) and after it
+        seen = observed_vertices(v_pca, surface, template, max_distance=opts.observed_pca_distance,
+                                 erode_distance=opts.observed_erode_distance, options=opts)
+        v_start = _prior_where_silent(v_pca, seen, template, opts)
+        v_fit = fit_nonrigid(v_start, surface, lm_target, lm_weight, template, options=opts)
+        observed = observed_vertices(v_fit, surface, template, max_distance=opts.observed_max_distance,
+                                     erode_distance=opts.observed_erode_distance, options=opts)
+        v_reg = _prior_where_silent(v_fit, observed, template, opts)
+    return v_reg, observed, surface, lm_target, realign
+
+
+def _prior_where_silent(vertices, observed, template: Template, opts: RegistrationOptions):
+    prior = posterior_mean(vertices, observed, template, noise=opts.posterior_noise,
+                           rotation_sd=opts.posterior_rotation_sd, rounds=opts.posterior_rounds)
+    return blend_unobserved(vertices, prior, observed, template, screening=opts.blend_screening)
+
+
+def _accepted(sv, scan_v, v_reg, template: Template, unit_scale: float, name: str,
+              opts: RegistrationOptions) -> tuple:
+    """The scan's distances to the registered face (scan units; NaN outside the mask),
+    refused when the fit covers too little of the scan or lies too far from it.
+
+    Returns (distances, inside mask, the scan's extent, the median distance)."""
+    dist_m, outside = surface_distances(sv, v_reg, template.faces)
+    inside = ~outside
+    if inside.sum() < MIN_SCAN_VERTICES // 2:
+        raise BadInput(f"{name}: cannot be registered: the fitted face covers only "
+                       f"{int(inside.sum())} of its {len(sv)} vertices")
+    dist = np.where(inside, dist_m * unit_scale, np.nan)
+    extent = float(np.linalg.norm(np.ptp(scan_v, axis=0)))
+    median = float(np.nanmedian(dist))
+    if median > opts.max_fit_distance * extent:
+        raise BadInput(f"{name}: cannot be registered: the fitted face lies {median / extent:.1%} of "
+                       f"the scan's size from it (at most {opts.max_fit_distance:.0%} allowed)")
+    return dist, inside, extent, median
 
 
 def synthetic_scan(vertices, faces, *, cut_fraction: float = 0.15, target_vertices: int = 10000,

@@ -120,7 +120,9 @@ def test_observed_vertices_of_a_scan_with_a_cut_and_a_hole(template, held_out):
 
 
 @pytest.fixture(scope="module")
-def registered_cuts(template, held_out):
+def registered_scans(template, held_out):
+    """(fraction, identity index, Registration, truth) of each cut scan: only
+    ``register_scan`` and the scan's making (``cut_top``, ``remesh``) are used."""
     from stimuli.registration import FrontalRenderer
 
     face_set, tpl = template
@@ -132,9 +134,26 @@ def registered_cuts(template, held_out):
                 v, f = reg.cut_top(truth, face_set.faces, fraction)
                 v, f = reg.remesh(v, f, 8000)
                 r = reg.register_scan(v * 1000.0, f, tpl, render, name=f"id{i + 1} cut {fraction:.0%}")
-                out.append((fraction, i, r, reg.truth_errors(r.vertices, truth, face_set.faces, r.observed,
-                                                             tpl.mean)))
+                out.append((fraction, i, r, truth))
     return out
+
+
+@pytest.fixture(scope="module")
+def registered_cuts(template, registered_scans):
+    face_set, tpl = template
+    return [(fraction, i, r, reg.truth_errors(r.vertices, truth, face_set.faces, r.observed, tpl.mean))
+            for fraction, i, r, truth in registered_scans]
+
+
+@needs_mediapipe
+def test_a_cut_scan_registers_no_taller_than_its_truth(registered_scans):
+    """Through ``register_scan`` alone (no helper of the fix): a face cut above the brows
+    comes back at most 15 % taller than the face it was cut from.  The coneheads of
+    before were up to x1.26 as tall; measured now x0.98-1.03."""
+    for fraction, i, r, truth in registered_scans:
+        # the registered face is in metres, in the face set's frame (y up), as the truth
+        height = np.ptp(r.vertices[:, 1]) / np.ptp(truth[:, 1])
+        assert height <= 1.0 + EXTENT_RATIO_MAX, (fraction, i, height)
 
 
 @needs_mediapipe
