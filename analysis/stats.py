@@ -106,7 +106,11 @@ def _friedman_r(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def kendall_w(chi2, n, k):
-    """Kendall's coefficient of concordance from a Friedman statistic: chi2 / (n (k - 1))."""
+    """Kendall's coefficient of concordance from a Friedman statistic: chi2 / (n (k - 1)).
+
+    >>> float(kendall_w(6.4, n=5, k=3))
+    0.64
+    """
     return np.asarray(chi2, dtype=float) / (np.asarray(n, dtype=float) * (k - 1))
 
 
@@ -127,6 +131,17 @@ def friedman(data: pd.DataFrame, dv: str, within: str, subject: str,
     -------
     DataFrame
         One row, columns ``chi2, df, p, kendall_w, n, k``.
+
+    Examples
+    --------
+    Five people rank three methods (1 = best):
+
+    >>> import pandas as pd
+    >>> ranks = pd.DataFrame({"subject": [1, 1, 1, 2, 2, 2, 3, 3, 3, 4, 4, 4, 5, 5, 5],
+    ...                       "method": list("abc") * 5,
+    ...                       "rank": [1, 2, 3, 1, 3, 2, 1, 2, 3, 2, 1, 3, 1, 2, 3]})
+    >>> friedman(ranks, "rank", "method", "subject").iloc[0].round(4).to_dict()
+    {'chi2': 6.4, 'df': 2.0, 'p': 0.0408, 'kendall_w': 0.64, 'n': 5.0, 'k': 3.0}
     """
     wide = _wide(data, dv, within, subject, levels)
     n, k = wide.shape
@@ -175,6 +190,12 @@ def wilcoxon_r(d) -> dict:
         rank-biserial correlation, the effect size: 2 V / (n (n + 1) / 2) - 1),
         ``method`` ("exact" or "normal"), ``median_diff``.  With no non-zero
         difference the test is undefined: ``p`` is NaN.
+    
+    Examples
+    --------
+    >>> r = wilcoxon_r([1.0, 2.0, -0.5, 3.0, 1.5])   # no ties, no zeros: the exact test
+    >>> r["W"], r["p"], r["method"]
+    (14.0, 0.125, 'exact')
     """
     d = np.round(np.asarray(d, dtype=float), WILCOXON_DECIMALS)
     if not np.isfinite(d).all():
@@ -213,6 +234,9 @@ def holm(p) -> np.ndarray:
     """Holm-adjusted p-values; NaN entries (undefined tests) stay NaN and don't count.
 
     statsmodels' ``multipletests(method="holm")``.
+
+    >>> holm([0.01, 0.04, float("nan"), 0.03]).round(4).tolist()
+    [0.03, 0.06, nan, 0.06]
     """
     p = np.asarray(p, dtype=float)
     out = np.full(p.shape, np.nan)
@@ -252,6 +276,19 @@ def pairwise_wilcoxon(data: pd.DataFrame, dv: str, within: str, subject: str,
     DataFrame
         Columns ``a, b, n, W, p, p_holm, rbc, method, median_diff`` (the test
         is of the differences a - b; W is R's V; rbc the rank-biserial effect size).
+
+    Examples
+    --------
+    >>> import pandas as pd
+    >>> ranks = pd.DataFrame({"subject": [1, 1, 1, 2, 2, 2, 3, 3, 3, 4, 4, 4, 5, 5, 5],
+    ...                       "method": list("abc") * 5,
+    ...                       "rank": [1, 2, 3, 1, 3, 2, 1, 2, 3, 2, 1, 3, 1, 2, 3]})
+    >>> posthoc = pairwise_wilcoxon(ranks, "rank", "method", "subject")
+    >>> print(posthoc[["a", "b", "W", "p", "p_holm"]].round(4).to_string(index=False))
+    a b   W      p  p_holm
+    a b 2.5 0.2031  0.4062
+    a c 0.0 0.0533  0.1600
+    b c 2.5 0.2031  0.4062
     """
     wide = _wide(data, dv, within, subject, levels)
     cols = list(wide.columns)
@@ -420,6 +457,18 @@ def rm_anova(data: pd.DataFrame, dv: str, within: str, subject: str) -> pd.DataF
         One row, columns ``F, df1, df2, p, eps_gg, p_gg, eta2_g, mauchly_W,
         p_sphericity, sphericity, n``.  Where the ANOVA is undefined (no
         variance at all, fewer than 2 subjects) the numbers are NaN.
+
+    Examples
+    --------
+    Four people score three methods on a 5-point scale:
+
+    >>> import pandas as pd
+    >>> scores = pd.DataFrame({"subject": [1, 1, 1, 2, 2, 2, 3, 3, 3, 4, 4, 4],
+    ...                        "method": list("abc") * 4,
+    ...                        "score": [4, 3, 1, 5, 3, 2, 4, 4, 2, 5, 2, 1]})
+    >>> row = rm_anova(scores, "score", "method", "subject").iloc[0]
+    >>> row[["F", "df1", "df2", "p", "p_gg"]].astype(float).round(4).to_dict()
+    {'F': 20.25, 'df1': 2.0, 'df2': 6.0, 'p': 0.0021, 'p_gg': 0.0161}
     """
     wide = _wide(data, dv, within, subject)
     n, k = wide.shape
@@ -435,7 +484,11 @@ def rm_anova(data: pd.DataFrame, dv: str, within: str, subject: str) -> pd.DataF
 
 
 def mean_ci(values, level: float = 0.95) -> tuple[float, float, float]:
-    """Mean and two-sided t confidence interval of a sample."""
+    """Mean and two-sided t confidence interval of a sample (NaN where undefined).
+
+    >>> [round(x, 3) for x in mean_ci([4, 5, 3, 4, 4])]
+    [4.0, 3.122, 4.878]
+    """
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
     if v.size == 0:

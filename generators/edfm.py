@@ -66,6 +66,15 @@ def edfm_model(face_set) -> EdfmModel:
 
 def caricaturize(vertices, *, face_set, **params) -> np.ndarray:
     """The registry's entry point: EDFM of ``vertices`` (n, 3, the face set's
-    topology) with ``face_set``'s population; ``params`` see :data:`PARAMS`."""
+    topology) with ``face_set``'s population; ``params`` see :data:`PARAMS`.
+
+    >>> from generators.faces import default_face_set
+    >>> face_set = default_face_set()
+    >>> face = face_set.vertices[0]
+    >>> bool((caricaturize(face, face_set=face_set, factor=1.0) == face).all())   # factor 1: the face
+    True
+    >>> caricaturize(face, face_set=face_set, factor=1.5).shape
+    (7664, 3)
+    """
     values = resolve("edfm", PARAMS, params)
     return edfm(vertices, face_set.faces, model=edfm_model(face_set), **values)

@@ -455,6 +455,29 @@ def caricaturize(method, vertices, *, face_set=None, faces=None, preset: str | N
     ------
     BadInput for an unknown method, preset or parameter, a value out of range,
     or a mesh in the wrong topology.
+
+    Examples
+    --------
+    EDFM doubles a face's distance from the population's mean (in its PCA space):
+
+    >>> import numpy as np
+    >>> from generators.faces import default_face_set
+    >>> face_set = default_face_set()
+    >>> face = face_set.vertices[0]
+    >>> out = caricaturize("edfm", face, face_set=face_set, factor=2.0)
+    >>> out.shape == face.shape, out is not face
+    (True, True)
+    >>> mean = face_set.vertices.mean(axis=0)
+    >>> round(float(np.linalg.norm(out - mean) / np.linalg.norm(face - mean)), 2)
+    2.0
+    >>> caricaturize("edfm", face, face_set=face_set, factor=9.0)
+    Traceback (most recent call last):
+    ...
+    caristudy_common.errors.BadInput: edfm: parameter factor=9.0 is outside its range [0.0, 4.0]
+    >>> caricaturize("cubism", face, face_set=face_set)
+    Traceback (most recent call last):
+    ...
+    caristudy_common.errors.BadInput: unknown method 'cubism'; methods are edfm, sela, geo1, geo2, deep, geo
     """
     row = lookup(method)
     values = resolve_params(row, params, preset)

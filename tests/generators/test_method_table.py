@@ -6,69 +6,41 @@ import json
 import os
 import sys
 import textwrap
-import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import generators
-from caristudy_common.contract import METHOD_ENTRY_POINT_GROUP
 from caristudy_common.errors import BadInput
 from generators import registry
 from caristudy_common.params import Param
 from generators.faces import write_mesh
 from tests.helpers import run_cli
+from tests.plugin_fixtures import (PLUGIN_ROOT, SCALE2_MODULES, SCALE2_TARGET, forget_modules, write_entry_point,
+                                   write_plugin_module)
 
 ROOT = Path(__file__).resolve().parents[2]
-PLUGIN_ROOT = ROOT / "examples" / "plugin_method"
-
-PLUGIN_SOURCE = '''
-"""A study's own method: the input moved towards the mean face."""
-import numpy as np
-
-from generators.params import Param
-
-SUMMARY = "halfway to the mean face (test plugin)"
-PARAMS = (Param("weight", 0.5, 0.0, 1.0, help="share of the way to the mean face"),)
-
-
-def caricaturize(vertices, *, face_set, weight=0.5):
-    v = np.asarray(vertices, float)
-    mean = face_set.stats.mean
-    return v + weight * ((mean - mean.mean(axis=0)) - (v - v.mean(axis=0)))
-'''
 
 
 @pytest.fixture()
 def plugin_module(tmp_path, monkeypatch):
     """A module ``lab_method_<n>`` in tmp_path, importable for this test only."""
-    name = f"lab_method_{uuid.uuid4().hex[:8]}"
-    (tmp_path / f"{name}.py").write_text(PLUGIN_SOURCE)
+    name, path = write_plugin_module(tmp_path)
     monkeypatch.syspath_prepend(str(tmp_path))
-    yield name, tmp_path / f"{name}.py"
-    sys.modules.pop(name, None)
-
-
-def write_entry_point(folder: Path, name: str, value: str, dist: str = "lab_plugin") -> Path:
-    """A minimal installed distribution (dist-info) declaring one method entry point."""
-    info = folder / f"{dist}-0.1.dist-info"
-    info.mkdir(parents=True, exist_ok=True)
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist}\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text(f"[{METHOD_ENTRY_POINT_GROUP}]\n{name} = {value}\n")
-    return info
+    yield name, path
+    forget_modules(name)
 
 
 @pytest.fixture()
 def scale2_entry_point(tmp_path, monkeypatch):
     """examples/plugin_method as if pip-installed: its package on sys.path and a
     dist-info declaring the entry point ``scale2``."""
-    write_entry_point(tmp_path / "site", "scale2", "caristudy_scale2.method:caricaturize", "caristudy_scale2")
+    write_entry_point(tmp_path / "site", "scale2", SCALE2_TARGET, "caristudy_scale2")
     monkeypatch.syspath_prepend(str(PLUGIN_ROOT))
     monkeypatch.syspath_prepend(str(tmp_path / "site"))
     yield tmp_path / "site"
-    for mod in ("caristudy_scale2.method", "caristudy_scale2"):
-        sys.modules.pop(mod, None)
+    forget_modules(*SCALE2_MODULES)
 
 
 def test_built_in_modules_declare_their_row():
@@ -227,7 +199,7 @@ def _cli_env(site: Path) -> dict:
 def test_generate_lists_and_runs_plugin_methods(tmp_path, face_set, faces_of_study, plugin_module):
     name, module_path = plugin_module
     site = tmp_path / "site"
-    write_entry_point(site, "scale2", "caristudy_scale2.method:caricaturize", "caristudy_scale2")
+    write_entry_point(site, "scale2", SCALE2_TARGET, "caristudy_scale2")
     env = _cli_env(site)
     env["PYTHONPATH"] += os.pathsep + str(module_path.parent)
     study = tmp_path / "study.toml"

@@ -4,48 +4,22 @@ in one set, methods.json, and the study file's checks."""
 from __future__ import annotations
 
 import json
-import sys
 import textwrap
-import uuid
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
-from caristudy_common.contract import METHOD_ENTRY_POINT_GROUP
 from caristudy_common.errors import BadInput
 from stimuli.build import build_set
 from stimuli.config import load_config
 from stimuli.manifest import check_set, read_manifest, read_methods
+from tests.plugin_fixtures import (PLUGIN_ROOT, SCALE2_MODULES, SCALE2_TARGET, forget_modules, write_entry_point,
+                                   write_plugin_module)
 
-ROOT = Path(__file__).resolve().parents[2]
-PLUGIN_ROOT = ROOT / "examples" / "plugin_method"
 SIZE = 96
 BACKGROUND = (240, 240, 240)   # the default background 0.94, as sRGB levels
-
-PLUGIN_SOURCE = '''
-"""Halfway to the mean face."""
-import numpy as np
-
-from generators.params import Param
-
-SUMMARY = "halfway to the mean face (test plugin)"
-PARAMS = (Param("weight", 0.5, 0.0, 1.0, help="share of the way to the mean face"),)
-
-
-def caricaturize(vertices, *, face_set, weight=0.5):
-    v = np.asarray(vertices, float)
-    mean = face_set.stats.mean
-    return v + weight * ((mean - mean.mean(axis=0)) - (v - v.mean(axis=0)))
-'''
-
-
-def write_entry_point(folder: Path, name: str, value: str, dist: str) -> None:
-    info = folder / f"{dist}-0.1.dist-info"
-    info.mkdir(parents=True, exist_ok=True)
-    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {dist}\nVersion: 0.1\n")
-    (info / "entry_points.txt").write_text(f"[{METHOD_ENTRY_POINT_GROUP}]\n{name} = {value}\n")
 
 
 @pytest.fixture(scope="module")
@@ -56,10 +30,8 @@ def lab(tmp_path_factory):
     from generators.faces import default_face_set, load_face_model, study_faces, write_mesh
 
     root = tmp_path_factory.mktemp("lab")
-    module = f"lab_halfway_{uuid.uuid4().hex[:8]}"
-    (root / "code").mkdir()
-    (root / "code" / f"{module}.py").write_text(PLUGIN_SOURCE)
-    write_entry_point(root / "site", "scale2", "caristudy_scale2.method:caricaturize", "caristudy_scale2")
+    module, _ = write_plugin_module(root / "code", "lab_halfway")
+    write_entry_point(root / "site", "scale2", SCALE2_TARGET, "caristudy_scale2")
     # external meshes: id01 is the original face itself, id02 its edfm caricature
     names, vertices, _ = study_faces(n=2)
     triangles = load_face_model().faces
@@ -125,8 +97,7 @@ def lab(tmp_path_factory):
         for folder in (root / "code", PLUGIN_ROOT, root / "site"):
             mp.syspath_prepend(str(folder))
         yield {"root": root, "study": study, "module": module}
-    for name in (module, "caristudy_scale2.method", "caristudy_scale2"):
-        sys.modules.pop(name, None)
+    forget_modules(module, *SCALE2_MODULES)
 
 
 @pytest.fixture(scope="module")
