@@ -115,6 +115,35 @@ def read_methods(folder) -> list:
     return entries
 
 
+def _blinding_problems(row: dict, where: str, telling) -> list:
+    """A row's names (image id, image and mesh file) that reveal a method or are not blinded."""
+    image_id, problems = row.get("image_id", ""), []
+    for name in (image_id, Path(row.get("file", "")).name, Path(row.get("mesh_file", "")).name):
+        leaked = [m for m in telling if m in name.lower()]
+        if leaked:
+            problems.append(f"{where}: {name!r} reveals the method {leaked[0]!r}")
+    if image_id and not BLINDED_ID.match(image_id):
+        problems.append(f"{where}: image_id {image_id!r} is not a blinded id (12 hex digits)")
+    return problems
+
+
+def _file_problems(folder: Path, row: dict, where: str) -> list:
+    """A row's image and mesh files: listed (the image), present, matching their SHA-256."""
+    problems = []
+    for key, sha_key in (("file", "image_sha256"), ("mesh_file", "mesh_sha256")):
+        rel = row.get(key, "")
+        if not rel:
+            if key == "file":
+                problems.append(f"{where}: no image file listed")
+            continue
+        path = folder / rel
+        if not path.is_file():
+            problems.append(f"{where}: {rel} does not exist")
+        elif row.get(sha_key) and sha256_file(path) != row[sha_key]:
+            problems.append(f"{where}: {rel} does not match its recorded {sha_key}")
+    return problems
+
+
 def check_set(folder, *, methods=None, strict: bool = False) -> dict:
     """Verify a stimulus set.
 
@@ -164,27 +193,11 @@ def check_set(folder, *, methods=None, strict: bool = False) -> dict:
             except (ValueError, AttributeError):
                 detail = "unreadable quality column"
             (problems if strict else warnings).append(f"{ident} / {method}: quality flags tripped ({detail})")
-        image_id, file = row.get("image_id", ""), row.get("file", "")
+        image_id = row.get("image_id", "")
         if image_id in seen_ids:
             problems.append(f"{where}: duplicate image_id {image_id!r}")
         seen_ids.add(image_id)
-        for name in (image_id, Path(file).name, Path(row.get("mesh_file", "")).name):
-            leaked = [m for m in telling if m in name.lower()]
-            if leaked:
-                problems.append(f"{where}: {name!r} reveals the method {leaked[0]!r}")
-        if image_id and not BLINDED_ID.match(image_id):
-            problems.append(f"{where}: image_id {image_id!r} is not a blinded id (12 hex digits)")
-        for key, sha_key in (("file", "image_sha256"), ("mesh_file", "mesh_sha256")):
-            rel = row.get(key, "")
-            if not rel:
-                if key == "file":
-                    problems.append(f"{where}: no image file listed")
-                continue
-            path = folder / rel
-            if not path.is_file():
-                problems.append(f"{where}: {rel} does not exist")
-            elif row.get(sha_key) and sha256_file(path) != row[sha_key]:
-                problems.append(f"{where}: {rel} does not match its recorded {sha_key}")
+        problems += _blinding_problems(row, where, telling) + _file_problems(folder, row, where)
     identities = sorted({i for i, _ in cells})
     wanted = tuple(methods) if methods else tuple(m for m in known if any(k[1] == m for k in cells))
     wanted = (ORIGINAL,) + tuple(m for m in wanted if m != ORIGINAL)

@@ -2,9 +2,11 @@
 
 Rerun with ``python tools/long_functions.py`` (``--list`` prints each long one,
 longest first, with its file and whether its docstring says why it is long).
-A function's length is ``end_lineno - lineno + 1`` of its ``def`` (decorators
-not counted, docstring and nested functions counted), over every module of the
-product packages (tests, benchmarks and tools are not product code).
+A function's length is ``end_lineno - lineno + 1`` of its ``def`` less its
+docstring's lines (decorators and the docstring, examples included, are not
+code; nested functions are), over every module of the product packages (tests,
+benchmarks and tools are not product code).  ``--root DIR`` counts another
+checkout (e.g. main's, for a before/after count).
 """
 import argparse
 import ast
@@ -30,7 +32,12 @@ def _walk(node, path, prefix):
         if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef)):
             name = prefix + child.name
             doc = ast.get_docstring(child) or ""
-            yield (child.end_lineno - child.lineno + 1, f"{path}:{child.lineno}", name,
+            lines = child.end_lineno - child.lineno + 1
+            first = child.body[0] if child.body else None
+            if isinstance(first, ast.Expr) and isinstance(getattr(first, "value", None), ast.Constant) \
+                    and isinstance(first.value.value, str):
+                lines -= first.end_lineno - first.lineno + 1
+            yield (lines, f"{path}:{child.lineno}", name,
                    REASON in " ".join(doc.lower().split()))
             yield from _walk(child, path, name + ".")
         elif isinstance(child, ast.ClassDef):
@@ -42,8 +49,9 @@ def _walk(node, path, prefix):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--list", action="store_true", help="print every function over 60 lines")
+    parser.add_argument("--root", type=Path, default=ROOT, help="checkout to count (default: this one)")
     args = parser.parse_args(argv)
-    found = sorted(functions(), reverse=True)
+    found = sorted(functions(args.root.resolve()), reverse=True)
     over60 = [f for f in found if f[0] > 60]
     over80 = [f for f in found if f[0] > 80]
     if args.list:
