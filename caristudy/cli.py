@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import click
 
-from caristudy.processes import Stopped
 from caristudy_common.errors import BadInput
 
 @dataclass(frozen=True)
@@ -139,7 +138,12 @@ def main(argv=None):
         sys.exit(2)
     except KeyboardInterrupt:
         sys.exit(130)
-    except Stopped as exc:  # a long command stopped by a signal, after its clean-up
+    except Exception as exc:
+        # a long command stopped by a signal, after its clean-up: caristudy.processes.Stopped
+        # (looked up, not imported: `caristudy --help` stays light; whoever raised it imported it)
+        processes = sys.modules.get("caristudy.processes")
+        if processes is None or not isinstance(exc, processes.Stopped):
+            raise
         click.echo(f"stopped by {exc}", err=True)
         sys.exit(128 + exc.signum)
     sys.exit(code if isinstance(code, int) else 0)
