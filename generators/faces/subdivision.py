@@ -31,6 +31,10 @@ def loop_subdivision_matrix(faces: np.ndarray, n_vertices: int):
     -------
     S : (n_vertices + n_edges, n_vertices) scipy.sparse.csr_matrix, rows sum to 1
     fine_faces : (4 f, 3) int64
+    
+    Long because it is one sparse assembly: the odd (edge) and even (vertex)
+    stencils of Loop's weights, interior and boundary, share the edge index
+    arrays built at its start; split, each part would take half a dozen of them.
     """
     faces = np.asarray(faces, dtype=np.int64)
     edges, edges_face = faces_to_edges(faces, return_index=True)
