@@ -9,14 +9,15 @@ from __future__ import annotations
 import hashlib
 import json
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from caristudy_common.contract import (DEFAULT_SCALE_LABELS, ID_PATTERN, ID_RE, MAX_SCALE_POINTS,
                                        MAX_STATEMENTS, MAX_STUDY_METHODS, MIN_SCALE_POINTS,
                                        MIN_STUDY_METHODS)
 from caristudy_common.errors import BadInput
-from caristudy_common.tomlfile import check_keys, read_toml, typed_value
+from caristudy_common.params import Param, read_table, read_value
+from caristudy_common.tomlfile import read_toml
 
 from .constants import (ATTENTION_STATEMENT, COUNTERBALANCED, FLAGGED_CHOICES,
                         FLAGGED_DROP_IDENTITY, FLAGGED_OMIT, FLAGGED_SERVE, METHODS, MIN_RANKED,
@@ -105,6 +106,17 @@ class Exclusion:
 
 
 @dataclass(frozen=True)
+class Condition:
+    """One between-subject condition: its name, what it overrides (as the
+    study file gives it) and the study as its participants take it."""
+
+    name: str
+    study: "Study"
+    overrides: tuple = ()
+    description: str = ""
+
+
+@dataclass(frozen=True)
 class Study:
     """One study: protocol, texts and its stimulus set."""
 
@@ -148,6 +160,66 @@ class Study:
     #: every image of a left-out identity); the image URL refuses them
     hidden: frozenset = frozenset()
     source: str = ""
+    #: places (completed plus in progress within the time-out); None: no cap
+    max_participants: int | None = None
+    #: minutes without an answer after which a session times out; None: never
+    session_timeout_min: float | None = None
+    #: where the "this study is full" page sends a recruited participant back
+    full_redirect_url: str = ""
+    #: the design version the study file asks for (None: the recorded one)
+    version: int | None = None
+    #: the between-subject conditions (``[[conditions]]``), each a view of the study
+    conditions: tuple = ()
+    #: the condition's name when this Study is one condition's view
+    condition: str | None = None
+
+    def for_condition(self, name: str | None) -> "Study":
+        """The study as a participant of condition ``name`` takes it (None: the study)."""
+        if name is None or not self.conditions:
+            return self
+        for cond in self.conditions:
+            if cond.name == name:
+                return cond.study
+        raise KeyError(f"study {self.slug!r} has no condition {name!r}")
+
+    @property
+    def condition_names(self) -> list[str]:
+        return [c.name for c in self.conditions]
+
+    def design_parts(self) -> dict:
+        """What makes the design (a changed one needs a new version), by part;
+        :meth:`text_parts` are the texts, which may change within a version."""
+        def manifest(study):
+            path = study.stimuli.root / "manifest.csv"
+            data = path.read_bytes() if path.is_file() else b""
+            return "sha256:" + hashlib.sha256(data).hexdigest()
+
+        return {
+            "methods": [self.stimuli.method_entry(m) for m in self.methods],
+            "stimuli": manifest(self),
+            "trials": self.trials, "identities": list(self.identities),
+            "reference": self.reference, "practice": self.practice,
+            "practice_identity": self.practice_identity, "demographics": self.demographics,
+            "statements": [list(s) for s in self.statements], "scale": self.scale.to_dict(),
+            "positions": self.positions, "likert_order": self.likert_order,
+            "flagged": self.flagged, "seed": self.seed,
+            "attention": [self.attention.instructed_item, self.attention.instructed_answer,
+                          self.attention.repeat_trial],
+            "conditions": [{"name": c.name, "methods": list(c.study.methods),
+                            "stimuli": manifest(c.study)} for c in self.conditions],
+        }
+
+    def text_parts(self) -> dict:
+        return {"title": self.title, "description": self.description,
+                "consent": self.consent, "debrief": self.debrief, "texts": dict(self.texts),
+                "instructed_text": self.attention.instructed_text}
+
+    def conditions_entry(self) -> list[dict]:
+        """The data package's ``conditions``: name, methods and the overrides."""
+        return [{"name": c.name, "description": c.description,
+                 "methods": [c.study.stimuli.method_entry(m) for m in c.study.methods],
+                 "stimuli": str(c.study.stimuli.root),
+                 "overrides": {k: v for k, v in c.overrides}} for c in self.conditions]
 
     @property
     def statement_ids(self) -> list[str]:
@@ -181,7 +253,8 @@ class Study:
                 "methods": [self.stimuli.method_entry(m) for m in self.methods],
                 "reference": self.reference, "trials": self.trials,
                 "statements": [{"id": sid, "text": text} for sid, text in self.statements],
-                "scale": self.scale.to_dict()}
+                "scale": self.scale.to_dict(),
+                **({"conditions": self.conditions_entry()} if self.conditions else {})}
 
     def shown(self, identity: str, method: str) -> bool:
         """Whether participants see the image of (identity, method)."""
@@ -203,13 +276,105 @@ class Study:
         return any(len(self.shown_methods(i)) < self.max_items for i in self.eligible)
 
 
-_TOP_KEYS = {"slug", "title", "description", "stimuli", "methods", "trials", "identities",
-             "demographics", "practice", "practice_identity", "seed", "repeat_visits",
-             "completion_code", "redirect_url", "consent", "debrief", "statements", "attention",
-             "exclusion", "flagged", "positions", "likert_order", "reference", "scale",
-             "texts", "session_param",
-             # owned by `caristudy stimuli build` (stimuli/config.py checks them)
-             "build", "method"}
+#: The study file's top-level keys with a value of their own, one row each
+#: (type, default, range or choices, help); a default of None is "not set"
+#: (the key is required, or its default depends on other keys: see
+#: :func:`study_from_dict`).  Tables ([consent], [attention], ...) have rows
+#: of their own below; ``[[statements]]`` and ``[[conditions]]`` are lists of tables.
+STUDY_KEYS = (
+    Param("slug", "study", kind=str,
+          help="the study's name in its URL /s/<slug>/: 1-40 lowercase letters, digits or -"),
+    Param("title", None, kind=str, help="the study's title on every page (required)"),
+    Param("description", "", kind=str, help="a line under the title on the first page"),
+    Param("stimuli", None, kind=str,
+          help="the stimulus folder (required; a relative path is read from the study file's "
+               "folder)"),
+    Param("methods", None, kind=list,
+          help="the method ids a ranking page shows (2-8; default the paper's five)"),
+    Param("trials", None, kind=int,
+          help="ranking trials per participant (default: every identity with all images)"),
+    Param("identities", (), kind=list,
+          help="the identities Part 1 draws from (default: every one with all images)"),
+    Param("demographics", True, kind=bool, help="ask age and gender (both optional) first"),
+    Param("practice", True, kind=bool, help="a practice ranking before Part 1"),
+    Param("practice_identity", None, kind=str,
+          help="the identity of the practice page (default: a spare one)"),
+    Param("seed", 0, kind=int, low=0, help="seed of every participant's randomization"),
+    Param("repeat_visits", "resume", kind=str, choices=REPEAT_VISITS,
+          help="a recruiter id seen before: resume its session, or refuse a second one"),
+    Param("session_param", "", kind=str,
+          help="link parameter carrying the recruiter's per-session value (default: "
+               "SESSION_ID with PROLIFIC_PID, assignmentId with workerId)"),
+    Param("completion_code", "", kind=str,
+          help="one completion code for everyone (default: a random one each)"),
+    Param("redirect_url", "", kind=str,
+          help="where the debrief page sends participants ({code}: their completion code)"),
+    Param("debrief", None, kind=str, help="the debrief page's text (default: computed)"),
+    Param("flagged", FLAGGED_OMIT, kind=str, choices=FLAGGED_CHOICES,
+          help="what to do with images the build flagged"),
+    Param("positions", COUNTERBALANCED, kind=str, choices=ORDERINGS,
+          help="positions of the caricatures on a ranking page"),
+    Param("likert_order", COUNTERBALANCED, kind=str, choices=ORDERINGS,
+          help="order of the methods in Part 2"),
+    Param("reference", True, kind=bool, help="ranking pages show the original face"),
+    Param("max_participants", None, kind=int, low=1,
+          help="places: completed participants plus those in progress (within "
+               "session_timeout_min); later arrivals see the 'this study is full' page "
+               "(default: no cap)"),
+    Param("session_timeout_min", None, kind=float, low=1,
+          help="minutes without an answer after which a session times out (status "
+               "timed_out) and frees its place (default: sessions never time out)"),
+    Param("full_redirect_url", "", kind=str,
+          help="where the 'this study is full' page sends recruited participants back "
+               "(e.g. Prolific's return link; {code} is not filled in)"),
+    Param("version", None, kind=int, low=1,
+          help="the design version participants get (default: the recorded one; a "
+               "changed design needs a new version, or `caristudy serve --new-version`)"),
+)
+STUDY_ROW = {p.name: p for p in STUDY_KEYS}
+STATEMENT_KEYS = (Param("id", None, kind=str, help="the statement's id (required)"),
+                  Param("text", None, kind=str,
+                        help="its wording (default: the paper's, for its three ids)"))
+#: tables and lists of tables that code below reads; ``build`` and ``method``
+#: belong to `caristudy stimuli build` (stimuli/config.py checks them)
+_TABLE_KEYS = ("consent", "statements", "attention", "exclusion", "scale", "texts",
+               "conditions", "build", "method")
+CONSENT_KEYS = (Param("text", None, kind=str, help="the consent text (default: computed)"),)
+ATTENTION_KEYS = (
+    Param("instructed_item", False, kind=bool,
+          help="an instructed-response item on one Likert page"),
+    Param("instructed_text", None, kind=str,
+          help="its wording (default: asks for the instructed_answer's label)"),
+    Param("instructed_answer", 2, kind=int, help="the point it asks for (on the [scale])"),
+    Param("repeat_trial", False, kind=bool, help="one ranking trial repeated later (test-retest)"),
+)
+EXCLUSION_KEYS = (
+    Param("attention_failed", True, kind=bool, help="exclude who fails the instructed item"),
+    Param("min_retest_tau", None, kind=float, low=-1, high=1,
+          help="exclude below this Kendall tau of the repeated trial"),
+    Param("speeder_median_rt_ms", None, kind=int, low=0,
+          help="exclude below this median ranking time"),
+    Param("straightlining", False, kind=bool, help="exclude one answer on every Likert page"),
+)
+SCALE_KEYS = (
+    Param("points", DEFAULT_SCALE_POINTS, kind=int, low=MIN_SCALE_POINTS, high=MAX_SCALE_POINTS,
+          help="answers 1..points"),
+    Param("labels", None, kind=list, help="the two end labels, or one per point"),
+)
+TEXT_ROWS = tuple(Param(key, None, kind=str, help="replaces the page's computed text ({n}: "
+                        "the number of caricatures)") for key in TEXT_KEYS)
+#: ``[[conditions]]``: what one between-subject condition overrides.  Render
+#: style and method parameters come with a stimulus folder built for the condition.
+CONDITION_KEYS = (
+    Param("name", None, kind=str, help="the condition's name (an id; required)"),
+    Param("methods", None, kind=list, help="the condition's methods (default: the study's)"),
+    Param("stimuli", None, kind=str,
+          help="the condition's stimulus folder, e.g. built with another render style or "
+               "other method parameters (default: the study's)"),
+    Param("description", "", kind=str, help="what the condition is (admin, data package)"),
+)
+#: condition keys that change what participants see (the rest describe it)
+CONDITION_OVERRIDES = ("methods", "stimuli")
 
 
 def load_study(path, *, stimuli=None) -> Study:
@@ -228,45 +393,51 @@ def load_study(path, *, stimuli=None) -> Study:
                            digest=digest)
 
 
+def _stimulus_folder(folder, base, stimuli):
+    """The stimulus set of ``folder`` (the file's key) or ``stimuli`` (the
+    command line's, which wins; relative to the working folder)."""
+    folder = Path(stimuli if stimuli is not None else folder).expanduser()
+    if not folder.is_absolute():
+        folder = Path(base) / folder if stimuli is None else Path.cwd() / folder
+    return load_stimulus_set(folder)
+
+
 def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
                     digest: str | None = None) -> Study:
     """Build a :class:`Study` from the parsed TOML (see :func:`load_study`).
 
-    ``digest``: the study file's (``sha256:<hex>`` of its bytes); default the
-    sha256 of ``data`` as canonical JSON (a study made in code has no file).
+    The keys are the rows of :data:`STUDY_KEYS` (and of the tables' rows);
+    what is written here are the checks across keys.  ``digest``: the study
+    file's (``sha256:<hex>`` of its bytes); default the sha256 of ``data``
+    as canonical JSON (a study made in code has no file).
     """
     where = source
     if digest is None:
         digest = "sha256:" + hashlib.sha256(json.dumps(
             data, sort_keys=True, default=str).encode()).hexdigest()
-    check_keys(data, _TOP_KEYS, where)
-    slug = typed_value(data, "slug", str, where, "study")
+    if not isinstance(data, dict):
+        raise BadInput(f"{where}: must be a table")
+    top = read_table(STUDY_KEYS, data, where, also=_TABLE_KEYS)
+    slug = top["slug"]
     if not SLUG_RE.match(slug):
         raise BadInput(f"{where}: slug {slug!r} must be 1-40 lowercase letters, digits or -")
-    title = typed_value(data, "title", str, where, None)
+    title = top["title"]
     if not title:
         raise BadInput(f"{where}: 'title' is required")
-    folder = stimuli if stimuli is not None else typed_value(data, "stimuli", str, where, None)
-    if folder is None:
+    if stimuli is None and top["stimuli"] is None:
         raise BadInput(f"{where}: 'stimuli' (the stimulus folder) is required")
-    folder = Path(folder).expanduser()
-    if not folder.is_absolute():
-        folder = Path(base) / folder if stimuli is None else Path.cwd() / folder
-    stimulus_set = load_stimulus_set(folder)
+    stimulus_set = _stimulus_folder(top["stimuli"], base, stimuli)
 
     methods = _methods(data, stimulus_set, where)
-    reference = typed_value(data, "reference", bool, where, True)
+    reference, flagged = top["reference"], top["flagged"]
     needed = ((REFERENCE,) if reference else ()) + methods
     complete = stimulus_set.complete_identities(needed)
-    flagged = _choice(data, "flagged", FLAGGED_CHOICES, FLAGGED_OMIT, where)
-    positions = _choice(data, "positions", ORDERINGS, COUNTERBALANCED, where)
-    likert_order = _choice(data, "likert_order", ORDERINGS, COUNTERBALANCED, where)
     left_out = dict(_left_out(stimulus_set, complete, methods, flagged, reference))
     eligible = [i for i in complete if i not in left_out]
     hidden = frozenset() if flagged == FLAGGED_SERVE else frozenset(
         img.image_id for img in stimulus_set.images.values()
         if img.flagged or img.identity in left_out)
-    identities = tuple(typed_value(data, "identities", list, where, []))
+    identities = tuple(top["identities"])
     for ident in identities:
         if ident not in complete:
             raise BadInput(f"{where}: identity {ident!r} lacks images for some of "
@@ -275,7 +446,7 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
             raise BadInput(f"{where}: identity {ident!r} is left out with "
                            f"flagged = {flagged!r}: {left_out[ident]}")
     pool = list(identities) or eligible
-    trials = typed_value(data, "trials", int, where, len(pool))
+    trials = len(pool) if top["trials"] is None else top["trials"]
     if not 1 <= trials <= len(pool):
         dropped = (f" ({len(left_out)} more left out for flagged images, flagged = {flagged!r})"
                    if left_out else "")
@@ -286,85 +457,109 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
     statements = _statements(data, where)
     scale = _scale(data, where)
     texts = _texts(data, where)
-    consent = data.get("consent", {})
-    if not isinstance(consent, dict):
-        raise BadInput(f"{where}: [consent] must be a table")
-    check_keys(consent, {"text"}, f"{where} [consent]")
+    consent = read_table(CONSENT_KEYS, data.get("consent", {}), f"{where} [consent]")
     paper_texts = methods == METHODS and tuple(sid for sid, _ in statements) == tuple(STATEMENTS)
     rate = " and rate them" if statements else ""
-    consent_text = typed_value(consent, "text", str, f"{where} [consent]",
-                               DEFAULT_CONSENT if paper_texts
-                               else DEFAULT_CONSENT_OWN.format(rate=rate))
+    consent_text = consent["text"]
+    if consent_text is None:
+        consent_text = DEFAULT_CONSENT if paper_texts else DEFAULT_CONSENT_OWN.format(rate=rate)
+    attention = _attention(data, where, scale, statements, trials)
+    exclusion = Exclusion(**read_table(EXCLUSION_KEYS, data.get("exclusion", {}),
+                                       f"{where} [exclusion]"))
 
-    att = data.get("attention", {})
-    check_keys(att, {"instructed_item", "instructed_text", "instructed_answer",
-                      "repeat_trial"}, f"{where} [attention]")
-    w = f"{where} [attention]"
-    instructed_answer = typed_value(att, "instructed_answer", int, w, 2)
-    if not scale.min <= instructed_answer <= scale.max:
-        raise BadInput(f"{w}: instructed_answer must be in {scale.min}..{scale.max} "
-                       f"(the [scale] has {scale.points} points), got {instructed_answer}")
-    answer_label = scale.point_labels[instructed_answer - 1]
-    attention = Attention(
-        instructed_item=typed_value(att, "instructed_item", bool, w, False),
-        instructed_text=typed_value(att, "instructed_text", str, w,
-                                    DEFAULT_INSTRUCTED_TEMPLATE.format(label=answer_label)),
-        instructed_answer=instructed_answer,
-        repeat_trial=typed_value(att, "repeat_trial", bool, w, False))
-    if attention.instructed_item and not statements:
-        raise BadInput(f"{w}: instructed_item needs a Likert part, but 'statements' is empty")
-    if attention.repeat_trial and trials < 2:
-        raise BadInput(f"{w}: repeat_trial needs at least 2 trials")
-
-    exc = data.get("exclusion", {})
-    w = f"{where} [exclusion]"
-    check_keys(exc, {"attention_failed", "min_retest_tau", "speeder_median_rt_ms",
-                      "straightlining"}, w)
-    exclusion = Exclusion(
-        attention_failed=typed_value(exc, "attention_failed", bool, w, True),
-        min_retest_tau=typed_value(exc, "min_retest_tau", float, w, None),
-        speeder_median_rt_ms=typed_value(exc, "speeder_median_rt_ms", int, w, None),
-        straightlining=typed_value(exc, "straightlining", bool, w, False))
-
-    practice_identity = typed_value(data, "practice_identity", str, where, None) or None
+    practice_identity = top["practice_identity"] or None
     if practice_identity is not None and practice_identity not in complete:
         raise BadInput(f"{where}: practice_identity {practice_identity!r} lacks images "
                        f"for some of {', '.join(needed)}")
     if practice_identity in left_out:
         raise BadInput(f"{where}: practice_identity {practice_identity!r} is left out with "
                        f"flagged = {flagged!r}: {left_out[practice_identity]}")
-    repeat_visits = typed_value(data, "repeat_visits", str, where, "resume")
-    if repeat_visits not in REPEAT_VISITS:
-        raise BadInput(f"{where}: repeat_visits must be one of {', '.join(REPEAT_VISITS)}")
-    redirect = typed_value(data, "redirect_url", str, where, "")
-    if redirect and not redirect.startswith(("https://", "http://")):
-        raise BadInput(f"{where}: redirect_url {redirect!r} must start with https://")
-    seed = typed_value(data, "seed", int, where, 0)
-    if seed < 0:
-        raise BadInput(f"{where}: seed must be >= 0")
-    return Study(
-        slug=slug, title=title, stimuli=stimulus_set,
-        description=typed_value(data, "description", str, where, ""),
-        consent=consent_text, debrief=typed_value(
-            data, "debrief", str, where, DEFAULT_DEBRIEF if paper_texts else
-            DEFAULT_DEBRIEF_OWN.format(n=len(methods), rate=" and ratings" if statements else "")),
+    for key in ("redirect_url", "full_redirect_url"):
+        if top[key] and not top[key].startswith(("https://", "http://")):
+            raise BadInput(f"{where}: {key} {top[key]!r} must start with https://")
+    debrief = top["debrief"]
+    if debrief is None:
+        debrief = DEFAULT_DEBRIEF if paper_texts else DEFAULT_DEBRIEF_OWN.format(
+            n=len(methods), rate=" and ratings" if statements else "")
+    study = Study(
+        slug=slug, title=title, stimuli=stimulus_set, description=top["description"],
+        consent=consent_text, debrief=debrief,
         methods=methods, trials=trials, identities=tuple(pool),
-        statements=tuple(statements),
-        demographics=typed_value(data, "demographics", bool, where, True),
-        practice=typed_value(data, "practice", bool, where, True),
-        practice_identity=practice_identity, seed=seed, repeat_visits=repeat_visits,
-        session_param=typed_value(data, "session_param", str, where, ""),
-        completion_code=typed_value(data, "completion_code", str, where, ""),
-        redirect_url=redirect, attention=attention, exclusion=exclusion,
-        flagged=flagged, positions=positions, likert_order=likert_order,
+        statements=tuple(statements), demographics=top["demographics"],
+        practice=top["practice"], practice_identity=practice_identity, seed=top["seed"],
+        repeat_visits=top["repeat_visits"], session_param=top["session_param"],
+        completion_code=top["completion_code"], redirect_url=top["redirect_url"],
+        attention=attention, exclusion=exclusion,
+        flagged=flagged, positions=top["positions"], likert_order=top["likert_order"],
         reference=reference, scale=scale, texts=texts, digest=digest,
         eligible=tuple(eligible), left_out=tuple(left_out.items()), hidden=hidden,
-        source=source)
+        source=source, max_participants=top["max_participants"],
+        session_timeout_min=top["session_timeout_min"],
+        full_redirect_url=top["full_redirect_url"], version=top["version"])
+    if "conditions" in data:
+        study = replace(study, conditions=_conditions(data, study, base=base, stimuli=stimuli,
+                                                      where=where, digest=digest))
+    return study
+
+
+def _attention(data, where, scale, statements, trials) -> Attention:
+    """``[attention]``, checked against the scale, the statements and the trials."""
+    w = f"{where} [attention]"
+    att = read_table(ATTENTION_KEYS, data.get("attention", {}), w)
+    answer = att["instructed_answer"]
+    if not scale.min <= answer <= scale.max:
+        raise BadInput(f"{w}: instructed_answer must be in {scale.min}..{scale.max} "
+                       f"(the [scale] has {scale.points} points), got {answer}")
+    if att["instructed_text"] is None:
+        att["instructed_text"] = DEFAULT_INSTRUCTED_TEMPLATE.format(
+            label=scale.point_labels[answer - 1])
+    attention = Attention(**att)
+    if attention.instructed_item and not statements:
+        raise BadInput(f"{w}: instructed_item needs a Likert part, but 'statements' is empty")
+    if attention.repeat_trial and trials < 2:
+        raise BadInput(f"{w}: repeat_trial needs at least 2 trials")
+    return attention
+
+
+def _conditions(data, study: Study, *, base, stimuli, where, digest) -> tuple:
+    """``[[conditions]]``: two or more, each the study with its overrides
+    (built and checked as a study of its own, its errors naming the condition)."""
+    items = data["conditions"]
+    if not isinstance(items, list) or not all(isinstance(i, dict) for i in items):
+        raise BadInput(f"{where}: 'conditions' must be a list of tables ([[conditions]] "
+                       "name = ...)")
+    if len(items) < 2:
+        raise BadInput(f"{where}: [[conditions]] needs at least 2 conditions, got {len(items)} "
+                       "(leave the key out for a study without conditions)")
+    out, names = [], []
+    for i, item in enumerate(items):
+        w = f"{where} [[conditions]] #{i + 1}"
+        cond = read_table(CONDITION_KEYS, item, w)
+        name = cond["name"]
+        if name is None:
+            raise BadInput(f"{w}: 'name' is required")
+        if not ID_RE.match(name):
+            raise BadInput(f"{w}: condition name {name!r} must match {ID_PATTERN} "
+                           "(a lowercase letter, then up to 31 lowercase letters, digits or _)")
+        if name in names:
+            raise BadInput(f"{w}: condition name {name!r} repeats")
+        names.append(name)
+        overrides = {k: cond[k] for k in CONDITION_OVERRIDES if cond[k] is not None}
+        sub = {k: v for k, v in data.items() if k != "conditions"} | overrides
+        view = study_from_dict(sub, base=base, source=f"{where} [[conditions]] {name!r}",
+                               stimuli=None if "stimuli" in overrides else stimuli,
+                               digest=digest)
+        out.append(Condition(name=name, description=cond["description"],
+                             overrides=tuple(sorted(overrides.items())),
+                             study=replace(view, condition=name, source=study.source)))
+    return tuple(out)
 
 
 def _methods(data, stimulus_set: StimulusSet, where) -> tuple:
     """The study's ``methods``: 2-8 distinct ids, each with images in the set."""
-    methods = typed_value(data, "methods", list, where, list(METHODS))
+    methods = read_value(STUDY_ROW["methods"], data, where)
+    if methods is None:
+        methods = list(METHODS)
     for m in methods:
         if not isinstance(m, str) or not ID_RE.match(m):
             raise BadInput(f"{where}: 'methods' entry {m!r} must match {ID_PATTERN} "
@@ -392,7 +587,7 @@ def _statements(data, where) -> tuple:
     """``[[statements]]``: 0-10 (id, text); the key left out: the paper's three."""
     if "statements" not in data:
         return tuple(STATEMENTS.items())
-    items = typed_value(data, "statements", list, where, None)
+    items = read_value(Param("statements", None, kind=list), data, where)
     if len(items) > MAX_STATEMENTS:
         raise BadInput(f"{where}: 'statements' has {len(items)} entries, at most "
                        f"{MAX_STATEMENTS} are allowed")
@@ -401,8 +596,8 @@ def _statements(data, where) -> tuple:
         w = f"{where} [[statements]] #{i + 1}"
         if not isinstance(item, dict):
             raise BadInput(f"{w}: must be a table with id and text")
-        check_keys(item, {"id", "text"}, w)
-        sid = typed_value(item, "id", str, w, None)
+        row = read_table(STATEMENT_KEYS, item, w)
+        sid = row["id"]
         if sid is None:
             raise BadInput(f"{w}: 'id' is required")
         if not ID_RE.match(sid):
@@ -411,7 +606,7 @@ def _statements(data, where) -> tuple:
         if sid == ATTENTION_STATEMENT:
             raise BadInput(f"{w}: statement id {sid!r} is reserved for the instructed-response "
                            "item ([attention])")
-        text = typed_value(item, "text", str, w, STATEMENTS.get(sid))
+        text = STATEMENTS.get(sid) if row["text"] is None else row["text"]
         if text is None or not text.strip():
             raise BadInput(f"{w}: 'text' of statement {sid!r} is required (only the paper's "
                            f"{', '.join(STATEMENTS)} have a default wording)")
@@ -429,18 +624,15 @@ def _scale(data, where) -> Scale:
     w = f"{where} [scale]"
     if not isinstance(table, dict):
         raise BadInput(f"{where}: 'scale' must be a table ([scale] points = ..., labels = [...])")
-    check_keys(table, {"points", "labels"}, w)
-    points = typed_value(table, "points", int, w, DEFAULT_SCALE_POINTS)
-    if not MIN_SCALE_POINTS <= points <= MAX_SCALE_POINTS:
-        raise BadInput(f"{w}: 'points' must be in {MIN_SCALE_POINTS}..{MAX_SCALE_POINTS}, "
-                       f"got {points}")
+    row = read_table(SCALE_KEYS, table, w)
+    points = row["points"]
     if "labels" not in table:
         if points != DEFAULT_SCALE_POINTS:
             raise BadInput(f"{w}: 'labels' is required with points = {points} (the two end "
                            "labels, or one per point): the default labels are for "
                            f"{DEFAULT_SCALE_POINTS} points")
         return Scale()
-    labels = typed_value(table, "labels", list, w, None)
+    labels = row["labels"]
     if len(labels) not in (2, points):
         raise BadInput(f"{w}: 'labels' must have 2 (the ends) or {points} (one per point) "
                        f"entries, got {len(labels)}")
@@ -456,10 +648,10 @@ def _texts(data, where) -> tuple:
     w = f"{where} [texts]"
     if not isinstance(table, dict):
         raise BadInput(f"{where}: 'texts' must be a table")
-    check_keys(table, TEXT_KEYS, w)
+    values = read_table(TEXT_ROWS, table, w)
     out = []
     for key in TEXT_KEYS:
-        value = typed_value(table, key, str, w, None)
+        value = values[key]
         if value is None:
             continue
         if not value.strip():
@@ -470,14 +662,6 @@ def _texts(data, where) -> tuple:
                            f"caricatures), got {value!r}")
         out.append((key, value))
     return tuple(out)
-
-
-def _choice(data, key, choices, default, where) -> str:
-    value = typed_value(data, key, str, where, default)
-    if value not in choices:
-        raise BadInput(f"{where}: {key} must be one of {', '.join(map(repr, choices))}, "
-                       f"got {value!r}")
-    return value
 
 
 def _left_out(stimulus_set: StimulusSet, complete, methods, flagged: str, reference=True):
