@@ -42,6 +42,7 @@ from .protocol import ProtocolError
 from .settings import (PASSWORD_SETTING, SECRET_SETTING, get_setting,  # noqa: F401
                        set_admin_password_hash, set_setting)
 from .export import record_designs
+from .versions import record_version
 from .study import Study, load_study
 
 
@@ -65,6 +66,10 @@ class AppState:
     image_names: ImageNames | None = None
     #: per study slug, {mimetype: the length its images are served at}
     pad_lengths: dict = field(default_factory=dict)
+    #: per study slug, the design version new participants get (study_app.versions)
+    versions: dict = field(default_factory=dict)
+    #: the clock (naive UTC datetime): the ``NOW`` setting, for tests of time-outs
+    now: object = None
 
     @property
     def engine(self):
@@ -81,10 +86,11 @@ class AppState:
     def image_digest(self, image_id: str, path) -> str:
         """A hash of a stimulus image's bytes (read once): the admin preview's
         ETag, and what a participant URL's ETag is derived from."""
-        digest = self.etags.get(image_id)
+        key = (image_id, str(path))  # conditions' folders may reuse an image id
+        digest = self.etags.get(key)
         if digest is None:
             with open(path, "rb") as f:
-                digest = self.etags[image_id] = hashlib.file_digest(f, "sha256").hexdigest()[:32]
+                digest = self.etags[key] = hashlib.file_digest(f, "sha256").hexdigest()[:32]
         return digest
 
     def close(self) -> None:
@@ -274,7 +280,9 @@ def create_app(config: dict | None = None) -> Flask:
         HSTS), ``TRUSTED_PROXIES`` (how many reverse proxies set
         X-Forwarded-*; default 0, the headers are ignored), ``ENROL_LIMIT``
         and ``ENROL_WINDOW_S`` (enrolments per client address; 0: no
-        limit), ``SQLITE_SYNCHRONOUS`` and any Flask setting.  Read from
+        limit), ``SQLITE_SYNCHRONOUS``, ``NEW_VERSION`` (record a changed design as a
+        new version instead of refusing it), ``NOW`` (a callable giving the
+        time, naive UTC: tests of time-outs) and any Flask setting.  Read from
         the environment when omitted.
     """
     config = dict(_config_from_env() if config is None else config)
@@ -292,7 +300,7 @@ def create_app(config: dict | None = None) -> Flask:
         SESSION_COOKIE_NAME="caristudy_admin")
     app.json.sort_keys = False
     app.config.update({k: v for k, v in config.items()
-                       if k not in ("STUDIES", "DATABASE_URL", "STIMULI")})
+                       if k not in ("STUDIES", "DATABASE_URL", "STIMULI", "NOW")})
     headers = SECURITY_HEADERS + ((HSTS,) if app.config["SESSION_COOKIE_SECURE"] else ())
     app.response_class = type("StudyResponse", (StudyResponse,), {"security_headers": headers})
     if proxies:
@@ -309,6 +317,12 @@ def create_app(config: dict | None = None) -> Flask:
             check_schema(db.engine)
         studies = load_studies(config.get("STUDIES"), config.get("STIMULI"))
         record_designs(db, studies.values())  # for the export's datapackage.json
+        versions = {}
+        for slug, study in studies.items():
+            versions[slug], note = record_version(db, study,
+                                                  new_version=bool(config.get("NEW_VERSION")))
+            if note:
+                app.logger.warning(note)
         if not app.config.get("SECRET_KEY"):
             app.config["SECRET_KEY"] = _shared_secret(db)
     except BaseException:
@@ -316,7 +330,9 @@ def create_app(config: dict | None = None) -> Flask:
         raise
     try:
         key = load_key(config.get("INSTANCE_PATH") or default_instance_path())
-        lengths = {slug: pad_lengths(s.stimuli.images.values()) for slug, s in studies.items()}
+        lengths = {slug: pad_lengths([img for view in (s, *(c.study for c in s.conditions))
+                                      for img in view.stimuli.images.values()])
+                   for slug, s in studies.items()}
     except BaseException:
         db.close()
         raise
@@ -333,7 +349,7 @@ def create_app(config: dict | None = None) -> Flask:
         db=db, studies=studies, admin_hash_override=override or None,
         enrol_limit=enrol_limit, enrol_window_s=enrol_window_s,
         blinding_key=key, image_names=ImageNames(key),
-        pad_lengths=lengths)
+        pad_lengths=lengths, versions=versions, now=config.get("NOW"))
 
     from . import admin, participant
 

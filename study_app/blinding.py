@@ -127,13 +127,16 @@ class ImageNames:
         return self._names(study, participant)[0]
 
     def _names(self, study, participant: str) -> tuple:
-        cache_key = (study.slug, participant)
+        # a condition with a stimulus folder of its own names its images in a
+        # scope of its own (the same image id may be another file there)
+        scope = getattr(study, "image_scope", "") or study.slug
+        cache_key = (scope, getattr(study, "condition", None), participant)
         with self.lock:
             names = self.data.get(cache_key)
             if names is not None:
                 self.data.move_to_end(cache_key)
                 return names
-        by_id = {image_id: image_tag(self.key, study.slug, participant, image_id)
+        by_id = {image_id: image_tag(self.key, scope, participant, image_id)
                  for image_id in study.stimuli.images if image_id not in study.hidden}
         names = ({tag: image_id for image_id, tag in by_id.items()}, by_id)
         with self.lock:

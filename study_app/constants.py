@@ -13,6 +13,12 @@ from caristudy_common.contract import MANIFEST_FILE as MANIFEST  # noqa: F401
 from caristudy_common.contract import ORIGINAL as REFERENCE  # noqa: F401
 from caristudy_common.contract import STATEMENT_TEXT as STATEMENTS  # noqa: F401
 
+#: A session that went without an answer past the study's
+#: ``session_timeout_min`` (it frees its place); extends the contract's four
+#: statuses, exported only with ``--all``.
+TIMED_OUT = "timed_out"
+ALL_STATUSES = STATUSES + (TIMED_OUT,)
+
 LIKERT_LABELS = ("Strongly disagree", "Disagree", "Neither agree nor disagree",
                  "Agree", "Strongly agree")
 #: Statement id of the instructed-response item (never exported to likert.csv).

@@ -11,7 +11,7 @@ from __future__ import annotations
 from datetime import datetime
 
 from sqlalchemy import (BigInteger, Boolean, DateTime, Float, ForeignKey, Integer,
-                        String, Text, UniqueConstraint, Index)
+                        String, Text, UniqueConstraint, Index, false)
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 
@@ -69,6 +69,29 @@ class Participant(Base):
     #: refused answers (409, 404) in the current window, for the per-token limit
     refusals: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     refusals_since: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+    #: an admin's walk through the study (``?pilot=1``): kept out of exports
+    #: and analyses unless asked for
+    pilot: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    #: the between-subject condition the participant was assigned (None: the study has none)
+    condition: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    #: the design version the participant took (``study_versions``)
+    study_version: Mapped[int] = mapped_column(Integer, default=1, server_default="1")
+
+
+class StudyVersion(Base):
+    """One design version of a study: its digest, design (the data package's
+    ``design``), the parts the digest covers and the texts, all JSON."""
+
+    __tablename__ = "study_versions"
+    __table_args__ = (UniqueConstraint("study", "version", name="uq_study_versions_study_version"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study: Mapped[str] = mapped_column(String(40))
+    version: Mapped[int] = mapped_column(Integer)
+    digest: Mapped[str] = mapped_column(String(64))
+    design: Mapped[str] = mapped_column(Text)
+    parts: Mapped[str] = mapped_column(Text)
+    texts: Mapped[str] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(DateTime)
 
 
 class Trial(Base):
@@ -195,3 +218,4 @@ rank_values = RankValue.__table__
 likert_values = LikertValue.__table__
 settings = Setting.__table__
 login_failures = LoginFailure.__table__
+study_versions = StudyVersion.__table__

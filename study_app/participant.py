@@ -70,8 +70,9 @@ def _image_url():
     proxy, slow to read for each of a reply's images.)"""
     study, names = g.study, _state().image_names
 
-    def for_participant(public_id):
-        tags = names.url_names(study, public_id)
+    def for_participant(public_id, view=None):
+        # view: the participant's condition's view of the study (None: the study)
+        tags = names.url_names(view or study, public_id)
         prefix = f"/s/{study.slug}/img/{public_id}/"
         return lambda image_id: prefix + tags[image_id]
     return for_participant
@@ -144,11 +145,15 @@ def image(participant, tag):
     # the names of this participant's images (hidden, flagged ones have none);
     # a made-up participant id has names too, but nobody can compute them
     state = _state()
-    image_id = (state.image_names.lookup(g.study, participant).get(tag)
-                if participant.startswith(g.study.slug + "-") and len(participant) <= 64 else None)
+    image_id = view = None
+    if participant.startswith(g.study.slug + "-") and len(participant) <= 64:
+        for view in g.study.views:  # with conditions, the participant's condition's names
+            image_id = state.image_names.lookup(view, participant).get(tag)
+            if image_id is not None:
+                break
     if image_id is None:
         abort(404, "no such image")
-    img = g.study.stimuli.images[image_id]
+    img = view.stimuli.images[image_id]
     digest = state.image_digest(image_id, img.path)
     etag = image_etag(state.blinding_key, tag, digest)
     length = state.pad_lengths[g.study.slug].get(img.mimetype)

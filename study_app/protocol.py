@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import random
 import re
 import secrets
 from datetime import datetime, timedelta, timezone
@@ -27,7 +28,7 @@ from .constants import (AGE_MAX, AGE_MIN, ATTENTION_STATEMENT, CODE_ALPHABET, CO
                         LIKERT, MAX_PARAM_LENGTH, MAX_RT_MS,
                         PRACTICE, RANKING, RECRUITER_ID_PATTERN, RECRUITER_PARAMS, REFUSAL_LIMIT,
                         REFUSAL_WINDOW_S, REPEAT, SESSION_PARAMS, SUBMISSION_ID_MAX, TOKEN_BYTES,
-                        TRIAL_ID_MAX, WITHDRAWN)
+                        TIMED_OUT, TRIAL_ID_MAX, WITHDRAWN)
 from . import raw_sql as sql
 from .db import read_transaction, write_transaction
 from .design import plan_participant
@@ -56,6 +57,12 @@ class ProtocolError(Exception):
 
 def utcnow() -> datetime:
     return datetime.now(timezone.utc).replace(tzinfo=None)
+
+
+def _now(res) -> datetime:
+    """The app's clock (``res.now``, the ``NOW`` setting of tests), else :func:`utcnow`."""
+    clock = getattr(res, "now", None)
+    return clock() if clock is not None else utcnow()
 
 
 def token_hash(token: str) -> str:
@@ -119,7 +126,7 @@ def link_params(study: Study) -> tuple:
 
 # --------------------------------------------------------------------- enrol
 def enrol(res, study: Study, params=None, user_agent: str = "",
-          image_url=None, address: str | None = None) -> dict:
+          image_url=None, address: str | None = None, pilot: bool = False) -> dict:
     """Create a participant who consented (or resume one by external id and session).
 
     Returns ``{"token", "participant", "resumed", "next"}``; ``next`` is the
@@ -131,6 +138,14 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
     recruiter id with another session value, or none, gets 409 and no token
     (recorded in ``enrol_refusals`` for the admin pages): a recruiter id
     alone, which others can see, is no credential.
+
+    A study with ``max_participants`` refuses a new participant once its
+    places are taken (:func:`places_taken`) with 409 and ``full: true``
+    (and ``redirect_url``, the study's ``full_redirect_url``): nothing is
+    stored.  Sessions past ``session_timeout_min`` are marked ``timed_out``
+    first, which frees their places.  A study with conditions assigns the
+    least-filled one (:func:`assign_condition`).  ``pilot``: an admin's
+    walk through the study, outside the cap and the balance.
 
     ``address`` is the client's; more than ``res.enrol_limit`` enrolments
     from one address within ``res.enrol_window_s`` are refused with 429
@@ -152,7 +167,7 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
                 resumed = row is not None
                 if resumed:
                     row_id, public_id, stored = row
-                    now = sql.db_time(conn, utcnow())
+                    now = sql.db_time(conn, _now(res))
                     if not _same_session(stored, session):
                         refused = _refusal(study, external)
                         _REFUSAL.execute(conn, {"p": row_id, "now": now, "r": refused[0],
@@ -162,13 +177,26 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
                                                      "now": now, "ua": (user_agent or "")[:256]})
                         sql.SEEN.execute(conn, {"id": row_id, "now": now})
                 else:
-                    seq = sql.NEXT_SEQ.execute(conn, {"s": study.slug}).fetchone()[0]
-                    public_id = _public_id(study)
-                    pid, ids, plan = _insert_participant(conn, study, seq, public_id, token,
-                                                         fields, user_agent,
-                                                         getattr(res, "blinding_key", None))
+                    now = _now(res)
+                    if study.session_timeout_min is not None:
+                        sweep_timeouts(conn, study, now)
+                    full = (not pilot and study.max_participants is not None
+                            and places_taken(conn, study) >= study.max_participants)
+                    if not full:
+                        seq = sql.NEXT_SEQ.execute(conn, {"s": study.slug}).fetchone()[0]
+                        view = study
+                        if study.conditions:
+                            view = study.for_condition(assign_condition(conn, study, seq))
+                        public_id = _public_id(study)
+                        pid, ids, plan = _insert_participant(
+                            conn, view, seq, public_id, token, fields, user_agent,
+                            getattr(res, "blinding_key", None), pilot=pilot, now=now,
+                            version=getattr(res, "versions", {}).get(study.slug, 1))
             if refused is not None:  # recorded (committed), and no token
                 raise ProtocolError(409, refused[1])
+            if not resumed and full:  # the time-outs are committed; nothing else stored
+                raise ProtocolError(409, "this study is full: every place is taken",
+                                    full=True, redirect_url=study.full_redirect_url or None)
             if resumed:
                 return {"token": token, "participant": public_id, "resumed": True,
                         "next": state(res, study, token, image_url)}
@@ -177,9 +205,10 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
             # a new participant's state is known without reading it back
             p = SimpleNamespace(public_id=public_id, status=IN_PROGRESS, progress=0,
                                 n_trials=len(layout.trials), completed_at=None,
-                                demographics_done=not study.demographics)
+                                demographics_done=not study.demographics,
+                                condition=view.condition)
             return {"token": token, "participant": p.public_id, "resumed": False,
-                    "next": _state(study, p, layout, image_url)}
+                    "next": _state(view, p, layout, image_url)}
         except (IntegrityError, res.db.engine.dialect.dbapi.IntegrityError):
             continue  # a concurrent enrolment took this seq (PostgreSQL): take the next
     raise ProtocolError(503, "could not enrol: too many concurrent enrolments, try again")
@@ -234,14 +263,25 @@ def _public_id(study: Study) -> str:
     return f"{study.slug}-{secrets.token_hex(PUBLIC_ID_HEX // 2)}"
 
 
-def _insert_participant(conn, study, seq, public_id, token, fields, user_agent, key):
-    plan = plan_participant(study, seq, key)
-    now = sql.db_time(conn, utcnow())
+def _insert_participant(conn, study, seq, public_id, token, fields, user_agent, key, *,
+                        pilot=False, now=None, version=1):
+    """``study``: the participant's condition's view, whose own sequence
+    number (participants of that condition so far) counterbalances the plan."""
+    if study.condition is not None:
+        extra = {"pilot": pilot, "condition": study.condition, "study_version": version}
+        plan_seq = _CONDITION_SEQ.execute(conn, {"s": study.slug,
+                                                  "c": study.condition}).fetchone()[0]
+    else:
+        extra = {"pilot": pilot, "study_version": version}
+        plan_seq = seq
+    plan = plan_participant(study, plan_seq, key)
+    now = sql.db_time(conn, now or utcnow())
     row = dict(study=study.slug, seq=seq, public_id=public_id,
                token_hash=token_hash(token), status=IN_PROGRESS, started_at=now,
                last_seen_at=now, demographics_done=not study.demographics, progress=0,
                n_trials=len(plan.trials), seed=plan.seed, latin_row=plan.latin_row,
-               user_agent=(user_agent or "")[:256], flags="", excluded_reason="", **fields)
+               user_agent=(user_agent or "")[:256], flags="", excluded_reason="", **extra,
+               **fields)
     # raw DB-API statements: this runs under the write lock, and SQLAlchemy's
     # per-row work on the ~100 trial and item rows was most of an enrolment
     pid = sql.insert_sql("participants", tuple(row), returning="id").execute(conn, row).fetchone()[0]
@@ -255,6 +295,77 @@ def _insert_participant(conn, study, seq, public_id, token, fields, user_agent, 
         (tid, pos, img.image_id, img.identity, img.method)
         for tid, t in zip(ids, plan.trials) for pos, img in t.items])
     return pid, ids, plan
+
+
+_CONDITION_SEQ = sql.RawSql("SELECT count(*) FROM participants WHERE study = :s "
+                            "AND condition = :c")
+#: statuses that hold a place: finished, or in progress within the time-out
+PLACE_STATUSES = (COMPLETED, EXCLUDED, IN_PROGRESS)
+_PLACES = sql.RawSql("SELECT count(*) FROM participants WHERE study = :s AND pilot = :f "
+                     "AND status IN (:a, :b, :c)")
+_PLACES_BY_CONDITION = sql.RawSql(
+    "SELECT condition, count(*) FROM participants WHERE study = :s AND pilot = :f "
+    "AND status IN (:a, :b, :c) GROUP BY condition")
+_TIME_OUT = sql.RawSql("UPDATE participants SET status = :t WHERE study = :s AND status = :i "
+                       "AND last_seen_at < :cut")
+
+
+def _place_params(study) -> dict:
+    return {"s": study.slug, "f": False, "a": PLACE_STATUSES[0], "b": PLACE_STATUSES[1],
+            "c": PLACE_STATUSES[2]}
+
+
+def places_taken(conn, study: Study) -> int:
+    """Places taken (pilots aside): completed and excluded participants (they
+    finished), and those in progress (:func:`sweep_timeouts` first frees the
+    ones past the time-out)."""
+    return _PLACES.execute(conn, _place_params(study)).fetchone()[0]
+
+
+def sweep_timeouts(conn, study: Study, now: datetime) -> int:
+    """Mark ``timed_out`` the sessions in progress whose last answer is older
+    than ``session_timeout_min``; how many (none without a time-out)."""
+    if study.session_timeout_min is None:
+        return 0
+    cut = now - timedelta(minutes=study.session_timeout_min)
+    return _TIME_OUT.execute(conn, {"t": TIMED_OUT, "s": study.slug, "i": IN_PROGRESS,
+                                    "cut": sql.db_time(conn, cut)}).rowcount
+
+
+def condition_counts(conn, study: Study) -> dict:
+    """condition name -> places it holds (as :func:`places_taken` counts them)."""
+    counts = dict(_PLACES_BY_CONDITION.execute(conn, _place_params(study)).fetchall())
+    return {name: counts.get(name, 0) for name in study.condition_names}
+
+
+def assign_condition(conn, study: Study, seq: int) -> str:
+    """The condition of the participant ``seq``: the one holding the fewest
+    places (completed, excluded, in progress; pilots aside), ties broken by
+    a draw seeded with the study's seed and ``seq`` (the same database
+    state and seed give the same assignment)."""
+    counts = condition_counts(conn, study)
+    least = min(counts.values())
+    tied = [name for name in study.condition_names if counts[name] == least]
+    return tied[random.Random(f"{study.seed}:{seq}").randrange(len(tied))]
+
+
+def _expired(res, study: Study, p) -> bool:
+    """Whether the session in progress went without an answer past the time-out."""
+    if study.session_timeout_min is None or p.status != IN_PROGRESS:
+        return False
+    seen = p.last_seen_at
+    if isinstance(seen, str):
+        seen = datetime.fromisoformat(seen)
+    return _now(res) - seen > timedelta(minutes=study.session_timeout_min)
+
+
+def _view(res, study: Study, p) -> Study:
+    """The participant's condition's view of the study, after marking a
+    session past its time-out as ``timed_out`` (in ``p``; the row follows at
+    the next :func:`sweep_timeouts`)."""
+    if _expired(res, study, p):
+        p.status = TIMED_OUT
+    return study.for_condition(getattr(p, "condition", None))
 
 
 # --------------------------------------------------------------------- state
@@ -287,6 +398,8 @@ def _participant(conn, study: Study, token: str | None, *, lock=False):
 def _phase(p, trial=None) -> str:
     if p.status == WITHDRAWN:
         return "withdrawn"
+    if p.status == TIMED_OUT:
+        return "timed_out"
     if p.status in (COMPLETED, EXCLUDED):
         return "done"
     if not p.demographics_done:
@@ -301,12 +414,18 @@ def state(res, study: Study, token: str | None, image_url=None) -> dict:
     with read_transaction(res.db) as conn:
         p = _participant(conn, study, token)
         layout = res.layouts.get(conn, p.id)
-    return _state(study, p, layout, image_url)
+    return _state(_view(res, study, p), p, layout, image_url)
 
 
 def _state(study, p, layout: Layout, image_url=None) -> dict:
-    """``image_url``: participant public id -> (image id -> URL); None: the ids."""
-    image_url = image_url(p.public_id) if image_url else (lambda image_id: image_id)
+    """``image_url``: participant public id (and the study's view, for a
+    participant of a condition) -> (image id -> URL); None: the ids."""
+    if image_url is None:
+        image_url = lambda image_id: image_id  # noqa: E731
+    elif study.condition is not None:
+        image_url = image_url(p.public_id, study)
+    else:
+        image_url = image_url(p.public_id)
     current = None
     if p.status == IN_PROGRESS and p.progress < len(layout.trials):
         current = layout.trials[p.progress]
@@ -420,7 +539,7 @@ def submit(res, study: Study, token: str | None, payload, image_url=None) -> dic
     try:
         try:
             with write_transaction(res.db) as conn:
-                result, p, layout = _submit(conn, study, token, ans, cache)
+                result, p, layout = _submit(conn, study, token, ans, cache, res)
         except (IntegrityError, res.db.engine.dialect.dbapi.IntegrityError):
             # a concurrent copy of this submission won the race (or the
             # submission id is taken): answer as for a retry
@@ -436,7 +555,7 @@ def submit(res, study: Study, token: str | None, payload, image_url=None) -> dic
     except ProtocolError as exc:
         count_refusal(res, exc)
         raise
-    result["next"] = _state(study, p, layout, image_url)
+    result["next"] = _state(study.for_condition(p.condition), p, layout, image_url)
     return result
 
 
@@ -498,8 +617,9 @@ def count_refusal(res, exc: ProtocolError) -> None:
             "now": sql.db_time(conn, now), "id": exc.participant_id})
 
 
-def _submit(conn, study, token, ans, cache):
+def _submit(conn, study, token, ans, cache, res=None):
     p = _participant(conn, study, token, lock=True)
+    _view(res, study, p)  # a session past its time-out takes no more answers
     try:
         check_refusals(p)
         layout = cache.get(conn, p.id)
@@ -519,7 +639,7 @@ def _submit(conn, study, token, ans, cache):
         exc.participant_id = p.id
         raise
     values = _validate_values(study, trial, len(trial.images), ans)
-    now = utcnow()
+    now = _now(res)
     answer_id = sql.ANSWER.execute(conn, {"t": trial.id, "p": p.id, "s": ans["submission_id"],
                                            "rt": ans["rt_ms"],
                                            "now": sql.db_time(conn, now)}).fetchone()[0]
@@ -586,6 +706,7 @@ def demographics(res, study: Study, token: str | None, payload) -> dict:
     try:
         with write_transaction(res.db) as conn:
             p = _participant(conn, study, token, lock=True)
+            _view(res, study, p)  # a session past its time-out takes no more answers
             try:
                 check_refusals(p)
                 # a second answer is refused whatever its values: comparing them
@@ -599,7 +720,7 @@ def demographics(res, study: Study, token: str | None, payload) -> dict:
                 exc.participant_id = p.id
                 raise
             sql.DEMOGRAPHICS.execute(conn, {"age": age, "gender": gender, "done": True,
-                                             "now": sql.db_time(conn, utcnow()), "id": p.id})
+                                             "now": sql.db_time(conn, _now(res)), "id": p.id})
     except ProtocolError as exc:
         count_refusal(res, exc)
         raise

@@ -53,7 +53,7 @@ def db_time(conn, value: datetime):
 #: the participant columns :func:`study_app.protocol` reads, in this order
 PARTICIPANT_COLUMNS = ("id", "study", "public_id", "status", "progress", "n_trials",
                        "demographics_done", "completed_at", "age", "gender", "completion_code",
-                       "refusals", "refusals_since")
+                       "refusals", "refusals_since", "last_seen_at", "condition", "pilot")
 PARTICIPANT = RawSql(f"SELECT {', '.join(PARTICIPANT_COLUMNS)} FROM participants "
                      "WHERE token_hash = :h")
 PARTICIPANT_LOCK = RawSql(PARTICIPANT.sqlite + " FOR UPDATE")

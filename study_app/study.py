@@ -172,6 +172,14 @@ class Study:
     conditions: tuple = ()
     #: the condition's name when this Study is one condition's view
     condition: str | None = None
+    #: the scope of the images' URL names ("": the slug); a condition with a
+    #: stimulus folder of its own has its own
+    image_scope: str = ""
+
+    @property
+    def views(self) -> tuple:
+        """The study and each condition's view of it."""
+        return (self,) + tuple(c.study for c in self.conditions)
 
     def for_condition(self, name: str | None) -> "Study":
         """The study as a participant of condition ``name`` takes it (None: the study)."""
@@ -551,7 +559,9 @@ def _conditions(data, study: Study, *, base, stimuli, where, digest) -> tuple:
                                digest=digest)
         out.append(Condition(name=name, description=cond["description"],
                              overrides=tuple(sorted(overrides.items())),
-                             study=replace(view, condition=name, source=study.source)))
+                             study=replace(view, condition=name, source=study.source,
+                                           image_scope=(f"{study.slug}/{name}"
+                                                        if "stimuli" in overrides else ""))))
     return tuple(out)
 
 
