@@ -69,14 +69,19 @@ def _check_csrf():
                        "Reload the page and try again.")
 
 
+def is_admin_session() -> bool:
+    """Whether the request carries a valid admin session (also read by the
+    participant pages: an admin's ``?pilot=1``)."""
+    at = session.get("admin_at")
+    return bool(session.get("admin")) and at is not None and (
+        utcnow().timestamp() - at <= SESSION_HOURS * 3600) and (
+        session.get("admin_gen") == session_generation(_state().db, _state().admin_hash()))
+
+
 def login_required(view):
     @wraps(view)
     def wrapper(*args, **kwargs):
-        at = session.get("admin_at")
-        if not session.get("admin") or at is None or (
-                utcnow().timestamp() - at > SESSION_HOURS * 3600) or (
-                session.get("admin_gen") != session_generation(_state().db,
-                                                               _state().admin_hash())):
+        if not is_admin_session():
             session.clear()
             return redirect(url_for("admin.login", next=request.path))
         return view(*args, **kwargs)

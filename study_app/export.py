@@ -28,8 +28,9 @@ from sqlalchemy.exc import IntegrityError
 from caristudy_common import contract
 from caristudy_common.errors import BadInput
 
-from .constants import ATTENTION_STATEMENT, COMPLETED, LIKERT, RANKING
+from .constants import ALL_STATUSES, ATTENTION_STATEMENT, COMPLETED, LIKERT, RANKING
 from .db import Database, check_schema, make_engine, read_transaction, write_transaction
+from .versions import recorded_versions
 from .models import (answers, likert_values, participants, rank_values, settings, trial_items,
                      trials)
 
@@ -41,6 +42,9 @@ PARTICIPANT_EXTRA = ["study", "external_id", "prolific_pid", "prolific_study_id"
                      "attention_passed", "retest_tau", "flags", "excluded_reason",
                      "duration_s", "answered", "n_pages", "completion_code"]
 TABLES = ("rankings", "likert", "participants")
+#: what follows the named columns of every CSV: the design version the
+#: participant took, then (studies with [[conditions]]) the condition
+VERSION_COLUMN, CONDITION_COLUMN, PILOT_COLUMN = "study_version", "condition", "pilot"
 
 
 def _iso(value):
@@ -56,14 +60,22 @@ def _engine(db):
     return engine
 
 
-def load_tables(db, include_all: bool = False, study: str | None = None) -> dict:
+def load_tables(db, include_all: bool = False, study: str | None = None,
+                include_pilot: bool = False) -> dict:
     """The three export tables as DataFrames.
 
     Parameters
     ----------
     db : SQLAlchemy URL, SQLite file path, Engine or :class:`~study_app.db.Database`.
-    include_all : also participants who are in progress, withdrawn or excluded.
+    include_all : also participants who are in progress, withdrawn, excluded
+        or timed out.
     study : only this study slug (default: every study in the database).
+    include_pilot : also the admins' pilot walks through the study (``pilot``
+        is true in participants.csv).
+
+    Every table has ``study_version`` after the contract's columns, then
+    ``condition`` when a study exported has conditions; participants.csv
+    then has ``pilot``.
 
     Returns
     -------
@@ -78,6 +90,8 @@ def load_tables(db, include_all: bool = False, study: str | None = None) -> dict
         keep.append(participants.c.status == COMPLETED)
     if study is not None:
         keep.append(participants.c.study == study)
+    if not include_pilot:
+        keep.append(participants.c.pilot.is_(False))
     p = participants.c
     with read_transaction(engine) as conn:
         prows = conn.execute(select(participants).where(*keep)
@@ -85,7 +99,8 @@ def load_tables(db, include_all: bool = False, study: str | None = None) -> dict
         rrows = conn.execute(
             select(p.public_id.label("participant"), trials.c.number.label("trial"),
                    trials.c.identity, trial_items.c.method, rank_values.c.position,
-                   rank_values.c.rank, answers.c.rt_ms, p.study)
+                   rank_values.c.rank, answers.c.rt_ms, p.study_version, p.condition,
+                   p.study)
             .select_from(participants)
             .join(trials, trials.c.participant_id == p.id)
             .join(answers, answers.c.trial_id == trials.c.id)
@@ -97,7 +112,7 @@ def load_tables(db, include_all: bool = False, study: str | None = None) -> dict
         lrows = conn.execute(
             select(p.public_id.label("participant"), trials.c.method,
                    likert_values.c.statement, likert_values.c.score, answers.c.rt_ms,
-                   p.study, trials.c.number.label("page"))
+                   p.study_version, p.condition, p.study, trials.c.number.label("page"))
             .select_from(participants)
             .join(trials, trials.c.participant_id == p.id)
             .join(answers, answers.c.trial_id == trials.c.id)
@@ -105,10 +120,11 @@ def load_tables(db, include_all: bool = False, study: str | None = None) -> dict
             .where(trials.c.kind == LIKERT, likert_values.c.statement != ATTENTION_STATEMENT,
                    *keep)
             .order_by(p.study, p.seq, trials.c.number, likert_values.c.statement)).all()
-    rankings = pd.DataFrame(rrows, columns=RANKING_COLUMNS + ["study"])
-    likert = pd.DataFrame(lrows, columns=LIKERT_COLUMNS + ["study", "page"])
-    for df, cols in ((rankings, ["trial", "position", "rank", "rt_ms"]),
-                     (likert, ["score", "rt_ms", "page"])):
+    lead = [VERSION_COLUMN, CONDITION_COLUMN]
+    rankings = pd.DataFrame(rrows, columns=RANKING_COLUMNS + lead + ["study"])
+    likert = pd.DataFrame(lrows, columns=LIKERT_COLUMNS + lead + ["study", "page"])
+    for df, cols in ((rankings, ["trial", "position", "rank", "rt_ms", VERSION_COLUMN]),
+                     (likert, ["score", "rt_ms", "page", VERSION_COLUMN])):
         for c in cols:
             df[c] = df[c].astype("int64")
     people = []
@@ -118,18 +134,35 @@ def load_tables(db, include_all: bool = False, study: str | None = None) -> dict
         people.append({
             "participant": r["public_id"], "status": r["status"],
             "started_at": _iso(r["started_at"]), "completed_at": _iso(r["completed_at"]),
-            "age": r["age"], "gender": r["gender"] or "", "study": r["study"],
+            "age": r["age"], "gender": r["gender"] or "",
+            VERSION_COLUMN: r["study_version"], CONDITION_COLUMN: r["condition"] or "",
+            PILOT_COLUMN: "true" if r["pilot"] else "false", "study": r["study"],
             **{c: r[c] or "" for c in PARTICIPANT_EXTRA[1:8]},
             "attention_passed": r["attention_passed"], "retest_tau": r["retest_tau"],
             "flags": r["flags"] or "", "excluded_reason": r["excluded_reason"] or "",
             "duration_s": duration, "answered": r["progress"], "n_pages": r["n_trials"],
             "completion_code": r["completion_code"] or ""})
-    people_df = pd.DataFrame(people, columns=PARTICIPANT_COLUMNS + PARTICIPANT_EXTRA)
+    people_df = pd.DataFrame(people, columns=PARTICIPANT_COLUMNS + lead + [PILOT_COLUMN]
+                             + PARTICIPANT_EXTRA)
+    people_df[VERSION_COLUMN] = people_df[VERSION_COLUMN].astype("int64")
+    if not (any(r["condition"] for r in prows) or _has_conditions(engine, study)):
+        rankings, likert, people_df = (df.drop(columns=CONDITION_COLUMN)
+                                       for df in (rankings, likert, people_df))
+    else:
+        for df in (rankings, likert):
+            df[CONDITION_COLUMN] = df[CONDITION_COLUMN].fillna("")
     people_df["age"] = people_df["age"].astype("Int64")
     people_df["attention_passed"] = people_df["attention_passed"].astype("boolean")
     people_df["retest_tau"] = people_df["retest_tau"].astype("Float64")
     people_df["duration_s"] = people_df["duration_s"].astype("Float64").round(1)
     return {"rankings": rankings, "likert": likert, "participants": people_df}
+
+
+def _has_conditions(engine, study: str | None) -> bool:
+    """Whether a recorded design (of ``study``, else any) has conditions."""
+    designs = recorded_designs(engine)
+    return any(d.get("conditions") for slug, d in designs.items()
+               if study is None or slug == study)
 
 
 #: First characters that make a spreadsheet read a cell as a formula (OWASP
@@ -174,12 +207,14 @@ def write_csvs(tables: dict, out) -> dict:
     return paths
 
 
-def export(db, out, include_all: bool = False, study: str | None = None) -> dict:
+def export(db, out, include_all: bool = False, study: str | None = None,
+           include_pilot: bool = False) -> dict:
     """Load the tables from ``db`` and write the three CSVs and ``datapackage.json``
     to ``out``; returns name -> path (``"datapackage"`` included)."""
-    tables = load_tables(db, include_all=include_all, study=study)
+    tables = load_tables(db, include_all=include_all, study=study, include_pilot=include_pilot)
     paths = write_csvs(tables, out)
-    paths["datapackage"] = write_datapackage(tables, out, recorded_designs(db), study)
+    paths["datapackage"] = write_datapackage(tables, out, recorded_designs(db), study,
+                                             versions=recorded_versions(_engine(db)))
     return paths
 
 
@@ -201,7 +236,12 @@ COLUMN_DOCS = {
     "rt_ms": ("integer", "response time of the page in milliseconds"),
     "statement": ("string", "statement id (see design.statements)"),
     "score": ("integer", "answer on the scale (1 = the first label, see design.scale)"),
-    "status": ("string", "in_progress, completed, withdrawn or excluded"),
+    "status": ("string", "in_progress, completed, withdrawn, excluded or timed_out"),
+    "study_version": ("integer", "the study's design version the participant took "
+                                 "(see versions)"),
+    "condition": ("string", "the participant's between-subject condition (see conditions)"),
+    "pilot": ("boolean", "an admin's pilot walk through the study (exported only with "
+                         "--include-pilot)"),
     "started_at": ("datetime", "consent time, UTC"),
     "completed_at": ("datetime", "time of the last answer, UTC (empty: not finished)"),
     "age": ("integer", "age in years (empty: not given)"),
@@ -269,7 +309,8 @@ def _field(name: str, dtype) -> dict:
     if kind == "datetime":
         out["format"] = ISO_FORMAT
     if kind == "boolean":
-        out["trueValues"], out["falseValues"] = ["True"], ["False"]
+        out["trueValues"], out["falseValues"] = (
+            (["true"], ["false"]) if name == PILOT_COLUMN else (["True"], ["False"]))
     if description:
         out["description"] = description
     return out
@@ -280,7 +321,7 @@ def table_schema(name: str, table: pd.DataFrame, designs: list) -> dict:
     fields = [_field(c, table[c].dtype) for c in table.columns]
     by_name = {f["name"]: f for f in fields}
     constraints = {"rt_ms": {"minimum": 0}, "trial": {"minimum": 1}, "page": {"minimum": 1},
-                   "status": {"enum": list(contract.STATUSES)}}
+                   "status": {"enum": list(ALL_STATUSES)}}
     if designs:
         k = max(len(d["methods"]) for d in designs)
         points = max(d["scale"]["max"] for d in designs)
@@ -310,13 +351,17 @@ def _version() -> str | None:
         return None
 
 
-def datapackage(tables: dict, designs: dict, study: str | None = None) -> dict:
+def datapackage(tables: dict, designs: dict, study: str | None = None,
+                versions: list | None = None) -> dict:
     """The ``datapackage.json`` of the CSVs written from ``tables``.
 
     ``designs``: slug -> design (:func:`recorded_designs`).  With one study in
     the export (``study``, else the one slug in the tables, else the one
     recorded design) its design goes under ``design``; with several, each
-    under ``designs`` by slug.
+    under ``designs`` by slug.  ``versions`` (:func:`~study_app.versions.
+    recorded_versions`) gives ``versions``: each design version of the one
+    study (version, digest, design, created_at); ``conditions`` is the
+    design's between-subject conditions (an empty list for none).
     """
     slugs = ([study] if study is not None else
              sorted(set(tables["participants"]["study"])) or sorted(designs))
@@ -333,14 +378,19 @@ def datapackage(tables: dict, designs: dict, study: str | None = None) -> dict:
                "software": {"caricature-study": _version()}}
     if len(slugs) == 1 and slugs[0] in used:
         package["design"] = used[slugs[0]]
+        package["conditions"] = used[slugs[0]].get("conditions", [])
     elif len(used) > 1:
         package["designs"] = used
+    if len(slugs) == 1 and versions is not None:
+        package["versions"] = [{k: v[k] for k in ("version", "digest", "design", "created_at")}
+                               for v in versions if v["study"] == slugs[0]]
     return package
 
 
-def write_datapackage(tables: dict, out, designs: dict, study: str | None = None) -> Path:
+def write_datapackage(tables: dict, out, designs: dict, study: str | None = None,
+                      versions: list | None = None) -> Path:
     """Write ``datapackage.json`` into ``out`` (beside :func:`write_csvs`' files)."""
     path = Path(out) / DATAPACKAGE
-    path.write_text(json.dumps(datapackage(tables, designs, study), indent=2,
+    path.write_text(json.dumps(datapackage(tables, designs, study, versions), indent=2,
                                ensure_ascii=False) + "\n", encoding="utf-8")
     return path

@@ -89,17 +89,50 @@ def _body():
 
 
 # -------------------------------------------------------------------- pages
+def _pilot() -> bool:
+    """``pilot=1`` from a logged-in admin: a walk through the study that is
+    stored as a pilot (left out of exports and analyses, outside the cap).
+    From anybody else the parameter is ignored."""
+    if (request.args.get("pilot") or request.form.get("pilot")) != "1":
+        return False
+    from .admin import is_admin_session  # the admin pages import this module
+
+    return is_admin_session()
+
+
+def _pilot_condition() -> str | None:
+    """A pilot's chosen condition (``condition=<name>``); 404 for an unknown one."""
+    name = request.args.get("condition") or request.form.get("condition")
+    if not name or not _pilot():
+        return None
+    if name not in g.study.condition_names:
+        abort(404, f"study {g.study.slug!r} has no condition {name!r}")
+    return name
+
+
+def _full_page():
+    return render_template("full.html", study=g.study,
+                           redirect_url=g.study.full_redirect_url or None), 409
+
+
 @bp.get("/")
 def landing():
     token = request.cookies.get(_cookie_name())
-    if token:
+    pilot = _pilot()
+    if token and not pilot:
         try:
             protocol.state(_state(), g.study, token)
             return redirect(url_for(".run"))
         except ProtocolError:
             pass  # stale cookie: start afresh
     params = {k: request.args[k] for k in protocol.link_params(g.study) if request.args.get(k)}
-    return render_template("consent.html", study=g.study, params=params)
+    if pilot:
+        params["pilot"] = "1"
+        if _pilot_condition():
+            params["condition"] = _pilot_condition()
+    elif protocol.is_full(_state(), g.study):
+        return _full_page()
+    return render_template("consent.html", study=g.study, params=params, pilot=pilot)
 
 
 @bp.post("/consent")
@@ -111,8 +144,11 @@ def consent():
     try:
         result = protocol.enrol(_state(), g.study, params,
                                 request.headers.get("User-Agent", ""),
-                                address=request.remote_addr)
+                                address=request.remote_addr, pilot=_pilot(),
+                                condition=_pilot_condition())
     except ProtocolError as exc:
+        if exc.extra.get("full"):
+            return _full_page()
         return render_template("error.html", code=exc.status, message=exc.message), exc.status
     return _set_token(redirect(url_for(".run")), result["token"])
 
@@ -134,6 +170,9 @@ def done():
         return redirect(url_for(".landing"))
     if st["phase"] == "withdrawn":
         return render_template("withdrawn.html", study=g.study)
+    if st["phase"] == "timed_out":
+        return render_template("timed_out.html", study=g.study,
+                               redirect_url=g.study.full_redirect_url or None)
     if st["phase"] != "done":
         return redirect(url_for(".run"))
     info = protocol.completion(_state(), g.study, token)
@@ -201,7 +240,8 @@ def api_enrol():
     if not isinstance(params, dict):
         raise ProtocolError(400, "'params' must be an object of recruiter query parameters")
     result = protocol.enrol(_state(), g.study, params, request.headers.get("User-Agent", ""),
-                            _image_url(), address=request.remote_addr)
+                            _image_url(), address=request.remote_addr, pilot=_pilot(),
+                            condition=_pilot_condition())
     return _set_token(make_response(jsonify(result), 201), result["token"])
 
 

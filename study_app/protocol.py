@@ -126,7 +126,8 @@ def link_params(study: Study) -> tuple:
 
 # --------------------------------------------------------------------- enrol
 def enrol(res, study: Study, params=None, user_agent: str = "",
-          image_url=None, address: str | None = None, pilot: bool = False) -> dict:
+          image_url=None, address: str | None = None, pilot: bool = False,
+          condition: str | None = None) -> dict:
     """Create a participant who consented (or resume one by external id and session).
 
     Returns ``{"token", "participant", "resumed", "next"}``; ``next`` is the
@@ -145,7 +146,8 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
     stored.  Sessions past ``session_timeout_min`` are marked ``timed_out``
     first, which frees their places.  A study with conditions assigns the
     least-filled one (:func:`assign_condition`).  ``pilot``: an admin's
-    walk through the study, outside the cap and the balance.
+    walk through the study, outside the cap and the balance; ``condition``
+    chooses a pilot's condition (ignored for others).
 
     ``address`` is the client's; more than ``res.enrol_limit`` enrolments
     from one address within ``res.enrol_window_s`` are refused with 429
@@ -186,7 +188,9 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
                         seq = sql.NEXT_SEQ.execute(conn, {"s": study.slug}).fetchone()[0]
                         view = study
                         if study.conditions:
-                            view = study.for_condition(assign_condition(conn, study, seq))
+                            view = study.for_condition(
+                                condition if pilot and condition
+                                else assign_condition(conn, study, seq))
                         public_id = _public_id(study)
                         pid, ids, plan = _insert_participant(
                             conn, view, seq, public_id, token, fields, user_agent,
@@ -320,6 +324,24 @@ def places_taken(conn, study: Study) -> int:
     finished), and those in progress (:func:`sweep_timeouts` first frees the
     ones past the time-out)."""
     return _PLACES.execute(conn, _place_params(study)).fetchone()[0]
+
+
+_PLACES_HELD = sql.RawSql(
+    "SELECT count(*) FROM participants WHERE study = :s AND pilot = :f AND "
+    "(status IN (:a, :b) OR (status = :c AND last_seen_at >= :cut))")
+
+
+def is_full(res, study: Study) -> bool:
+    """Whether every place of a capped study is taken (a read: sessions past
+    the time-out are not counted, as :func:`enrol` would mark them)."""
+    if study.max_participants is None:
+        return False
+    cut = (_now(res) - timedelta(minutes=study.session_timeout_min)
+           if study.session_timeout_min is not None else datetime(1970, 1, 1))
+    with read_transaction(res.db) as conn:
+        held = _PLACES_HELD.execute(conn, _place_params(study) | {
+            "cut": sql.db_time(conn, cut)}).fetchone()[0]
+    return held >= study.max_participants
 
 
 def sweep_timeouts(conn, study: Study, now: datetime) -> int:

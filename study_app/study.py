@@ -223,9 +223,12 @@ class Study:
                 "instructed_text": self.attention.instructed_text}
 
     def conditions_entry(self) -> list[dict]:
-        """The data package's ``conditions``: name, methods and the overrides."""
+        """The data package's ``conditions``: name, description, methods (ids;
+        ``method_entries`` their methods.json entries), the stimulus folder
+        and the overrides as the study file gives them."""
         return [{"name": c.name, "description": c.description,
-                 "methods": [c.study.stimuli.method_entry(m) for m in c.study.methods],
+                 "methods": list(c.study.methods),
+                 "method_entries": [c.study.stimuli.method_entry(m) for m in c.study.methods],
                  "stimuli": str(c.study.stimuli.root),
                  "overrides": {k: v for k, v in c.overrides}} for c in self.conditions]
 

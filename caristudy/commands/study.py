@@ -100,9 +100,14 @@ def _check_port(host: str, port: int) -> None:
 @click.option("--instance", default=None, type=click.Path(file_okay=False),
               help="instance folder holding the blinding key (created at the first start; "
                    "default: $CARISTUDY_INSTANCE or the app's instance folder)")
+@click.option("--new-version", is_flag=True,
+              help="a study whose design differs from the one recorded in the database "
+                   "starts a new design version (without it, such a restart is refused, "
+                   "naming what changed)")
 @click.option("--dev", is_flag=True, help="Flask's single-process development server instead of Granian")
 def serve(studies, db, host, port, stimuli, workers, threads, max_connections, backlog,
-          secure_cookies, trusted_proxies, enrol_limit, sqlite_synchronous, instance, dev):
+          secure_cookies, trusted_proxies, enrol_limit, sqlite_synchronous, instance, new_version,
+          dev):
     """Run the study server (Granian, a WSGI server with its HTTP layer in
     Rust) for one or more study files.  SIGINT, SIGTERM and SIGHUP stop it
     and its workers."""
@@ -116,7 +121,10 @@ def serve(studies, db, host, port, stimuli, workers, threads, max_connections, b
     load_key(instance)  # made here once, read by every worker
     engine = make_engine(url)
     upgrade(engine)
-    engine.dispose()
+    try:
+        versions = _record_versions(engine, loaded.values(), new_version)
+    finally:
+        engine.dispose()
     _check_port(host, port)
     secure = secure_cookies
     values = {"TRUSTED_PROXIES": _env_int(trusted_proxies, TRUSTED_PROXIES_ENV, 0),
@@ -136,7 +144,8 @@ def serve(studies, db, host, port, stimuli, workers, threads, max_connections, b
               "SESSION_COOKIE_SECURE": secure, **values}
     for slug, study in loaded.items():
         click.echo(f"study {study.title!r}: http://{host}:{port}/s/{slug}/ "
-                   f"({len(study.stimuli.images)} images from {study.stimuli.root})")
+                   f"({len(study.stimuli.images)} images from {study.stimuli.root}; "
+                   f"design version {versions[slug]})")
     click.echo(f"admin: http://{host}:{port}/admin/   database: {url}")
     click.echo(f"blinding key: {os.path.join(instance, KEY_FILE)} (keep it with the database: "
                "with it, the database reproduces every participant's plan)")
@@ -165,6 +174,19 @@ def serve(studies, db, host, port, stimuli, workers, threads, max_connections, b
     # time; SIGHUP would respawn the workers: here it stops the server too
     server.signal_handler_reload = server.signal_handler_interrupt
     server.serve()
+
+
+def _record_versions(engine, studies, new_version: bool) -> dict:
+    """slug -> the design version each study is served as (study_app.versions);
+    a changed design without ``new_version`` raises BadInput naming what changed."""
+    from study_app.versions import record_version
+
+    out = {}
+    for study in studies:
+        out[study.slug], note = record_version(engine, study, new_version=new_version)
+        if note:
+            click.echo(note, err=True)
+    return out
 
 
 def _connection_budget(max_connections: int, workers: int) -> int:
@@ -245,22 +267,35 @@ def migrate(db):
 @click.option("--db", required=True, help="SQLAlchemy URL or SQLite file path")
 @click.option("--out", required=True, type=click.Path(file_okay=False), help="output folder")
 @click.option("--all", "include_all", is_flag=True,
-              help="also participants in progress, withdrawn or excluded")
+              help="also participants in progress, withdrawn, excluded or timed out")
+@click.option("--include-pilot", is_flag=True,
+              help="also the admins' pilot walks through the study (participants.csv: pilot)")
 @click.option("--study", default=None, help="only this study slug")
-def export(db, out, include_all, study):
+def export(db, out, include_all, include_pilot, study):
     """Write rankings.csv, likert.csv, participants.csv and datapackage.json.
 
     datapackage.json (a Frictionless Data Package) gives each CSV's table
     schema and, under "design", the study's methods, statements and scale,
-    as the server recorded them when it started."""
+    as the server recorded them when it started; "versions" each design
+    version's, "conditions" the between-subject conditions.  Every CSV has
+    study_version (and condition, for a study with conditions) after the
+    contract's columns."""
     from study_app.export import load_tables, recorded_designs, write_csvs, write_datapackage
+    from study_app.versions import recorded_versions
 
-    tables = load_tables(db, include_all=include_all, study=study)
+    tables = load_tables(db, include_all=include_all, study=study, include_pilot=include_pilot)
     paths = write_csvs(tables, out)
     for name, path in paths.items():
         click.echo(f"{path}: {len(tables[name])} rows")
     designs = recorded_designs(db)
-    package = write_datapackage(tables, out, designs, study)
+    from study_app.db import make_engine
+
+    engine = make_engine(db)
+    try:
+        versions = recorded_versions(engine)
+    finally:
+        engine.dispose()
+    package = write_datapackage(tables, out, designs, study, versions=versions)
     slugs = [study] if study else sorted(set(tables["participants"]["study"])) or sorted(designs)
     missing = [s for s in slugs if s not in designs]
     note = (f" (no design recorded for {', '.join(missing)}: serve the study with this "
