@@ -49,6 +49,10 @@ class _Gone(Exception):
     """The server stayed unreachable for longer than ``retry_for``."""
 
 
+class _Full(Exception):
+    """The study's "this study is full" reply to an enrolment."""
+
+
 class _Response:
     """One HTTP response, filled in by httptools' parser callbacks."""
 
@@ -205,12 +209,15 @@ async def _participant(i, ctx):
         if think is not None:
             await asyncio.sleep(float(think_rng.uniform(*think)))
     base = ctx["base"]
-    acked, stats = [], {"duplicates": 0, "conflicts": 0, "completed": False, "code": None}
+    acked, stats = [], {"duplicates": 0, "conflicts": 0, "completed": False, "code": None,
+                        "full": False}
     try:
         await pause()  # reading the consent page
         status, body = await client.request("POST", f"{base}/api/participants", {
             "consent": True, "params": {"PROLIFIC_PID": f"sim-{ctx['seed']}-{i}",
                                         "SESSION_ID": uuid.uuid4().hex[:12]}})
+        if status == 409 and isinstance(body, dict) and body.get("full"):
+            raise _Full()
         if status != 201:
             raise RuntimeError(f"enrolment refused ({status}): {body}")
         client.token = body["token"]
@@ -283,6 +290,9 @@ async def _participant(i, ctx):
             stats["completed"] = True
             stats["code"] = info["code"]
         stats["error"] = None
+    except _Full:
+        # turned away by the study's cap (max_participants): counted, not an error
+        stats["full"], stats["error"] = True, None
     except (_Gone, RuntimeError, KeyError, ValueError) as exc:
         stats["error"] = f"participant {i}: {exc}"
     finally:
@@ -440,7 +450,8 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
 
     Returns
     -------
-    dict with ``participants``, ``completed``, ``answers_acknowledged``,
+    dict with ``participants``, ``completed``, ``full`` (turned away by the
+    study's cap: the "this study is full" reply), ``answers_acknowledged``,
     ``duplicates`` (retries acknowledged without a new row), ``conflicts``,
     ``errors`` (list of messages), ``retries``, ``wall_s``,
     ``answers_per_s``, ``latency_ms`` (p50, p90, p99, max of the answer
@@ -518,6 +529,7 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
     return {
         "participants": participants,
         "completed": sum(r["completed"] for r in results),
+        "full": sum(r.get("full", False) for r in results),
         "answers_acknowledged": len(acked),
         "duplicates": sum(r["duplicates"] for r in results),
         "conflicts": sum(r["conflicts"] for r in results),

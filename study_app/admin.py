@@ -218,10 +218,13 @@ def logout():
 def study_summary(db, study) -> dict:
     """Counts by status, dropped, median duration and per-page median times."""
     p = participants.c
-    now = utcnow()
+    now = _now()
     with read_transaction(db) as conn:
         rows = conn.execute(select(p.status, p.started_at, p.completed_at, p.last_seen_at,
-                                   p.flags).where(p.study == study.slug)).all()
+                                   p.flags, p.pilot, p.condition, p.study_version)
+                            .where(p.study == study.slug)).all()
+        life = _lifecycle(conn, study, rows, now)
+        rows = [r for r in rows if not r.pilot]  # the counts below are of real participants
         timing = conn.execute(
             select(trials.c.kind, trials.c.number, answers.c.rt_ms)
             .join(answers, answers.c.trial_id == trials.c.id)
@@ -244,8 +247,46 @@ def study_summary(db, study) -> dict:
               "median_s": median(v) / 1000} for (kind, number), v in sorted(
                   per_page.items(), key=lambda kv: (kv[0][0] != RANKING, kv[0][1]))]
     return {"study": study, "started": len(rows), "counts": counts, "dropped": dropped,
+            "life": life,
             "median_duration_min": median(durations) / 60 if durations else None,
             "flags": flags, "pages": pages, "flagged_images": flagged_images(study)}
+
+
+def _now():
+    clock = getattr(_state(), "now", None)
+    return clock() if clock is not None else utcnow()
+
+
+def _lifecycle(conn, study, rows, now) -> dict:
+    """Versions, pilots, conditions and places of a study at a glance."""
+    from .protocol import PLACE_STATUSES
+    from .versions import recorded_versions
+
+    cut = (now - timedelta(minutes=study.session_timeout_min)
+           if study.session_timeout_min is not None else None)
+
+    def holds(r):
+        return not r.pilot and (r.status in PLACE_STATUSES[:2] or (
+            r.status == IN_PROGRESS and (cut is None or r.last_seen_at >= cut)))
+    taken = sum(holds(r) for r in rows)
+    by_version: dict = {}
+    for r in rows:
+        if not r.pilot:
+            by_version[r.study_version] = by_version.get(r.study_version, 0) + 1
+    versions = [{"version": v["version"], "created_at": v["created_at"],
+                 "participants": by_version.get(v["version"], 0)}
+                for v in recorded_versions(_state().db, study.slug)]
+    conditions = [{"name": c.name, "methods": ", ".join(c.study.methods),
+                   "places": sum(holds(r) and r.condition == c.name for r in rows),
+                   "completed": sum(not r.pilot and r.condition == c.name
+                                    and r.status == COMPLETED for r in rows)}
+                  for c in study.conditions]
+    return {"version": _state().versions.get(study.slug), "versions": versions,
+            "pilots": sum(bool(r.pilot) for r in rows), "taken": taken,
+            "places_left": (None if study.max_participants is None
+                            else max(0, study.max_participants - taken)),
+            "conditions": conditions,
+            "timed_out": sum(r.status == "timed_out" and not r.pilot for r in rows)}
 
 
 def flagged_images(study) -> list:
@@ -398,12 +439,45 @@ def stimuli(slug):
 @bp.get("/<slug>/img/<image_id>")
 @login_required
 def image(slug, image_id):
-    """Any image of the set, hidden (flagged) ones included: the preview's."""
-    study = _study_or_404(slug)
+    """Any image of the set, hidden (flagged) ones included: the preview's
+    (``condition=<name>``: of that condition's stimulus set)."""
+    study = _view_or_404(_study_or_404(slug))
     img = study.stimuli.images.get(image_id)
     if img is None:
         abort(404, "no such image")
     return send_image(img)
+
+
+def _view_or_404(study):
+    name = request.args.get("condition") or None
+    if name is not None and name not in study.condition_names:
+        abort(404, f"study {study.slug!r} has no condition {name!r}")
+    return study.for_condition(name)
+
+
+@bp.get("/<slug>/preview")
+@login_required
+def preview(slug):
+    """One page of a participant's plan, as participant number ``participant``
+    (0 = the first) of the study (or of ``condition``) would get it, without
+    storing anything: ``?participant=K&page=N`` (N from 1)."""
+    from .design import plan_participant
+
+    study = _view_or_404(_study_or_404(slug))
+    try:
+        seq = int(request.args.get("participant", "0"))
+        number = int(request.args.get("page", "1"))
+    except ValueError:
+        abort(400, "participant and page must be whole numbers")
+    if seq < 0:
+        abort(400, "participant must be 0 or more")
+    plan = plan_participant(study, seq, _state().blinding_key)
+    if not 1 <= number <= len(plan.trials):
+        abort(404, f"the plan has pages 1..{len(plan.trials)}, not {number}")
+    trial = plan.trials[number - 1]
+    return render_template("admin/preview.html", study=study, trial=trial, seq=seq,
+                           number=number, total=len(plan.trials),
+                           condition=request.args.get("condition") or None)
 
 
 @bp.get("/export/<name>.csv")
