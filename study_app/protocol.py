@@ -17,6 +17,7 @@ import hmac
 import random
 import re
 import secrets
+import zlib
 from datetime import datetime, timedelta, timezone
 from types import SimpleNamespace
 
@@ -180,6 +181,14 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
                         sql.SEEN.execute(conn, {"id": row_id, "now": now})
                 else:
                     now = _now(res)
+                    if (study.max_participants is not None or study.conditions) and \
+                            conn.dialect.name == "postgresql":
+                        # the count and the insert in one queue per study (SQLite's
+                        # writers queue on the write lock already).  The unique
+                        # (study, seq) alone keeps the count right too (a concurrent
+                        # enrolment's insert fails and recounts), but each collision
+                        # costs a retry of _SEQ_RETRIES
+                        _STUDY_LOCK.execute(conn, {"k": zlib.crc32(study.slug.encode())})
                     if study.session_timeout_min is not None:
                         sweep_timeouts(conn, study, now)
                     full = (not pilot and study.max_participants is not None
@@ -301,6 +310,7 @@ def _insert_participant(conn, study, seq, public_id, token, fields, user_agent, 
     return pid, ids, plan
 
 
+_STUDY_LOCK = sql.RawSql("SELECT pg_advisory_xact_lock(:k)")
 _CONDITION_SEQ = sql.RawSql("SELECT count(*) FROM participants WHERE study = :s "
                             "AND condition = :c")
 #: statuses that hold a place: finished, or in progress within the time-out
