@@ -14,7 +14,6 @@ every session).
 """
 from __future__ import annotations
 
-import hashlib
 import hmac
 import math
 import secrets
@@ -36,12 +35,12 @@ from .db import read_transaction, write_transaction
 from .export import TABLES, load_tables, to_csv
 from .models import (answers, enrol_refusals, likert_values, login_failures, participant_tokens,
                      participants, rank_values, trial_items, trials)
-from .settings import GENERATION_SETTING, get_setting, revoke_admin_sessions
+from .settings import revoke_admin_sessions
 from .participant import send_image
+from .settings import SESSION_HOURS, is_admin_session, session_generation  # noqa: F401
 from .protocol import utcnow
 
 bp = Blueprint("admin", __name__, url_prefix="/admin")
-SESSION_HOURS = 8
 
 
 def _state():
@@ -67,15 +66,6 @@ def _check_csrf():
         if not sent or not hmac.compare_digest(sent.encode(), session.get("csrf", "").encode()):
             abort(400, "The form has expired or did not come from this site (CSRF check). "
                        "Reload the page and try again.")
-
-
-def is_admin_session() -> bool:
-    """Whether the request carries a valid admin session (also read by the
-    participant pages: an admin's ``?pilot=1``)."""
-    at = session.get("admin_at")
-    return bool(session.get("admin")) and at is not None and (
-        utcnow().timestamp() - at <= SESSION_HOURS * 3600) and (
-        session.get("admin_gen") == session_generation(_state().db, _state().admin_hash()))
 
 
 def login_required(view):
@@ -197,14 +187,6 @@ def login():
             error = "Wrong password." if hashed else "No admin password is set."
             status = 401
     return render_template("admin/login.html", error=error, no_password=not hashed), status, headers
-
-
-def session_generation(db, hashed: str | None) -> str:
-    """What an admin session must match to stay valid: the generation counter
-    kept in the database (logout bumps it) and the password hash (a new
-    password ends every session).  Stateless cookies alone survive both."""
-    gen = get_setting(db, GENERATION_SETTING) or "0"
-    return f"{gen}:{hashlib.sha256((hashed or '').encode()).hexdigest()[:16]}"
 
 
 @bp.post("/logout")

@@ -17,6 +17,7 @@ from . import protocol
 from .blinding import image_etag, padded_file, padding
 from .constants import GENDERS, LIKERT_LABELS
 from .protocol import ProtocolError
+from .settings import is_admin_session
 
 bp = Blueprint("participant", __name__, url_prefix="/s/<slug>")
 api = Blueprint("api", __name__, url_prefix="/s/<slug>/api")
@@ -95,8 +96,6 @@ def _pilot() -> bool:
     From anybody else the parameter is ignored."""
     if (request.args.get("pilot") or request.form.get("pilot")) != "1":
         return False
-    from .admin import is_admin_session  # the admin pages import this module
-
     return is_admin_session()
 
 

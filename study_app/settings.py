@@ -2,6 +2,8 @@
 the session secret, the admin password hash and the admin session generation."""
 from __future__ import annotations
 
+import hashlib
+
 from sqlalchemy import insert, select, update
 
 from .db import read_transaction, write_transaction
@@ -12,6 +14,8 @@ PASSWORD_SETTING = "admin_password_hash"
 #: bumped by a logout or a password change: every admin session signed for an
 #: older generation is refused
 GENERATION_SETTING = "admin_session_generation"
+#: how long an admin login lasts
+SESSION_HOURS = 8
 
 
 def get_setting(db, key: str) -> str | None:
@@ -51,3 +55,26 @@ def set_admin_password_hash(db, hashed: str) -> None:
     with write_transaction(db) as conn:
         _put(conn, PASSWORD_SETTING, hashed)
         revoke_admin_sessions(db, conn)
+
+
+def session_generation(db, hashed: str | None) -> str:
+    """What an admin session must match to stay valid: the generation counter
+    kept in the database (logout bumps it) and the password hash (a new
+    password ends every session).  Stateless cookies alone survive both."""
+    gen = get_setting(db, GENERATION_SETTING) or "0"
+    return f"{gen}:{hashlib.sha256((hashed or '').encode()).hexdigest()[:16]}"
+
+
+def is_admin_session() -> bool:
+    """Whether the request carries a valid admin session: the admin pages'
+    check, also read by the participant pages (an admin's ``?pilot=1``)."""
+    from datetime import datetime, timezone
+
+    from flask import current_app, session
+
+    state = current_app.extensions["caristudy"]
+    at = session.get("admin_at")
+    now = datetime.now(timezone.utc).replace(tzinfo=None).timestamp()
+    return bool(session.get("admin")) and at is not None and (
+        now - at <= SESSION_HOURS * 3600) and (
+        session.get("admin_gen") == session_generation(state.db, state.admin_hash()))
