@@ -180,31 +180,11 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
                                                      "now": now, "ua": (user_agent or "")[:256]})
                         sql.SEEN.execute(conn, {"id": row_id, "now": now})
                 else:
-                    now = _now(res)
-                    if (study.max_participants is not None or study.conditions) and \
-                            conn.dialect.name == "postgresql":
-                        # the count and the insert in one queue per study (SQLite's
-                        # writers queue on the write lock already).  The unique
-                        # (study, seq) alone keeps the count right too (a concurrent
-                        # enrolment's insert fails and recounts), but each collision
-                        # costs a retry of _SEQ_RETRIES
-                        _STUDY_LOCK.execute(conn, {"k": zlib.crc32(study.slug.encode())})
-                    if study.session_timeout_min is not None:
-                        sweep_timeouts(conn, study, now)
-                    full = (not pilot and study.max_participants is not None
-                            and places_taken(conn, study) >= study.max_participants)
+                    new = _enrol_new(conn, res, study, token, fields, user_agent,
+                                     pilot, condition)
+                    full = new is None
                     if not full:
-                        seq = sql.NEXT_SEQ.execute(conn, {"s": study.slug}).fetchone()[0]
-                        view = study
-                        if study.conditions:
-                            view = study.for_condition(
-                                condition if pilot and condition
-                                else assign_condition(conn, study, seq))
-                        public_id = _public_id(study)
-                        pid, ids, plan = _insert_participant(
-                            conn, view, seq, public_id, token, fields, user_agent,
-                            getattr(res, "blinding_key", None), pilot=pilot, now=now,
-                            version=getattr(res, "versions", {}).get(study.slug, 1))
+                        view, public_id, pid, ids, plan = new
             if refused is not None:  # recorded (committed), and no token
                 raise ProtocolError(409, refused[1])
             if not resumed and full:  # the time-outs are committed; nothing else stored
@@ -225,6 +205,36 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
         except (IntegrityError, res.db.engine.dialect.dbapi.IntegrityError):
             continue  # a concurrent enrolment took this seq (PostgreSQL): take the next
     raise ProtocolError(503, "could not enrol: too many concurrent enrolments, try again")
+
+
+def _enrol_new(conn, res, study, token, fields, user_agent, pilot, condition):
+    """A new participant in the enrolment's transaction: (their condition's
+    view of the study, public id, row id, trial ids, plan), or None when the
+    study is full (sessions past the time-out are marked first)."""
+    now = _now(res)
+    if (study.max_participants is not None or study.conditions) and \
+            conn.dialect.name == "postgresql":
+        # the count and the insert in one queue per study (SQLite's writers
+        # queue on the write lock already).  The unique (study, seq) alone
+        # keeps the count right too (a concurrent enrolment's insert fails and
+        # recounts), but each collision costs one of the _SEQ_RETRIES
+        _STUDY_LOCK.execute(conn, {"k": zlib.crc32(study.slug.encode())})
+    if study.session_timeout_min is not None:
+        sweep_timeouts(conn, study, now)
+    if (not pilot and study.max_participants is not None
+            and places_taken(conn, study) >= study.max_participants):
+        return None
+    seq = sql.NEXT_SEQ.execute(conn, {"s": study.slug}).fetchone()[0]
+    view = study
+    if study.conditions:
+        view = study.for_condition(condition if pilot and condition
+                                   else assign_condition(conn, study, seq))
+    public_id = _public_id(study)
+    pid, ids, plan = _insert_participant(
+        conn, view, seq, public_id, token, fields, user_agent,
+        getattr(res, "blinding_key", None), pilot=pilot, now=now,
+        version=getattr(res, "versions", {}).get(study.slug, 1))
+    return view, public_id, pid, ids, plan
 
 
 def _count_enrolment(conn, address: str, limit: int, window_s: float) -> None:

@@ -441,29 +441,8 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
 
     methods = _methods(data, stimulus_set, where)
     reference, flagged = top["reference"], top["flagged"]
-    needed = ((REFERENCE,) if reference else ()) + methods
-    complete = stimulus_set.complete_identities(needed)
-    left_out = dict(_left_out(stimulus_set, complete, methods, flagged, reference))
-    eligible = [i for i in complete if i not in left_out]
-    hidden = frozenset() if flagged == FLAGGED_SERVE else frozenset(
-        img.image_id for img in stimulus_set.images.values()
-        if img.flagged or img.identity in left_out)
-    identities = tuple(top["identities"])
-    for ident in identities:
-        if ident not in complete:
-            raise BadInput(f"{where}: identity {ident!r} lacks images for some of "
-                           f"{', '.join(needed)} in {stimulus_set.root}")
-        if ident in left_out:
-            raise BadInput(f"{where}: identity {ident!r} is left out with "
-                           f"flagged = {flagged!r}: {left_out[ident]}")
-    pool = list(identities) or eligible
-    trials = len(pool) if top["trials"] is None else top["trials"]
-    if not 1 <= trials <= len(pool):
-        dropped = (f" ({len(left_out)} more left out for flagged images, flagged = {flagged!r})"
-                   if left_out else "")
-        raise BadInput(f"{where}: 'trials' is {trials} but {len(pool)} identities have "
-                       f"images for all of {', '.join(needed)} in {stimulus_set.root}"
-                       f"{dropped}")
+    needed, complete, left_out, eligible, hidden, pool, trials = _identities(
+        top, stimulus_set, methods, where)
 
     statements = _statements(data, where)
     scale = _scale(data, where)
@@ -511,6 +490,38 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
         study = replace(study, conditions=_conditions(data, study, base=base, stimuli=stimuli,
                                                       where=where, digest=digest))
     return study
+
+
+def _identities(top: dict, stimulus_set: StimulusSet, methods: tuple, where: str):
+    """The identities a study may show and how many trials it has: (needed
+    methods, complete identities, left-out {identity: why}, eligible ones,
+    hidden image ids, the Part 1 pool, trials), checked against
+    ``identities``, ``trials`` and ``flagged``."""
+    reference, flagged = top["reference"], top["flagged"]
+    needed = ((REFERENCE,) if reference else ()) + methods
+    complete = stimulus_set.complete_identities(needed)
+    left_out = dict(_left_out(stimulus_set, complete, methods, flagged, reference))
+    eligible = [i for i in complete if i not in left_out]
+    hidden = frozenset() if flagged == FLAGGED_SERVE else frozenset(
+        img.image_id for img in stimulus_set.images.values()
+        if img.flagged or img.identity in left_out)
+    identities = tuple(top["identities"])
+    for ident in identities:
+        if ident not in complete:
+            raise BadInput(f"{where}: identity {ident!r} lacks images for some of "
+                           f"{', '.join(needed)} in {stimulus_set.root}")
+        if ident in left_out:
+            raise BadInput(f"{where}: identity {ident!r} is left out with "
+                           f"flagged = {flagged!r}: {left_out[ident]}")
+    pool = list(identities) or eligible
+    trials = len(pool) if top["trials"] is None else top["trials"]
+    if not 1 <= trials <= len(pool):
+        dropped = (f" ({len(left_out)} more left out for flagged images, flagged = {flagged!r})"
+                   if left_out else "")
+        raise BadInput(f"{where}: 'trials' is {trials} but {len(pool)} identities have "
+                       f"images for all of {', '.join(needed)} in {stimulus_set.root}"
+                       f"{dropped}")
+    return needed, complete, left_out, eligible, hidden, pool, trials
 
 
 def _attention(data, where, scale, statements, trials) -> Attention:
