@@ -127,6 +127,18 @@ def load_tables(db, include_all: bool = False, study: str | None = None,
                      (likert, ["score", "rt_ms", "page", VERSION_COLUMN])):
         for c in cols:
             df[c] = df[c].astype("int64")
+    people_df = _people(prows)
+    if not (any(r["condition"] for r in prows) or _has_conditions(engine, study)):
+        rankings, likert, people_df = (df.drop(columns=CONDITION_COLUMN)
+                                       for df in (rankings, likert, people_df))
+    else:
+        for df in (rankings, likert):
+            df[CONDITION_COLUMN] = df[CONDITION_COLUMN].fillna("")
+    return {"rankings": rankings, "likert": likert, "participants": people_df}
+
+
+def _people(prows) -> pd.DataFrame:
+    """participants.csv's table from the participant rows."""
     people = []
     for r in prows:
         duration = ((r["completed_at"] - r["started_at"]).total_seconds()
@@ -142,20 +154,14 @@ def load_tables(db, include_all: bool = False, study: str | None = None,
             "flags": r["flags"] or "", "excluded_reason": r["excluded_reason"] or "",
             "duration_s": duration, "answered": r["progress"], "n_pages": r["n_trials"],
             "completion_code": r["completion_code"] or ""})
-    people_df = pd.DataFrame(people, columns=PARTICIPANT_COLUMNS + lead + [PILOT_COLUMN]
-                             + PARTICIPANT_EXTRA)
+    people_df = pd.DataFrame(people, columns=PARTICIPANT_COLUMNS + [
+        VERSION_COLUMN, CONDITION_COLUMN, PILOT_COLUMN] + PARTICIPANT_EXTRA)
     people_df[VERSION_COLUMN] = people_df[VERSION_COLUMN].astype("int64")
-    if not (any(r["condition"] for r in prows) or _has_conditions(engine, study)):
-        rankings, likert, people_df = (df.drop(columns=CONDITION_COLUMN)
-                                       for df in (rankings, likert, people_df))
-    else:
-        for df in (rankings, likert):
-            df[CONDITION_COLUMN] = df[CONDITION_COLUMN].fillna("")
     people_df["age"] = people_df["age"].astype("Int64")
     people_df["attention_passed"] = people_df["attention_passed"].astype("boolean")
     people_df["retest_tau"] = people_df["retest_tau"].astype("Float64")
     people_df["duration_s"] = people_df["duration_s"].astype("Float64").round(1)
-    return {"rankings": rankings, "likert": likert, "participants": people_df}
+    return people_df
 
 
 def _has_conditions(engine, study: str | None) -> bool:
