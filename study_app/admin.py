@@ -43,6 +43,11 @@ from .protocol import utcnow
 bp = Blueprint("admin", __name__, url_prefix="/admin")
 
 
+def init_app(app) -> None:
+    """Register the admin pages on ``app``."""
+    app.register_blueprint(bp)
+
+
 def _state():
     return current_app.extensions["caristudy"]
 

@@ -308,6 +308,19 @@ def create_app(config: dict | None = None) -> Flask:
 
         # the client address, scheme and host as the last `proxies` proxies saw them
         app.wsgi_app = ProxyFix(app.wsgi_app, x_for=proxies, x_proto=proxies, x_host=proxies)
+    app.extensions["caristudy"] = _open_state(app, config, enrol_limit, enrol_window_s)
+    from . import admin, participant
+
+    participant.init_app(app)
+    admin.init_app(app)
+    _init_routes(app)
+    return app
+
+
+def _open_state(app: Flask, config: dict, enrol_limit: int, enrol_window_s: float) -> AppState:
+    """The app's resources: the database (migrated or checked), the studies
+    and their design versions, the session secret, the blinding key and the
+    admin password hash; the database is closed again if any step fails."""
     db = Database.open(config.get("DATABASE_URL") or "study.db",
                        sqlite_synchronous=config.get("SQLITE_SYNCHRONOUS", "NORMAL"))
     try:
@@ -316,13 +329,13 @@ def create_app(config: dict | None = None) -> Flask:
         else:
             check_schema(db.engine)
         studies = load_studies(config.get("STUDIES"), config.get("STIMULI"))
-        record_designs(db, studies.values())  # for the export's datapackage.json
-        versions = {}
+        versions = {}  # first: a refused design records nothing
         for slug, study in studies.items():
             versions[slug], note = record_version(db, study,
                                                   new_version=bool(config.get("NEW_VERSION")))
             if note:
                 app.logger.warning(note)
+        record_designs(db, studies.values())  # for the export's datapackage.json
         if not app.config.get("SECRET_KEY"):
             app.config["SECRET_KEY"] = _shared_secret(db)
     except BaseException:
@@ -345,17 +358,17 @@ def create_app(config: dict | None = None) -> Flask:
         from werkzeug.security import generate_password_hash
 
         override = generate_password_hash(os.environ[ADMIN_PASSWORD_ENV])
-    app.extensions["caristudy"] = AppState(
+    return AppState(
         db=db, studies=studies, admin_hash_override=override or None,
         enrol_limit=enrol_limit, enrol_window_s=enrol_window_s,
         blinding_key=key, image_names=ImageNames(key),
         pad_lengths=lengths, versions=versions, now=config.get("NOW"))
 
-    from . import admin, participant
 
-    app.register_blueprint(participant.bp)
-    app.register_blueprint(participant.api)
-    app.register_blueprint(admin.bp)
+
+def _init_routes(app: Flask) -> None:
+    """The site's own pages (the study list) and the error replies."""
+    studies = app.extensions["caristudy"].studies
 
     @app.get("/")
     def index():
@@ -376,8 +389,6 @@ def create_app(config: dict | None = None) -> Flask:
                 f"request body is larger than {MAX_BODY_BYTES} bytes")
             return jsonify(error=message), exc.code
         return render_template("error.html", code=exc.code, message=exc.description), exc.code
-
-    return app
 
 
 def serve_app() -> Flask:

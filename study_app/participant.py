@@ -25,6 +25,12 @@ TOKEN_HEADER = "X-Participant-Token"
 COOKIE_MAX_AGE = 60 * 24 * 3600
 
 
+def init_app(app) -> None:
+    """Register the participant pages and their API on ``app``."""
+    app.register_blueprint(bp)
+    app.register_blueprint(api)
+
+
 def _state():
     return current_app.extensions["caristudy"]
 
