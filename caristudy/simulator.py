@@ -55,6 +55,10 @@ class _Refused(Exception):
     participant raises is a bug (the simulator's or the server's) and fails the run."""
 
 
+class _Full(Exception):
+    """The study's "this study is full" reply to an enrolment."""
+
+
 class _Response:
     """One HTTP response, filled in by httptools' parser callbacks."""
 
@@ -221,12 +225,15 @@ async def _participant(i, ctx):
         if think is not None:
             await asyncio.sleep(float(think_rng.uniform(*think)))
     base = ctx["base"]
-    acked, stats = [], {"duplicates": 0, "conflicts": 0, "completed": False, "code": None}
+    acked, stats = [], {"duplicates": 0, "conflicts": 0, "completed": False, "code": None,
+                        "full": False}
     try:
         await pause()  # reading the consent page
         status, body = await client.request("POST", f"{base}/api/participants", {
             "consent": True, "params": {"PROLIFIC_PID": f"sim-{ctx['seed']}-{i}",
                                         "SESSION_ID": uuid.uuid4().hex[:12]}})
+        if status == 409 and isinstance(body, dict) and body.get("full"):
+            raise _Full()
         if status != 201:
             raise _Refused(f"enrolment refused ({status}): {body}")
         client.token = body["token"]
@@ -299,6 +306,9 @@ async def _participant(i, ctx):
             stats["completed"] = True
             stats["code"] = info["code"]
         stats["error"] = None
+    except _Full:
+        # turned away by the study's cap (max_participants): counted, not an error
+        stats["full"], stats["error"] = True, None
     except (_Gone, _Refused) as exc:
         stats["error"] = f"participant {i}: {exc}"
     finally:
@@ -456,7 +466,8 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
 
     Returns
     -------
-    dict with ``participants``, ``completed``, ``answers_acknowledged``,
+    dict with ``participants``, ``completed``, ``full`` (turned away by the
+    study's cap: the "this study is full" reply), ``answers_acknowledged``,
     ``duplicates`` (retries acknowledged without a new row), ``conflicts``,
     ``errors`` (list of messages), ``retries``, ``wall_s``,
     ``answers_per_s``, ``latency_ms`` (p50, p90, p99, max of the answer
@@ -534,6 +545,7 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
     return {
         "participants": participants,
         "completed": sum(r["completed"] for r in results),
+        "full": sum(r.get("full", False) for r in results),
         "answers_acknowledged": len(acked),
         "duplicates": sum(r["duplicates"] for r in results),
         "conflicts": sum(r["conflicts"] for r in results),
