@@ -8,7 +8,7 @@ checking 10,000 participants (600,000 ranking rows) takes about a second.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +16,8 @@ import pandas as pd
 
 from analysis.constants import (CSV_COLUMNS, LIKERT_FILE, MIN_TRIAL_METHODS,
                                 PARTICIPANTS_FILE, RANKINGS_FILE, STATUSES, TABLE_FILES)
-from analysis.design import Design, design_from_mapping, infer_design, read_datapackage
-from caristudy_common.contract import ID_PATTERN, ID_RE, MAX_SCALE_POINTS
+from analysis.design import Design, design_from_mapping, infer_design
+from caristudy_common.contract import DATAPACKAGE_FILE, ID_PATTERN, ID_RE, MAX_SCALE_POINTS
 from caristudy_common.errors import BadInput
 
 # Columns read as text, so that ids such as "007" keep their spelling.
@@ -54,6 +54,11 @@ class StudyData:
     source: str = ""
     partial_trials: int = 0
     design: Design | None = None
+    #: Between-subject conditions (analysis.conditions): name -> that condition's StudyData;
+    #: empty without conditions.  The tables above then pool the conditions.
+    by_condition: dict = field(default_factory=dict)
+    #: analysis.versions.Selection: the version(s) analysed and the pilots left out.
+    selection: object = None
 
     @property
     def identities(self) -> list:
@@ -473,7 +478,8 @@ def select_study(tables: dict, study: str | None, source: str = "") -> dict:
             for k, df in tables.items()}
 
 
-def load(data_dir=None, tables=None, study: str | None = None, source: str | None = None) -> StudyData:
+def load(data_dir=None, tables=None, study: str | None = None, source: str | None = None,
+         version=None, include_pilot: bool = False) -> StudyData:
     """Read and validate a study's answers from a CSV folder or from export tables.
 
     Parameters
@@ -483,23 +489,63 @@ def load(data_dir=None, tables=None, study: str | None = None, source: str | Non
         (as the study app's exporter returns them), or None
     study : keep only this study slug when the tables hold several
     source : how errors name ``tables`` (e.g. the database URL)
+    version : the study version(s) to analyse (:func:`analysis.versions.parse_version`:
+        None is the latest present, ``"all"``, or a list); data without a
+        ``study_version`` column are one version
+    include_pilot : keep participants whose ``pilot`` is true (default: left out)
 
     The design (methods, statements, scale) comes from ``data_dir/datapackage.json``
-    when it exists, or from ``tables["design"]`` (a data package's ``design``
-    property, for an exporter that can give it), else from the tables themselves
-    (:mod:`analysis.design`).
+    when it exists (the analysed version's, from its ``versions``), or from
+    ``tables["design"]`` (a data package's ``design`` property, for an exporter
+    that can give it; ``tables["versions"]`` and ``tables["conditions"]`` likewise),
+    else from the tables themselves (:mod:`analysis.design`).  With at least two
+    between-subject conditions (a ``condition`` column), each condition is
+    validated on its own (``StudyData.by_condition``) and the returned tables
+    pool them on their shared methods (:mod:`analysis.conditions`).
     """
+    from analysis import conditions as cond
+    from analysis import versions as ver
+
     if (data_dir is None) == (tables is None):
         raise BadInput("give exactly one of --data DIR or --db DB")
-    design = None
     if data_dir is not None:
         source = str(data_dir)
         tables = read_csv_dir(data_dir)
-        design = read_datapackage(data_dir)
+        doc = ver.read_package(data_dir)
+        where = str(Path(data_dir) / DATAPACKAGE_FILE)
+        if doc is not None and "design" not in doc:
+            doc = None
     else:
         tables = dict(tables)
-        mapping = tables.pop(DESIGN_KEY, None)
-        if mapping is not None:
-            design = design_from_mapping(mapping, where=f"the design of {source or 'the tables'}")
+        doc = {k: tables.pop(k) for k in (DESIGN_KEY, "versions", "conditions") if k in tables}
+        doc = doc if DESIGN_KEY in doc else None
+        where = f"the design of {source or 'the tables'}"
     source = source or "<tables>"
-    return validate(select_study(tables, study, source), source=source, design=design)
+    tables = select_study(tables, study, source)
+    tables, selection = ver.select(tables, version=version, include_pilot=include_pilot,
+                                   versions=ver.recorded_versions(doc, where),
+                                   latest_design=doc[DESIGN_KEY] if doc else None,
+                                   source=source)
+    mapping = selection.design
+
+    def as_design(m):
+        return None if m is None else design_from_mapping(m, where=where)
+
+    names = cond.condition_names(tables)
+    if not names:
+        data = validate(tables, source=source, design=as_design(mapping))
+    else:
+        entries = cond.recorded_conditions(doc)
+        parts = {n: validate(t, source=source,
+                             design=as_design(cond.condition_design(mapping, entries.get(n))))
+                 for n, t in cond.split_tables(tables, names).items()}
+        shared = cond.shared_methods(cond.split_tables(tables, names))
+        if len(shared) < MIN_TRIAL_METHODS:
+            raise BadInput(f"{source}: the conditions {', '.join(names)} share "
+                           f"{len(shared)} method(s) ({', '.join(shared) or 'none'}); the "
+                           f"pooled analysis compares at least {MIN_TRIAL_METHODS}")
+        data = validate(cond.pooled_tables(tables, shared), source=source,
+                        design=as_design(cond.union_design(mapping, list(entries.values()))))
+        data.by_condition = parts
+    data.selection = selection
+    return data

@@ -347,6 +347,21 @@ def _demographics(people: pd.DataFrame) -> dict:
             "gender": {str(g): int(c) for g, c in genders.items()}}
 
 
+def _section_versions_and_conditions(data: StudyData, rules, alpha, paper, stats, tables,
+                                     notes) -> None:
+    """Which version(s) and pilots were analysed (analysis.versions); with between-subject
+    conditions, each condition's analysis and their comparison (analysis.conditions)."""
+    selection = getattr(data, "selection", None)
+    if selection is not None:
+        stats.update(selection.stats())
+        notes.extend(selection.notes)
+    if getattr(data, "by_condition", None):
+        from analysis.conditions import analyze_conditions
+        stats["conditions"], more, extra = analyze_conditions(data, rules, alpha, paper)
+        notes.extend(more)
+        tables.update(extra)
+
+
 def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
                  alpha: float = ALPHA, paper: bool = False) -> AnalysisResult:
     """Compute every statistic of the paper's section 5.4 and the extras.
@@ -419,7 +434,11 @@ def run_analysis(data: StudyData, rules: ExclusionRules | None = None,
         if data.partial_trials:
             notes.append(f"{data.partial_trials} ranking trial(s) ranked fewer than every method "
                          "(the study app left flagged images out of them) and are left out of "
-                         "the rank statistics, which compare methods within complete trials")
+                         "the rank statistics, which compare methods within complete trials"
+                         + ("" if getattr(data.selection, "present", None) else
+                            "; if the study's design changed while it ran, the export has no "
+                            "study_version column to tell the designs apart"))
+        _section_versions_and_conditions(data, rules, alpha, paper, stats, run.tables, notes)
         stats["notes"] = notes
         stats = jsonable(stats)
     return AnalysisResult(stats=stats, tables=run.tables, notes=notes, timings=timings,

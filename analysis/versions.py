@@ -1,0 +1,308 @@
+"""Which rows an analysis reads: one study version, with or without pilots.
+
+A study that runs over weeks can change its design (``caristudy serve
+--new-version``): every export row then carries ``study_version`` (an
+integer) and ``datapackage.json`` records each version's design under
+``versions`` (``[{"version", "digest", "design", "created_at"}]``).  Answers
+given under different designs do not belong in one analysis, so
+:func:`select` keeps one version (the latest by default) and refuses to pool
+versions whose designs differ in anything but their texts.  Pilot walks
+(``participants.csv`` column ``pilot`` true) are left out unless asked for.
+
+Exports written before versions existed have neither column: :func:`select`
+hands them back unchanged.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pandas as pd
+
+from caristudy_common.contract import DATAPACKAGE_FILE
+from caristudy_common.errors import BadInput
+
+VERSION_COLUMN = "study_version"
+PILOT_COLUMN = "pilot"
+#: ``--version all``: pool every version present (their designs must agree but for texts).
+ALL_VERSIONS = "all"
+#: Design keys that are wording, not design: versions differing only in them may be pooled.
+TEXT_KEYS = frozenset({"label", "text", "labels", "title", "texts", "instructions",
+                       "description", "digest", "study_digest", "created_at"})
+_TRUE = {"true", "1", "t", "yes"}
+_FALSE = {"false", "0", "f", "no", ""}
+
+
+def parse_version(text) -> object:
+    """``--version``: None (the latest), ``"all"``, or a list of version numbers ("1,2")."""
+    if text is None:
+        return None
+    if isinstance(text, int) and not isinstance(text, bool):
+        return [text]
+    s = str(text).strip().lower()
+    if s == ALL_VERSIONS:
+        return ALL_VERSIONS
+    try:
+        out = sorted({int(p) for p in s.split(",") if p.strip()})
+    except ValueError:
+        raise BadInput(f"--version must be a version number, a comma-separated list of them "
+                       f"or 'all', got {text!r}") from None
+    if not out or out[0] < 1:
+        raise BadInput(f"--version must name versions 1, 2, ..., got {text!r}")
+    return out
+
+
+def read_package(folder) -> dict | None:
+    """``folder/datapackage.json`` as a dict, or None when there is none."""
+    path = Path(folder) / DATAPACKAGE_FILE
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BadInput(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict):
+        raise BadInput(f"{path}: must hold a JSON object (a data package)")
+    return doc
+
+
+def recorded_versions(doc: dict | None, where: str = DATAPACKAGE_FILE) -> dict:
+    """version -> ``{"version", "digest", "design", ...}`` from a data package's ``versions``."""
+    if not doc or "versions" not in doc:
+        return {}
+    entries = doc["versions"]
+    if not isinstance(entries, list):
+        raise BadInput(f"{where}: versions must be a list, got {entries!r}")
+    out = {}
+    for i, v in enumerate(entries):
+        n = v.get("version") if isinstance(v, dict) else None
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise BadInput(f"{where}: versions[{i}].version is {n!r}, not a version number")
+        if not isinstance(v.get("design"), dict):
+            raise BadInput(f"{where}: versions[{i}].design must be an object")
+        out[n] = v
+    return out
+
+
+def _strip_texts(x):
+    if isinstance(x, dict):
+        return {k: _strip_texts(v) for k, v in x.items() if k not in TEXT_KEYS}
+    if isinstance(x, list):
+        return [_strip_texts(v) for v in x]
+    return x
+
+
+def design_differences(a: dict, b: dict) -> list:
+    """The top-level design keys whose values differ between ``a`` and ``b``, texts aside.
+
+    Texts (:data:`TEXT_KEYS`: labels, statement wording, titles, instructions,
+    digests) may differ: a typo fixed between versions does not change the
+    design.
+    """
+    a, b = _strip_texts(a), _strip_texts(b)
+    return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+
+
+def _ints(df: pd.DataFrame, col: str, where: str) -> pd.Series:
+    num = pd.to_numeric(df[col], errors="coerce")
+    bad = num.isna() | (num != num.round()) | (num < 1)
+    if bad.any():
+        i = bad.to_numpy().nonzero()[0][0]
+        raise BadInput(f"{where} line {i + 2}: {col} is {df[col].iloc[i]!r}, not a version "
+                       f"number (1, 2, ...)")
+    return num.astype("int64")
+
+
+def pilot_flags(pp: pd.DataFrame, where: str = "participants.csv") -> pd.Series:
+    """participants.csv's ``pilot`` as booleans ("true"/"false"; empty is false)."""
+    raw = pp[PILOT_COLUMN]
+    text = raw.astype("string").str.strip().str.lower().fillna("")
+    bad = ~(text.isin(_TRUE) | text.isin(_FALSE))
+    if bad.any():
+        i = bad.to_numpy().nonzero()[0][0]
+        raise BadInput(f"{where} line {i + 2}: {PILOT_COLUMN} is {raw.iloc[i]!r}, not "
+                       f"true or false")
+    return text.isin(_TRUE).to_numpy()
+
+
+@dataclass
+class Selection:
+    """What :func:`select` kept.
+
+    Attributes
+    ----------
+    present : list of int
+        Versions in the data (empty: an export without ``study_version``).
+    analysed : list of int
+        Versions analysed (empty likewise).
+    has_pilot_column : bool
+        Whether participants.csv has ``pilot``.
+    n_pilots : int
+        Pilot participants in the analysed versions.
+    include_pilot : bool
+        Whether they were kept.
+    design : dict or None
+        The analysed version's design (a data package ``design``), when recorded.
+    notes : list of str
+        Remarks for the report.
+    """
+
+    present: list = field(default_factory=list)
+    analysed: list = field(default_factory=list)
+    has_pilot_column: bool = False
+    n_pilots: int = 0
+    include_pilot: bool = False
+    design: dict | None = None
+    notes: list = field(default_factory=list)
+
+    def stats(self) -> dict:
+        """stats.json's ``versions`` / ``pilots`` keys (only for data that carry the columns)."""
+        out = {}
+        if self.present:
+            out["versions"] = {"present": list(self.present), "analysed": list(self.analysed)}
+        if self.has_pilot_column:
+            out["pilots"] = {"n": int(self.n_pilots), "included": bool(self.include_pilot)}
+        return out
+
+
+def _by_participant(tables: dict, keep: set) -> dict:
+    return {k: df[df["participant"].astype(str).isin(keep)] if "participant" in df.columns
+            else df for k, df in tables.items()}
+
+
+def _data_design(tables: dict, version_of: pd.Series, v: int) -> dict:
+    """What the answers of version ``v`` show of its design (when no design is recorded)."""
+    people = set(version_of.index[version_of == v])
+    rk = tables["rankings"][tables["rankings"]["participant"].astype(str).isin(people)]
+    lk = tables["likert"][tables["likert"]["participant"].astype(str).isin(people)]
+    trials = rk.groupby("participant")["trial"].nunique()
+    return {"methods": sorted(set(rk["method"].astype(str))),
+            "statements": sorted(set(lk["statement"].astype(str))),
+            "trials": sorted(set(int(t) for t in trials))}
+
+
+def select(tables: dict, version=None, include_pilot: bool = False, versions: dict | None = None,
+           latest_design: dict | None = None, source: str = "") -> tuple:
+    """Keep the rows of the chosen version(s), without pilots unless ``include_pilot``.
+
+    Parameters
+    ----------
+    tables : dict of DataFrame
+        ``rankings``, ``likert``, ``participants`` (and any other export table).
+        Participants are chosen on participants.csv; the other tables follow.
+    version : None, "all" or list of int
+        See :func:`parse_version`; None is the latest version present.
+    include_pilot : bool
+        Keep participants whose ``pilot`` is true.
+    versions : dict, optional
+        :func:`recorded_versions`: each version's design, to check that pooled
+        versions agree (without it, what the answers show is compared: methods,
+        statements, trials per participant).
+    latest_design : dict, optional
+        The data package's ``design`` (the latest version's).
+
+    Returns
+    -------
+    (dict, Selection)
+
+    Raises
+    ------
+    BadInput
+        A version that is not in the data; versions pooled whose designs differ
+        (naming the versions and the design keys that differ); ``--version``
+        for data without ``study_version``; bad ``study_version`` / ``pilot`` cells.
+    """
+    versions = versions or {}
+    pp = tables["participants"]
+    where = f"{source}/participants.csv" if source and Path(source).is_dir() \
+        else "participants.csv"
+    sel = Selection(include_pilot=include_pilot)
+    if VERSION_COLUMN in pp.columns:
+        version_of = pd.Series(_ints(pp, VERSION_COLUMN, where).to_numpy(),
+                               index=pp["participant"].astype(str).str.strip().to_numpy())
+        present = sorted(set(int(v) for v in version_of))
+        if not present:  # no participants: nothing to choose from
+            present = sorted(versions)
+        if version is None:
+            chosen = present[-1:]
+        elif version == ALL_VERSIONS:
+            chosen = present
+        else:
+            missing = [v for v in version if v not in present]
+            if missing:
+                raise BadInput(f"--version {','.join(map(str, missing))}: not in "
+                               f"{source or 'the data'} (versions present: "
+                               f"{', '.join(map(str, present)) or 'none'})")
+            chosen = list(version)
+        sel.present, sel.analysed = present, chosen
+        if len(chosen) > 1:
+            _check_poolable(chosen, versions, tables, version_of, sel)
+        keep = set(version_of.index[version_of.isin(chosen)])
+        tables = _by_participant(tables, keep)
+        if chosen and chosen[-1] in versions:
+            sel.design = versions[chosen[-1]]["design"]
+        elif chosen and chosen[-1] == present[-1] and max(versions, default=0) <= present[-1]:
+            sel.design = latest_design
+        elif latest_design is not None:
+            sel.notes.append(f"version {chosen[-1]}'s design is not recorded: its methods, "
+                             f"statements and scale are read from the answers")
+        if len(present) > 1 or version is not None:
+            others = [v for v in present if v not in chosen]
+            sel.notes.append(f"study version{'s' if len(chosen) > 1 else ''} "
+                             f"{', '.join(map(str, chosen))} analysed"
+                             + (f"; version{'s' if len(others) > 1 else ''} "
+                                f"{', '.join(map(str, others))} left out (--version N "
+                                f"analyses another)" if others else ""))
+    elif version is not None and version != ALL_VERSIONS:
+        raise BadInput(f"--version {','.join(map(str, version))}: {source or 'the data'} "
+                       f"have no {VERSION_COLUMN} column (exported before study versions "
+                       f"existed: one version); leave --version out")
+    else:
+        sel.design = latest_design
+
+    pp = tables["participants"]
+    if PILOT_COLUMN in pp.columns:
+        sel.has_pilot_column = True
+        pilot = pilot_flags(pp, where)
+        sel.n_pilots = int(pilot.sum())
+        if include_pilot:
+            if sel.n_pilots:
+                sel.notes.append(f"{sel.n_pilots} pilot participant(s) included "
+                                 f"(--include-pilot)")
+        else:
+            if sel.n_pilots:
+                sel.notes.append(f"{sel.n_pilots} pilot participant(s) left out "
+                                 f"(--include-pilot keeps them)")
+            keep = set(pp.loc[~pilot, "participant"].astype(str))
+            tables = _by_participant(tables, keep)
+    return tables, sel
+
+
+def _check_poolable(chosen: list, versions: dict, tables: dict, version_of: pd.Series,
+                    sel: Selection) -> None:
+    """Refuse to pool versions whose designs differ (texts aside); note a texts-only change."""
+    first = chosen[0]
+    recorded = all(v in versions for v in chosen)
+    for v in chosen[1:]:
+        if recorded:
+            a, b = versions[first], versions[v]
+            if a.get("digest") is not None and a.get("digest") == b.get("digest"):
+                continue
+            differ = design_differences(a["design"], b["design"])
+            if not differ:
+                sel.notes.append(f"versions {first} and {v} differ in their texts only; "
+                                 f"pooled")
+                continue
+            what = "designs"
+        else:
+            differ = design_differences(_data_design(tables, version_of, first),
+                                        _data_design(tables, version_of, v))
+            if not differ:
+                sel.notes.append(f"versions {first} and {v} have no recorded design; their "
+                                 f"answers show the same methods, statements and trials; "
+                                 f"pooled")
+                continue
+            what = "answers (no recorded design)"
+        raise BadInput(f"versions {first} and {v} cannot be pooled: their {what} differ in "
+                       f"{', '.join(differ)}; analyse one at a time with --version N")
