@@ -196,8 +196,8 @@ def mann_whitney(a, b) -> dict:
 # --------------------------------------------------------------------------- the data
 
 def condition_names(tables: dict) -> list:
-    """The conditions of participants.csv's ``condition`` column (in order of appearance)
-    when there are at least two; else []."""
+    """The conditions of participants.csv's ``condition`` column (sorted by name) when there
+    are at least two; else []."""
     pp = tables["participants"]
     if CONDITION_COLUMN not in pp.columns:
         return []
@@ -207,7 +207,7 @@ def condition_names(tables: dict) -> list:
         i = empty.to_numpy().nonzero()[0][0]
         raise BadInput(f"participants.csv line {i + 2}: {CONDITION_COLUMN} is empty while "
                        f"other participants have one")
-    names = list(dict.fromkeys(values[~empty].astype(str).str.strip()))
+    names = sorted(set(values[~empty].astype(str).str.strip()))
     return names if len(names) >= 2 else []
 
 

@@ -178,3 +178,63 @@ def datapackage(tables: dict, design: dict) -> dict:
     return {"profile": "tabular-data-package", "name": "caristudy-simulated",
             "title": design.get("title", "caristudy export"), "resources": resources,
             "design": design}
+
+
+def simulate_condition_tables(conditions: dict, participants: int = 40, seed: int = 0,
+                              version: int = 1, statements=STATEMENTS,
+                              identities=IDENTITY_NAMES, pilots: int = 0) -> dict:
+    """Simulate a study with between-subject conditions, in the export's format.
+
+    Parameters
+    ----------
+    conditions : dict
+        name -> ``(model, methods)``: each condition's :class:`PreferenceModel`
+        (or None: no preference) and method ids.
+    participants : int
+        Completed participants, assigned to the conditions balanced within one
+        (sizes differ by at most one; the order of assignment is a seeded draw).
+    seed : int
+        Seed of every random draw (each condition draws from its own stream).
+    version : int
+        The ``study_version`` of every row.
+    pilots : int
+        Further participants marked ``pilot = true`` (the first conditions'
+        models), as an admin's walks through the study.
+
+    Returns
+    -------
+    dict
+        ``{"rankings", "likert", "participants"}`` with the contract's columns,
+        then ``study_version`` and ``condition`` (participants: then ``pilot``).
+    """
+    names = list(conditions)
+    if len(names) < 1:
+        raise BadInput("conditions: give at least one")
+    rng = np.random.default_rng(seed)
+    n_total = int(participants) + int(pilots)
+    base = np.resize(np.arange(len(names)), int(participants))
+    assign = list(rng.permutation(base)) + list(np.resize(np.arange(len(names)), int(pilots)))
+    pilot = [False] * int(participants) + [True] * int(pilots)
+    frames = {"rankings": [], "likert": [], "participants": []}
+    for j, name in enumerate(names):
+        who = [i for i in range(n_total) if assign[i] == j]
+        if not who:
+            continue
+        model, methods = conditions[name]
+        t = simulate_tables(model, participants=len(who), seed=seed * 1000 + j + 1,
+                            identities=identities, methods=methods, statements=statements)
+        ids = {f"P{i:05d}": f"P{who[i - 1] + 1:05d}" for i in range(1, len(who) + 1)}
+        for key, df in t.items():
+            df = df.assign(participant=df["participant"].map(ids), study_version=int(version),
+                           condition=name)
+            if key == "participants":
+                df["pilot"] = np.where([pilot[int(p[1:]) - 1] for p in df["participant"]],
+                                       "true", "false")
+            frames[key].append(df)
+    out = {}
+    for key, parts in frames.items():
+        df = pd.concat(parts, ignore_index=True)
+        order = df["participant"].str[1:].astype(int)
+        out[key] = df.iloc[np.lexsort([np.arange(len(df)), order.to_numpy()])] \
+            .reset_index(drop=True)
+    return out

@@ -51,8 +51,13 @@ def _rules(exclusions, keep_status, min_trial_ms, min_duration_s):
               help="Paper mode: the report calls post-hoc pairs significant on the uncorrected "
                    "p, as the paper does (default: Holm's p; stats.json holds both), and adds "
                    "the replication table (and the paper's labels) to any design.")
+@click.option("--version", "version_text", metavar="N|N,M|all",
+              help="Study version(s) to analyse (default: the latest present); versions are "
+                   "pooled only when their designs agree but for texts.")
+@click.option("--include-pilot", is_flag=True,
+              help="Keep pilot participants (participants.csv pilot = true; default: left out).")
 def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min_duration_s, alpha,
-            no_figures, paper):
+            no_figures, paper, version_text, include_pilot):
     """Reproduce the paper's section 5.4 statistics from a study's answers.
 
     Writes OUT/stats.json, a self-contained OUT/report.html, OUT/figures/*.png
@@ -66,7 +71,9 @@ def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min
     if not 0 < alpha < 1:
         raise BadInput(f"--alpha must be in (0, 1), got {alpha}")
     rules = _rules(exclusions, keep_status, min_trial_ms, min_duration_s)
-    data = load_answers(data_dir=data_dir, db=db, study=study)
+    from analysis.versions import parse_version
+    data = load_answers(data_dir=data_dir, db=db, study=study,
+                        version=parse_version(version_text), include_pilot=include_pilot)
     result = run_analysis(data, rules, alpha=alpha, paper=paper)
     paths = write_outputs(result, out, figures=not no_figures)
     st = result.stats
@@ -84,7 +91,16 @@ def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min
         click.echo(f"replication of the paper's section 5.4: {rep['same']} claim(s) the same, "
                    f"{rep['differs']} different, {rep['not testable']} not testable"
                    f"{' (paper mode: post-hoc calls on uncorrected p)' if paper else ''}")
+    if "conditions" in st:
+        click.echo(_conditions_line(st["conditions"]))
     click.echo(f"wrote {paths['stats']} and {paths['report']}")
+
+
+def _conditions_line(c: dict) -> str:
+    """ "2 conditions (shaded 20, sketch 20) compared on 3 shared method(s)" """
+    sizes = ", ".join(f"{name} {n}" for name, n in c["n"].items())
+    return (f"{len(c['names'])} conditions ({sizes}) compared on "
+            f"{len(c['comparison']['methods'])} shared method(s)")
 
 
 def _parse_sizes(text: str) -> list:
