@@ -383,10 +383,11 @@ def analyze_conditions(data, rules, alpha: float, paper: bool) -> tuple:
     if len(names) == 2 and shared:
         comparison["rankings"] = compare_rankings(avg, shared)
         if len({tuple(sorted(v)) for v in method_sets.values()}) > 1:
-            notes.append("conditions: the conditions rank different sets of methods; a "
-                         "method's average rank is on its condition's scale (1.."
-                         + "/".join(str(len(method_sets[n])) for n in names)
-                         + "), so the Mann-Whitney tests compare ranks of different scales")
+            notes.append("conditions: the conditions rank different sets of methods ("
+                         + "; ".join(f"{n}: {', '.join(method_sets[n])}" for n in names)
+                         + "); a method's average rank is its rank among its own condition's "
+                         "methods, so the Mann-Whitney tests compare ranks against different "
+                         "competitors")
     elif len(names) > 2:
         notes.append(f"conditions: the rankings of {len(names)} conditions are not compared "
                      f"(the Mann-Whitney test compares two)")

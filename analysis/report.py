@@ -269,7 +269,7 @@ def render_report(result, figures: dict) -> str:
     img = {name: _embed(path) for name, path in figures.items()}
     for row in likert:
         row["figure"] = img.get(f"likert_{row['id']}")
-    return template.render(
+    html = template.render(
         generated=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         source=result.source, n=st["n_participants"], k=len(methods),
         n_identities=len(ident), methods=[label(m) for m in methods],
@@ -300,3 +300,5 @@ def render_report(result, figures: dict) -> str:
         pos.get("undefined", "not testable (fewer than 3 screen positions)"),
         agree_w=fmt_small(ex["agreement"]["overall_kendall_w"]),
         notes=st["notes"], img=img, timings=result.timings)
+    from analysis.conditions_report import insert_sections
+    return insert_sections(html, st, label)
