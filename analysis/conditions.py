@@ -34,6 +34,7 @@ import pandas as pd
 from scipy import stats as sps
 
 from analysis.stats import holm
+from analysis.versions import file_line
 from caristudy_common.errors import BadInput
 
 CONDITION_COLUMN = "condition"
@@ -205,7 +206,7 @@ def condition_names(tables: dict) -> list:
     empty = values.isna() | (values.astype(str).str.strip() == "")
     if empty.any() and not empty.all():
         i = empty.to_numpy().nonzero()[0][0]
-        raise BadInput(f"participants.csv line {i + 2}: {CONDITION_COLUMN} is empty while "
+        raise BadInput(f"participants.csv line {file_line(pp, i)}: {CONDITION_COLUMN} is empty while "
                        f"other participants have one")
     names = sorted(set(values[~empty].astype(str).str.strip()))
     return names if len(names) >= 2 else []

@@ -230,6 +230,17 @@ def _check_duplicates(df, keys, where, what, codes=None):
         _fail(where, df.index[i], f"duplicated {what} ({desc}; first given on line {first + 2})")
 
 
+def _file_rows(df: pd.DataFrame) -> pd.DataFrame:
+    """A copy whose index is the row's place in its file (0 = the first row under the header),
+    so that messages name the file's line: the index read, kept when rows of other versions,
+    pilots or studies were dropped (it is then increasing), else renumbered."""
+    index = df.index
+    if not (pd.api.types.is_integer_dtype(index) and index.is_monotonic_increasing
+            and index.is_unique):
+        return df.reset_index(drop=True)
+    return df.copy()
+
+
 def validate(tables: dict, source: str = "", design: Design | None = None) -> StudyData:
     """Check the three export tables and return them typed as :class:`StudyData`.
 
@@ -262,9 +273,7 @@ def validate(tables: dict, source: str = "", design: Design | None = None) -> St
     for key in TABLE_FILES:
         if key not in tables or not isinstance(tables[key], pd.DataFrame):
             raise BadInput(f"missing table {key!r}")
-    rk = tables["rankings"].reset_index(drop=True).copy()
-    lk = tables["likert"].reset_index(drop=True).copy()
-    pp = tables["participants"].reset_index(drop=True).copy()
+    rk, lk, pp = (_file_rows(tables[k]) for k in ("rankings", "likert", "participants"))
     text_codes = {}
     for df, name in ((rk, RANKINGS_FILE), (lk, LIKERT_FILE), (pp, PARTICIPANTS_FILE)):
         _check_columns(df, name, where(name))

@@ -18,6 +18,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from caristudy_common.contract import DATAPACKAGE_FILE
@@ -104,12 +105,19 @@ def design_differences(a: dict, b: dict) -> list:
     return sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
 
 
+def file_line(df: pd.DataFrame, i: int) -> int:
+    """The file line of ``df``'s i-th row (1 = the header; rows keep the index they were read
+    with when some were dropped)."""
+    label = df.index[i]
+    return int(label) + 2 if isinstance(label, (int, np.integer)) else i + 2
+
+
 def _ints(df: pd.DataFrame, col: str, where: str) -> pd.Series:
     num = pd.to_numeric(df[col], errors="coerce")
     bad = num.isna() | (num != num.round()) | (num < 1)
     if bad.any():
         i = bad.to_numpy().nonzero()[0][0]
-        raise BadInput(f"{where} line {i + 2}: {col} is {df[col].iloc[i]!r}, not a version "
+        raise BadInput(f"{where} line {file_line(df, i)}: {col} is {df[col].iloc[i]!r}, not a version "
                        f"number (1, 2, ...)")
     return num.astype("int64")
 
@@ -121,7 +129,7 @@ def pilot_flags(pp: pd.DataFrame, where: str = "participants.csv") -> pd.Series:
     bad = ~(text.isin(_TRUE) | text.isin(_FALSE))
     if bad.any():
         i = bad.to_numpy().nonzero()[0][0]
-        raise BadInput(f"{where} line {i + 2}: {PILOT_COLUMN} is {raw.iloc[i]!r}, not "
+        raise BadInput(f"{where} line {file_line(pp, i)}: {PILOT_COLUMN} is {raw.iloc[i]!r}, not "
                        f"true or false")
     return text.isin(_TRUE).to_numpy()
 
@@ -304,5 +312,19 @@ def _check_poolable(chosen: list, versions: dict, tables: dict, version_of: pd.S
                                  f"pooled")
                 continue
             what = "answers (no recorded design)"
+        da, db = ((versions[first]["design"], versions[v]["design"]) if recorded else
+                  (_data_design(tables, version_of, first), _data_design(tables, version_of, v)))
+        shown = "; ".join(f"{key} ({_shown(da.get(key))} in {first}, {_shown(db.get(key))} "
+                          f"in {v})" for key in differ)
         raise BadInput(f"versions {first} and {v} cannot be pooled: their {what} differ in "
-                       f"{', '.join(differ)}; analyse one at a time with --version N")
+                       f"{shown}; analyse one at a time with --version N")
+
+
+def _shown(value) -> str:
+    """A design value for a message: ids of a list of methods or statements, short values."""
+    if isinstance(value, list):
+        return ", ".join(str(x.get("id", "?")) if isinstance(x, dict) else str(x)
+                         for x in value) or "none"
+    if isinstance(value, dict):
+        return ", ".join(f"{k} {v}" for k, v in _strip_texts(value).items())
+    return "none" if value is None else str(value)
