@@ -375,14 +375,9 @@ def _check_inferred_methods(rk: pd.DataFrame, methods, where: str, codes: pd.Dat
     if largest >= len(methods):
         return
     # (participant, trial, method) is unique: a method's rows are its trials.
-    trials = rk["method"].value_counts()
-    rare = trials.idxmin()
-    i = (rk["method"] == rare).to_numpy().nonzero()[0][0]
-    _fail(where, rk.index[i], f"{len(methods)} method ids are ranked ({', '.join(methods)}) but "
-                              f"no trial ranks more than {largest} of them; method {rare!r} is "
-                              f"ranked in only {int(trials[rare])} trial(s). A typo, or another "
-                              f"study's method? (with the export's datapackage.json beside the "
-                              f"CSVs the design is read from it)")
+    _fail_rarest(rk, "method", where, lambda rare, n: (
+        f"{len(methods)} method ids are ranked ({', '.join(methods)}) but no trial ranks more "
+        f"than {largest} of them; method {rare!r} is ranked in only {n} trial(s)."))
 
 
 def _check_inferred_statements(lk: pd.DataFrame, where: str, codes: pd.DataFrame):
@@ -394,16 +389,22 @@ def _check_inferred_statements(lk: pd.DataFrame, where: str, codes: pd.DataFrame
         return
     pages = codes.groupby(["participant", "method"], sort=False).ngroups
     # (participant, method, statement) is unique: a statement's rows are its pages.
-    per = lk["statement"].value_counts()
-    if int(per.min()) == pages:
+    if int(lk["statement"].value_counts().min()) == pages:
         return
-    rare = per.idxmin()
-    i = (lk["statement"] == rare).to_numpy().nonzero()[0][0]
-    _fail(where, lk.index[i], f"statement {rare!r} is answered on {int(per[rare])} of the "
-                              f"{pages} Likert pages (participant and method); every page "
-                              f"answers every statement. A typo, or another study's statement? "
-                              f"(with the export's datapackage.json beside the CSVs the design "
-                              f"is read from it)")
+    _fail_rarest(lk, "statement", where, lambda rare, n: (
+        f"statement {rare!r} is answered on {n} of the {pages} Likert pages (participant and "
+        f"method); every page answers every statement."))
+
+
+def _fail_rarest(df: pd.DataFrame, col: str, where: str, message) -> None:
+    """Fail on the first row of ``col``'s least frequent id, an id the inferred design cannot
+    place (``message(id, count)`` says why)."""
+    counts = df[col].value_counts()
+    rare = counts.idxmin()
+    i = (df[col] == rare).to_numpy().nonzero()[0][0]
+    _fail(where, df.index[i], f"{message(rare, int(counts[rare]))} A typo, or another study's "
+                              f"{col}? (with the export's datapackage.json beside the CSVs the "
+                              f"design is read from it)")
 
 
 def _check_unknown_participants(df, known, where):

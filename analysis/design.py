@@ -156,6 +156,23 @@ def _text(where, key, value):
     return value
 
 
+def _entries(where, key, items, what, text_key, shape, default) -> tuple:
+    """The ids of a list of ``{"id", <text_key>?}`` objects (checked, distinct) and each id's
+    text (``default(id)`` when it has none): the design's methods and statements."""
+    ids, texts = [], {}
+    for i, item in enumerate(items):
+        at = f"{key}[{i}]"
+        if not isinstance(item, dict):
+            _bad(where, at, f"must be {shape}, got {item!r}")
+        iid = _id(where, f"{at}.id", item.get("id"), what)
+        if iid in ids:
+            _bad(where, f"{at}.id", f"{iid!r} is listed twice")
+        ids.append(iid)
+        texts[iid] = (_text(where, f"{at}.{text_key}", item[text_key]) if text_key in item
+                      else default(iid))
+    return ids, texts
+
+
 def design_from_mapping(design, where: str = DATAPACKAGE_FILE) -> Design:
     """A :class:`Design` from a data package's ``design`` property (checked; errors name the key).
 
@@ -172,33 +189,17 @@ def design_from_mapping(design, where: str = DATAPACKAGE_FILE) -> Design:
     if len(methods) > MAX_STUDY_METHODS:
         _bad(where, "design.methods", f"lists {len(methods)} methods; a study has at most "
                                       f"{MAX_STUDY_METHODS}")
-    ids, labels = [], {}
-    for i, m in enumerate(methods):
-        key = f"design.methods[{i}]"
-        if not isinstance(m, dict):
-            _bad(where, key, f"must be an object with an 'id', got {m!r}")
-        mid = _id(where, f"{key}.id", m.get("id"), "method")
-        if mid in ids:
-            _bad(where, f"{key}.id", f"{mid!r} is listed twice")
-        ids.append(mid)
-        labels[mid] = _text(where, f"{key}.label", m["label"]) if "label" in m else mid
+    ids, labels = _entries(where, "design.methods", methods, "method", "label",
+                           "an object with an 'id'", lambda mid: mid)
     statements = design.get("statements", [])
     if not isinstance(statements, list):
         _bad(where, "design.statements", f"must be a list, got {statements!r}")
     if len(statements) > MAX_STATEMENTS:
         _bad(where, "design.statements", f"lists {len(statements)} statements; at most "
                                          f"{MAX_STATEMENTS}")
-    sids, text = [], {}
-    for i, s in enumerate(statements):
-        key = f"design.statements[{i}]"
-        if not isinstance(s, dict):
-            _bad(where, key, f"must be an object with 'id' and 'text', got {s!r}")
-        sid = _id(where, f"{key}.id", s.get("id"), "statement")
-        if sid in sids:
-            _bad(where, f"{key}.id", f"{sid!r} is listed twice")
-        sids.append(sid)
-        text[sid] = _text(where, f"{key}.text", s["text"]) if "text" in s \
-            else STATEMENT_TEXT.get(sid, sid)
+    sids, text = _entries(where, "design.statements", statements, "statement", "text",
+                          "an object with 'id' and 'text'",
+                          lambda sid: STATEMENT_TEXT.get(sid, sid))
     scale = design.get("scale")
     if scale is None:
         if sids:
