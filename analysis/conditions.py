@@ -24,6 +24,10 @@ data hold at least two conditions:
   - rankings, for each shared method (two conditions): a Mann-Whitney test of
     the participants' average ranks of that method (:func:`mann_whitney`, R's
     ``wilcox.test(a, b)`` defaults), Holm over the methods.
+
+The tables of each condition and their pooling are made where the answers are
+read (:mod:`analysis.versions`, called by :func:`analysis.data.load`); this
+module holds the statistics and the comparison.
 """
 from __future__ import annotations
 
@@ -33,11 +37,11 @@ import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
+from analysis.exclusions import apply_exclusions
+from analysis.rankings import average_ranks, rank_cube
 from analysis.stats import holm
-from analysis.versions import file_line
 from caristudy_common.errors import BadInput
 
-CONDITION_COLUMN = "condition"
 #: Sources of a mixed ANOVA, as pingouin names them.
 SOURCES = ("condition", "method", "Interaction")
 # Average ranks are means of integers over identities: rounded before ranking so that
@@ -194,107 +198,6 @@ def mann_whitney(a, b) -> dict:
     return out
 
 
-# --------------------------------------------------------------------------- the data
-
-def condition_names(tables: dict) -> list:
-    """The conditions of participants.csv's ``condition`` column (sorted by name) when there
-    are at least two; else []."""
-    pp = tables["participants"]
-    if CONDITION_COLUMN not in pp.columns:
-        return []
-    values = pp[CONDITION_COLUMN]
-    empty = values.isna() | (values.astype(str).str.strip() == "")
-    if empty.any() and not empty.all():
-        i = empty.to_numpy().nonzero()[0][0]
-        raise BadInput(f"participants.csv line {file_line(pp, i)}: {CONDITION_COLUMN} is empty while "
-                       f"other participants have one")
-    names = sorted(set(values[~empty].astype(str).str.strip()))
-    return names if len(names) >= 2 else []
-
-
-def split_tables(tables: dict, names: list) -> dict:
-    """name -> the tables of that condition's participants."""
-    pp = tables["participants"]
-    cond = pp[CONDITION_COLUMN].astype(str).str.strip()
-    out = {}
-    for name in names:
-        people = set(pp.loc[cond == name, "participant"].astype(str).str.strip())
-        out[name] = {k: (df[df["participant"].astype(str).str.strip().isin(people)]
-                         if "participant" in df.columns else df) for k, df in tables.items()}
-    return out
-
-
-def shared_methods(parts: dict) -> list:
-    """The methods every condition's rankings show, in the first condition's order of appearance."""
-    sets = [list(dict.fromkeys(p["rankings"]["method"].astype(str).str.strip()))
-            for p in parts.values()]
-    common = set.intersection(*(set(s) for s in sets)) if sets else set()
-    return [m for m in dict.fromkeys(m for s in sets for m in s) if m in common]
-
-
-def pooled_tables(tables: dict, methods: list) -> dict:
-    """The tables on ``methods`` only: ranks and screen positions renumbered 1..k within each
-    trial (the order among the kept methods is kept)."""
-    out = dict(tables)
-    rk = tables["rankings"]
-    keep = rk["method"].astype(str).str.strip().isin(methods)
-    if keep.all():
-        return out
-    rk = rk[keep].copy()
-    key = [rk["participant"].astype(str).str.strip(), rk["trial"]]
-    for col in ("rank", "position"):
-        rk[col] = pd.to_numeric(rk[col], errors="coerce").groupby(key).rank(method="first") \
-            .astype("int64")
-    out["rankings"] = rk
-    lk = tables["likert"]
-    out["likert"] = lk[lk["method"].astype(str).str.strip().isin(methods)]
-    return out
-
-
-def condition_design(mapping: dict | None, entry: dict | None) -> dict | None:
-    """A data package ``design`` for one condition: its methods replaced by the condition's
-    ``methods`` (ids or method objects) when it overrides them."""
-    if mapping is None or not entry or "methods" not in entry:
-        return mapping
-    by_id = {m["id"]: m for m in mapping.get("methods", []) if isinstance(m, dict)}
-    methods = []
-    for m in entry["methods"]:
-        if isinstance(m, str):
-            methods.append(by_id.get(m, {"id": m}))
-        elif isinstance(m, dict):
-            methods.append(m)
-        else:
-            raise BadInput(f"datapackage.json: conditions[{entry.get('name')!r}].methods must "
-                           f"list method ids or objects, got {m!r}")
-    return dict(mapping, methods=methods)
-
-
-def union_design(mapping: dict | None, entries: list) -> dict | None:
-    """The design with every condition's methods (for the pooled data)."""
-    if mapping is None:
-        return None
-    methods = list(mapping.get("methods", []))
-    ids = {m.get("id") for m in methods if isinstance(m, dict)}
-    for e in entries:
-        for m in (condition_design(mapping, e) or {}).get("methods", []):
-            if m.get("id") not in ids:
-                methods.append(m)
-                ids.add(m.get("id"))
-    return dict(mapping, methods=methods)
-
-
-def recorded_conditions(doc: dict | None) -> dict:
-    """name -> condition entry of a data package's ``conditions``."""
-    if not doc or not doc.get("conditions"):
-        return {}
-    entries = doc["conditions"]
-    if not isinstance(entries, list) or not all(isinstance(e, dict) and "name" in e
-                                                for e in entries):
-        raise BadInput(f"datapackage.json: conditions must be a list of objects with a name, "
-                       f"got {entries!r}")
-    return {str(e["name"]): e for e in entries}
-
-
 # --------------------------------------------------------------------------- analysis
 
 def _num(x):
@@ -343,23 +246,23 @@ def compare_rankings(avg: dict, methods: list) -> dict:
             for m, p in zip(methods, adj)}
 
 
-def analyze_conditions(data, rules, alpha: float, paper: bool) -> tuple:
+def analyze_conditions(data, rules, analyse) -> tuple:
     """stats.json's ``conditions`` and the notes for it (``data.by_condition``: name -> StudyData).
+
+    ``analyse(StudyData)``: the whole analysis of one condition (the pipeline's
+    ``run_analysis`` with the run's rules and options); ``rules``: the exclusions,
+    applied again here to compare the participants each condition's analysis kept.
 
     Returns
     -------
     (dict, list of str, dict of DataFrame)
         The ``conditions`` key, notes, and tables (``conditions_*``).
     """
-    from analysis.exclusions import apply_exclusions
-    from analysis.pipeline import run_analysis
-    from analysis.rankings import average_ranks, rank_cube
-
     parts = data.by_condition
     by, kept, avg, notes = {}, {}, {}, []
     for name, d in parts.items():
         try:
-            res = run_analysis(d, rules, alpha=alpha, paper=paper)
+            res = analyse(d)
         except BadInput as exc:
             notes.append(f"condition {name!r}: not analysed ({exc})")
             continue

@@ -11,7 +11,12 @@ from caristudy_common.contract import (COMPLETED, CSV_COLUMNS, LIKERT_COLUMNS,  
                                        METHODS, ORIGINAL, PARTICIPANTS_COLUMNS,
                                        PARTICIPANTS_FILE, RANKINGS_COLUMNS, RANKINGS_FILE,
                                        REPORT_FILE, STATEMENT_TEXT, STATEMENTS, STATS_FILE,
-                                       STATUSES)
+                                       STATUSES as _CONTRACT_STATUSES)
+
+#: Participant statuses an export may hold: the contract's, and ``timed_out`` (a session
+#: abandoned past the study's time-out, exported with ``--all``; issue 33).
+TIMED_OUT = "timed_out"
+STATUSES = tuple(dict.fromkeys((*_CONTRACT_STATUSES, TIMED_OUT)))
 
 TABLE_FILES = {"rankings": RANKINGS_FILE, "likert": LIKERT_FILE,
                "participants": PARTICIPANTS_FILE}

@@ -513,7 +513,6 @@ def load(data_dir=None, tables=None, study: str | None = None, source: str | Non
     validated on its own (``StudyData.by_condition``) and the returned tables
     pool them on their shared methods (:mod:`analysis.conditions`).
     """
-    from analysis import conditions as cond
     from analysis import versions as ver
 
     if (data_dir is None) == (tables is None):
@@ -541,21 +540,21 @@ def load(data_dir=None, tables=None, study: str | None = None, source: str | Non
     def as_design(m):
         return None if m is None else design_from_mapping(m, where=where)
 
-    names = cond.condition_names(tables)
+    names = ver.condition_names(tables)
     if not names:
         data = validate(tables, source=source, design=as_design(mapping))
     else:
-        entries = cond.recorded_conditions(doc)
+        entries = ver.recorded_conditions(doc)
         parts = {n: validate(t, source=source,
-                             design=as_design(cond.condition_design(mapping, entries.get(n))))
-                 for n, t in cond.split_tables(tables, names).items()}
-        shared = cond.shared_methods(cond.split_tables(tables, names))
+                             design=as_design(ver.condition_design(mapping, entries.get(n))))
+                 for n, t in ver.split_tables(tables, names).items()}
+        shared = ver.shared_methods(ver.split_tables(tables, names))
         if len(shared) < MIN_TRIAL_METHODS:
             raise BadInput(f"{source}: the conditions {', '.join(names)} share "
                            f"{len(shared)} method(s) ({', '.join(shared) or 'none'}); the "
                            f"pooled analysis compares at least {MIN_TRIAL_METHODS}")
-        data = validate(cond.pooled_tables(tables, shared), source=source,
-                        design=as_design(cond.union_design(mapping, list(entries.values()))))
+        data = validate(ver.pooled_tables(tables, shared), source=source,
+                        design=as_design(ver.union_design(mapping, list(entries.values()))))
         data.by_condition = parts
     data.selection = selection
     return data

@@ -357,7 +357,8 @@ def _section_versions_and_conditions(data: StudyData, rules, alpha, paper, stats
         notes.extend(selection.notes)
     if getattr(data, "by_condition", None):
         from analysis.conditions import analyze_conditions
-        stats["conditions"], more, extra = analyze_conditions(data, rules, alpha, paper)
+        stats["conditions"], more, extra = analyze_conditions(
+            data, rules, lambda d: run_analysis(d, rules, alpha=alpha, paper=paper))
         notes.extend(more)
         tables.update(extra)
 

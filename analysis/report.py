@@ -9,6 +9,7 @@ from __future__ import annotations
 import base64
 import math
 from datetime import datetime, timezone
+from html import escape as _esc
 from importlib import resources
 from pathlib import Path
 
@@ -300,5 +301,100 @@ def render_report(result, figures: dict) -> str:
         pos.get("undefined", "not testable (fewer than 3 screen positions)"),
         agree_w=fmt_small(ex["agreement"]["overall_kendall_w"]),
         notes=st["notes"], img=img, timings=result.timings)
-    from analysis.conditions_report import insert_sections
     return insert_sections(html, st, label)
+
+
+# --------------------------------------------------------------------------- versions, pilots, conditions
+# The sections for study versions, pilots and between-subject conditions (issue 33),
+# inserted into the rendered page; empty for data without them.
+
+#: The heading the sections go before.
+ANCHOR = "<h2>Beyond the paper</h2>"
+
+
+def _f_text(r: dict) -> str:
+    """ "F(1, 38) = 0.71, p = .405, ηp² = .018" """
+    if not _ok(r.get("F")):
+        return "F undefined (no variance)"
+    s = f"F({r['df1']}, {r['df2']}) = {fmt_num(r['F'])}, {fmt_p(r['p'])}"
+    if _ok(r.get("eps_gg")):
+        s += f" (Greenhouse-Geisser \u03b5 = {fmt_small(r['eps_gg'])}, {fmt_p(r['p_gg'], 'p')})"
+    return s + f", \u03b7p\u00b2 = {fmt_small(r['np2'], 3)}"
+
+
+def versions_html(st: dict) -> str:
+    """One paragraph: the versions analysed and the pilots (nothing for older exports)."""
+    parts = []
+    v = st.get("versions")
+    if v:
+        others = [x for x in v["present"] if x not in v["analysed"]]
+        parts.append(f"Study version{'s' if len(v['analysed']) > 1 else ''} "
+                     f"{', '.join(map(str, v['analysed']))} analysed"
+                     + (f" (version{'s' if len(others) > 1 else ''} "
+                        f"{', '.join(map(str, others))} left out: a changed design is not "
+                        f"pooled)" if others else "") + ".")
+    p = st.get("pilots")
+    if p and p["n"]:
+        parts.append(f"{p['n']} pilot participant(s) "
+                     + ("included (--include-pilot)." if p["included"] else "left out."))
+    if not parts:
+        return ""
+    return f'<p class="result">{_esc(" ".join(parts))}</p>\n'
+
+
+def conditions_html(st: dict, label) -> str:
+    """The "Conditions" section, written as a results section states it."""
+    c = st.get("conditions")
+    if not c:
+        return ""
+    comp = c["comparison"]
+    out = ["<h2>Conditions</h2>"]
+    sizes = ", ".join(f"{_esc(n)} (n = {k})" for n, k in c["n"].items())
+    out.append(f'<p class="result">Participants were assigned to {len(c["names"])} '
+               f"between-subject conditions: {sizes}. The sections above pool them on the "
+               f"{len(comp['methods'])} methods they share "
+               f"({_esc(', '.join(label(m) for m in comp['methods']))}).</p>")
+    for name, s in c["by_condition"].items():
+        ar = s["average_rank"]
+        means = ", ".join(f"{label(m)} {fmt_num(x)}" for m, x in ar["mean"].items())
+        out.append(f"<h3>Condition {_esc(name)}</h3>")
+        out.append(f'<p class="result">n = {s["n_participants"]}; average ranks: '
+                   f"{_esc(means)}; {_esc(friedman_text(ar['friedman']))}.</p>")
+    for s, rows in comp["likert"].items():
+        by = {r["Source"]: r for r in rows}
+        out.append(f"<h3>Likert &lsquo;{_esc(s)}&rsquo;: conditions compared</h3>")
+        out.append('<p class="result">A mixed ANOVA (condition between, method within '
+                   f"participants): condition {_esc(_f_text(by['condition']))}; method "
+                   f"{_esc(_f_text(by['method']))}; condition &times; method "
+                   f"{_esc(_f_text(by['Interaction']))}.</p>")
+    if comp["rankings"]:
+        a, b = c["names"][:2]
+        cells = []
+        for m, r in comp["rankings"].items():
+            cells.append(f"<tr><td>{_esc(label(m))}</td><td>{fmt_num(r['mean'][a])}</td>"
+                         f"<td>{fmt_num(r['mean'][b])}</td><td>{fmt_num(r['U'], 1)}</td>"
+                         f"<td>{_esc(fmt_p(r['p']))}</td>"
+                         f"<td>{_esc(fmt_p(r['p_holm'], 'p_Holm'))}</td></tr>")
+        sig = [label(m) for m, r in comp["rankings"].items()
+               if _ok(r["p_holm"]) and r["p_holm"] < 0.05]
+        out.append("<h3>Rankings: conditions compared</h3>")
+        out.append(f'<p class="result">Mann-Whitney tests of the participants\' average rank '
+                   f"of each shared method between {_esc(a)} and {_esc(b)}, Holm over the "
+                   f"{len(comp['rankings'])} methods: the conditions differ for "
+                   f"{_esc(', '.join(sig)) if sig else 'none of them'}.</p>")
+        out.append(f"<table><tr><th>method</th><th>mean rank {_esc(a)}</th>"
+                   f"<th>mean rank {_esc(b)}</th><th>U</th><th>p</th><th>p (Holm)</th></tr>"
+                   + "".join(cells) + "</table>")
+    return "\n".join(out) + "\n"
+
+
+def insert_sections(html: str, st: dict, label) -> str:
+    """``html`` with the versions paragraph after "Participants" and the conditions section
+    before "Beyond the paper"."""
+    v = versions_html(st)
+    if v:
+        html = html.replace("<h2>Average rankings</h2>", v + "\n<h2>Average rankings</h2>", 1)
+    c = conditions_html(st, label)
+    if c:
+        html = html.replace(ANCHOR, c + "\n" + ANCHOR, 1)
+    return html

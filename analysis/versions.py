@@ -11,6 +11,11 @@ versions whose designs differ in anything but their texts.  Pilot walks
 
 Exports written before versions existed have neither column: :func:`select`
 hands them back unchanged.
+
+With between-subject conditions (column ``condition``, at least two values)
+the tables are split per condition (:func:`split_tables`) and pooled on the
+methods the conditions share (:func:`pooled_tables`); :mod:`analysis.conditions`
+analyses and compares them.
 """
 from __future__ import annotations
 
@@ -26,6 +31,7 @@ from caristudy_common.errors import BadInput
 
 VERSION_COLUMN = "study_version"
 PILOT_COLUMN = "pilot"
+CONDITION_COLUMN = "condition"
 #: ``--version all``: pool every version present (their designs must agree but for texts).
 ALL_VERSIONS = "all"
 #: Design keys that are wording, not design: versions differing only in them may be pooled.
@@ -328,3 +334,105 @@ def _shown(value) -> str:
     if isinstance(value, dict):
         return ", ".join(f"{k} {v}" for k, v in _strip_texts(value).items())
     return "none" if value is None else str(value)
+
+
+# --------------------------------------------------------------------------- conditions
+# Between-subject conditions (analysis.conditions): the tables of each, and their pooling.
+
+def condition_names(tables: dict) -> list:
+    """The conditions of participants.csv's ``condition`` column (sorted by name) when there
+    are at least two; else []."""
+    pp = tables["participants"]
+    if CONDITION_COLUMN not in pp.columns:
+        return []
+    values = pp[CONDITION_COLUMN]
+    empty = values.isna() | (values.astype(str).str.strip() == "")
+    if empty.any() and not empty.all():
+        i = empty.to_numpy().nonzero()[0][0]
+        raise BadInput(f"participants.csv line {file_line(pp, i)}: {CONDITION_COLUMN} is empty while "
+                       f"other participants have one")
+    names = sorted(set(values[~empty].astype(str).str.strip()))
+    return names if len(names) >= 2 else []
+
+
+def split_tables(tables: dict, names: list) -> dict:
+    """name -> the tables of that condition's participants."""
+    pp = tables["participants"]
+    cond = pp[CONDITION_COLUMN].astype(str).str.strip()
+    out = {}
+    for name in names:
+        people = set(pp.loc[cond == name, "participant"].astype(str).str.strip())
+        out[name] = {k: (df[df["participant"].astype(str).str.strip().isin(people)]
+                         if "participant" in df.columns else df) for k, df in tables.items()}
+    return out
+
+
+def shared_methods(parts: dict) -> list:
+    """The methods every condition's rankings show, in the first condition's order of appearance."""
+    sets = [list(dict.fromkeys(p["rankings"]["method"].astype(str).str.strip()))
+            for p in parts.values()]
+    common = set.intersection(*(set(s) for s in sets)) if sets else set()
+    return [m for m in dict.fromkeys(m for s in sets for m in s) if m in common]
+
+
+def pooled_tables(tables: dict, methods: list) -> dict:
+    """The tables on ``methods`` only: ranks and screen positions renumbered 1..k within each
+    trial (the order among the kept methods is kept)."""
+    out = dict(tables)
+    rk = tables["rankings"]
+    keep = rk["method"].astype(str).str.strip().isin(methods)
+    if keep.all():
+        return out
+    rk = rk[keep].copy()
+    key = [rk["participant"].astype(str).str.strip(), rk["trial"]]
+    for col in ("rank", "position"):
+        rk[col] = pd.to_numeric(rk[col], errors="coerce").groupby(key).rank(method="first") \
+            .astype("int64")
+    out["rankings"] = rk
+    lk = tables["likert"]
+    out["likert"] = lk[lk["method"].astype(str).str.strip().isin(methods)]
+    return out
+
+
+def condition_design(mapping: dict | None, entry: dict | None) -> dict | None:
+    """A data package ``design`` for one condition: its methods replaced by the condition's
+    ``methods`` (ids or method objects) when it overrides them."""
+    if mapping is None or not entry or "methods" not in entry:
+        return mapping
+    by_id = {m["id"]: m for m in mapping.get("methods", []) if isinstance(m, dict)}
+    methods = []
+    for m in entry["methods"]:
+        if isinstance(m, str):
+            methods.append(by_id.get(m, {"id": m}))
+        elif isinstance(m, dict):
+            methods.append(m)
+        else:
+            raise BadInput(f"datapackage.json: conditions[{entry.get('name')!r}].methods must "
+                           f"list method ids or objects, got {m!r}")
+    return dict(mapping, methods=methods)
+
+
+def union_design(mapping: dict | None, entries: list) -> dict | None:
+    """The design with every condition's methods (for the pooled data)."""
+    if mapping is None:
+        return None
+    methods = list(mapping.get("methods", []))
+    ids = {m.get("id") for m in methods if isinstance(m, dict)}
+    for e in entries:
+        for m in (condition_design(mapping, e) or {}).get("methods", []):
+            if m.get("id") not in ids:
+                methods.append(m)
+                ids.add(m.get("id"))
+    return dict(mapping, methods=methods)
+
+
+def recorded_conditions(doc: dict | None) -> dict:
+    """name -> condition entry of a data package's ``conditions``."""
+    if not doc or not doc.get("conditions"):
+        return {}
+    entries = doc["conditions"]
+    if not isinstance(entries, list) or not all(isinstance(e, dict) and "name" in e
+                                                for e in entries):
+        raise BadInput(f"datapackage.json: conditions must be a list of objects with a name, "
+                       f"got {entries!r}")
+    return {str(e["name"]): e for e in entries}

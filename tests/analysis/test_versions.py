@@ -227,3 +227,17 @@ def test_an_error_in_a_later_version_names_its_line_in_the_file(tmp_path):
     res, _ = analyze(folder)
     assert res.returncode == 2
     assert f"rankings.csv line {i + 2}: rank 9 is outside 1..3" in res.stderr, res.stderr
+
+
+def test_timed_out_participants_of_an_all_export_are_excluded_by_status(tmp_path):
+    folder = two_versions(tmp_path / "d")
+    pp = pd.read_csv(folder / "participants.csv", dtype=str, keep_default_na=False)
+    pp.loc[pp["participant"] == "P00012", ["status", "completed_at"]] = ["timed_out", ""]
+    pp.to_csv(folder / "participants.csv", index=False)
+    res, stats = analyze(folder)
+    assert res.returncode == 0, res.stderr
+    assert stats["n_participants"] == 7
+    assert stats["exclusions"]["excluded"] == [{"participant": "P00012",
+                                                "reason": "status timed_out"}]
+    res, stats = analyze(folder, "--keep-status", "completed", "--keep-status", "timed_out")
+    assert res.returncode == 0 and stats["n_participants"] == 8
