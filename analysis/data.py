@@ -489,7 +489,7 @@ def select_study(tables: dict, study: str | None, source: str = "") -> dict:
 
 
 def load(data_dir=None, tables=None, study: str | None = None, source: str | None = None,
-         version=None, include_pilot: bool = False) -> StudyData:
+         version=None, include_pilot: bool = False, condition: str | None = None) -> StudyData:
     """Read and validate a study's answers from a CSV folder or from export tables.
 
     Parameters
@@ -503,6 +503,8 @@ def load(data_dir=None, tables=None, study: str | None = None, source: str | Non
         None is the latest present, ``"all"``, or a list); data without a
         ``study_version`` column are one version
     include_pilot : keep participants whose ``pilot`` is true (default: left out)
+    condition : keep only this between-subject condition's participants (analysed as a
+        study of their own, on that condition's methods)
 
     The design (methods, statements, scale) comes from ``data_dir/datapackage.json``
     when it exists (the analysed version's, from its ``versions``), or from
@@ -540,11 +542,16 @@ def load(data_dir=None, tables=None, study: str | None = None, source: str | Non
     def as_design(m):
         return None if m is None else design_from_mapping(m, where=where)
 
+    entries = ver.recorded_conditions(doc)
+    if condition is not None:
+        tables = ver.select_condition(tables, condition, source)
+        mapping = ver.condition_design(mapping, entries.get(condition))
+        selection.condition = condition
+        selection.notes.append(f"condition {condition} analysed on its own (--condition)")
     names = ver.condition_names(tables)
     if not names:
         data = validate(tables, source=source, design=as_design(mapping))
     else:
-        entries = ver.recorded_conditions(doc)
         parts = {n: validate(t, source=source,
                              design=as_design(ver.condition_design(mapping, entries.get(n))))
                  for n, t in ver.split_tables(tables, names).items()}
@@ -552,7 +559,8 @@ def load(data_dir=None, tables=None, study: str | None = None, source: str | Non
         if len(shared) < MIN_TRIAL_METHODS:
             raise BadInput(f"{source}: the conditions {', '.join(names)} share "
                            f"{len(shared)} method(s) ({', '.join(shared) or 'none'}); the "
-                           f"pooled analysis compares at least {MIN_TRIAL_METHODS}")
+                           f"pooled analysis compares at least {MIN_TRIAL_METHODS}: analyse "
+                           f"one condition at a time with --condition NAME")
         data = validate(ver.pooled_tables(tables, shared), source=source,
                         design=as_design(ver.union_design(mapping, list(entries.values()))))
         data.by_condition = parts

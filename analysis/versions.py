@@ -160,6 +160,8 @@ class Selection:
         The analysed version's design (a data package ``design``), when recorded.
     notes : list of str
         Remarks for the report.
+    condition : str or None
+        The one condition analysed (``--condition``).
     """
 
     present: list = field(default_factory=list)
@@ -169,6 +171,8 @@ class Selection:
     include_pilot: bool = False
     design: dict | None = None
     notes: list = field(default_factory=list)
+    #: The one condition analysed (``--condition``), or None.
+    condition: str | None = None
 
     def stats(self) -> dict:
         """stats.json's ``versions`` / ``pilots`` keys (only for data that carry the columns)."""
@@ -177,6 +181,8 @@ class Selection:
             out["versions"] = {"present": list(self.present), "analysed": list(self.analysed)}
         if self.has_pilot_column:
             out["pilots"] = {"n": int(self.n_pilots), "included": bool(self.include_pilot)}
+        if self.condition is not None:
+            out["condition"] = self.condition
         return out
 
 
@@ -353,6 +359,19 @@ def condition_names(tables: dict) -> list:
                        f"other participants have one")
     names = sorted(set(values[~empty].astype(str).str.strip()))
     return names if len(names) >= 2 else []
+
+
+def select_condition(tables: dict, name: str, source: str = "") -> dict:
+    """The tables of one condition's participants (``--condition NAME``)."""
+    pp = tables["participants"]
+    if CONDITION_COLUMN not in pp.columns:
+        raise BadInput(f"--condition {name}: {source or 'the data'} have no "
+                       f"{CONDITION_COLUMN} column (a study without conditions)")
+    present = sorted(set(pp[CONDITION_COLUMN].dropna().astype(str).str.strip()) - {""})
+    if name not in present:
+        raise BadInput(f"--condition {name}: not in {source or 'the data'} (conditions: "
+                       f"{', '.join(present) or 'none'})")
+    return split_tables(tables, [name])[name]
 
 
 def split_tables(tables: dict, names: list) -> dict:

@@ -10,7 +10,7 @@ from caristudy_common.errors import BadInput
 
 
 def load_answers(data_dir=None, db=None, study: str | None = None, version=None,
-                 include_pilot: bool = False):
+                 include_pilot: bool = False, condition: str | None = None):
     """A study's validated answers (``analysis.data.StudyData``) from export CSVs or a database.
 
     Parameters
@@ -20,6 +20,7 @@ def load_answers(data_dir=None, db=None, study: str | None = None, version=None,
     study : keep only this study slug
     version : study version(s) to analyse (``analysis.versions.parse_version``; None: the latest)
     include_pilot : keep pilot participants (default: left out)
+    condition : analyse only this between-subject condition's participants
     """
     from analysis.data import load
 
@@ -27,34 +28,43 @@ def load_answers(data_dir=None, db=None, study: str | None = None, version=None,
         raise BadInput("give exactly one of --data DIR or --db DB")
     if data_dir is not None:
         return load(data_dir=data_dir, study=study, version=version,
-                    include_pilot=include_pilot)
-    tables = _database_tables(str(db), study, include_pilot)
+                    include_pilot=include_pilot, condition=condition)
+    tables = _database_tables(str(db), study)
     return load(tables=tables, study=study, source=str(db), version=version,
-                include_pilot=include_pilot)
+                include_pilot=include_pilot, condition=condition)
 
 
-def _database_tables(db: str, study: str | None, include_pilot: bool) -> dict:
-    """The export tables of ``db`` with the recorded design beside them.
+def _database_tables(db: str, study: str | None) -> dict:
+    """The export tables of ``db`` with the recorded design, versions and conditions beside
+    them (the data package's ``design``, ``versions``, ``conditions``).
 
-    ``analysis.data.load`` chooses the version and the pilots on the rows'
-    ``study_version`` / ``pilot`` columns; an exporter that leaves pilots out
-    by default must be asked for them here (``include_pilot``).
+    The pilots are always read: ``analysis.data.load`` leaves them out unless
+    ``include_pilot``, and says how many it left out.
     """
+    from study_app.db import make_engine
     from study_app.export import load_tables, recorded_designs
+    from study_app.versions import recorded_versions
 
-    tables = load_tables(db, include_all=False, study=study)
-    design = _one_design(recorded_designs(db), tables, study)
+    tables = load_tables(db, include_all=False, study=study, include_pilot=True)
+    slug, design = _one_design(recorded_designs(db), tables, study)
     if design is not None:
         tables["design"] = design
+        tables["conditions"] = design.get("conditions", [])
+        engine = make_engine(db)
+        try:
+            tables["versions"] = [{k: v[k] for k in ("version", "digest", "design",
+                                                      "created_at")}
+                                  for v in recorded_versions(engine, slug)]
+        finally:
+            engine.dispose()
     return tables
 
 
-def _one_design(designs: dict, tables: dict, study: str | None):
-    """The design the server recorded for the analysed study, or None when the
-    database holds none (written before designs were recorded) or several
-    studies are analysed together (``analysis.data`` then reads the design
-    off the answers)."""
+def _one_design(designs: dict, tables: dict, study: str | None) -> tuple:
+    """(slug, design) the server recorded for the analysed study; (None, None) when the
+    database holds none (written before designs were recorded) or several studies
+    are analysed together (``analysis.data`` then reads the design off the answers)."""
     slugs = [study] if study else sorted(set(tables["participants"]["study"])) or sorted(designs)
     if len(slugs) != 1:
-        return None
-    return designs.get(slugs[0])
+        return None, None
+    return slugs[0], designs.get(slugs[0])

@@ -56,8 +56,10 @@ def _rules(exclusions, keep_status, min_trial_ms, min_duration_s):
                    "pooled only when their designs agree but for texts.")
 @click.option("--include-pilot", is_flag=True,
               help="Keep pilot participants (participants.csv pilot = true; default: left out).")
+@click.option("--condition", help="Analyse only this between-subject condition's participants "
+                                   "(default: each condition, pooled and compared).")
 def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min_duration_s, alpha,
-            no_figures, paper, version_text, include_pilot):
+            no_figures, paper, version_text, include_pilot, condition):
     """Reproduce the paper's section 5.4 statistics from a study's answers.
 
     Writes OUT/stats.json, a self-contained OUT/report.html, OUT/figures/*.png
@@ -73,7 +75,8 @@ def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min
     rules = _rules(exclusions, keep_status, min_trial_ms, min_duration_s)
     from analysis.versions import parse_version
     data = load_answers(data_dir=data_dir, db=db, study=study,
-                        version=parse_version(version_text), include_pilot=include_pilot)
+                        version=parse_version(version_text), include_pilot=include_pilot,
+                        condition=condition)
     result = run_analysis(data, rules, alpha=alpha, paper=paper)
     paths = write_outputs(result, out, figures=not no_figures)
     st = result.stats

@@ -33,6 +33,7 @@ from analysis.data import load
 from analysis.pipeline import run_analysis
 from analysis.preference import PreferenceModel
 from analysis.synthetic import datapackage, simulate_condition_tables, simulated_design
+from caristudy_common.errors import BadInput
 from caristudy_common.contract import (LIKERT_COLUMNS, PARTICIPANTS_COLUMNS,
                                        RANKINGS_COLUMNS)
 from tests.analysis.conftest import run_cli, run_process
@@ -310,11 +311,28 @@ def test_a_participant_without_a_condition_is_an_error(tmp_path):
     assert "participants.csv line 5: condition is empty" in res.stderr
 
 
-def test_conditions_sharing_one_method_cannot_be_pooled(tmp_path):
+def test_conditions_sharing_one_method_are_analysed_one_at_a_time(tmp_path):
     models = {"a": (None, ["edfm", "sela"]), "b": (None, ["edfm", "geo1"])}
     tables = simulate_condition_tables(models, participants=6, seed=1, statements=[])
-    with pytest.raises(Exception, match="share 1 method"):
+    with pytest.raises(BadInput, match="share 1 method.*one condition at a time with "
+                                       "--condition NAME"):
         load(tables=tables)
+    data = load(tables=tables, condition="b")
+    assert data.methods == ("edfm", "geo1") and data.participants["condition"].eq("b").all()
+    assert not data.by_condition
+
+
+def test_one_condition_is_analysed_on_its_own_with_its_methods(tmp_path):
+    folder = tmp_path / "conditions40"
+    shutil.copytree(DATA, folder)
+    stats = stats_of(folder, "--condition", "sketch")
+    assert stats["condition"] == "sketch" and "conditions" not in stats
+    assert stats["n_participants"] == 20 and stats["methods"] == CONDITIONS["sketch"]
+    whole = stats_of(tmp_path / "conditions40")
+    assert stats["average_rank"] == whole["conditions"]["by_condition"]["sketch"]["average_rank"]
+    res = run_cli("analyze", "--data", folder, "--out", tmp_path / "x", "--condition", "flat")
+    assert res.returncode == 2
+    assert "--condition flat: not in" in res.stderr and "(conditions: shaded, sketch)" in res.stderr
 
 
 if __name__ == "__main__":
