@@ -3,9 +3,10 @@
 Rules (all configurable, see :class:`ExclusionRules`):
 
 * status: only participants whose status is kept (default ``completed``);
-* incomplete: a participant without every ranking trial and every Likert
-  answer is always dropped, since the within-subject tests need complete
-  blocks;
+* incomplete: a participant without every ranking trial (as many as the
+  participant who ranked the most: every identity, or the study's ``trials``
+  when each participant sees some of them) and every Likert answer is always
+  dropped, since the within-subject tests need complete blocks;
 * speeders: median ranking-trial time below a threshold, or total duration
   (completed_at - started_at) below a threshold (both off by default, since the
   paper excluded nobody);
@@ -177,10 +178,10 @@ def apply_exclusions(data: StudyData, rules: ExclusionRules | None = None):
     status = pd.Series(pp["status"].to_numpy(), index=pp["participant"].to_numpy())
     mark(~status.isin(rules.statuses), "status " + status.astype(str))
 
-    # Completeness: the most common design is the expected one.
+    # Completeness: as many ranking trials as the participant who ranked the most (every
+    # identity, or a study's ``trials`` when each participant sees some of the identities).
     n_trials = rk.groupby("participant", observed=True)["trial"].nunique()
-    n_ident_all = rk["identity"].nunique()
-    full_trials = n_ident_all
+    full_trials = int(n_trials.max()) if len(n_trials) else 0
     trials = n_trials.reindex(reason.index).fillna(0).astype(int)
     n_lik = lk.groupby("participant", observed=True).size().reindex(reason.index).fillna(0)
     full_lik = len(data.methods) * lk["statement"].nunique() if len(lk) else 0

@@ -241,3 +241,28 @@ def test_timed_out_participants_of_an_all_export_are_excluded_by_status(tmp_path
                                                 "reason": "status timed_out"}]
     res, stats = analyze(folder, "--keep-status", "completed", "--keep-status", "timed_out")
     assert res.returncode == 0 and stats["n_participants"] == 8
+
+
+def test_a_study_showing_each_participant_some_identities_is_analysed(tmp_path):
+    """`trials = 6` of 12 identities: each participant's 6 trials are complete (today's
+    code took every identity as expected and excluded everyone as incomplete)."""
+    t = simulate_tables(participants=12, seed=4)
+    rk = t["rankings"]
+    keep = (rk["trial"] <= 6)
+    t["rankings"] = rk[keep]
+    folder = tmp_path / "subset"
+    folder.mkdir()
+    for key, df in t.items():
+        df.to_csv(folder / f"{key}.csv", index=False)
+    res, stats = analyze(folder)
+    assert res.returncode == 0, res.stderr
+    assert stats["n_participants"] == 12 and stats["exclusions"]["n_excluded"] == 0
+    assert len(stats["by_identity"]) == 12
+    # one participant with 5 of the 6 trials is incomplete
+    rk = t["rankings"]
+    rk[~((rk["participant"] == "P00003") & (rk["trial"] == 6))].to_csv(
+        folder / "rankings.csv", index=False)
+    res, stats = analyze(folder)
+    assert stats["exclusions"]["excluded"] == [
+        {"participant": "P00003", "reason": "incomplete: 5 of 6 ranking trials, 15 of 15 "
+                                            "Likert answers"}]
