@@ -14,6 +14,7 @@ fit_plackett_luce
 PreferenceModel, simulate_tables, write_tables
 power_curve, fit_model, paper_power
 replicate                                     -- the paper's published values beside a study's
+mixed_anova, mann_whitney                     -- between-subject conditions compared
 """
 import importlib
 
@@ -31,6 +32,7 @@ _EXPORTS = {
     "analysis.synthetic": ["simulate_tables", "write_tables"],
     "analysis.power": ["power_curve", "fit_model", "paper_power"],
     "analysis.replication": ["replicate"],
+    "analysis.conditions": ["mann_whitney", "mixed_anova"],
 }
 _WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
 __all__ = sorted(_WHERE)

@@ -356,7 +356,9 @@ def conditions_html(st: dict, label) -> str:
                f"({_esc(', '.join(label(m) for m in comp['methods']))}).</p>")
     for name, s in c["by_condition"].items():
         ar = s["average_rank"]
-        means = ", ".join(f"{label(m)} {fmt_num(x)}" for m, x in ar["mean"].items())
+        own = s.get("design", {}).get("labels", {})  # the condition's own methods' labels
+        means = ", ".join(f"{own.get(m) or label(m)} {fmt_num(x)}"
+                          for m, x in ar["mean"].items())
         out.append(f"<h3>Condition {_esc(name)}</h3>")
         out.append(f'<p class="result">n = {s["n_participants"]}; average ranks: '
                    f"{_esc(means)}; {_esc(friedman_text(ar['friedman']))}.</p>")

@@ -186,20 +186,24 @@ class Selection:
         return out
 
 
+def _ids(df: pd.DataFrame) -> pd.Series:
+    return df["participant"].astype(str).str.strip()
+
+
 def _by_participant(tables: dict, keep: set) -> dict:
-    return {k: df[df["participant"].astype(str).isin(keep)] if "participant" in df.columns
-            else df for k, df in tables.items()}
+    return {k: df[_ids(df).isin(keep)] if "participant" in df.columns else df
+            for k, df in tables.items()}
 
 
 def _data_design(tables: dict, version_of: pd.Series, v: int) -> dict:
     """What the answers of version ``v`` show of its design (when no design is recorded)."""
     people = set(version_of.index[version_of == v])
-    rk = tables["rankings"][tables["rankings"]["participant"].astype(str).isin(people)]
-    lk = tables["likert"][tables["likert"]["participant"].astype(str).isin(people)]
-    trials = rk.groupby("participant")["trial"].nunique()
-    return {"methods": sorted(set(rk["method"].astype(str))),
-            "statements": sorted(set(lk["statement"].astype(str))),
-            "trials": sorted(set(int(t) for t in trials))}
+    rk = tables["rankings"][_ids(tables["rankings"]).isin(people)]
+    lk = tables["likert"][_ids(tables["likert"]).isin(people)]
+    trials = rk.groupby(_ids(rk))["trial"].nunique()
+    return {"methods": sorted(set(rk["method"].astype(str).str.strip())),
+            "statements": sorted(set(lk["statement"].astype(str).str.strip())),
+            "trials": int(trials.max()) if len(trials) else 0}
 
 
 def select(tables: dict, version=None, include_pilot: bool = False, versions: dict | None = None,
@@ -240,7 +244,7 @@ def select(tables: dict, version=None, include_pilot: bool = False, versions: di
     sel = Selection(include_pilot=include_pilot)
     if VERSION_COLUMN in pp.columns:
         version_of = pd.Series(_ints(pp, VERSION_COLUMN, where).to_numpy(),
-                               index=pp["participant"].astype(str).str.strip().to_numpy())
+                               index=_ids(pp).to_numpy())
         present = sorted(set(int(v) for v in version_of))
         if not present:  # no participants: nothing to choose from
             present = sorted(versions)
@@ -294,7 +298,7 @@ def select(tables: dict, version=None, include_pilot: bool = False, versions: di
             if sel.n_pilots:
                 sel.notes.append(f"{sel.n_pilots} pilot participant(s) left out "
                                  f"(--include-pilot keeps them)")
-            keep = set(pp.loc[~pilot, "participant"].astype(str))
+            keep = set(_ids(pp)[~pilot])
             tables = _by_participant(tables, keep)
     return tables, sel
 

@@ -206,16 +206,31 @@ def test_a_bad_pilot_cell_names_the_line(tmp_path):
 
 
 def test_analyze_db_takes_the_version_and_pilot_options(tmp_path):
-    """``--db`` passes --version / --include-pilot to the same selection (a database
-    written before versions: one version, no pilot column)."""
+    """``--db`` reads the pilots too and leaves them out unless --include-pilot (saying how
+    many); --version chooses among the database's versions."""
+    import sqlite3
+
     from tests.caristudy.test_wiring import _fill
     db = _fill(tmp_path / "db")
-    res = run_cli("analyze", "--db", db, "--out", tmp_path / "a", "--no-figures",
+    con = sqlite3.connect(db)
+    try:
+        with con:
+            con.execute("update participants set pilot = 1 where seq = 0")
+    finally:
+        con.close()
+    res = run_cli("analyze", "--db", db, "--out", tmp_path / "a", "--no-figures")
+    assert res.returncode == 0, res.stderr
+    stats = json.loads((tmp_path / "a" / "stats.json").read_text())
+    assert stats["n_participants"] == 4 and stats["pilots"] == {"n": 1, "included": False}
+    assert stats["versions"] == {"present": [1], "analysed": [1]}
+    res = run_cli("analyze", "--db", db, "--out", tmp_path / "b", "--no-figures",
                   "--include-pilot")
     assert res.returncode == 0, res.stderr
-    res = run_cli("analyze", "--db", db, "--out", tmp_path / "b", "--no-figures",
+    stats = json.loads((tmp_path / "b" / "stats.json").read_text())
+    assert stats["n_participants"] == 5 and stats["pilots"] == {"n": 1, "included": True}
+    res = run_cli("analyze", "--db", db, "--out", tmp_path / "c", "--no-figures",
                   "--version", "2")
-    assert res.returncode == 2 and "no study_version column" in res.stderr
+    assert res.returncode == 2 and "(versions present: 1)" in res.stderr
 
 
 def test_an_error_in_a_later_version_names_its_line_in_the_file(tmp_path):
