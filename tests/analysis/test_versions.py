@@ -281,3 +281,16 @@ def test_a_study_showing_each_participant_some_identities_is_analysed(tmp_path):
     assert stats["exclusions"]["excluded"] == [
         {"participant": "P00003", "reason": "incomplete: 5 of 6 ranking trials, 15 of 15 "
                                             "Likert answers"}]
+
+
+def test_the_issues_case_fewer_methods_and_trials_is_not_blamed_on_flagged_images(tmp_path):
+    """The finding of issue 33: a restart with fewer methods and trials (same statements);
+    today's analysis took every participant of version 2 as "incomplete" and blamed
+    flagged images for their short trials."""
+    v1 = _version(1, 10, seed=1, first=1)
+    v2 = _version(2, 8, seed=2, first=11, methods=V2_METHODS, identities=V2_IDENTITIES)
+    res, stats = analyze(_write(tmp_path / "d", [v1, v2]))
+    assert res.returncode == 0, res.stderr
+    assert stats["n_participants"] == 8 and stats["exclusions"]["n_excluded"] == 0
+    assert stats["partial_trials"] == 0 and stats["methods"] == V2_METHODS
+    assert not any("flagged" in n or "incomplete" in n for n in stats["notes"])
