@@ -304,7 +304,7 @@ def render_report(result, figures: dict) -> str:
     return insert_sections(html, st, label)
 
 
-# --------------------------------------------------------------------------- versions, pilots, conditions
+# ------------------------------------------------------------ versions, pilots, conditions
 # The sections for study versions, pilots and between-subject conditions (issue 33),
 # inserted into the rendered page; empty for data without them.
 

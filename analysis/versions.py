@@ -123,8 +123,8 @@ def _ints(df: pd.DataFrame, col: str, where: str) -> pd.Series:
     bad = num.isna() | (num != num.round()) | (num < 1)
     if bad.any():
         i = bad.to_numpy().nonzero()[0][0]
-        raise BadInput(f"{where} line {file_line(df, i)}: {col} is {df[col].iloc[i]!r}, not a version "
-                       f"number (1, 2, ...)")
+        raise BadInput(f"{where} line {file_line(df, i)}: {col} is {df[col].iloc[i]!r}, "
+                       f"not a version number (1, 2, ...)")
     return num.astype("int64")
 
 
@@ -359,8 +359,8 @@ def condition_names(tables: dict) -> list:
     empty = values.isna() | (values.astype(str).str.strip() == "")
     if empty.any() and not empty.all():
         i = empty.to_numpy().nonzero()[0][0]
-        raise BadInput(f"participants.csv line {file_line(pp, i)}: {CONDITION_COLUMN} is empty while "
-                       f"other participants have one")
+        raise BadInput(f"participants.csv line {file_line(pp, i)}: {CONDITION_COLUMN} is "
+                       f"empty while other participants have one")
     names = sorted(set(values[~empty].astype(str).str.strip()))
     return names if len(names) >= 2 else []
 
