@@ -8,7 +8,7 @@ checking 10,000 participants (600,000 ranking rows) takes about a second.
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +16,8 @@ import pandas as pd
 
 from analysis.constants import (CSV_COLUMNS, LIKERT_FILE, MIN_TRIAL_METHODS,
                                 PARTICIPANTS_FILE, RANKINGS_FILE, STATUSES, TABLE_FILES)
-from analysis.design import Design, design_from_mapping, infer_design, read_datapackage
-from caristudy_common.contract import ID_PATTERN, ID_RE, MAX_SCALE_POINTS
+from analysis.design import Design, design_from_mapping, infer_design
+from caristudy_common.contract import DATAPACKAGE_FILE, ID_PATTERN, ID_RE, MAX_SCALE_POINTS
 from caristudy_common.errors import BadInput
 
 # Columns read as text, so that ids such as "007" keep their spelling.
@@ -54,6 +54,11 @@ class StudyData:
     source: str = ""
     partial_trials: int = 0
     design: Design | None = None
+    #: Between-subject conditions (analysis.conditions): name -> that condition's StudyData;
+    #: empty without conditions.  The tables above then pool the conditions.
+    by_condition: dict = field(default_factory=dict)
+    #: analysis.versions.Selection: the version(s) analysed and the pilots left out.
+    selection: object = None
 
     @property
     def identities(self) -> list:
@@ -225,6 +230,17 @@ def _check_duplicates(df, keys, where, what, codes=None):
         _fail(where, df.index[i], f"duplicated {what} ({desc}; first given on line {first + 2})")
 
 
+def _file_rows(df: pd.DataFrame) -> pd.DataFrame:
+    """A copy whose index is the row's place in its file (0 = the first row under the header),
+    so that messages name the file's line: the index read, kept when rows of other versions,
+    pilots or studies were dropped (it is then increasing), else renumbered."""
+    index = df.index
+    if not (pd.api.types.is_integer_dtype(index) and index.is_monotonic_increasing
+            and index.is_unique):
+        return df.reset_index(drop=True)
+    return df.copy()
+
+
 def validate(tables: dict, source: str = "", design: Design | None = None) -> StudyData:
     """Check the three export tables and return them typed as :class:`StudyData`.
 
@@ -257,9 +273,7 @@ def validate(tables: dict, source: str = "", design: Design | None = None) -> St
     for key in TABLE_FILES:
         if key not in tables or not isinstance(tables[key], pd.DataFrame):
             raise BadInput(f"missing table {key!r}")
-    rk = tables["rankings"].reset_index(drop=True).copy()
-    lk = tables["likert"].reset_index(drop=True).copy()
-    pp = tables["participants"].reset_index(drop=True).copy()
+    rk, lk, pp = (_file_rows(tables[k]) for k in ("rankings", "likert", "participants"))
     text_codes = {}
     for df, name in ((rk, RANKINGS_FILE), (lk, LIKERT_FILE), (pp, PARTICIPANTS_FILE)):
         _check_columns(df, name, where(name))
@@ -361,14 +375,9 @@ def _check_inferred_methods(rk: pd.DataFrame, methods, where: str, codes: pd.Dat
     if largest >= len(methods):
         return
     # (participant, trial, method) is unique: a method's rows are its trials.
-    trials = rk["method"].value_counts()
-    rare = trials.idxmin()
-    i = (rk["method"] == rare).to_numpy().nonzero()[0][0]
-    _fail(where, rk.index[i], f"{len(methods)} method ids are ranked ({', '.join(methods)}) but "
-                              f"no trial ranks more than {largest} of them; method {rare!r} is "
-                              f"ranked in only {int(trials[rare])} trial(s). A typo, or another "
-                              f"study's method? (with the export's datapackage.json beside the "
-                              f"CSVs the design is read from it)")
+    _fail_rarest(rk, "method", where, lambda rare, n: (
+        f"{len(methods)} method ids are ranked ({', '.join(methods)}) but no trial ranks more "
+        f"than {largest} of them; method {rare!r} is ranked in only {n} trial(s)."))
 
 
 def _check_inferred_statements(lk: pd.DataFrame, where: str, codes: pd.DataFrame):
@@ -380,16 +389,22 @@ def _check_inferred_statements(lk: pd.DataFrame, where: str, codes: pd.DataFrame
         return
     pages = codes.groupby(["participant", "method"], sort=False).ngroups
     # (participant, method, statement) is unique: a statement's rows are its pages.
-    per = lk["statement"].value_counts()
-    if int(per.min()) == pages:
+    if int(lk["statement"].value_counts().min()) == pages:
         return
-    rare = per.idxmin()
-    i = (lk["statement"] == rare).to_numpy().nonzero()[0][0]
-    _fail(where, lk.index[i], f"statement {rare!r} is answered on {int(per[rare])} of the "
-                              f"{pages} Likert pages (participant and method); every page "
-                              f"answers every statement. A typo, or another study's statement? "
-                              f"(with the export's datapackage.json beside the CSVs the design "
-                              f"is read from it)")
+    _fail_rarest(lk, "statement", where, lambda rare, n: (
+        f"statement {rare!r} is answered on {n} of the {pages} Likert pages (participant and "
+        f"method); every page answers every statement."))
+
+
+def _fail_rarest(df: pd.DataFrame, col: str, where: str, message) -> None:
+    """Fail on the first row of ``col``'s least frequent id, an id the inferred design cannot
+    place (``message(id, count)`` says why)."""
+    counts = df[col].value_counts()
+    rare = counts.idxmin()
+    i = (df[col] == rare).to_numpy().nonzero()[0][0]
+    _fail(where, df.index[i], f"{message(rare, int(counts[rare]))} A typo, or another study's "
+                              f"{col}? (with the export's datapackage.json beside the CSVs the "
+                              f"design is read from it)")
 
 
 def _check_unknown_participants(df, known, where):
@@ -473,7 +488,8 @@ def select_study(tables: dict, study: str | None, source: str = "") -> dict:
             for k, df in tables.items()}
 
 
-def load(data_dir=None, tables=None, study: str | None = None, source: str | None = None) -> StudyData:
+def load(data_dir=None, tables=None, study: str | None = None, source: str | None = None,
+         version=None, include_pilot: bool = False, condition: str | None = None) -> StudyData:
     """Read and validate a study's answers from a CSV folder or from export tables.
 
     Parameters
@@ -483,23 +499,70 @@ def load(data_dir=None, tables=None, study: str | None = None, source: str | Non
         (as the study app's exporter returns them), or None
     study : keep only this study slug when the tables hold several
     source : how errors name ``tables`` (e.g. the database URL)
+    version : the study version(s) to analyse (:func:`analysis.versions.parse_version`:
+        None is the latest present, ``"all"``, or a list); data without a
+        ``study_version`` column are one version
+    include_pilot : keep participants whose ``pilot`` is true (default: left out)
+    condition : keep only this between-subject condition's participants (analysed as a
+        study of their own, on that condition's methods)
 
     The design (methods, statements, scale) comes from ``data_dir/datapackage.json``
-    when it exists, or from ``tables["design"]`` (a data package's ``design``
-    property, for an exporter that can give it), else from the tables themselves
-    (:mod:`analysis.design`).
+    when it exists (the analysed version's, from its ``versions``), or from
+    ``tables["design"]`` (a data package's ``design`` property, for an exporter
+    that can give it; ``tables["versions"]`` and ``tables["conditions"]`` likewise),
+    else from the tables themselves (:mod:`analysis.design`).  With at least two
+    between-subject conditions (a ``condition`` column), each condition is
+    validated on its own (``StudyData.by_condition``) and the returned tables
+    pool them on their shared methods (:mod:`analysis.conditions`).
     """
+    from analysis import versions as ver
+
     if (data_dir is None) == (tables is None):
         raise BadInput("give exactly one of --data DIR or --db DB")
-    design = None
     if data_dir is not None:
         source = str(data_dir)
         tables = read_csv_dir(data_dir)
-        design = read_datapackage(data_dir)
+        doc = ver.read_package(data_dir)
+        where = str(Path(data_dir) / DATAPACKAGE_FILE)
+        if doc is not None and "design" not in doc:
+            doc = None
     else:
         tables = dict(tables)
-        mapping = tables.pop(DESIGN_KEY, None)
-        if mapping is not None:
-            design = design_from_mapping(mapping, where=f"the design of {source or 'the tables'}")
+        doc = {k: tables.pop(k) for k in (DESIGN_KEY, "versions", "conditions") if k in tables}
+        doc = doc if DESIGN_KEY in doc else None
+        where = f"the design of {source or 'the tables'}"
     source = source or "<tables>"
-    return validate(select_study(tables, study, source), source=source, design=design)
+    tables = select_study(tables, study, source)
+    tables, selection = ver.select(tables, version=version, include_pilot=include_pilot,
+                                   versions=ver.recorded_versions(doc, where),
+                                   latest_design=doc[DESIGN_KEY] if doc else None,
+                                   source=source)
+    mapping = selection.design
+
+    def as_design(m):
+        return None if m is None else design_from_mapping(m, where=where)
+
+    entries = ver.recorded_conditions(doc)
+    if condition is not None:
+        tables = ver.select_condition(tables, condition, source)
+        mapping = ver.condition_design(mapping, entries.get(condition))
+        selection.condition = condition
+        selection.notes.append(f"condition {condition} analysed on its own (--condition)")
+    names = ver.condition_names(tables)
+    if not names:
+        data = validate(tables, source=source, design=as_design(mapping))
+    else:
+        parts = {n: validate(t, source=source,
+                             design=as_design(ver.condition_design(mapping, entries.get(n))))
+                 for n, t in ver.split_tables(tables, names).items()}
+        shared = ver.shared_methods(ver.split_tables(tables, names))
+        if len(shared) < MIN_TRIAL_METHODS:
+            raise BadInput(f"{source}: the conditions {', '.join(names)} share "
+                           f"{len(shared)} method(s) ({', '.join(shared) or 'none'}); the "
+                           f"pooled analysis compares at least {MIN_TRIAL_METHODS}: analyse "
+                           f"one condition at a time with --condition NAME")
+        data = validate(ver.pooled_tables(tables, shared), source=source,
+                        design=as_design(ver.union_design(mapping, list(entries.values()))))
+        data.by_condition = parts
+    data.selection = selection
+    return data
