@@ -23,6 +23,9 @@ astronaut's texture).  Here each photo gets its own set-up, drawn with a seed
   (``generators.faces.albedo.identity_texture``: tone by ancestry, brows,
   lips, eyelids, beard), never the astronaut's texture the benchmark shares
   with the old training renders;
+- one photo in seven or so (``SAMPLER["studio"]``) the benchmark's way instead (:data:`STUDIO`:
+  the renderer's own lights, its grey background, its 25 degree lens, lossless), so that the
+  updated model keeps what it knew;
 - image: rendered at one of a few sizes, resized by 0.8-1.25 (any size
   180-880 px), then JPEG-compressed at quality 25-95 (or left lossless, 1 in 5).
 
@@ -73,8 +76,15 @@ SAMPLER = {
     "rim_intensity": (0.0, 1.2), "ambient": (0.0, 0.6), "kelvin": (2500.0, 9000.0),
     "fov_deg": (20.0, 60.0), "fill_fraction": (0.45, 0.95), "offset": 0.15,
     "yaw_deg": (-25.0, 25.0), "pitch_deg": (-10.0, 10.0), "roll_deg": (-8.0, 8.0),
-    "resize": (0.8, 1.25), "jpeg": (25, 95), "lossless": 0.2, "textured": 0.5,
+    "resize": (0.8, 1.25), "jpeg": (25, 95), "lossless": 0.2, "textured": 0.5, "studio": 0.15,
 }
+# the benchmark's way (benchmarks/photo_shape.py), drawn with probability SAMPLER["studio"] so that
+# the updated model keeps what it knew: the renderer's own lights, grey background, 25 degree lens,
+# lossless; plain skin or the identity's texture (never the astronaut's)
+STUDIO = {"background": "grey", "key_dir": (0.5, 0.6, 1.0), "key_rgb": (1.0, 1.0, 1.0), "key_intensity": 3.2,
+          "fill_dir": (-0.8, 0.1, 0.6), "fill_rgb": (1.0, 1.0, 1.0), "fill_intensity": 0.7, "rim_intensity": 0.8,
+          "ambient": 0.03, "ambient_rgb": (1.0, 1.0, 1.0), "fov_deg": 25.0, "fill_fraction": 0.92,
+          "offset_xy": (0.0, 0.0), "jpeg": None, "studio": True}
 HELD_OUT = {
     "background": "coffee", "key_dir": (-0.45, -0.35, 0.82), "key_rgb": (1.0, 0.80, 0.60), "key_intensity": 2.6,
     "fill_dir": (0.8, 0.1, 0.6), "fill_rgb": (0.75, 0.85, 1.0), "fill_intensity": 0.4, "rim_intensity": 0.0,
@@ -86,7 +96,7 @@ HELD_OUT = {
 def sampler_key() -> str:
     """Hash of everything that decides the randomised training renders (the cache's key)."""
     blob = json.dumps({"sampler": SAMPLER, "sizes": RENDER_SIZES, "chunk": [CHUNK_IDENTITIES, CHUNK_VIEWS],
-                       "seed": RANDOM_SEED, "version": 1}, sort_keys=True)
+                       "seed": RANDOM_SEED, "studio": STUDIO, "version": 2}, sort_keys=True)
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
@@ -134,6 +144,8 @@ def sample_setup(rng) -> dict:
         "skin": "texture" if rng.uniform() < s["textured"] else "plain", "skin_rgb": random_skin(rng),
     }
     setup["size"] = int(round(setup["render_size"] * rng.uniform(*s["resize"])))
+    if rng.uniform() < s["studio"]:
+        setup.update(STUDIO, skin_rgb=photo_shape.SKIN)
     return setup
 
 
@@ -148,6 +160,8 @@ def background_image(kind: str, size: int, seed: int) -> np.ndarray:
     import cv2
 
     rng = np.random.default_rng(seed)
+    if kind == "grey":           # the study renderer's background
+        return np.full((size, size, 3), 240, np.uint8)
     if kind in ("brick", "grass", "gravel", "coffee"):
         from skimage import data
 
@@ -285,7 +299,8 @@ class PhotoStudio:
             img = np.ascontiguousarray(cv2.imdecode(buf, cv2.IMREAD_COLOR)[..., ::-1])
         # the key light's direction in the face's frame (camera frame turned back by the head's rotation)
         d = rot.T @ (np.asarray(setup["key_dir"], float) / np.linalg.norm(setup["key_dir"]))
-        return {"image": img, "light_xy": d[:2].copy()}
+        # the renderer's own lights are "from the camera" (0, 0), as in the stored model's training
+        return {"image": img, "light_xy": np.zeros(2) if setup.get("studio") else d[:2].copy()}
 
 
 def identity_textures(identities, truths, faces, seed: int):

@@ -410,3 +410,112 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
 def default_image_regressor(model):
     """The stored image regressor when it belongs to ``model``'s face set and size, else None."""
     return stored_for(model, ImageRidge, DATA_FILE)
+
+
+UPDATE_ALPHAS = (300.0, 1000.0, 3000.0, 10000.0, 30000.0)   # candidate weights of |w - w_prior|^2
+LIGHT_UPDATE_RIDGE = 100.0  # weight of |light map - the prior's|^2 in :func:`update_image_ridge`
+
+
+def update_image_ridge(prior: ImageRidge, crops: np.ndarray, base: np.ndarray, rotations: np.ndarray,
+                       targets: np.ndarray, groups: np.ndarray, basis: np.ndarray, mean: np.ndarray, *,
+                       lights: np.ndarray, alphas=UPDATE_ALPHAS, folds: int = CV_FOLDS, seed: int = 0,
+                       progress: bool = False) -> ImageRidge:
+    """``prior`` brought to new renders: ridge regression towards the prior's weights.
+
+    The renders the prior was trained on are not needed: its weights are the prior mean of a
+    ridge on the new renders' :func:`pixel_features` (standardised with the prior's means and
+    spreads), ``min |Z w + b - y|^2 + alpha |w - w_prior|^2`` with an unshrunk intercept ``b``,
+    solved in its dual form (the new renders are fewer than the features), ``alpha`` chosen by
+    grouped cross-validation over the new renders' identities on the vertex RMS with what a
+    similarity removes projected out (as :func:`train_image_ridge`'s).  The light map is
+    updated the same way (weight ``LIGHT_UPDATE_RIDGE`` towards the prior's), and its range is
+    the union of the prior's and the new lights'.  Every render also enters mirrored.  Arguments
+    as :func:`train_image_ridge`'s (the mirror map is the prior's).
+    """
+    crops, base, targets = np.asarray(crops), np.asarray(base, float), np.asarray(targets, float)
+    m, k = base.shape
+    g = np.asarray(groups)
+    lights = np.asarray(lights, float)
+    if not (len(crops) == len(rotations) == len(targets) == len(g) == len(lights) == m) \
+            or crops.shape[1:] != (CROP_PX, CROP_PX) or len(np.unique(g)) < folds or k != prior.n_components:
+        raise BadInput(f"need matching crops ({CROP_PX} px) / base / rotations / targets / groups / lights over at "
+                       f"least {folds} identities with the prior's {prior.n_components} components")
+    alphas = tuple(float(a) for a in alphas)
+    if not alphas or not all(np.isfinite(a) and a > 0 for a in alphas):
+        raise BadInput(f"alphas must be positive numbers, got {alphas}")
+    mm, mo = prior.mirror_matrix, prior.mirror_offset
+    # the light map, towards the prior's
+    lx = np.stack([light_features(c) for c in crops] + [light_features(c[:, ::-1]) for c in crops])
+    ly = np.vstack([lights, lights * _LIGHT_MIRROR])
+    light_weights = prior.light_weights + np.linalg.solve(
+        lx.T @ lx + LIGHT_UPDATE_RIDGE * np.eye(lx.shape[1]), lx.T @ (ly - lx @ prior.light_weights))
+    light_range = np.stack([np.minimum(prior.light_range[0], ly.min(axis=0)),
+                            np.maximum(prior.light_range[1], ly.max(axis=0))])
+
+    def light(crop):
+        return estimate_light(crop, light_weights, light_range)
+
+    pose = np.stack([pose_features(r) for r in rotations])
+    y = targets - base
+    n = basis.shape[0] // 3
+    sim = similarity_tangent(mean)
+    b = np.asarray(basis, float)
+    b = b - sim @ np.linalg.lstsq(sim, b, rcond=None)[0]
+    chol = np.linalg.cholesky(b.T @ b * (1e6 / n) + 1e-12 * np.eye(k))
+
+    def rms(d):
+        return float(np.sqrt(np.mean(((d @ chol) ** 2).sum(axis=1))))
+
+    pairs = [feature_pair(crops[i], base[i], base[i] @ mm.T + mo, pose[i], light) for i in range(m)]
+    z = (np.stack([a for a, _ in pairs]) - prior.feature_mean) / prior.feature_scale
+    zm = (np.stack([c for _, c in pairs]) - prior.feature_mean) / prior.feature_scale
+    del pairs
+    # residuals of the prior (targets centred on its mean), direct and mirrored
+    r, rm = y - prior.target_mean - z @ prior.weights, y @ mm.T - prior.target_mean - zm @ prior.weights
+
+    def solve(rows, alphas_):
+        """{alpha: (delta_w, delta_b)} from the renders ``rows`` (and their mirror images)."""
+        zz, rr = np.vstack([z[rows], zm[rows]]), np.vstack([r[rows], rm[rows]])
+        zmu, rmu = zz.mean(axis=0), rr.mean(axis=0)
+        zz, rr = zz - zmu, rr - rmu
+        evals, evecs = np.linalg.eigh(zz @ zz.T)
+        proj = evecs.T @ rr
+        out = {}
+        for a in alphas_:
+            dw = zz.T @ (evecs @ (proj / (np.clip(evals, 0.0, None) + a)[:, None]))
+            out[a] = (dw, rmu - zmu @ dw)
+        return out
+
+    def predict(delta, rows):
+        dw, db = delta
+        direct = z[rows] @ (prior.weights + dw) + prior.target_mean + db
+        mirrored = zm[rows] @ (prior.weights + dw) + prior.target_mean + db
+        return 0.5 * (direct + mirrored @ mm.T)
+
+    fold = group_folds(g, folds, seed)
+    residual = {a: np.zeros_like(y) for a in alphas}
+    unchanged = np.zeros_like(y)
+    for f in range(folds):
+        test, trn = np.flatnonzero(fold == f), np.flatnonzero(fold != f)
+        for a, delta in solve(trn, alphas).items():
+            residual[a][test] = y[test] - predict(delta, test)
+        unchanged[test] = y[test] - predict((np.zeros_like(prior.weights), np.zeros(k)), test)
+        if progress:
+            print(f"  fold {f + 1}/{folds}", flush=True)
+    errors = {a: rms(residual[a]) for a in alphas}
+    best = min(errors, key=errors.get)
+    if progress:
+        print("  cross-validated vertex RMS: prior unchanged " f"{rms(unchanged):.3f} mm; "
+              + ", ".join(f"alpha {a:g}: {e:.3f} mm" for a, e in errors.items()), flush=True)
+    dw, db = solve(np.arange(m), (best,))[best]
+    weights, target_mean = prior.weights + dw, prior.target_mean + db
+    final = ImageRidge(feature_mean=prior.feature_mean, feature_scale=prior.feature_scale, weights=weights,
+                       target_mean=target_mean, mirror_matrix=mm, mirror_offset=mo, light_weights=light_weights,
+                       light_range=light_range, alpha=best, cv_rms_mm=errors[best], base_cv_rms_mm=rms(y),
+                       mean_cv_rms_mm=rms(targets), correction_limit=prior.correction_limit,
+                       topology_key=prior.topology_key, n_train=prior.n_train + m,
+                       n_identities=prior.n_identities + len(np.unique(g)))
+    limit = float(np.quantile(np.linalg.norm(predict((dw, db), np.arange(m)), axis=1), LIMIT_QUANTILE))
+    from dataclasses import replace
+
+    return replace(final, correction_limit=max(prior.correction_limit, limit))

@@ -173,3 +173,62 @@ def test_light_map_reads_the_side_the_light_comes_from():
     np.testing.assert_allclose(estimate, test, atol=0.1)
     mirrored = np.stack([light_features(c[:, ::-1]) @ weights for c in test_crops])
     np.testing.assert_allclose(mirrored, test * [-1, 1], atol=0.1)
+
+
+def test_update_brings_a_trained_map_to_new_renders_and_keeps_the_old(monkeypatch):
+    """The toy task again: a map trained on centred blobs fails on blobs moved 8 px to the side
+    (a new set-up); updated towards it with a fifth as many crops, most of them moved, it reads
+    the new set-up and still the old one (``benchmarks/photo_random.py`` updates the stored model
+    so, with old-style renders among the new ones)."""
+    from generators.photo import image_regressor
+    from generators.photo.image_regressor import (CROP_PX, pixel_features, train_image_ridge,
+                                                  update_image_ridge)
+
+    monkeypatch.setattr(image_regressor, "PIXELS", 16)
+    rng = np.random.default_rng(1)
+    yy, xx = np.mgrid[:CROP_PX, :CROP_PX] - CROP_PX / 2
+
+    def blobs(widths, shift):
+        return np.stack([np.where(((xx - shift) / (25 + 10 * w)) ** 2 + (yy / 40) ** 2 < 1, 200, 40)
+                         for w in widths]).astype(np.uint8)
+
+    k = 2
+    basis = np.zeros((3 * 6, k))
+    basis[0, 0] = basis[4, 1] = 1e-3
+    basis[6, 0] = -1e-3
+    mean = rng.normal(0, 0.05, (6, 3))
+
+    def data(m, shift):
+        w = rng.uniform(-1, 1, m)
+        return blobs(w, shift), np.column_stack([w, np.zeros(m)])
+
+    old_crops, old_t = data(300, 0.0)
+    new_crops, new_t = data(45, 8.0)
+    again_crops, again_t = data(15, 0.0)
+    new_crops, new_t = np.concatenate([new_crops, again_crops]), np.vstack([new_t, again_t])
+    prior = train_image_ridge(old_crops, np.zeros((300, k)), np.tile(np.eye(3), (300, 1, 1)), old_t,
+                              np.arange(300) // 2, basis, mean, np.eye(k), np.zeros(k), "key",
+                              lights=np.zeros((300, 2)))
+    upd = update_image_ridge(prior, new_crops, np.zeros((60, k)), np.tile(np.eye(3), (60, 1, 1)), new_t,
+                             np.arange(60) // 2, basis, mean, lights=np.zeros((60, 2)), alphas=(1.0, 10.0, 100.0))
+    assert upd.n_train == 360 and upd.alpha in (1.0, 10.0, 100.0) and upd.topology_key == "key"
+
+    def error(reg, crops, t):
+        pred = np.stack([reg.correction(pixel_features(c, np.zeros(k), np.zeros(3), reg.light(c))) for c in crops])
+        return float(np.sqrt(np.mean((pred[:, 0] - t[:, 0]) ** 2)))
+
+    test_new, t_new = data(100, 8.0)
+    test_old, t_old = data(100, 0.0)
+    spread = float(np.sqrt(np.mean(t_new[:, 0] ** 2)))   # predicting 0: the mean face
+    # measured: the prior 0.43 of the spread on the moved blobs, updated 0.06; both 0.03-0.05 on the old
+    print(error(prior, test_new, t_new) / spread, error(upd, test_new, t_new) / spread,
+          error(prior, test_old, t_old) / spread, error(upd, test_old, t_old) / spread)
+    assert error(prior, test_new, t_new) > 0.25 * spread
+    assert error(upd, test_new, t_new) < 0.5 * error(prior, test_new, t_new)
+    assert error(upd, test_old, t_old) < 0.2 * spread
+    with pytest.raises(BadInput, match="need matching"):
+        update_image_ridge(prior, new_crops[:5], np.zeros((60, k)), np.tile(np.eye(3), (60, 1, 1)), new_t,
+                           np.arange(60) // 2, basis, mean, lights=np.zeros((60, 2)))
+    with pytest.raises(BadInput, match="alphas must be"):
+        update_image_ridge(prior, new_crops, np.zeros((60, k)), np.tile(np.eye(3), (60, 1, 1)), new_t,
+                           np.arange(60) // 2, basis, mean, lights=np.zeros((60, 2)), alphas=(-1.0,))
