@@ -220,9 +220,7 @@ def test_update_brings_a_trained_map_to_new_renders_and_keeps_the_old(monkeypatc
     test_new, t_new = data(100, 8.0)
     test_old, t_old = data(100, 0.0)
     spread = float(np.sqrt(np.mean(t_new[:, 0] ** 2)))   # predicting 0: the mean face
-    # measured: the prior 0.43 of the spread on the moved blobs, updated 0.06; both 0.03-0.05 on the old
-    print(error(prior, test_new, t_new) / spread, error(upd, test_new, t_new) / spread,
-          error(prior, test_old, t_old) / spread, error(upd, test_old, t_old) / spread)
+    # measured: the prior 0.50 of the spread on the moved blobs, updated 0.015; on the old 0.008 / 0.024
     assert error(prior, test_new, t_new) > 0.25 * spread
     assert error(upd, test_new, t_new) < 0.5 * error(prior, test_new, t_new)
     assert error(upd, test_old, t_old) < 0.2 * spread
