@@ -433,7 +433,12 @@ def train(chunks: int | None = None):
           f"{reg.mean_cv_rms_mm:.2f}) -> {DATA_FILE}", flush=True)
 
 
-def evaluate(which: str, n: int, views: int):
+def evaluate(which: str, n: int, views: int, regressor=None, sheet: pathlib.Path | None = None) -> dict:
+    """Median (over identities of the median over their photos) RMS after a similarity, mm, of the
+    mean face, the landmarks' estimate and the default fit (its pixel regressor ``regressor``:
+    an ImageRidge, default the stored one) on ``which`` ("held-out": the held-out set-up, seed
+    HELD_OUT_SEED; "random": random set-ups, seed RANDOM_EVAL_SEED).  ``sheet``: also draw the
+    first photos with the fitted mesh over them."""
     from caristudy_common.errors import BadInput
     from generators.faces import default_face_set
     from generators.photo import detect_landmarks, fit_landmarks, landmark_model
@@ -442,7 +447,7 @@ def evaluate(which: str, n: int, views: int):
     model = landmark_model(face_set)
     held = which == "held-out"
     truths, photos = render_set(n, views, HELD_OUT_SEED if held else RANDOM_EVAL_SEED, held_out=held)
-    rows = []
+    rows, shown = [], []
     for p in photos:
         try:
             lm = detect_landmarks(p["image"])
@@ -453,8 +458,11 @@ def evaluate(which: str, n: int, views: int):
         row = {"identity": p["identity"], "mean": 1e3 * photo_shape.similarity_rms(face_set.stats.mean, truth)}
         row["landmarks"] = 1e3 * photo_shape.similarity_rms(
             fit_landmarks(lm, model, image_regressor=None).vertices, truth)
-        row["default"] = 1e3 * photo_shape.similarity_rms(fit_landmarks(lm, model, image=p["image"]).vertices, truth)
+        fit = fit_landmarks(lm, model, image=p["image"], image_regressor=regressor or "default")
+        row["default"] = 1e3 * photo_shape.similarity_rms(fit.vertices, truth)
         rows.append(row)
+        if sheet is not None and len(shown) < 8:
+            shown.append((p, fit, row))
     ids = sorted({r["identity"] for r in rows})
     med = {k: float(np.median([np.median([r[k] for r in rows if r["identity"] == i]) for i in ids]))
            for k in ("mean", "landmarks", "default")}
@@ -462,7 +470,40 @@ def evaluate(which: str, n: int, views: int):
           f"mean face {med['mean']:.2f} mm, landmarks' estimate {med['landmarks']:.2f} mm "
           f"({med['landmarks'] / med['mean']:.2f}x), default {med['default']:.2f} mm "
           f"({med['default'] / med['mean']:.2f}x)", flush=True)
+    if sheet is not None:
+        draw_sheet(shown, face_set.faces, sheet, which)
     return med
+
+
+def draw_sheet(shown, faces, path, which):
+    """Two rows per photo group: the photos, and the fitted mesh drawn over them."""
+    from PIL import Image, ImageDraw
+
+    from generators.photo.overlay import draw_mesh
+
+    tile = 220
+    cols = []
+    for p, fit, row in shown:
+        img = Image.fromarray(p["image"]).resize((tile, tile), Image.LANCZOS)
+        over = draw_mesh(p["image"], fit.vertices, faces, fit.camera, alpha=0.45).convert("RGB")
+        over = over.resize((tile, tile), Image.LANCZOS)
+        col = Image.new("RGB", (tile, 2 * tile + 46), "white")
+        col.paste(img, (0, 0))
+        col.paste(over, (0, tile))
+        s = p["setup"]
+        d = ImageDraw.Draw(col)
+        d.text((3, 2 * tile + 2), f"{s['background']}, {s['skin']}, fov {s['fov_deg']:.0f}, {s['size']} px, "
+                                  f"jpeg {s['jpeg']}", fill="black")
+        d.text((3, 2 * tile + 16), f"yaw {p['yaw']:.0f} pitch {p['pitch']:.0f}; key light "
+                                   f"{s['key_intensity']:.1f}, ambient {s['ambient']:.2f}", fill="black")
+        d.text((3, 2 * tile + 30), f"fit {row['default']:.2f} mm, mean face {row['mean']:.2f} mm", fill="black")
+        cols.append(col)
+    sheet = Image.new("RGB", (tile * len(cols), 2 * tile + 46 + 20), "white")
+    ImageDraw.Draw(sheet).text((4, 4), f"{which} set-up: photo (top), fitted mesh over it (bottom)", fill="black")
+    for i, col in enumerate(cols):
+        sheet.paste(col, (i * tile, 20))
+    sheet.save(path)
+    print(f"sheet -> {path}")
 
 
 def main(argv=None):
@@ -473,13 +514,23 @@ def main(argv=None):
     parser.add_argument("--evaluate", choices=("held-out", "random"), action="append", default=[])
     parser.add_argument("--identities", type=int, default=12)
     parser.add_argument("--views", type=int, default=2)
+    parser.add_argument("--regressor", type=pathlib.Path, default=None,
+                        help="evaluate with this image regressor file instead of the stored one")
+    parser.add_argument("--sheet", type=pathlib.Path, default=None, help="draw the first photos of each evaluation "
+                        "with the fitted mesh over them to SHEET (with the set's name appended)")
     args = parser.parse_args(argv)
     if args.render_train:
         render_train(args.chunks or 100)
     if args.train:
         train(args.chunks)
+    reg = None
+    if args.regressor is not None:
+        from generators.photo.image_regressor import ImageRidge
+
+        reg = ImageRidge.load(args.regressor)
     for which in args.evaluate:
-        evaluate(which, args.identities, args.views)
+        sheet = None if args.sheet is None else args.sheet.with_name(f"{args.sheet.stem}_{which}.png")
+        evaluate(which, args.identities, args.views, reg, sheet)
 
 
 if __name__ == "__main__":
