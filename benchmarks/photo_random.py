@@ -96,7 +96,7 @@ HELD_OUT = {
 def sampler_key() -> str:
     """Hash of everything that decides the randomised training renders (the cache's key)."""
     blob = json.dumps({"sampler": SAMPLER, "sizes": RENDER_SIZES, "chunk": [CHUNK_IDENTITIES, CHUNK_VIEWS],
-                       "seed": RANDOM_SEED, "studio": STUDIO, "version": 2}, sort_keys=True)
+                       "seed": RANDOM_SEED, "studio": STUDIO, "version": 3}, sort_keys=True)
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
@@ -352,7 +352,8 @@ def chunk_samples(chunk: int, model) -> dict:
     truths, photos = render_set(CHUNK_IDENTITIES, CHUNK_VIEWS, seed)
     true_a, *_ = np.linalg.lstsq(model.basis, (truths - model.mean).reshape(len(truths), -1).T, rcond=None)
     reg = default_regressor(model)
-    keys = ("crop", "points", "ridge", "rot", "true", "identity", "light_xy", "yaw", "fit_yaw")
+    keys = ("crop", "points", "depth", "box", "score", "image_size", "geo", "ridge", "rot", "true", "identity",
+            "light_xy", "yaw", "fit_yaw", "fov_deg", "studio")
     rec = {k: [] for k in keys}
     for p in photos:
         try:
@@ -362,10 +363,12 @@ def chunk_samples(chunk: int, model) -> dict:
             continue
         geo = fit_landmarks(lm, model, shape_regressor=None)
         ridge = predict_shape(reg, lm.points, lm.depth, geo.coefficients, float(lm.image_size[1]), model)
-        row = {"crop": aligned_crop(p["image"], lm.points), "points": lm.points, "ridge": ridge,
+        row = {"crop": aligned_crop(p["image"], lm.points), "points": lm.points, "depth": lm.depth, "box": lm.box,
+               "score": lm.score, "image_size": lm.image_size, "geo": geo.coefficients, "ridge": ridge,
                "rot": geo.camera.rotation, "true": true_a[:, p["identity"]],
                "identity": chunk * CHUNK_IDENTITIES + p["identity"], "light_xy": p["light_xy"],
-               "yaw": p["yaw"], "fit_yaw": geo.camera.angles_deg["yaw"]}
+               "yaw": p["yaw"], "fit_yaw": geo.camera.angles_deg["yaw"], "fov_deg": p["setup"]["fov_deg"],
+               "studio": bool(p["setup"].get("studio", False))}
         for k in keys:
             rec[k].append(row[k])
     del fm
