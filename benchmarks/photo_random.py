@@ -415,25 +415,68 @@ def load_train(chunks: int | None = None) -> dict:
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
-def train(chunks: int | None = None):
+def geometric_fits(data, model, **fit_options) -> np.ndarray:
+    """(m, K) the geometric fit's coefficients of each cached detection (``fit_options`` to
+    ``fit_landmarks``, e.g. estimate_focal=True)."""
+    from generators.photo import fit_landmarks
+    from generators.photo.landmarks import Landmarks
+
+    out = []
+    for i in range(len(data["points"])):
+        lm = Landmarks(points=data["points"][i], depth=data["depth"][i], box=data["box"][i],
+                       score=float(data["score"][i]), image_size=tuple(int(v) for v in data["image_size"][i]))
+        out.append(fit_landmarks(lm, model, shape_regressor=None, **fit_options).coefficients)
+    return np.array(out)
+
+
+def train(chunks: int | None = None, folds: int = 5, seed: int = 0):
+    """Retrain the landmark regressor on the randomised renders, then update the pixel regressor
+    towards the stored one with the landmark regressor's cross-fitted estimates (each render's
+    estimate from a regressor that did not see its identity), and store both."""
+    from dataclasses import replace
+
     from generators.faces import default_face_set
     from generators.photo import landmark_model
-    from generators.photo.calibrate import MirrorMaps
+    from generators.photo import calibrate
+    from generators.photo.calibrate import MirrorMaps, shape_features, train_shape_regressor
     from generators.photo.image_regressor import DATA_FILE, ImageRidge, update_image_ridge
+    from generators.photo.ridge import group_folds, model_key, standardised_ridge
 
     t0 = time.perf_counter()
     model = landmark_model(default_face_set())
     data = load_train(chunks)
     maps = MirrorMaps.of(model)
+    m = len(data["crop"])
+    ids = data["identity"]
+    print(f"{m} randomised renders of {len(np.unique(ids))} identities", flush=True)
+    geo = data["geo"]
+    x = np.stack([shape_features(data["points"][i], data["depth"][i], geo[i], model) for i in range(m)])
+    xm = np.stack([shape_features(*maps.detection(data["points"][i], data["depth"][i], geo[i],
+                                                  float(data["image_size"][i][1])), model) for i in range(m)])
+    y, ym = data["true"], np.stack([maps.coefficients(t) for t in data["true"]])
+    shape = train_shape_regressor(np.vstack([x, xm]), np.vstack([y, ym]), np.concatenate([ids, ids]), model.basis,
+                                  model_key(model))
+    print(f"landmark regressor: ridge weight {shape.alpha}, cross-validated vertex RMS "
+          f"{1e3 * shape.cv_rms_m:.2f} mm (median)", flush=True)
+    # cross-fitted estimates: as a new photo's, from a regressor that did not see the identity
+    fold = group_folds(ids, folds, seed)
+    base = np.zeros_like(y)
+    for f in range(folds):
+        tr, te = fold != f, fold == f
+        params = standardised_ridge(np.vstack([x[tr], xm[tr]]), np.vstack([y[tr], ym[tr]]), shape.alpha)
+        reg = replace(shape, feature_mean=params[0], feature_scale=params[1], weights=params[2],
+                      target_mean=params[3])
+        direct, mirrored = reg.predict(x[te]), reg.predict(xm[te])
+        base[te] = 0.5 * (direct + np.stack([maps.coefficients(v) for v in mirrored]))
     prior = ImageRidge.load(DATA_FILE)
-    print(f"updating the pixel regressor ({prior.n_train} renders of {prior.n_identities} identities) with "
-          f"{len(data['crop'])} randomised renders of {len(np.unique(data['identity']))} identities", flush=True)
-    reg = update_image_ridge(prior, data["crop"], data["ridge"], data["rot"], data["true"], data["identity"],
-                             model.basis, model.mean, lights=data["light_xy"], progress=True)
-    reg.save(DATA_FILE)
-    print(f"updated in {time.perf_counter() - t0:.0f} s: prior weight {reg.alpha}, cross-validated vertex RMS "
-          f"{reg.cv_rms_mm:.2f} mm (landmarks' estimate {reg.base_cv_rms_mm:.2f}, mean face "
-          f"{reg.mean_cv_rms_mm:.2f}) -> {DATA_FILE}", flush=True)
+    print(f"updating the pixel regressor ({prior.n_train} renders of {prior.n_identities} identities)", flush=True)
+    image = update_image_ridge(prior, data["crop"], base, data["rot"], y, ids, model.basis, model.mean,
+                               lights=data["light_xy"], progress=True)
+    shape.save(calibrate.DATA_FILE)
+    image.save(DATA_FILE)
+    print(f"trained in {time.perf_counter() - t0:.0f} s: pixel regressor prior weight {image.alpha}, "
+          f"cross-validated vertex RMS {image.cv_rms_mm:.2f} mm (landmarks' estimate {image.base_cv_rms_mm:.2f}, "
+          f"mean face {image.mean_cv_rms_mm:.2f}) -> {calibrate.DATA_FILE}, {DATA_FILE}", flush=True)
 
 
 def evaluate(which: str, n: int, views: int, regressor=None, sheet: pathlib.Path | None = None) -> dict:
