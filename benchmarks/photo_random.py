@@ -429,10 +429,12 @@ def geometric_fits(data, model, **fit_options) -> np.ndarray:
     return np.array(out)
 
 
-def train(chunks: int | None = None, folds: int = 5, seed: int = 0):
-    """Retrain the landmark regressor on the randomised renders, then update the pixel regressor
-    towards the stored one with the landmark regressor's cross-fitted estimates (each render's
-    estimate from a regressor that did not see its identity), and store both."""
+def train(out: pathlib.Path, chunks: int | None = None, folds: int = 5, seed: int = 0):
+    """Two candidates, written to ``out``: (a) "retrained": the landmark regressor retrained on the
+    randomised renders, and the pixel regressor updated towards the stored one with that
+    regressor's cross-fitted estimates (each render's estimate from a regressor that did not see
+    its identity); (b) "kept": the stored landmark regressor kept, the pixel regressor updated
+    with its estimates.  ``out/<candidate>_shape.npz`` / ``_image.npz``."""
     from dataclasses import replace
 
     from generators.faces import default_face_set
@@ -469,30 +471,67 @@ def train(chunks: int | None = None, folds: int = 5, seed: int = 0):
         direct, mirrored = reg.predict(x[te]), reg.predict(xm[te])
         base[te] = 0.5 * (direct + np.stack([maps.coefficients(v) for v in mirrored]))
     prior = ImageRidge.load(DATA_FILE)
-    print(f"updating the pixel regressor ({prior.n_train} renders of {prior.n_identities} identities)", flush=True)
-    image = update_image_ridge(prior, data["crop"], base, data["rot"], y, ids, model.basis, model.mean,
-                               lights=data["light_xy"], progress=True)
-    shape.save(calibrate.DATA_FILE)
-    image.save(DATA_FILE)
-    print(f"trained in {time.perf_counter() - t0:.0f} s: pixel regressor prior weight {image.alpha}, "
-          f"cross-validated vertex RMS {image.cv_rms_mm:.2f} mm (landmarks' estimate {image.base_cv_rms_mm:.2f}, "
-          f"mean face {image.mean_cv_rms_mm:.2f}) -> {calibrate.DATA_FILE}, {DATA_FILE}", flush=True)
+    out.mkdir(parents=True, exist_ok=True)
+    shape.save(out / "retrained_shape.npz")
+    for name, estimate in (("retrained", base), ("kept", data["ridge"])):
+        print(f"{name}: updating the pixel regressor ({prior.n_train} renders of {prior.n_identities} "
+              "identities)", flush=True)
+        image = update_image_ridge(prior, data["crop"], estimate, data["rot"], y, ids, model.basis, model.mean,
+                                   lights=data["light_xy"], progress=True)
+        image.save(out / f"{name}_image.npz")
+        print(f"{name}: {time.perf_counter() - t0:.0f} s: prior weight {image.alpha}, cross-validated vertex RMS "
+              f"{image.cv_rms_mm:.2f} mm (landmarks' estimate {image.base_cv_rms_mm:.2f}, mean face "
+              f"{image.mean_cv_rms_mm:.2f}) -> {out}", flush=True)
 
 
-def evaluate(which: str, n: int, views: int, regressor=None, sheet: pathlib.Path | None = None) -> dict:
+def candidates(folder: pathlib.Path | None) -> dict:
+    """{name: (shape regressor, image regressor)}: "stored" (the files in generators/photo/data)
+    and, from ``folder`` (:func:`train`), "retrained" and "kept"."""
+    from generators.photo import calibrate
+    from generators.photo import image_regressor as ir
+
+    out = {"stored": (calibrate.ShapeRegressor.load(calibrate.DATA_FILE), ir.ImageRidge.load(ir.DATA_FILE))}
+    if folder is not None:
+        if (folder / "retrained_image.npz").exists():
+            out["retrained"] = (calibrate.ShapeRegressor.load(folder / "retrained_shape.npz"),
+                                ir.ImageRidge.load(folder / "retrained_image.npz"))
+        if (folder / "kept_image.npz").exists():
+            out["kept"] = (out["stored"][0], ir.ImageRidge.load(folder / "kept_image.npz"))
+    return out
+
+
+def benchmark_photos(n: int, views: int):
+    """benchmarks/photo_shape.py's photos (its seed, lights, sizes, the astronaut's texture)."""
+    from generators.faces import default_face_set
+
+    truths = photo_shape.held_out_identities(n, photo_shape.EVAL_SEED)
+    photos = photo_shape.render_photos(truths, default_face_set().faces, views, photo_shape.EVAL_SEED,
+                                       photo_shape.astronaut_texture())
+    for p in photos:
+        p.update(pitch=0.0, roll=0.0, setup={"background": "grey", "skin": p["variant"], "fov_deg": 25.0,
+                                             "size": p["size"], "jpeg": None, "key_intensity": 3.2,
+                                             "ambient": 0.03})
+    return truths, photos
+
+
+def evaluate(which: str, n: int, views: int, models: dict, sheet: pathlib.Path | None = None) -> dict:
     """Median (over identities of the median over their photos) RMS after a similarity, mm, of the
-    mean face, the landmarks' estimate and the default fit (its pixel regressor ``regressor``:
-    an ImageRidge, default the stored one) on ``which`` ("held-out": the held-out set-up, seed
-    HELD_OUT_SEED; "random": random set-ups, seed RANDOM_EVAL_SEED).  ``sheet``: also draw the
-    first photos with the fitted mesh over them."""
+    mean face, the geometric fit, and each candidate's landmarks' estimate and full fit
+    (``models``: :func:`candidates`) on ``which``: "held-out" (the held-out set-up, seed
+    HELD_OUT_SEED), "random" (random set-ups, seed RANDOM_EVAL_SEED) or "benchmark"
+    (benchmarks/photo_shape.py's photos).  ``sheet``: also draw the first photos with the first
+    candidate's fit over them."""
     from caristudy_common.errors import BadInput
     from generators.faces import default_face_set
     from generators.photo import detect_landmarks, fit_landmarks, landmark_model
 
     face_set = default_face_set()
     model = landmark_model(face_set)
-    held = which == "held-out"
-    truths, photos = render_set(n, views, HELD_OUT_SEED if held else RANDOM_EVAL_SEED, held_out=held)
+    if which == "benchmark":
+        truths, photos = benchmark_photos(n, views)
+    else:
+        held = which == "held-out"
+        truths, photos = render_set(n, views, HELD_OUT_SEED if held else RANDOM_EVAL_SEED, held_out=held)
     rows, shown = [], []
     for p in photos:
         try:
@@ -501,21 +540,26 @@ def evaluate(which: str, n: int, views: int, regressor=None, sheet: pathlib.Path
             print(f"  missed (identity {p['identity']}): {exc}")
             continue
         truth = truths[p["identity"]]
-        row = {"identity": p["identity"], "mean": 1e3 * photo_shape.similarity_rms(face_set.stats.mean, truth)}
-        row["landmarks"] = 1e3 * photo_shape.similarity_rms(
-            fit_landmarks(lm, model, image_regressor=None).vertices, truth)
-        fit = fit_landmarks(lm, model, image=p["image"], image_regressor=regressor or "default")
-        row["default"] = 1e3 * photo_shape.similarity_rms(fit.vertices, truth)
+        row = {"identity": p["identity"], "mean": 1e3 * photo_shape.similarity_rms(face_set.stats.mean, truth),
+               "geometric": 1e3 * photo_shape.similarity_rms(
+                   fit_landmarks(lm, model, shape_regressor=None).vertices, truth)}
+        first = None
+        for name, (shape, image) in models.items():
+            row[f"{name} landmarks"] = 1e3 * photo_shape.similarity_rms(
+                fit_landmarks(lm, model, shape_regressor=shape, image_regressor=None).vertices, truth)
+            fit = fit_landmarks(lm, model, shape_regressor=shape, image=p["image"], image_regressor=image)
+            row[name] = 1e3 * photo_shape.similarity_rms(fit.vertices, truth)
+            first = first or (fit, row[name])
         rows.append(row)
         if sheet is not None and len(shown) < 8:
-            shown.append((p, fit, row))
+            shown.append((p, first[0], {"default": first[1], "mean": row["mean"]}))
     ids = sorted({r["identity"] for r in rows})
     med = {k: float(np.median([np.median([r[k] for r in rows if r["identity"] == i]) for i in ids]))
-           for k in ("mean", "landmarks", "default")}
-    print(f"{which}: {len(ids)} identities, {len(rows)} of {len(photos)} photos detected; median RMS "
-          f"mean face {med['mean']:.2f} mm, landmarks' estimate {med['landmarks']:.2f} mm "
-          f"({med['landmarks'] / med['mean']:.2f}x), default {med['default']:.2f} mm "
-          f"({med['default'] / med['mean']:.2f}x)", flush=True)
+           for k in rows[0] if k != "identity"}
+    print(f"{which}: {len(ids)} identities, {len(rows)} of {len(photos)} photos detected; median RMS (mm, and x the "
+          f"mean face's {med['mean']:.2f} mm):", flush=True)
+    for k, v in med.items():
+        print(f"    {k}: {v:.2f} mm, {v / med['mean']:.2f}x", flush=True)
     if sheet is not None:
         draw_sheet(shown, face_set.faces, sheet, which)
     return med
@@ -557,26 +601,24 @@ def main(argv=None):
     parser.add_argument("--render-train", action="store_true")
     parser.add_argument("--chunks", type=int, default=None)
     parser.add_argument("--train", action="store_true")
-    parser.add_argument("--evaluate", choices=("held-out", "random"), action="append", default=[])
+    parser.add_argument("--evaluate", choices=("held-out", "random", "benchmark"), action="append", default=[])
     parser.add_argument("--identities", type=int, default=12)
     parser.add_argument("--views", type=int, default=2)
-    parser.add_argument("--regressor", type=pathlib.Path, default=None,
-                        help="evaluate with this image regressor file instead of the stored one")
+    parser.add_argument("--out", type=pathlib.Path, default=None,
+                        help="folder of the trained candidates (--train writes, --evaluate reads them)")
     parser.add_argument("--sheet", type=pathlib.Path, default=None, help="draw the first photos of each evaluation "
                         "with the fitted mesh over them to SHEET (with the set's name appended)")
     args = parser.parse_args(argv)
     if args.render_train:
         render_train(args.chunks or 100)
     if args.train:
-        train(args.chunks)
-    reg = None
-    if args.regressor is not None:
-        from generators.photo.image_regressor import ImageRidge
-
-        reg = ImageRidge.load(args.regressor)
+        if args.out is None:
+            parser.error("--train needs --out")
+        train(args.out, args.chunks)
+    models = candidates(args.out) if args.evaluate else {}
     for which in args.evaluate:
         sheet = None if args.sheet is None else args.sheet.with_name(f"{args.sheet.stem}_{which}.png")
-        evaluate(which, args.identities, args.views, reg, sheet)
+        evaluate(which, args.identities, args.views, models, sheet)
 
 
 if __name__ == "__main__":

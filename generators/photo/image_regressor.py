@@ -412,21 +412,23 @@ def default_image_regressor(model):
     return stored_for(model, ImageRidge, DATA_FILE)
 
 
-UPDATE_ALPHAS = (300.0, 1000.0, 3000.0, 10000.0, 30000.0)   # candidate weights of |w - w_prior|^2
+UPDATE_ALPHAS = (100.0, 300.0, 1000.0, 3000.0, 10000.0)   # candidate weights of |w - s w_prior|^2
+UPDATE_PRIOR_SCALES = (0.0, 0.25, 0.5, 1.0)   # candidate scales s of the prior's weights (0: a new ridge)
 LIGHT_UPDATE_RIDGE = 100.0  # weight of |light map - the prior's|^2 in :func:`update_image_ridge`
 
 
 def update_image_ridge(prior: ImageRidge, crops: np.ndarray, base: np.ndarray, rotations: np.ndarray,
                        targets: np.ndarray, groups: np.ndarray, basis: np.ndarray, mean: np.ndarray, *,
-                       lights: np.ndarray, alphas=UPDATE_ALPHAS, folds: int = CV_FOLDS, seed: int = 0,
-                       progress: bool = False) -> ImageRidge:
+                       lights: np.ndarray, alphas=UPDATE_ALPHAS, prior_scales=UPDATE_PRIOR_SCALES,
+                       folds: int = CV_FOLDS, seed: int = 0, progress: bool = False) -> ImageRidge:
     """``prior`` brought to new renders: ridge regression towards the prior's weights.
 
     The renders the prior was trained on are not needed: its weights are the prior mean of a
     ridge on the new renders' :func:`pixel_features` (standardised with the prior's means and
-    spreads), ``min |Z w + b - y|^2 + alpha |w - w_prior|^2`` with an unshrunk intercept ``b``,
-    solved in its dual form (the new renders are fewer than the features), ``alpha`` chosen by
-    grouped cross-validation over the new renders' identities on the vertex RMS with what a
+    spreads), ``min |Z w + b - y|^2 + alpha |w - s w_prior|^2`` with an unshrunk intercept ``b``,
+    solved in its dual form (the new renders are fewer than the features), ``alpha`` and the
+    prior's scale ``s`` (0: a ridge on the new renders alone; 1: towards the prior as it is)
+    chosen by grouped cross-validation over the new renders' identities on the vertex RMS with what a
     similarity removes projected out (as :func:`train_image_ridge`'s).  The light map is
     updated the same way (weight ``LIGHT_UPDATE_RIDGE`` towards the prior's), and its range is
     the union of the prior's and the new lights'.  Every render also enters mirrored.  Arguments
@@ -443,6 +445,9 @@ def update_image_ridge(prior: ImageRidge, crops: np.ndarray, base: np.ndarray, r
     alphas = tuple(float(a) for a in alphas)
     if not alphas or not all(np.isfinite(a) and a > 0 for a in alphas):
         raise BadInput(f"alphas must be positive numbers, got {alphas}")
+    prior_scales = tuple(float(c) for c in prior_scales)
+    if not prior_scales or not all(np.isfinite(c) and 0 <= c <= 1 for c in prior_scales):
+        raise BadInput(f"prior_scales must be numbers in [0, 1], got {prior_scales}")
     mm, mo = prior.mirror_matrix, prior.mirror_offset
     # the light map, towards the prior's
     lx = np.stack([light_features(c) for c in crops] + [light_features(c[:, ::-1]) for c in crops])
@@ -470,52 +475,62 @@ def update_image_ridge(prior: ImageRidge, crops: np.ndarray, base: np.ndarray, r
     z = (np.stack([a for a, _ in pairs]) - prior.feature_mean) / prior.feature_scale
     zm = (np.stack([c for _, c in pairs]) - prior.feature_mean) / prior.feature_scale
     del pairs
-    # residuals of the prior (targets centred on its mean), direct and mirrored
-    r, rm = y - prior.target_mean - z @ prior.weights, y @ mm.T - prior.target_mean - zm @ prior.weights
+    # targets centred on the prior's mean, and the prior's predictions, direct and mirrored
+    yc, ycm = y - prior.target_mean, y @ mm.T - prior.target_mean
+    pz, pzm = z @ prior.weights, zm @ prior.weights
 
-    def solve(rows, alphas_):
-        """{alpha: (delta_w, delta_b)} from the renders ``rows`` (and their mirror images)."""
-        zz, rr = np.vstack([z[rows], zm[rows]]), np.vstack([r[rows], rm[rows]])
-        zmu, rmu = zz.mean(axis=0), rr.mean(axis=0)
-        zz, rr = zz - zmu, rr - rmu
+    def solve(rows, keys):
+        """{(scale, alpha): (delta_w, delta_b)} from the renders ``rows`` (and their mirror images)."""
+        zz = np.vstack([z[rows], zm[rows]])
+        zmu = zz.mean(axis=0)
+        zz = zz - zmu
         evals, evecs = np.linalg.eigh(zz @ zz.T)
-        proj = evecs.T @ rr
+        evals = np.clip(evals, 0.0, None)
         out = {}
-        for a in alphas_:
-            dw = zz.T @ (evecs @ (proj / (np.clip(evals, 0.0, None) + a)[:, None]))
-            out[a] = (dw, rmu - zmu @ dw)
+        for c in sorted({key[0] for key in keys}):
+            rr = np.vstack([yc[rows] - c * pz[rows], ycm[rows] - c * pzm[rows]])
+            rmu = rr.mean(axis=0)
+            proj = evecs.T @ (rr - rmu)
+            for cc, a in keys:
+                if cc == c:
+                    dw = zz.T @ (evecs @ (proj / (evals + a)[:, None]))
+                    out[(c, a)] = (dw, rmu - zmu @ dw)
         return out
 
-    def predict(delta, rows):
+    def predict(key, delta, rows):
+        c, _ = key
         dw, db = delta
-        direct = z[rows] @ (prior.weights + dw) + prior.target_mean + db
-        mirrored = zm[rows] @ (prior.weights + dw) + prior.target_mean + db
+        direct = c * pz[rows] + z[rows] @ dw + prior.target_mean + db
+        mirrored = c * pzm[rows] + zm[rows] @ dw + prior.target_mean + db
         return 0.5 * (direct + mirrored @ mm.T)
 
+    keys = [(c, a) for c in prior_scales for a in alphas]
     fold = group_folds(g, folds, seed)
-    residual = {a: np.zeros_like(y) for a in alphas}
+    residual = {key: np.zeros_like(y) for key in keys}
     unchanged = np.zeros_like(y)
     for f in range(folds):
         test, trn = np.flatnonzero(fold == f), np.flatnonzero(fold != f)
-        for a, delta in solve(trn, alphas).items():
-            residual[a][test] = y[test] - predict(delta, test)
-        unchanged[test] = y[test] - predict((np.zeros_like(prior.weights), np.zeros(k)), test)
+        for key, delta in solve(trn, keys).items():
+            residual[key][test] = y[test] - predict(key, delta, test)
+        unchanged[test] = y[test] - predict((1.0, 0.0), (np.zeros_like(prior.weights), np.zeros(k)), test)
         if progress:
             print(f"  fold {f + 1}/{folds}", flush=True)
-    errors = {a: rms(residual[a]) for a in alphas}
+    errors = {key: rms(residual[key]) for key in keys}
     best = min(errors, key=errors.get)
     if progress:
-        print("  cross-validated vertex RMS: prior unchanged " f"{rms(unchanged):.3f} mm; "
-              + ", ".join(f"alpha {a:g}: {e:.3f} mm" for a, e in errors.items()), flush=True)
-    dw, db = solve(np.arange(m), (best,))[best]
-    weights, target_mean = prior.weights + dw, prior.target_mean + db
+        print("  cross-validated vertex RMS: prior unchanged " f"{rms(unchanged):.3f} mm, landmarks' estimate "
+              f"{rms(y):.3f} mm; " + ", ".join(f"scale {c:g} alpha {a:g}: {e:.3f}" for (c, a), e in errors.items())
+              + f"; chosen scale {best[0]:g}, alpha {best[1]:g}", flush=True)
+    dw, db = solve(np.arange(m), [best])[best]
+    scale = best[0]
+    weights, target_mean = scale * prior.weights + dw, prior.target_mean + db
     final = ImageRidge(feature_mean=prior.feature_mean, feature_scale=prior.feature_scale, weights=weights,
                        target_mean=target_mean, mirror_matrix=mm, mirror_offset=mo, light_weights=light_weights,
-                       light_range=light_range, alpha=best, cv_rms_mm=errors[best], base_cv_rms_mm=rms(y),
+                       light_range=light_range, alpha=best[1], cv_rms_mm=errors[best], base_cv_rms_mm=rms(y),
                        mean_cv_rms_mm=rms(targets), correction_limit=prior.correction_limit,
                        topology_key=prior.topology_key, n_train=prior.n_train + m,
                        n_identities=prior.n_identities + len(np.unique(g)))
-    limit = float(np.quantile(np.linalg.norm(predict((dw, db), np.arange(m)), axis=1), LIMIT_QUANTILE))
+    limit = float(np.quantile(np.linalg.norm(predict(best, (dw, db), np.arange(m)), axis=1), LIMIT_QUANTILE))
     from dataclasses import replace
 
     return replace(final, correction_limit=max(prior.correction_limit, limit))

@@ -230,3 +230,6 @@ def test_update_brings_a_trained_map_to_new_renders_and_keeps_the_old(monkeypatc
     with pytest.raises(BadInput, match="alphas must be"):
         update_image_ridge(prior, new_crops, np.zeros((60, k)), np.tile(np.eye(3), (60, 1, 1)), new_t,
                            np.arange(60) // 2, basis, mean, lights=np.zeros((60, 2)), alphas=(-1.0,))
+    with pytest.raises(BadInput, match="prior_scales must be"):
+        update_image_ridge(prior, new_crops, np.zeros((60, k)), np.tile(np.eye(3), (60, 1, 1)), new_t,
+                           np.arange(60) // 2, basis, mean, lights=np.zeros((60, 2)), prior_scales=(2.0,))
