@@ -165,16 +165,21 @@ def train_shape_regressor(features: np.ndarray, targets: np.ndarray, groups: np.
         raise BadInput(f"need matching features/targets/groups over at least {folds} identities")
     fold = group_folds(g, folds, seed)
     n = basis.shape[0] // 3
-    errors = {}
-    for alpha in alphas:
-        sq = []
-        for f in range(folds):
-            tr, te = fold != f, fold == f
-            mean, scale, w, ym = standardised_ridge(x[tr], y[tr], alpha)
-            pred = ((x[te] - mean) / scale) @ w + ym
+    sq = {alpha: [] for alpha in alphas}
+    for f in range(folds):
+        tr, te = fold != f, fold == f
+        # one SVD per fold serves every weight (what standardised_ridge computes for each)
+        mean, scale = x[tr].mean(axis=0), x[tr].std(axis=0)
+        scale = np.where(scale > 0, scale, 1.0)
+        ym = y[tr].mean(axis=0)
+        u, sv, vt = np.linalg.svd((x[tr] - mean) / scale, full_matrices=False)
+        uty = u.T @ (y[tr] - ym)
+        zte = ((x[te] - mean) / scale) @ vt.T
+        for alpha in alphas:
+            pred = zte @ ((sv / (sv**2 + alpha))[:, None] * uty) + ym
             diff = (pred - y[te]) @ basis.T                    # (m_te, 3n) vertex offsets
-            sq.append((diff.reshape(len(diff), n, 3) ** 2).sum(axis=2).mean(axis=1))
-        errors[alpha] = float(np.sqrt(np.median(np.concatenate(sq))))
+            sq[alpha].append((diff.reshape(len(diff), n, 3) ** 2).sum(axis=2).mean(axis=1))
+    errors = {alpha: float(np.sqrt(np.median(np.concatenate(sq[alpha])))) for alpha in alphas}
     best = min(errors, key=errors.get)
     mean, scale, w, ym = standardised_ridge(x, y, best)
     return ShapeRegressor(feature_mean=mean, feature_scale=scale, weights=w, target_mean=ym, alpha=float(best),
