@@ -65,6 +65,8 @@ class AppState:
     image_names: ImageNames | None = None
     #: per study slug, {mimetype: the length its images are served at}
     pad_lengths: dict = field(default_factory=dict)
+    #: per asap study slug, its study_app.pairwise.AsapScheduler
+    asap: dict = field(default_factory=dict)
 
     @property
     def engine(self):
@@ -88,6 +90,9 @@ class AppState:
         return digest
 
     def close(self) -> None:
+        for scheduler in self.asap.values():
+            scheduler.close()
+        self.asap.clear()
         self.layouts.clear()
         self.etags.clear()
         if self.image_names is not None:
@@ -329,11 +334,17 @@ def create_app(config: dict | None = None) -> Flask:
         from werkzeug.security import generate_password_hash
 
         override = generate_password_hash(os.environ[ADMIN_PASSWORD_ENV])
-    app.extensions["caristudy"] = AppState(
+    app.extensions["caristudy"] = state = AppState(
         db=db, studies=studies, admin_hash_override=override or None,
         enrol_limit=enrol_limit, enrol_window_s=enrol_window_s,
         blinding_key=key, image_names=ImageNames(key),
         pad_lengths=lengths)
+    try:
+        from .pairwise import start_schedulers
+        state.asap.update(start_schedulers(db, studies.values()))
+    except BaseException:
+        state.close()
+        raise
 
     from . import admin, participant
 

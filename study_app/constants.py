@@ -21,6 +21,8 @@ ATTENTION_STATEMENT = "attention"
 #: Trial kinds, in protocol order.  Only ``ranking`` and ``likert`` are exported.
 PRACTICE, RANKING, REPEAT, LIKERT = "practice", "ranking", "repeat", "likert"
 TRIAL_KINDS = (PRACTICE, RANKING, REPEAT, LIKERT)
+#: A pairwise-comparison trial of Part 1 (study_app/pairwise.py); exported to pairwise.csv.
+PAIRWISE = "pairwise"
 
 #: Query parameters recorded from recruiters (Prolific, MTurk) -> participant column.
 RECRUITER_PARAMS = {

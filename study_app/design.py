@@ -150,8 +150,13 @@ def plan_participant(study: Study, seq: int, key: bytes | None = None) -> Plan:
             ident = spare[rng.integers(len(spare))] if spare else chosen[rng.integers(len(chosen))]
         trials.append(TrialPlan(PRACTICE, 0, ident, None,
                                 ranking_items(ident, int(rng.integers(len(square))))))
+    if study.pairwise is not None:  # [part1] task = "pairwise" (study_app/pairwise.py)
+        from .pairwise import PAIRWISE, planned_pairs, trial_items
+        for t, pair in enumerate(planned_pairs(study, seq, seed)):
+            trials.append(TrialPlan(PAIRWISE, t + 1, pair[0] if pair else None, None,
+                                    trial_items(study, *pair) if pair else []))
     first_ranking = len(trials)
-    for t, ident in enumerate(chosen):
+    for t, ident in enumerate(chosen if study.pairwise is None else ()):
         trials.append(TrialPlan(RANKING, t + 1, ident, None, ranking_items(ident, latin_row + t)))
     if study.attention.repeat_trial:
         n = len(chosen)

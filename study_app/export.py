@@ -41,6 +41,8 @@ PARTICIPANT_EXTRA = ["study", "external_id", "prolific_pid", "prolific_study_id"
                      "attention_passed", "retest_tau", "flags", "excluded_reason",
                      "duration_s", "answered", "n_pages", "completion_code"]
 TABLES = ("rankings", "likert", "participants")
+#: written when the study has them
+OPTIONAL_TABLES = ("pairwise",)
 
 
 def _iso(value):
@@ -105,6 +107,7 @@ def load_tables(db, include_all: bool = False, study: str | None = None) -> dict
             .where(trials.c.kind == LIKERT, likert_values.c.statement != ATTENTION_STATEMENT,
                    *keep)
             .order_by(p.study, p.seq, trials.c.number, likert_values.c.statement)).all()
+        pairwise = pairwise_table(conn, include_all, study)
     rankings = pd.DataFrame(rrows, columns=RANKING_COLUMNS + ["study"])
     likert = pd.DataFrame(lrows, columns=LIKERT_COLUMNS + ["study", "page"])
     for df, cols in ((rankings, ["trial", "position", "rank", "rt_ms"]),
@@ -129,7 +132,31 @@ def load_tables(db, include_all: bool = False, study: str | None = None) -> dict
     people_df["attention_passed"] = people_df["attention_passed"].astype("boolean")
     people_df["retest_tau"] = people_df["retest_tau"].astype("Float64")
     people_df["duration_s"] = people_df["duration_s"].astype("Float64").round(1)
-    return {"rankings": rankings, "likert": likert, "participants": people_df}
+    out = {"rankings": rankings, "likert": likert, "participants": people_df}
+    if len(pairwise):
+        out["pairwise"] = pairwise
+    return out
+
+
+def pairwise_table(conn, include_all: bool = False, study: str | None = None) -> pd.DataFrame:
+    """``pairwise.csv``'s rows (study_app/pairwise.py): the contract's columns, then
+    ``chosen_position`` (1 left, 2 right, 0 no difference: ``chosen`` empty) and ``study``."""
+    from .pairwise import answers_frame
+
+    where, params = ["1 = 1"], {}
+    if not include_all:
+        where.append("p.status = :completed")
+        params["completed"] = COMPLETED
+    if study is not None:
+        where.append("p.study = :study")
+        params["study"] = study
+    df = answers_frame(conn, "WHERE " + " AND ".join(where), params)
+    return df.drop(columns=["status"])
+
+
+def _tables_of(tables: dict) -> tuple:
+    """The tables to write: the three, and ``pairwise`` where the export has it."""
+    return TABLES + tuple(n for n in OPTIONAL_TABLES if n in tables)
 
 
 #: First characters that make a spreadsheet read a cell as a formula (OWASP
@@ -168,7 +195,7 @@ def write_csvs(tables: dict, out) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = {}
-    for name in TABLES:
+    for name in _tables_of(tables):
         paths[name] = out / f"{name}.csv"
         to_csv(tables[name], paths[name])
     return paths
@@ -178,8 +205,13 @@ def export(db, out, include_all: bool = False, study: str | None = None) -> dict
     """Load the tables from ``db`` and write the three CSVs and ``datapackage.json``
     to ``out``; returns name -> path (``"datapackage"`` included)."""
     tables = load_tables(db, include_all=include_all, study=study)
+    designs = recorded_designs(db)
+    if "pairwise" not in tables and any(
+            "part1" in d for s, d in designs.items() if study is None or s == study):
+        with read_transaction(_engine(db)) as conn:  # a pairwise study, no answers yet
+            tables["pairwise"] = pairwise_table(conn, include_all, study)
     paths = write_csvs(tables, out)
-    paths["datapackage"] = write_datapackage(tables, out, recorded_designs(db), study)
+    paths["datapackage"] = write_datapackage(tables, out, designs, study)
     return paths
 
 
@@ -218,10 +250,15 @@ COLUMN_DOCS = {
     "answered": ("integer", "pages answered"),
     "n_pages": ("integer", "pages of the participant's plan"),
     "completion_code": ("string", "completion code shown on the debrief page"),
+    "left": ("string", "method shown on the left of a pairwise trial"),
+    "right": ("string", "method shown on the right of a pairwise trial"),
+    "chosen": ("string", "the method chosen as the better caricature (empty: no difference)"),
+    "chosen_position": ("integer", "1 = left chosen, 2 = right, 0 = no difference"),
 }
 PRIMARY_KEYS = {"rankings": ["participant", "trial", "position"],
                 "likert": ["participant", "method", "statement"],
-                "participants": ["participant"]}
+                "participants": ["participant"],
+                "pairwise": ["participant", "trial"]}
 
 
 def record_designs(db, studies) -> None:
@@ -290,6 +327,10 @@ def table_schema(name: str, table: pd.DataFrame, designs: list) -> dict:
         if name == "rankings":
             constraints["method"] = {"enum": sorted({m["id"] for d in designs
                                                      for m in d["methods"]})}
+        if name == "pairwise":
+            ids = sorted({m["id"] for d in designs for m in d["methods"]})
+            constraints.update(left={"enum": ids}, right={"enum": ids},
+                               chosen={"enum": ids}, chosen_position={"enum": [0, 1, 2]})
         if name == "likert":
             constraints["statement"] = {"enum": sorted({s["id"] for d in designs
                                                         for s in d["statements"]})}
@@ -297,7 +338,7 @@ def table_schema(name: str, table: pd.DataFrame, designs: list) -> dict:
         if column in by_name:
             by_name[column]["constraints"] = rule
     schema = {"fields": fields, "missingValues": [""], "primaryKey": PRIMARY_KEYS[name]}
-    if name in ("rankings", "likert"):
+    if name in ("rankings", "likert", "pairwise"):
         schema["foreignKeys"] = [{"fields": "participant", "reference": {
             "resource": "participants", "fields": "participant"}}]
     return schema
@@ -324,7 +365,7 @@ def datapackage(tables: dict, designs: dict, study: str | None = None) -> dict:
     resources = [{"name": name, "path": f"{name}.csv", "profile": "tabular-data-resource",
                   "format": "csv", "mediatype": "text/csv", "encoding": "utf-8",
                   "schema": table_schema(name, tables[name], list(used.values()))}
-                 for name in TABLES]
+                 for name in _tables_of(tables)]
     package = {"profile": "tabular-data-package",
                "name": slugs[0] if len(slugs) == 1 else "caristudy-export",
                "title": (used[slugs[0]]["title"] if len(slugs) == 1 and slugs[0] in used

@@ -10,7 +10,7 @@ import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 
-from .constants import LIKERT, PRACTICE, RANKING, REPEAT
+from .constants import LIKERT, PAIRWISE, PRACTICE, RANKING, REPEAT
 from . import raw_sql
 
 LAYOUT_CACHE_SIZE = 20000
@@ -66,7 +66,7 @@ class LayoutCache:
             self.data.clear()
 
 
-_PART_OF_KIND = {PRACTICE: 0, RANKING: 1, REPEAT: 1, LIKERT: 2}
+_PART_OF_KIND = {PRACTICE: 0, RANKING: 1, REPEAT: 1, LIKERT: 2, PAIRWISE: 1}
 
 
 def make_layout(rows, items) -> Layout:

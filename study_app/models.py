@@ -131,6 +131,25 @@ class LikertValue(Base):
     score: Mapped[int] = mapped_column(Integer)
 
 
+class PairwiseValue(Base):
+    """The choice of a pairwise trial (study_app/pairwise.py): position 1 (left),
+    2 (right) or 0 (no difference); the methods are the trial's items."""
+
+    __tablename__ = "pairwise_values"
+    __table_args__ = (UniqueConstraint("answer_id", name="uq_pairwise_values_answer"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    answer_id: Mapped[int] = mapped_column(ForeignKey("answers.id", ondelete="CASCADE"))
+    chosen_position: Mapped[int] = mapped_column(Integer)
+
+
+class PairwiseSlot(Base):
+    """The next asap slot of a study: which pair of the current batch comes next."""
+
+    __tablename__ = "pairwise_slots"
+    study: Mapped[str] = mapped_column(String(40), primary_key=True)
+    next: Mapped[int] = mapped_column(Integer)
+
+
 class LoginFailure(Base):
     """Failed admin logins, for the rate limit (shared by all server processes)."""
 
@@ -193,5 +212,6 @@ trial_items = TrialItem.__table__
 answers = Answer.__table__
 rank_values = RankValue.__table__
 likert_values = LikertValue.__table__
+pairwise_values = PairwiseValue.__table__
 settings = Setting.__table__
 login_failures = LoginFailure.__table__

@@ -24,10 +24,11 @@ from sqlalchemy.exc import IntegrityError
 
 from .constants import (AGE_MAX, AGE_MIN, ATTENTION_STATEMENT, CODE_ALPHABET, CODE_LENGTH,
                         COMPLETED, EXCLUDED, EXTERNAL_ID_PARAMS, GENDERS, IN_PROGRESS,
-                        LIKERT, MAX_PARAM_LENGTH, MAX_RT_MS,
+                        LIKERT, MAX_PARAM_LENGTH, MAX_RT_MS, PAIRWISE,
                         PRACTICE, RANKING, RECRUITER_ID_PATTERN, RECRUITER_PARAMS, REFUSAL_LIMIT,
                         REFUSAL_WINDOW_S, REPEAT, SESSION_PARAMS, SUBMISSION_ID_MAX, TOKEN_BYTES,
                         TRIAL_ID_MAX, WITHDRAWN)
+from . import pairwise as pw
 from . import raw_sql as sql
 from .db import read_transaction, write_transaction
 from .design import plan_participant
@@ -167,6 +168,7 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
                     pid, ids, plan = _insert_participant(conn, study, seq, public_id, token,
                                                          fields, user_agent,
                                                          getattr(res, "blinding_key", None))
+                    _assign_first(conn, res, study, pid, ids, plan)
             if refused is not None:  # recorded (committed), and no token
                 raise ProtocolError(409, refused[1])
             if resumed:
@@ -183,6 +185,18 @@ def enrol(res, study: Study, params=None, user_agent: str = "",
         except (IntegrityError, res.db.engine.dialect.dbapi.IntegrityError):
             continue  # a concurrent enrolment took this seq (PostgreSQL): take the next
     raise ProtocolError(503, "could not enrol: too many concurrent enrolments, try again")
+
+
+def _asap(res, study):
+    """The study's asap scheduler, or None (not an asap study)."""
+    return getattr(res, "asap", {}).get(study.slug)
+
+
+def _assign_first(conn, res, study, pid, ids, plan) -> None:
+    """An asap study: the first trial's pair, assigned in the enrolment's transaction."""
+    scheduler = _asap(res, study)
+    if scheduler is not None and plan.trials and plan.trials[0].kind == PAIRWISE:
+        plan.trials[0].items = pw.assign(conn, study, scheduler, pid, ids[0])
 
 
 def _count_enrolment(conn, address: str, limit: int, window_s: float) -> None:
@@ -293,7 +307,8 @@ def _phase(p, trial=None) -> str:
         return "demographics"
     if trial is None:
         return "done"
-    return {PRACTICE: "practice", RANKING: "ranking", REPEAT: "ranking", LIKERT: "likert"}[trial.kind]
+    return {PRACTICE: "practice", RANKING: "ranking", REPEAT: "ranking", LIKERT: "likert",
+            PAIRWISE: "pairwise"}[trial.kind]
 
 
 def state(res, study: Study, token: str | None, image_url=None) -> dict:
@@ -301,6 +316,12 @@ def state(res, study: Study, token: str | None, image_url=None) -> dict:
     with read_transaction(res.db) as conn:
         p = _participant(conn, study, token)
         layout = res.layouts.get(conn, p.id)
+        if (p.progress < len(layout.trials) and layout.trials[p.progress].kind == PAIRWISE
+                and not layout.trials[p.progress].images):
+            # an asap pair another server process assigned: read it
+            from .layout import load_layout
+            layout = load_layout(conn, p.id)
+            res.layouts.put(p.id, layout)
     return _state(study, p, layout, image_url)
 
 
@@ -313,9 +334,10 @@ def _state(study, p, layout: Layout, image_url=None) -> dict:
     phase = _phase(p, current)
     out = {"participant": p.public_id, "phase": phase, "status": p.status,
            "answered": p.progress, "total": p.n_trials}
-    if phase in ("practice", "ranking", "likert"):
+    if phase in ("practice", "ranking", "likert", "pairwise"):
         kind = "likert" if current.kind == LIKERT else (
-            "practice" if current.kind == PRACTICE else "ranking")
+            "practice" if current.kind == PRACTICE else
+            "pairwise" if current.kind == PAIRWISE else "ranking")
         trial = {"id": current.id, "kind": kind,
                  "items": [{"position": pos, "url": image_url(i)}
                            for pos, i in enumerate(current.images, start=1)],
@@ -329,6 +351,8 @@ def _state(study, p, layout: Layout, image_url=None) -> dict:
         else:
             trial["reference"] = ({"url": image_url(current.reference)}
                                   if current.reference else None)
+        if current.kind == PAIRWISE:
+            trial["no_difference"] = study.pairwise.no_difference
         out["trial"] = trial
         nxt = layout.trials[p.progress + 1] if p.progress + 1 < len(layout.trials) else None
         out["next_images"] = ([image_url(i) for i in ((nxt.reference,) if nxt.reference else ())
@@ -355,7 +379,8 @@ def parse_answer(payload) -> dict:
     missing = [k for k in ("trial_id", "submission_id", "rt_ms") if k not in payload]
     if missing:
         raise ProtocolError(400, f"missing field(s): {', '.join(missing)}")
-    unknown = sorted(set(payload) - {"trial_id", "submission_id", "rt_ms", "ranks", "scores"})
+    unknown = sorted(set(payload) - {"trial_id", "submission_id", "rt_ms", "ranks", "scores",
+                                     "chosen"})
     if unknown:
         raise ProtocolError(400, f"unknown field(s): {', '.join(unknown)}")
     # no row id is larger (an INTEGER column): a larger one never reaches the database
@@ -365,10 +390,15 @@ def parse_answer(payload) -> dict:
         raise ProtocolError(400, f"submission_id must be 8-{SUBMISSION_ID_MAX} characters "
                                  "of letters, digits, - or _")
     rt = _check_int(payload, "rt_ms", 0, MAX_RT_MS)
-    ranks, scores = payload.get("ranks"), payload.get("scores")
-    if (ranks is None) == (scores is None):
-        raise ProtocolError(400, "give either 'ranks' (ranking trial) or 'scores' (Likert page)")
-    if ranks is not None:
+    ranks, scores, chosen = payload.get("ranks"), payload.get("scores"), payload.get("chosen")
+    if sum(v is not None for v in (ranks, scores, chosen)) != 1:
+        raise ProtocolError(400, "give one of 'ranks' (ranking trial), 'scores' (Likert page) "
+                                 "or 'chosen' (pairwise trial)")
+    if chosen is not None:
+        if isinstance(chosen, bool) or not isinstance(chosen, int):
+            raise ProtocolError(400, f"'chosen' must be an integer (1 left, 2 right, "
+                                     f"0 no difference), got {chosen!r}")
+    elif ranks is not None:
         if not isinstance(ranks, list) or not all(
                 isinstance(r, int) and not isinstance(r, bool) for r in ranks):
             raise ProtocolError(400, f"'ranks' must be a list of integers, got {ranks!r}")
@@ -377,10 +407,24 @@ def parse_answer(payload) -> dict:
                 isinstance(v, int) and not isinstance(v, bool) for v in scores.values()):
             raise ProtocolError(400, f"'scores' must map statement ids to integers, got {scores!r}")
     return {"trial_id": trial_id, "submission_id": sub, "rt_ms": rt,
-            "ranks": ranks, "scores": scores}
+            "ranks": ranks, "scores": scores, "chosen": chosen}
 
 
 def _validate_values(study, trial, n_items, ans):
+    if trial.kind == PAIRWISE:
+        if ans["chosen"] is None:
+            raise ProtocolError(422, f"trial {trial.id} is a pairwise trial: send 'chosen'")
+        allowed = (pw.LEFT, pw.RIGHT) + ((pw.NO_DIFFERENCE,) if study.pairwise.no_difference
+                                         else ())
+        if ans["chosen"] not in allowed:
+            raise ProtocolError(422, f"'chosen' must be one of {list(allowed)} (1 left, 2 right"
+                                     + (", 0 no difference" if study.pairwise.no_difference
+                                        else "; this study has no 'no difference' answer")
+                                     + f"), got {ans['chosen']}")
+        return {"chosen": ans["chosen"]}
+    if ans["chosen"] is not None:
+        raise ProtocolError(422, f"trial {trial.id} is not a pairwise trial: 'chosen' is "
+                                 "for pairwise trials")
     if trial.kind in RANKING_KINDS:
         if ans["ranks"] is None:
             raise ProtocolError(422, f"trial {trial.id} is a ranking trial: send 'ranks'")
@@ -420,7 +464,11 @@ def submit(res, study: Study, token: str | None, payload, image_url=None) -> dic
     try:
         try:
             with write_transaction(res.db) as conn:
-                result, p, layout = _submit(conn, study, token, ans, cache)
+                result, p, layout = _submit(conn, study, token, ans, cache, _asap(res, study))
+            if result["status"] == "stored" and study.pairwise is not None:
+                cache.put(p.id, layout)  # with the next asap pair, once committed
+                if _asap(res, study) is not None:
+                    _asap(res, study).notify()
         except (IntegrityError, res.db.engine.dialect.dbapi.IntegrityError):
             # a concurrent copy of this submission won the race (or the
             # submission id is taken): answer as for a retry
@@ -498,7 +546,7 @@ def count_refusal(res, exc: ProtocolError) -> None:
             "now": sql.db_time(conn, now), "id": exc.participant_id})
 
 
-def _submit(conn, study, token, ans, cache):
+def _submit(conn, study, token, ans, cache, scheduler=None):
     p = _participant(conn, study, token, lock=True)
     try:
         check_refusals(p)
@@ -523,8 +571,11 @@ def _submit(conn, study, token, ans, cache):
     answer_id = sql.ANSWER.execute(conn, {"t": trial.id, "p": p.id, "s": ans["submission_id"],
                                            "rt": ans["rt_ms"],
                                            "now": sql.db_time(conn, now)}).fetchone()[0]
-    (sql.RANK if trial.kind in RANKING_KINDS else sql.LIKERT).executemany(
-        conn, [{"a": answer_id, "k": k, "v": v} for k, v in values.items()])
+    if trial.kind == PAIRWISE:
+        pw.VALUE.execute(conn, {"a": answer_id, "v": values["chosen"]})
+    else:
+        (sql.RANK if trial.kind in RANKING_KINDS else sql.LIKERT).executemany(
+            conn, [{"a": answer_id, "k": k, "v": v} for k, v in values.items()])
     done = p.progress + 1 == p.n_trials
     if done:
         changes = _finish(conn, study, p)
@@ -538,6 +589,10 @@ def _submit(conn, study, token, ans, cache):
     if moved != 1:
         raise IntegrityError("progress moved concurrently", None, None)
     p.progress += 1
+    if scheduler is not None and p.progress < len(layout.trials):
+        nxt = layout.trials[p.progress]
+        if nxt.kind == PAIRWISE and not nxt.images:
+            layout = pw.fill_layout(layout, nxt, pw.assign(conn, study, scheduler, p.id, nxt.id))
     return {"status": "stored", "trial_id": trial.id, "completed": done}, p, layout
 
 

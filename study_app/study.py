@@ -21,6 +21,7 @@ from caristudy_common.tomlfile import check_keys, read_toml, typed_value
 from .constants import (ATTENTION_STATEMENT, COUNTERBALANCED, FLAGGED_CHOICES,
                         FLAGGED_DROP_IDENTITY, FLAGGED_OMIT, FLAGGED_SERVE, METHODS, MIN_RANKED,
                         ORDERINGS, REFERENCE, STATEMENTS)
+from .pairwise import check_study_keys, parse_part1
 from .stimulus_set import StimulusSet, load_stimulus_set
 
 SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9-]{0,39}$")
@@ -148,6 +149,9 @@ class Study:
     #: every image of a left-out identity); the image URL refuses them
     hidden: frozenset = frozenset()
     source: str = ""
+    #: Part 1 as pairwise comparisons ([part1] task = "pairwise"): a
+    #: study_app.pairwise.PairwiseTask; None: ranking trials
+    pairwise: object = None
 
     @property
     def statement_ids(self) -> list[str]:
@@ -181,7 +185,8 @@ class Study:
                 "methods": [self.stimuli.method_entry(m) for m in self.methods],
                 "reference": self.reference, "trials": self.trials,
                 "statements": [{"id": sid, "text": text} for sid, text in self.statements],
-                "scale": self.scale.to_dict()}
+                "scale": self.scale.to_dict(),
+                **({"part1": self.pairwise.to_dict()} if self.pairwise else {})}
 
     def shown(self, identity: str, method: str) -> bool:
         """Whether participants see the image of (identity, method)."""
@@ -207,7 +212,7 @@ _TOP_KEYS = {"slug", "title", "description", "stimuli", "methods", "trials", "id
              "demographics", "practice", "practice_identity", "seed", "repeat_visits",
              "completion_code", "redirect_url", "consent", "debrief", "statements", "attention",
              "exclusion", "flagged", "positions", "likert_order", "reference", "scale",
-             "texts", "session_param",
+             "texts", "session_param", "part1",
              # owned by `caristudy stimuli build` (stimuli/config.py checks them)
              "build", "method"}
 
@@ -283,6 +288,9 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
                        f"images for all of {', '.join(needed)} in {stimulus_set.root}"
                        f"{dropped}")
 
+    pairwise = parse_part1(data, where, pool, methods)
+    if pairwise is not None:
+        check_study_keys(data, where)
     statements = _statements(data, where)
     scale = _scale(data, where)
     texts = _texts(data, where)
@@ -351,7 +359,7 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
         methods=methods, trials=trials, identities=tuple(pool),
         statements=tuple(statements),
         demographics=typed_value(data, "demographics", bool, where, True),
-        practice=typed_value(data, "practice", bool, where, True),
+        practice=typed_value(data, "practice", bool, where, pairwise is None),
         practice_identity=practice_identity, seed=seed, repeat_visits=repeat_visits,
         session_param=typed_value(data, "session_param", str, where, ""),
         completion_code=typed_value(data, "completion_code", str, where, ""),
@@ -359,7 +367,7 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
         flagged=flagged, positions=positions, likert_order=likert_order,
         reference=reference, scale=scale, texts=texts, digest=digest,
         eligible=tuple(eligible), left_out=tuple(left_out.items()), hidden=hidden,
-        source=source)
+        source=source, pairwise=pairwise)
 
 
 def _methods(data, stimulus_set: StimulusSet, where) -> tuple:
