@@ -53,7 +53,8 @@ DEFAULT_INSTRUCTED = DEFAULT_INSTRUCTED_TEMPLATE.format(label=DEFAULT_SCALE_LABE
 DEFAULT_SCALE_POINTS = len(DEFAULT_SCALE_LABELS)
 #: Participant-facing texts a study file may set (``[texts]``); ``{n}`` in them
 #: is replaced by the number of caricatures on the page.
-TEXT_KEYS = ("instructions", "ranking_task", "likert_intro", "reference_caption")
+TEXT_KEYS = ("instructions", "ranking_task", "likert_intro", "reference_caption",
+             "pairwise_task")
 
 
 @dataclass(frozen=True)

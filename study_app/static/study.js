@@ -21,6 +21,7 @@
   var MAX_DELAY_MS = 8000;
 
   var sections = ["demographics", "instructions", "ranking", "likert", "loading"];
+  if (el("pairwise")) { sections.push("pairwise"); }
   var current = null; // {trial, t0}
 
   function el(id) { return document.getElementById(id); }
@@ -147,6 +148,7 @@
     if (st.phase === "demographics") { show("demographics", true); el("age").focus(); return; }
     if (st.phase === "practice" || st.phase === "ranking") { showRanking(st); }
     else if (st.phase === "likert") { showLikert(st); }
+    else if (st.phase === "pairwise" && pairwise) { pairwise.show(st); }
     else { location.href = DONE; return; }
     preload(st.next_images);
   }
@@ -439,6 +441,12 @@
     el("likert-submit").disabled = true;
     post("/answers", { trial_id: current.trial.id, submission_id: newId(), rt_ms: elapsed(), scores: r.scores });
   });
+
+  /* --------------------------------------------------------------- pairwise */
+  var pairwise = window.CaristudyPairwise ? window.CaristudyPairwise({
+    el: el, show: show, loadAll: loadAll, reveal: reveal, post: post, newId: newId,
+    elapsed: elapsed, studyText: studyText, current: function () { return current; }
+  }) : null;
 
   /* --------------------------------------------------------------- withdraw */
   el("withdraw").addEventListener("click", async function () {
