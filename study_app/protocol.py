@@ -392,7 +392,7 @@ def parse_answer(payload) -> dict:
     rt = _check_int(payload, "rt_ms", 0, MAX_RT_MS)
     ranks, scores, chosen = payload.get("ranks"), payload.get("scores"), payload.get("chosen")
     if sum(v is not None for v in (ranks, scores, chosen)) != 1:
-        raise ProtocolError(400, "give one of 'ranks' (ranking trial), 'scores' (Likert page) "
+        raise ProtocolError(400, "give either 'ranks' (ranking trial), 'scores' (Likert page) "
                                  "or 'chosen' (pairwise trial)")
     if chosen is not None:
         if isinstance(chosen, bool) or not isinstance(chosen, int):
