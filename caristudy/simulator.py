@@ -238,12 +238,19 @@ async def _participant(i, ctx):
                 if status == 409:
                     status, st = await client.request("GET", f"{base}/api/state")
                 continue
-            if phase not in ("practice", "ranking", "likert"):
+            if phase not in ("practice", "ranking", "likert", "pairwise"):
                 break
             trial = st["trial"]
             body = {"trial_id": trial["id"], "submission_id": uuid.uuid4().hex,
                     "rt_ms": int(rng.integers(800, 9000))}
-            if trial["kind"] == "likert":
+            if trial["kind"] == "pairwise":  # the better of two: the model's first of the two
+                if methods_of:
+                    ms = [methods_of[name_of[it["url"].rsplit("/", 1)[1]]] for it in trial["items"]]
+                    rank_of = model.rank(ms, rng, worths={m: worths.get(m, 1.0) for m in ms})
+                    body["chosen"] = 1 if rank_of[ms[0]] == 1 else 2
+                else:
+                    body["chosen"] = int(rng.integers(1, 3))
+            elif trial["kind"] == "likert":
                 ids = [name_of.get(it["url"].rsplit("/", 1)[1]) for it in trial["items"]]
                 method = methods_of.get(ids[0]) if methods_of else None
                 points = (trial.get("scale") or {}).get("points", LIKERT_POINTS)

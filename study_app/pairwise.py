@@ -41,8 +41,10 @@ import threading
 import time
 from dataclasses import dataclass, replace
 
+import numpy as np
 import pandas as pd
 from sqlalchemy import text
+from threadpoolctl import ThreadpoolController
 
 from caristudy_common.errors import BadInput
 from caristudy_common.params import Param
@@ -67,8 +69,11 @@ PART1_PARAMS = (
 )
 #: chosen_position values
 LEFT, RIGHT, NO_DIFFERENCE = 1, 2, 0
-#: seconds between two checks for new answers of the background rebuild
-ASAP_POLL_S = 0.25
+#: seconds between two checks for new answers (of other server processes too)
+ASAP_POLL_S = 1.0
+#: seconds at least between two rebuilds (an answer stored here wakes the thread
+#: sooner than the poll, never sooner than this)
+ASAP_MIN_INTERVAL_S = 0.5
 #: pairs of a batch at least (a batch is as long as every pair of every identity)
 MIN_BATCH = 64
 
@@ -211,6 +216,16 @@ ANSWERS = text(
     "JOIN trials t ON t.id = a.trial_id JOIN participants p ON p.id = t.participant_id "
     "JOIN trial_items l ON l.trial_id = t.id AND l.position = 1 "
     "JOIN trial_items r ON r.trial_id = t.id AND r.position = 2 ")
+#: the games of a study's stored answers, counted: (identity, winner, loser, n)
+_GAMES = text(
+    "SELECT t.identity, CASE v.chosen_position WHEN 1 THEN l.method ELSE r.method END, "
+    "CASE v.chosen_position WHEN 1 THEN r.method ELSE l.method END, count(*) "
+    "FROM pairwise_values v JOIN answers a ON a.id = v.answer_id "
+    "JOIN trials t ON t.id = a.trial_id JOIN participants p ON p.id = t.participant_id "
+    "JOIN trial_items l ON l.trial_id = t.id AND l.position = 1 "
+    "JOIN trial_items r ON r.trial_id = t.id AND r.position = 2 "
+    "WHERE p.study = :s AND p.status != 'withdrawn' AND v.chosen_position IN (1, 2) "
+    "GROUP BY 1, 2, 3")
 _COUNT = text("SELECT count(*), COALESCE(MAX(v.id), 0) FROM pairwise_values v "
               "JOIN answers a ON a.id = v.answer_id "
               "JOIN participants p ON p.id = a.participant_id WHERE p.study = :s")
@@ -272,9 +287,12 @@ class AsapScheduler:
 
     ``pair(slot, seen)`` serves from the current batch without touching the
     posterior (microseconds); a daemon thread checks the database every
-    :data:`ASAP_POLL_S` seconds for new answers (of any server process) and,
-    when there are, rebuilds the posterior from all of them and swaps the
-    batch in.  ``close()`` stops the thread.
+    :data:`ASAP_POLL_S` seconds for new answers (of any server process), or
+    sooner when this process stored one, and, when there are, rebuilds the
+    posterior from all of them (one grouped query: the cost grows with the
+    distinct games, not the answers; ~25 ms for 12 identities x 5 methods
+    here) and swaps the batch in, at most once per
+    :data:`ASAP_MIN_INTERVAL_S`.  ``close()`` stops the thread.
     """
 
     def __init__(self, db, study, poll_s: float = ASAP_POLL_S, start: bool = True):
@@ -289,6 +307,7 @@ class AsapScheduler:
         self.batch: list = []
         self.rebuilds = 0
         self.last_rebuild_s = 0.0
+        self._blas = ThreadpoolController()  # inspects the loaded libraries once
         self._stop = threading.Event()
         self._wake = threading.Event()
         self.rebuild()  # from the database, before the first request
@@ -298,25 +317,46 @@ class AsapScheduler:
                                             daemon=True)
             self._thread.start()
 
-    def _answers(self):
+    def _games(self):
+        """(version, games): the stored answers as (winner, loser) players of
+        :func:`study_app.pairs.ep_solve`, or games None when nothing changed."""
         with read_transaction(self.db) as conn:
             version = tuple(conn.execute(_COUNT, {"s": self.study.slug}).fetchone())
             if version == self.version:
                 return version, None
-            df = answers_frame(conn, "WHERE p.study = :s AND p.status != 'withdrawn' "
-                                     "AND v.chosen_position IN (1, 2)", {"s": self.study.slug})
-        return version, df
+            rows = conn.execute(_GAMES, {"s": self.study.slug}).all()
+        ident = {v: i for i, v in enumerate(self.study.identities)}
+        meth = {v: m for m, v in enumerate(self.methods)}
+        k = len(self.methods)
+        pairs_, counts = [], []
+        for identity, winner, loser, n in rows:
+            if identity in ident and winner in meth and loser in meth:
+                base = ident[identity] * k
+                pairs_.append((base + meth[winner], base + meth[loser]))
+                counts.append(n)
+        games = np.repeat(np.array(pairs_, dtype=np.int64).reshape(-1, 2),
+                          np.array(counts, dtype=np.int64), axis=0)
+        return version, games
+
+    def posterior(self, games) -> "pairdesign.Posterior":
+        """The posterior of ``games`` (:meth:`_games`): what
+        :func:`study_app.pairs.posterior` gives for the same answers."""
+        mean, cov, it = pairdesign.ep_solve(games, len(self.study.identities), len(self.methods))
+        return pairdesign.Posterior(tuple(self.study.identities), self.methods, mean, cov,
+                                    len(games), it)
 
     def rebuild(self) -> bool:
         """Rebuild the batch if the stored answers changed; True if it did."""
         t0 = time.perf_counter()
-        version, df = self._answers()
-        if df is None:
+        version, games = self._games()
+        if games is None:
             return False
-        answers = df[["identity", "left", "right", "chosen"]].to_dict("records")
-        post = pairdesign.posterior(answers, self.study.identities, self.methods)
-        batch = pairdesign.asap_batch(post, self.size, seed=self.study.seed,
-                                      batch=int(version[0]))
+        # one BLAS thread: OpenBLAS's threads on 5 x 5 matrices only spin, and took
+        # the request threads' CPU (answer p50 11 ms against 6 ms with one thread)
+        with self._blas.limit(limits=1, user_api="blas"):
+            post = self.posterior_now = self.posterior(games)
+            batch = pairdesign.asap_batch(post, self.size, seed=self.study.seed,
+                                          batch=int(version[0]))
         self.batch = [(p.identity, p.left, p.right) for p in batch
                       if (p.identity, *sorted((p.left, p.right), key=self.methods.index))
                       in self.allowed] or self.batch
@@ -335,7 +375,8 @@ class AsapScheduler:
             self._wake.clear()
             if self._stop.is_set():
                 break
-            self.rebuild()
+            if self.rebuild() and self._stop.wait(ASAP_MIN_INTERVAL_S):
+                break
 
     def pair(self, slot: int, seen=()):
         """The pair of slot ``slot``: the batch's entry ``slot mod len``, or the next
