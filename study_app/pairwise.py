@@ -70,10 +70,11 @@ PART1_PARAMS = (
 #: chosen_position values
 LEFT, RIGHT, NO_DIFFERENCE = 1, 2, 0
 #: seconds between two checks for new answers (of other server processes too)
-ASAP_POLL_S = 1.0
-#: seconds at least between two rebuilds (an answer stored here wakes the thread
+ASAP_POLL_S = 2.0
+#: seconds at least between two rebuilds (0.5 s: answer p50 30 ms against 16 ms at
+#: 2 s under 200 participants on the 2-core machine; an answer stored here wakes the thread
 #: sooner than the poll, never sooner than this)
-ASAP_MIN_INTERVAL_S = 0.5
+ASAP_MIN_INTERVAL_S = 2.0
 #: pairs of a batch at least (a batch is as long as every pair of every identity)
 MIN_BATCH = 64
 
