@@ -457,6 +457,10 @@ def write_outputs(result: AnalysisResult, out, figures: bool = True) -> dict:
         from analysis.figures import make_figures
         with timings.stage("figures"):
             figs = make_figures(result, out / FIGURES_DIR)
+            if getattr(result, "pairwise", None) is not None:  # issue #34
+                from analysis.pairwise_section import FIGURE, scale_figure
+                figs[FIGURE] = scale_figure(result.pairwise.table, out / FIGURES_DIR / f"{FIGURE}.png",
+                                            labels=getattr(result.design, "labels", None))
     report_path = out / REPORT_FILE
     with timings.stage("report"):
         report_path.write_text(render_report(result, figs), encoding="utf-8")

@@ -299,4 +299,13 @@ def render_report(result, figures: dict) -> str:
         pos_friedman=friedman_text(pos["friedman"]) if pos["friedman"] else
         pos.get("undefined", "not testable (fewer than 3 screen positions)"),
         agree_w=fmt_small(ex["agreement"]["overall_kendall_w"]),
-        notes=st["notes"], img=img, timings=result.timings)
+        notes=st["notes"], img=img, timings=result.timings,
+        pairwise_html=_pairwise_html(st, img, label))
+
+
+def _pairwise_html(st: dict, img: dict, label) -> str:
+    """The pairwise section (issue #34), where the study had pairwise trials."""
+    if "pairwise" not in st:
+        return ""
+    from analysis.pairwise_section import FIGURE, section_html
+    return section_html(st["pairwise"], img.get(FIGURE), label)

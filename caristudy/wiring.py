@@ -42,3 +42,47 @@ def _one_design(designs: dict, tables: dict, study: str | None):
     if len(slugs) != 1:
         return None
     return designs.get(slugs[0])
+
+
+def load_pairwise(data_dir=None, db=None, study: str | None = None):
+    """A study's pairwise answers (issue #34) as ``(pairwise, participants, methods)``
+    from export CSVs or a database, or None where it has none.
+
+    ``pairwise`` holds every row of ``pairwise.csv`` (completed participants as
+    the export writes them); ``participants`` the participants table (for the
+    statuses) or None; ``methods`` the study's methods in order where its design
+    is known (the data package, or the database's recorded design), else None.
+    """
+    import json
+    from pathlib import Path
+
+    import pandas as pd
+
+    from analysis.pairwise_section import read_pairwise
+
+    if (data_dir is None) == (db is None):
+        raise BadInput("give exactly one of --data DIR or --db DB")
+    design = None
+    if data_dir is not None:
+        df = read_pairwise(data_dir=data_dir)
+        if df is None:
+            return None
+        people_path = Path(data_dir) / "participants.csv"
+        people = pd.read_csv(people_path, dtype=str, keep_default_na=False) \
+            if people_path.is_file() else None
+        package = Path(data_dir) / "datapackage.json"
+        if package.is_file():
+            design = json.loads(package.read_text(encoding="utf-8")).get("design")
+    else:
+        from study_app.export import load_tables, recorded_designs
+
+        tables = load_tables(str(db), include_all=False, study=study)
+        df = read_pairwise(tables=tables)
+        if df is None:
+            return None
+        people = tables["participants"]
+        design = _one_design(recorded_designs(str(db)), tables, study)
+    if study is not None and "study" in df.columns:
+        df = df[df["study"] == study]
+    methods = [m["id"] for m in design["methods"]] if design and design.get("methods") else None
+    return df, people, methods

@@ -66,8 +66,22 @@ def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min
     if not 0 < alpha < 1:
         raise BadInput(f"--alpha must be in (0, 1), got {alpha}")
     rules = _rules(exclusions, keep_status, min_trial_ms, min_duration_s)
+    from caristudy.wiring import load_pairwise
+    pairwise = load_pairwise(data_dir=data_dir, db=db, study=study)  # issue #34
+    if pairwise is not None and _no_rankings(data_dir, db, study):
+        from analysis.pairwise_section import analyze_pairwise_only
+        st = analyze_pairwise_only(pairwise[0], pairwise[1], out, methods=pairwise[2],
+                                   figures=not no_figures, source=str(data_dir or db))
+        jod = st["pairwise"]["jod"]
+        click.echo(f"{st['n_participants']} participants' pairwise answers scaled (JOD): "
+                   + ", ".join(f"{m} {v:.2f}" for m, v in jod.items() if v is not None))
+        click.echo(f"wrote {out}/stats.json and {out}/report.html")
+        return
     data = load_answers(data_dir=data_dir, db=db, study=study)
     result = run_analysis(data, rules, alpha=alpha, paper=paper)
+    if pairwise is not None:
+        from analysis.pairwise_section import attach
+        attach(result, *pairwise, rankings=data.rankings)
     paths = write_outputs(result, out, figures=not no_figures)
     st = result.stats
     f = st["average_rank"]["friedman"]
@@ -85,6 +99,17 @@ def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min
                    f"{rep['differs']} different, {rep['not testable']} not testable"
                    f"{' (paper mode: post-hoc calls on uncorrected p)' if paper else ''}")
     click.echo(f"wrote {paths['stats']} and {paths['report']}")
+
+
+def _no_rankings(data_dir, db, study) -> bool:
+    """Whether the study's Part 1 left no ranking rows (a pairwise study)."""
+    import pandas as pd
+    if data_dir is not None:
+        from pathlib import Path
+        path = Path(data_dir) / "rankings.csv"
+        return not path.is_file() or len(pd.read_csv(path, nrows=1)) == 0
+    from study_app.export import load_tables
+    return len(load_tables(str(db), include_all=False, study=study)["rankings"]) == 0
 
 
 def _parse_sizes(text: str) -> list:
