@@ -51,8 +51,11 @@ def _rules(exclusions, keep_status, min_trial_ms, min_duration_s):
               help="Paper mode: the report calls post-hoc pairs significant on the uncorrected "
                    "p, as the paper does (default: Holm's p; stats.json holds both), and adds "
                    "the replication table (and the paper's labels) to any design.")
+@click.option("--pairwise-bootstrap", type=click.IntRange(0, 100000), default=200,
+              show_default=True,
+              help="Bootstrap samples of the pairwise JOD intervals (pairwise.csv; 0: none).")
 def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min_duration_s, alpha,
-            no_figures, paper):
+            no_figures, paper, pairwise_bootstrap=200):
     """Reproduce the paper's section 5.4 statistics from a study's answers.
 
     Writes OUT/stats.json, a self-contained OUT/report.html, OUT/figures/*.png
@@ -71,7 +74,8 @@ def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min
     if pairwise is not None and _no_rankings(data_dir, db, study):
         from analysis.pairwise_section import analyze_pairwise_only
         st = analyze_pairwise_only(pairwise[0], pairwise[1], out, methods=pairwise[2],
-                                   figures=not no_figures, source=str(data_dir or db))
+                                   figures=not no_figures, source=str(data_dir or db),
+                                   bootstrap=pairwise_bootstrap)
         jod = st["pairwise"]["jod"]
         click.echo(f"{st['n_participants']} participants' pairwise answers scaled (JOD): "
                    + ", ".join(f"{m} {v:.2f}" for m, v in jod.items() if v is not None))
@@ -81,7 +85,7 @@ def analyze(data_dir, db, out, study, exclusions, keep_status, min_trial_ms, min
     result = run_analysis(data, rules, alpha=alpha, paper=paper)
     if pairwise is not None:
         from analysis.pairwise_section import attach
-        attach(result, *pairwise, rankings=data.rankings)
+        attach(result, *pairwise, rankings=data.rankings, bootstrap=pairwise_bootstrap)
     paths = write_outputs(result, out, figures=not no_figures)
     st = result.stats
     f = st["average_rank"]["friedman"]

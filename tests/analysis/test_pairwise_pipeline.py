@@ -27,7 +27,7 @@ def test_pairwise_only_study_hand_check(tmp_path):
     tables["pairwise"] = pd.DataFrame(HAND, columns=tables["pairwise"].columns)
     write_pairwise_tables(tables, data)
     out = tmp_path / "out"
-    r = run_cli("analyze", "--data", data, "--out", out)
+    r = run_cli("analyze", "--data", data, "--out", out, "--pairwise-bootstrap", 20)
     assert r.returncode == 0, r.stderr + r.stdout
     st = json.loads((out / "stats.json").read_text())["pairwise"]
     assert st["jod"]["a"] == pytest.approx(0.5, abs=1e-4)
@@ -53,7 +53,7 @@ def test_both_tasks_agreement(tmp_path):
     pd.concat([people, extra]).to_csv(data / "participants.csv", index=False)
     pw.to_csv(data / "pairwise.csv", index=False)
     out = tmp_path / "out"
-    r = run_cli("analyze", "--data", data, "--out", out)
+    r = run_cli("analyze", "--data", data, "--out", out, "--pairwise-bootstrap", 20)
     assert r.returncode == 0, r.stderr + r.stdout
     stats = json.loads((out / "stats.json").read_text())
     assert "average_rank" in stats and "pairwise" in stats
