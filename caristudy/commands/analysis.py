@@ -116,6 +116,28 @@ def _no_rankings(data_dir, db, study) -> bool:
     return len(load_tables(str(db), include_all=False, study=study)["rankings"]) == 0
 
 
+def _jod_scores(model, methods) -> dict:
+    """A preference model's worths as Thurstone scores: ln(worth) / ln 3 JOD (a
+    Bradley-Terry pair 3:1 = 75 % = 1 JOD)."""
+    import math
+    return {m: math.log(model.worth.get(m, 1.0)) / math.log(3.0) for m in methods}
+
+
+def _simulate_pairwise(out, participants, seed, model, methods, identities, pairs):
+    """``caristudy simulate --out DIR --task pairwise``."""
+    from analysis.pairwise_sim import simulate_pairwise, write_pairwise_tables
+    if out is None:
+        raise BadInput("--task pairwise goes with --out (with --url the study file decides)")
+    scores = _jod_scores(model, methods)
+    tables = simulate_pairwise(scores, participants, identities or 12, pairs,
+                               bias_sd=model.participant_sd, seed=seed)
+    paths = write_pairwise_tables(tables, out)
+    click.echo(json.dumps({"out": str(out), "task": "pairwise", "participants": participants,
+                           "seed": seed, "scores_jod": scores,
+                           "answers": len(tables["pairwise"]),
+                           "files": [str(p) for p in paths.values()]}, indent=1))
+
+
 def _parse_sizes(text: str) -> list:
     try:
         sizes = [int(s) for s in text.replace(" ", "").split(",") if s]
@@ -226,8 +248,16 @@ def _id_list(text: str, option: str, what: str, lo: int, hi: int) -> tuple:
 @click.option("--methods", "methods_text", default=None, metavar="ID,...",
               help="With --effect or --model: the study's methods (2-8 ids; default the "
                    "paper's five).")
+@click.option("--task", type=click.Choice(["ranking", "pairwise"]), default="ranking",
+              show_default=True,
+              help="pairwise: power of a pairwise (2AFC) design to show each method apart "
+                   "from the best (binomial test of their direct comparisons and the JOD "
+                   "order), with --effect (score = ln(worth) / ln 3 JOD).")
+@click.option("--pairs", type=int, default=None,
+              help="With --task pairwise: answers per participant (default: every pair of "
+                   "every identity).")
 def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, participant_sd,
-          identities, seed, out, as_json, paper, methods_text):
+          identities, seed, out, as_json, paper, methods_text, task="ranking", pairs=None):
     """Power of the average-rank Friedman test, by simulating studies.
 
     The ranking model is fitted to pilot data (--from-data / --from-db) or
@@ -236,6 +266,9 @@ def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, pa
     With --paper: for each test the paper publishes, the participants a
     replication needs to reach --target if the paper's observed effect is true.
     """
+    if task == "pairwise":
+        return _pairwise_power(effect, sizes, sims, alpha, target, participant_sd, identities,
+                               seed, out, as_json, methods_text, pairs)
     from analysis.power import fit_model, power_curve, smallest_sufficient
     from analysis.preference import PreferenceModel
     chosen = [x for x in (from_data, from_db, effect, model_file) if x is not None]
@@ -380,11 +413,19 @@ def _paper_power(alpha, target, out, as_json):
                    "none; default the paper's three).")
 @click.option("--points", type=int, default=None,
               help="--out: points of the Likert scale (2-11; default 5, the paper's).")
+@click.option("--task", type=click.Choice(["ranking", "pairwise"]), default="ranking",
+              show_default=True,
+              help="With --out: Part 1's task. pairwise writes pairwise.csv (2AFC answers, "
+                   "Thurstone Case V from the model's worths: score = ln(worth) / ln 3 JOD) "
+                   "and no ranking or Likert rows. With --url the study file decides.")
+@click.option("--pairs", type=int, default=None,
+              help="With --task pairwise: answers per participant, a random sample of the "
+                   "pairs (default: every pair of every identity).")
 @click.option("--identities", type=int, default=None,
               help="--out: identities, one ranking trial each (default 12, the paper's).")
 def simulate(url, out, participants, concurrency, arrival_rate, think, seed, prefer, strength,
              model_file, participant_sd, stimuli, instance, methods_text, statements_text,
-             points, identities):
+             points, identities, task="ranking", pairs=None):
     """Simulated participants answering from a preference model.
 
     With --out, writes rankings.csv, likert.csv, participants.csv and
@@ -439,6 +480,10 @@ def simulate(url, out, participants, concurrency, arrival_rate, think, seed, pre
                       think=None if think is None else parse_think(think))
         click.echo(json.dumps(summary, indent=1, default=str))
         return
+    if task == "pairwise":
+        return _simulate_pairwise(out, participants, seed, model, methods, identities, pairs)
+    if pairs is not None:
+        raise BadInput("--pairs goes with --task pairwise")
     from analysis.constants import IDENTITY_NAMES
     from analysis.synthetic import simulate_tables, simulated_design, write_tables
     names = IDENTITY_NAMES if identities in (None, len(IDENTITY_NAMES)) else \
@@ -454,3 +499,41 @@ def simulate(url, out, participants, concurrency, arrival_rate, think, seed, pre
     click.echo(json.dumps({"out": str(out), "participants": participants, "seed": seed,
                            "model": model.to_mapping(), "files": [str(p) for p in paths]},
                           indent=1))
+
+
+def _pairwise_power(effect, sizes, sims, alpha, target, participant_sd, identities, seed, out,
+                    as_json, methods_text, pairs):
+    """``caristudy power --task pairwise``."""
+    from analysis.pairwise_sim import pairwise_power
+    from caristudy_common.contract import MAX_STUDY_METHODS, MIN_STUDY_METHODS
+    if effect is None:
+        raise BadInput("--task pairwise needs --effect (e.g. 'deep=1.5')")
+    methods = METHODS if methods_text is None else _id_list(
+        methods_text, "--methods", "method", MIN_STUDY_METHODS, MAX_STUDY_METHODS)[0]
+    if sims < 1:
+        raise BadInput(f"--sims must be at least 1, got {sims}")
+    import math
+    worth = _parse_effect(effect, methods)
+    scores = {m: math.log(worth.get(m, 1.0)) / math.log(3.0) for m in methods}
+    table = pairwise_power(scores, _parse_sizes(sizes), identities, pairs, reps=sims,
+                           bias_sd=0.3 if participant_sd is None else participant_sd,
+                           seed=seed, alpha=alpha)
+    enough = {}
+    for m, sub in table.dropna(subset=["power"]).groupby("method"):
+        ok = sub[sub["power"] >= target]
+        enough[m] = int(ok["participants"].min()) if len(ok) else None
+    if out is not None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        if str(out).endswith(".json"):
+            Path(out).write_text(table.to_json(orient="records", indent=1))
+        else:
+            table.to_csv(out, index=False)
+    if as_json:
+        click.echo(json.dumps({"task": "pairwise", "scores_jod": scores,
+                               "power": table.to_dict(orient="records"),
+                               "smallest_sufficient": enough}, indent=1))
+        return
+    click.echo(table.to_string(index=False))
+    for m, n in enough.items():
+        click.echo(f"{m}: {'>= ' + str(n) if n else 'more than the largest size'} participants "
+                   f"for power {target:g} against the best method")

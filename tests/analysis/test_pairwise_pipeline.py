@@ -62,3 +62,28 @@ def test_both_tasks_agreement(tmp_path):
     assert ag["kendall_tau"] >= 0.6 and ag["ci_low"] <= ag["kendall_tau"] <= ag["ci_high"]
     assert ag["n_ranking_participants"] == 12
     assert "Ranking and pairwise orders" in (out / "report.html").read_text()
+
+
+def test_simulate_and_power_for_pairwise(tmp_path):
+    data, out = tmp_path / "sim", tmp_path / "out"
+    r = run_cli("simulate", "--out", data, "--participants", 4, "--task", "pairwise",
+                "--pairs", 20, "--prefer", "deep", "--strength", 3, "--identities", 4)
+    assert r.returncode == 0, r.stderr
+    pw = pd.read_csv(data / "pairwise.csv")
+    assert len(pw) == 80 and list(pw.columns) == ["participant", "trial", "identity", "left",
+                                                  "right", "chosen", "rt_ms"]
+    assert len(pd.read_csv(data / "rankings.csv")) == 0
+    r = run_cli("analyze", "--data", data, "--out", out, "--pairwise-bootstrap", 10,
+                "--no-figures")
+    assert r.returncode == 0, r.stderr
+    jod = json.loads((out / "stats.json").read_text())["pairwise"]["jod"]
+    assert max(jod, key=jod.get) == "deep"  # worth 3 = 1 JOD above the others
+    r = run_cli("power", "--task", "pairwise", "--effect", "deep=3", "--participants", "3",
+                "--sims", 5, "--pairs", 20, "--identities", 4, "--json")
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(r.stdout)["power"]
+    assert {row["method"] for row in rows} == {"edfm", "sela", "geo1", "geo2", "deep"}
+    bad = run_cli("simulate", "--out", data, "--participants", 2, "--pairs", 5)
+    assert bad.returncode == 2 and "--pairs goes with --task pairwise" in bad.stderr
+    bad = run_cli("power", "--task", "pairwise", "--participants", "3")
+    assert bad.returncode == 2 and "--effect" in bad.stderr
