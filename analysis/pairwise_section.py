@@ -179,6 +179,12 @@ def section_html(stats: dict, figure_src: str | None = None, label=None) -> str:
     return "\n".join(parts)
 
 
+def _data_uri(path) -> str:
+    """A PNG as a data URI (the report is one file)."""
+    import base64
+    return "data:image/png;base64," + base64.b64encode(Path(path).read_bytes()).decode("ascii")
+
+
 def write_pairwise(out, stats: dict, tables: dict, result, labels=None, figures: bool = True):
     """Tables (``tables/*.csv``) and the figure (``figures/pairwise_scale.png``);
     returns the figure's path or None."""
@@ -203,14 +209,12 @@ def analyze_pairwise_only(df: pd.DataFrame, participants: pd.DataFrame | None, o
              "notes": ["pairwise trials only: the ranking statistics (average_rank, top_k, "
                        "per_participant, ...) are not computed"]}
     if out is not None:
-        from analysis.report import _embed
-
         out = Path(out)
         out.mkdir(parents=True, exist_ok=True)
         (out / "stats.json").write_text(json.dumps(stats, indent=1, allow_nan=False) + "\n",
                                         encoding="utf-8")
         fig = write_pairwise(out, stats_pw, tables, res, figures=figures)
-        body = section_html(stats_pw, _embed(fig) if fig else None)
+        body = section_html(stats_pw, _data_uri(fig) if fig else None)
         (out / "report.html").write_text(
             "<!doctype html><html lang=\"en\"><head><meta charset=\"utf-8\"><title>Pairwise "
             "study report</title></head><body><h1>Pairwise study report</h1>"
