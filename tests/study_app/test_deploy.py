@@ -150,3 +150,68 @@ def test_nginx_two_app_servers_one_postgres_survive_a_killed_server(
     # the participants waiting on the killed server were sent on: its address
     # then another in one request's upstream list
     assert any(u.startswith(dead + ", ") for _, u in log[before:])
+
+
+ASAP_STUDY = """slug = "asap"
+title = "Which caricature is better?"
+stimuli = "{stimuli}"
+seed = 4
+demographics = false
+statements = []
+
+[part1]
+task = "pairwise"
+design = "asap"
+pairs = {pairs}
+"""
+
+
+@pytest.mark.skipif(NGINX is None, reason="nginx not installed (scripts/setup.sh installs "
+                                          "nginx-light)")
+def test_nginx_two_app_servers_one_postgres_serve_one_asap_study(
+        tmp_path, stimulus_dir, postgres_url):
+    """Issue #34: an asap pairwise study behind nginx on two app servers and one
+    PostgreSQL: every trial gets exactly one pair from the shared slot counter,
+    no answer is lost or duplicated, and the state both servers serve from is
+    the one the stored answers give (a server started afresh rebuilds it)."""
+    from study_app.db import Database
+    from study_app.pairwise import AsapScheduler
+    from study_app.study import load_study
+
+    n, pairs = 30, 8
+    study_file = tmp_path / "asap.toml"
+    study_file.write_text(ASAP_STUDY.format(stimuli=stimulus_dir, pairs=pairs))
+    servers = [LiveServer(study_file, postgres_url, workers=1,
+                          args=("--trusted-proxies", "1")) for _ in range(2)]
+    nginx = None
+    try:
+        for s in servers:
+            s.start()
+        nginx = Nginx(tmp_path / "nginx", [s.port for s in servers]).start()
+        result = run(nginx.url + "/s/asap/", participants=n, arrival_rate=20,
+                     think=(0.05, 0.15), seed=34, retry_for=30)
+        log = nginx.upstream_log()
+    finally:
+        if nginx:
+            nginx.stop()
+        for s in servers:
+            s.stop()
+    assert result["errors"] == [] and result["completed"] == n
+    rows = stored(postgres_url)
+    assert len(rows) == n * pairs == result["answers_acknowledged"]
+    assert sorted(rows) == sorted(result["acknowledged"])  # 0 lost, 0 duplicated
+    served_by = {u.split(", ")[-1] for _, u in log}
+    assert served_by == {f"127.0.0.1:{s.port}" for s in servers}
+    with make_engine(postgres_url).connect() as conn:
+        slots = conn.execute(text("select next from pairwise_slots where study = 'asap'")).scalar()
+        items = conn.execute(text(
+            "select t.id, count(*) from trials t join trial_items i on i.trial_id = t.id "
+            "join participants p on p.id = t.participant_id where p.study = 'asap' "
+            "and i.position > 0 group by t.id")).all()
+    # one slot per assigned trial, across both servers; each trial exactly one pair
+    assert slots == n * pairs and len(items) == n * pairs
+    assert {c for _, c in items} == {2}
+    study = load_study(study_file)
+    with Database.open(postgres_url) as db:
+        a, b = AsapScheduler(db, study, start=False), AsapScheduler(db, study, start=False)
+    assert a.posterior_now.n_answers == n * pairs and a.batch == b.batch
