@@ -70,6 +70,8 @@ class AppState:
     versions: dict = field(default_factory=dict)
     #: the clock (naive UTC datetime): the ``NOW`` setting, for tests of time-outs
     now: object = None
+    #: per asap study slug, its study_app.pairwise.AsapScheduler
+    asap: dict = field(default_factory=dict)
 
     @property
     def engine(self):
@@ -94,6 +96,9 @@ class AppState:
         return digest
 
     def close(self) -> None:
+        for scheduler in self.asap.values():
+            scheduler.close()
+        self.asap.clear()
         self.layouts.clear()
         self.etags.clear()
         if self.image_names is not None:
@@ -358,11 +363,18 @@ def _open_state(app: Flask, config: dict, enrol_limit: int, enrol_window_s: floa
         from werkzeug.security import generate_password_hash
 
         override = generate_password_hash(os.environ[ADMIN_PASSWORD_ENV])
-    return AppState(
+    state = AppState(
         db=db, studies=studies, admin_hash_override=override or None,
         enrol_limit=enrol_limit, enrol_window_s=enrol_window_s,
         blinding_key=key, image_names=ImageNames(key),
         pad_lengths=lengths, versions=versions, now=config.get("NOW"))
+    try:
+        from .pairwise import start_schedulers
+        state.asap.update(start_schedulers(db, studies.values()))
+    except BaseException:
+        state.close()  # the database and any scheduler already started
+        raise
+    return state
 
 
 

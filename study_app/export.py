@@ -45,6 +45,8 @@ TABLES = ("rankings", "likert", "participants")
 #: what follows the named columns of every CSV: the design version the
 #: participant took, then (studies with [[conditions]]) the condition
 VERSION_COLUMN, CONDITION_COLUMN, PILOT_COLUMN = "study_version", "condition", "pilot"
+#: written when the study has them
+OPTIONAL_TABLES = ("pairwise",)
 
 
 def _iso(value):
@@ -120,6 +122,7 @@ def load_tables(db, include_all: bool = False, study: str | None = None,
             .where(trials.c.kind == LIKERT, likert_values.c.statement != ATTENTION_STATEMENT,
                    *keep)
             .order_by(p.study, p.seq, trials.c.number, likert_values.c.statement)).all()
+        pairwise = pairwise_table(conn, include_all, study)
     lead = [VERSION_COLUMN, CONDITION_COLUMN]
     rankings = pd.DataFrame(rrows, columns=RANKING_COLUMNS + lead + ["study"])
     likert = pd.DataFrame(lrows, columns=LIKERT_COLUMNS + lead + ["study", "page"])
@@ -134,7 +137,21 @@ def load_tables(db, include_all: bool = False, study: str | None = None,
     else:
         for df in (rankings, likert):
             df[CONDITION_COLUMN] = df[CONDITION_COLUMN].fillna("")
-    return {"rankings": rankings, "likert": likert, "participants": people_df}
+    out = {"rankings": rankings, "likert": likert, "participants": people_df}
+    if len(pairwise):
+        out["pairwise"] = _pairwise_of(pairwise, people_df)
+    return out
+
+
+def _pairwise_of(pairwise: pd.DataFrame, people: pd.DataFrame) -> pd.DataFrame:
+    """``pairwise`` restricted to the exported ``people`` (so pilots stay out unless
+    asked for), with their ``study_version`` (and ``condition``) after the
+    contract's columns, as in the other tables."""
+    lead = [c for c in (VERSION_COLUMN, CONDITION_COLUMN) if c in people.columns]
+    keys = ["participant", "study"]
+    df = pairwise.merge(people[keys + lead], on=keys, how="inner", validate="many_to_one")
+    named = list(pairwise.columns[:7])
+    return df[named + lead + [c for c in pairwise.columns if c not in named]]
 
 
 def _people(prows) -> pd.DataFrame:
@@ -169,6 +186,27 @@ def _has_conditions(engine, study: str | None) -> bool:
     designs = recorded_designs(engine)
     return any(d.get("conditions") for slug, d in designs.items()
                if study is None or slug == study)
+
+
+def pairwise_table(conn, include_all: bool = False, study: str | None = None) -> pd.DataFrame:
+    """``pairwise.csv``'s rows (study_app/pairwise.py): the contract's columns, then
+    ``chosen_position`` (1 left, 2 right, 0 no difference: ``chosen`` empty) and ``study``."""
+    from .pairwise import answers_frame
+
+    where, params = ["1 = 1"], {}
+    if not include_all:
+        where.append("p.status = :completed")
+        params["completed"] = COMPLETED
+    if study is not None:
+        where.append("p.study = :study")
+        params["study"] = study
+    df = answers_frame(conn, "WHERE " + " AND ".join(where), params)
+    return df.drop(columns=["status"])
+
+
+def _tables_of(tables: dict) -> tuple:
+    """The tables to write: the three, and ``pairwise`` where the export has it."""
+    return TABLES + tuple(n for n in OPTIONAL_TABLES if n in tables)
 
 
 #: First characters that make a spreadsheet read a cell as a formula (OWASP
@@ -207,7 +245,7 @@ def write_csvs(tables: dict, out) -> dict:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     paths = {}
-    for name in TABLES:
+    for name in _tables_of(tables):
         paths[name] = out / f"{name}.csv"
         to_csv(tables[name], paths[name])
     return paths
@@ -218,8 +256,14 @@ def export(db, out, include_all: bool = False, study: str | None = None,
     """Load the tables from ``db`` and write the three CSVs and ``datapackage.json``
     to ``out``; returns name -> path (``"datapackage"`` included)."""
     tables = load_tables(db, include_all=include_all, study=study, include_pilot=include_pilot)
+    designs = recorded_designs(db)
+    if "pairwise" not in tables and any(
+            "part1" in d for s, d in designs.items() if study is None or s == study):
+        with read_transaction(_engine(db)) as conn:  # a pairwise study, no answers yet
+            tables["pairwise"] = _pairwise_of(pairwise_table(conn, include_all, study),
+                                              tables["participants"])
     paths = write_csvs(tables, out)
-    paths["datapackage"] = write_datapackage(tables, out, recorded_designs(db), study,
+    paths["datapackage"] = write_datapackage(tables, out, designs, study,
                                              versions=recorded_versions(_engine(db)))
     return paths
 
@@ -264,10 +308,15 @@ COLUMN_DOCS = {
     "answered": ("integer", "pages answered"),
     "n_pages": ("integer", "pages of the participant's plan"),
     "completion_code": ("string", "completion code shown on the debrief page"),
+    "left": ("string", "method shown on the left of a pairwise trial"),
+    "right": ("string", "method shown on the right of a pairwise trial"),
+    "chosen": ("string", "the method chosen as the better caricature (empty: no difference)"),
+    "chosen_position": ("integer", "1 = left chosen, 2 = right, 0 = no difference"),
 }
 PRIMARY_KEYS = {"rankings": ["participant", "trial", "position"],
                 "likert": ["participant", "method", "statement"],
-                "participants": ["participant"]}
+                "participants": ["participant"],
+                "pairwise": ["participant", "trial"]}
 
 
 def record_designs(db, studies) -> None:
@@ -337,6 +386,10 @@ def table_schema(name: str, table: pd.DataFrame, designs: list) -> dict:
         if name == "rankings":
             constraints["method"] = {"enum": sorted({m["id"] for d in designs
                                                      for m in d["methods"]})}
+        if name == "pairwise":
+            ids = sorted({m["id"] for d in designs for m in d["methods"]})
+            constraints.update(left={"enum": ids}, right={"enum": ids},
+                               chosen={"enum": ids}, chosen_position={"enum": [0, 1, 2]})
         if name == "likert":
             constraints["statement"] = {"enum": sorted({s["id"] for d in designs
                                                         for s in d["statements"]})}
@@ -344,7 +397,7 @@ def table_schema(name: str, table: pd.DataFrame, designs: list) -> dict:
         if column in by_name:
             by_name[column]["constraints"] = rule
     schema = {"fields": fields, "missingValues": [""], "primaryKey": PRIMARY_KEYS[name]}
-    if name in ("rankings", "likert"):
+    if name in ("rankings", "likert", "pairwise"):
         schema["foreignKeys"] = [{"fields": "participant", "reference": {
             "resource": "participants", "fields": "participant"}}]
     return schema
@@ -375,7 +428,7 @@ def datapackage(tables: dict, designs: dict, study: str | None = None,
     resources = [{"name": name, "path": f"{name}.csv", "profile": "tabular-data-resource",
                   "format": "csv", "mediatype": "text/csv", "encoding": "utf-8",
                   "schema": table_schema(name, tables[name], list(used.values()))}
-                 for name in TABLES]
+                 for name in _tables_of(tables)]
     package = {"profile": "tabular-data-package",
                "name": slugs[0] if len(slugs) == 1 else "caristudy-export",
                "title": (used[slugs[0]]["title"] if len(slugs) == 1 and slugs[0] in used

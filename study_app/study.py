@@ -22,6 +22,7 @@ from caristudy_common.tomlfile import read_toml
 from .constants import (ATTENTION_STATEMENT, COUNTERBALANCED, FLAGGED_CHOICES,
                         FLAGGED_DROP_IDENTITY, FLAGGED_OMIT, FLAGGED_SERVE, METHODS, MIN_RANKED,
                         ORDERINGS, REFERENCE, STATEMENTS)
+from .pairwise import check_study_keys, parse_part1
 from .stimulus_set import StimulusSet, load_stimulus_set
 
 SLUG_RE = re.compile(r"^[a-z0-9][a-z0-9-]{0,39}$")
@@ -53,7 +54,8 @@ DEFAULT_INSTRUCTED = DEFAULT_INSTRUCTED_TEMPLATE.format(label=DEFAULT_SCALE_LABE
 DEFAULT_SCALE_POINTS = len(DEFAULT_SCALE_LABELS)
 #: Participant-facing texts a study file may set (``[texts]``); ``{n}`` in them
 #: is replaced by the number of caricatures on the page.
-TEXT_KEYS = ("instructions", "ranking_task", "likert_intro", "reference_caption")
+TEXT_KEYS = ("instructions", "ranking_task", "likert_intro", "reference_caption",
+             "pairwise_task")
 
 
 @dataclass(frozen=True)
@@ -175,6 +177,9 @@ class Study:
     #: the scope of the images' URL names ("": the slug); a condition with a
     #: stimulus folder of its own has its own
     image_scope: str = ""
+    #: Part 1 as pairwise comparisons ([part1] task = "pairwise"): a
+    #: study_app.pairwise.PairwiseTask; None: ranking trials
+    pairwise: object = None
 
     @property
     def views(self) -> tuple:
@@ -215,6 +220,8 @@ class Study:
                           self.attention.repeat_trial],
             "conditions": [{"name": c.name, "methods": list(c.study.methods),
                             "stimuli": manifest(c.study)} for c in self.conditions],
+            # only where there is one, so that a ranking study's digest stays what it was
+            **({"part1": self.pairwise.to_dict()} if self.pairwise else {}),
         }
 
     def text_parts(self) -> dict:
@@ -265,7 +272,8 @@ class Study:
                 "reference": self.reference, "trials": self.trials,
                 "statements": [{"id": sid, "text": text} for sid, text in self.statements],
                 "scale": self.scale.to_dict(),
-                **({"conditions": self.conditions_entry()} if self.conditions else {})}
+                **({"conditions": self.conditions_entry()} if self.conditions else {}),
+                **({"part1": self.pairwise.to_dict()} if self.pairwise else {})}
 
     def shown(self, identity: str, method: str) -> bool:
         """Whether participants see the image of (identity, method)."""
@@ -349,7 +357,7 @@ STATEMENT_KEYS = (Param("id", None, kind=str, help="the statement's id (required
 #: tables and lists of tables that code below reads; ``build`` and ``method``
 #: belong to `caristudy stimuli build` (stimuli/config.py checks them)
 _TABLE_KEYS = ("consent", "statements", "attention", "exclusion", "scale", "texts",
-               "conditions", "build", "method")
+               "conditions", "part1", "build", "method")
 CONSENT_KEYS = (Param("text", None, kind=str, help="the consent text (default: computed)"),)
 ATTENTION_KEYS = (
     Param("instructed_item", False, kind=bool,
@@ -444,6 +452,9 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
     needed, complete, left_out, eligible, hidden, pool, trials = _identities(
         top, stimulus_set, methods, where)
 
+    pairwise = parse_part1(data, where, pool, methods)
+    if pairwise is not None:
+        check_study_keys(data, where)
     statements = _statements(data, where)
     scale = _scale(data, where)
     texts = _texts(data, where)
@@ -476,7 +487,8 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
         consent=consent_text, debrief=debrief,
         methods=methods, trials=trials, identities=tuple(pool),
         statements=tuple(statements), demographics=top["demographics"],
-        practice=top["practice"], practice_identity=practice_identity, seed=top["seed"],
+        practice=top["practice"] and pairwise is None,  # a pairwise Part 1 has no practice
+        practice_identity=practice_identity, seed=top["seed"],
         repeat_visits=top["repeat_visits"], session_param=top["session_param"],
         completion_code=top["completion_code"], redirect_url=top["redirect_url"],
         attention=attention, exclusion=exclusion,
@@ -485,7 +497,7 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
         eligible=tuple(eligible), left_out=tuple(left_out.items()), hidden=hidden,
         source=source, max_participants=top["max_participants"],
         session_timeout_min=top["session_timeout_min"],
-        full_redirect_url=top["full_redirect_url"], version=top["version"])
+        full_redirect_url=top["full_redirect_url"], version=top["version"], pairwise=pairwise)
     if "conditions" in data:
         study = replace(study, conditions=_conditions(data, study, base=base, stimuli=stimuli,
                                                       where=where, digest=digest))
