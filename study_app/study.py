@@ -41,12 +41,12 @@ DEFAULT_DEBRIEF = (
 #: nothing in them may describe a design the study does not have.
 DEFAULT_CONSENT_OWN = (
     "You are invited to take part in a study on 3D facial caricatures. You will "
-    "rank computer-generated caricatures of faces{rate}. Your answers are stored "
+    "{task} computer-generated caricatures of faces{rate}. Your answers are stored "
     "anonymously and used for research only. Taking part is voluntary and you can "
     "stop at any time without giving a reason.")
 DEFAULT_DEBRIEF_OWN = (
     "The caricatures you saw were made by {n} computer methods from 3D face models. Your "
-    "rankings{rate} help us find out which automatic methods people prefer and why. "
+    "{answers}{rate} help us find out which automatic methods people prefer and why. "
     "Thank you for taking part.")
 DEFAULT_INSTRUCTED_TEMPLATE = ("To show that you are reading the statements, please choose "
                                "\u201c{label}\u201d here.")
@@ -459,11 +459,13 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
     scale = _scale(data, where)
     texts = _texts(data, where)
     consent = read_table(CONSENT_KEYS, data.get("consent", {}), f"{where} [consent]")
-    paper_texts = methods == METHODS and tuple(sid for sid, _ in statements) == tuple(STATEMENTS)
+    paper_texts = (methods == METHODS and pairwise is None
+                   and tuple(sid for sid, _ in statements) == tuple(STATEMENTS))
     rate = " and rate them" if statements else ""
     consent_text = consent["text"]
     if consent_text is None:
-        consent_text = DEFAULT_CONSENT if paper_texts else DEFAULT_CONSENT_OWN.format(rate=rate)
+        consent_text = DEFAULT_CONSENT if paper_texts else DEFAULT_CONSENT_OWN.format(
+            rate=rate, task="rank" if pairwise is None else "compare pairs of")
     attention = _attention(data, where, scale, statements, trials)
     exclusion = Exclusion(**read_table(EXCLUSION_KEYS, data.get("exclusion", {}),
                                        f"{where} [exclusion]"))
@@ -481,7 +483,8 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
     debrief = top["debrief"]
     if debrief is None:
         debrief = DEFAULT_DEBRIEF if paper_texts else DEFAULT_DEBRIEF_OWN.format(
-            n=len(methods), rate=" and ratings" if statements else "")
+            n=len(methods), rate=" and ratings" if statements else "",
+            answers="rankings" if pairwise is None else "choices")
     study = Study(
         slug=slug, title=title, stimuli=stimulus_set, description=top["description"],
         consent=consent_text, debrief=debrief,

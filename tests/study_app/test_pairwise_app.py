@@ -172,3 +172,11 @@ def test_asap_serves_from_stored_answers_and_rebuilds(tmp_path, tiny_set, make_a
     assert other.version == scheduler.version and other.batch == batch
     rows = load_tables(tmp_path / "pw.db")["pairwise"]
     assert len(rows) == 24 and not rows.duplicated(["participant", "trial"]).any()
+
+
+def test_default_texts_of_a_pairwise_study_speak_of_pairs(tmp_path, tiny_set):
+    """A pairwise study's computed consent and debrief do not ask participants to rank."""
+    study = load_study(pairwise_study(tmp_path, tiny_set, 'task = "pairwise"\n'))
+    assert "compare pairs of computer-generated caricatures" in study.consent
+    assert "rank" not in study.consent and "rankings" not in study.debrief
+    assert "choices" in study.debrief
