@@ -7,11 +7,25 @@ bookkeeping.  ``get_or_build`` builds outside the lock (a build can take
 seconds and may itself use other caches): two threads missing the same key at
 once may both build it, and the first stored value wins, so every caller gets
 the same object.
+
+The derived-data cache on disk (``caristudy_common.paths.cache_dir``) is shared
+by every process of a user (two commands at once, the test suite's parallel
+workers): :func:`build_lock` makes the first process that misses a key build
+it while the others wait for its file instead of building it too, and
+:func:`atomic_savez` writes under a name of the writer's own and moves the
+file into place, so no reader ever sees a partial file.
 """
 from __future__ import annotations
 
+import contextlib
+import os
 import threading
 from collections import OrderedDict
+
+try:
+    import fcntl
+except ImportError:  # pragma: no cover - Windows: no kernel lock, builds may be duplicated
+    fcntl = None
 
 _MISSING = object()
 
@@ -84,16 +98,62 @@ def disk_cached_arrays(path, build, *, compressed: bool = False) -> dict:
     -------
     dict of name -> ndarray, fully loaded (the file is closed).
     """
-    import os
     from pathlib import Path
 
     import numpy as np
 
     path = Path(path)
     if not path.exists():
-        arrays = build()
-        tmp = path.with_name(f"{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npz")
-        (np.savez_compressed if compressed else np.savez)(tmp, **arrays)
-        tmp.replace(path)
+        with build_lock(path):
+            if not path.exists():  # not built by another process meanwhile
+                atomic_savez(path, build(), compressed=compressed)
     with np.load(path) as d:
         return {k: d[k] for k in d.files}
+
+
+@contextlib.contextmanager
+def build_lock(path):
+    """Hold the build lock of the cache file ``path`` (a kernel ``flock`` on
+    ``<path>.lock``, so across processes and threads; released when the
+    holder exits, also when it is killed).
+
+    The pattern of a cache that several processes may miss at once::
+
+        if not path.exists():
+            with build_lock(path):
+                if not path.exists():        # another process built it meanwhile
+                    atomic_savez(path, build())
+
+    A second process missing the same key waits for the first one's file and
+    reads it: the work is done once.  Not re-entrant: a build must not ask
+    for its own key.
+    """
+    from pathlib import Path
+
+    lock = Path(path).with_name(Path(path).name + ".lock")
+    with open(lock, "a+b") as f:
+        if fcntl is not None:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            if fcntl is not None:
+                fcntl.flock(f.fileno(), fcntl.LOCK_UN)
+
+
+def atomic_savez(path, arrays: dict, *, compressed: bool = False) -> None:
+    """``numpy.savez`` of ``arrays`` to ``path``, written under a temporary name
+    of this process and thread beside it and then moved into place (a reader
+    sees the old file, no file, or the whole new one, never a partial one)."""
+    from pathlib import Path
+
+    import numpy as np
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.{threading.get_ident()}.tmp.npz")
+    try:
+        (np.savez_compressed if compressed else np.savez)(tmp, **arrays)
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()

@@ -18,6 +18,7 @@ import weakref
 
 import numpy as np
 
+from caristudy_common.cache import atomic_savez, build_lock
 from caristudy_common.paths import cache_dir
 from generators import operators as op
 from generators.alignment import in_frame
@@ -158,17 +159,16 @@ def geo_model(face_set, *, progress: bool = True) -> GeoModel:
     face_w = {r: w[face_set.faces].mean(axis=1) for r, w in vertex_w.items()}
     car = face_set.caricatures.vertices
     path = cache_dir("generators") / f"geo_{_content_key(face_set)}.npz"
-    if path.exists():
-        with np.load(path) as d:
-            curvature = CurvatureModel.from_arrays(d)
-            proportion = ProportionModel.from_arrays(d, face_set.stats.mean, face_set.stats.std, car)
-    else:
-        curvature = fit_curvature_model(face_set.vertices, face_set.faces, face_w, progress=progress)
-        proportion = fit_proportion_model(face_set.vertices, car, vertex_w, face_set.stats.mean,
-                                          face_set.stats.std)
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, **curvature.arrays(), **proportion.arrays())
-        tmp.replace(path)
+    with build_lock(path):  # a second process missing the same model waits for this one's file
+        if path.exists():
+            with np.load(path) as d:
+                curvature = CurvatureModel.from_arrays(d)
+                proportion = ProportionModel.from_arrays(d, face_set.stats.mean, face_set.stats.std, car)
+        else:
+            curvature = fit_curvature_model(face_set.vertices, face_set.faces, face_w, progress=progress)
+            proportion = fit_proportion_model(face_set.vertices, car, vertex_w, face_set.stats.mean,
+                                              face_set.stats.std)
+            atomic_savez(path, {**curvature.arrays(), **proportion.arrays()})
     model = GeoModel(face_set, curvature, proportion)
     _MODELS[face_set] = model
     return model

@@ -64,6 +64,56 @@ def descendants(pid: int) -> set:
     return out
 
 
+#: environment variable carrying the id of one test run: every process a test
+#: starts inherits it, so the end-of-run check finds them, orphans included
+RUN_MARK = "CARISTUDY_TEST_RUN"
+
+
+def marked_processes(run_id: str, exclude=()) -> list:
+    """``(pid, cmdline)`` of every live process whose environment carries
+    ``RUN_MARK=run_id`` (its parent may be long gone), except the pids in ``exclude``."""
+    import os
+
+    needle = f"{RUN_MARK}={run_id}".encode()
+    found = []
+    for name in os.listdir("/proc"):
+        if not name.isdigit() or int(name) in exclude:
+            continue
+        pid = int(name)
+        try:
+            with open(f"/proc/{pid}/environ", "rb") as f:
+                environ = f.read()
+            with open(f"/proc/{pid}/cmdline", "rb") as f:
+                cmdline = f.read().replace(b"\0", b" ").decode(errors="replace")
+        except OSError:
+            continue
+        if needle in environ.split(b"\0") and alive(pid):
+            found.append((pid, cmdline))
+    return found
+
+
+def left_running(run_id: str, grace_s: float = 5.0) -> list:
+    """The processes of run ``run_id`` still alive after up to ``grace_s`` seconds
+    (helpers that end when their parent's pipes close get that moment), other
+    than this process and multiprocessing's resource tracker of this process
+    (it ends when this interpreter exits)."""
+    import os
+    import time
+
+    me = os.getpid()
+
+    def left():
+        return [(pid, cmd[:200]) for pid, cmd in marked_processes(run_id, exclude={me})
+                if not ("multiprocessing.resource_tracker" in cmd and (_stat(pid) or ("", 0))[1] == me)]
+
+    deadline = time.monotonic() + grace_s
+    found = left()
+    while found and time.monotonic() < deadline:
+        time.sleep(0.2)
+        found = left()
+    return found
+
+
 def port_open(port: int, host: str = "127.0.0.1") -> bool:
     with socket.socket() as s:
         s.settimeout(0.5)

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from caristudy_common.cache import atomic_savez, build_lock
 from caristudy_common.paths import cache_dir
 
 HIERARCHY_VERSION = "1"      # bump when the construction below changes
@@ -250,10 +251,11 @@ def cached_hierarchy(vertices: np.ndarray, faces: np.ndarray, topology_key: str,
     path = Path(cache_dir("deep")) / f"hierarchy_{key}.npz"
     if path.exists():
         return Hierarchy.from_arrays(np.load(path))
-    h = build_hierarchy(vertices, faces, levels)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, **h.to_arrays())
-    tmp.replace(path)
+    with build_lock(path):  # a second process missing it waits for this one's file
+        if path.exists():
+            return Hierarchy.from_arrays(np.load(path))
+        h = build_hierarchy(vertices, faces, levels)
+        atomic_savez(path, h.to_arrays(), compressed=True)
     return h
 
 

@@ -25,7 +25,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from caristudy_common.cache import LRUCache
+from caristudy_common.cache import LRUCache, atomic_savez, build_lock
 from caristudy_common.errors import BadInput
 from caristudy_common.paths import cache_dir
 from generators.camera import Camera
@@ -90,12 +90,10 @@ class Correspondence:
     def save(self, path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez_compressed(tmp, version=FORMAT_VERSION, triangles=self.triangles,
-                            barycentric=self.barycentric, weights=self.weights, mirror=self.mirror,
-                            spread=self.spread, n_vertices=self.n_vertices,
-                            topology_key=self.topology_key)
-        tmp.replace(path)
+        atomic_savez(path, dict(version=FORMAT_VERSION, triangles=self.triangles,
+                                barycentric=self.barycentric, weights=self.weights, mirror=self.mirror,
+                                spread=self.spread, n_vertices=self.n_vertices,
+                                topology_key=self.topology_key), compressed=True)
         return path
 
     @classmethod
@@ -137,8 +135,12 @@ def _load_for(key: str, face_set, render_views) -> Correspondence:
         raise BadInput(f"the face set's topology ({key}) has no landmark correspondence yet; it is built "
                        "once from renders of its mean face: pass render_views "
                        "(stimuli.landmark_views.render_landmark_views; the command line does)")
-    corr = build_correspondence(face_set.stats.mean, face_set.faces, render_views, topology_key=key)
-    corr.save(cache_dir("photo") / f"landmarks_{key}.npz")
+    path = cache_dir("photo") / f"landmarks_{key}.npz"
+    with build_lock(path):  # a second process missing it waits for this one's file
+        if path.exists():
+            return Correspondence.load(path)
+        corr = build_correspondence(face_set.stats.mean, face_set.faces, render_views, topology_key=key)
+        corr.save(path)
     return corr
 
 
