@@ -46,10 +46,6 @@ from tests.helpers import CHROMIUM, CHROMIUM_ARGS, RUN_MARK, left_running
 RUN_ID = os.environ.setdefault(RUN_MARK, uuid.uuid4().hex)
 
 
-def pytest_configure(config):
-    os.environ.setdefault(RUN_MARK, RUN_ID)
-
-
 def _is_worker(config) -> bool:
     return hasattr(config, "workerinput")
 

@@ -56,7 +56,7 @@ def _planted_run(tmp_path, *args):
     pidfile = tmp_path / "orphan.pid"
     (tmp_path / "test_planted.py").write_text(PLANTED.format(pidfile=str(pidfile)))
     (tmp_path / "conftest.py").write_text(textwrap.dedent("""
-        from tests.conftest import pytest_configure, pytest_sessionfinish  # noqa: F401 (hooks)
+        from tests.conftest import pytest_sessionfinish  # noqa: F401 (the hook; importing it marks the run)
         """))
     env = {k: v for k, v in os.environ.items() if k not in (RUN_MARK, "PYTEST_XDIST_WORKER",
                                                             "PYTEST_XDIST_TESTRUNUID",

@@ -1,7 +1,10 @@
 """The whole pipeline as a new user runs it: `caristudy demo` on the built-in
 data (small images), one participant in a real browser, simulated ones over
 HTTP, then export and analysis; the report's counts must equal the number of
-participants who finished.  A second run reuses the cached stimuli.  The
+participants who finished.  The demo's folder starts with a copy of the run's
+one cold build of its stimulus set at another size (tests/caristudy/conftest.py:
+the cold build is checked there), so the first run reuses the 60 caricatures
+and renders its 72 images.  A second run reuses the cached stimuli.  The
 demo stops with its server on SIGINT (also when SIGINT was inherited as
 ignored), SIGTERM and SIGHUP.
 
@@ -24,6 +27,7 @@ import requests
 
 from tests.helpers import CLI, alive, descendants, free_port, port_open
 from tests.helpers import CHROMIUM, ignore_sigint
+from tests.caristudy.conftest import COLD_BUILD_TIMEOUT_S, seed_stimuli
 from tests.study_app.test_browser import Journey, consent_and_demographics, run_pages
 
 SIZE = "160"
@@ -52,16 +56,23 @@ def read_until_links(proc, timeout=900):
 
 
 @pytest.fixture(scope="module")
-def demo_dir(tmp_path_factory):
-    return tmp_path_factory.mktemp("demo") / "demo"
+def demo_dir(tmp_path_factory, study_set):
+    """The demo's folder, its stimuli starting as a copy of the run's one cold
+    build of examples/study.toml at another size (tests/caristudy/conftest.py)."""
+    folder = tmp_path_factory.mktemp("demo") / "demo"
+    seed_stimuli(study_set, folder / "stimuli")
+    return folder
 
 
+@pytest.mark.timeout(COLD_BUILD_TIMEOUT_S + 600)  # may wait for the run's cold build
 def test_demo_serves_the_study_and_the_report_counts_finishers(demo_dir, tmp_path, chromium):
     port = free_port()
     proc = subprocess.Popen(CLI + ["demo", "--out", str(demo_dir), "--size", SIZE, "--port", str(port)],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         out = read_until_links(proc)
+        # the 60 caricatures of the seeded set are reused, the 72 images rendered at SIZE
+        assert "generated 0, rendered 72, reused 0" in out, out
         link = re.search(r"participant link: (\S+)", out).group(1)
         admin, password = re.search(r"admin link:\s+(\S+)\s+\(password: (\S+)\)", out).groups()
         assert link.startswith(f"http://127.0.0.1:{port}/s/")

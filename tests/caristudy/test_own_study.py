@@ -38,7 +38,8 @@ PILOT_METHODS = ["edfm", "scale2", "sculpted"]
 IDENTITIES = 3
 PARTICIPANTS = 8
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow,
+              pytest.mark.timeout(1800)]  # the module fixture builds on a cold cache: minutes when shared
 
 # The lab's preference model for the simulated participants: on the study's own
 # 7 points, they prefer scale2 and find it recognizable.

@@ -6,6 +6,12 @@ Commands are the lines of its ```sh blocks.  Servers (`serve`, `studio`, and
 PostgreSQL lines get $DATABASE_URL from the test server the fixtures start.
 `make test` is this suite itself and `make demo` runs `caristudy demo`, which
 runs here too; `make bench` runs the benchmarks (not tests).
+
+The two stimulus folders the README's commands build (``demo/stimuli`` and
+``stimuli``, both examples/study.toml) start as copies of the run's one cold
+build of that set at another size (tests/caristudy/conftest.py, which checks
+the cold build): the commands run as written, reuse its 60 caricatures and
+render their images at their own sizes (checked for `stimuli build`).
 """
 from __future__ import annotations
 
@@ -23,6 +29,7 @@ import pytest
 import requests
 
 from tests.helpers import alive, descendants, port_open
+from tests.caristudy.conftest import COLD_BUILD_TIMEOUT_S, seed_stimuli
 from tests.study_app.conftest import postgres_server, postgres_url  # noqa: F401 (fixtures)
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -121,10 +128,14 @@ def _run_server(line, cwd, env, marker):
             assert not port_open(port), f"{line!r} still serves port {port} after it stopped"
 
 
-def test_every_readme_command_runs(tmp_path, postgres_url):  # noqa: F811
+# the README's demo builds 72 images at 768 px; the run's cold build may be waited for
+@pytest.mark.timeout(COLD_BUILD_TIMEOUT_S + 1800)
+def test_every_readme_command_runs(tmp_path, postgres_url, study_set):  # noqa: F811
     work = tmp_path / "work"
     work.mkdir()
     shutil.copytree(ROOT / "examples", work / "examples")
+    seed_stimuli(study_set, work / "demo" / "stimuli")
+    seed_stimuli(study_set, work / "stimuli")
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}",
                DATABASE_URL=postgres_url)
     ran = 0
@@ -138,5 +149,7 @@ def test_every_readme_command_runs(tmp_path, postgres_url):  # noqa: F811
             r = subprocess.run(["bash", "-c", line], cwd=work, env=env, capture_output=True,
                                text=True, timeout=COMMAND_TIMEOUT_S)
             assert r.returncode == 0, f"README command failed: {line}\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}"
+            if line.startswith("caristudy stimuli build"):
+                assert re.search(r"generated 0, rendered [1-9]", r.stdout + r.stderr), r.stdout[-2000:]
         ran += 1
     assert ran >= 20
