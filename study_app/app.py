@@ -39,8 +39,8 @@ from .layout import LayoutCache
 from .models import settings
 from .protocol import ProtocolError
 # re-exported: callers import the settings helpers from the app module too
-from .settings import (PASSWORD_SETTING, SECRET_SETTING, get_setting,  # noqa: F401
-                       set_admin_password_hash, set_setting)
+from .settings import (PASSWORD_SETTING, SECRET_SETTING, TIMEOUT_SETTING,  # noqa: F401
+                       get_setting, set_admin_password_hash, set_setting)
 from .export import record_designs
 from .versions import record_version
 from .study import Study, load_study
@@ -341,6 +341,10 @@ def _open_state(app: Flask, config: dict, enrol_limit: int, enrol_window_s: floa
             if note:
                 app.logger.warning(note)
         record_designs(db, studies.values())  # for the export's datapackage.json
+        for slug, study in studies.items():
+            timeout = study.session_timeout_min
+            set_setting(db, TIMEOUT_SETTING.format(slug=slug),
+                        "" if timeout is None else repr(float(timeout)))
         if not app.config.get("SECRET_KEY"):
             app.config["SECRET_KEY"] = _shared_secret(db)
     except BaseException:

@@ -17,6 +17,7 @@ that the export, which reads only the database, can write it.
 from __future__ import annotations
 
 import json
+from datetime import datetime, timedelta, timezone
 from importlib import metadata
 from pathlib import Path
 
@@ -28,8 +29,10 @@ from sqlalchemy.exc import IntegrityError
 from caristudy_common import contract
 from caristudy_common.errors import BadInput
 
-from .constants import ALL_STATUSES, ATTENTION_STATEMENT, COMPLETED, LIKERT, RANKING
+from .constants import (ALL_STATUSES, ATTENTION_STATEMENT, COMPLETED, IN_PROGRESS, LIKERT,
+                        RANKING, TIMED_OUT)
 from .db import Database, check_schema, make_engine, read_transaction, write_transaction
+from .settings import TIMEOUT_SETTING
 from .versions import recorded_versions
 from .models import (answers, likert_values, participants, rank_values, settings, trial_items,
                      trials)
@@ -63,7 +66,7 @@ def _engine(db):
 
 
 def load_tables(db, include_all: bool = False, study: str | None = None,
-                include_pilot: bool = False) -> dict:
+                include_pilot: bool = False, now=None) -> dict:
     """The three export tables as DataFrames.
 
     Parameters
@@ -74,6 +77,8 @@ def load_tables(db, include_all: bool = False, study: str | None = None,
     study : only this study slug (default: every study in the database).
     include_pilot : also the admins' pilot walks through the study (``pilot``
         is true in participants.csv).
+    now : the time (naive UTC) a session in progress is judged timed out at
+        (default: now); a study's time-out is the one the server last started with.
 
     Every table has ``study_version`` after the contract's columns, then
     ``condition`` when a study exported has conditions; participants.csv
@@ -98,6 +103,7 @@ def load_tables(db, include_all: bool = False, study: str | None = None,
     with read_transaction(engine) as conn:
         prows = conn.execute(select(participants).where(*keep)
                              .order_by(p.study, p.seq)).mappings().all()
+        prows = _with_time_outs(conn, prows, now)
         rrows = conn.execute(
             select(p.public_id.label("participant"), trials.c.number.label("trial"),
                    trials.c.identity, trial_items.c.method, rank_values.c.position,
@@ -152,6 +158,31 @@ def _pairwise_of(pairwise: pd.DataFrame, people: pd.DataFrame) -> pd.DataFrame:
     df = pairwise.merge(people[keys + lead], on=keys, how="inner", validate="many_to_one")
     named = list(pairwise.columns[:7])
     return df[named + lead + [c for c in pairwise.columns if c not in named]]
+
+
+def _with_time_outs(conn, prows, now=None) -> list:
+    """``prows`` with the sessions in progress past their study's time-out (as the
+    server last started it) shown ``timed_out``: the row itself is marked at the
+    server's next enrolment, the export need not wait for one."""
+    timeouts = {}
+    for key, value in conn.execute(select(settings.c.key, settings.c.value).where(
+            settings.c.key.like(TIMEOUT_SETTING.format(slug="%")))):
+        if value:
+            timeouts[key.split(":", 1)[1]] = timedelta(minutes=float(value))
+    if not timeouts:
+        return list(prows)
+    now = now or datetime.now(timezone.utc).replace(tzinfo=None)
+    out = []
+    for r in prows:
+        r = dict(r)
+        limit, seen = timeouts.get(r["study"]), r["last_seen_at"]
+        if isinstance(seen, str):
+            seen = datetime.fromisoformat(seen)
+        if r["status"] == IN_PROGRESS and limit is not None and seen is not None \
+                and now - seen > limit:
+            r["status"] = TIMED_OUT
+        out.append(r)
+    return out
 
 
 def _people(prows) -> pd.DataFrame:

@@ -14,6 +14,10 @@ PASSWORD_SETTING = "admin_password_hash"
 #: bumped by a logout or a password change: every admin session signed for an
 #: older generation is refused
 GENERATION_SETTING = "admin_session_generation"
+#: a study's ``session_timeout_min`` as the server last started it ("" none),
+#: so that an export sees a session past it as timed out before any later
+#: enrolment marks the row (study_app.export)
+TIMEOUT_SETTING = "session_timeout_min:{slug}"
 #: how long an admin login lasts
 SESSION_HOURS = 8
 

@@ -167,6 +167,12 @@ def test_a_capped_study_turns_arrivals_away_and_a_time_out_frees_a_place(
     clock.advance(minutes=29)
     assert app.test_client().get("/s/pilot/").status_code == 409
     clock.advance(minutes=2)  # the idle session is now 31 minutes old
+    # the export sees the time-out before any enrolment marks the row
+    shown = load_tables(str(db_path), include_all=True, now=clock())["participants"]
+    assert sorted(shown["status"]) == ["completed", "timed_out"]
+    assert len(load_tables(str(db_path), include_all=True,
+                           now=clock() - timedelta(minutes=2))["participants"]
+               .query("status == 'in_progress'")) == 1
     assert idle.state()["phase"] == "timed_out"
     assert app.test_client().get("/s/pilot/").status_code == 200
     late = Participant(app.test_client())
