@@ -113,6 +113,15 @@ def close_app(app: Flask) -> None:
         state.close()
 
 
+def _record_timeout(db, slug: str, minutes) -> None:
+    """Keep the study's ``session_timeout_min`` where the export reads it."""
+    key, value = TIMEOUT_SETTING.format(slug=slug), "" if minutes is None else repr(float(minutes))
+    try:
+        set_setting(db, key, value)
+    except IntegrityError:  # another server process inserted the key at the same moment
+        set_setting(db, key, value)
+
+
 def _shared_secret(db) -> str:
     """One secret key for all server processes, kept in the database."""
     value = get_setting(db, SECRET_SETTING)
@@ -342,9 +351,7 @@ def _open_state(app: Flask, config: dict, enrol_limit: int, enrol_window_s: floa
                 app.logger.warning(note)
         record_designs(db, studies.values())  # for the export's datapackage.json
         for slug, study in studies.items():
-            timeout = study.session_timeout_min
-            set_setting(db, TIMEOUT_SETTING.format(slug=slug),
-                        "" if timeout is None else repr(float(timeout)))
+            _record_timeout(db, slug, study.session_timeout_min)
         if not app.config.get("SECRET_KEY"):
             app.config["SECRET_KEY"] = _shared_secret(db)
     except BaseException:
