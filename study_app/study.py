@@ -437,14 +437,8 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
     if not isinstance(data, dict):
         raise BadInput(f"{where}: must be a table")
     top = read_table(STUDY_KEYS, data, where, also=_TABLE_KEYS)
-    slug = top["slug"]
-    if not SLUG_RE.match(slug):
-        raise BadInput(f"{where}: slug {slug!r} must be 1-40 lowercase letters, digits or -")
-    title = top["title"]
-    if not title:
-        raise BadInput(f"{where}: 'title' is required")
-    if stimuli is None and top["stimuli"] is None:
-        raise BadInput(f"{where}: 'stimuli' (the stimulus folder) is required")
+    slug, title = top["slug"], top["title"]
+    _check_top_keys(top, where, stimuli)
     stimulus_set = _stimulus_folder(top["stimuli"], base, stimuli)
 
     methods = _methods(data, stimulus_set, where)
@@ -459,32 +453,14 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
     scale = _scale(data, where)
     texts = _texts(data, where)
     consent = read_table(CONSENT_KEYS, data.get("consent", {}), f"{where} [consent]")
-    paper_texts = (methods == METHODS and pairwise is None
-                   and tuple(sid for sid, _ in statements) == tuple(STATEMENTS))
-    rate = " and rate them" if statements else ""
-    consent_text = consent["text"]
-    if consent_text is None:
-        consent_text = DEFAULT_CONSENT if paper_texts else DEFAULT_CONSENT_OWN.format(
-            rate=rate, task="rank" if pairwise is None else "compare pairs of")
+    consent_text, debrief = _consent_and_debrief(consent["text"], top["debrief"], methods,
+                                                 statements, pairwise)
     attention = _attention(data, where, scale, statements, trials)
     exclusion = Exclusion(**read_table(EXCLUSION_KEYS, data.get("exclusion", {}),
                                        f"{where} [exclusion]"))
 
-    practice_identity = top["practice_identity"] or None
-    if practice_identity is not None and practice_identity not in complete:
-        raise BadInput(f"{where}: practice_identity {practice_identity!r} lacks images "
-                       f"for some of {', '.join(needed)}")
-    if practice_identity in left_out:
-        raise BadInput(f"{where}: practice_identity {practice_identity!r} is left out with "
-                       f"flagged = {flagged!r}: {left_out[practice_identity]}")
-    for key in ("redirect_url", "full_redirect_url"):
-        if top[key] and not top[key].startswith(("https://", "http://")):
-            raise BadInput(f"{where}: {key} {top[key]!r} must start with https://")
-    debrief = top["debrief"]
-    if debrief is None:
-        debrief = DEFAULT_DEBRIEF if paper_texts else DEFAULT_DEBRIEF_OWN.format(
-            n=len(methods), rate=" and ratings" if statements else "",
-            answers="rankings" if pairwise is None else "choices")
+    practice_identity = _practice_identity(top, needed, complete, left_out, where)
+    _check_redirects(top, where)
     study = Study(
         slug=slug, title=title, stimuli=stimulus_set, description=top["description"],
         consent=consent_text, debrief=debrief,
@@ -505,6 +481,54 @@ def study_from_dict(data: dict, *, base=".", stimuli=None, source="<dict>",
         study = replace(study, conditions=_conditions(data, study, base=base, stimuli=stimuli,
                                                       where=where, digest=digest))
     return study
+
+
+def _check_top_keys(top: dict, where: str, stimuli) -> None:
+    """Check the top-level ``slug``, ``title`` and ``stimuli`` (the latter
+    only when the command line gives no ``stimuli`` folder)."""
+    slug = top["slug"]
+    if not SLUG_RE.match(slug):
+        raise BadInput(f"{where}: slug {slug!r} must be 1-40 lowercase letters, digits or -")
+    if not top["title"]:
+        raise BadInput(f"{where}: 'title' is required")
+    if stimuli is None and top["stimuli"] is None:
+        raise BadInput(f"{where}: 'stimuli' (the stimulus folder) is required")
+
+
+def _consent_and_debrief(consent_text, debrief, methods: tuple, statements, pairwise):
+    """The consent and debrief texts: the file's, else the defaults (the
+    paper's wording for the paper's design, else one naming what this study asks)."""
+    paper_texts = (methods == METHODS and pairwise is None
+                   and tuple(sid for sid, _ in statements) == tuple(STATEMENTS))
+    if consent_text is None:
+        consent_text = DEFAULT_CONSENT if paper_texts else DEFAULT_CONSENT_OWN.format(
+            rate=" and rate them" if statements else "",
+            task="rank" if pairwise is None else "compare pairs of")
+    if debrief is None:
+        debrief = DEFAULT_DEBRIEF if paper_texts else DEFAULT_DEBRIEF_OWN.format(
+            n=len(methods), rate=" and ratings" if statements else "",
+            answers="rankings" if pairwise is None else "choices")
+    return consent_text, debrief
+
+
+def _practice_identity(top: dict, needed: tuple, complete, left_out: dict, where: str):
+    """The study's ``practice_identity`` (None: the default), checked to have
+    every ``needed`` image and not to be left out by ``flagged``."""
+    practice_identity = top["practice_identity"] or None
+    if practice_identity is not None and practice_identity not in complete:
+        raise BadInput(f"{where}: practice_identity {practice_identity!r} lacks images "
+                       f"for some of {', '.join(needed)}")
+    if practice_identity in left_out:
+        raise BadInput(f"{where}: practice_identity {practice_identity!r} is left out with "
+                       f"flagged = {top['flagged']!r}: {left_out[practice_identity]}")
+    return practice_identity
+
+
+def _check_redirects(top: dict, where: str) -> None:
+    """Check that the redirect addresses, when given, are web addresses."""
+    for key in ("redirect_url", "full_redirect_url"):
+        if top[key] and not top[key].startswith(("https://", "http://")):
+            raise BadInput(f"{where}: {key} {top[key]!r} must start with https://")
 
 
 def _identities(top: dict, stimulus_set: StimulusSet, methods: tuple, where: str):
@@ -572,14 +596,7 @@ def _conditions(data, study: Study, *, base, stimuli, where, digest) -> tuple:
     for i, item in enumerate(items):
         w = f"{where} [[conditions]] #{i + 1}"
         cond = read_table(CONDITION_KEYS, item, w)
-        name = cond["name"]
-        if name is None:
-            raise BadInput(f"{w}: 'name' is required")
-        if not ID_RE.match(name):
-            raise BadInput(f"{w}: condition name {name!r} must match {ID_PATTERN} "
-                           "(a lowercase letter, then up to 31 lowercase letters, digits or _)")
-        if name in names:
-            raise BadInput(f"{w}: condition name {name!r} repeats")
+        name = _entry_id(cond, "name", "condition name", w, taken=names)
         names.append(name)
         overrides = {k: cond[k] for k in CONDITION_OVERRIDES if cond[k] is not None}
         sub = {k: v for k, v in data.items() if k != "conditions"} | overrides
@@ -592,6 +609,23 @@ def _conditions(data, study: Study, *, base, stimuli, where, digest) -> tuple:
                                            image_scope=(f"{study.slug}/{name}"
                                                         if "stimuli" in overrides else ""))))
     return tuple(out)
+
+
+def _entry_id(row: dict, key: str, what: str, w: str, *, taken=()) -> str:
+    """The id under ``key`` of one ``[[conditions]]`` or ``[[statements]]``
+    entry ``row`` (read at ``w``), checked: given, an id, not one of ``taken``.
+
+    ``what`` names the value in the messages ("condition name", "statement id").
+    """
+    value = row[key]
+    if value is None:
+        raise BadInput(f"{w}: {key!r} is required")
+    if not ID_RE.match(value):
+        raise BadInput(f"{w}: {what} {value!r} must match {ID_PATTERN} "
+                       "(a lowercase letter, then up to 31 lowercase letters, digits or _)")
+    if value in taken:
+        raise BadInput(f"{w}: {what} {value!r} repeats")
+    return value
 
 
 def _methods(data, stimulus_set: StimulusSet, where) -> tuple:
@@ -636,12 +670,7 @@ def _statements(data, where) -> tuple:
         if not isinstance(item, dict):
             raise BadInput(f"{w}: must be a table with id and text")
         row = read_table(STATEMENT_KEYS, item, w)
-        sid = row["id"]
-        if sid is None:
-            raise BadInput(f"{w}: 'id' is required")
-        if not ID_RE.match(sid):
-            raise BadInput(f"{w}: statement id {sid!r} must match {ID_PATTERN} "
-                           "(a lowercase letter, then up to 31 lowercase letters, digits or _)")
+        sid = _entry_id(row, "id", "statement id", w)
         if sid == ATTENTION_STATEMENT:
             raise BadInput(f"{w}: statement id {sid!r} is reserved for the instructed-response "
                            "item ([attention])")
