@@ -124,12 +124,26 @@ def plan_participant(study: Study, seq: int, key: bytes | None = None) -> Plan:
     ``key``: the server's blinding key (see :func:`participant_seed`)."""
     seed = participant_seed(study, seq, key)
     rng = np.random.default_rng(seed)
-    positions_rng = np.random.default_rng([seed, POSITIONS_STREAM])
     methods = list(study.methods)
     square = williams_square(len(methods))
     latin_row = seq % len(square)
+    # the draws from rng come in this order (the plan of a seed must never change):
+    # symbol mapping, identities, Part 1 (practice, repeat), then Part 2
     symbol_to_method = [methods[i] for i in rng.permutation(len(methods))]
     chosen = [study.identities[i] for i in rng.permutation(len(study.identities))][:study.trials]
+    ranking_items = _ranker(study, square, symbol_to_method,
+                            np.random.default_rng([seed, POSITIONS_STREAM]))
+    trials = _part1_trials(study, seq, seed, rng, chosen, ranking_items, latin_row, len(square))
+    if study.has_likert:  # statements = []: no Part 2
+        trials += _likert_trials(study, seq, key, seed, rng, chosen)
+    return Plan(seed=seed, latin_row=latin_row, trials=trials)
+
+
+def _ranker(study: Study, square: list, symbol_to_method: list, positions_rng):
+    """``ranking_items(identity, row)``: the [(position, Image)] of a ranking
+    trial of ``identity`` in ``row`` of ``square`` (or, with ``positions =
+    "random"``, in an order drawn from ``positions_rng``, one draw a call)."""
+    methods = list(study.methods)
     stim = study.stimuli
 
     def ranking_items(identity: str, row: int) -> list:
@@ -142,6 +156,14 @@ def plan_participant(study: Study, seq: int, key: bytes | None = None) -> Plan:
         return reference + [
             (pos, stim.image(identity, m)) for pos, m in enumerate(order, start=1)]
 
+    return ranking_items
+
+
+def _part1_trials(study: Study, seq: int, seed: int, rng, chosen: list, ranking_items,
+                  latin_row: int, n_rows: int) -> list[TrialPlan]:
+    """Part 1: the practice trial, the ranking (or pairwise) trials of the
+    ``chosen`` identities and the repeated trial, as the study has them;
+    ``n_rows``: the rows of the positions square."""
     trials: list[TrialPlan] = []
     if study.practice:
         ident = study.practice_identity
@@ -149,7 +171,7 @@ def plan_participant(study: Study, seq: int, key: bytes | None = None) -> Plan:
             spare = [i for i in study.eligible if i not in chosen]
             ident = spare[rng.integers(len(spare))] if spare else chosen[rng.integers(len(chosen))]
         trials.append(TrialPlan(PRACTICE, 0, ident, None,
-                                ranking_items(ident, int(rng.integers(len(square))))))
+                                ranking_items(ident, int(rng.integers(n_rows)))))
     if study.pairwise is not None:  # [part1] task = "pairwise" (study_app/pairwise.py)
         from .pairwise import PAIRWISE, planned_pairs, trial_items
         for t, pair in enumerate(planned_pairs(study, seq, seed)):
@@ -165,10 +187,17 @@ def plan_participant(study: Study, seq: int, key: bytes | None = None) -> Plan:
         after = int(rng.integers(min(n, max(source + 3, n // 2)), n + 1))
         trials.insert(first_ranking + after, TrialPlan(
             REPEAT, n + 1, chosen[source], None,
-            ranking_items(chosen[source], latin_row + n + len(square) // 2),
+            ranking_items(chosen[source], latin_row + n + n_rows // 2),
             repeat_of=first_ranking + source))
-    if not study.has_likert:  # statements = []: no Part 2
-        return Plan(seed=seed, latin_row=latin_row, trials=trials)
+    return trials
+
+
+def _likert_trials(study: Study, seq: int, key: bytes | None, seed: int, rng,
+                   chosen: list) -> list[TrialPlan]:
+    """Part 2: one Likert page per method showing its caricatures of the
+    ``chosen`` identities (a page with none shown is left out), one of them
+    with the instructed-response item when the study has it."""
+    methods = list(study.methods)
     if study.likert_order == RANDOM:
         page_order = np.random.default_rng([seed, LIKERT_ORDER_STREAM]).permutation(len(methods))
     else:
@@ -183,8 +212,10 @@ def plan_participant(study: Study, seq: int, key: bytes | None = None) -> Plan:
     shown_pages = [pg for pg in pages if pg[2]]
     if attention_page >= 0 and not any(page == attention_page for page, _, _ in shown_pages):
         attention_page = shown_pages[0][0]  # its page shows nothing: the first page shown gets it
+    trials = []
     for number, (page, method, idents) in enumerate(shown_pages, start=1):
-        items = [(pos, stim.image(ident, method)) for pos, ident in enumerate(idents, start=1)]
+        items = [(pos, study.stimuli.image(ident, method))
+                 for pos, ident in enumerate(idents, start=1)]
         trials.append(TrialPlan(LIKERT, number, None, method, items,
                                 attention=page == attention_page))
-    return Plan(seed=seed, latin_row=latin_row, trials=trials)
+    return trials
