@@ -295,8 +295,8 @@ def train_light_map(crops: np.ndarray, lights: np.ndarray) -> np.ndarray:
     lights = np.asarray(lights, float)
     if lights.shape != (len(crops), 2) or not np.isfinite(lights).all():
         raise BadInput(f"lights must be ({len(crops)}, 2) finite directions, got shape {lights.shape}")
-    x = np.stack([light_features(c) for c in crops] + [light_features(c[:, ::-1]) for c in crops])
-    y = np.vstack([lights, lights * _LIGHT_MIRROR])
+    x = _mirrored_light_features(crops)
+    y = _with_mirrored_lights(lights)
     penalty = LIGHT_RIDGE * np.eye(x.shape[1])
     penalty[-1, -1] = 0.0                       # the constant is not shrunk
     return np.linalg.solve(x.T @ x + penalty, x.T @ y)
@@ -328,83 +328,151 @@ def train_image_ridge(crops: np.ndarray, base: np.ndarray, rotations: np.ndarray
                        f"{folds} identities")
     mm, mo = np.asarray(mirror_matrix, float), np.asarray(mirror_offset, float)
     light_weights = train_light_map(crops, lights)
-    seen = np.vstack([lights, np.asarray(lights, float) * _LIGHT_MIRROR])
-    light_range = np.stack([seen.min(axis=0), seen.max(axis=0)])
-
-    def light(crop):
-        return estimate_light(crop, light_weights, light_range)
-
-    pose = np.stack([pose_features(r) for r in rotations])
+    light_range = _light_range(_with_mirrored_lights(np.asarray(lights, float)))
+    renders = _Renders(crops=crops, base=base, pose=np.stack([pose_features(r) for r in rotations]),
+                       mirror_matrix=mm, mirror_offset=mo, light_weights=light_weights, light_range=light_range)
     y = targets - base
-    n = basis.shape[0] // 3
-    sim = similarity_tangent(mean)
-    b = np.asarray(basis, float)
-    b = b - sim @ np.linalg.lstsq(sim, b, rcond=None)[0]
-    chol = np.linalg.cholesky(b.T @ b * (1e6 / n) + 1e-12 * np.eye(k))
-
-    def rms(d):
-        return float(np.sqrt(np.mean(((d @ chol) ** 2).sum(axis=1))))
-
-    def features(rows):
-        """Direct and mirrored features of these renders, and their targets."""
-        pairs = [feature_pair(crops[i], base[i], base[i] @ mm.T + mo, pose[i], light) for i in rows]
-        return np.stack([a for a, _ in pairs]), np.stack([b for _, b in pairs]), y[rows], y[rows] @ mm.T
-
-    def blocks(rows):
-        return (rows[i:i + STATS_BLOCK] for i in range(0, len(rows), STATS_BLOCK))
-
+    chol = _similarity_free_factor(basis, mean, k)
     fold = group_folds(g, folds, seed)
     # sufficient statistics per fold (renders and their mirror images), in blocks so that the
     # features are never held all at once: a fold's training statistics are the totals less its
     # own.  The features are computed again where a model predicts (its held-out fold; the final
     # model on every render, for the limit) rather than kept.
-    stats = []
-    for f in range(folds):
-        st = None
-        for rows in blocks(np.flatnonzero(fold == f)):
-            x, xm, yy, ym = features(rows)
-            xx, yy = np.vstack([x, xm]), np.vstack([yy, ym])
-            part = [len(xx), xx.sum(axis=0), xx.T @ xx, xx.T @ yy, yy.sum(axis=0)]
-            st = part if st is None else [a + c for a, c in zip(st, part)]
-        stats.append(st)
-
-    def fit(st, alphas_):
-        count, sx, sxx, sxy, sy = st
-        mu, ymu = sx / count, sy / count
-        centred = sxx - count * np.outer(mu, mu)
-        sd = np.sqrt(np.clip(np.diag(centred), 0.0, None) / count)
-        sd = np.where(sd > 0, sd, 1.0)
-        evals, evecs = np.linalg.eigh(centred / np.outer(sd, sd))
-        proj = evecs.T @ ((sxy - count * np.outer(mu, ymu)) / sd[:, None])
-        return {a: (mu, sd, evecs @ (proj / (evals + a)[:, None]), ymu) for a in alphas_}
-
-    def predict(models, rows):
-        """{key: (len(rows), K)} each model's prediction, averaged with its mirrored prediction of
-        the mirrored render (the features computed once for all the models)."""
-        out = {key: [] for key in models}
-        for part in blocks(rows):
-            x, xm, _, _ = features(part)
-            for key, params in models.items():
-                out[key].append(0.5 * (standardised_map(x, *params) + standardised_map(xm, *params) @ mm.T))
-        return {key: np.vstack(v) for key, v in out.items()}
-
+    stats = [_sufficient_statistics(renders, y, np.flatnonzero(fold == f)) for f in range(folds)]
     total = [sum(parts) for parts in zip(*stats)]
-    residual = {a: np.zeros_like(y) for a in alphas}
-    for f in range(folds):
-        models = fit([t - s for t, s in zip(total, stats[f])], alphas)
-        rows = np.flatnonzero(fold == f)
-        for a, pred in predict(models, rows).items():
-            residual[a][rows] = y[rows] - pred
-    errors = {a: rms(residual[a]) for a in alphas}
+    residual = _held_out_residuals(renders, y, fold, stats, total, alphas)
+    errors = {a: _vertex_rms_mm(residual[a], chol) for a in alphas}
     best = min(errors, key=errors.get)
-    final = fit(total, (best,))
+    final = _ridge_from_statistics(total, (best,))
     mu, sd, w, ymu = final[best]
-    limit = float(np.quantile(np.linalg.norm(predict(final, np.arange(m))[best], axis=1), LIMIT_QUANTILE))
+    limit = _correction_limit(_mirrored_predictions(final, renders, np.arange(m))[best])
     return ImageRidge(feature_mean=mu, feature_scale=sd, weights=w, target_mean=ymu, mirror_matrix=mm,
                       mirror_offset=mo, light_weights=light_weights, light_range=light_range, alpha=float(best),
-                      cv_rms_mm=errors[best], base_cv_rms_mm=rms(y), mean_cv_rms_mm=rms(targets),
-                      correction_limit=limit, topology_key=str(topology_key), n_train=m,
-                      n_identities=len(np.unique(g)))
+                      cv_rms_mm=errors[best], base_cv_rms_mm=_vertex_rms_mm(y, chol),
+                      mean_cv_rms_mm=_vertex_rms_mm(targets, chol), correction_limit=limit,
+                      topology_key=str(topology_key), n_train=m, n_identities=len(np.unique(g)))
+
+
+def _with_mirrored_lights(lights: np.ndarray) -> np.ndarray:
+    """(2m, 2) the lights (m, 2) followed by their mirror images' (x negated)."""
+    return np.vstack([lights, lights * _LIGHT_MIRROR])
+
+
+def _mirrored_light_features(crops: np.ndarray) -> np.ndarray:
+    """(2m, LIGHT_PIXELS^2 + 1) :func:`light_features` of the crops (m, CROP_PX, CROP_PX), then of
+    their mirror images."""
+    return np.stack([light_features(c) for c in crops] + [light_features(c[:, ::-1]) for c in crops])
+
+
+def _light_range(lights: np.ndarray) -> np.ndarray:
+    """(2, 2) the lowest and the highest of the light directions (m, 2)."""
+    return np.stack([lights.min(axis=0), lights.max(axis=0)])
+
+
+def _similarity_free_factor(basis: np.ndarray, mean: np.ndarray, k: int) -> np.ndarray:
+    """(K, K) factor ``chol`` of the coefficients' metric: ``|d @ chol|`` of a coefficient
+    difference d (K,) is its vertex RMS in mm once what a similarity (linearised at ``mean``,
+    (n, 3)) removes is projected out of the basis (3n, K, metres)."""
+    n = basis.shape[0] // 3
+    sim = similarity_tangent(mean)
+    b = np.asarray(basis, float)
+    b = b - sim @ np.linalg.lstsq(sim, b, rcond=None)[0]
+    return np.linalg.cholesky(b.T @ b * (1e6 / n) + 1e-12 * np.eye(k))
+
+
+def _vertex_rms_mm(d: np.ndarray, chol: np.ndarray) -> float:
+    """Vertex RMS (mm) over the coefficient differences d (m, K) in the metric ``chol``
+    (:func:`_similarity_free_factor`)."""
+    return float(np.sqrt(np.mean(((d @ chol) ** 2).sum(axis=1))))
+
+
+def _correction_limit(corrections: np.ndarray) -> float:
+    """``LIMIT_QUANTILE`` of the norms of the corrections (m, K)."""
+    return float(np.quantile(np.linalg.norm(corrections, axis=1), LIMIT_QUANTILE))
+
+
+@dataclass(frozen=True, eq=False)
+class _Renders:
+    """Training renders as the ridge's features see them.
+
+    crops : (m, CROP_PX, CROP_PX) uint8; base : (m, K) the landmarks' estimate; pose : (m, 3)
+    (:func:`pose_features`); mirror_matrix (K, K), mirror_offset (K,) : the coefficients' mirror
+    map; light_weights, light_range : the light map (:func:`estimate_light`)
+    """
+
+    crops: np.ndarray
+    base: np.ndarray
+    pose: np.ndarray
+    mirror_matrix: np.ndarray
+    mirror_offset: np.ndarray
+    light_weights: np.ndarray
+    light_range: np.ndarray
+
+    def light(self, crop: np.ndarray) -> np.ndarray:
+        return estimate_light(crop, self.light_weights, self.light_range)
+
+    def features(self, rows) -> tuple:
+        """((r, p), (r, p)) the direct and the mirrored :func:`feature_pair` of the renders ``rows``."""
+        mm, mo = self.mirror_matrix, self.mirror_offset
+        pairs = [feature_pair(self.crops[i], self.base[i], self.base[i] @ mm.T + mo, self.pose[i], self.light)
+                 for i in rows]
+        return np.stack([a for a, _ in pairs]), np.stack([b for _, b in pairs])
+
+
+def _blocks(rows: np.ndarray):
+    """The renders ``rows`` in blocks of ``STATS_BLOCK``."""
+    return (rows[i:i + STATS_BLOCK] for i in range(0, len(rows), STATS_BLOCK))
+
+
+def _sufficient_statistics(renders: _Renders, y: np.ndarray, rows: np.ndarray) -> list:
+    """[count, sum x (p,), sum x x^T (p, p), sum x y^T (p, K), sum y (K,)] over the renders ``rows``
+    and their mirror images, accumulated in blocks (:func:`_blocks`); y : (m, K) the targets."""
+    mm = renders.mirror_matrix
+    st = None
+    for part in _blocks(rows):
+        x, xm = renders.features(part)
+        xx, yy = np.vstack([x, xm]), np.vstack([y[part], y[part] @ mm.T])
+        block = [len(xx), xx.sum(axis=0), xx.T @ xx, xx.T @ yy, yy.sum(axis=0)]
+        st = block if st is None else [a + c for a, c in zip(st, block)]
+    return st
+
+
+def _ridge_from_statistics(st: list, alphas) -> dict:
+    """{alpha: (feature_mean, feature_scale, weights, target_mean)} ridge on standardised features
+    from the sufficient statistics ``st`` (:func:`_sufficient_statistics`), for each of ``alphas``."""
+    count, sx, sxx, sxy, sy = st
+    mu, ymu = sx / count, sy / count
+    centred = sxx - count * np.outer(mu, mu)
+    sd = np.sqrt(np.clip(np.diag(centred), 0.0, None) / count)
+    sd = np.where(sd > 0, sd, 1.0)
+    evals, evecs = np.linalg.eigh(centred / np.outer(sd, sd))
+    proj = evecs.T @ ((sxy - count * np.outer(mu, ymu)) / sd[:, None])
+    return {a: (mu, sd, evecs @ (proj / (evals + a)[:, None]), ymu) for a in alphas}
+
+
+def _mirrored_predictions(models: dict, renders: _Renders, rows: np.ndarray) -> dict:
+    """{key: (len(rows), K)} each model's prediction (:func:`_ridge_from_statistics`), averaged with
+    its mirrored prediction of the mirrored render (the features computed once for all the models)."""
+    mm = renders.mirror_matrix
+    out = {key: [] for key in models}
+    for part in _blocks(rows):
+        x, xm = renders.features(part)
+        for key, params in models.items():
+            out[key].append(0.5 * (standardised_map(x, *params) + standardised_map(xm, *params) @ mm.T))
+    return {key: np.vstack(v) for key, v in out.items()}
+
+
+def _held_out_residuals(renders: _Renders, y: np.ndarray, fold: np.ndarray, stats: list, total: list,
+                        alphas) -> dict:
+    """{alpha: (m, K)} each render's target y less the prediction of the ridge trained on the
+    other folds (fold : (m,); stats : each fold's :func:`_sufficient_statistics`, total : their sum)."""
+    residual = {a: np.zeros_like(y) for a in alphas}
+    for f in range(len(stats)):
+        models = _ridge_from_statistics([t - s for t, s in zip(total, stats[f])], alphas)
+        rows = np.flatnonzero(fold == f)
+        for a, pred in _mirrored_predictions(models, renders, rows).items():
+            residual[a][rows] = y[rows] - pred
+    return residual
 
 
 def default_image_regressor(model):
@@ -442,53 +510,96 @@ def update_image_ridge(prior: ImageRidge, crops: np.ndarray, base: np.ndarray, r
             or crops.shape[1:] != (CROP_PX, CROP_PX) or len(np.unique(g)) < folds or k != prior.n_components:
         raise BadInput(f"need matching crops ({CROP_PX} px) / base / rotations / targets / groups / lights over at "
                        f"least {folds} identities with the prior's {prior.n_components} components")
+    alphas, prior_scales = _update_candidates(alphas, prior_scales)
+    light_weights, light_range = _updated_light_map(prior, crops, lights)
+    renders = _Renders(crops=crops, base=base, pose=np.stack([pose_features(r) for r in rotations]),
+                       mirror_matrix=prior.mirror_matrix, mirror_offset=prior.mirror_offset,
+                       light_weights=light_weights, light_range=light_range)
+    y = targets - base
+    chol = _similarity_free_factor(basis, mean, k)
+    problem = _TowardsPrior.of(prior, renders.features(range(m)), y)
+    keys = [(c, a) for c in prior_scales for a in alphas]
+    residual, unchanged = _update_residuals(problem, y, group_folds(g, folds, seed), folds, keys, progress)
+    errors = {key: _vertex_rms_mm(residual[key], chol) for key in keys}
+    best = min(errors, key=errors.get)
+    if progress:
+        print("  cross-validated vertex RMS: prior unchanged " f"{_vertex_rms_mm(unchanged, chol):.3f} mm, "
+              f"landmarks' estimate {_vertex_rms_mm(y, chol):.3f} mm; "
+              + ", ".join(f"scale {c:g} alpha {a:g}: {e:.3f}" for (c, a), e in errors.items())
+              + f"; chosen scale {best[0]:g}, alpha {best[1]:g}", flush=True)
+    dw, db = problem.solve(np.arange(m), [best])[best]
+    limit = _correction_limit(problem.predict(best, (dw, db), np.arange(m)))
+    return ImageRidge(feature_mean=prior.feature_mean, feature_scale=prior.feature_scale,
+                      weights=best[0] * prior.weights + dw, target_mean=prior.target_mean + db,
+                      mirror_matrix=prior.mirror_matrix, mirror_offset=prior.mirror_offset,
+                      light_weights=light_weights, light_range=light_range, alpha=best[1], cv_rms_mm=errors[best],
+                      base_cv_rms_mm=_vertex_rms_mm(y, chol), mean_cv_rms_mm=_vertex_rms_mm(targets, chol),
+                      correction_limit=max(prior.correction_limit, limit), topology_key=prior.topology_key,
+                      n_train=prior.n_train + m, n_identities=prior.n_identities + len(np.unique(g)))
+
+
+def _update_candidates(alphas, prior_scales) -> tuple:
+    """(alphas, prior_scales) as tuples of floats, refused unless positive / in [0, 1]."""
     alphas = tuple(float(a) for a in alphas)
     if not alphas or not all(np.isfinite(a) and a > 0 for a in alphas):
         raise BadInput(f"alphas must be positive numbers, got {alphas}")
     prior_scales = tuple(float(c) for c in prior_scales)
     if not prior_scales or not all(np.isfinite(c) and 0 <= c <= 1 for c in prior_scales):
         raise BadInput(f"prior_scales must be numbers in [0, 1], got {prior_scales}")
-    mm, mo = prior.mirror_matrix, prior.mirror_offset
-    # the light map, towards the prior's
-    lx = np.stack([light_features(c) for c in crops] + [light_features(c[:, ::-1]) for c in crops])
-    ly = np.vstack([lights, lights * _LIGHT_MIRROR])
+    return alphas, prior_scales
+
+
+def _updated_light_map(prior: ImageRidge, crops: np.ndarray, lights: np.ndarray) -> tuple:
+    """(light_weights (LIGHT_PIXELS^2 + 1, 2), light_range (2, 2)): the prior's light map brought to
+    the crops (m, CROP_PX, CROP_PX) and their lights (m, 2), mirror images included, by a ridge of
+    weight ``LIGHT_UPDATE_RIDGE`` towards the prior's; the range is the union of the prior's and theirs."""
+    lx = _mirrored_light_features(crops)
+    ly = _with_mirrored_lights(lights)
     light_weights = prior.light_weights + np.linalg.solve(
         lx.T @ lx + LIGHT_UPDATE_RIDGE * np.eye(lx.shape[1]), lx.T @ (ly - lx @ prior.light_weights))
     light_range = np.stack([np.minimum(prior.light_range[0], ly.min(axis=0)),
                             np.maximum(prior.light_range[1], ly.max(axis=0))])
+    return light_weights, light_range
 
-    def light(crop):
-        return estimate_light(crop, light_weights, light_range)
 
-    pose = np.stack([pose_features(r) for r in rotations])
-    y = targets - base
-    n = basis.shape[0] // 3
-    sim = similarity_tangent(mean)
-    b = np.asarray(basis, float)
-    b = b - sim @ np.linalg.lstsq(sim, b, rcond=None)[0]
-    chol = np.linalg.cholesky(b.T @ b * (1e6 / n) + 1e-12 * np.eye(k))
+@dataclass(frozen=True, eq=False)
+class _TowardsPrior:
+    """The ridge towards a prior's weights of :func:`update_image_ridge`, on the new renders.
 
-    def rms(d):
-        return float(np.sqrt(np.mean(((d @ chol) ** 2).sum(axis=1))))
+    z, zm : (m, p) the renders' direct and mirrored features standardised by the prior's; yc, ycm :
+    (m, K) their targets (direct and mirrored) less the prior's target mean; pz, pzm : (m, K) the
+    prior's predictions from z and zm; weights (p, K), target_mean (K,), mirror_matrix (K, K) : the
+    prior's
+    """
 
-    pairs = [feature_pair(crops[i], base[i], base[i] @ mm.T + mo, pose[i], light) for i in range(m)]
-    z = (np.stack([a for a, _ in pairs]) - prior.feature_mean) / prior.feature_scale
-    zm = (np.stack([c for _, c in pairs]) - prior.feature_mean) / prior.feature_scale
-    del pairs
-    # targets centred on the prior's mean, and the prior's predictions, direct and mirrored
-    yc, ycm = y - prior.target_mean, y @ mm.T - prior.target_mean
-    pz, pzm = z @ prior.weights, zm @ prior.weights
+    z: np.ndarray
+    zm: np.ndarray
+    yc: np.ndarray
+    ycm: np.ndarray
+    pz: np.ndarray
+    pzm: np.ndarray
+    weights: np.ndarray
+    target_mean: np.ndarray
+    mirror_matrix: np.ndarray
 
-    def solve(rows, keys):
-        """{(scale, alpha): (delta_w, delta_b)} from the renders ``rows`` (and their mirror images)."""
-        zz = np.vstack([z[rows], zm[rows]])
+    @classmethod
+    def of(cls, prior: ImageRidge, features: tuple, y: np.ndarray) -> "_TowardsPrior":
+        """From the renders' direct and mirrored features ((m, p), (m, p)) and targets y (m, K)."""
+        z, zm = ((x - prior.feature_mean) / prior.feature_scale for x in features)
+        mm = prior.mirror_matrix
+        return cls(z=z, zm=zm, yc=y - prior.target_mean, ycm=y @ mm.T - prior.target_mean, pz=z @ prior.weights,
+                   pzm=zm @ prior.weights, weights=prior.weights, target_mean=prior.target_mean, mirror_matrix=mm)
+
+    def solve(self, rows: np.ndarray, keys) -> dict:
+        """{(scale, alpha): (delta_w (p, K), delta_b (K,))} from the renders ``rows`` (and their mirror images)."""
+        zz = np.vstack([self.z[rows], self.zm[rows]])
         zmu = zz.mean(axis=0)
         zz = zz - zmu
         evals, evecs = np.linalg.eigh(zz @ zz.T)
         evals = np.clip(evals, 0.0, None)
         out = {}
         for c in sorted({key[0] for key in keys}):
-            rr = np.vstack([yc[rows] - c * pz[rows], ycm[rows] - c * pzm[rows]])
+            rr = np.vstack([self.yc[rows] - c * self.pz[rows], self.ycm[rows] - c * self.pzm[rows]])
             rmu = rr.mean(axis=0)
             proj = evecs.T @ (rr - rmu)
             for cc, a in keys:
@@ -497,40 +608,28 @@ def update_image_ridge(prior: ImageRidge, crops: np.ndarray, base: np.ndarray, r
                     out[(c, a)] = (dw, rmu - zmu @ dw)
         return out
 
-    def predict(key, delta, rows):
+    def predict(self, key: tuple, delta: tuple, rows: np.ndarray) -> np.ndarray:
+        """(len(rows), K) the prediction of the model ``key`` (scale, alpha) with ``delta``
+        (:meth:`solve`), averaged with its mirrored prediction of the mirrored renders."""
         c, _ = key
         dw, db = delta
-        direct = c * pz[rows] + z[rows] @ dw + prior.target_mean + db
-        mirrored = c * pzm[rows] + zm[rows] @ dw + prior.target_mean + db
-        return 0.5 * (direct + mirrored @ mm.T)
+        direct = c * self.pz[rows] + self.z[rows] @ dw + self.target_mean + db
+        mirrored = c * self.pzm[rows] + self.zm[rows] @ dw + self.target_mean + db
+        return 0.5 * (direct + mirrored @ self.mirror_matrix.T)
 
-    keys = [(c, a) for c in prior_scales for a in alphas]
-    fold = group_folds(g, folds, seed)
+
+def _update_residuals(problem: _TowardsPrior, y: np.ndarray, fold: np.ndarray, folds: int, keys,
+                      progress: bool) -> tuple:
+    """({key: (m, K)}, (m, K)) each render's target y less the held-out prediction of each model
+    ``key`` (scale, alpha) fitted on the other folds (fold : (m,)), and less the prior's unchanged."""
     residual = {key: np.zeros_like(y) for key in keys}
     unchanged = np.zeros_like(y)
+    k = y.shape[1]
     for f in range(folds):
         test, trn = np.flatnonzero(fold == f), np.flatnonzero(fold != f)
-        for key, delta in solve(trn, keys).items():
-            residual[key][test] = y[test] - predict(key, delta, test)
-        unchanged[test] = y[test] - predict((1.0, 0.0), (np.zeros_like(prior.weights), np.zeros(k)), test)
+        for key, delta in problem.solve(trn, keys).items():
+            residual[key][test] = y[test] - problem.predict(key, delta, test)
+        unchanged[test] = y[test] - problem.predict((1.0, 0.0), (np.zeros_like(problem.weights), np.zeros(k)), test)
         if progress:
             print(f"  fold {f + 1}/{folds}", flush=True)
-    errors = {key: rms(residual[key]) for key in keys}
-    best = min(errors, key=errors.get)
-    if progress:
-        print("  cross-validated vertex RMS: prior unchanged " f"{rms(unchanged):.3f} mm, landmarks' estimate "
-              f"{rms(y):.3f} mm; " + ", ".join(f"scale {c:g} alpha {a:g}: {e:.3f}" for (c, a), e in errors.items())
-              + f"; chosen scale {best[0]:g}, alpha {best[1]:g}", flush=True)
-    dw, db = solve(np.arange(m), [best])[best]
-    scale = best[0]
-    weights, target_mean = scale * prior.weights + dw, prior.target_mean + db
-    final = ImageRidge(feature_mean=prior.feature_mean, feature_scale=prior.feature_scale, weights=weights,
-                       target_mean=target_mean, mirror_matrix=mm, mirror_offset=mo, light_weights=light_weights,
-                       light_range=light_range, alpha=best[1], cv_rms_mm=errors[best], base_cv_rms_mm=rms(y),
-                       mean_cv_rms_mm=rms(targets), correction_limit=prior.correction_limit,
-                       topology_key=prior.topology_key, n_train=prior.n_train + m,
-                       n_identities=prior.n_identities + len(np.unique(g)))
-    limit = float(np.quantile(np.linalg.norm(predict(best, (dw, db), np.arange(m)), axis=1), LIMIT_QUANTILE))
-    from dataclasses import replace
-
-    return replace(final, correction_limit=max(prior.correction_limit, limit))
+    return residual, unchanged
