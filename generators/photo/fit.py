@@ -198,6 +198,47 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
         only), or an ``ImageRidge``
     """
     model = model or landmark_model()
+    h, w_img = _check_fit_options(landmarks, shape_prior, depth_weight, focal_px)
+    longest = float(max(h, w_img))
+    k = model.n_components if n_components is None else max(1, min(int(n_components), model.n_components))
+    principal = np.array([w_img / 2.0, h / 2.0])
+    obs = _centred_observations(landmarks, principal)
+    w = model.weights
+    unit = _face_unit(obs, w, longest)
+    x0 = model.landmark_mean - model.centre
+    problem = _Problem(x0=x0, lb=model.landmark_basis[..., :k], obs=obs / unit, weights=w,
+                       depth_weight=depth_weight, shape_prior=shape_prior,
+                       log_f0=np.log((focal_px or FOCAL_GUESS * longest) / unit),
+                       focal_prior=FOCAL_PRIOR, fixed_focal=not estimate_focal)
+    # the systems are small: BLAS threads only add synchronisation (and spin
+    # badly when the cores are shared), so the fit runs on one
+    with threadpool_limits(1, user_api="blas"):
+        start = problem.initial_state()
+        if FAR_SIDE_FACING is not None:
+            # landmarks on surfaces turned away from the camera are the detector's guesses
+            problem.weights = w * _facing_fade(model.landmark_normals, x0, start)
+        state, iterations = problem.solve(start)
+        regressor = _regressor(shape_regressor, model)
+        if regressor is not None and n_components is None:
+            a, corrected = _regressed_shape(regressor, landmarks, state, model, image, image_regressor)
+            if regressor_prior is None:
+                regressor_prior = IMAGE_PRIOR if corrected else REGRESSOR_PRIOR
+            # the regressor's shape becomes the prior's centre and shape and translation are
+            # refitted: the landmarks keep the face on the photo, the prior keeps the calibrated
+            # shape.  The rotation stays the geometric fit's: refitting it too biased the yaw
+            # of renders at +-30 degrees (beyond the calibration's +-25) by 6 degrees
+            problem.prior_mean = a
+            problem.shape_prior = regressor_prior
+            state, more = problem.solve(_State(rot=state.rot, t=state.t, log_f=state.log_f, z0=state.z0, a=a),
+                                        keep_rotation=True)
+            iterations += more
+        vertices = model.vertices(state.a)
+    return _fit_result(model, landmarks, state, vertices, unit, principal, iterations)
+
+
+def _check_fit_options(landmarks: Landmarks, shape_prior: float, depth_weight: float,
+                       focal_px: float | None) -> tuple:
+    """The landmarks' image size (h, w), after refusing bad landmarks or options of :func:`fit_landmarks`."""
     if np.shape(landmarks.points) != (N_LANDMARKS, 2) or not np.isfinite(landmarks.points).all():
         raise BadInput(f"expected {N_LANDMARKS} finite 2D landmarks, got shape {np.shape(landmarks.points)}")
     if not (np.isfinite(shape_prior) and shape_prior > 0):
@@ -210,62 +251,64 @@ def fit_landmarks(landmarks: Landmarks, model: LandmarkModel | None = None, *,
                                      FOCAL_RANGE[0] <= focal_px / longest <= FOCAL_RANGE[1]):
         raise BadInput(f"focal_px={focal_px} is outside [{FOCAL_RANGE[0]}, {FOCAL_RANGE[1]}] "
                        "times the image's longest side")
-    k = model.n_components if n_components is None else max(1, min(int(n_components), model.n_components))
-    principal = np.array([w_img / 2.0, h / 2.0])
-    # observations relative to the principal point, y up, depth towards the viewer
-    obs = np.column_stack([landmarks.points[:, 0] - principal[0], principal[1] - landmarks.points[:, 1],
-                           -np.asarray(landmarks.depth, float)])
-    w = model.weights
+    return h, w_img
+
+
+def _centred_observations(landmarks: Landmarks, principal: np.ndarray) -> np.ndarray:
+    """(468, 3) the landmarks relative to the principal point (2,), y up, depth towards the viewer."""
+    return np.column_stack([landmarks.points[:, 0] - principal[0], principal[1] - landmarks.points[:, 1],
+                            -np.asarray(landmarks.depth, float)])
+
+
+def _face_unit(obs: np.ndarray, w: np.ndarray, longest: float) -> float:
+    """The face's size (px): the weighted (w, (468,)) RMS radius of the observations' (468, 3) image
+    positions; refused when it is below a millionth of the image's ``longest`` side."""
     mid = (w[:, None] * obs[:, :2]).sum(axis=0) / w.sum()
     unit = float(np.sqrt((w * ((obs[:, :2] - mid) ** 2).sum(axis=1)).sum() / w.sum()))
     if not unit > 1e-6 * longest:
         raise BadInput("the landmarks are degenerate (all at one point)")
-    x0 = model.landmark_mean - model.centre
-    problem = _Problem(x0=x0, lb=model.landmark_basis[..., :k], obs=obs / unit, weights=w,
-                       depth_weight=depth_weight, shape_prior=shape_prior,
-                       log_f0=np.log((focal_px or FOCAL_GUESS * longest) / unit),
-                       focal_prior=FOCAL_PRIOR, fixed_focal=not estimate_focal)
-    # the systems are small: BLAS threads only add synchronisation (and spin
-    # badly when the cores are shared), so the fit runs on one
-    with threadpool_limits(1, user_api="blas"):
-        start = problem.initial_state()
-        if FAR_SIDE_FACING is not None:
-            # landmarks on surfaces turned away from the camera are the detector's guesses
-            towards = -(x0 @ start.rot.T + start.t)
-            towards /= np.linalg.norm(towards, axis=1, keepdims=True)
-            facing = ((model.landmark_normals @ start.rot.T) * towards).sum(axis=1)
-            t = np.clip((facing - FAR_SIDE_FACING[0]) / (FAR_SIDE_FACING[1] - FAR_SIDE_FACING[0]), 0.0, 1.0)
-            problem.weights = w * (t * t * (3 - 2 * t))
-        state, iterations = problem.solve(start)
-        regressor = _regressor(shape_regressor, model)
-        if regressor is not None and n_components is None:
-            a = predict_shape(regressor, landmarks.points, landmarks.depth, state.a, float(w_img), model)
-            net = _image_regressor(image_regressor, model) if image is not None else None
-            if net is not None:
-                img = np.asarray(image)
-                if img.shape[:2] != (h, w_img) or img.ndim != 3 or img.dtype != np.uint8:
-                    raise BadInput(f"image must be the landmarks' ({h}, {w_img}, 3) uint8 photo, "
-                                   f"got {img.shape} {img.dtype}")
-                a = net.predict(img, landmarks.points, a, state.rot)
-            if regressor_prior is None:
-                regressor_prior = IMAGE_PRIOR if net is not None else REGRESSOR_PRIOR
-            # the regressor's shape becomes the prior's centre and shape and translation are
-            # refitted: the landmarks keep the face on the photo, the prior keeps the calibrated
-            # shape.  The rotation stays the geometric fit's: refitting it too biased the yaw
-            # of renders at +-30 degrees (beyond the calibration's +-25) by 6 degrees
-            problem.prior_mean = a
-            problem.shape_prior = regressor_prior
-            state, more = problem.solve(_State(rot=state.rot, t=state.t, log_f=state.log_f, z0=state.z0, a=a),
-                                        keep_rotation=True)
-            iterations += more
-        vertices = model.vertices(state.a)
+    return unit
+
+
+def _facing_fade(normals: np.ndarray, x0: np.ndarray, start: _State) -> np.ndarray:
+    """(468,) in [0, 1]: a smoothstep over ``FAR_SIDE_FACING`` of the cosine between each landmark's
+    normal (468, 3) and the direction to the camera at the pose ``start`` (x0 : (468, 3) the
+    landmarks about the model's centre)."""
+    towards = -(x0 @ start.rot.T + start.t)
+    towards /= np.linalg.norm(towards, axis=1, keepdims=True)
+    facing = ((normals @ start.rot.T) * towards).sum(axis=1)
+    t = np.clip((facing - FAR_SIDE_FACING[0]) / (FAR_SIDE_FACING[1] - FAR_SIDE_FACING[0]), 0.0, 1.0)
+    return t * t * (3 - 2 * t)
+
+
+def _regressed_shape(regressor: ShapeRegressor, landmarks: Landmarks, state: _State, model: LandmarkModel,
+                     image, image_regressor) -> tuple:
+    """((K,) the shape regressor's estimate from the detection and the geometric fit ``state``,
+    corrected from the photo's pixels when ``image`` is given and an image regressor chosen; whether
+    it was so corrected)."""
+    h, w_img = landmarks.image_size
+    a = predict_shape(regressor, landmarks.points, landmarks.depth, state.a, float(w_img), model)
+    net = _image_regressor(image_regressor, model) if image is not None else None
+    if net is not None:
+        img = np.asarray(image)
+        if img.shape[:2] != (h, w_img) or img.ndim != 3 or img.dtype != np.uint8:
+            raise BadInput(f"image must be the landmarks' ({h}, {w_img}, 3) uint8 photo, "
+                           f"got {img.shape} {img.dtype}")
+        a = net.predict(img, landmarks.points, a, state.rot)
+    return a, net is not None
+
+
+def _fit_result(model: LandmarkModel, landmarks: Landmarks, state: _State, vertices: np.ndarray, unit: float,
+                principal: np.ndarray, iterations: int) -> Fit:
+    """The :class:`Fit` of the solved ``state`` (face-size units of ``unit`` px)."""
+    h, w_img = landmarks.image_size
     f = float(np.exp(state.log_f) * unit)
     camera = Camera(rotation=state.rot, translation=state.t.copy(), focal_px=f, principal=principal,
                     centre=model.centre.copy(), image_size=(int(h), int(w_img)))
     errors = np.linalg.norm(camera.project(model.landmarks(state.a)) - landmarks.points, axis=1)
+    w = model.weights
     return Fit(vertices=vertices, coefficients=state.a, camera=camera, errors_px=errors,
                reprojection_error_px=float((w * errors).sum() / w.sum()), iterations=iterations)
-
 
 def _regressor(choice, model):
     return _chosen(choice, model, "shape_regressor", "a ShapeRegressor", ShapeRegressor,
