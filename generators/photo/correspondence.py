@@ -166,11 +166,10 @@ def build_correspondence(mean: np.ndarray, faces: np.ndarray, render_views: Rend
     RuntimeError if a view's camera does not match its render (their
     silhouettes differ), or if too few views show a face.
     """
-    import trimesh
     from tqdm import tqdm
 
     from generators.faces.faceset import topology_key as topo_key
-    from generators.photo.landmarks import _detector, quiet_native_stderr
+    from generators.photo.landmarks import _detector
 
     mean = np.asarray(mean, float)
     faces = np.asarray(faces, np.int64)
@@ -181,20 +180,13 @@ def build_correspondence(mean: np.ndarray, faces: np.ndarray, render_views: Rend
     rendered = render_views(mean, faces, views, RENDER_SIZE)
     for (yaw, pitch), (image, camera, background) in tqdm(list(zip(views, rendered)), desc="landmark views",
                                                          disable=not progress, leave=False):
-        foreground = paint_holes(image, background)
-        check_camera(camera, mean, faces, foreground)
-        with detector.lock, quiet_native_stderr():
-            result = detector.mesh.process(image)
-        if not result.multi_face_landmarks:
+        found = _view_hits(detector, image, camera, background, mean, faces)
+        if found is None:
             continue
-        lm3 = np.array([[q.x, q.y, q.z] for q in result.multi_face_landmarks[0].landmark[:N_LANDMARKS]])
+        lm3, ray_idx, points = found
         if yaw == 0 and pitch == 0:
             frontal = lm3
-        height, width = image.shape[:2]
-        origins, directions = camera.rays(lm3[:, :2] * [width, height])
-        mesh = trimesh.Trimesh(camera.camera_space(mean), faces, process=False)
-        loc, ray_idx, _ = mesh.ray.intersects_location(origins, directions, multiple_hits=False)
-        for k, point in zip(ray_idx, (loc - camera.translation) @ camera.rotation + camera.centre):
+        for k, point in zip(ray_idx, points):
             hits[k].append(point)
     n_hits = np.array([len(h) for h in hits])
     if (n_hits >= MIN_HITS).sum() < N_LANDMARKS // 2:
@@ -204,32 +196,86 @@ def build_correspondence(mean: np.ndarray, faces: np.ndarray, render_views: Rend
         raise RuntimeError("the landmark detector did not find the frontal render of the mean face")
     x0 = float(np.median(mean[:, 0]))
     mirror = landmark_mirror_pairs(frontal)
-    reflect = np.array([-1.0, 1.0, 1.0])
-    spread = np.zeros(N_LANDMARKS)
-    points = np.zeros((N_LANDMARKS, 3))
-    for i in range(N_LANDMARKS):
-        # a landmark's hits and its partner's reflected hits describe one point
-        own = np.asarray(hits[i]).reshape(-1, 3)
-        partner = np.asarray(hits[mirror[i]]).reshape(-1, 3)
-        pts = np.concatenate([own, (partner - [x0, 0, 0]) * reflect + [x0, 0, 0]])
-        if not len(pts):
-            continue
-        points[i] = np.median(pts, axis=0)
-        spread[i] = np.median(np.linalg.norm(pts - points[i], axis=1))
+    points, spread = _median_hits(hits, mirror, x0)
     usable = (n_hits >= MIN_HITS) & (n_hits[mirror] >= MIN_HITS)
-    # exact symmetry: partner points are reflections of each other
-    sym = (points + ((points[mirror] - [x0, 0, 0]) * reflect + [x0, 0, 0])) / 2.0
-    sym[mirror == np.arange(N_LANDMARKS), 0] = x0
-    mesh = trimesh.Trimesh(mean, faces, process=False)
-    closest, _, tri = trimesh.proximity.closest_point(mesh, sym)
-    bary = trimesh.triangles.points_to_barycentric(mean[faces[tri]], closest)
-    bary = np.clip(bary, 0.0, None)
-    bary /= bary.sum(axis=1, keepdims=True)
+    tri, bary = _surface_points(mean, faces, _symmetrised(points, mirror, x0))
     weights = np.where(usable, 1.0 / (1.0 + (spread / SPREAD_REF_M) ** 2), 0.0)
     weights[list(INNER_LIPS)] *= INNER_LIP_WEIGHT
     return Correspondence(triangles=tri.astype(np.int64), barycentric=bary, weights=weights,
                           mirror=mirror, spread=spread, n_vertices=len(mean),
                           topology_key=topology_key or topo_key(faces, len(mean)))
+
+
+_REFLECT = np.array([-1.0, 1.0, 1.0])   # x -> -x about the midline
+
+
+def _reflected(points: np.ndarray, x0: float) -> np.ndarray:
+    """(..., 3) the points (..., 3) reflected about the plane x = x0."""
+    return (points - [x0, 0, 0]) * _REFLECT + [x0, 0, 0]
+
+
+def _view_hits(detector, image: np.ndarray, camera: Camera, background, mean: np.ndarray, faces: np.ndarray):
+    """Where the landmarks the detector finds on one render hit the mesh ``mean`` (n, 3) / ``faces``
+    (f, 3): (landmarks (468, 3) as detected, landmark index (h,) of each hit, hits (h, 3) in the
+    mesh's frame), or None when it finds no face.  The render's eye and mouth openings are painted
+    first (:func:`paint_holes`) and its ``camera`` is checked against it (:func:`check_camera`).
+
+    image : (size, size, 3) uint8, changed in place; background : the render's sRGB floats
+    """
+    import trimesh
+
+    from generators.photo.landmarks import quiet_native_stderr
+
+    foreground = paint_holes(image, background)
+    check_camera(camera, mean, faces, foreground)
+    with detector.lock, quiet_native_stderr():
+        result = detector.mesh.process(image)
+    if not result.multi_face_landmarks:
+        return None
+    lm3 = np.array([[q.x, q.y, q.z] for q in result.multi_face_landmarks[0].landmark[:N_LANDMARKS]])
+    height, width = image.shape[:2]
+    origins, directions = camera.rays(lm3[:, :2] * [width, height])
+    mesh = trimesh.Trimesh(camera.camera_space(mean), faces, process=False)
+    loc, ray_idx, _ = mesh.ray.intersects_location(origins, directions, multiple_hits=False)
+    return lm3, ray_idx, (loc - camera.translation) @ camera.rotation + camera.centre
+
+
+def _median_hits(hits: list, mirror: np.ndarray, x0: float) -> tuple:
+    """((468, 3) each landmark's median hit, (468,) the hits' median distance from it): a
+    landmark's hits (a list of (3,) points per landmark) and its partner's (``mirror``, (468,))
+    reflected about x = x0 describe one point; a landmark with none keeps zeros."""
+    spread = np.zeros(N_LANDMARKS)
+    points = np.zeros((N_LANDMARKS, 3))
+    for i in range(N_LANDMARKS):
+        own = np.asarray(hits[i]).reshape(-1, 3)
+        partner = np.asarray(hits[mirror[i]]).reshape(-1, 3)
+        pts = np.concatenate([own, _reflected(partner, x0)])
+        if not len(pts):
+            continue
+        points[i] = np.median(pts, axis=0)
+        spread[i] = np.median(np.linalg.norm(pts - points[i], axis=1))
+    return points, spread
+
+
+def _symmetrised(points: np.ndarray, mirror: np.ndarray, x0: float) -> np.ndarray:
+    """(468, 3) the points (468, 3) made exactly symmetric: partners (``mirror``) are reflections of
+    each other about x = x0, midline points lie on it."""
+    sym = (points + _reflected(points[mirror], x0)) / 2.0
+    sym[mirror == np.arange(N_LANDMARKS), 0] = x0
+    return sym
+
+
+def _surface_points(mean: np.ndarray, faces: np.ndarray, points: np.ndarray) -> tuple:
+    """((p,) triangle, (p, 3) barycentric coordinates) of the mesh's (``mean`` (n, 3), ``faces``
+    (f, 3)) closest point to each of the points (p, 3)."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(mean, faces, process=False)
+    closest, _, tri = trimesh.proximity.closest_point(mesh, points)
+    bary = trimesh.triangles.points_to_barycentric(mean[faces[tri]], closest)
+    bary = np.clip(bary, 0.0, None)
+    bary /= bary.sum(axis=1, keepdims=True)
+    return tri, bary
 
 
 def paint_holes(image: np.ndarray, background) -> np.ndarray:
