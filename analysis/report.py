@@ -188,56 +188,144 @@ def _embed(path) -> str:
 
 # --------------------------------------------------------------------------- report
 
-def render_report(result, figures: dict) -> str:
-    """The report's HTML (one string, no external resources)."""
-    st = result.stats
-    tb = result.tables
-    methods = st["methods"]
-    design = result.design
-    label = globals()["label"] if design is None else design.label
-    text_of = (lambda s: STATEMENT_TEXT.get(s, s)) if design is None else design.text
-    ar = st["average_rank"]
-    ex = st["extras"]
-    key = st.get("mode", {}).get("posthoc_p", "p_holm")
-    paper_mode = key == "p"
+def _average_context(st: dict, tb: dict, methods, key: str, label) -> dict:
+    """The "Average rankings" section: the means table, the extremes and the post-hoc calls.
 
+    Parameters
+    ----------
+    st, tb : dict
+        ``stats.json`` and the result's tables.
+    methods : list of str
+    key : str
+        The p a post-hoc call is made on (:data:`P_NAMES`).
+    label : callable
+        Names a method.
+
+    Returns
+    -------
+    dict
+        The template's ``avg_*`` and ``mean_table`` values.
+    """
+    ar = st["average_rank"]
     avg = tb["average_ranks"]
     mean_table = [{"method": label(m), "mean": fmt_num(ar["mean"][m]),
                    "sd": fmt_num(float(avg[m].std(ddof=1))),
                    "median": fmt_num(float(avg[m].median()))} for m in methods]
     lo = min(methods, key=lambda m: ar["mean"][m] if _ok(ar["mean"][m]) else np.inf)
     hi = max(methods, key=lambda m: ar["mean"][m] if _ok(ar["mean"][m]) else -np.inf)
+    return {"avg_friedman": friedman_text(ar["friedman"]), "mean_table": mean_table,
+            "avg_lo": label(lo), "avg_hi": label(hi), "avg_lo_v": fmt_num(ar["mean"][lo]),
+            "avg_hi_v": fmt_num(ar["mean"][hi]),
+            "avg_pairs": significant_pairs(ar["posthoc"], ar["mean"], key=key, label=label),
+            "avg_posthoc": posthoc_rows(tb["average_rank_posthoc"], key, label)}
 
+
+def _identity_context(tb: dict, label) -> dict:
+    """The per-identity Friedman tests: table rows, the significant identities, Holm's count.
+
+    Parameters
+    ----------
+    tb : dict
+        The result's tables (``by_identity``, ``identity_method_mean_rank``).
+    label : callable
+        Names a method.
+
+    Returns
+    -------
+    dict
+        The template's ``n_identities``, ``ident_rows``, ``sig_ids`` and ``n_sig_holm``.
+    """
     ident = tb["by_identity"]
-    ident_rows = [{"identity": r.identity, "chi2": fmt_num(r.chi2), "df": r.df,
-                   "p": fmt_p_cell(r.p), "w": fmt_small(r.kendall_w),
-                   "p_holm": fmt_p_cell(r.p_holm), "stars": stars(r.p),
-                   "worst": label(tb["identity_method_mean_rank"].loc[r.identity].idxmax()),
-                   "best": label(tb["identity_method_mean_rank"].loc[r.identity].idxmin())}
-                  for r in ident.itertuples()]
-    sig_ids = [r.identity for r in ident.itertuples() if r.significant]
+    means = tb["identity_method_mean_rank"]
+    rows = [{"identity": r.identity, "chi2": fmt_num(r.chi2), "df": r.df,
+             "p": fmt_p_cell(r.p), "w": fmt_small(r.kendall_w),
+             "p_holm": fmt_p_cell(r.p_holm), "stars": stars(r.p),
+             "worst": label(means.loc[r.identity].idxmax()),
+             "best": label(means.loc[r.identity].idxmin())}
+            for r in ident.itertuples()]
+    return {"n_identities": len(ident), "ident_rows": rows,
+            "sig_ids": [r.identity for r in ident.itertuples() if r.significant],
+            "n_sig_holm": int((ident["p_holm"] < 0.05).sum())}
 
+
+def _top_k_rows(st: dict, ex: dict, tb: dict, methods, key: str, label) -> list:
+    """One entry per Top-k analysis: its Friedman test, mean counts and post-hoc calls.
+
+    Parameters
+    ----------
+    st, ex, tb : dict
+        ``stats.json``, its ``extras`` and the result's tables.
+    methods : list of str
+    key : str
+        The p a post-hoc call is made on.
+    label : callable
+        Names a method.
+
+    Returns
+    -------
+    list of dict
+    """
     top = []
     for x, d in st["top_k"].items():
         counts = tb[f"top{x}_counts"]
-        fx = dict(d["friedman"], kendall_w=ex["top_k_kendall_w"].get(x))
         post = tb["top_k_posthoc"]
+        fx = dict(d["friedman"], kendall_w=ex["top_k_kendall_w"].get(x))
         top.append({"x": x, "friedman": friedman_text(fx),
                     "mean": ", ".join(f"{label(m)} {counts[m].mean():.2f}" for m in methods),
                     "pairs": significant_pairs(d["posthoc"],
                                                {m: counts[m].mean() for m in methods},
                                                lower_better=False, key=key, label=label),
                     "posthoc": posthoc_rows(post[post["top"] == int(x)], key, label)})
+    return top
 
+
+def _per_participant_context(st: dict, tb: dict, label) -> dict:
+    """The per-participant Friedman tests: alpha, how many were significant, whom they preferred.
+
+    Parameters
+    ----------
+    st, tb : dict
+        ``stats.json`` and the result's tables (``per_participant``).
+    label : callable
+        Names a method.
+
+    Returns
+    -------
+    dict
+        The template's ``pp_*`` values.
+    """
     pp = tb["per_participant"]
-    sig_pp = pp[pp["significant"]]
-    pref_counts = sig_pp["preferred"].value_counts()
+    pref_counts = pp[pp["significant"]]["preferred"].value_counts()
     pref_text = ", ".join(f"{label(m)} {int(c)}" for m, c in pref_counts.items()) or "none"
+    return {"pp_alpha": fmt_small(st["per_participant"]["alpha"], 3).rstrip("0"),
+            "pp_sig": st["per_participant"]["n_significant"],
+            "pp_pref": pref_text, "pp_median_w": fmt_small(float(pp["kendall_w"].median()))}
 
+
+def _likert_rows(st: dict, ex: dict, tb: dict, methods, key: str, label, text_of,
+                 img: dict) -> list:
+    """One entry per Likert statement: its ANOVA, sphericity, means, post-hoc calls, figure.
+
+    Parameters
+    ----------
+    st, ex, tb : dict
+        ``stats.json``, its ``extras`` and the result's tables.
+    methods : list of str
+    key : str
+        The p a post-hoc call is made on.
+    label, text_of : callable
+        Name a method; give a statement's wording.
+    img : dict
+        Figure name -> embedded PNG (``data:`` URL).
+
+    Returns
+    -------
+    list of dict
+    """
     likert = []
     for s, d in st["likert"].items():
         extra = ex["likert"][s]
-        means = tb["likert_means"]
+        means, post = tb["likert_means"], tb["likert_posthoc"]
         mrows = means[means["statement"] == s]
         likert.append({
             "id": s, "text": text_of(s),
@@ -248,60 +336,117 @@ def render_report(result, figures: dict) -> str:
                        "sd": fmt_num(r.sd), "n": r.n} for r in mrows.itertuples()],
             "pairs": significant_pairs(d["posthoc"], d["mean"], lower_better=False, key=key,
                                        label=label),
-            "posthoc": posthoc_rows(tb["likert_posthoc"][tb["likert_posthoc"]["statement"] == s],
-                                    key, label),
-            "figure": figures.get(f"likert_{s}")})
+            "posthoc": posthoc_rows(post[post["statement"] == s], key, label),
+            "figure": img.get(f"likert_{s}")})
+    return likert
 
-    pl = ex["plackett_luce"]
-    pl_rows = [{"method": label(m), "worth": fmt_num(pl["worth"][m], 3),
-                "ci": f"[{fmt_num(pl['ci95'][m][0], 3)}, {fmt_num(pl['ci95'][m][1], 3)}]",
-                "log": fmt_num(pl["log_worth"][m], 3), "se": fmt_num(pl["se"][m], 3)}
-               for m in methods]
+
+def _plackett_luce_context(pl: dict, methods, label) -> dict:
+    """The Plackett-Luce fit: worths with their intervals, the likelihood-ratio test.
+
+    Parameters
+    ----------
+    pl : dict
+        ``stats.json``'s ``extras.plackett_luce``.
+    methods : list of str
+    label : callable
+        Names a method.
+
+    Returns
+    -------
+    dict
+        The template's ``pl_*`` values.
+    """
+    rows = [{"method": label(m), "worth": fmt_num(pl["worth"][m], 3),
+             "ci": f"[{fmt_num(pl['ci95'][m][0], 3)}, {fmt_num(pl['ci95'][m][1], 3)}]",
+             "log": fmt_num(pl["log_worth"][m], 3), "se": fmt_num(pl["se"][m], 3)}
+            for m in methods]
     lr = pl["lr_test"]
+    return {"pl_rows": rows,
+            "pl_lr": f"\u03c7\u00b2({lr['df']}) = {fmt_num(lr['chi2'])}, {fmt_p(lr['p'])}",
+            "pl_n": pl["n_rankings"], "pl_ok": bool(pl["converged"])}
+
+
+def _position_context(ex: dict) -> dict:
+    """Screen-position bias and overall agreement in words.
+
+    Parameters
+    ----------
+    ex : dict
+        ``stats.json``'s ``extras``.
+
+    Returns
+    -------
+    dict
+        The template's ``pos_means``, ``pos_friedman`` and ``agree_w``.
+    """
     pos = ex["position_bias"]
+    return {"pos_means": ", ".join(f"position {k_}: {fmt_num(v)}"
+                                   for k_, v in pos["mean_rank"].items()),
+            "pos_friedman": friedman_text(pos["friedman"]) if pos["friedman"] else
+            pos.get("undefined", "not testable (fewer than 3 screen positions)"),
+            "agree_w": fmt_small(ex["agreement"]["overall_kendall_w"])}
 
-    excl = st["exclusions"]
 
+def _template() -> jinja2.Template:
+    """The report's Jinja2 template (``templates/report.html``), escaping and strict."""
     env = jinja2.Environment(autoescape=jinja2.select_autoescape(default=True),
                              undefined=jinja2.StrictUndefined, trim_blocks=True,
                              lstrip_blocks=True)
-    template = env.from_string(resources.files("analysis").joinpath("templates/report.html")
-                               .read_text(encoding="utf-8"))
+    return env.from_string(resources.files("analysis").joinpath("templates/report.html")
+                           .read_text(encoding="utf-8"))
+
+
+def _correction_text(paper_mode: bool) -> str:
+    """Which p the post-hoc calls are made on, in words."""
+    return ("uncorrected (the paper's calls; Holm-corrected p beside them)" if paper_mode
+            else "Holm-corrected over the pairs of each family (uncorrected p beside them)")
+
+
+def render_report(result, figures: dict) -> str:
+    """The report's HTML (one string, no external resources).
+
+    Parameters
+    ----------
+    result : analysis.pipeline.AnalysisResult
+    figures : dict
+        Figure name -> PNG path (embedded as base64).
+
+    Returns
+    -------
+    str
+    """
+    st = result.stats
+    tb = result.tables
+    methods = st["methods"]
+    design = result.design
+    label = globals()["label"] if design is None else design.label
+    text_of = (lambda s: STATEMENT_TEXT.get(s, s)) if design is None else design.text
+    ex = st["extras"]
+    key = st.get("mode", {}).get("posthoc_p", "p_holm")
+    paper_mode = key == "p"
+    excl = st["exclusions"]
     img = {name: _embed(path) for name, path in figures.items()}
-    for row in likert:
-        row["figure"] = img.get(f"likert_{row['id']}")
-    html = template.render(
+    html = _template().render(
         generated=datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
         source=result.source, n=st["n_participants"], k=len(methods),
-        n_identities=len(ident), methods=[label(m) for m in methods],
+        methods=[label(m) for m in methods],
         demographics=st.get("demographics", {}),
         excl=excl, excluded=excl["excluded"],
-        avg_friedman=friedman_text(ar["friedman"]), mean_table=mean_table,
-        avg_lo=label(lo), avg_hi=label(hi), avg_lo_v=fmt_num(ar["mean"][lo]),
-        avg_hi_v=fmt_num(ar["mean"][hi]),
-        avg_pairs=significant_pairs(ar["posthoc"], ar["mean"], key=key, label=label),
-        avg_posthoc=posthoc_rows(tb["average_rank_posthoc"], key, label),
-        paper_mode=paper_mode,
-        correction=("uncorrected (the paper's calls; Holm-corrected p beside them)" if paper_mode
-                    else "Holm-corrected over the pairs of each family (uncorrected p beside them)"),
+        paper_mode=paper_mode, correction=_correction_text(paper_mode),
         top1=_top1_context(st, ex, tb, label),
         replication=_replication_context(st.get("replication")),
         replication_skipped=(st.get("replication") or {}).get("skipped"),
         scale=_scale_text(design),
-        ident_rows=ident_rows, sig_ids=sig_ids,
-        n_sig_holm=int((ident["p_holm"] < 0.05).sum()),
-        top=top,
-        pp_alpha=fmt_small(st["per_participant"]["alpha"], 3).rstrip("0"), pp_sig=st["per_participant"]["n_significant"],
-        pp_pref=pref_text, pp_median_w=fmt_small(float(pp["kendall_w"].median())),
-        likert=likert,
-        pl_rows=pl_rows, pl_lr=f"\u03c7\u00b2({lr['df']}) = {fmt_num(lr['chi2'])}, {fmt_p(lr['p'])}",
-        pl_n=pl["n_rankings"], pl_ok=bool(pl["converged"]),
-        pos_means=", ".join(f"position {k_}: {fmt_num(v)}" for k_, v in pos["mean_rank"].items()),
-        pos_friedman=friedman_text(pos["friedman"]) if pos["friedman"] else
-        pos.get("undefined", "not testable (fewer than 3 screen positions)"),
-        agree_w=fmt_small(ex["agreement"]["overall_kendall_w"]),
+        top=_top_k_rows(st, ex, tb, methods, key, label),
+        likert=_likert_rows(st, ex, tb, methods, key, label, text_of, img),
         notes=st["notes"], img=img, timings=result.timings,
-        pairwise_html=_pairwise_html(st, img, label))
+        pairwise_html=_pairwise_html(st, img, label),
+        **_average_context(st, tb, methods, key, label),
+        **_identity_context(tb, label),
+        **_per_participant_context(st, tb, label),
+        **_plackett_luce_context(ex["plackett_luce"], methods, label),
+        **_position_context(ex))
     return insert_sections(html, st, label)
 
 
