@@ -241,6 +241,197 @@ def _file_rows(df: pd.DataFrame) -> pd.DataFrame:
     return df.copy()
 
 
+def _file_where(source: str, name: str) -> str:
+    """How messages name the file ``name``: inside ``source`` when that is a folder."""
+    return str(Path(source) / name) if source and Path(source).is_dir() else name
+
+
+def _strip_text_columns(df: pd.DataFrame, name: str, where: str) -> dict:
+    """Check ``df``'s columns, strip its text columns in place and return their codes.
+
+    Parameters
+    ----------
+    df : DataFrame
+        One export table (a copy: it is changed).
+    name : str
+        Its file name (which columns it must have).
+    where : str
+        The file as messages name it.
+
+    Returns
+    -------
+    dict
+        Column -> integer codes of the stripped values (:func:`_stripped`).
+    """
+    _check_columns(df, name, where)
+    codes = {}
+    for col in _TEXT_COLUMNS:
+        if col in df.columns:
+            df[col], codes[col] = _stripped(df[col])
+    return codes
+
+
+def _check_participants(pp: pd.DataFrame, where: str) -> set:
+    """Check participants.csv (ids, statuses, ages, times); ``age`` becomes integers in place.
+
+    Returns
+    -------
+    set
+        The participants' ids.
+    """
+    _check_text(pp, "participant", where)
+    _check_text(pp, "status", where, STATUSES)
+    _check_duplicates(pp, ["participant"], where, "participant")
+    pp["age"] = _as_int(pp, "age", where, required=False, lo=0, hi=150)
+    for col in ("started_at", "completed_at"):
+        parsed = pd.to_datetime(pp[col], utc=True, errors="coerce", format="ISO8601")
+        bad = parsed.isna() & pp[col].notna()
+        if bad.any():
+            i = bad.to_numpy().nonzero()[0][0]
+            _fail(where, pp.index[i], f"{col} {pp[col].iloc[i]!r} is not an ISO 8601 time")
+    return set(pp["participant"])
+
+
+def _check_ranking_rows(rk: pd.DataFrame, where: str, design: Design | None, known: set,
+                        text_codes: dict) -> pd.DataFrame:
+    """Check rankings.csv row by row (ids, methods, integers, participants, duplicates).
+
+    ``trial``, ``position``, ``rank`` become integers and ``rt_ms`` numbers in place.
+
+    Returns
+    -------
+    DataFrame
+        :func:`_codes` of the key columns.
+    """
+    for col in ("participant", "identity"):
+        _check_text(rk, col, where)
+    if design is not None:
+        _check_text(rk, "method", where, design.methods, why=f"; the design in {design.where}")
+    else:
+        _check_text(rk, "method", where)
+        _check_ids(rk, "method", where)
+    for col in ("trial", "position", "rank"):
+        rk[col] = _as_int(rk, col, where)
+    rk["rt_ms"] = pd.to_numeric(rk["rt_ms"], errors="coerce")
+    _check_unknown_participants(rk, known, where)
+    codes = _codes(rk, ["participant", "trial", "method", "position", "rank", "identity"],
+                   text_codes)
+    _check_duplicates(rk, ["participant", "trial", "method"], where, "answer", codes)
+    _check_duplicates(rk, ["participant", "trial", "position"], where,
+                      "screen position in a trial", codes)
+    return codes
+
+
+def _ranked_methods(rk: pd.DataFrame, seen: list, design: Design | None, where: str) -> tuple:
+    """The methods ranked, in the design's order (or as inferred); at least two.
+
+    Parameters
+    ----------
+    rk : DataFrame
+        rankings.csv (only its length is read).
+    seen : list of str
+        The method ids in rankings.csv.
+    design : Design or None
+    where : str
+        The file as messages name it.
+
+    Returns
+    -------
+    tuple of str
+    """
+    if design is not None:
+        methods = tuple(m for m in design.methods if m in set(seen))
+    else:
+        methods = infer_design(seen, [], None).methods
+    if len(rk) and len(methods) < MIN_TRIAL_METHODS:
+        raise BadInput(f"{where}: only {len(methods)} method(s) ranked ({', '.join(methods)}); "
+                       f"a ranking compares at least {MIN_TRIAL_METHODS}")
+    return methods
+
+
+def _complete_trials(rk: pd.DataFrame, methods: tuple, where: str, codes: pd.DataFrame,
+                     inferred: bool) -> tuple:
+    """Check the trials and set aside those that rank fewer than every method.
+
+    Parameters
+    ----------
+    rk : DataFrame
+        rankings.csv, checked row by row.
+    methods : tuple of str
+        The methods ranked.
+    where : str
+        The file as messages name it.
+    codes : DataFrame
+        :func:`_codes` of ``rk``.
+    inferred : bool
+        Whether the design is inferred (then every method must be ranked beside the others).
+
+    Returns
+    -------
+    (DataFrame, int)
+        The rows of the complete trials and the number of partial trials left out.
+    """
+    if not len(rk):
+        return rk, 0
+    k = len(methods)
+    if inferred:
+        _check_inferred_methods(rk, methods, where, codes)
+    size = _check_trials(rk, k, where, codes)
+    # The rank statistics compare methods within complete blocks: a trial from
+    # which flagged images were left out ranks fewer methods and is set aside.
+    partial = (size < k).to_numpy()
+    partial_trials = int(codes[partial].groupby(["participant", "trial"]).ngroups)
+    return rk[~partial], partial_trials
+
+
+def _check_likert(lk: pd.DataFrame, where: str, design: Design | None, methods: tuple,
+                  ranked: bool, known: set, text_codes: dict) -> pd.DataFrame:
+    """Check likert.csv (ids, methods, statements, scores, participants, duplicates).
+
+    ``score`` becomes integers and ``rt_ms`` numbers in place.
+
+    Parameters
+    ----------
+    lk : DataFrame
+        likert.csv (a copy: it is changed).
+    where : str
+        The file as messages name it.
+    design : Design or None
+        Without it, methods must be those ranked (when ``ranked``) and scores in 1..11.
+    methods : tuple of str
+        The methods ranked.
+    ranked : bool
+        Whether rankings.csv kept any rows.
+    known : set
+        The participants' ids.
+    text_codes : dict
+        Column -> codes of ``lk``'s text columns.
+
+    Returns
+    -------
+    DataFrame
+        :func:`_codes` of the key columns.
+    """
+    _check_text(lk, "participant", where)
+    if design is not None:
+        in_design = f"; the design in {design.where}"
+        _check_text(lk, "method", where, design.methods, why=in_design)
+        _check_text(lk, "statement", where, design.statements, why=in_design)
+        lk["score"] = _as_int(lk, "score", where, lo=1, hi=design.points)
+    else:
+        _check_text(lk, "method", where, methods if ranked else None,
+                    why=f"; the methods ranked in {RANKINGS_FILE}")
+        _check_text(lk, "statement", where)
+        _check_ids(lk, "method", where)
+        _check_ids(lk, "statement", where)
+        lk["score"] = _as_int(lk, "score", where, lo=1, hi=MAX_SCALE_POINTS)
+    lk["rt_ms"] = pd.to_numeric(lk["rt_ms"], errors="coerce")
+    _check_unknown_participants(lk, known, where)
+    lk_codes = _codes(lk, ["participant", "method", "statement"], text_codes)
+    _check_duplicates(lk, ["participant", "method", "statement"], where, "answer", lk_codes)
+    return lk_codes
+
+
 def validate(tables: dict, source: str = "", design: Design | None = None) -> StudyData:
     """Check the three export tables and return them typed as :class:`StudyData`.
 
@@ -267,92 +458,24 @@ def validate(tables: dict, source: str = "", design: Design | None = None) -> St
         participant, duplicated answers, Likert scores that are not integers
         in 1..points, answers of participants absent from participants.csv.
     """
-    def where(name):
-        return str(Path(source) / name) if source and Path(source).is_dir() else name
-
     for key in TABLE_FILES:
         if key not in tables or not isinstance(tables[key], pd.DataFrame):
             raise BadInput(f"missing table {key!r}")
     rk, lk, pp = (_file_rows(tables[k]) for k in ("rankings", "likert", "participants"))
-    text_codes = {}
-    for df, name in ((rk, RANKINGS_FILE), (lk, LIKERT_FILE), (pp, PARTICIPANTS_FILE)):
-        _check_columns(df, name, where(name))
-        text_codes[name] = {}
-        for col in _TEXT_COLUMNS:
-            if col in df.columns:
-                df[col], text_codes[name][col] = _stripped(df[col])
+    text_codes = {name: _strip_text_columns(df, name, _file_where(source, name))
+                  for df, name in ((rk, RANKINGS_FILE), (lk, LIKERT_FILE),
+                                   (pp, PARTICIPANTS_FILE))}
+    known = _check_participants(pp, _file_where(source, PARTICIPANTS_FILE))
 
-    # participants.csv
-    w = where(PARTICIPANTS_FILE)
-    _check_text(pp, "participant", w)
-    _check_text(pp, "status", w, STATUSES)
-    _check_duplicates(pp, ["participant"], w, "participant")
-    pp["age"] = _as_int(pp, "age", w, required=False, lo=0, hi=150)
-    for col in ("started_at", "completed_at"):
-        parsed = pd.to_datetime(pp[col], utc=True, errors="coerce", format="ISO8601")
-        bad = parsed.isna() & pp[col].notna()
-        if bad.any():
-            i = bad.to_numpy().nonzero()[0][0]
-            _fail(w, pp.index[i], f"{col} {pp[col].iloc[i]!r} is not an ISO 8601 time")
-    known = set(pp["participant"])
-
-    # rankings.csv
-    w = where(RANKINGS_FILE)
-    for col in ("participant", "identity"):
-        _check_text(rk, col, w)
-    if design is not None:
-        _check_text(rk, "method", w, design.methods, why=f"; the design in {design.where}")
-    else:
-        _check_text(rk, "method", w)
-        _check_ids(rk, "method", w)
-    for col in ("trial", "position", "rank"):
-        rk[col] = _as_int(rk, col, w)
-    rk["rt_ms"] = pd.to_numeric(rk["rt_ms"], errors="coerce")
-    _check_unknown_participants(rk, known, w)
-    codes = _codes(rk, ["participant", "trial", "method", "position", "rank", "identity"],
-                   text_codes[RANKINGS_FILE])
-    _check_duplicates(rk, ["participant", "trial", "method"], w, "answer", codes)
-    _check_duplicates(rk, ["participant", "trial", "position"], w, "screen position in a trial",
-                      codes)
+    w = _file_where(source, RANKINGS_FILE)
+    codes = _check_ranking_rows(rk, w, design, known, text_codes[RANKINGS_FILE])
     seen = list(rk["method"].unique())  # unique() first: iterating the column is slow
-    if design is not None:
-        methods = tuple(m for m in design.methods if m in set(seen))
-    else:
-        methods = infer_design(seen, [], None).methods
-    if len(rk) and len(methods) < MIN_TRIAL_METHODS:
-        raise BadInput(f"{w}: only {len(methods)} method(s) ranked ({', '.join(methods)}); "
-                       f"a ranking compares at least {MIN_TRIAL_METHODS}")
-    k = len(methods)
-    partial_trials = 0
-    if len(rk):
-        if design is None:
-            _check_inferred_methods(rk, methods, w, codes)
-        size = _check_trials(rk, k, w, codes)
-        # The rank statistics compare methods within complete blocks: a trial from
-        # which flagged images were left out ranks fewer methods and is set aside.
-        partial = (size < k).to_numpy()
-        partial_trials = int(codes[partial].groupby(["participant", "trial"]).ngroups)
-        rk = rk[~partial]
+    methods = _ranked_methods(rk, seen, design, w)
+    rk, partial_trials = _complete_trials(rk, methods, w, codes, inferred=design is None)
 
-    # likert.csv
-    w = where(LIKERT_FILE)
-    _check_text(lk, "participant", w)
-    if design is not None:
-        in_design = f"; the design in {design.where}"
-        _check_text(lk, "method", w, design.methods, why=in_design)
-        _check_text(lk, "statement", w, design.statements, why=in_design)
-        lk["score"] = _as_int(lk, "score", w, lo=1, hi=design.points)
-    else:
-        _check_text(lk, "method", w, methods if len(rk) else None,
-                    why=f"; the methods ranked in {RANKINGS_FILE}")
-        _check_text(lk, "statement", w)
-        _check_ids(lk, "method", w)
-        _check_ids(lk, "statement", w)
-        lk["score"] = _as_int(lk, "score", w, lo=1, hi=MAX_SCALE_POINTS)
-    lk["rt_ms"] = pd.to_numeric(lk["rt_ms"], errors="coerce")
-    _check_unknown_participants(lk, known, w)
-    lk_codes = _codes(lk, ["participant", "method", "statement"], text_codes[LIKERT_FILE])
-    _check_duplicates(lk, ["participant", "method", "statement"], w, "answer", lk_codes)
+    w = _file_where(source, LIKERT_FILE)
+    lk_codes = _check_likert(lk, w, design, methods, bool(len(rk)), known,
+                             text_codes[LIKERT_FILE])
     said = list(lk["statement"].unique())
     if design is None:
         _check_inferred_statements(lk, w, lk_codes)
