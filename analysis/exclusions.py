@@ -148,6 +148,143 @@ def _passed(values: pd.Series, column: str, strict: bool) -> pd.Series | None:
     return pd.Series(np.where(ok, True, np.where(fail, False, pd.NA)), index=values.index)
 
 
+def _per_participant(pp: pd.DataFrame, values) -> pd.Series:
+    """``values`` (one per row of participants.csv) indexed by participant id."""
+    return pd.Series(np.asarray(values), index=pp["participant"].to_numpy())
+
+
+def _mark(reason: pd.Series, mask_by_participant: pd.Series, text) -> None:
+    """Give the participants in the mask this reason, unless they already have one.
+
+    Parameters
+    ----------
+    reason : Series
+        Participant -> reason so far (NA: kept); changed in place.
+    mask_by_participant : Series of bool
+        Participant -> whether the rule excludes them (missing: no).
+    text : str or Series
+        The reason, or a reason per participant.
+    """
+    m = mask_by_participant.reindex(reason.index).fillna(False).astype(bool)
+    new = m & reason.isna()
+    if isinstance(text, pd.Series):
+        reason[new] = text.reindex(reason.index)[new]
+    else:
+        reason[new] = text
+
+
+def _status_marks(pp: pd.DataFrame, rules: ExclusionRules) -> list:
+    """The status rule: ``[(mask, reason)]`` for participants whose status is not kept."""
+    status = _per_participant(pp, pp["status"].to_numpy())
+    return [(~status.isin(rules.statuses), "status " + status.astype(str))]
+
+
+def _completeness_marks(data: StudyData, index: pd.Index) -> list:
+    """The completeness rule: ``[(mask, reason)]`` for participants lacking answers.
+
+    Complete is as many ranking trials as the participant who ranked the most
+    (every identity, or a study's ``trials`` when each participant sees some of
+    the identities) and every Likert answer.
+
+    Parameters
+    ----------
+    data : StudyData
+    index : Index
+        The participants' ids.
+
+    Returns
+    -------
+    list of (Series, Series)
+    """
+    rk, lk = data.rankings, data.likert
+    n_trials = rk.groupby("participant", observed=True)["trial"].nunique()
+    full_trials = int(n_trials.max()) if len(n_trials) else 0
+    trials = n_trials.reindex(index).fillna(0).astype(int)
+    n_lik = lk.groupby("participant", observed=True).size().reindex(index).fillna(0)
+    full_lik = len(data.methods) * lk["statement"].nunique() if len(lk) else 0
+    incomplete = (trials < full_trials) | (n_lik < full_lik)
+    text = ("incomplete: " + trials.astype(str) + f" of {full_trials} ranking trials, "
+            + n_lik.astype(int).astype(str) + f" of {full_lik} Likert answers")
+    return [(incomplete, text)]
+
+
+def _speeder_marks(pp: pd.DataFrame, rk: pd.DataFrame, rules: ExclusionRules,
+                   notes: list) -> list:
+    """The speeder rules (median ranking time, total duration), where they are set.
+
+    Parameters
+    ----------
+    pp, rk : DataFrame
+        participants.csv and rankings.csv.
+    rules : ExclusionRules
+    notes : list of str
+        Appended to when no ranking times were recorded.
+
+    Returns
+    -------
+    list of (Series, Series)
+    """
+    marks = []
+    if rules.min_median_trial_ms is not None:
+        med = rk.groupby("participant", observed=True)["rt_ms"].median()
+        fast = med < rules.min_median_trial_ms
+        marks.append((fast, "speeder: median trial time " + med.round().astype("Int64").astype(str)
+                      + f" ms < {rules.min_median_trial_ms:g} ms"))
+        if med.isna().all() and len(med):
+            notes.append("no ranking times (rt_ms) recorded: the speeder rule could not be applied")
+    if rules.min_duration_s is not None:
+        start = pd.to_datetime(pp["started_at"], utc=True, errors="coerce", format="ISO8601")
+        end = pd.to_datetime(pp["completed_at"], utc=True, errors="coerce", format="ISO8601")
+        dur = _per_participant(pp, (end - start).dt.total_seconds().to_numpy())
+        fast = dur < rules.min_duration_s
+        marks.append((fast, "speeder: total duration " + dur.round().astype("Int64").astype(str)
+                      + f" s < {rules.min_duration_s:g} s"))
+    return marks
+
+
+def _attention_marks(pp: pd.DataFrame, rules: ExclusionRules, notes: list) -> list:
+    """The attention checks: one ``(mask, reason)`` per pass/fail column.
+
+    Columns found by name (``attention*``) that hold other values are noted in
+    ``notes`` and not used; named columns (``rules.attention_columns``) must be
+    pass/fail.
+    """
+    marks = []
+    strict = rules.attention_columns is not None
+    for col in _attention_columns(pp, rules):
+        passed = _passed(pp[col], col, strict)
+        if passed is None:
+            notes.append(f"participants.csv column {col!r} is not pass/fail; not used as an "
+                         f"attention check")
+            continue
+        failed = _per_participant(pp, (passed == False).to_numpy())  # noqa: E712
+        marks.append((failed, f"failed attention check {col}"))
+    return marks
+
+
+def _retest_marks(pp: pd.DataFrame, rules: ExclusionRules) -> list:
+    """The repeated-trial rule, where it is set: participants whose ``retest_tau`` is too low."""
+    if rules.min_retest_tau is None:
+        return []
+    if RETEST_COLUMN not in pp.columns:
+        raise BadInput(f"exclusions: min_retest_tau is set but participants.csv has no "
+                       f"{RETEST_COLUMN!r} column")
+    tau = _per_participant(pp, pd.to_numeric(pp[RETEST_COLUMN], errors="coerce").to_numpy())
+    return [(tau < rules.min_retest_tau, "failed retest: retest_tau " + tau.round(2).astype(str)
+             + f" < {rules.min_retest_tau:g}")]
+
+
+def _kept(data: StudyData, keep: set) -> StudyData:
+    """``data`` with only the participants in ``keep`` (rows renumbered)."""
+    rk, lk, pp = data.rankings, data.likert, data.participants
+    return StudyData(
+        rankings=rk[rk["participant"].isin(keep)].reset_index(drop=True),
+        likert=lk[lk["participant"].isin(keep)].reset_index(drop=True),
+        participants=pp[pp["participant"].isin(keep)].reset_index(drop=True),
+        methods=data.methods, source=data.source, partial_trials=data.partial_trials,
+        design=data.design)
+
+
 def apply_exclusions(data: StudyData, rules: ExclusionRules | None = None):
     """Drop excluded participants.
 
@@ -162,78 +299,17 @@ def apply_exclusions(data: StudyData, rules: ExclusionRules | None = None):
         Remarks for the report (e.g. attention columns that were ignored).
     """
     rules = rules or ExclusionRules()
-    pp, rk, lk = data.participants, data.rankings, data.likert
+    pp = data.participants
     notes = []
     reason = pd.Series(pd.NA, index=pp["participant"].to_numpy(), dtype="object")
-
-    def mark(mask_by_participant: pd.Series, text):
-        """Give the participants in the mask this reason, unless they already have one."""
-        m = mask_by_participant.reindex(reason.index).fillna(False).astype(bool)
-        new = m & reason.isna()
-        if isinstance(text, pd.Series):
-            reason[new] = text.reindex(reason.index)[new]
-        else:
-            reason[new] = text
-
-    status = pd.Series(pp["status"].to_numpy(), index=pp["participant"].to_numpy())
-    mark(~status.isin(rules.statuses), "status " + status.astype(str))
-
-    # Completeness: as many ranking trials as the participant who ranked the most (every
-    # identity, or a study's ``trials`` when each participant sees some of the identities).
-    n_trials = rk.groupby("participant", observed=True)["trial"].nunique()
-    full_trials = int(n_trials.max()) if len(n_trials) else 0
-    trials = n_trials.reindex(reason.index).fillna(0).astype(int)
-    n_lik = lk.groupby("participant", observed=True).size().reindex(reason.index).fillna(0)
-    full_lik = len(data.methods) * lk["statement"].nunique() if len(lk) else 0
-    incomplete = (trials < full_trials) | (n_lik < full_lik)
-    text = ("incomplete: " + trials.astype(str) + f" of {full_trials} ranking trials, "
-            + n_lik.astype(int).astype(str) + f" of {full_lik} Likert answers")
-    mark(incomplete, text)
-
-    if rules.min_median_trial_ms is not None:
-        med = rk.groupby("participant", observed=True)["rt_ms"].median()
-        fast = med < rules.min_median_trial_ms
-        mark(fast, "speeder: median trial time " + med.round().astype("Int64").astype(str)
-             + f" ms < {rules.min_median_trial_ms:g} ms")
-        if med.isna().all() and len(med):
-            notes.append("no ranking times (rt_ms) recorded: the speeder rule could not be applied")
-    if rules.min_duration_s is not None:
-        start = pd.to_datetime(pp["started_at"], utc=True, errors="coerce", format="ISO8601")
-        end = pd.to_datetime(pp["completed_at"], utc=True, errors="coerce", format="ISO8601")
-        dur = pd.Series(((end - start).dt.total_seconds()).to_numpy(),
-                        index=pp["participant"].to_numpy())
-        fast = dur < rules.min_duration_s
-        mark(fast, "speeder: total duration " + dur.round().astype("Int64").astype(str)
-             + f" s < {rules.min_duration_s:g} s")
-
-    strict = rules.attention_columns is not None
-    for col in _attention_columns(pp, rules):
-        passed = _passed(pp[col], col, strict)
-        if passed is None:
-            notes.append(f"participants.csv column {col!r} is not pass/fail; not used as an "
-                         f"attention check")
-            continue
-        failed = pd.Series((passed == False).to_numpy(), index=pp["participant"].to_numpy())  # noqa: E712
-        mark(failed, f"failed attention check {col}")
-
-    if rules.min_retest_tau is not None:
-        if RETEST_COLUMN not in pp.columns:
-            raise BadInput(f"exclusions: min_retest_tau is set but participants.csv has no "
-                           f"{RETEST_COLUMN!r} column")
-        tau = pd.Series(pd.to_numeric(pp[RETEST_COLUMN], errors="coerce").to_numpy(),
-                        index=pp["participant"].to_numpy())
-        mark(tau < rules.min_retest_tau, "failed retest: retest_tau " + tau.round(2).astype(str)
-             + f" < {rules.min_retest_tau:g}")
-
+    # In the rules' order: a participant's reason is the first rule that excludes them.
+    marks = (_status_marks(pp, rules) + _completeness_marks(data, reason.index)
+             + _speeder_marks(pp, data.rankings, rules, notes)
+             + _attention_marks(pp, rules, notes) + _retest_marks(pp, rules))
+    for mask, text in marks:
+        _mark(reason, mask, text)
     excluded = reason.dropna()
     excluded_df = pd.DataFrame({"participant": excluded.index.astype(str),
                                 "reason": excluded.to_numpy().astype(str)},
                                columns=EXCLUSION_COLUMNS)
-    keep = set(reason.index[reason.isna()])
-    kept = StudyData(
-        rankings=rk[rk["participant"].isin(keep)].reset_index(drop=True),
-        likert=lk[lk["participant"].isin(keep)].reset_index(drop=True),
-        participants=pp[pp["participant"].isin(keep)].reset_index(drop=True),
-        methods=data.methods, source=data.source, partial_trials=data.partial_trials,
-        design=data.design)
-    return kept, excluded_df, notes
+    return _kept(data, set(reason.index[reason.isna()])), excluded_df, notes
