@@ -337,6 +337,102 @@ def _clean(x):
     return None if not math.isfinite(x) else x
 
 
+def _check_bootstrap(bootstrap, level) -> None:
+    """Refuse a bootstrap count that is not a non-negative integer, a level outside (0, 1)."""
+    if not isinstance(bootstrap, (int, np.integer)) or isinstance(bootstrap, bool) or bootstrap < 0:
+        raise BadInput(f"bootstrap must be a non-negative integer, got {bootstrap!r}")
+    if not 0 < level < 1:
+        raise BadInput(f"level must be between 0 and 1, got {level!r}")
+
+
+def _bootstrap_weights(n_participants: int, bootstrap: int, seed: int) -> np.ndarray:
+    """``(bootstrap, n_participants)``: how often each participant is drawn in each sample."""
+    rng = np.random.default_rng(seed)
+    if not bootstrap:
+        return np.zeros((0, n_participants))
+    return rng.multinomial(n_participants, np.full(n_participants, 1 / n_participants),
+                           size=bootstrap)
+
+
+def _fit_scope(Cp: np.ndarray, prior: str, weights: np.ndarray, level: float) -> dict:
+    """Scale one scope: JOD scores, their bootstrap samples and intervals, Bradley-Terry.
+
+    Parameters
+    ----------
+    Cp : ndarray
+        ``(P, k, k)``: each participant's answers choosing a over b.
+    prior : str
+    weights : ndarray
+        :func:`_bootstrap_weights` (no rows: no intervals).
+    level : float
+        Confidence level of the intervals.
+
+    Returns
+    -------
+    dict
+        ``q``, ``components``, ``samples`` ``(B, k)``, ``lo``, ``hi``, ``bt`` and ``n_answers``.
+    """
+    k = Cp.shape[-1]
+    D = Cp.sum(axis=0)
+    q, n_comp, hinv = _fit(D, prior)
+    samples = np.array([_fit(np.tensordot(w, Cp, axes=1), prior, start=q, hess_inv=hinv)[0]
+                        for w in weights]).reshape(-1, k)
+    tail = (1 - level) / 2 * 100
+    if len(samples):
+        lo, hi = np.percentile(samples, [tail, 100 - tail], axis=0, method="hazen")
+    else:
+        lo = hi = np.full(k, np.nan)
+    return {"q": q, "components": n_comp, "samples": samples, "lo": lo, "hi": hi,
+            "bt": bradley_terry(D), "n_answers": int(D.sum())}
+
+
+def _scope_rows(scope: str, methods, fit: dict) -> list:
+    """The table rows (:data:`TABLE_COLUMNS`) of one scope's :func:`_fit_scope`."""
+    return [{"scope": scope, "method": m, "jod": fit["q"][j], "ci_low": fit["lo"][j],
+             "ci_high": fit["hi"][j], "bt": fit["bt"][j], "n_answers": fit["n_answers"]}
+            for j, m in enumerate(methods)]
+
+
+def _scope_stats(methods, fit: dict) -> dict:
+    """``stats.json``'s entry of one scope's :func:`_fit_scope` (non-finite values as null)."""
+    q, bt = fit["q"], fit["bt"]
+    tau = st.kendalltau(q, bt).statistic if len(methods) > 1 else np.nan
+    return {
+        "jod": {m: _clean(q[j]) for j, m in enumerate(methods)},
+        "ci_low": {m: _clean(fit["lo"][j]) for j, m in enumerate(methods)},
+        "ci_high": {m: _clean(fit["hi"][j]) for j, m in enumerate(methods)},
+        "bradley_terry": {m: _clean(bt[j]) for j, m in enumerate(methods)},
+        "bt_kendall_tau": _clean(tau),
+        "bt_max_abs_diff": _clean(np.abs(q - bt).max()),
+        "n_answers": fit["n_answers"],
+        "components": fit["components"],
+    }
+
+
+def _consistency_stats(cons: pd.DataFrame) -> dict:
+    """``stats.json``'s ``consistency``: the circular-triad shares of :func:`circular_triads`."""
+    shares = cons["share"].dropna()
+    return {
+        "mean_circular_share": _clean(shares.mean()) if len(shares) else None,
+        "median_circular_share": _clean(shares.median()) if len(shares) else None,
+        "chance": CHANCE_CIRCULAR,
+        "n_with_triads": int(len(shares)),
+        "per_participant": {r.participant: {"triads": int(r.triads), "circular": int(r.circular),
+                                            "share": _clean(r.share)} for r in cons.itertuples()},
+    }
+
+
+def _method_stats(prior: str, bootstrap: int, seed: int, level: float) -> dict:
+    """``stats.json``'s ``scaling``, ``bootstrap`` and ``bt_alpha``: how the scores were made."""
+    return {
+        "scaling": {"model": "Thurstone Case V (pwcmp pw_scale)", "sigma": SIGMA,
+                    "unit": "1 JOD = 75 % preference", "prior": prior, "regularization": "mean0"},
+        "bootstrap": {"samples": int(bootstrap), "seed": int(seed), "level": level,
+                      "over": "participants", "percentile": "hazen (MATLAB prctile)"},
+        "bt_alpha": BT_ALPHA,
+    }
+
+
 def analyze_pairwise(df: pd.DataFrame, methods=None, bootstrap: int = 500, seed: int = 0,
                      level: float = 0.95, prior: str = "gaussian") -> PairwiseResult:
     """JOD scores per identity and pooled, bootstrap CIs, Bradley-Terry, consistency.
@@ -377,72 +473,26 @@ def analyze_pairwise(df: pd.DataFrame, methods=None, bootstrap: int = 500, seed:
     ['id1', 'id2']
     """
     df, methods = check_pairwise(df, methods)
-    if not isinstance(bootstrap, (int, np.integer)) or isinstance(bootstrap, bool) or bootstrap < 0:
-        raise BadInput(f"bootstrap must be a non-negative integer, got {bootstrap!r}")
-    if not 0 < level < 1:
-        raise BadInput(f"level must be between 0 and 1, got {level!r}")
+    _check_bootstrap(bootstrap, level)
     identities = sorted(df["identity"].unique())
     participants = sorted(df["participant"].unique())
     C = _counts(df, methods, identities, participants)              # (P, I, k, k)
     scopes = [POOLED] + identities
     per_participant = [C.sum(axis=1)] + [C[:, i] for i in range(len(identities))]
-    k = len(methods)
-
-    rng = np.random.default_rng(seed)
-    weights = rng.multinomial(len(participants), np.full(len(participants), 1 / len(participants)),
-                              size=bootstrap) if bootstrap else np.zeros((0, len(participants)))
+    weights = _bootstrap_weights(len(participants), bootstrap, seed)
     rows, stats_scopes, boot = [], {}, {}
-    tail = (1 - level) / 2 * 100
     for scope, Cp in zip(scopes, per_participant):
-        D = Cp.sum(axis=0)
-        q, n_comp, hinv = _fit(D, prior)
-        samples = np.array([_fit(np.tensordot(w, Cp, axes=1), prior, start=q, hess_inv=hinv)[0]
-                            for w in weights]).reshape(-1, k)
-        boot[scope] = samples
-        if len(samples):
-            lo, hi = np.percentile(samples, [tail, 100 - tail], axis=0, method="hazen")
-        else:
-            lo = hi = np.full(k, np.nan)
-        bt = bradley_terry(D)
-        n_ans = int(D.sum())
-        for j, m in enumerate(methods):
-            rows.append({"scope": scope, "method": m, "jod": q[j], "ci_low": lo[j], "ci_high": hi[j],
-                         "bt": bt[j], "n_answers": n_ans})
-        tau = st.kendalltau(q, bt).statistic if k > 1 else np.nan
-        stats_scopes[scope] = {
-            "jod": {m: _clean(q[j]) for j, m in enumerate(methods)},
-            "ci_low": {m: _clean(lo[j]) for j, m in enumerate(methods)},
-            "ci_high": {m: _clean(hi[j]) for j, m in enumerate(methods)},
-            "bradley_terry": {m: _clean(bt[j]) for j, m in enumerate(methods)},
-            "bt_kendall_tau": _clean(tau),
-            "bt_max_abs_diff": _clean(np.abs(q - bt).max()),
-            "n_answers": n_ans,
-            "components": n_comp,
-        }
+        fit = _fit_scope(Cp, prior, weights, level)
+        boot[scope] = fit["samples"]
+        rows += _scope_rows(scope, methods, fit)
+        stats_scopes[scope] = _scope_stats(methods, fit)
     table = pd.DataFrame(rows, columns=TABLE_COLUMNS)
     cons = circular_triads(df, methods)
-    shares = cons["share"].dropna()
     pooled = stats_scopes.pop(POOLED)
-    stats = {
-        "methods": list(methods),
-        "n_participants": len(participants),
-        "n_answers": int(len(df)),
-        **pooled,
-        "by_identity": stats_scopes,
-        "consistency": {
-            "mean_circular_share": _clean(shares.mean()) if len(shares) else None,
-            "median_circular_share": _clean(shares.median()) if len(shares) else None,
-            "chance": CHANCE_CIRCULAR,
-            "n_with_triads": int(len(shares)),
-            "per_participant": {r.participant: {"triads": int(r.triads), "circular": int(r.circular),
-                                                "share": _clean(r.share)} for r in cons.itertuples()},
-        },
-        "scaling": {"model": "Thurstone Case V (pwcmp pw_scale)", "sigma": SIGMA,
-                    "unit": "1 JOD = 75 % preference", "prior": prior, "regularization": "mean0"},
-        "bootstrap": {"samples": int(bootstrap), "seed": int(seed), "level": level,
-                      "over": "participants", "percentile": "hazen (MATLAB prctile)"},
-        "bt_alpha": BT_ALPHA,
-    }
+    stats = {"methods": list(methods), "n_participants": len(participants),
+             "n_answers": int(len(df)), **pooled, "by_identity": stats_scopes,
+             "consistency": _consistency_stats(cons),
+             **_method_stats(prior, bootstrap, seed, level)}
     return PairwiseResult(stats, table, cons, boot)
 
 
