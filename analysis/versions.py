@@ -206,6 +206,117 @@ def _data_design(tables: dict, version_of: pd.Series, v: int) -> dict:
             "trials": int(trials.max()) if len(trials) else 0}
 
 
+def _chosen_versions(version, present: list, source: str) -> list:
+    """The versions ``version`` names (None: the latest present), all of them present.
+
+    Parameters
+    ----------
+    version : None, "all" or list of int
+        See :func:`parse_version`.
+    present : list of int
+        The versions in the data, ascending.
+    source : str
+        Where the data came from (for the message).
+
+    Returns
+    -------
+    list of int
+    """
+    if version is None:
+        return present[-1:]
+    if version == ALL_VERSIONS:
+        return present
+    missing = [v for v in version if v not in present]
+    if missing:
+        raise BadInput(f"--version {','.join(map(str, missing))}: not in "
+                       f"{source or 'the data'} (versions present: "
+                       f"{', '.join(map(str, present)) or 'none'})")
+    return list(version)
+
+
+def _analysed_design(chosen: list, present: list, versions: dict,
+                     latest_design: dict | None) -> tuple:
+    """The design of the last version analysed, and a note when it is not recorded.
+
+    Parameters
+    ----------
+    chosen, present : list of int
+        The versions analysed and those in the data.
+    versions : dict
+        :func:`recorded_versions`.
+    latest_design : dict or None
+        The data package's ``design`` (the latest recorded version's).
+
+    Returns
+    -------
+    (dict or None, str or None)
+    """
+    if chosen and chosen[-1] in versions:
+        return versions[chosen[-1]]["design"], None
+    if chosen and chosen[-1] == present[-1] and max(versions, default=0) <= present[-1]:
+        return latest_design, None
+    if latest_design is not None:
+        return None, (f"version {chosen[-1]}'s design is not recorded: its methods, "
+                      f"statements and scale are read from the answers")
+    return None, None
+
+
+def _versions_note(chosen: list, present: list) -> str:
+    """ "study version 2 analysed; version 1 left out (--version N analyses another)" """
+    others = [v for v in present if v not in chosen]
+    return (f"study version{'s' if len(chosen) > 1 else ''} "
+            f"{', '.join(map(str, chosen))} analysed"
+            + (f"; version{'s' if len(others) > 1 else ''} "
+               f"{', '.join(map(str, others))} left out (--version N "
+               f"analyses another)" if others else ""))
+
+
+def _select_versions(tables: dict, version, versions: dict, latest_design: dict | None,
+                     source: str, where: str, sel: Selection) -> dict:
+    """The rows of the chosen version(s), for tables with a ``study_version`` column.
+
+    Records in ``sel`` the versions present and analysed, the design and notes;
+    see :func:`select` for the parameters.
+    """
+    pp = tables["participants"]
+    version_of = pd.Series(_ints(pp, VERSION_COLUMN, where).to_numpy(),
+                           index=_ids(pp).to_numpy())
+    present = sorted(set(int(v) for v in version_of))
+    if not present:  # no participants: nothing to choose from
+        present = sorted(versions)
+    chosen = _chosen_versions(version, present, source)
+    sel.present, sel.analysed = present, chosen
+    if len(chosen) > 1:
+        _check_poolable(chosen, versions, tables, version_of, sel)
+    keep = set(version_of.index[version_of.isin(chosen)])
+    tables = _by_participant(tables, keep)
+    sel.design, note = _analysed_design(chosen, present, versions, latest_design)
+    if note is not None:
+        sel.notes.append(note)
+    if len(present) > 1 or version is not None:
+        sel.notes.append(_versions_note(chosen, present))
+    return tables
+
+
+def _drop_pilots(tables: dict, include_pilot: bool, where: str, sel: Selection) -> dict:
+    """The tables without pilot participants (unless ``include_pilot``); counts them in ``sel``."""
+    pp = tables["participants"]
+    if PILOT_COLUMN not in pp.columns:
+        return tables
+    sel.has_pilot_column = True
+    pilot = pilot_flags(pp, where)
+    sel.n_pilots = int(pilot.sum())
+    if include_pilot:
+        if sel.n_pilots:
+            sel.notes.append(f"{sel.n_pilots} pilot participant(s) included "
+                             f"(--include-pilot)")
+        return tables
+    if sel.n_pilots:
+        sel.notes.append(f"{sel.n_pilots} pilot participant(s) left out "
+                         f"(--include-pilot keeps them)")
+    return _by_participant(tables, set(_ids(pp)[~pilot]))
+
+
 def select(tables: dict, version=None, include_pilot: bool = False, versions: dict | None = None,
            latest_design: dict | None = None, source: str = "") -> tuple:
     """Keep the rows of the chosen version(s), without pilots unless ``include_pilot``.
@@ -243,64 +354,14 @@ def select(tables: dict, version=None, include_pilot: bool = False, versions: di
         else "participants.csv"
     sel = Selection(include_pilot=include_pilot)
     if VERSION_COLUMN in pp.columns:
-        version_of = pd.Series(_ints(pp, VERSION_COLUMN, where).to_numpy(),
-                               index=_ids(pp).to_numpy())
-        present = sorted(set(int(v) for v in version_of))
-        if not present:  # no participants: nothing to choose from
-            present = sorted(versions)
-        if version is None:
-            chosen = present[-1:]
-        elif version == ALL_VERSIONS:
-            chosen = present
-        else:
-            missing = [v for v in version if v not in present]
-            if missing:
-                raise BadInput(f"--version {','.join(map(str, missing))}: not in "
-                               f"{source or 'the data'} (versions present: "
-                               f"{', '.join(map(str, present)) or 'none'})")
-            chosen = list(version)
-        sel.present, sel.analysed = present, chosen
-        if len(chosen) > 1:
-            _check_poolable(chosen, versions, tables, version_of, sel)
-        keep = set(version_of.index[version_of.isin(chosen)])
-        tables = _by_participant(tables, keep)
-        if chosen and chosen[-1] in versions:
-            sel.design = versions[chosen[-1]]["design"]
-        elif chosen and chosen[-1] == present[-1] and max(versions, default=0) <= present[-1]:
-            sel.design = latest_design
-        elif latest_design is not None:
-            sel.notes.append(f"version {chosen[-1]}'s design is not recorded: its methods, "
-                             f"statements and scale are read from the answers")
-        if len(present) > 1 or version is not None:
-            others = [v for v in present if v not in chosen]
-            sel.notes.append(f"study version{'s' if len(chosen) > 1 else ''} "
-                             f"{', '.join(map(str, chosen))} analysed"
-                             + (f"; version{'s' if len(others) > 1 else ''} "
-                                f"{', '.join(map(str, others))} left out (--version N "
-                                f"analyses another)" if others else ""))
+        tables = _select_versions(tables, version, versions, latest_design, source, where, sel)
     elif version is not None and version != ALL_VERSIONS:
         raise BadInput(f"--version {','.join(map(str, version))}: {source or 'the data'} "
                        f"have no {VERSION_COLUMN} column (exported before study versions "
                        f"existed: one version); leave --version out")
     else:
         sel.design = latest_design
-
-    pp = tables["participants"]
-    if PILOT_COLUMN in pp.columns:
-        sel.has_pilot_column = True
-        pilot = pilot_flags(pp, where)
-        sel.n_pilots = int(pilot.sum())
-        if include_pilot:
-            if sel.n_pilots:
-                sel.notes.append(f"{sel.n_pilots} pilot participant(s) included "
-                                 f"(--include-pilot)")
-        else:
-            if sel.n_pilots:
-                sel.notes.append(f"{sel.n_pilots} pilot participant(s) left out "
-                                 f"(--include-pilot keeps them)")
-            keep = set(_ids(pp)[~pilot])
-            tables = _by_participant(tables, keep)
-    return tables, sel
+    return _drop_pilots(tables, include_pilot, where, sel), sel
 
 
 def _check_poolable(chosen: list, versions: dict, tables: dict, version_of: pd.Series,
