@@ -140,7 +140,11 @@ def test_a_ranking_trial_with_fewer_items_takes_only_their_ranks(tmp_path, flagg
 def test_serve_shows_flagged_images(tmp_path, flagged_dir, flagged_id, make_app):
     app = _app(make_app, tmp_path, flagged_dir, extra='flagged = "serve"')
     pages = _run(app, 2, manifest_methods(flagged_dir))
-    assert sum(FLAGGED_CELL in cells for kind, cells, _ in pages if kind == "ranking") == 2
+    # every trial of the flagged identity shows it: one per participant, plus the
+    # repeated trial when the participant's keyed plan repeats that identity
+    flagged_trials = [cells for kind, cells, _ in pages
+                      if kind == "ranking" and cells[-1][0] == FLAGGED_CELL[0]]
+    assert len(flagged_trials) >= 2 and all(FLAGGED_CELL in c for c in flagged_trials)
     assert sum(FLAGGED_CELL in cells for kind, cells, _ in pages if kind == "likert") == 2
     assert all(len(cells) == 6 for kind, cells, _ in pages if kind == "ranking")
     client = app.test_client()

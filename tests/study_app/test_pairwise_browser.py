@@ -83,6 +83,11 @@ def run_participant(page, server, pid, answer):
     return given
 
 
+def _sortable(row):
+    """A (identity, left, right, chosen) row with None ("no difference") sortable."""
+    return tuple("" if v is None else v for v in row)
+
+
 def test_desktop_keys_and_phone_taps(chromium, pw_server):
     desktop = chromium.new_context(viewport={"width": 1280, "height": 900})
     phone = chromium.new_context(viewport={"width": 390, "height": 844}, has_touch=True,
@@ -118,5 +123,6 @@ def test_desktop_keys_and_phone_taps(chromium, pw_server):
     table = load_tables(pw_server["db"])["pairwise"]
     assert len(table) == 8
     got = [(r.identity, r.left, r.right, r.chosen or None) for r in table.itertuples()]
-    assert sorted(got) == sorted(desk + tapped)
+    # two participants may meet the same pair, one answering "no difference" (None)
+    assert sorted(got, key=_sortable) == sorted(desk + tapped, key=_sortable)
     assert (table["rt_ms"] > 0).all()
