@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import gc
 import json
 import time
@@ -211,42 +212,87 @@ def _resolve(url: str):
     return parts
 
 
-async def _participant(i, ctx):
-    rng = np.random.default_rng([ctx["seed"], i])
-    # its own stream: the answers do not depend on whether people think
-    think_rng = np.random.default_rng([ctx["seed"], i, 1])
-    think = ctx["think"]
-    model, methods_of = ctx["model"], ctx["methods_of"]
-    name_of = {}  # URL name -> image id (this participant's)
-    client = Client(ctx["host"], ctx["port"], ctx["retry_for"], ctx["latencies"],
-                    ctx["all_latencies"], ctx["connections"])
+#: the phases whose page is a trial to answer (any other but demographics ends the walk)
+TRIAL_PHASES = ("practice", "ranking", "likert", "pairwise")
 
-    async def pause():
-        if think is not None:
-            await asyncio.sleep(float(think_rng.uniform(*think)))
-    base = ctx["base"]
-    acked, stats = [], {"duplicates": 0, "conflicts": 0, "completed": False, "code": None,
-                        "full": False}
-    try:
-        await pause()  # reading the consent page
-        status, body = await client.request("POST", f"{base}/api/participants", {
-            "consent": True, "params": {"PROLIFIC_PID": f"sim-{ctx['seed']}-{i}",
+
+@dataclasses.dataclass
+class _Context:
+    """What every participant of one run shares: where the study is, how to
+    answer, and the tallies the run reports (filled in as participants go)."""
+
+    host: str
+    port: int
+    base: str  # the study's path on the server, /s/<slug>
+    seed: int
+    methods: list  # each participant draws a worth for each
+    model: object  # analysis.preference.PreferenceModel
+    methods_of: dict | None  # image id -> method, from the stimulus set's manifest
+    key: bytes | None  # the server's blinding key (with methods_of)
+    retry_for: float
+    instructed: int  # the answer to the instructed item
+    think: tuple | None
+    latencies: list = dataclasses.field(default_factory=list)  # of the answer endpoint
+    all_latencies: list = dataclasses.field(default_factory=list)
+    connections: dict = dataclasses.field(default_factory=lambda: {"open": 0, "max": 0})
+    client_lags: list = dataclasses.field(default_factory=list)
+    gc_pauses: list = dataclasses.field(default_factory=list)
+
+
+def _image_names(ctx: _Context, public_id: str) -> dict:
+    """URL name -> image id of one participant's images (the server names
+    them per participant with its blinding key)."""
+    from study_app.blinding import image_tag
+
+    slug = ctx.base.rstrip("/").rsplit("/", 1)[1]
+    return {image_tag(ctx.key, slug, public_id, image_id): image_id
+            for image_id in ctx.methods_of}
+
+
+class _Person:
+    """One simulated participant: its random streams, its connection, and
+    what it has been told and answered so far."""
+
+    def __init__(self, i: int, ctx: _Context):
+        self.i, self.ctx = i, ctx
+        self.rng = np.random.default_rng([ctx.seed, i])
+        # its own stream: the answers do not depend on whether people think
+        self.think_rng = np.random.default_rng([ctx.seed, i, 1])
+        self.name_of = {}  # URL name -> image id (this participant's)
+        self.client = Client(ctx.host, ctx.port, ctx.retry_for, ctx.latencies,
+                             ctx.all_latencies, ctx.connections)
+        self.public_id = self.worths = None
+        self.remembered = {}  # image url -> the rank this participant gave it
+        self.acked = []  # (participant, trial_id, submission_id) of each acknowledged answer
+        self.stats = {"duplicates": 0, "conflicts": 0, "completed": False, "code": None,
+                      "full": False}
+
+    async def pause(self):
+        if self.ctx.think is not None:
+            await asyncio.sleep(float(self.think_rng.uniform(*self.ctx.think)))
+
+    async def enrol(self) -> dict:
+        """Consent (after reading the page); the study's first page.  :class:`_Full`
+        when the study is full, :class:`_Refused` for any other refusal."""
+        ctx = self.ctx
+        await self.pause()  # reading the consent page
+        status, body = await self.client.request("POST", f"{ctx.base}/api/participants", {
+            "consent": True, "params": {"PROLIFIC_PID": f"sim-{ctx.seed}-{self.i}",
                                         "SESSION_ID": uuid.uuid4().hex[:12]}})
         if status == 409 and isinstance(body, dict) and body.get("full"):
             raise _Full()
         if status != 201:
             raise _Refused(f"enrolment refused ({status}): {body}")
-        client.token = body["token"]
-        public_id = body["participant"]
-        if methods_of:
-            from study_app.blinding import image_tag
+        self.client.token = body["token"]
+        self.public_id = body["participant"]
+        if ctx.methods_of:
+            self.name_of = _image_names(ctx, self.public_id)
+        self.worths = ctx.model.participant_worths(ctx.methods, self.rng)
+        return body["next"]  # enrolment answers with the first page
 
-            slug = base.rstrip("/").rsplit("/", 1)[1]
-            name_of = {image_tag(ctx["key"], slug, public_id, image_id): image_id
-                       for image_id in methods_of}
-        worths = model.participant_worths(ctx["methods"], rng)
-        remembered = {}  # image url -> the rank this participant gave it
-        status, st = 200, body["next"]  # enrolment answers with the first page
+    async def answer_pages(self, st: dict) -> None:
+        """Answer page after page, from ``st`` on, until a page with nothing to answer."""
+        status = 200
         while True:
             if status != 200 and status != 201:
                 raise _Refused(f"unexpected reply {status}: {st}")
@@ -254,64 +300,110 @@ async def _participant(i, ctx):
                 st = st["next"]
             phase = st["phase"]
             if phase == "demographics":
-                answer = {"age": int(rng.integers(18, 64)),
-                          "gender": str(GENDERS[rng.integers(len(GENDERS))])}
-                await pause()
-                status, st = await client.request("POST", f"{base}/api/demographics", answer)
-                if status == 409:
-                    status, st = await client.request("GET", f"{base}/api/state")
-                continue
-            if phase not in ("practice", "ranking", "likert", "pairwise"):
-                break
-            trial = st["trial"]
-            body = {"trial_id": trial["id"], "submission_id": uuid.uuid4().hex,
-                    "rt_ms": int(rng.integers(800, 9000))}
-            if trial["kind"] == "pairwise":  # the better of two: the model's first of the two
-                if methods_of:
-                    ms = [methods_of[name_of[it["url"].rsplit("/", 1)[1]]] for it in trial["items"]]
-                    rank_of = model.rank(ms, rng, worths={m: worths.get(m, 1.0) for m in ms})
-                    body["chosen"] = 1 if rank_of[ms[0]] == 1 else 2
-                else:
-                    body["chosen"] = int(rng.integers(1, 3))
-            elif trial["kind"] == "likert":
-                ids = [name_of.get(it["url"].rsplit("/", 1)[1]) for it in trial["items"]]
-                method = methods_of.get(ids[0]) if methods_of else None
-                points = (trial.get("scale") or {}).get("points", LIKERT_POINTS)
-                body["scores"] = {
-                    s["id"]: (ctx["instructed"] if s["id"] == ATTENTION_STATEMENT
-                              else _likert(model, method or "", s["id"], points, rng))
-                    for s in trial["statements"]}
+                status, st = await self._demographics()
+            elif phase in TRIAL_PHASES:
+                status, st = await self._answer(st["trial"])
             else:
-                positions = [it["position"] for it in trial["items"]]
-                urls = [it["url"] for it in trial["items"]]
-                if all(u in remembered for u in urls):
-                    # a repeated trial (test-retest check): a person with a stable
-                    # opinion ranks the same images the same way
-                    body["ranks"] = [remembered[u] for u in urls]
-                elif methods_of:
-                    ms = [methods_of[name_of[it["url"].rsplit("/", 1)[1]]] for it in trial["items"]]
-                    rank_of = model.rank(ms, rng, worths={m: worths.get(m, 1.0) for m in ms})
-                    body["ranks"] = [rank_of[m] for m in ms]
-                else:
-                    order = rng.permutation(len(positions))
-                    body["ranks"] = [int(r) + 1 for r in order]
-                remembered.update(zip(urls, body["ranks"]))
-            await pause()
-            status, reply = await client.request("POST", f"{base}/api/answers", body, timed=True)
-            if status in (200, 201):
-                if reply["status"] == "duplicate":
-                    stats["duplicates"] += 1
-                acked.append((public_id, body["trial_id"], body["submission_id"]))
-                status, st = status, reply
-            elif status == 409:
-                stats["conflicts"] += 1
-                status, st = await client.request("GET", f"{base}/api/state")
-            else:
-                raise _Refused(f"answer refused ({status}): {reply}")
-        status, info = await client.request("GET", f"{base}/api/completion")
+                return
+
+    async def _demographics(self):
+        base = self.ctx.base
+        answer = {"age": int(self.rng.integers(18, 64)),
+                  "gender": str(GENDERS[self.rng.integers(len(GENDERS))])}
+        await self.pause()
+        status, st = await self.client.request("POST", f"{base}/api/demographics", answer)
+        if status == 409:
+            status, st = await self.client.request("GET", f"{base}/api/state")
+        return status, st
+
+    async def _answer(self, trial: dict):
+        """(status, reply) of answering ``trial``; a 409 re-reads the state."""
+        base = self.ctx.base
+        body = self._answer_body(trial)
+        await self.pause()
+        status, reply = await self.client.request("POST", f"{base}/api/answers", body, timed=True)
+        if status in (200, 201):
+            if reply["status"] == "duplicate":
+                self.stats["duplicates"] += 1
+            self.acked.append((self.public_id, body["trial_id"], body["submission_id"]))
+            return status, reply
+        if status == 409:
+            self.stats["conflicts"] += 1
+            return await self.client.request("GET", f"{base}/api/state")
+        raise _Refused(f"answer refused ({status}): {reply}")
+
+    def _answer_body(self, trial: dict) -> dict:
+        body = {"trial_id": trial["id"], "submission_id": uuid.uuid4().hex,
+                "rt_ms": int(self.rng.integers(800, 9000))}
+        if trial["kind"] == "pairwise":
+            body["chosen"] = self._chosen(trial)
+        elif trial["kind"] == "likert":
+            body["scores"] = self._scores(trial)
+        else:
+            body["ranks"] = self._ranks(trial)
+        return body
+
+    def _methods(self, trial: dict) -> list:
+        """The method of each of the trial's images."""
+        return [self.ctx.methods_of[self.name_of[it["url"].rsplit("/", 1)[1]]]
+                for it in trial["items"]]
+
+    def _model_ranks(self, ms: list) -> dict:
+        """method -> rank (1 best), drawn from the model with this participant's worths."""
+        return self.ctx.model.rank(ms, self.rng, worths={m: self.worths.get(m, 1.0) for m in ms})
+
+    def _chosen(self, trial: dict) -> int:
+        """The better of two: the model's first of the two (1 or 2)."""
+        if self.ctx.methods_of:
+            ms = self._methods(trial)
+            return 1 if self._model_ranks(ms)[ms[0]] == 1 else 2
+        return int(self.rng.integers(1, 3))
+
+    def _scores(self, trial: dict) -> dict:
+        """statement id -> score of a Likert page (the instructed answer to the instructed item)."""
+        ctx = self.ctx
+        ids = [self.name_of.get(it["url"].rsplit("/", 1)[1]) for it in trial["items"]]
+        method = ctx.methods_of.get(ids[0]) if ctx.methods_of else None
+        points = (trial.get("scale") or {}).get("points", LIKERT_POINTS)
+        return {s["id"]: (ctx.instructed if s["id"] == ATTENTION_STATEMENT
+                          else _likert(ctx.model, method or "", s["id"], points, self.rng))
+                for s in trial["statements"]}
+
+    def _ranks(self, trial: dict) -> list:
+        """The rank of each of the trial's images, remembered for a repeated trial."""
+        positions = [it["position"] for it in trial["items"]]
+        urls = [it["url"] for it in trial["items"]]
+        if all(u in self.remembered for u in urls):
+            # a repeated trial (test-retest check): a person with a stable
+            # opinion ranks the same images the same way
+            ranks = [self.remembered[u] for u in urls]
+        elif self.ctx.methods_of:
+            ms = self._methods(trial)
+            rank_of = self._model_ranks(ms)
+            ranks = [rank_of[m] for m in ms]
+        else:
+            order = self.rng.permutation(len(positions))
+            ranks = [int(r) + 1 for r in order]
+        self.remembered.update(zip(urls, ranks))
+        return ranks
+
+    async def complete(self) -> None:
+        status, info = await self.client.request("GET", f"{self.ctx.base}/api/completion")
         if status == 200:
-            stats["completed"] = True
-            stats["code"] = info["code"]
+            self.stats["completed"] = True
+            self.stats["code"] = info["code"]
+
+
+async def _participant(i: int, ctx: _Context) -> dict:
+    """Participant ``i`` through the study: its tallies (``completed``, ``code``,
+    ``full``, ``duplicates``, ``conflicts``, ``error``, ``acked``, ``retries``).
+    The failures a participant expects are recorded in ``error``; anything
+    else (a bug of the simulator's or the server's) fails the run."""
+    person = _Person(i, ctx)
+    stats = person.stats
+    try:
+        await person.answer_pages(await person.enrol())
+        await person.complete()
         stats["error"] = None
     except _Full:
         # turned away by the study's cap (max_participants): counted, not an error
@@ -319,9 +411,9 @@ async def _participant(i, ctx):
     except (_Gone, _Refused) as exc:
         stats["error"] = f"participant {i}: {exc}"
     finally:
-        client.close()
-    stats["acked"] = acked
-    stats["retries"] = client.retries
+        person.client.close()
+    stats["acked"] = person.acked
+    stats["retries"] = person.client.retries
     return stats
 
 
@@ -397,7 +489,7 @@ async def _with_lag_watch(coro, lags):
 async def _arrive_all(participants, rate, ctx, bar):
     """Open loop: participant ``i`` starts at its arrival time (a Poisson
     process of ``rate`` per second), however many are still in the study."""
-    gaps = np.random.default_rng([ctx["seed"], participants, 2]).exponential(1 / rate, participants)
+    gaps = np.random.default_rng([ctx.seed, participants, 2]).exponential(1 / rate, participants)
     arrivals = np.cumsum(gaps) - gaps[0]
     start = time.monotonic()
     results = [None] * participants
@@ -485,8 +577,6 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
     (connections open at once, at most) and ``acknowledged`` (participant,
     trial_id, submission_id of every acknowledged answer).
     """
-    from analysis.preference import PreferenceModel
-
     if participants < 1 or concurrency < 1:
         raise BadInput(f"participants and concurrency must be >= 1, got {participants}, "
                        f"{concurrency}")
@@ -494,6 +584,18 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
         raise BadInput(f"arrival rate must be > 0 people per second, got {arrival_rate}")
     if think is not None:
         think = parse_think("-".join(map(str, think)))
+    ctx = _context(url, seed=seed, model=model, stimuli=stimuli, instance=instance,
+                   retry_for=retry_for, instructed=instructed_answer, think=think)
+    results, wall = _drive(ctx, participants, concurrency, arrival_rate, progress)
+    return _summary(ctx, participants, results, wall)
+
+
+def _context(url: str, *, seed, model, stimuli, instance, retry_for, instructed,
+             think) -> _Context:
+    """The run's shared context (see :func:`run` for the arguments); BadInput
+    for a URL, or a model without the stimulus set it needs."""
+    from analysis.preference import PreferenceModel
+
     parts = _resolve(url)
     model = model or PreferenceModel.uniform()
     methods_of = _manifest_methods(stimuli) if stimuli is not None else None
@@ -505,23 +607,31 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
     if methods_of is None and (len(set(model.worth.values())) > 1 or model.likert_mean):
         raise BadInput("a non-uniform preference model needs stimuli=<folder with "
                        "manifest.csv>: the server never says which method an image shows")
-    path = parts.path.rstrip("/")
-    if "/s/" not in path + "/":
-        status, body = _run_async(_probe(parts.hostname, parts.port or 80,
-                                         f"{path}/api/studies", min(retry_for, 10)))
-        slugs = (body or {}).get("studies", []) if status == 200 else []
-        if len(slugs) != 1:
-            raise BadInput(f"{url} runs studies {slugs}: give the study URL "
-                           f"http://host:port/s/<slug>/")
-        path = f"{path}/s/{slugs[0]}"
+    host, port = parts.hostname, parts.port or 80
+    base = _study_path(url, host, port, parts.path.rstrip("/"), retry_for)
     # the paper's five, then any other method of the set (a study of its own):
     # each participant draws a worth for each
     extra = sorted({m for m in (methods_of or {}).values()} - set(METHODS) - {REFERENCE})
-    ctx = {"host": parts.hostname, "port": parts.port or 80, "base": path, "seed": seed,
-           "methods": list(METHODS) + extra,
-           "model": model, "methods_of": methods_of, "key": key, "retry_for": retry_for,
-           "latencies": [], "all_latencies": [], "connections": {"open": 0, "max": 0},
-           "instructed": instructed_answer, "think": think}
+    return _Context(host=host, port=port, base=base, seed=seed, methods=list(METHODS) + extra,
+                    model=model, methods_of=methods_of, key=key, retry_for=retry_for,
+                    instructed=instructed, think=think)
+
+
+def _study_path(url: str, host: str, port: int, path: str, retry_for: float) -> str:
+    """The study's path on the server: ``path`` when it names one (``/s/<slug>``),
+    else the server's only study's (BadInput when it runs several or none)."""
+    if "/s/" in path + "/":
+        return path
+    status, body = _run_async(_probe(host, port, f"{path}/api/studies", min(retry_for, 10)))
+    slugs = (body or {}).get("studies", []) if status == 200 else []
+    if len(slugs) != 1:
+        raise BadInput(f"{url} runs studies {slugs}: give the study URL "
+                       f"http://host:port/s/<slug>/")
+    return f"{path}/s/{slugs[0]}"
+
+
+def _drive(ctx: _Context, participants: int, concurrency: int, arrival_rate, progress: bool):
+    """(every participant's tallies in order, the wall-clock seconds they took)."""
     _raise_fd_limit(participants if arrival_rate is not None else concurrency)
     t0 = time.perf_counter()
     bar = None
@@ -530,25 +640,29 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
 
         bar = tqdm(total=participants, desc="participants", unit="p")
     try:
-        lags = ctx["client_lags"] = []
-        with _no_full_collections(ctx.setdefault("gc_pauses", [])):
+        with _no_full_collections(ctx.gc_pauses):
             results = _run_async(_with_lag_watch(
                 _arrive_all(participants, arrival_rate, ctx, bar) if arrival_rate is not None
-                else _run_all(participants, concurrency, ctx, bar), lags))
+                else _run_all(participants, concurrency, ctx, bar), ctx.client_lags))
     finally:
         if bar:
             bar.close()
-    wall = time.perf_counter() - t0
+    return results, time.perf_counter() - t0
+
+
+def _quantiles(seconds) -> dict:
+    """p50, p90, p99 and max in milliseconds ({} of none)."""
+    lat = np.array(seconds) * 1000
+    if not lat.size:
+        return {}
+    return ({q: round(float(np.percentile(lat, p)), 2)
+             for q, p in (("p50", 50), ("p90", 90), ("p99", 99))}
+            | {"max": round(float(lat.max()), 2)})
+
+
+def _summary(ctx: _Context, participants: int, results: list, wall: float) -> dict:
+    """The run's result (the keys :func:`run` lists)."""
     acked = [a for r in results for a in r["acked"]]
-
-    def quantiles(seconds):
-        lat = np.array(seconds) * 1000
-        if not lat.size:
-            return {}
-        return ({q: round(float(np.percentile(lat, p)), 2)
-                 for q, p in (("p50", 50), ("p90", 90), ("p99", 99))}
-                | {"max": round(float(lat.max()), 2)})
-
     return {
         "participants": participants,
         "completed": sum(r["completed"] for r in results),
@@ -560,12 +674,12 @@ def run(url: str, *, participants: int, concurrency: int = 1, seed: int = 0, mod
         "retries": sum(r["retries"] for r in results),
         "wall_s": round(wall, 3),
         "answers_per_s": round(len(acked) / wall, 1) if wall > 0 else None,
-        "latency_ms": quantiles(ctx["latencies"]),
-        "request_latency_ms": quantiles(ctx["all_latencies"]),
-        "requests": len(ctx["all_latencies"]),
-        "connections_max": ctx["connections"]["max"],
-        "client_lag_ms": quantiles(ctx["client_lags"]),
-        "client_gc_max_ms": {g: round(1000 * max((t for gen, t in ctx["gc_pauses"] if gen == g),
+        "latency_ms": _quantiles(ctx.latencies),
+        "request_latency_ms": _quantiles(ctx.all_latencies),
+        "requests": len(ctx.all_latencies),
+        "connections_max": ctx.connections["max"],
+        "client_lag_ms": _quantiles(ctx.client_lags),
+        "client_gc_max_ms": {g: round(1000 * max((t for gen, t in ctx.gc_pauses if gen == g),
                                                  default=0.0), 2) for g in range(3)},
         "codes": [r["code"] for r in results if r["code"]],
         "acknowledged": acked,
