@@ -288,8 +288,7 @@ def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, pa
     if task == "pairwise":
         return _pairwise_power(effect, sizes, sims, alpha, target, participant_sd, identities,
                                seed, out, as_json, methods_text, pairs)
-    from analysis.power import fit_model, power_curve, smallest_sufficient
-    from analysis.preference import PreferenceModel
+    from analysis.power import power_curve, smallest_sufficient
     chosen = [x for x in (from_data, from_db, effect, model_file) if x is not None]
     if paper:
         if chosen:
@@ -305,6 +304,27 @@ def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, pa
     if not 0 < target <= 1:
         raise BadInput(f"--target must be in (0, 1], got {target}")
     n_sizes = _parse_sizes(sizes)
+    model, methods, source = _power_model(from_data, from_db, effect, model_file,
+                                          participant_sd, methods_text, seed)
+    curve = power_curve(model, n_sizes, n_sims=sims, alpha=alpha, seed=seed,
+                        n_identities=identities, methods=methods, progress=not as_json)
+    need = smallest_sufficient(curve, target)
+    summary = {"model": model.to_mapping(), "source": source, "alpha": alpha, "target": target,
+               "identities": identities, "power": curve.to_dict(orient="records"),
+               "smallest_sufficient": need}
+    if out is not None:
+        _write_power(out, summary, curve)
+    if as_json:
+        click.echo(json.dumps(summary, indent=1))
+        return
+    _echo_power(model, methods, source, curve, alpha, sims, target, need)
+
+
+def _power_model(from_data, from_db, effect, model_file, participant_sd, methods_text, seed):
+    """(ranking model, its methods, where it comes from) for `caristudy power`: fitted
+    to pilot data, or from --effect or --model (with --methods, a study's own)."""
+    from analysis.power import fit_model
+    from analysis.preference import PreferenceModel
     from caristudy_common.contract import MAX_STUDY_METHODS, MIN_STUDY_METHODS
     if methods_text is not None and (from_data is not None or from_db is not None):
         raise BadInput("--methods goes with --effect or --model (pilot data have their own)")
@@ -333,21 +353,20 @@ def power(from_data, from_db, effect, model_file, sizes, sims, alpha, target, pa
     if participant_sd is not None and effect is None:
         import dataclasses
         model = dataclasses.replace(model, participant_sd=participant_sd)
-    curve = power_curve(model, n_sizes, n_sims=sims, alpha=alpha, seed=seed,
-                        n_identities=identities, methods=methods, progress=not as_json)
-    need = smallest_sufficient(curve, target)
-    summary = {"model": model.to_mapping(), "source": source, "alpha": alpha, "target": target,
-               "identities": identities, "power": curve.to_dict(orient="records"),
-               "smallest_sufficient": need}
-    if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        if out.suffix.lower() == ".json":
-            out.write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
-        else:
-            curve.to_csv(out, index=False)
-    if as_json:
-        click.echo(json.dumps(summary, indent=1))
-        return
+    return model, methods, source
+
+
+def _write_power(out: Path, summary: dict, curve) -> None:
+    """--out: the summary as JSON (a .json file), else the power table as CSV."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.suffix.lower() == ".json":
+        out.write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
+    else:
+        curve.to_csv(out, index=False)
+
+
+def _echo_power(model, methods, source, curve, alpha, sims, target, need) -> None:
+    """The power table of `caristudy power` and what it means."""
     w = ", ".join(f"{m} {v:.3g}" for m, v in model.worth.items())
     click.echo(f"ranking model ({source}): worths {w}; participant_sd {model.participant_sd:.2f}")
     click.echo(f"power of the Friedman test on average ranks (alpha = {alpha}, {sims} studies per size):")
@@ -453,6 +472,34 @@ def simulate(url, out, participants, concurrency, arrival_rate, think, seed, pre
     --points and --identities give another design); with --url, drives the real
     study server over HTTP.
     """
+    _check_counts(url, out, participants, concurrency, strength, participant_sd)
+    methods, labels, statements, texts = _design(url, stimuli, methods_text, statements_text,
+                                                 points, identities)
+    model = _model(prefer, strength, model_file, participant_sd, methods, statements, points)
+    if stimuli is not None and url is None:
+        raise BadInput("--stimuli goes with --url (with --out the simulator knows the methods)")
+    if instance is not None and stimuli is None:
+        raise BadInput("--instance goes with --url and --stimuli (it names the images of the set)")
+    if url is None and (arrival_rate is not None or think is not None):
+        raise BadInput("--arrival-rate and --think go with --url")
+    if url is not None:
+        from caristudy.simulator import parse_think, run
+        summary = run(url, participants=participants, concurrency=concurrency, seed=seed,
+                      model=model, stimuli=stimuli, instance=instance, progress=True,
+                      arrival_rate=arrival_rate,
+                      think=None if think is None else parse_think(think))
+        click.echo(json.dumps(summary, indent=1, default=str))
+        return
+    if task == "pairwise":
+        return _simulate_pairwise(out, participants, seed, model, methods, identities, pairs)
+    if pairs is not None:
+        raise BadInput("--pairs goes with --task pairwise")
+    _simulate_rankings(out, participants, seed, model, methods, labels, statements, texts,
+                       identities)
+
+
+def _check_counts(url, out, participants, concurrency, strength, participant_sd) -> None:
+    """`caristudy simulate`: one of --url and --out, and the numbers in range."""
     if (url is None) == (out is None):
         raise BadInput("give exactly one of --url URL or --out DIR")
     if participants < 1:
@@ -463,6 +510,11 @@ def simulate(url, out, participants, concurrency, arrival_rate, think, seed, pre
         raise BadInput(f"--strength must be positive, got {strength}")
     if participant_sd is not None and participant_sd < 0:
         raise BadInput(f"--participant-sd must be non-negative, got {participant_sd}")
+
+
+def _design(url, stimuli, methods_text, statements_text, points, identities) -> tuple:
+    """(methods, their labels, statements, their texts) of `caristudy simulate`: the
+    paper's unless --methods / --statements say (--out) or the stimulus set does (--url)."""
     from caristudy_common.contract import (MAX_SCALE_POINTS, MAX_STATEMENTS, MAX_STUDY_METHODS,
                                            MIN_SCALE_POINTS, MIN_STUDY_METHODS, STATEMENTS)
     design_options = {"--methods": methods_text, "--statements": statements_text,
@@ -484,25 +536,13 @@ def simulate(url, out, participants, concurrency, arrival_rate, think, seed, pre
                        f"got {points}")
     if identities is not None and identities < 1:
         raise BadInput(f"--identities must be at least 1, got {identities}")
-    model = _model(prefer, strength, model_file, participant_sd, methods, statements, points)
-    if stimuli is not None and url is None:
-        raise BadInput("--stimuli goes with --url (with --out the simulator knows the methods)")
-    if instance is not None and stimuli is None:
-        raise BadInput("--instance goes with --url and --stimuli (it names the images of the set)")
-    if url is None and (arrival_rate is not None or think is not None):
-        raise BadInput("--arrival-rate and --think go with --url")
-    if url is not None:
-        from caristudy.simulator import parse_think, run
-        summary = run(url, participants=participants, concurrency=concurrency, seed=seed,
-                      model=model, stimuli=stimuli, instance=instance, progress=True,
-                      arrival_rate=arrival_rate,
-                      think=None if think is None else parse_think(think))
-        click.echo(json.dumps(summary, indent=1, default=str))
-        return
-    if task == "pairwise":
-        return _simulate_pairwise(out, participants, seed, model, methods, identities, pairs)
-    if pairs is not None:
-        raise BadInput("--pairs goes with --task pairwise")
+    return methods, labels, statements, texts
+
+
+def _simulate_rankings(out, participants, seed, model, methods, labels, statements, texts,
+                       identities):
+    """``caristudy simulate --out DIR`` (the ranking task): the export's CSVs and
+    datapackage.json; ``labels`` and ``texts`` name some of the methods and statements."""
     from analysis.constants import IDENTITY_NAMES
     from analysis.synthetic import simulate_tables, simulated_design, write_tables
     names = IDENTITY_NAMES if identities in (None, len(IDENTITY_NAMES)) else \
