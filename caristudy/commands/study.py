@@ -111,44 +111,18 @@ def serve(studies, db, host, port, stimuli, workers, threads, max_connections, b
     """Run the study server (Granian, a WSGI server with its HTTP layer in
     Rust) for one or more study files.  SIGINT, SIGTERM and SIGHUP stop it
     and its workers."""
-    from study_app.app import load_studies
-    from study_app.blinding import KEY_FILE, default_instance_path, load_key
-    from study_app.db import make_engine, upgrade
-
     url = _db(db)
-    loaded = load_studies(studies, stimuli)  # BadInput before anything starts
-    instance = os.path.abspath(instance) if instance else str(default_instance_path())
-    load_key(instance)  # made here once, read by every worker
-    engine = make_engine(url)
-    upgrade(engine)
-    try:
-        versions = _record_versions(engine, loaded.values(), new_version)
-    finally:
-        engine.dispose()
+    loaded, instance, versions = _prepare(url, studies, stimuli, instance, new_version)
     _check_port(host, port)
-    secure = secure_cookies
     values = {"TRUSTED_PROXIES": _env_int(trusted_proxies, TRUSTED_PROXIES_ENV, 0),
               "ENROL_LIMIT": _env_int(enrol_limit, ENROL_LIMIT_ENV, ENROL_LIMIT),
               "SQLITE_SYNCHRONOUS": (sqlite_synchronous or os.environ.get(SQLITE_SYNCHRONOUS_ENV)
                                      or "NORMAL").upper(),
               "INSTANCE_PATH": instance}
-    if os.environ.get(ADMIN_PASSWORD_ENV) and not os.environ.get(ADMIN_PASSWORD_HASH_ENV):
-        # hashed once, here: every worker gets the same hash (each hashing the
-        # password would salt it its own way, and an admin session, which is
-        # bound to the hash, would be valid in one worker only: random logouts)
-        from werkzeug.security import generate_password_hash
-
-        os.environ[ADMIN_PASSWORD_HASH_ENV] = generate_password_hash(
-            os.environ.pop(ADMIN_PASSWORD_ENV))
+    _hash_admin_password()
     config = {"DATABASE_URL": url, "STUDIES": list(loaded.values()), "MIGRATE": False,
-              "SESSION_COOKIE_SECURE": secure, **values}
-    for slug, study in loaded.items():
-        click.echo(f"study {study.title!r}: http://{host}:{port}/s/{slug}/ "
-                   f"({len(study.stimuli.images)} images from {study.stimuli.root}; "
-                   f"design version {versions[slug]})")
-    click.echo(f"admin: http://{host}:{port}/admin/   database: {url}")
-    click.echo(f"blinding key: {os.path.join(instance, KEY_FILE)} (keep it with the database: "
-               "with it, the database reproduces every participant's plan)")
+              "SESSION_COOKIE_SECURE": secure_cookies, **values}
+    _announce(loaded, versions, host, port, url, instance)
     from study_app.app import config_environment, create_app
 
     if dev:
@@ -158,7 +132,59 @@ def serve(studies, db, host, port, stimuli, workers, threads, max_connections, b
     from study_app.db import database_url
 
     os.environ.update(config_environment(database_url(url), studies, stimuli, MIGRATE=False,
-                                         SESSION_COOKIE_SECURE=secure, **values))
+                                         SESSION_COOKIE_SECURE=secure_cookies, **values))
+    _serve_granian(host, port, workers, threads, max_connections, backlog)
+
+
+def _prepare(url: str, studies, stimuli, instance, new_version: bool):
+    """(slug -> study, the instance folder, slug -> design version): the study
+    files loaded, the blinding key made and the database upgraded, before
+    anything starts (BadInput for a bad study file or a refused design change)."""
+    from study_app.app import load_studies
+    from study_app.blinding import default_instance_path, load_key
+    from study_app.db import make_engine, upgrade
+
+    loaded = load_studies(studies, stimuli)  # BadInput before anything starts
+    instance = os.path.abspath(instance) if instance else str(default_instance_path())
+    load_key(instance)  # made here once, read by every worker
+    engine = make_engine(url)
+    upgrade(engine)
+    try:
+        versions = _record_versions(engine, loaded.values(), new_version)
+    finally:
+        engine.dispose()
+    return loaded, instance, versions
+
+
+def _hash_admin_password() -> None:
+    """$CARISTUDY_ADMIN_PASSWORD replaced by its hash, for every worker to read."""
+    if os.environ.get(ADMIN_PASSWORD_ENV) and not os.environ.get(ADMIN_PASSWORD_HASH_ENV):
+        # hashed once, here: every worker gets the same hash (each hashing the
+        # password would salt it its own way, and an admin session, which is
+        # bound to the hash, would be valid in one worker only: random logouts)
+        from werkzeug.security import generate_password_hash
+
+        os.environ[ADMIN_PASSWORD_HASH_ENV] = generate_password_hash(
+            os.environ.pop(ADMIN_PASSWORD_ENV))
+
+
+def _announce(loaded: dict, versions: dict, host: str, port: int, url: str,
+              instance: str) -> None:
+    """Where each study, the admin pages, the database and the blinding key are."""
+    from study_app.blinding import KEY_FILE
+
+    for slug, study in loaded.items():
+        click.echo(f"study {study.title!r}: http://{host}:{port}/s/{slug}/ "
+                   f"({len(study.stimuli.images)} images from {study.stimuli.root}; "
+                   f"design version {versions[slug]})")
+    click.echo(f"admin: http://{host}:{port}/admin/   database: {url}")
+    click.echo(f"blinding key: {os.path.join(instance, KEY_FILE)} (keep it with the database: "
+               "with it, the database reproduces every participant's plan)")
+
+
+def _serve_granian(host: str, port: int, workers: int, threads: int, max_connections: int,
+                   backlog: int) -> None:
+    """Granian serving the app the environment describes until SIGINT, SIGTERM or SIGHUP."""
     from granian import Granian
     from granian.constants import Interfaces, RuntimeModes
 
