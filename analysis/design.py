@@ -1,7 +1,8 @@
 """A study's design as the analysis needs it: methods, statements, scale.
 
 Read from the export's ``datapackage.json`` (its ``design`` property, see
-docs/own_study_interfaces.md) when the data folder has one, else inferred
+docs/own_study_interfaces.md; :func:`analysis.versions.read_package` reads the file) when the
+data folder has one, else inferred
 from the CSVs (:func:`infer_design`).  The paper's design (its five methods
 in order, its three statements, 5 points) is the default and the only one
 that gets the paper's labels and the replication table
@@ -20,9 +21,7 @@ Inferred from the CSVs (no data package):
 """
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field, replace
-from pathlib import Path
 
 from caristudy_common.contract import (DATAPACKAGE_FILE, DEFAULT_SCALE_LABELS, ID_PATTERN,
                                        ID_RE, LIKERT_MAX, LIKERT_MIN, MAX_SCALE_POINTS,
@@ -227,23 +226,3 @@ def design_from_mapping(design, where: str = DATAPACKAGE_FILE) -> Design:
                  statement_text=text, points=points, scale_labels=scale_labels,
                  source=FROM_DATAPACKAGE, where=str(where))
     return out.with_paper_labels() if out.is_paper else out
-
-
-def read_datapackage(folder) -> Design | None:
-    """The design of ``folder/datapackage.json``, or None when the folder has no such file.
-
-    A data package without a ``design`` property is read as no design (the
-    CSVs then give it); a file that is not JSON is an error naming it.
-    """
-    path = Path(folder) / DATAPACKAGE_FILE
-    if not path.is_file():
-        return None
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise BadInput(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(doc, dict):
-        raise BadInput(f"{path}: must hold a JSON object (a data package)")
-    if "design" not in doc:
-        return None
-    return design_from_mapping(doc["design"], where=str(path))
