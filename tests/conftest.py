@@ -1,7 +1,7 @@
 """Fixtures shared by every area's tests, and the run-wide rules.
 
 The README's test command (``make test``, scripts/run_tests.sh) runs the
-suite over two processes with pytest-xdist (``-n 2 --dist loadgroup``); a
+suite over four processes with pytest-xdist (``-n 4 --dist loadgroup``); a
 plain ``pytest`` runs it in one.  Both must pass, so a test has to be written
 for either.  Written the ordinary way, it is:
 
@@ -52,7 +52,7 @@ def _is_worker(config) -> bool:
 
 # -------------------------------------------------------------- scheduling
 #: modules run first under xdist (the long poles of a cold run, longest first),
-#: so that the two workers end together; others follow in collection order
+#: so that the workers end together; others follow in collection order
 LONG_POLES = ("tests/caristudy/test_readme.py", "tests/study_app/test_browser.py",
               "tests/caristudy/test_demo.py", "tests/caristudy/test_own_study.py",
               "tests/stimuli/test_reproducible.py")
