@@ -251,9 +251,11 @@ def _analysed_design(chosen: list, present: list, versions: dict,
     -------
     (dict or None, str or None)
     """
-    if chosen and chosen[-1] in versions:
+    if not chosen:  # an export without participants or versions: nothing to tell apart
+        return latest_design, None
+    if chosen[-1] in versions:
         return versions[chosen[-1]]["design"], None
-    if chosen and chosen[-1] == present[-1] and max(versions, default=0) <= present[-1]:
+    if chosen[-1] == present[-1] and max(versions, default=0) <= present[-1]:
         return latest_design, None
     if latest_design is not None:
         return None, (f"version {chosen[-1]}'s design is not recorded: its methods, "

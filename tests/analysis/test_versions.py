@@ -294,3 +294,18 @@ def test_the_issues_case_fewer_methods_and_trials_is_not_blamed_on_flagged_image
     assert stats["n_participants"] == 8 and stats["exclusions"]["n_excluded"] == 0
     assert stats["partial_trials"] == 0 and stats["methods"] == V2_METHODS
     assert not any("flagged" in n or "incomplete" in n for n in stats["notes"])
+
+
+def test_an_export_without_participants_or_versions_keeps_the_recorded_design():
+    """No participant and no recorded version yet (a study just started): the
+    data package's design is the one analysed, no IndexError."""
+    from analysis.versions import select
+
+    empty = {"participants": pd.DataFrame({"participant": [], "study_version": []}),
+             "rankings": pd.DataFrame({"participant": [], "trial": [], "identity": [],
+                                       "method": [], "rank": []}),
+             "likert": pd.DataFrame({"participant": [], "statement": [], "method": [],
+                                     "score": []})}
+    design = {"methods": list(METHODS), "statements": list(STATEMENTS)}
+    tables, sel = select(empty, latest_design=design)
+    assert sel.design == design and sel.analysed == [] and len(tables["participants"]) == 0
