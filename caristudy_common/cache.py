@@ -92,7 +92,9 @@ def disk_cached_arrays(path, build, *, compressed: bool = False) -> dict:
     warm one hand every caller the same values, dtypes, memory layouts and
     sparse-index orders (a value derived from a freshly built array could
     otherwise differ in the last bits from one derived from the stored copy,
-    and with it every key and hash computed downstream).
+    and with it every key and hash computed downstream).  ``build()`` runs on
+    one BLAS thread (:mod:`caristudy_common.threads`), so the file does not
+    depend on the number of cores of the machine that built it.
 
     Returns
     -------
@@ -102,11 +104,15 @@ def disk_cached_arrays(path, build, *, compressed: bool = False) -> dict:
 
     import numpy as np
 
+    from caristudy_common.threads import one_blas_thread
+
     path = Path(path)
     if not path.exists():
         with build_lock(path):
             if not path.exists():  # not built by another process meanwhile
-                atomic_savez(path, build(), compressed=compressed)
+                with one_blas_thread():  # the same bits whatever the machine's cores
+                    arrays = build()
+                atomic_savez(path, arrays, compressed=compressed)
     with np.load(path) as d:
         return {k: d[k] for k in d.files}
 

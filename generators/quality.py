@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from caristudy_common.threads import one_blas_thread
 from generators import operators as op
 from generators.alignment import fit_rigid
 
@@ -42,6 +43,7 @@ FIXED_TOLERANCE = 1e-9        # metres
 INTERSECTION_EPS = 1e-9       # relative tolerance of the segment-triangle test
 
 
+@one_blas_thread()  # figures stored in the manifest: the same bits on every machine
 def quality_flags(original, result, face_set=None, *, faces=None, expect_fixed: bool = False) -> dict:
     """Quality flags of ``result`` (n, 3) generated from ``original`` (n, 3).
 

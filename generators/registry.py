@@ -49,6 +49,7 @@ from caristudy_common.contract import (ID_PATTERN, METHOD_ENTRY_POINT_GROUP, MET
                                        RESERVED_METHOD_IDS, check_id)
 from caristudy_common.contract import METHODS as STUDY_METHODS
 from caristudy_common.errors import BadInput
+from caristudy_common.threads import one_blas_thread
 from generators import geo as geo_module
 from generators import operators as op
 from generators import sela as sela_module
@@ -490,9 +491,11 @@ def caricaturize(method, vertices, *, face_set=None, faces=None, preset: str | N
             raise BadInput(f"{row.id} needs the face set's topology ({face_set.n_vertices} vertices, "
                            f"{len(face_set.faces)} triangles); this mesh has {len(v)} vertices and "
                            f"{len(faces)} triangles (only sela works on any mesh)")
-        return _sela_any_mesh(v, faces, values)
+        with one_blas_thread():
+            return _sela_any_mesh(v, faces, values)
     v = face_set.check_vertices(v)
-    out = row.function()(v.copy(), face_set=face_set, **values)
+    with one_blas_thread():  # the same bits on every machine (caristudy_common.threads)
+        out = row.function()(v.copy(), face_set=face_set, **values)
     out = np.asarray(out, dtype=np.float64)
     if out.shape != v.shape:
         raise RuntimeError(f"method {row.id} ({row.target}) returned an array of shape {out.shape}, "

@@ -114,3 +114,42 @@ def test_a_built_face_model_equals_the_one_read_back(tmp_path, monkeypatch):
     np.testing.assert_array_equal(stored.fine(coarse), reread.fine(coarse))
     # the built matrix itself sums in another order: this is what the read-back removes
     assert stored.subdivision.has_sorted_indices
+
+
+THREADS_SCRIPT = """
+import hashlib, sys
+import numpy as np
+import generators
+from caristudy_common.cache import disk_cached_arrays
+from generators.faces import default_face_set, face_model, sampling, study_faces
+
+model = face_model.load_face_model()
+# population faces 78, 82 and 91 of seed 1: measured to differ in the last bit
+# between one and two OpenBLAS threads when built without the limit
+people = [sampling.sample_identities(model, 100, 1)[i] for i in (78, 82, 91)]
+built = disk_cached_arrays(sys.argv[1], lambda: {
+    "coarse": np.stack([sampling.coarse_vertices(p, model) for p in people])})
+h = hashlib.sha256(built["coarse"].tobytes())
+fs = default_face_set()
+face = study_faces()[1][0]
+for method in ("edfm", "sela", "geo1"):
+    out = generators.caricaturize(method, face, face_set=fs)
+    h.update(out.tobytes())
+    h.update(repr(generators.quality_flags(face, out, face_set=fs)).encode())
+print(h.hexdigest())
+"""
+
+
+@pytest.mark.timeout(COLD_TIMEOUT_S)
+def test_derived_data_and_caricatures_do_not_depend_on_the_blas_thread_count(tmp_path):
+    """One OpenBLAS thread against two: the same cached arrays, caricatures and
+    quality figures, bit for bit (before the limit in caristudy_common.threads,
+    EDFM, Sela and Geo.1 of a study face and their quality figures differed)."""
+    def digest(n):
+        r = subprocess.run([sys.executable, "-c", THREADS_SCRIPT, str(tmp_path / f"coarse{n}.npz")],
+                           capture_output=True, text=True, timeout=COLD_TIMEOUT_S,
+                           env={**os.environ, "OPENBLAS_NUM_THREADS": n, "PYTHONHASHSEED": "0"})
+        assert r.returncode == 0, r.stderr[-2000:]
+        return r.stdout.strip()
+
+    assert digest("1") == digest("2")
