@@ -18,6 +18,8 @@ MODULES = (
     "generators.edfm",
     "generators.registration",
     "analysis.stats",
+    "caristudy_common.threads",
+    "generators.photo.ridge",
 )
 
 

@@ -56,7 +56,7 @@ from generators.photo.calibrate import ShapeRegressor, default_regressor, predic
 from generators.photo.correspondence import Correspondence, RenderViews, load_correspondence
 from generators.photo.image_regressor import ImageRidge, default_image_regressor
 from generators.photo.landmarks import N_LANDMARKS, Landmarks
-from generators.photo.ridge import model_key
+from generators.photo.ridge import model_key, same_model
 
 N_COMPONENTS = 60          # principal components fitted (of the face set's ~200)
 SHAPE_PRIOR = 1e-2         # weight of |a|^2 against squared residuals in face-size units
@@ -331,7 +331,7 @@ def _chosen(choice, model, option: str, kind: str, cls, default, made: str):
         return default(model)
     if not isinstance(choice, cls):
         raise BadInput(f"{option} must be 'default', None or {kind}, got {type(choice).__name__}")
-    if choice.topology_key != model_key(model):
+    if not same_model(choice.topology_key, model_key(model)):
         raise BadInput(f"{made} for another face set or number of components")
     return choice
 

@@ -51,17 +51,52 @@ def stored_for(model, cls, path):
     if not path.exists():
         return None
     reg = _LOADED.get_or_build(path, lambda: cls.load(path))
-    return reg if reg.topology_key == model_key(model) else None
+    return reg if same_model(reg.topology_key, model_key(model)) else None
+
+
+#: seed of the fixed directions a landmark model is projected on for its key
+KEY_SEED = 20261223
+#: two keys' projections agree within this share of their largest one
+KEY_TOLERANCE = 1e-9
 
 
 def model_key(model) -> str:
-    """Fingerprint of a landmark model's mean and PCA basis (a regressor belongs to one)."""
-    import hashlib
+    """Fingerprint of a landmark model (a regressor belongs to one): its
+    correspondence's topology, its number of components and its mean and PCA
+    basis projected on fixed seeded directions (61 numbers, 12 digits).
 
+    Compared with :func:`same_model`, within :data:`KEY_TOLERANCE`, not as a
+    hash of the raw bits: the same face set built on one BLAS thread or two
+    differed in 4 of the basis's 1.4 million float32 values (7.9e-17 at most),
+    which a hash cannot tell from another face set.
+    """
     key = model.__dict__.get("_regressor_key")
     if key is None:
-        digest = hashlib.sha1(np.ascontiguousarray(model.mean, np.float32).tobytes())
-        digest.update(np.ascontiguousarray(model.basis, np.float32).tobytes())
-        key = f"{model.correspondence.topology_key}:{model.n_components}:{digest.hexdigest()[:16]}"
+        rng = np.random.default_rng(KEY_SEED)
+        mean = np.asarray(model.mean, np.float64).ravel()
+        basis = np.asarray(model.basis, np.float64)
+        projections = np.concatenate([[mean @ rng.standard_normal(mean.size)],
+                                      rng.standard_normal(len(basis)) @ basis])
+        key = (f"{model.correspondence.topology_key}:{model.n_components}:"
+               + ",".join(f"{x:.12e}" for x in projections))
         object.__setattr__(model, "_regressor_key", key)
     return key
+
+
+def same_model(key, other) -> bool:
+    """Whether two :func:`model_key` strings name the same landmark model: the
+    same topology and size, projections within :data:`KEY_TOLERANCE`.
+
+    >>> same_model("t:2:1.0,2.0", "t:2:1.0,2.0000000000001"), same_model("t:2:1.0,2.0", "t:3:1.0,2.0")
+    (True, False)
+    """
+    head, _, numbers = str(key).rpartition(":")
+    other_head, _, other_numbers = str(other).rpartition(":")
+    if head != other_head:
+        return False
+    try:
+        a = np.array(numbers.split(","), np.float64)
+        b = np.array(other_numbers.split(","), np.float64)
+    except ValueError:  # a key of the older, hashed form
+        return numbers == other_numbers
+    return a.shape == b.shape and bool(np.all(np.abs(a - b) <= KEY_TOLERANCE * np.abs(a).max()))
