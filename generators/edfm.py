@@ -15,6 +15,7 @@ import numpy as np
 
 from generators.alignment import in_frame
 from caristudy_common.params import Param, resolve
+from caristudy_common.threads import one_blas_thread
 
 SUMMARY = "EDFM on vertex positions in the population's PCA space (Blanz & Vetter 1999)"
 
@@ -64,6 +65,7 @@ def edfm_model(face_set) -> EdfmModel:
     return model
 
 
+@one_blas_thread()  # the same bits on every machine (caristudy_common.threads)
 def caricaturize(vertices, *, face_set, **params) -> np.ndarray:
     """The registry's entry point: EDFM of ``vertices`` (n, 3, the face set's
     topology) with ``face_set``'s population; ``params`` see :data:`PARAMS`.

@@ -27,6 +27,7 @@ from generators.curvature_pca import (MAX_FACTOR, CurvatureModel, exaggerate_cur
                                       reconstruction_shifts)
 from generators.faces import REGION_NAMES
 from caristudy_common.params import Param
+from caristudy_common.threads import one_blas_thread
 from generators.proportion import DEFAULT_K, ProportionModel, fit_proportion_model
 
 SUMMARY = "gradient-PCA curvature EDFM + kNN caricature proportions, 10 regional knobs (paper sec. 3)"
@@ -132,6 +133,7 @@ def geo(vertices, faces=None, *, model: GeoModel, **params) -> np.ndarray:
     return model.caricaturize(vertices, resolve("geo", PARAMS, params))
 
 
+@one_blas_thread()  # the same bits on every machine (caristudy_common.threads)
 def caricaturize(vertices, *, face_set, **params) -> np.ndarray:
     """The registry's entry point: the 10-knob caricature of ``vertices`` (n, 3,
     the face set's topology) with ``face_set``'s fitted model (missing knobs are 0)."""

@@ -71,6 +71,7 @@ from caristudy_common.cache import LRUCache
 from caristudy_common.errors import BadInput
 from generators import operators as op
 from caristudy_common.params import Param
+from caristudy_common.threads import one_blas_thread
 
 SUMMARY = "gradients scaled by |Gaussian curvature|^gamma, Poisson rebuild (Sela et al. 2015)"
 DEFAULT_GAMMA = 0.3
@@ -320,6 +321,7 @@ def mean_face_operators(face_set) -> SelaOperators:
     return ops
 
 
+@one_blas_thread()  # the same bits on every machine (caristudy_common.threads)
 def caricaturize(vertices, *, face_set, **params) -> np.ndarray:
     """The registry's entry point: Sela's caricature of ``vertices`` (n, 3, the
     face set's topology), the face set's mean face as the reference; ``params``

@@ -12,6 +12,7 @@ import numpy as np
 
 from caristudy_common.errors import BadInput
 from caristudy_common.params import Param, resolve
+from caristudy_common.threads import one_blas_thread
 
 METHOD = "deep"
 SUMMARY = "StarGAN-v2-style mesh translation face -> caricature (paper sec. 4)"
@@ -63,6 +64,7 @@ def _reference_vertices(ref, face_set) -> np.ndarray:
     return face_set.check_vertices(vertices, what=f"style reference {ref}")
 
 
+@one_blas_thread()  # the same bits on every machine (caristudy_common.threads)
 def caricaturize(vertices, *, face_set, **params) -> np.ndarray:
     """Translate one face into the caricature domain.
 
