@@ -13,8 +13,9 @@ bytes (given the same CPU kernels and library versions).
 from __future__ import annotations
 
 from contextlib import contextmanager
+from functools import lru_cache
 
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 
 @contextmanager
@@ -31,5 +32,17 @@ def one_blas_thread():
     ...     float(np.ones(3) @ np.ones(3))
     3.0
     """
-    with threadpool_limits(1, user_api="blas"):
+    with _controller().limit(limits=1, user_api="blas"):
         yield
+
+
+@lru_cache(maxsize=1)
+def _controller() -> ThreadpoolController:
+    """The loaded BLAS libraries, listed once: a limit through it costs ~12 us,
+    ``threadpool_limits`` lists them anew on every call (~1 ms, on every
+    caricature).  numpy's and scipy's OpenBLAS (two libraries) are loaded
+    first so that both are listed."""
+    import numpy  # noqa: F401
+    import scipy.linalg  # noqa: F401
+
+    return ThreadpoolController()

@@ -14,6 +14,7 @@ import json
 import subprocess
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 from caristudy.simulator import run
@@ -46,6 +47,8 @@ def _same(a: dict, b: dict):
 
 
 def test_two_conditions_served_simulated_exported_and_analysed(tmp_path, stimuli):
+    """One live run of a two-condition study (40 participants, two app workers) serves
+    the export checks (balance, each row's condition) and the analysis checks."""
     db = tmp_path / "study.db"
     study = write_study(tmp_path, stimuli, attention=False, extra="trials = 6\npractice = false")
     study.write_text(study.read_text() + '[[conditions]]\nname = "shaded"\n'
@@ -59,6 +62,17 @@ def test_two_conditions_served_simulated_exported_and_analysed(tmp_path, stimuli
     assert summary["errors"] == [] and summary["completed"] == 40
     export = tmp_path / "export"
     assert run_cli("export", "--db", db, "--out", export).returncode == 0
+    # the export: balanced conditions, each row carrying its participant's condition
+    people = pd.read_csv(export / "participants.csv")
+    counts = people["condition"].value_counts().to_dict()
+    assert counts == {"shaded": 20, "sketch": 20}  # balanced within one participant: here 0
+    for name in ("rankings", "likert"):
+        table = pd.read_csv(export / f"{name}.csv")
+        assert table["condition"].notna().all() and set(table["condition"]) == set(counts)
+        merged = table.merge(people[["participant", "condition"]], on="participant")
+        assert (merged["condition_x"] == merged["condition_y"]).all()
+    ranks = pd.read_csv(export / "rankings.csv")
+    assert ranks.groupby("condition")["method"].nunique().to_dict() == {"shaded": 5, "sketch": 3}
 
     from_csv = _stats(run_cli("analyze", "--data", export, "--out", tmp_path / "a",
                               "--no-figures"), tmp_path / "a")

@@ -113,30 +113,3 @@ def test_export_include_pilot_and_conditions_through_the_command(tmp_path, stimu
     assert sorted(everyone["condition"]) == ["a", "a", "b", "b"]
     tables = load_tables(str(db), include_pilot=True)
     assert set(tables["rankings"].groupby("condition")["method"].nunique()) == {2, 3}
-
-
-def test_forty_simulated_participants_of_two_conditions_are_balanced(tmp_path, stimuli):
-    db = tmp_path / "study.db"
-    study = write_study(tmp_path, stimuli, attention=False, extra="trials = 3\npractice = false")
-    study.write_text(study.read_text() + '[[conditions]]\nname = "shaded"\n'
-                     'methods = ["edfm", "sela", "geo1", "geo2", "deep"]\n'
-                     '[[conditions]]\nname = "sketch"\nmethods = ["edfm", "geo2", "deep"]\n')
-    server = LiveServer(study, db, workers=2).start()
-    try:
-        summary = run(server.url + "/s/pilot/", participants=40, concurrency=8, seed=5)
-    finally:
-        server.stop()
-    assert summary["errors"] == [] and summary["completed"] == 40
-    out = tmp_path / "out"
-    assert run_cli("export", "--db", db, "--out", out).returncode == 0
-    people = pd.read_csv(out / "participants.csv")
-    counts = people["condition"].value_counts().to_dict()
-    assert counts == {"shaded": 20, "sketch": 20}  # balanced within one participant: here 0
-    for name in ("rankings", "likert"):
-        table = pd.read_csv(out / f"{name}.csv")
-        assert table["condition"].notna().all() and set(table["condition"]) == set(counts)
-        # each participant's rows carry the condition participants.csv gives them
-        merged = table.merge(people[["participant", "condition"]], on="participant")
-        assert (merged["condition_x"] == merged["condition_y"]).all()
-    ranks = pd.read_csv(out / "rankings.csv")
-    assert ranks.groupby("condition")["method"].nunique().to_dict() == {"shaded": 5, "sketch": 3}

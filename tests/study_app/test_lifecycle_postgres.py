@@ -10,17 +10,10 @@ import pytest
 from study_app import load_tables
 
 from .conftest import write_study
+from .test_lifecycle import CONDITIONS
 
 pytestmark = pytest.mark.postgres
 
-CONDITIONS = """
-[[conditions]]
-name = "classic"
-methods = ["edfm", "sela", "geo1"]
-[[conditions]]
-name = "newer"
-methods = ["geo1", "geo2", "deep"]
-"""
 
 
 def test_concurrent_arrivals_never_exceed_the_cap_and_stay_balanced(
