@@ -40,7 +40,8 @@ from .models import settings
 from .protocol import ProtocolError
 # re-exported: callers import the settings helpers from the app module too
 from .settings import (PASSWORD_SETTING, SECRET_SETTING, TIMEOUT_SETTING,  # noqa: F401
-                       get_setting, set_admin_password_hash, set_setting)
+                       get_setting, set_admin_password_hash, set_setting,
+                       set_setting_if_changed)
 from .export import record_designs
 from .versions import record_version
 from .study import Study, load_study
@@ -115,11 +116,8 @@ def close_app(app: Flask) -> None:
 
 def _record_timeout(db, slug: str, minutes) -> None:
     """Keep the study's ``session_timeout_min`` where the export reads it."""
-    key, value = TIMEOUT_SETTING.format(slug=slug), "" if minutes is None else repr(float(minutes))
-    try:
-        set_setting(db, key, value)
-    except IntegrityError:  # another server process inserted the key at the same moment
-        set_setting(db, key, value)
+    set_setting_if_changed(db, TIMEOUT_SETTING.format(slug=slug),
+                           "" if minutes is None else repr(float(minutes)))
 
 
 def _shared_secret(db) -> str:

@@ -24,15 +24,14 @@ from pathlib import Path
 import pandas as pd
 from sqlalchemy import and_, select
 from sqlalchemy.engine import Engine
-from sqlalchemy.exc import IntegrityError
 
 from caristudy_common import contract
 from caristudy_common.errors import BadInput
 
 from .constants import (ALL_STATUSES, ATTENTION_STATEMENT, COMPLETED, IN_PROGRESS, LIKERT,
                         RANKING, TIMED_OUT)
-from .db import Database, check_schema, make_engine, read_transaction, write_transaction
-from .settings import TIMEOUT_SETTING
+from .db import Database, check_schema, make_engine, read_transaction
+from .settings import TIMEOUT_SETTING, set_setting_if_changed
 from .versions import recorded_versions
 from .models import (answers, likert_values, participants, rank_values, settings, trial_items,
                      trials)
@@ -354,21 +353,8 @@ def record_designs(db, studies) -> None:
     """Store each study's :meth:`~study_app.study.Study.design` in the
     ``settings`` table (written only when it changed), for the export."""
     for study in studies:
-        key = DESIGN_SETTING.format(slug=study.slug)
-        value = json.dumps(study.design(), sort_keys=True)
-        with read_transaction(db) as conn:
-            old = conn.execute(select(settings.c.value).where(settings.c.key == key)).scalar()
-        if old == value:
-            continue
-        try:
-            with write_transaction(db) as conn:
-                if conn.execute(select(settings.c.key).where(settings.c.key == key)).first():
-                    conn.execute(settings.update().where(settings.c.key == key)
-                                 .values(value=value))
-                else:
-                    conn.execute(settings.insert().values(key=key, value=value))
-        except IntegrityError:
-            pass  # another server process recorded it at the same moment
+        set_setting_if_changed(db, DESIGN_SETTING.format(slug=study.slug),
+                               json.dumps(study.design(), sort_keys=True))
 
 
 def recorded_designs(db) -> dict:

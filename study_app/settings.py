@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 
 from sqlalchemy import insert, select, update
+from sqlalchemy.exc import IntegrityError
 
 from .db import read_transaction, write_transaction
 from .models import settings
@@ -31,6 +32,18 @@ def get_setting(db, key: str) -> str | None:
 def set_setting(db, key: str, value: str) -> None:
     with write_transaction(db) as conn:
         _put(conn, key, value)
+
+
+def set_setting_if_changed(db, key: str, value: str) -> None:
+    """Write ``value`` unless the table holds it already (what every server
+    process does at start).  Two processes starting at once may both find the
+    key missing: the second one's insert fails and becomes an update."""
+    if get_setting(db, key) == value:
+        return
+    try:
+        set_setting(db, key, value)
+    except IntegrityError:  # another server process inserted the key at the same moment
+        set_setting(db, key, value)
 
 
 def _put(conn, key: str, value: str) -> None:
